@@ -1,0 +1,186 @@
+//! The coil safety stage: current limits and the safe stop.
+//!
+//! Every current on its way to a coil passes [`CoilGuard::command`]. It
+//! * turns any fault (lost tracking, a failed allocation, a NaN anywhere, an upstream error) into
+//!   all-zero currents and **latches** the fault: the coils stay at zero until [`CoilGuard::reset`]
+//!   (002 Table I: no force when off; never the last command repeated forever);
+//! * enforces the per-coil limit (001 II.A: 3 A) by scaling the whole current vector by
+//!   `I_max / max|I_i|` when any coil is over it. Scaling by s scales the quadratic force by
+//!   about s² and keeps the pair-difference pattern; it does not keep the force direction
+//!   exactly when bias constraints are large (direction-keeping saturation is 001/issue 3's).
+
+use magservo_core::CoilCommand;
+
+use crate::Currents;
+
+/// Why the guard holds the coils at zero.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Fault {
+    /// The tracker lost the control or reference bead (or its z left the look-up table).
+    LostTracking { tick: u64, reason: String },
+    /// An allocation or control step failed.
+    Allocation { tick: u64, reason: String },
+    /// A current came out NaN or infinite.
+    NonFinite { tick: u64 },
+    /// The frame source, a channel or a driver failed.
+    Upstream { tick: u64, reason: String },
+}
+
+impl std::fmt::Display for Fault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Fault::LostTracking { tick, reason } => {
+                write!(f, "tick {tick}: lost tracking: {reason}")
+            }
+            Fault::Allocation { tick, reason } => {
+                write!(f, "tick {tick}: allocation failed: {reason}")
+            }
+            Fault::NonFinite { tick } => write!(f, "tick {tick}: non-finite current"),
+            Fault::Upstream { tick, reason } => write!(f, "tick {tick}: {reason}"),
+        }
+    }
+}
+
+/// The guard's verdict for one tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuardOutput {
+    /// What goes to the driver: limited currents, or zeros.
+    pub command: CoilCommand,
+    /// Factor the requested currents were scaled by (1 when within limits, 0 when stopped).
+    pub scale: f64,
+}
+
+/// Limits currents and latches faults into the safe state.
+#[derive(Debug, Clone)]
+pub struct CoilGuard {
+    max_current_a: f64,
+    fault: Option<Fault>,
+    n_saturated: u64,
+}
+
+impl CoilGuard {
+    /// A guard with the per-coil limit `max_current_a` (A).
+    pub fn new(max_current_a: f64) -> Self {
+        Self {
+            max_current_a,
+            fault: None,
+            n_saturated: 0,
+        }
+    }
+
+    /// Pass one tick's requested currents, or the fault that prevented computing them.
+    pub fn command(&mut self, tick: u64, request: Result<Currents, Fault>) -> GuardOutput {
+        let stopped = |fault_scale| GuardOutput {
+            command: CoilCommand::zero(tick, crate::N_POLES),
+            scale: fault_scale,
+        };
+        if self.fault.is_some() {
+            return stopped(0.0);
+        }
+        let currents = match request {
+            Ok(c) => c,
+            Err(f) => {
+                self.fault = Some(f);
+                return stopped(0.0);
+            }
+        };
+        if !currents.iter().all(|c| c.is_finite()) {
+            self.fault = Some(Fault::NonFinite { tick });
+            return stopped(0.0);
+        }
+        let peak = currents.amax();
+        let scale = if peak > self.max_current_a {
+            self.n_saturated += 1;
+            self.max_current_a / peak
+        } else {
+            1.0
+        };
+        let limited: Vec<f64> = currents
+            .iter()
+            .map(|c| (c * scale).clamp(-self.max_current_a, self.max_current_a))
+            .collect();
+        match CoilCommand::new(tick, limited, self.max_current_a) {
+            Ok(command) => GuardOutput { command, scale },
+            Err(e) => {
+                self.fault = Some(Fault::Allocation {
+                    tick,
+                    reason: e.to_string(),
+                });
+                stopped(0.0)
+            }
+        }
+    }
+
+    /// Latch a fault from outside (e.g. the runtime saw the frame source die).
+    pub fn trip(&mut self, fault: Fault) {
+        if self.fault.is_none() {
+            self.fault = Some(fault);
+        }
+    }
+
+    /// The latched fault, if any.
+    pub fn fault(&self) -> Option<&Fault> {
+        self.fault.as_ref()
+    }
+
+    /// How many ticks needed scaling to stay within the limit.
+    pub fn saturated_ticks(&self) -> u64 {
+        self.n_saturated
+    }
+
+    /// Clear the latched fault (an operator's decision, never automatic).
+    pub fn reset(&mut self) {
+        self.fault = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scales_over_limit_currents_into_the_limit() {
+        let mut g = CoilGuard::new(3.0);
+        let out = g.command(
+            0,
+            Ok(Currents::from_row_slice(&[6.0, -1.0, 0.5, 0.0, 0.0, -3.0])),
+        );
+        assert_eq!(out.scale, 0.5);
+        assert_eq!(out.command.currents_a[0], 3.0);
+        assert_eq!(out.command.currents_a[5], -1.5);
+        assert_eq!(g.saturated_ticks(), 1);
+    }
+
+    #[test]
+    fn nan_trips_and_latches() {
+        let mut g = CoilGuard::new(3.0);
+        let mut c = Currents::zeros();
+        c[2] = f64::NAN;
+        assert!(g.command(4, Ok(c)).command.is_zero());
+        assert_eq!(g.fault(), Some(&Fault::NonFinite { tick: 4 }));
+        // A good request afterwards still gives zero: the fault is latched.
+        assert!(g
+            .command(5, Ok(Currents::from_element(0.1)))
+            .command
+            .is_zero());
+        g.reset();
+        assert!(!g
+            .command(6, Ok(Currents::from_element(0.1)))
+            .command
+            .is_zero());
+    }
+
+    #[test]
+    fn lost_tracking_gives_zero() {
+        let mut g = CoilGuard::new(3.0);
+        let out = g.command(
+            9,
+            Err(Fault::LostTracking {
+                tick: 9,
+                reason: "bead 0".into(),
+            }),
+        );
+        assert!(out.command.is_zero());
+        assert!(matches!(g.fault(), Some(Fault::LostTracking { .. })));
+    }
+}

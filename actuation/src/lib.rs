@@ -1,0 +1,61 @@
+//! # magservo-actuation
+//!
+//! Magnetic models of the hexapole actuator and their inverses: the monopole pole-tip field
+//! model behind 000:(2) ([`pole_model`]), the current-based quadratic force model 001:(1)
+//! ([`CurrentForceModel`]), current allocation behind the [`Allocator`] trait (the
+//! constant-constraint inverse 001:(2)–(5) in [`ConstantConstraintAllocator`]), and the coil
+//! safety stage [`CoilGuard`] that enforces current limits and the safe stop.
+//!
+//! # Conventions
+//!
+//! * All models work in the **actuation frame A** (`_a`): poles 1/2 on ±x_a, 3/4 on ±y_a,
+//!   5/6 on ±z_a, tips at distance ℓ from the workspace centre (001 II.A, 000 II.A).
+//!   Callers rotate from the measurement frame with
+//!   [`magservo_core::frames::ActuationFromMeasurement`].
+//! * Normalised quantities carry a `hat` in their name: `p_hat = p / ℓ`,
+//!   `i_hat = I / I_max`, `f_hat = F / (g_I I_max²)` as in 001:(1).
+//! * Currents in A, forces in N, positions in m, fluxes in Wb.
+//!
+//! ```
+//! use magservo_actuation::{CurrentForceModel, ConstantConstraintAllocator, Allocator};
+//! use nalgebra::Vector3;
+//! let model = CurrentForceModel::hexapole_default();
+//! let alloc = ConstantConstraintAllocator::new(model.clone(), Vector3::new(0.1, 0.1, -0.1)).unwrap();
+//! let f = Vector3::new(1e-12, 0.0, 0.0); // 1 pN along x_a
+//! let i = alloc.allocate(&f, &Vector3::zeros()).unwrap();
+//! let got = model.force_a(&Vector3::zeros(), &i);
+//! assert!((got - f).norm() < 1e-18);
+//! ```
+
+pub mod allocation;
+pub mod current_model;
+pub mod guard;
+pub mod pole_model;
+
+pub use allocation::{Allocator, ConstantConstraintAllocator};
+pub use current_model::CurrentForceModel;
+pub use guard::{CoilGuard, Fault};
+
+/// Number of poles (and coils) of the hexapole actuator.
+pub const N_POLES: usize = 6;
+
+/// Currents of the six hexapole coils, A.
+pub type Currents = nalgebra::SVector<f64, N_POLES>;
+
+/// Errors of the actuation models.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum ActuationError {
+    /// The constant constraints make 001:(3)'s matrix J singular (e.g. c_x = c_y = c_z).
+    #[error("constraints c = {c:?} make J = 3 diag(c) - (Σc) I singular (001:(3))")]
+    SingularConstraints { c: [f64; 3] },
+    /// A force or position is NaN or infinite.
+    #[error("non-finite {what}: {value:?}")]
+    NonFinite { what: &'static str, value: [f64; 3] },
+    /// A parameter is out of its physical range.
+    #[error("parameter {name} = {value} is invalid: {why}")]
+    BadParameter {
+        name: &'static str,
+        value: f64,
+        why: &'static str,
+    },
+}

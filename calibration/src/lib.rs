@@ -1,0 +1,125 @@
+//! # magservo-calibration
+//!
+//! Turning measurements into model parameters. This first version builds z look-up tables from
+//! z-stacks ([`zlut_from_zstack`]) and reports their quality; camera, teslameter and actuator
+//! calibrations follow in later issues.
+//!
+//! # Conventions
+//!
+//! z in a look-up table is the bead's defocus (height above the focal plane), m; frames of a
+//! z-stack come in order of increasing z, `frames_per_step` consecutive frames per z.
+//!
+//! ```
+//! use magservo_datasets::beads::{zstack, BeadOptics, Sensor, seeded_rng};
+//! let z: Vec<f64> = (0..11).map(|i| 4e-6 + i as f64 * 100e-9).collect();
+//! let frames = zstack(&BeadOptics::default(), &Sensor::default(), 64, 32.0, 32.0, &z, &mut seeded_rng(1));
+//! let (lut, report) = magservo_calibration::zlut_from_zstack(&frames, &z, 1, (32.0, 32.0), 40, 0.5).unwrap();
+//! assert!((lut.range_m().1 - 5e-6).abs() < 1e-15);
+//! assert!(report.step_consistency_nm < 20.0);
+//! ```
+
+use magservo_core::Frame;
+use magservo_vision::zlut::ZLut;
+use magservo_vision::VisionError;
+
+/// Errors of calibration.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum CalibrationError {
+    /// The z-stack and its z values do not fit together.
+    #[error("z-stack: {0}")]
+    Stack(String),
+    /// Building the table failed.
+    #[error(transparent)]
+    Vision(#[from] VisionError),
+}
+
+/// How good a z look-up table is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZLutReport {
+    /// Table range, m.
+    pub range_m: (f64, f64),
+    /// Number of entries.
+    pub entries: usize,
+    /// Leave-one-out check: each interior entry's own profile matched against the table without
+    /// it, rms error of the interpolated z, nm. Small means the profile changes smoothly and
+    /// distinctly with z, so sub-step interpolation is trustworthy.
+    pub step_consistency_nm: f64,
+}
+
+/// Average `frames_per_step` frames per z (reduces the table's own noise), build the table with
+/// `n_bins` radial bins of `bin_px` px around a bead near `centre_px`, and check it.
+pub fn zlut_from_zstack(
+    frames: &[Frame],
+    z_m: &[f64],
+    frames_per_step: usize,
+    centre_px: (f64, f64),
+    n_bins: usize,
+    bin_px: f64,
+) -> Result<(ZLut, ZLutReport), CalibrationError> {
+    if frames_per_step == 0 || frames.len() != z_m.len() * frames_per_step {
+        return Err(CalibrationError::Stack(format!(
+            "{} frames for {} z steps of {} frames each",
+            frames.len(),
+            z_m.len(),
+            frames_per_step
+        )));
+    }
+    let averaged: Vec<Frame> = frames
+        .chunks(frames_per_step)
+        .enumerate()
+        .map(|(i, chunk)| average(chunk, i as u64))
+        .collect::<Result<_, _>>()?;
+    let lut = ZLut::from_stack(&averaged, z_m, centre_px.0, centre_px.1, n_bins, bin_px)?;
+    // Leave-one-out consistency.
+    let mut s2 = 0.0;
+    let mut n = 0usize;
+    for k in 1..z_m.len().saturating_sub(1) {
+        let (zs, ps): (Vec<f64>, Vec<Vec<f64>>) = (0..z_m.len())
+            .filter(|&i| i != k)
+            .map(|i| (z_m[i], lut.profile(i).to_vec()))
+            .unzip();
+        if zs.len() < 3 {
+            break;
+        }
+        let loo = ZLut::new(zs, ps, bin_px)?;
+        if let Some(z) = loo.match_profile(lut.profile(k)).z_m {
+            s2 += (z - z_m[k]).powi(2);
+            n += 1;
+        }
+    }
+    let report = ZLutReport {
+        range_m: lut.range_m(),
+        entries: z_m.len(),
+        step_consistency_nm: if n > 0 {
+            (s2 / n as f64).sqrt() * 1e9
+        } else {
+            f64::NAN
+        },
+    };
+    Ok((lut, report))
+}
+
+fn average(chunk: &[Frame], index: u64) -> Result<Frame, CalibrationError> {
+    let first = &chunk[0];
+    let mut acc = vec![0u32; first.pixels.len()];
+    for f in chunk {
+        if f.pixels.len() != acc.len() {
+            return Err(CalibrationError::Stack(format!(
+                "frame {} has a different size",
+                f.index
+            )));
+        }
+        acc.iter_mut()
+            .zip(&f.pixels)
+            .for_each(|(a, &p)| *a += p as u32);
+    }
+    let n = chunk.len() as u32;
+    Ok(Frame {
+        index,
+        timestamp_s: first.timestamp_s,
+        width: first.width,
+        height: first.height,
+        bit_depth: first.bit_depth,
+        pixels: acc.into_iter().map(|a| ((a + n / 2) / n) as u16).collect(),
+    })
+}

@@ -1,0 +1,241 @@
+//! Multi-page grey-level TIFF stacks: an incremental writer (a crash leaves every page written
+//! so far readable: each page's directory is complete when `push` returns) and a reader that
+//! doubles as a replay [`FrameSource`].
+
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use magservo_core::{Frame, FrameSource, SourceError};
+use tiff::decoder::{Decoder, DecodingResult, Limits};
+use tiff::encoder::{colortype, TiffEncoder};
+
+use crate::DatasetError;
+
+fn io_err(path: &Path, source: std::io::Error) -> DatasetError {
+    DatasetError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn tiff_err(path: &Path, page: usize, e: impl std::fmt::Display) -> DatasetError {
+    DatasetError::Tiff {
+        path: path.display().to_string(),
+        page,
+        reason: e.to_string(),
+    }
+}
+
+/// Writes frames as pages of one 16-bit grey TIFF file.
+pub struct TiffStackWriter {
+    path: PathBuf,
+    // Unbuffered on purpose: every page is on disk (in the OS) when `push` returns.
+    encoder: TiffEncoder<File>,
+    size: Option<(usize, usize)>,
+    pages: usize,
+}
+
+impl std::fmt::Debug for TiffStackWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TiffStackWriter")
+            .field("path", &self.path)
+            .field("pages", &self.pages)
+            .finish()
+    }
+}
+
+impl TiffStackWriter {
+    /// Create (truncate) `path`.
+    pub fn create(path: &Path) -> Result<Self, DatasetError> {
+        let file = File::create(path).map_err(|e| io_err(path, e))?;
+        let encoder = TiffEncoder::new(file).map_err(|e| tiff_err(path, 0, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            encoder,
+            size: None,
+            pages: 0,
+        })
+    }
+
+    /// Append one frame as a page. All pages must have the same size.
+    pub fn push(&mut self, frame: &Frame) -> Result<(), DatasetError> {
+        let size = (frame.width, frame.height);
+        if *self.size.get_or_insert(size) != size {
+            return Err(DatasetError::Frame {
+                index: frame.index,
+                reason: format!(
+                    "{}x{} does not match the stack's {:?} in {}",
+                    frame.width,
+                    frame.height,
+                    self.size,
+                    self.path.display()
+                ),
+            });
+        }
+        self.encoder
+            .write_image::<colortype::Gray16>(
+                frame.width as u32,
+                frame.height as u32,
+                &frame.pixels,
+            )
+            .map_err(|e| tiff_err(&self.path, self.pages, e))?;
+        self.pages += 1;
+        Ok(())
+    }
+
+    /// Pages written so far.
+    pub fn pages(&self) -> usize {
+        self.pages
+    }
+}
+
+/// Reads a multi-page grey TIFF (8- or 16-bit) page by page.
+pub struct TiffStackSource {
+    path: PathBuf,
+    decoder: Option<Decoder<BufReader<File>>>,
+    page: usize,
+    frame_period_s: f64,
+}
+
+impl std::fmt::Debug for TiffStackSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TiffStackSource")
+            .field("path", &self.path)
+            .field("page", &self.page)
+            .finish()
+    }
+}
+
+impl TiffStackSource {
+    /// Open `path`; frames are stamped `page * frame_period_s`.
+    pub fn open(path: &Path, frame_period_s: f64) -> Result<Self, DatasetError> {
+        let file = File::open(path).map_err(|e| io_err(path, e))?;
+        let decoder = Decoder::new(BufReader::new(file))
+            .map_err(|e| tiff_err(path, 0, e))?
+            .with_limits(Limits::unlimited());
+        Ok(Self {
+            path: path.to_path_buf(),
+            decoder: Some(decoder),
+            page: 0,
+            frame_period_s,
+        })
+    }
+
+    fn read_page(&mut self) -> Result<Option<Frame>, DatasetError> {
+        let Some(dec) = self.decoder.as_mut() else {
+            return Ok(None);
+        };
+        let page = self.page;
+        let (w, h) = dec
+            .dimensions()
+            .map_err(|e| tiff_err(&self.path, page, e))?;
+        let (pixels, depth) = match dec
+            .read_image()
+            .map_err(|e| tiff_err(&self.path, page, e))?
+        {
+            DecodingResult::U8(v) => (v.into_iter().map(u16::from).collect(), 8),
+            DecodingResult::U16(v) => (v, 16),
+            _ => {
+                return Err(tiff_err(
+                    &self.path,
+                    page,
+                    "only 8- and 16-bit grey pages are supported",
+                ))
+            }
+        };
+        let frame = Frame::new(
+            page as u64,
+            page as f64 * self.frame_period_s,
+            w as usize,
+            h as usize,
+            depth,
+            pixels,
+        )
+        .map_err(|e| tiff_err(&self.path, page, e))?;
+        self.page += 1;
+        if dec.more_images() {
+            dec.next_image()
+                .map_err(|e| tiff_err(&self.path, page + 1, e))?;
+        } else {
+            self.decoder = None;
+        }
+        Ok(Some(frame))
+    }
+
+    /// Read every page of `path`.
+    pub fn read_all(path: &Path) -> Result<Vec<Frame>, DatasetError> {
+        let mut src = Self::open(path, 0.0)?;
+        let mut frames = Vec::new();
+        while let Some(f) = src.read_page()? {
+            frames.push(f);
+        }
+        Ok(frames)
+    }
+}
+
+impl FrameSource for TiffStackSource {
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        self.read_page().map_err(|e| {
+            // The decoder cannot skip a broken page reliably: the stream ends here.
+            self.decoder = None;
+            SourceError::Failed(e.to_string())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(i: u64, w: usize, h: usize) -> Frame {
+        Frame::new(
+            i,
+            0.0,
+            w,
+            h,
+            16,
+            (0..w * h)
+                .map(|p| (p as u16).wrapping_mul(7 + i as u16))
+                .collect(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn round_trip_non_square_pages() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.tif");
+        let mut w = TiffStackWriter::create(&path).unwrap();
+        for i in 0..3 {
+            w.push(&frame(i, 5, 3)).unwrap();
+        }
+        assert!(w.push(&frame(3, 3, 5)).is_err());
+        drop(w);
+        let back = TiffStackSource::read_all(&path).unwrap();
+        assert_eq!(back.len(), 3);
+        for (i, f) in back.iter().enumerate() {
+            assert_eq!(f.pixels, frame(i as u64, 5, 3).pixels);
+            assert_eq!((f.width, f.height), (5, 3));
+        }
+    }
+
+    #[test]
+    fn pages_written_before_a_crash_stay_readable() {
+        // Write two pages and "crash" (leak the writer without finishing): both pages read back.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("crash.tif");
+        let mut w = TiffStackWriter::create(&path).unwrap();
+        w.push(&frame(0, 4, 4)).unwrap();
+        w.push(&frame(1, 4, 4)).unwrap();
+        std::mem::forget(w);
+        let back = TiffStackSource::read_all(&path).unwrap();
+        assert_eq!(back.len(), 2);
+    }
+
+    #[test]
+    fn missing_file_names_the_path() {
+        let err = TiffStackSource::open(Path::new("/nonexistent/x.tif"), 0.0).unwrap_err();
+        assert!(err.to_string().contains("/nonexistent/x.tif"));
+    }
+}

@@ -1,0 +1,168 @@
+//! Video files and live cameras through OpenCV's `VideoCapture` (feature `opencv`).
+//!
+//! Colour frames are converted to grey (`COLOR_BGR2GRAY`); 8-bit and 16-bit grey frames are
+//! passed through. Frames are stamped `index / fps` (the container's frame rate; a camera that
+//! reports none is stamped at 1 frame per second of index: use the runtime's clock for live
+//! time).
+
+use magservo_core::{Frame, FrameSource, SourceError};
+use opencv::core::{Mat, CV_16U, CV_8U};
+use opencv::prelude::*;
+use opencv::{imgproc, videoio};
+
+use crate::DatasetError;
+
+/// Frames from a video file or a camera.
+pub struct VideoSource {
+    what: String,
+    cap: videoio::VideoCapture,
+    index: u64,
+    fps: f64,
+    mat: Mat,
+    grey: Mat,
+}
+
+impl std::fmt::Debug for VideoSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VideoSource")
+            .field("what", &self.what)
+            .field("index", &self.index)
+            .finish()
+    }
+}
+
+fn verr(what: &str, e: impl std::fmt::Display) -> DatasetError {
+    DatasetError::Video {
+        what: what.to_string(),
+        reason: e.to_string(),
+    }
+}
+
+impl VideoSource {
+    fn from_capture(what: String, cap: videoio::VideoCapture) -> Result<Self, DatasetError> {
+        if !cap.is_opened().map_err(|e| verr(&what, e))? {
+            return Err(verr(
+                &what,
+                "OpenCV could not open it (missing file, codec or device)",
+            ));
+        }
+        let fps = cap.get(videoio::CAP_PROP_FPS).unwrap_or(0.0);
+        Ok(Self {
+            what,
+            cap,
+            index: 0,
+            fps: if fps > 0.0 { fps } else { 1.0 },
+            mat: Mat::default(),
+            grey: Mat::default(),
+        })
+    }
+
+    /// Open a video file.
+    pub fn open_file(path: &std::path::Path) -> Result<Self, DatasetError> {
+        let what = path.display().to_string();
+        let cap =
+            videoio::VideoCapture::from_file_def(path.as_os_str()).map_err(|e| verr(&what, e))?;
+        Self::from_capture(what, cap)
+    }
+
+    /// Open camera number `index`.
+    pub fn open_camera(index: i32) -> Result<Self, DatasetError> {
+        let what = format!("camera {index}");
+        let cap = videoio::VideoCapture::new_def(index).map_err(|e| verr(&what, e))?;
+        Self::from_capture(what, cap)
+    }
+
+    fn read(&mut self) -> Result<Option<Frame>, DatasetError> {
+        let ok = self
+            .cap
+            .read(&mut self.mat)
+            .map_err(|e| verr(&self.what, e))?;
+        if !ok || self.mat.empty() {
+            return Ok(None);
+        }
+        let src = if self.mat.channels() == 1 {
+            &self.mat
+        } else {
+            imgproc::cvt_color_def(&self.mat, &mut self.grey, imgproc::COLOR_BGR2GRAY)
+                .map_err(|e| verr(&self.what, e))?;
+            &self.grey
+        };
+        let (w, h) = (src.cols() as usize, src.rows() as usize);
+        let depth = src.depth();
+        let continuous = if src.is_continuous() {
+            src.clone()
+        } else {
+            src.try_clone().map_err(|e| verr(&self.what, e))?
+        };
+        let bytes = continuous.data_bytes().map_err(|e| verr(&self.what, e))?;
+        let (pixels, bits) = match depth {
+            d if d == CV_8U => (bytes.iter().map(|&b| b as u16).collect(), 8),
+            d if d == CV_16U => (
+                bytes
+                    .chunks_exact(2)
+                    .map(|c| u16::from_ne_bytes([c[0], c[1]]))
+                    .collect(),
+                16,
+            ),
+            d => {
+                return Err(verr(
+                    &self.what,
+                    format!("frame {}: unsupported depth {d}", self.index),
+                ))
+            }
+        };
+        let frame = Frame::new(self.index, self.index as f64 / self.fps, w, h, bits, pixels)
+            .map_err(|e| verr(&self.what, e))?;
+        self.index += 1;
+        Ok(Some(frame))
+    }
+}
+
+impl FrameSource for VideoSource {
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        let index = self.index;
+        self.read().map_err(|e| SourceError::CorruptFrame {
+            index,
+            reason: e.to_string(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opencv::core::{Scalar, Size, CV_8UC3};
+
+    #[test]
+    fn reads_back_a_written_mjpeg_video() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("beads.avi");
+        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
+        let mut w =
+            videoio::VideoWriter::new_def(path.as_os_str(), fourcc, 25.0, Size::new(64, 48))
+                .unwrap();
+        assert!(w.is_opened().unwrap());
+        for i in 0..5 {
+            let m = Mat::new_rows_cols_with_default(48, 64, CV_8UC3, Scalar::all(40.0 * i as f64))
+                .unwrap();
+            w.write(&m).unwrap();
+        }
+        drop(w);
+        let mut src = VideoSource::open_file(&path).unwrap();
+        let mut n = 0;
+        while let Some(f) = src.next_frame().unwrap() {
+            assert_eq!((f.width, f.height, f.bit_depth), (64, 48, 8));
+            // MJPEG is lossy, but a flat grey frame survives to within a few levels.
+            let mean = f.pixels.iter().map(|&p| p as f64).sum::<f64>() / f.pixels.len() as f64;
+            assert!((mean - 40.0 * n as f64).abs() < 4.0, "frame {n}: {mean}");
+            n += 1;
+        }
+        assert_eq!(n, 5);
+    }
+
+    #[test]
+    fn missing_file_is_a_clear_error() {
+        let err = VideoSource::open_file(std::path::Path::new("/nonexistent/v.avi")).unwrap_err();
+        assert!(err.to_string().contains("/nonexistent/v.avi"));
+    }
+}

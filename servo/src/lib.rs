@@ -1,0 +1,90 @@
+//! # magservo-servo
+//!
+//! Control laws and their theory for the magnetic bead servo, free of images and coils:
+//! the proportional position servo of 001:(15) ([`PositionServo`]) and the stability and
+//! Brownian-motion theory of the delayed loop 001:(16)–(18) ([`theory`]).
+//!
+//! Entry points: build a [`PositionServo`] with a gain, call [`PositionServo::step`] once per
+//! tick with the (delayed) measured position; it returns the desired force in the measurement
+//! frame. The allocation to currents is `magservo-actuation`'s.
+//!
+//! ```
+//! use magservo_servo::{PositionServo, theory};
+//! use magservo_core::PositionEstimate;
+//! use nalgebra::Vector3;
+//! let gamma = theory::stokes_drag_n_s_per_m(2.25e-6, 1.0e-3);
+//! let kp = 0.5 * theory::jury_max_gain_n_per_m(gamma, 1.0 / 1600.0);
+//! let mut servo = PositionServo::new(Vector3::repeat(kp)).unwrap();
+//! let est = PositionEstimate { tick: 0, timestamp_s: 0.0, pos_m: Vector3::new(1e-6, 0.0, 0.0) };
+//! let f = servo.step(&est, &Vector3::zeros());
+//! assert!(f.force_m.x < 0.0); // pulls back towards the target
+//! ```
+
+pub mod theory;
+
+use magservo_core::{ForceCommand, PositionEstimate};
+use nalgebra::Vector3;
+
+/// Errors of the servo crate.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum ServoError {
+    /// A gain is negative or not finite.
+    #[error("gain {axis} = {value} N/m must be finite and >= 0")]
+    BadGain { axis: usize, value: f64 },
+}
+
+/// The proportional position law of 001:(15): `F_d[k] = K_p (p_d[k] − p_m[k])`, where `p_m[k]`
+/// is the measured position (two ticks old on the hexapole rig, 001:(17)).
+#[derive(Debug, Clone)]
+pub struct PositionServo {
+    kp_n_per_m: Vector3<f64>,
+}
+
+impl PositionServo {
+    /// A servo with per-axis gains `K_p` in N/m (measurement frame).
+    pub fn new(kp_n_per_m: Vector3<f64>) -> Result<Self, ServoError> {
+        for (axis, &value) in kp_n_per_m.iter().enumerate() {
+            if !value.is_finite() || value < 0.0 {
+                return Err(ServoError::BadGain { axis, value });
+            }
+        }
+        Ok(Self { kp_n_per_m })
+    }
+
+    /// Gains, N/m.
+    pub fn gains_n_per_m(&self) -> Vector3<f64> {
+        self.kp_n_per_m
+    }
+
+    /// Desired force (N, frame M) from the measured position and the target (m, frame M).
+    pub fn step(&mut self, measured: &PositionEstimate, target_m: &Vector3<f64>) -> ForceCommand {
+        ForceCommand {
+            tick: measured.tick,
+            force_m: (target_m - measured.pos_m).component_mul(&self.kp_n_per_m),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn proportional_law_per_axis() {
+        let mut s = PositionServo::new(Vector3::new(1.0, 2.0, 3.0)).unwrap();
+        let est = PositionEstimate {
+            tick: 5,
+            timestamp_s: 0.0,
+            pos_m: Vector3::new(1.0, 1.0, 1.0),
+        };
+        let f = s.step(&est, &Vector3::new(2.0, 0.0, 1.0));
+        assert_eq!(f.force_m, Vector3::new(1.0, -2.0, 0.0));
+        assert_eq!(f.tick, 5);
+    }
+
+    #[test]
+    fn rejects_bad_gains() {
+        assert!(PositionServo::new(Vector3::new(1.0, -1.0, 0.0)).is_err());
+        assert!(PositionServo::new(Vector3::new(f64::NAN, 1.0, 0.0)).is_err());
+    }
+}

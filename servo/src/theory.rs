@@ -1,0 +1,135 @@
+//! Theory of the delayed proportional loop: drag, the Jury bound, thermal force and the
+//! stationary Brownian variance of the trapped bead.
+//!
+//! The discrete loop of 001:(17) with a `d`-tick measurement delay is, per axis,
+//! `x[k+1] = x[k] − a (x[k−d] + n[k−d]) + w[k]` with `a = K_p T / γ`, the Brownian increment
+//! `w ~ N(0, 2 D T)` (`D = k_B T_K / γ`, exact for a force held constant over the tick), and the
+//! tracker noise `n ~ N(0, σ_n²)`. `−a n[k−d]` is white and independent of the state, so the
+//! loop is a linear system driven by white noise of variance `q = 2 D T + a² σ_n²`, whose
+//! stationary covariance solves the discrete Lyapunov equation `P = A P Aᵀ + q e₁e₁ᵀ`.
+
+use magservo_core::constants::BOLTZMANN_J_PER_K;
+use nalgebra::DMatrix;
+
+/// Stokes drag of a sphere, `γ = 6π η r`, N·s/m (radius in m, viscosity in Pa·s).
+/// No wall (Faxén) correction: the probe is taken far from surfaces.
+pub fn stokes_drag_n_s_per_m(radius_m: f64, viscosity_pa_s: f64) -> f64 {
+    6.0 * std::f64::consts::PI * viscosity_pa_s * radius_m
+}
+
+/// Jury bound 001:(18): the loop 001:(17) with a two-tick delay is stable for
+/// `0 < K_p < (√5 − 1)/2 · γ/T`, N/m.
+pub fn jury_max_gain_n_per_m(gamma_n_s_per_m: f64, dt_s: f64) -> f64 {
+    (5f64.sqrt() - 1.0) / 2.0 * gamma_n_s_per_m / dt_s
+}
+
+/// Continuous-time bound of 001:(16) by the Nyquist criterion, `K_p < π γ / (2 τ_D)`, N/m
+/// (the printed `π/√(2τ_D)` is garbled text; the phase condition `ω τ_D = π/2` at the
+/// crossover `ω = K_p/γ` gives this).
+pub fn nyquist_max_gain_n_per_m(gamma_n_s_per_m: f64, delay_s: f64) -> f64 {
+    std::f64::consts::PI * gamma_n_s_per_m / (2.0 * delay_s)
+}
+
+/// Standard deviation of the thermal force averaged over one tick, `sqrt(2 k_B T γ / Δt)`, N.
+pub fn thermal_force_std_n(gamma_n_s_per_m: f64, temperature_k: f64, dt_s: f64) -> f64 {
+    (2.0 * BOLTZMANN_J_PER_K * temperature_k * gamma_n_s_per_m / dt_s).sqrt()
+}
+
+/// Stationary variance (m²) of the bead position sampled at the ticks, for loop gain
+/// `a = K_p T/γ`, a `delay_ticks`-tick measurement delay, Brownian increment variance
+/// `brownian_var_m2 = 2 D T` per tick and tracker noise variance `tracker_var_m2`.
+/// `None` when the loop is unstable.
+pub fn delayed_p_loop_variance_m2(
+    a: f64,
+    delay_ticks: usize,
+    brownian_var_m2: f64,
+    tracker_var_m2: f64,
+) -> Option<f64> {
+    let n = delay_ticks + 1;
+    let mut m = DMatrix::<f64>::zeros(n, n);
+    m[(0, 0)] = 1.0;
+    m[(0, n - 1)] -= a;
+    for i in 1..n {
+        m[(i, i - 1)] = 1.0;
+    }
+    let mut p = DMatrix::<f64>::zeros(n, n);
+    p[(0, 0)] = brownian_var_m2 + a * a * tracker_var_m2;
+    // Doubling: P ← P + M P Mᵀ, M ← M²; converges iff the spectral radius of M is below 1.
+    for _ in 0..80 {
+        p = &p + &m * &p * m.transpose();
+        m = &m * &m;
+        let norm = m.norm();
+        if !norm.is_finite() || norm > 1e150 {
+            return None;
+        }
+        if norm < 1e-30 {
+            return Some(p[(0, 0)]);
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jury_bound_for_the_papers_probe() {
+        // Issue note: 2.25 µm probe, η = 1 mPa·s, 1.6 kHz → 41.94 pN/µm.
+        let g = stokes_drag_n_s_per_m(2.25e-6, 1.0e-3);
+        let k = jury_max_gain_n_per_m(g, 1.0 / 1600.0);
+        assert!((k * 1e12 / 1e6 - 41.94).abs() < 0.01, "{}", k * 1e6);
+    }
+
+    #[test]
+    fn thermal_force_for_the_papers_probe() {
+        // sqrt(2 k_B T γ/Δt) for r = 2.25 µm, η = 1 mPa·s, 298 K, 1.6 kHz = 0.747 pN.
+        let g = stokes_drag_n_s_per_m(2.25e-6, 1.0e-3);
+        let f = thermal_force_std_n(g, 298.0, 1.0 / 1600.0);
+        assert!((f * 1e12 - 0.747).abs() < 0.001, "{}", f * 1e12);
+    }
+
+    #[test]
+    fn no_delay_matches_closed_form() {
+        // d = 0: x[k+1] = (1−a) x[k] + w → var = q / (1 − (1−a)²).
+        let (a, q) = (0.3, 2.0);
+        let v = delayed_p_loop_variance_m2(a, 0, q, 0.0).unwrap();
+        assert!((v - q / (1.0 - (1.0 - a) * (1.0 - a))).abs() < 1e-12);
+    }
+
+    #[test]
+    fn stability_edge_is_the_jury_bound() {
+        let edge = (5f64.sqrt() - 1.0) / 2.0;
+        assert!(delayed_p_loop_variance_m2(edge * 0.99, 2, 1.0, 0.0).is_some());
+        assert!(delayed_p_loop_variance_m2(edge * 1.01, 2, 1.0, 0.0).is_none());
+    }
+
+    #[test]
+    fn variance_matches_a_long_simulation() {
+        // Monte-Carlo check of the Lyapunov solution with a tiny LCG + Box–Muller (seeded).
+        let (a, d) = (0.309, 2usize);
+        let mut state: u64 = 12345;
+        let mut uni = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let mut x = vec![0.0f64; d + 1];
+        let (mut s2, mut n) = (0.0, 0usize);
+        for k in 0..400_000 {
+            let w = (-2.0 * uni().ln()).sqrt() * (2.0 * std::f64::consts::PI * uni()).cos();
+            let next = x[0] - a * x[d] + w;
+            x.rotate_right(1);
+            x[0] = next;
+            if k > 1000 {
+                s2 += next * next;
+                n += 1;
+            }
+        }
+        let sim = s2 / n as f64;
+        let th = delayed_p_loop_variance_m2(a, d, 1.0, 0.0).unwrap();
+        // 400k strongly correlated samples (correlation time ~10 ticks): ~1% standard error.
+        assert!((sim / th - 1.0).abs() < 0.04, "sim {sim} theory {th}");
+    }
+}

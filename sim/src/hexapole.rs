@@ -1,0 +1,473 @@
+//! The hexapole digital twin.
+//!
+//! **Dynamics (001:(13)).** `γ ṗ = F_MT(p, I) + F_T` with `γ = 6πηr` (Stokes, no wall
+//! correction). Each servo tick of length T is integrated in `substeps` Euler–Maruyama steps of
+//! `h = T/substeps`: `p ← p + F_MT(p, I)/γ · h + √(2 D h) ξ`, `D = k_B T_K/γ`, ξ standard normal
+//! from a seeded generator. The position-dependent magnetic force is re-evaluated every substep
+//! with the currents held (zero-order hold) over the tick. The thermal increment over a whole
+//! tick has variance 2DT, i.e. a tick-averaged thermal force of std `√(2 k_B T_K γ / T)`.
+//!
+//! **Delay (001:(17)).** The frame the pipeline receives at tick k was captured at tick
+//! k − `delay_ticks` (exposure, read-out and transfer), so the currents applied over
+//! [t_k, t_{k+1}) depend on `p[k − 2]` on the papers' rig.
+//!
+//! **Camera.** Measurement frame M: a point `p_m` appears at column `cx + (p_x + s_x)/a`, row
+//! `cy + (p_y + s_y)/a` with the sample pixel size `a` and defocus `p_z + s_z − z_focus`, where
+//! `s(t)` is the stage drift (a slow linear drift plus a small sinusoidal vibration), common
+//! to the control bead and the reference bead stuck to the coverslip.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use magservo_actuation::{CurrentForceModel, Currents, N_POLES};
+use magservo_core::constants::BOLTZMANN_J_PER_K;
+use magservo_core::frames::ActuationFromMeasurement;
+use magservo_core::{CoilCommand, CoilDriver, DriverError, Frame, FrameSource, SourceError};
+use magservo_datasets::beads::{render, seeded_rng, BeadOptics, BeadScene, ImageRng, Sensor};
+use nalgebra::Vector3;
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::SimError;
+
+/// Everything the twin needs, in SI units.
+#[derive(Debug, Clone)]
+pub struct HexapoleTwinConfig {
+    /// Probe radius, m.
+    pub probe_radius_m: f64,
+    /// Medium viscosity, Pa·s.
+    pub viscosity_pa_s: f64,
+    /// Temperature, K.
+    pub temperature_k: f64,
+    /// Servo tick, s.
+    pub dt_s: f64,
+    /// Physics substeps per tick.
+    pub substeps: usize,
+    /// Measurement delay, ticks.
+    pub delay_ticks: usize,
+    /// The actuator's force model.
+    pub model: CurrentForceModel,
+    /// Orientation of the actuation frame.
+    pub frames: ActuationFromMeasurement,
+    /// Initial control-bead position, m (frame M).
+    pub start_pos_m: Vector3<f64>,
+    /// Reference bead position, m (frame M).
+    pub reference_pos_m: Vector3<f64>,
+    /// z of the focal plane, m (frame M).
+    pub focus_z_m: f64,
+    /// Image of the workspace origin (column, row), px.
+    pub origin_px: (f64, f64),
+    /// Frame size (columns, rows), px.
+    pub frame_size: (usize, usize),
+    /// Bead image optics.
+    pub optics: BeadOptics,
+    /// Camera sensor.
+    pub sensor: Sensor,
+    /// Linear stage drift, m/s.
+    pub drift_velocity_m_per_s: Vector3<f64>,
+    /// Stage vibration amplitude, m (per axis).
+    pub vibration_amplitude_m: Vector3<f64>,
+    /// Stage vibration frequency, Hz.
+    pub vibration_hz: f64,
+    /// Seed of the thermal force and the image noise.
+    pub seed: u64,
+}
+
+/// Ground truth of one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwinTruth {
+    /// Tick.
+    pub tick: u64,
+    /// True control-bead position, m (frame M, workspace coordinates).
+    pub pos_m: Vector3<f64>,
+    /// Stage drift, m.
+    pub drift_m: Vector3<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Capture {
+    tick: u64,
+    pos_m: Vector3<f64>,
+    drift_m: Vector3<f64>,
+}
+
+/// The simulated rig.
+#[derive(Debug)]
+pub struct HexapoleTwin {
+    cfg: HexapoleTwinConfig,
+    gamma: f64,
+    diffusion_m2_per_s: f64,
+    pos_m: Vector3<f64>,
+    tick: u64,
+    started: bool,
+    currents_a: Currents,
+    delay_line: VecDeque<Capture>,
+    physics_rng: ImageRng,
+    image_rng: ImageRng,
+    truth: Vec<TwinTruth>,
+    stopped_at_tick: Option<u64>,
+    commands_applied: u64,
+}
+
+impl HexapoleTwin {
+    /// A twin in its initial state.
+    pub fn new(cfg: HexapoleTwinConfig) -> Result<Self, SimError> {
+        for (name, v) in [
+            ("probe_radius_m", cfg.probe_radius_m),
+            ("viscosity_pa_s", cfg.viscosity_pa_s),
+            ("temperature_k", cfg.temperature_k),
+            ("dt_s", cfg.dt_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SimError::BadParameter {
+                    name,
+                    value: v,
+                    why: "must be finite and > 0",
+                });
+            }
+        }
+        if cfg.substeps == 0 {
+            return Err(SimError::BadParameter {
+                name: "substeps",
+                value: 0.0,
+                why: "must be >= 1",
+            });
+        }
+        let gamma = 6.0 * std::f64::consts::PI * cfg.viscosity_pa_s * cfg.probe_radius_m;
+        let diffusion = BOLTZMANN_J_PER_K * cfg.temperature_k / gamma;
+        // Separate streams so that image noise does not change the physics when the camera
+        // configuration changes.
+        let physics_rng = seeded_rng(cfg.seed);
+        let image_rng = seeded_rng(cfg.seed ^ 0x9E37_79B9_7F4A_7C15);
+        Ok(Self {
+            pos_m: cfg.start_pos_m,
+            gamma,
+            diffusion_m2_per_s: diffusion,
+            cfg,
+            tick: 0,
+            started: false,
+            currents_a: Currents::zeros(),
+            delay_line: VecDeque::new(),
+            physics_rng,
+            image_rng,
+            truth: Vec::new(),
+            stopped_at_tick: None,
+            commands_applied: 0,
+        })
+    }
+
+    /// Share the twin between a camera handle and a coil handle.
+    pub fn into_handles(self) -> (TwinCamera, TwinCoils, TwinHandle) {
+        let h = TwinHandle(Arc::new(Mutex::new(self)));
+        (TwinCamera(h.clone()), TwinCoils(h.clone()), h)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &HexapoleTwinConfig {
+        &self.cfg
+    }
+    /// Stokes drag, N·s/m.
+    pub fn drag_n_s_per_m(&self) -> f64 {
+        self.gamma
+    }
+    /// True state per tick so far.
+    pub fn truth(&self) -> &[TwinTruth] {
+        &self.truth
+    }
+    /// Currents now in the coils, A.
+    pub fn currents_a(&self) -> Currents {
+        self.currents_a
+    }
+    /// Tick at which the coils were last put to the safe state, if they were.
+    pub fn stopped_at_tick(&self) -> Option<u64> {
+        self.stopped_at_tick
+    }
+    /// Number of non-zero coil commands applied so far.
+    pub fn commands_applied(&self) -> u64 {
+        self.commands_applied
+    }
+    /// The current tick (number of frames delivered minus one).
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    /// Stage drift at time t, m.
+    pub fn drift_at(&self, t_s: f64) -> Vector3<f64> {
+        let w = 2.0 * std::f64::consts::PI * self.cfg.vibration_hz * t_s;
+        self.cfg.drift_velocity_m_per_s * t_s + self.cfg.vibration_amplitude_m * w.sin()
+    }
+
+    /// Magnetic force on the probe at `pos_m` with the present currents, N (frame M).
+    pub fn magnetic_force_m(&self, pos_m: &Vector3<f64>) -> Vector3<f64> {
+        let pos_a = self.cfg.frames.a_from_m(pos_m);
+        self.cfg
+            .frames
+            .m_from_a(&self.cfg.model.force_a(&pos_a, &self.currents_a))
+    }
+
+    fn advance_physics(&mut self) {
+        let h = self.cfg.dt_s / self.cfg.substeps as f64;
+        let sigma = (2.0 * self.diffusion_m2_per_s * h).sqrt();
+        for _ in 0..self.cfg.substeps {
+            let f = self.magnetic_force_m(&self.pos_m);
+            let xi = Vector3::new(
+                self.physics_rng.sample::<f64, _>(StandardNormal),
+                self.physics_rng.sample::<f64, _>(StandardNormal),
+                self.physics_rng.sample::<f64, _>(StandardNormal),
+            );
+            self.pos_m += f * (h / self.gamma) + xi * sigma;
+        }
+        self.tick += 1;
+    }
+
+    /// Column, row and defocus of a point of frame M seen through drift `drift_m`.
+    pub fn project(&self, p_m: &Vector3<f64>, drift_m: &Vector3<f64>) -> (f64, f64, f64) {
+        let a = self.cfg.optics.sample_pixel_m();
+        let q = p_m + drift_m;
+        (
+            self.cfg.origin_px.0 + q.x / a,
+            self.cfg.origin_px.1 + q.y / a,
+            q.z - self.cfg.focus_z_m,
+        )
+    }
+
+    fn render_capture(&mut self, c: Capture) -> Frame {
+        let control = self.project(&c.pos_m, &c.drift_m);
+        let reference = self.project(&self.cfg.reference_pos_m, &c.drift_m);
+        let scene = BeadScene {
+            beads: vec![control, reference],
+        };
+        let (w, h) = self.cfg.frame_size;
+        let t = c.tick as f64 * self.cfg.dt_s;
+        render(
+            &self.cfg.optics,
+            &self.cfg.sensor,
+            w,
+            h,
+            &scene,
+            c.tick,
+            t,
+            &mut self.image_rng,
+        )
+    }
+
+    /// Advance one tick (after the first call) and deliver the frame captured `delay_ticks` ago.
+    pub fn next_frame(&mut self) -> Frame {
+        if self.started {
+            self.advance_physics();
+        }
+        self.started = true;
+        let t = self.tick as f64 * self.cfg.dt_s;
+        let cap = Capture {
+            tick: self.tick,
+            pos_m: self.pos_m,
+            drift_m: self.drift_at(t),
+        };
+        self.truth.push(TwinTruth {
+            tick: self.tick,
+            pos_m: self.pos_m,
+            drift_m: cap.drift_m,
+        });
+        if self.delay_line.is_empty() {
+            // Before the first frames exist the camera shows the initial state.
+            for _ in 0..self.cfg.delay_ticks {
+                self.delay_line.push_back(cap);
+            }
+        }
+        self.delay_line.push_back(cap);
+        let delayed = self.delay_line.pop_front().unwrap_or(cap);
+        let mut frame = self.render_capture(delayed);
+        // The frame is delivered now: index it by the delivery tick so downstream stages line
+        // up with the tick clock; its time stamp stays the capture time.
+        frame.index = self.tick;
+        frame
+    }
+
+    /// A z-stack of the reference-free control bead at the image centre: one frame per defocus,
+    /// `frames_per_step` frames each (as a piezo z-stack with averaging would record).
+    pub fn render_zstack(&mut self, defocus_m: &[f64], frames_per_step: usize) -> Vec<Frame> {
+        let (w, h) = self.cfg.frame_size;
+        let (x, y) = (w as f64 / 2.0, h as f64 / 2.0);
+        let mut out = Vec::new();
+        for (i, &z) in defocus_m.iter().enumerate() {
+            for _ in 0..frames_per_step {
+                let scene = BeadScene {
+                    beads: vec![(x, y, z)],
+                };
+                out.push(render(
+                    &self.cfg.optics,
+                    &self.cfg.sensor,
+                    w,
+                    h,
+                    &scene,
+                    i as u64,
+                    0.0,
+                    &mut self.image_rng,
+                ));
+            }
+        }
+        out
+    }
+
+    fn apply(&mut self, cmd: &CoilCommand) -> Result<(), DriverError> {
+        if cmd.currents_a.len() != N_POLES {
+            self.safe_stop();
+            return Err(DriverError::CoilCount {
+                expected: N_POLES,
+                got: cmd.currents_a.len(),
+            });
+        }
+        let max = self.cfg.model.max_current_a;
+        // Defence in depth: re-validate; an invalid command leaves the coils at zero.
+        if let Err(e) = CoilCommand::new(cmd.tick, cmd.currents_a.clone(), max) {
+            self.safe_stop();
+            return Err(e.into());
+        }
+        self.currents_a = Currents::from_column_slice(&cmd.currents_a);
+        if cmd.is_zero() {
+            self.stopped_at_tick.get_or_insert(self.tick);
+        } else {
+            self.commands_applied += 1;
+        }
+        Ok(())
+    }
+
+    fn safe_stop(&mut self) {
+        self.currents_a = Currents::zeros();
+        self.stopped_at_tick.get_or_insert(self.tick);
+    }
+}
+
+/// Shared access to a twin.
+#[derive(Debug, Clone)]
+pub struct TwinHandle(Arc<Mutex<HexapoleTwin>>);
+
+impl TwinHandle {
+    /// Lock the twin (a poisoned lock is still usable: the twin has no invariants a panic breaks).
+    pub fn lock(&self) -> MutexGuard<'_, HexapoleTwin> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// The twin's camera.
+#[derive(Debug, Clone)]
+pub struct TwinCamera(pub TwinHandle);
+
+impl FrameSource for TwinCamera {
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        Ok(Some(self.0.lock().next_frame()))
+    }
+}
+
+/// The twin's coil amplifiers.
+#[derive(Debug, Clone)]
+pub struct TwinCoils(pub TwinHandle);
+
+impl CoilDriver for TwinCoils {
+    fn n_coils(&self) -> usize {
+        N_POLES
+    }
+    fn apply(&mut self, command: &CoilCommand) -> Result<(), DriverError> {
+        self.0.lock().apply(command)
+    }
+    fn safe_stop(&mut self) {
+        self.0.lock().safe_stop();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn config() -> HexapoleTwinConfig {
+        HexapoleTwinConfig {
+            probe_radius_m: 2.25e-6,
+            viscosity_pa_s: 1.0e-3,
+            temperature_k: 298.0,
+            dt_s: 1.0 / 1600.0,
+            substeps: 4,
+            delay_ticks: 2,
+            model: CurrentForceModel::hexapole_default(),
+            frames: ActuationFromMeasurement::hexapole_default(),
+            start_pos_m: Vector3::zeros(),
+            reference_pos_m: Vector3::new(-20e-6, 0.0, -3e-6),
+            focus_z_m: -6e-6,
+            origin_px: (48.0, 40.0),
+            frame_size: (96, 80),
+            optics: BeadOptics::default(),
+            sensor: Sensor::default(),
+            drift_velocity_m_per_s: Vector3::zeros(),
+            vibration_amplitude_m: Vector3::zeros(),
+            vibration_hz: 1.0,
+            seed: 7,
+        }
+    }
+
+    #[test]
+    fn free_diffusion_has_the_einstein_variance() {
+        // No current: per-tick increments have variance 2DT per axis (001:(13) with F_MT = 0).
+        let mut twin = HexapoleTwin::new(config()).unwrap();
+        let d = BOLTZMANN_J_PER_K * 298.0 / twin.drag_n_s_per_m();
+        let mut prev = twin.pos_m;
+        let (mut s2, n) = (0.0, 20_000);
+        for _ in 0..n {
+            twin.advance_physics();
+            s2 += (twin.pos_m - prev).norm_squared();
+            prev = twin.pos_m;
+        }
+        let var = s2 / (3.0 * n as f64);
+        let expect = 2.0 * d * twin.cfg.dt_s;
+        // 60k independent squared normals: relative standard error √(2/60000) = 0.6%.
+        assert!((var / expect - 1.0).abs() < 0.03, "{var} vs {expect}");
+    }
+
+    #[test]
+    fn frames_arrive_two_ticks_late() {
+        let mut c = config();
+        c.sensor.noiseless = true;
+        let mut twin = HexapoleTwin::new(c).unwrap();
+        let frames: Vec<Frame> = (0..5).map(|_| twin.next_frame()).collect();
+        // Frame delivered at tick 4 shows the state of tick 2: re-render tick 2's truth.
+        let t2 = twin.truth()[2];
+        let expected = twin.render_capture(Capture {
+            tick: 2,
+            pos_m: t2.pos_m,
+            drift_m: t2.drift_m,
+        });
+        assert_eq!(frames[4].pixels, expected.pixels);
+        assert_eq!(frames[4].index, 4);
+        assert_ne!(frames[4].pixels, frames[3].pixels);
+    }
+
+    #[test]
+    fn invalid_commands_leave_the_coils_at_zero() {
+        let (_cam, mut coils, h) = HexapoleTwin::new(config()).unwrap().into_handles();
+        coils
+            .apply(&CoilCommand {
+                tick: 0,
+                currents_a: vec![1.0; 6],
+            })
+            .unwrap();
+        assert_eq!(h.lock().currents_a()[0], 1.0);
+        assert!(coils
+            .apply(&CoilCommand {
+                tick: 1,
+                currents_a: vec![f64::NAN; 6]
+            })
+            .is_err());
+        assert_eq!(h.lock().currents_a(), Currents::zeros());
+        assert!(coils
+            .apply(&CoilCommand {
+                tick: 1,
+                currents_a: vec![4.0; 6]
+            })
+            .is_err());
+        assert_eq!(h.lock().currents_a(), Currents::zeros());
+        assert!(coils
+            .apply(&CoilCommand {
+                tick: 1,
+                currents_a: vec![0.0; 5]
+            })
+            .is_err());
+    }
+}

@@ -1,0 +1,145 @@
+//! The per-frame dual-bead tracking stage.
+
+use magservo_core::{BeadObservation, Frame, PositionEstimate};
+
+use crate::drift::DriftCompensator;
+use crate::xy::symmetric_centre;
+use crate::zlut::ZLut;
+use crate::VisionError;
+
+/// Configuration of [`DualBeadTracker`].
+#[derive(Debug, Clone)]
+pub struct TrackerConfig {
+    /// Registration window half-size, px.
+    pub half_window_px: usize,
+    /// Matches below this correlation count as lost tracking.
+    pub min_quality: f64,
+    /// Largest plausible jump of a bead between frames, px; a larger one counts as lost.
+    pub max_jump_px: f64,
+}
+
+impl Default for TrackerConfig {
+    fn default() -> Self {
+        Self {
+            half_window_px: 24,
+            min_quality: 0.9,
+            max_jump_px: 4.0,
+        }
+    }
+}
+
+/// What the tracker emits per frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackOutput {
+    /// Control bead (id 0) and reference bead (id 1) in image coordinates.
+    pub observations: [BeadObservation; 2],
+    /// Drift-compensated control-bead position, frame M.
+    pub position: PositionEstimate,
+}
+
+/// Tracks the control bead and the reference bead in each frame, measures both in 3-D and
+/// returns the drift-compensated control position (001 II.B–C).
+#[derive(Debug, Clone)]
+pub struct DualBeadTracker {
+    lut: ZLut,
+    config: TrackerConfig,
+    compensator: DriftCompensator,
+    last_px: [(f64, f64); 2],
+}
+
+impl DualBeadTracker {
+    /// A tracker that starts looking at `control_px` and `reference_px` (column, row).
+    pub fn new(
+        lut: ZLut,
+        config: TrackerConfig,
+        compensator: DriftCompensator,
+        control_px: (f64, f64),
+        reference_px: (f64, f64),
+    ) -> Self {
+        Self {
+            lut,
+            config,
+            compensator,
+            last_px: [control_px, reference_px],
+        }
+    }
+
+    fn observe(&self, frame: &Frame, bead: usize) -> Result<BeadObservation, VisionError> {
+        let (x0, y0) = self.last_px[bead];
+        let outside = || VisionError::RoiOutside {
+            frame: frame.index,
+            bead,
+            x: x0,
+            y: y0,
+            width: frame.width,
+            height: frame.height,
+        };
+        let (x, y) =
+            symmetric_centre(frame, x0, y0, self.config.half_window_px).ok_or_else(outside)?;
+        let jump = ((x - x0).powi(2) + (y - y0).powi(2)).sqrt();
+        if !(jump <= self.config.max_jump_px) {
+            return Err(VisionError::Lost {
+                frame: frame.index,
+                bead,
+                reason: format!("jumped {jump:.1} px (limit {} px)", self.config.max_jump_px),
+            });
+        }
+        let m = self.lut.locate_z(frame, x, y).ok_or_else(outside)?;
+        if m.quality < self.config.min_quality {
+            return Err(VisionError::Lost {
+                frame: frame.index,
+                bead,
+                reason: format!(
+                    "match quality {:.3} below {}",
+                    m.quality, self.config.min_quality
+                ),
+            });
+        }
+        let Some(z) = m.z_m else {
+            let (lo, hi) = self.lut.range_m();
+            return Err(VisionError::Lost {
+                frame: frame.index,
+                bead,
+                reason: format!(
+                    "z outside the look-up table [{:.2}, {:.2}] µm",
+                    lo * 1e6,
+                    hi * 1e6
+                ),
+            });
+        };
+        Ok(BeadObservation {
+            bead,
+            x_px: x,
+            y_px: y,
+            z_m: Some(z),
+            quality: m.quality,
+        })
+    }
+
+    /// Track both beads in `frame`. Any failure is an error: the caller must treat it as lost
+    /// tracking and stop the coils.
+    pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, VisionError> {
+        let control = self.observe(frame, 0)?;
+        let reference = self.observe(frame, 1)?;
+        self.last_px = [
+            (control.x_px, control.y_px),
+            (reference.x_px, reference.y_px),
+        ];
+        let pos_m = self
+            .compensator
+            .compensate(&control, &reference)
+            .ok_or(VisionError::Lost {
+                frame: frame.index,
+                bead: 0,
+                reason: "no z".into(),
+            })?;
+        Ok(TrackOutput {
+            observations: [control, reference],
+            position: PositionEstimate {
+                tick: frame.index,
+                timestamp_s: frame.timestamp_s,
+                pos_m,
+            },
+        })
+    }
+}
