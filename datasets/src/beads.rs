@@ -170,15 +170,16 @@ pub fn render(
         );
     }
     let max = ((1u32 << sensor.bit_depth) - 1) as f64;
+    let read_var = sensor.read_noise_e * sensor.read_noise_e;
     let pixels = expected
         .iter()
         .map(|&e| {
             let electrons = if sensor.noiseless {
                 e
             } else {
-                let shot: f64 = rng.sample(StandardNormal);
-                let read: f64 = rng.sample(StandardNormal);
-                e + e.max(0.0).sqrt() * shot + sensor.read_noise_e * read
+                // Shot and read noise are independent normals: one draw of their summed variance.
+                let xi: f64 = rng.sample(StandardNormal);
+                e + (e.max(0.0) + read_var).sqrt() * xi
             };
             (electrons / sensor.gain_e_per_dn).round().clamp(0.0, max) as u16
         })

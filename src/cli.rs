@@ -1,0 +1,94 @@
+//! The command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+/// magservo: track magnetic micro-beads in microscope images and servo them with electromagnets.
+///
+/// Every command runs on the rig's digital twin unless told otherwise, so the whole pipeline
+/// works on a machine with no hardware.
+#[derive(Debug, Parser)]
+#[command(name = "magservo", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Hold a bead at a target with the hexapole position servo (papers 001 IV.A, 000 II).
+    ///
+    /// Runs camera → 3-D dual-bead tracker → drift compensation → proportional servo
+    /// 001:(15) → constant-constraint current allocation 001:(2)-(5) → current limits and safe
+    /// stop → coils, on the hexapole digital twin. Prints per axis the mean position error and
+    /// the standard deviation of the bead's Brownian motion beside the value theory predicts for
+    /// the gain and the two-tick delay (001:(17)).
+    Servo(ServoArgs),
+}
+
+/// Options of `magservo servo`.
+#[derive(Debug, Clone, Args)]
+pub struct ServoArgs {
+    /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.
+    #[arg(long, value_name = "FILE")]
+    pub rig: Option<PathBuf>,
+    /// Seconds of servo time to run.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Seed of the thermal force and the camera noise (printed with every run).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Proportional gain K_p, pN/µm. Default: half the Jury bound 001:(18) for the rig.
+    #[arg(long, value_name = "PN_PER_UM")]
+    pub gain: Option<f64>,
+    /// Target position, µm, in the measurement frame (z along the optical axis).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz, allow_hyphen_values = true)]
+    pub target_um: Option<[f64; 3]>,
+    /// Record into DIR: frames.tif (TIFF stack), ticks.csv (every stage per tick), rig.toml.
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
+    /// Keep every N-th frame in frames.tif (a 512x512 frame is 0.5 MB; 1606 of them a second).
+    #[arg(long, value_name = "N", default_value_t = 16)]
+    pub record_frame_every: u64,
+    /// Log positions, target, currents and frames to a rerun recording FILE.rrd (feature `rerun`).
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rerun: Option<PathBuf>,
+    /// Threaded live mode (one thread per stage) instead of deterministic lock-step.
+    #[arg(long)]
+    pub live: bool,
+    /// Cut the frame source after N frames (fault injection: shows the safe stop).
+    #[arg(long, value_name = "N", hide = true)]
+    pub cut_after: Option<u64>,
+}
+
+fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+        _ => Err(format!("expected three finite numbers x,y,z, got {s:?}")),
+    }
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Servo(args) => crate::servo_cmd::run(&args).map(|s| {
+            print!("{}", s.report);
+            s.exit_ok
+        }),
+    };
+    match result {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(2),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,16 @@
+//! # magservo
+//!
+//! The command-line program and the pipeline runtime of magservo: rig files ([`rig`]), the
+//! stages wired per tick ([`pipeline`]), lock-step and threaded runtimes ([`runtime`]),
+//! recordings ([`record`]), rerun logging (feature `rerun`) and the `servo` verb
+//! ([`servo_cmd`]). Algorithms live in the library crates; this crate holds only glue,
+//! threads, files and clocks.
+
+pub mod cli;
+pub mod pipeline;
+pub mod record;
+#[cfg(feature = "rerun")]
+pub mod rerun_log;
+pub mod rig;
+pub mod runtime;
+pub mod servo_cmd;

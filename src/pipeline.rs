@@ -1,0 +1,141 @@
+//! The hexapole pipeline's stages, wired for one tick. No threads or files here: the runtime
+//! (`runtime.rs`) drives these same objects in lock-step or in threads.
+
+use anyhow::Result;
+use magservo_actuation::guard::GuardOutput;
+use magservo_actuation::{Allocator, CoilGuard, ConstantConstraintAllocator, Fault};
+use magservo_calibration::{zlut_from_zstack, ZLutReport};
+use magservo_core::frames::ActuationFromMeasurement;
+use magservo_core::{CoilCommand, Frame, PositionEstimate};
+use magservo_servo::PositionServo;
+use magservo_sim::HexapoleTwin;
+use magservo_vision::drift::DriftCompensator;
+use magservo_vision::tracker::{DualBeadTracker, TrackOutput};
+use nalgebra::Vector3;
+
+use crate::rig::Rig;
+
+/// The vision stage: frame → drift-compensated position.
+#[derive(Debug)]
+pub struct TrackStage {
+    /// The dual-bead tracker.
+    pub tracker: DualBeadTracker,
+}
+
+impl TrackStage {
+    /// Track one frame; a failure is lost tracking.
+    pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, Fault> {
+        self.tracker.process(frame).map_err(|e| Fault::LostTracking {
+            tick: frame.index,
+            reason: e.to_string(),
+        })
+    }
+}
+
+/// The control stage: position → force (001:(15)) → currents (001:(2)–(5)) → limits/safe stop.
+#[derive(Debug)]
+pub struct ControlStage {
+    /// Position servo.
+    pub servo: PositionServo,
+    /// Current allocation.
+    pub allocator: ConstantConstraintAllocator,
+    /// Limits and safe stop.
+    pub guard: CoilGuard,
+    /// A-to-M rotation.
+    pub frames: ActuationFromMeasurement,
+    /// Target, m (frame M).
+    pub target_m: Vector3<f64>,
+}
+
+/// What the control stage decided in one tick.
+#[derive(Debug, Clone)]
+pub struct ControlOutput {
+    /// Desired force, N (frame M); `None` when no position was available.
+    pub force_m: Option<Vector3<f64>>,
+    /// The guarded command for the coils.
+    pub guard: GuardOutput,
+}
+
+impl ControlStage {
+    /// One control step for tick `tick` from the tracker's result.
+    pub fn process(&mut self, tick: u64, position: Result<&PositionEstimate, Fault>) -> ControlOutput {
+        let mut force_m = None;
+        let request = position.and_then(|p| {
+            let f = self.servo.step(p, &self.target_m).force_m;
+            force_m = Some(f);
+            let force_a = self.frames.a_from_m(&f);
+            let pos_a = self.frames.a_from_m(&p.pos_m);
+            self.allocator.allocate(&force_a, &pos_a).map_err(|e| Fault::Allocation {
+                tick,
+                reason: e.to_string(),
+            })
+        });
+        ControlOutput {
+            force_m,
+            guard: self.guard.command(tick, request),
+        }
+    }
+}
+
+/// Everything that happened in one tick, for recording and statistics.
+#[derive(Debug, Clone)]
+pub struct TickRecord {
+    /// Tick.
+    pub tick: u64,
+    /// Frame time stamp, s.
+    pub timestamp_s: f64,
+    /// The tracker's output, if it succeeded.
+    pub track: Option<TrackOutput>,
+    /// The control stage's output.
+    pub control: ControlOutput,
+    /// The fault that stopped the coils, if any.
+    pub fault: Option<String>,
+}
+
+impl TickRecord {
+    /// The coil command of this tick.
+    pub fn command(&self) -> &CoilCommand {
+        &self.control.guard.command
+    }
+}
+
+/// Run both stages on one frame (lock-step).
+pub fn tick(track: &mut TrackStage, control: &mut ControlStage, frame: &Frame) -> TickRecord {
+    let t = track.process(frame);
+    let out = control.process(frame.index, t.as_ref().map(|o| &o.position).map_err(Clone::clone));
+    TickRecord {
+        tick: frame.index,
+        timestamp_s: frame.timestamp_s,
+        track: t.ok(),
+        fault: control.guard.fault().map(|f| f.to_string()),
+        control: out,
+    }
+}
+
+/// Build the stages for a rig; the z look-up table is calibrated from a z-stack that the twin
+/// renders (as a piezo z-stack of a bead would be recorded on the real rig).
+pub fn build_stages(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(TrackStage, ControlStage, ZLutReport)> {
+    let z = rig.lut_z_m();
+    let per_step = rig.tracker.lut_frames_per_step;
+    let stack = twin.render_zstack(&z, per_step);
+    let (w, h) = (rig.camera.width_px as f64, rig.camera.height_px as f64);
+    let (lut, report) = zlut_from_zstack(&stack, &z, per_step, (w / 2.0, h / 2.0), rig.tracker.lut_bins, rig.tracker.lut_bin_px)?;
+    let cfg = twin.config().clone();
+    let start = twin.project(&cfg.start_pos_m, &twin.drift_at(0.0));
+    let reference = twin.project(&cfg.reference_pos_m, &twin.drift_at(0.0));
+    let compensator = DriftCompensator {
+        sample_pixel_m: rig.optics().sample_pixel_m(),
+        reference_pos_m: rig.reference_m(),
+    };
+    let tracker = DualBeadTracker::new(lut, rig.tracker_config(), compensator, (start.0, start.1), (reference.0, reference.1));
+    let model = rig.force_model()?;
+    let c = rig.actuator.constraints;
+    let control = ControlStage {
+        servo: PositionServo::new(Vector3::repeat(rig.gain_n_per_m()))?,
+        allocator: ConstantConstraintAllocator::new(model, Vector3::new(c[0], c[1], c[2]))?,
+        guard: CoilGuard::new(rig.actuator.max_current_a),
+        frames: rig.frames()?,
+        target_m: rig.target_m(),
+    };
+    Ok((TrackStage { tracker }, control, report))
+}

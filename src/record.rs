@@ -1,0 +1,92 @@
+//! `--record DIR`: `frames.tif` (multi-page 16-bit TIFF, every `frame_every`-th frame),
+//! `ticks.csv` (every stage's output, every tick, flushed each tick so that a crash leaves a
+//! readable file) and `rig.toml` (the resolved configuration, seed included).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use magservo_core::Frame;
+use magservo_datasets::tiff_stack::TiffStackWriter;
+use magservo_sim::hexapole::TwinTruth;
+
+use crate::pipeline::TickRecord;
+
+/// Column names of `ticks.csv`, in order.
+pub const CSV_HEADER: &str = "tick,t_s,\
+ctrl_x_px,ctrl_y_px,ctrl_z_um,ctrl_quality,ref_x_px,ref_y_px,ref_z_um,ref_quality,\
+pos_x_um,pos_y_um,pos_z_um,target_x_um,target_y_um,target_z_um,\
+force_x_pn,force_y_pn,force_z_pn,i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_scale,\
+true_x_um,true_y_um,true_z_um,drift_x_um,drift_y_um,drift_z_um,fault";
+
+/// Writes a recording directory.
+#[derive(Debug)]
+pub struct Recorder {
+    dir: PathBuf,
+    csv: BufWriter<File>,
+    frames: TiffStackWriter,
+    frame_every: u64,
+}
+
+fn opt(v: Option<f64>, scale: f64) -> String {
+    v.map(|x| format!("{}", x * scale)).unwrap_or_default()
+}
+
+impl Recorder {
+    /// Create `dir` and its files; `rig_toml` is written as `rig.toml`.
+    pub fn create(dir: &Path, rig_toml: &str, frame_every: u64) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("rig.toml"), rig_toml).with_context(|| format!("writing {}/rig.toml", dir.display()))?;
+        let csv_path = dir.join("ticks.csv");
+        let mut csv = BufWriter::new(File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?);
+        writeln!(csv, "{CSV_HEADER}")?;
+        let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
+        Ok(Self { dir: dir.to_path_buf(), csv, frames, frame_every: frame_every.max(1) })
+    }
+
+    /// Record one tick.
+    pub fn push(&mut self, frame: &Frame, rec: &TickRecord, target_m: &nalgebra::Vector3<f64>, truth: Option<&TwinTruth>) -> Result<()> {
+        if frame.index % self.frame_every == 0 {
+            self.frames.push(frame)?;
+        }
+        let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
+        match &rec.track {
+            Some(t) => {
+                for o in &t.observations {
+                    row += &format!(",{},{},{},{}", o.x_px, o.y_px, opt(o.z_m, 1e6), o.quality);
+                }
+                let p = t.position.pos_m * 1e6;
+                row += &format!(",{},{},{}", p.x, p.y, p.z);
+            }
+            None => row += &",".repeat(11),
+        }
+        let tg = target_m * 1e6;
+        row += &format!(",{},{},{}", tg.x, tg.y, tg.z);
+        match rec.control.force_m {
+            Some(f) => row += &format!(",{},{},{}", f.x * 1e12, f.y * 1e12, f.z * 1e12),
+            None => row += ",,,",
+        }
+        for c in &rec.command().currents_a {
+            row += &format!(",{c}");
+        }
+        row += &format!(",{}", rec.control.guard.scale);
+        match truth {
+            Some(t) => {
+                let (p, d) = (t.pos_m * 1e6, t.drift_m * 1e6);
+                row += &format!(",{},{},{},{},{},{}", p.x, p.y, p.z, d.x, d.y, d.z);
+            }
+            None => row += ",,,,,,",
+        }
+        let fault = rec.fault.as_deref().unwrap_or("").replace([',', '"', '\n'], ";");
+        row += &format!(",{fault}");
+        writeln!(self.csv, "{row}").with_context(|| format!("writing {}/ticks.csv", self.dir.display()))?;
+        self.csv.flush()?;
+        Ok(())
+    }
+
+    /// Frames written to the TIFF stack.
+    pub fn frames_written(&self) -> usize {
+        self.frames.pages()
+    }
+}

@@ -1,0 +1,68 @@
+//! `--rerun FILE.rrd` (feature `rerun`): positions, target, currents and frames logged to a
+//! saved rerun recording, on the timelines `tick` (sequence) and `time` (seconds).
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use magservo_core::Frame;
+use magservo_sim::hexapole::TwinTruth;
+use nalgebra::Vector3;
+use rerun::{ColorModel, RecordingStream, RecordingStreamBuilder};
+
+use crate::pipeline::TickRecord;
+
+/// Logs a run to a `.rrd` file.
+#[derive(Debug)]
+pub struct RerunLogger {
+    rec: RecordingStream,
+    frame_every: u64,
+}
+
+fn pt(v: &Vector3<f64>) -> [f32; 3] {
+    [(v.x * 1e6) as f32, (v.y * 1e6) as f32, (v.z * 1e6) as f32]
+}
+
+impl RerunLogger {
+    /// Create the recording file.
+    pub fn create(path: &Path, frame_every: u64) -> Result<Self> {
+        let rec = RecordingStreamBuilder::new("magservo_servo")
+            .save(path)
+            .with_context(|| format!("creating rerun recording {}", path.display()))?;
+        Ok(Self { rec, frame_every: frame_every.max(1) })
+    }
+
+    /// Log one tick (positions in µm, currents in A).
+    pub fn log(&mut self, frame: &Frame, rec: &TickRecord, target_m: &Vector3<f64>, truth: Option<&TwinTruth>) -> Result<()> {
+        let r = &self.rec;
+        r.set_time_sequence("tick", rec.tick as i64);
+        r.set_duration_secs("time", rec.timestamp_s);
+        r.log("workspace/target_um", &rerun::Points3D::new([pt(target_m)]).with_radii([0.02]))?;
+        if let Some(t) = &rec.track {
+            let p = t.position.pos_m;
+            r.log("workspace/bead_um", &rerun::Points3D::new([pt(&p)]).with_radii([0.01]))?;
+            for (k, axis) in ["x", "y", "z"].iter().enumerate() {
+                r.log(format!("position_um/{axis}"), &rerun::Scalars::new([p[k] * 1e6]))?;
+                r.log(format!("target_um/{axis}"), &rerun::Scalars::new([target_m[k] * 1e6]))?;
+            }
+        }
+        if let Some(t) = truth {
+            r.log("workspace/true_bead_um", &rerun::Points3D::new([pt(&t.pos_m)]).with_radii([0.01]))?;
+        }
+        for (i, c) in rec.command().currents_a.iter().enumerate() {
+            r.log(format!("currents_a/I{}", i + 1), &rerun::Scalars::new([*c]))?;
+        }
+        if frame.index % self.frame_every == 0 {
+            r.log(
+                "camera/frame",
+                &rerun::Image::from_elements(&frame.pixels, [frame.width as u32, frame.height as u32], ColorModel::L),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Flush everything to the file.
+    pub fn finish(self) -> Result<()> {
+        self.rec.flush_blocking().context("flushing the rerun recording")?;
+        Ok(())
+    }
+}

@@ -1,0 +1,493 @@
+//! Rig files: typed, validated TOML (`rigs/hexapole.toml` ships the papers' values).
+//!
+//! Every key is optional; a missing key takes the default documented beside it, which comes
+//! from the papers (000, 001) unless it says otherwise. Unknown keys are errors. Lengths that
+//! users think of in micrometres say so in the key (`radius_um`); everything is SI inside.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use magservo_actuation::current_model::ProbeMagnetics;
+use magservo_actuation::CurrentForceModel;
+use magservo_core::frames::ActuationFromMeasurement;
+use magservo_datasets::beads::{BeadOptics, Sensor};
+use magservo_sim::HexapoleTwinConfig;
+use magservo_vision::tracker::TrackerConfig;
+use nalgebra::{Matrix3, Matrix6, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// A whole rig.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Rig {
+    /// The magnetic probe (control bead).
+    pub probe: Probe,
+    /// The liquid.
+    pub medium: Medium,
+    /// The hexapole actuator.
+    pub actuator: Actuator,
+    /// The servo clock and its delay.
+    #[serde(rename = "loop")]
+    pub loop_: Loop,
+    /// The position servo.
+    pub servo: Servo,
+    /// Camera and optics.
+    pub camera: Camera,
+    /// Tracker and z look-up table.
+    pub tracker: Tracker,
+    /// Digital-twin-only settings.
+    pub twin: Twin,
+}
+
+/// `[probe]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Probe {
+    /// Radius, µm. Default 2.25 (000 IV.C).
+    pub radius_um: f64,
+    /// Effective volume susceptibility (SI). Default 1.0 (assumed; superparamagnetic beads of
+    /// this size have χ ≈ 1–1.6; only the force scale depends on it).
+    pub susceptibility: f64,
+}
+impl Default for Probe {
+    fn default() -> Self {
+        Self { radius_um: 2.25, susceptibility: 1.0 }
+    }
+}
+
+/// `[medium]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Medium {
+    /// Dynamic viscosity, Pa·s. Default 0.89e-3 (water at 298 K).
+    pub viscosity_pa_s: f64,
+    /// Temperature, K. Default 298.
+    pub temperature_k: f64,
+}
+impl Default for Medium {
+    fn default() -> Self {
+        Self { viscosity_pa_s: 0.89e-3, temperature_k: 298.0 }
+    }
+}
+
+/// `[actuator]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Actuator {
+    /// Centre-to-tip distance ℓ, µm. Default 500 (001 II.A).
+    pub pole_distance_um: f64,
+    /// Per-coil current limit, A. Default 3 (001 II.A).
+    pub max_current_a: f64,
+    /// Centre field for 1 A in one coil, T. Default 0.01 (001 II.A: "about 100 Gauss").
+    pub centre_field_per_amp_t: f64,
+    /// Flux distribution matrix K_I, 6 rows of 6; empty: the common-yoke `I − 11ᵀ/6`.
+    pub k_i: Vec<Vec<f64>>,
+    /// Constant constraints c = pair sums of the normalised currents (001:(2)–(5)).
+    /// Default [0.1, 0.1, -0.1] (assumed; 001 gives no values; unequal so J is invertible,
+    /// c_z < 0 as in 001 IV.B, small to keep the bias current low for pN forces).
+    pub constraints: [f64; 3],
+    /// Rotation mapping actuation-frame to measurement-frame coordinates, 3 rows of 3;
+    /// empty: the default of `magservo_core::frames`.
+    pub m_from_a: Vec<Vec<f64>>,
+}
+impl Default for Actuator {
+    fn default() -> Self {
+        Self {
+            pole_distance_um: 500.0,
+            max_current_a: 3.0,
+            centre_field_per_amp_t: 0.01,
+            k_i: Vec::new(),
+            constraints: [0.1, 0.1, -0.1],
+            m_from_a: Vec::new(),
+        }
+    }
+}
+
+/// `[loop]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Loop {
+    /// Servo rate, Hz. Default 1606 (001 II.C, dual-bead 512x512).
+    pub rate_hz: f64,
+    /// Measurement delay, ticks. Default 2 (001:(17)).
+    pub delay_ticks: usize,
+}
+impl Default for Loop {
+    fn default() -> Self {
+        Self { rate_hz: 1606.0, delay_ticks: 2 }
+    }
+}
+
+/// `[servo]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Servo {
+    /// Proportional gain as a fraction of the Jury bound 001:(18). Default 0.5
+    /// (001 IV.B: "half of the stability limit"). Ignored when `gain_pn_per_um` is set.
+    pub gain_fraction_of_bound: f64,
+    /// Proportional gain, pN/µm; overrides the fraction.
+    pub gain_pn_per_um: Option<f64>,
+    /// Target, µm (frame M). Default the workspace centre.
+    pub target_um: [f64; 3],
+    /// Ticks discarded from the statistics while the loop settles. Default 320 (0.2 s).
+    pub settle_ticks: usize,
+}
+impl Default for Servo {
+    fn default() -> Self {
+        Self { gain_fraction_of_bound: 0.5, gain_pn_per_um: None, target_um: [0.0; 3], settle_ticks: 320 }
+    }
+}
+
+/// `[camera]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Camera {
+    /// Frame width, px. Default 512 (001 II.C).
+    pub width_px: usize,
+    /// Frame height, px. Default 512.
+    pub height_px: usize,
+    /// Camera pixel pitch, µm. Default 8 (001 II.B).
+    pub pixel_pitch_um: f64,
+    /// Objective magnification. Default 60 (001 II.B).
+    pub magnification: f64,
+    /// Objective numerical aperture. Default 1.2 (water immersion; assumed).
+    pub numerical_aperture: f64,
+    /// Illumination wavelength, nm. Default 680 (a red SLD; assumed).
+    pub wavelength_nm: f64,
+    /// Refractive index of the medium. Default 1.33.
+    pub medium_index: f64,
+    /// Bead image contrast (see `magservo_datasets::beads`). Default 0.03.
+    pub contrast: f64,
+    /// Scattering-core radius setting the ring envelope, µm. Default 0.5.
+    pub core_radius_um: f64,
+    /// Photo-electrons per background pixel. Default 1e4.
+    pub background_e: f64,
+    /// Electrons per digital number. Default 4.
+    pub gain_e_per_dn: f64,
+    /// Read noise, e⁻ rms. Default 10.
+    pub read_noise_e: f64,
+    /// Bits per pixel. Default 12.
+    pub bit_depth: u8,
+}
+impl Default for Camera {
+    fn default() -> Self {
+        let o = BeadOptics::default();
+        let s = Sensor::default();
+        Self {
+            width_px: 512,
+            height_px: 512,
+            pixel_pitch_um: o.pixel_pitch_m * 1e6,
+            magnification: o.magnification,
+            numerical_aperture: o.numerical_aperture,
+            wavelength_nm: o.wavelength_m * 1e9,
+            medium_index: o.medium_index,
+            contrast: o.contrast,
+            core_radius_um: o.core_radius_m * 1e6,
+            background_e: s.background_e,
+            gain_e_per_dn: s.gain_e_per_dn,
+            read_noise_e: s.read_noise_e,
+            bit_depth: s.bit_depth,
+        }
+    }
+}
+
+/// `[tracker]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Tracker {
+    /// Registration window half-size, px. Default 24.
+    pub half_window_px: usize,
+    /// Minimum z-match correlation before the bead counts as lost. Default 0.9.
+    pub min_quality: f64,
+    /// Largest plausible bead jump between frames, px. Default 4.
+    pub max_jump_px: f64,
+    /// First defocus of the z look-up table, µm. Default 1.5.
+    pub lut_z_start_um: f64,
+    /// Last defocus of the table, µm. Default 9.0.
+    pub lut_z_stop_um: f64,
+    /// Table step, µm. Default 0.1.
+    pub lut_z_step_um: f64,
+    /// Frames averaged per z step of the calibration stack. Default 4.
+    pub lut_frames_per_step: usize,
+    /// Radial bins. Default 44.
+    pub lut_bins: usize,
+    /// Radial bin width, px. Default 0.5.
+    pub lut_bin_px: f64,
+}
+impl Default for Tracker {
+    fn default() -> Self {
+        Self {
+            half_window_px: 24,
+            min_quality: 0.9,
+            max_jump_px: 4.0,
+            lut_z_start_um: 1.5,
+            lut_z_stop_um: 9.0,
+            lut_z_step_um: 0.1,
+            lut_frames_per_step: 4,
+            lut_bins: 44,
+            lut_bin_px: 0.5,
+        }
+    }
+}
+
+/// `[twin]`: only the digital twin reads these.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Twin {
+    /// Physics substeps per servo tick. Default 8.
+    pub substeps: usize,
+    /// Initial control-bead position, µm (frame M). Default the centre.
+    pub start_um: [f64; 3],
+    /// Reference bead position, µm (frame M). Default [-25, 0, -3]: stuck on the coverslip
+    /// 3 µm below and 25 µm beside the workspace centre.
+    pub reference_um: [f64; 3],
+    /// Focal plane z, µm (frame M). Default -6: the control bead at the centre is 6 µm and the
+    /// reference bead 3 µm above focus, both well inside the default z look-up table.
+    pub focus_z_um: f64,
+    /// Image of the workspace origin (column, row), px. Default [320, 256].
+    pub origin_px: [f64; 2],
+    /// Linear stage drift, nm/s. Default [20, -10, 5].
+    pub drift_nm_per_s: [f64; 3],
+    /// Stage vibration amplitude, nm. Default [3, 3, 1].
+    pub vibration_nm: [f64; 3],
+    /// Stage vibration frequency, Hz. Default 7.
+    pub vibration_hz: f64,
+}
+impl Default for Twin {
+    fn default() -> Self {
+        Self {
+            substeps: 8,
+            start_um: [0.0; 3],
+            reference_um: [-25.0, 0.0, -3.0],
+            focus_z_um: -6.0,
+            origin_px: [320.0, 256.0],
+            drift_nm_per_s: [20.0, -10.0, 5.0],
+            vibration_nm: [3.0, 3.0, 1.0],
+            vibration_hz: 7.0,
+        }
+    }
+}
+
+fn um(v: [f64; 3]) -> Vector3<f64> {
+    Vector3::new(v[0], v[1], v[2]) * 1e-6
+}
+
+fn check(ok: bool, key: &str, value: impl std::fmt::Display, why: &str) -> Result<()> {
+    if !ok {
+        bail!("{key} = {value}: {why}");
+    }
+    Ok(())
+}
+
+fn pos(key: &str, v: f64) -> Result<()> {
+    check(v.is_finite() && v > 0.0, key, v, "must be a finite number > 0")
+}
+
+impl Rig {
+    /// Load and validate a rig file; errors name the file and the key.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading rig file {}", path.display()))?;
+        let rig: Rig = toml::from_str(&text).with_context(|| format!("rig file {}", path.display()))?;
+        rig.validate().with_context(|| format!("rig file {}", path.display()))?;
+        Ok(rig)
+    }
+
+    /// Check every value's range.
+    pub fn validate(&self) -> Result<()> {
+        pos("probe.radius_um", self.probe.radius_um)?;
+        pos("probe.susceptibility", self.probe.susceptibility)?;
+        pos("medium.viscosity_pa_s", self.medium.viscosity_pa_s)?;
+        pos("medium.temperature_k", self.medium.temperature_k)?;
+        pos("actuator.pole_distance_um", self.actuator.pole_distance_um)?;
+        pos("actuator.max_current_a", self.actuator.max_current_a)?;
+        pos("actuator.centre_field_per_amp_t", self.actuator.centre_field_per_amp_t)?;
+        pos("loop.rate_hz", self.loop_.rate_hz)?;
+        pos("servo.gain_fraction_of_bound", self.servo.gain_fraction_of_bound)?;
+        if let Some(g) = self.servo.gain_pn_per_um {
+            pos("servo.gain_pn_per_um", g)?;
+        }
+        check(self.camera.width_px >= 64 && self.camera.height_px >= 64, "camera.width_px/height_px",
+            format!("{}x{}", self.camera.width_px, self.camera.height_px), "frames must be at least 64x64")?;
+        check((1..=16).contains(&self.camera.bit_depth), "camera.bit_depth", self.camera.bit_depth, "must be 1..=16")?;
+        pos("camera.pixel_pitch_um", self.camera.pixel_pitch_um)?;
+        pos("camera.magnification", self.camera.magnification)?;
+        pos("camera.wavelength_nm", self.camera.wavelength_nm)?;
+        pos("camera.gain_e_per_dn", self.camera.gain_e_per_dn)?;
+        pos("tracker.lut_z_step_um", self.tracker.lut_z_step_um)?;
+        check(self.tracker.lut_z_stop_um > self.tracker.lut_z_start_um + 2.0 * self.tracker.lut_z_step_um,
+            "tracker.lut_z_stop_um", self.tracker.lut_z_stop_um, "must exceed lut_z_start_um by at least two steps")?;
+        check(self.tracker.lut_frames_per_step >= 1, "tracker.lut_frames_per_step", self.tracker.lut_frames_per_step, "must be >= 1")?;
+        check(self.twin.substeps >= 1, "twin.substeps", self.twin.substeps, "must be >= 1")?;
+        self.k_i()?;
+        self.frames()?;
+        Ok(())
+    }
+
+    /// K_I from the file or the common-yoke default.
+    pub fn k_i(&self) -> Result<Matrix6<f64>> {
+        let k = &self.actuator.k_i;
+        if k.is_empty() {
+            return Ok(CurrentForceModel::common_yoke_k_i());
+        }
+        check(k.len() == 6 && k.iter().all(|r| r.len() == 6), "actuator.k_i", format!("{} rows", k.len()), "must be 6 rows of 6 numbers")?;
+        Ok(Matrix6::from_fn(|r, c| k[r][c]))
+    }
+
+    /// The A-to-M rotation.
+    pub fn frames(&self) -> Result<ActuationFromMeasurement> {
+        let m = &self.actuator.m_from_a;
+        if m.is_empty() {
+            return Ok(ActuationFromMeasurement::hexapole_default());
+        }
+        check(m.len() == 3 && m.iter().all(|r| r.len() == 3), "actuator.m_from_a", format!("{} rows", m.len()), "must be 3 rows of 3 numbers")?;
+        ActuationFromMeasurement::from_matrix(Matrix3::from_fn(|r, c| m[r][c]))
+            .with_context(|| "actuator.m_from_a is not a proper rotation (orthonormal, det +1)".to_string())
+    }
+
+    /// Servo tick, s.
+    pub fn dt_s(&self) -> f64 {
+        1.0 / self.loop_.rate_hz
+    }
+
+    /// Stokes drag of the probe, N·s/m.
+    pub fn drag_n_s_per_m(&self) -> f64 {
+        magservo_servo::theory::stokes_drag_n_s_per_m(self.probe.radius_um * 1e-6, self.medium.viscosity_pa_s)
+    }
+
+    /// The servo gain, N/m.
+    pub fn gain_n_per_m(&self) -> f64 {
+        match self.servo.gain_pn_per_um {
+            Some(g) => g * 1e-6,
+            None => self.servo.gain_fraction_of_bound * magservo_servo::theory::jury_max_gain_n_per_m(self.drag_n_s_per_m(), self.dt_s()),
+        }
+    }
+
+    /// The current-based force model.
+    pub fn force_model(&self) -> Result<CurrentForceModel> {
+        Ok(CurrentForceModel::from_physics(
+            self.actuator.pole_distance_um * 1e-6,
+            self.k_i()?,
+            ProbeMagnetics {
+                radius_m: self.probe.radius_um * 1e-6,
+                susceptibility: self.probe.susceptibility,
+                centre_field_per_amp_t: self.actuator.centre_field_per_amp_t,
+            },
+            self.actuator.max_current_a,
+        )?)
+    }
+
+    /// Bead image optics.
+    pub fn optics(&self) -> BeadOptics {
+        let c = &self.camera;
+        BeadOptics {
+            radius_m: self.probe.radius_um * 1e-6,
+            wavelength_m: c.wavelength_nm * 1e-9,
+            medium_index: c.medium_index,
+            numerical_aperture: c.numerical_aperture,
+            magnification: c.magnification,
+            pixel_pitch_m: c.pixel_pitch_um * 1e-6,
+            contrast: c.contrast,
+            core_radius_m: c.core_radius_um * 1e-6,
+        }
+    }
+
+    /// Camera sensor.
+    pub fn sensor(&self) -> Sensor {
+        let c = &self.camera;
+        Sensor {
+            background_e: c.background_e,
+            gain_e_per_dn: c.gain_e_per_dn,
+            read_noise_e: c.read_noise_e,
+            bit_depth: c.bit_depth,
+            noiseless: false,
+        }
+    }
+
+    /// Tracker settings.
+    pub fn tracker_config(&self) -> TrackerConfig {
+        TrackerConfig {
+            half_window_px: self.tracker.half_window_px,
+            min_quality: self.tracker.min_quality,
+            max_jump_px: self.tracker.max_jump_px,
+        }
+    }
+
+    /// Target, m.
+    pub fn target_m(&self) -> Vector3<f64> {
+        um(self.servo.target_um)
+    }
+
+    /// The reference bead's workspace position, m.
+    pub fn reference_m(&self) -> Vector3<f64> {
+        um(self.twin.reference_um)
+    }
+
+    /// z values of the look-up table, m.
+    pub fn lut_z_m(&self) -> Vec<f64> {
+        let t = &self.tracker;
+        let n = ((t.lut_z_stop_um - t.lut_z_start_um) / t.lut_z_step_um).round() as usize + 1;
+        (0..n).map(|i| (t.lut_z_start_um + i as f64 * t.lut_z_step_um) * 1e-6).collect()
+    }
+
+    /// The twin's configuration with `seed`.
+    pub fn twin_config(&self, seed: u64) -> Result<HexapoleTwinConfig> {
+        let t = &self.twin;
+        Ok(HexapoleTwinConfig {
+            probe_radius_m: self.probe.radius_um * 1e-6,
+            viscosity_pa_s: self.medium.viscosity_pa_s,
+            temperature_k: self.medium.temperature_k,
+            dt_s: self.dt_s(),
+            substeps: t.substeps,
+            delay_ticks: self.loop_.delay_ticks,
+            model: self.force_model()?,
+            frames: self.frames()?,
+            start_pos_m: um(t.start_um),
+            reference_pos_m: um(t.reference_um),
+            focus_z_m: t.focus_z_um * 1e-6,
+            origin_px: (t.origin_px[0], t.origin_px[1]),
+            frame_size: (self.camera.width_px, self.camera.height_px),
+            optics: self.optics(),
+            sensor: self.sensor(),
+            drift_velocity_m_per_s: um(t.drift_nm_per_s) * 1e-3,
+            vibration_amplitude_m: um(t.vibration_nm) * 1e-3,
+            vibration_hz: t.vibration_hz,
+            seed,
+        })
+    }
+
+    /// The resolved rig as TOML (written into every recording).
+    pub fn to_toml(&self) -> Result<String> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_rig_file_equals_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/hexapole.toml");
+        let rig = Rig::load(&path).unwrap();
+        assert_eq!(rig.to_toml().unwrap(), Rig::default().to_toml().unwrap());
+    }
+
+    #[test]
+    fn errors_name_file_and_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bad.toml");
+        std::fs::write(&p, "[probe]\nradius_um = -1.0\n").unwrap();
+        let e = format!("{:#}", Rig::load(&p).unwrap_err());
+        assert!(e.contains("bad.toml") && e.contains("probe.radius_um"), "{e}");
+        std::fs::write(&p, "[probe]\nradius_nm = 1.0\n").unwrap();
+        let e = format!("{:#}", Rig::load(&p).unwrap_err());
+        assert!(e.contains("bad.toml") && e.contains("radius_nm"), "{e}");
+    }
+
+    #[test]
+    fn default_gain_is_half_the_jury_bound() {
+        let r = Rig::default();
+        let bound = magservo_servo::theory::jury_max_gain_n_per_m(r.drag_n_s_per_m(), r.dt_s());
+        assert!((r.gain_n_per_m() / bound - 0.5).abs() < 1e-12);
+    }
+}
