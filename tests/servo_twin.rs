@@ -1,0 +1,125 @@
+//! End-to-end scenarios on the hexapole twin (001 IV.A): the servo holds the bead with the
+//! Brownian statistics theory predicts, runs repeat bit for bit, faults end in zero current.
+
+use magservo::cli::ServoArgs;
+use magservo::rig::Rig;
+use magservo::runtime::Ending;
+use magservo::servo_cmd::run;
+
+fn args(seconds: f64, seed: u64) -> ServoArgs {
+    ServoArgs {
+        rig: None,
+        seconds,
+        seed,
+        gain: None,
+        target_um: None,
+        record: None,
+        record_frame_every: 16,
+        rerun: None,
+        live: false,
+        cut_after: None,
+    }
+}
+
+fn table(report: &str) -> String {
+    report.lines().filter(|l| !l.contains("wall time")).collect::<Vec<_>>().join("\n")
+}
+
+#[test]
+fn servo_holds_the_bead_with_the_predicted_brownian_motion() {
+    let s = run(&args(2.0, 3)).unwrap();
+    assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+    let (m, sd) = (s.error.mean(), s.error.std());
+    for k in 0..3 {
+        // ~2900 samples with a correlation time of a few ticks: the std is known to ~3%, the
+        // mean to ~1 nm. "Well under" the Brownian std: a quarter of it.
+        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}: mean {} std {}\n{}", m[k], sd[k], s.report);
+        assert!((sd[k] / s.theory_std_m - 1.0).abs() < 0.2, "axis {k}: std {} theory {}\n{}", sd[k], s.theory_std_m, s.report);
+        // The tracker itself is far more precise than the motion it measures.
+        assert!(s.tracker_error.std()[k] < 0.3 * sd[k], "{}", s.report);
+    }
+    assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
+}
+
+#[test]
+fn same_seed_same_output() {
+    let a = run(&args(0.4, 11)).unwrap();
+    let b = run(&args(0.4, 11)).unwrap();
+    assert_eq!(table(&a.report), table(&b.report));
+    let c = run(&args(0.4, 12)).unwrap();
+    assert_ne!(table(&a.report), table(&c.report));
+}
+
+#[test]
+fn cutting_the_frame_source_zeroes_the_coils_in_the_same_tick() {
+    let mut a = args(1.0, 5);
+    a.cut_after = Some(200);
+    let s = run(&a).unwrap();
+    assert!(matches!(s.ending, Ending::Fault(_)), "{:?}", s.ending);
+    assert!(!s.exit_ok);
+    assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
+    assert_eq!(s.last_frame_tick, Some(199));
+    // The twin did not advance past the last frame before the coils went to zero.
+    assert_eq!(s.stopped_at_tick, Some(199));
+}
+
+#[test]
+fn cutting_the_frame_source_in_live_mode_zeroes_the_coils_within_one_tick() {
+    let mut a = args(1.0, 5);
+    a.cut_after = Some(200);
+    a.live = true;
+    let s = run(&a).unwrap();
+    assert!(matches!(s.ending, Ending::Fault(_)), "{:?}\n{}", s.ending, s.report);
+    assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
+    let last = s.last_frame_tick.unwrap();
+    let stop = s.stopped_at_tick.unwrap();
+    assert!(stop <= last + 1, "stopped at {stop}, last frame {last}");
+    assert!(s.report.contains("tracker") && s.report.contains("dropped"), "{}", s.report);
+}
+
+#[test]
+fn live_mode_holds_the_bead() {
+    let mut a = args(0.8, 2);
+    a.live = true;
+    let s = run(&a).unwrap();
+    assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+    let (m, sd) = (s.error.mean(), s.error.std());
+    for k in 0..3 {
+        assert!(m[k].abs() < sd[k] && sd[k] < 3.0 * s.theory_std_m, "{}", s.report);
+    }
+}
+
+#[test]
+fn above_the_jury_bound_the_loop_diverges_and_stops_safely() {
+    let rig = Rig::default();
+    let bound = magservo_servo::theory::jury_max_gain_n_per_m(rig.drag_n_s_per_m(), rig.dt_s());
+    let mut a = args(2.0, 4);
+    a.gain = Some(1.3 * bound * 1e6);
+    let s = run(&a).unwrap();
+    // The oscillation grows until the tracker loses the bead; the guard zeroes the coils.
+    assert!(matches!(s.ending, Ending::Fault(_)), "{}", s.report);
+    assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
+    assert!(s.report.contains("UNSTABLE"));
+}
+
+#[test]
+fn recording_writes_frames_ticks_and_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(0.1, 1);
+    a.record = Some(dir.path().join("rec"));
+    a.record_frame_every = 10;
+    let s = run(&a).unwrap();
+    let rec = dir.path().join("rec");
+    let frames = magservo_datasets::tiff_stack::TiffStackSource::read_all(&rec.join("frames.tif")).unwrap();
+    assert_eq!(frames.len() as u64, s.ticks.div_ceil(10));
+    assert_eq!((frames[0].width, frames[0].height), (512, 512));
+    let csv = std::fs::read_to_string(rec.join("ticks.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines[0], magservo::record::CSV_HEADER);
+    assert_eq!(lines.len() as u64, s.ticks + 1);
+    let cols = lines[0].split(',').count();
+    assert!(lines[1..].iter().all(|l| l.split(',').count() == cols));
+    let toml = std::fs::read_to_string(rec.join("rig.toml")).unwrap();
+    assert!(toml.contains("seed = 1"));
+    let _: Rig = ::toml::from_str(&toml).unwrap();
+}
