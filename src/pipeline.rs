@@ -25,10 +25,12 @@ pub struct TrackStage {
 impl TrackStage {
     /// Track one frame; a failure is lost tracking.
     pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, Fault> {
-        self.tracker.process(frame).map_err(|e| Fault::LostTracking {
-            tick: frame.index,
-            reason: e.to_string(),
-        })
+        self.tracker
+            .process(frame)
+            .map_err(|e| Fault::LostTracking {
+                tick: frame.index,
+                reason: e.to_string(),
+            })
     }
 }
 
@@ -58,17 +60,23 @@ pub struct ControlOutput {
 
 impl ControlStage {
     /// One control step for tick `tick` from the tracker's result.
-    pub fn process(&mut self, tick: u64, position: Result<&PositionEstimate, Fault>) -> ControlOutput {
+    pub fn process(
+        &mut self,
+        tick: u64,
+        position: Result<&PositionEstimate, Fault>,
+    ) -> ControlOutput {
         let mut force_m = None;
         let request = position.and_then(|p| {
             let f = self.servo.step(p, &self.target_m).force_m;
             force_m = Some(f);
             let force_a = self.frames.a_from_m(&f);
             let pos_a = self.frames.a_from_m(&p.pos_m);
-            self.allocator.allocate(&force_a, &pos_a).map_err(|e| Fault::Allocation {
-                tick,
-                reason: e.to_string(),
-            })
+            self.allocator
+                .allocate(&force_a, &pos_a)
+                .map_err(|e| Fault::Allocation {
+                    tick,
+                    reason: e.to_string(),
+                })
         });
         ControlOutput {
             force_m,
@@ -102,7 +110,10 @@ impl TickRecord {
 /// Run both stages on one frame (lock-step).
 pub fn tick(track: &mut TrackStage, control: &mut ControlStage, frame: &Frame) -> TickRecord {
     let t = track.process(frame);
-    let out = control.process(frame.index, t.as_ref().map(|o| &o.position).map_err(Clone::clone));
+    let out = control.process(
+        frame.index,
+        t.as_ref().map(|o| &o.position).map_err(Clone::clone),
+    );
     TickRecord {
         tick: frame.index,
         timestamp_s: frame.timestamp_s,
@@ -114,12 +125,22 @@ pub fn tick(track: &mut TrackStage, control: &mut ControlStage, frame: &Frame) -
 
 /// Build the stages for a rig; the z look-up table is calibrated from a z-stack that the twin
 /// renders (as a piezo z-stack of a bead would be recorded on the real rig).
-pub fn build_stages(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(TrackStage, ControlStage, ZLutReport)> {
+pub fn build_stages(
+    rig: &Rig,
+    twin: &mut HexapoleTwin,
+) -> Result<(TrackStage, ControlStage, ZLutReport)> {
     let z = rig.lut_z_m();
     let per_step = rig.tracker.lut_frames_per_step;
     let stack = twin.render_zstack(&z, per_step);
     let (w, h) = (rig.camera.width_px as f64, rig.camera.height_px as f64);
-    let (lut, report) = zlut_from_zstack(&stack, &z, per_step, (w / 2.0, h / 2.0), rig.tracker.lut_bins, rig.tracker.lut_bin_px)?;
+    let (lut, report) = zlut_from_zstack(
+        &stack,
+        &z,
+        per_step,
+        (w / 2.0, h / 2.0),
+        rig.tracker.lut_bins,
+        rig.tracker.lut_bin_px,
+    )?;
     let cfg = twin.config().clone();
     let start = twin.project(&cfg.start_pos_m, &twin.drift_at(0.0));
     let reference = twin.project(&cfg.reference_pos_m, &twin.drift_at(0.0));
@@ -127,7 +148,13 @@ pub fn build_stages(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(TrackStage, C
         sample_pixel_m: rig.optics().sample_pixel_m(),
         reference_pos_m: rig.reference_m(),
     };
-    let tracker = DualBeadTracker::new(lut, rig.tracker_config(), compensator, (start.0, start.1), (reference.0, reference.1));
+    let tracker = DualBeadTracker::new(
+        lut,
+        rig.tracker_config(),
+        compensator,
+        (start.0, start.1),
+        (reference.0, reference.1),
+    );
     let model = rig.force_model()?;
     let c = rig.actuator.constraints;
     let control = ControlStage {

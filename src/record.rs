@@ -37,17 +37,31 @@ impl Recorder {
     /// Create `dir` and its files; `rig_toml` is written as `rig.toml`.
     pub fn create(dir: &Path, rig_toml: &str, frame_every: u64) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        std::fs::write(dir.join("rig.toml"), rig_toml).with_context(|| format!("writing {}/rig.toml", dir.display()))?;
+        std::fs::write(dir.join("rig.toml"), rig_toml)
+            .with_context(|| format!("writing {}/rig.toml", dir.display()))?;
         let csv_path = dir.join("ticks.csv");
-        let mut csv = BufWriter::new(File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?);
+        let mut csv = BufWriter::new(
+            File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?,
+        );
         writeln!(csv, "{CSV_HEADER}")?;
         let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
-        Ok(Self { dir: dir.to_path_buf(), csv, frames, frame_every: frame_every.max(1) })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            csv,
+            frames,
+            frame_every: frame_every.max(1),
+        })
     }
 
     /// Record one tick.
-    pub fn push(&mut self, frame: &Frame, rec: &TickRecord, target_m: &nalgebra::Vector3<f64>, truth: Option<&TwinTruth>) -> Result<()> {
-        if frame.index % self.frame_every == 0 {
+    pub fn push(
+        &mut self,
+        frame: &Frame,
+        rec: &TickRecord,
+        target_m: &nalgebra::Vector3<f64>,
+        truth: Option<&TwinTruth>,
+    ) -> Result<()> {
+        if frame.index.is_multiple_of(self.frame_every) {
             self.frames.push(frame)?;
         }
         let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
@@ -78,9 +92,14 @@ impl Recorder {
             }
             None => row += ",,,,,,",
         }
-        let fault = rec.fault.as_deref().unwrap_or("").replace([',', '"', '\n'], ";");
+        let fault = rec
+            .fault
+            .as_deref()
+            .unwrap_or("")
+            .replace([',', '"', '\n'], ";");
         row += &format!(",{fault}");
-        writeln!(self.csv, "{row}").with_context(|| format!("writing {}/ticks.csv", self.dir.display()))?;
+        writeln!(self.csv, "{row}")
+            .with_context(|| format!("writing {}/ticks.csv", self.dir.display()))?;
         self.csv.flush()?;
         Ok(())
     }

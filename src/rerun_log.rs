@@ -28,33 +28,61 @@ impl RerunLogger {
         let rec = RecordingStreamBuilder::new("magservo_servo")
             .save(path)
             .with_context(|| format!("creating rerun recording {}", path.display()))?;
-        Ok(Self { rec, frame_every: frame_every.max(1) })
+        Ok(Self {
+            rec,
+            frame_every: frame_every.max(1),
+        })
     }
 
     /// Log one tick (positions in µm, currents in A).
-    pub fn log(&mut self, frame: &Frame, rec: &TickRecord, target_m: &Vector3<f64>, truth: Option<&TwinTruth>) -> Result<()> {
+    pub fn log(
+        &mut self,
+        frame: &Frame,
+        rec: &TickRecord,
+        target_m: &Vector3<f64>,
+        truth: Option<&TwinTruth>,
+    ) -> Result<()> {
         let r = &self.rec;
         r.set_time_sequence("tick", rec.tick as i64);
         r.set_duration_secs("time", rec.timestamp_s);
-        r.log("workspace/target_um", &rerun::Points3D::new([pt(target_m)]).with_radii([0.02]))?;
+        r.log(
+            "workspace/target_um",
+            &rerun::Points3D::new([pt(target_m)]).with_radii([0.02]),
+        )?;
         if let Some(t) = &rec.track {
             let p = t.position.pos_m;
-            r.log("workspace/bead_um", &rerun::Points3D::new([pt(&p)]).with_radii([0.01]))?;
+            r.log(
+                "workspace/bead_um",
+                &rerun::Points3D::new([pt(&p)]).with_radii([0.01]),
+            )?;
             for (k, axis) in ["x", "y", "z"].iter().enumerate() {
-                r.log(format!("position_um/{axis}"), &rerun::Scalars::new([p[k] * 1e6]))?;
-                r.log(format!("target_um/{axis}"), &rerun::Scalars::new([target_m[k] * 1e6]))?;
+                r.log(
+                    format!("position_um/{axis}"),
+                    &rerun::Scalars::new([p[k] * 1e6]),
+                )?;
+                r.log(
+                    format!("target_um/{axis}"),
+                    &rerun::Scalars::new([target_m[k] * 1e6]),
+                )?;
             }
         }
         if let Some(t) = truth {
-            r.log("workspace/true_bead_um", &rerun::Points3D::new([pt(&t.pos_m)]).with_radii([0.01]))?;
+            r.log(
+                "workspace/true_bead_um",
+                &rerun::Points3D::new([pt(&t.pos_m)]).with_radii([0.01]),
+            )?;
         }
         for (i, c) in rec.command().currents_a.iter().enumerate() {
             r.log(format!("currents_a/I{}", i + 1), &rerun::Scalars::new([*c]))?;
         }
-        if frame.index % self.frame_every == 0 {
+        if frame.index.is_multiple_of(self.frame_every) {
             r.log(
                 "camera/frame",
-                &rerun::Image::from_elements(&frame.pixels, [frame.width as u32, frame.height as u32], ColorModel::L),
+                &rerun::Image::from_elements(
+                    &frame.pixels,
+                    [frame.width as u32, frame.height as u32],
+                    ColorModel::L,
+                ),
             )?;
         }
         Ok(())
@@ -62,7 +90,9 @@ impl RerunLogger {
 
     /// Flush everything to the file.
     pub fn finish(self) -> Result<()> {
-        self.rec.flush_blocking().context("flushing the rerun recording")?;
+        self.rec
+            .flush_blocking()
+            .context("flushing the rerun recording")?;
         Ok(())
     }
 }

@@ -51,7 +51,10 @@ pub struct Probe {
 }
 impl Default for Probe {
     fn default() -> Self {
-        Self { radius_um: 2.25, susceptibility: 1.0 }
+        Self {
+            radius_um: 2.25,
+            susceptibility: 1.0,
+        }
     }
 }
 
@@ -66,7 +69,10 @@ pub struct Medium {
 }
 impl Default for Medium {
     fn default() -> Self {
-        Self { viscosity_pa_s: 0.89e-3, temperature_k: 298.0 }
+        Self {
+            viscosity_pa_s: 0.89e-3,
+            temperature_k: 298.0,
+        }
     }
 }
 
@@ -114,7 +120,10 @@ pub struct Loop {
 }
 impl Default for Loop {
     fn default() -> Self {
-        Self { rate_hz: 1606.0, delay_ticks: 2 }
+        Self {
+            rate_hz: 1606.0,
+            delay_ticks: 2,
+        }
     }
 }
 
@@ -134,7 +143,12 @@ pub struct Servo {
 }
 impl Default for Servo {
     fn default() -> Self {
-        Self { gain_fraction_of_bound: 0.5, gain_pn_per_um: None, target_um: [0.0; 3], settle_ticks: 320 }
+        Self {
+            gain_fraction_of_bound: 0.5,
+            gain_pn_per_um: None,
+            target_um: [0.0; 3],
+            settle_ticks: 320,
+        }
     }
 }
 
@@ -280,15 +294,23 @@ fn check(ok: bool, key: &str, value: impl std::fmt::Display, why: &str) -> Resul
 }
 
 fn pos(key: &str, v: f64) -> Result<()> {
-    check(v.is_finite() && v > 0.0, key, v, "must be a finite number > 0")
+    check(
+        v.is_finite() && v > 0.0,
+        key,
+        v,
+        "must be a finite number > 0",
+    )
 }
 
 impl Rig {
     /// Load and validate a rig file; errors name the file and the key.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading rig file {}", path.display()))?;
-        let rig: Rig = toml::from_str(&text).with_context(|| format!("rig file {}", path.display()))?;
-        rig.validate().with_context(|| format!("rig file {}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading rig file {}", path.display()))?;
+        let rig: Rig =
+            toml::from_str(&text).with_context(|| format!("rig file {}", path.display()))?;
+        rig.validate()
+            .with_context(|| format!("rig file {}", path.display()))?;
         Ok(rig)
     }
 
@@ -300,24 +322,54 @@ impl Rig {
         pos("medium.temperature_k", self.medium.temperature_k)?;
         pos("actuator.pole_distance_um", self.actuator.pole_distance_um)?;
         pos("actuator.max_current_a", self.actuator.max_current_a)?;
-        pos("actuator.centre_field_per_amp_t", self.actuator.centre_field_per_amp_t)?;
+        pos(
+            "actuator.centre_field_per_amp_t",
+            self.actuator.centre_field_per_amp_t,
+        )?;
         pos("loop.rate_hz", self.loop_.rate_hz)?;
-        pos("servo.gain_fraction_of_bound", self.servo.gain_fraction_of_bound)?;
+        pos(
+            "servo.gain_fraction_of_bound",
+            self.servo.gain_fraction_of_bound,
+        )?;
         if let Some(g) = self.servo.gain_pn_per_um {
             pos("servo.gain_pn_per_um", g)?;
         }
-        check(self.camera.width_px >= 64 && self.camera.height_px >= 64, "camera.width_px/height_px",
-            format!("{}x{}", self.camera.width_px, self.camera.height_px), "frames must be at least 64x64")?;
-        check((1..=16).contains(&self.camera.bit_depth), "camera.bit_depth", self.camera.bit_depth, "must be 1..=16")?;
+        check(
+            self.camera.width_px >= 64 && self.camera.height_px >= 64,
+            "camera.width_px/height_px",
+            format!("{}x{}", self.camera.width_px, self.camera.height_px),
+            "frames must be at least 64x64",
+        )?;
+        check(
+            (1..=16).contains(&self.camera.bit_depth),
+            "camera.bit_depth",
+            self.camera.bit_depth,
+            "must be 1..=16",
+        )?;
         pos("camera.pixel_pitch_um", self.camera.pixel_pitch_um)?;
         pos("camera.magnification", self.camera.magnification)?;
         pos("camera.wavelength_nm", self.camera.wavelength_nm)?;
         pos("camera.gain_e_per_dn", self.camera.gain_e_per_dn)?;
         pos("tracker.lut_z_step_um", self.tracker.lut_z_step_um)?;
-        check(self.tracker.lut_z_stop_um > self.tracker.lut_z_start_um + 2.0 * self.tracker.lut_z_step_um,
-            "tracker.lut_z_stop_um", self.tracker.lut_z_stop_um, "must exceed lut_z_start_um by at least two steps")?;
-        check(self.tracker.lut_frames_per_step >= 1, "tracker.lut_frames_per_step", self.tracker.lut_frames_per_step, "must be >= 1")?;
-        check(self.twin.substeps >= 1, "twin.substeps", self.twin.substeps, "must be >= 1")?;
+        check(
+            self.tracker.lut_z_stop_um
+                > self.tracker.lut_z_start_um + 2.0 * self.tracker.lut_z_step_um,
+            "tracker.lut_z_stop_um",
+            self.tracker.lut_z_stop_um,
+            "must exceed lut_z_start_um by at least two steps",
+        )?;
+        check(
+            self.tracker.lut_frames_per_step >= 1,
+            "tracker.lut_frames_per_step",
+            self.tracker.lut_frames_per_step,
+            "must be >= 1",
+        )?;
+        check(
+            self.twin.substeps >= 1,
+            "twin.substeps",
+            self.twin.substeps,
+            "must be >= 1",
+        )?;
         self.k_i()?;
         self.frames()?;
         Ok(())
@@ -329,7 +381,12 @@ impl Rig {
         if k.is_empty() {
             return Ok(CurrentForceModel::common_yoke_k_i());
         }
-        check(k.len() == 6 && k.iter().all(|r| r.len() == 6), "actuator.k_i", format!("{} rows", k.len()), "must be 6 rows of 6 numbers")?;
+        check(
+            k.len() == 6 && k.iter().all(|r| r.len() == 6),
+            "actuator.k_i",
+            format!("{} rows", k.len()),
+            "must be 6 rows of 6 numbers",
+        )?;
         Ok(Matrix6::from_fn(|r, c| k[r][c]))
     }
 
@@ -339,9 +396,15 @@ impl Rig {
         if m.is_empty() {
             return Ok(ActuationFromMeasurement::hexapole_default());
         }
-        check(m.len() == 3 && m.iter().all(|r| r.len() == 3), "actuator.m_from_a", format!("{} rows", m.len()), "must be 3 rows of 3 numbers")?;
-        ActuationFromMeasurement::from_matrix(Matrix3::from_fn(|r, c| m[r][c]))
-            .with_context(|| "actuator.m_from_a is not a proper rotation (orthonormal, det +1)".to_string())
+        check(
+            m.len() == 3 && m.iter().all(|r| r.len() == 3),
+            "actuator.m_from_a",
+            format!("{} rows", m.len()),
+            "must be 3 rows of 3 numbers",
+        )?;
+        ActuationFromMeasurement::from_matrix(Matrix3::from_fn(|r, c| m[r][c])).with_context(|| {
+            "actuator.m_from_a is not a proper rotation (orthonormal, det +1)".to_string()
+        })
     }
 
     /// Servo tick, s.
@@ -351,14 +414,23 @@ impl Rig {
 
     /// Stokes drag of the probe, N·s/m.
     pub fn drag_n_s_per_m(&self) -> f64 {
-        magservo_servo::theory::stokes_drag_n_s_per_m(self.probe.radius_um * 1e-6, self.medium.viscosity_pa_s)
+        magservo_servo::theory::stokes_drag_n_s_per_m(
+            self.probe.radius_um * 1e-6,
+            self.medium.viscosity_pa_s,
+        )
     }
 
     /// The servo gain, N/m.
     pub fn gain_n_per_m(&self) -> f64 {
         match self.servo.gain_pn_per_um {
             Some(g) => g * 1e-6,
-            None => self.servo.gain_fraction_of_bound * magservo_servo::theory::jury_max_gain_n_per_m(self.drag_n_s_per_m(), self.dt_s()),
+            None => {
+                self.servo.gain_fraction_of_bound
+                    * magservo_servo::theory::jury_max_gain_n_per_m(
+                        self.drag_n_s_per_m(),
+                        self.dt_s(),
+                    )
+            }
         }
     }
 
@@ -426,7 +498,9 @@ impl Rig {
     pub fn lut_z_m(&self) -> Vec<f64> {
         let t = &self.tracker;
         let n = ((t.lut_z_stop_um - t.lut_z_start_um) / t.lut_z_step_um).round() as usize + 1;
-        (0..n).map(|i| (t.lut_z_start_um + i as f64 * t.lut_z_step_um) * 1e-6).collect()
+        (0..n)
+            .map(|i| (t.lut_z_start_um + i as f64 * t.lut_z_step_um) * 1e-6)
+            .collect()
     }
 
     /// The twin's configuration with `seed`.
@@ -478,7 +552,10 @@ mod tests {
         let p = dir.path().join("bad.toml");
         std::fs::write(&p, "[probe]\nradius_um = -1.0\n").unwrap();
         let e = format!("{:#}", Rig::load(&p).unwrap_err());
-        assert!(e.contains("bad.toml") && e.contains("probe.radius_um"), "{e}");
+        assert!(
+            e.contains("bad.toml") && e.contains("probe.radius_um"),
+            "{e}"
+        );
         std::fs::write(&p, "[probe]\nradius_nm = 1.0\n").unwrap();
         let e = format!("{:#}", Rig::load(&p).unwrap_err());
         assert!(e.contains("bad.toml") && e.contains("radius_nm"), "{e}");

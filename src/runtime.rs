@@ -117,7 +117,13 @@ impl LatencyStats {
         s.sort_by(f64::total_cmp);
         let n = s.len();
         let q = |p: f64| s[((n as f64 - 1.0) * p).round() as usize];
-        (n, s.iter().sum::<f64>() / n as f64, q(0.5), q(0.99), s[n - 1])
+        (
+            n,
+            s.iter().sum::<f64>() / n as f64,
+            q(0.5),
+            q(0.99),
+            s[n - 1],
+        )
     }
 }
 
@@ -165,7 +171,10 @@ pub fn run_lockstep(
             }
             Err(e) => {
                 driver.safe_stop();
-                control.guard.trip(Fault::Upstream { tick: u64::MAX, reason: e.to_string() });
+                control.guard.trip(Fault::Upstream {
+                    tick: u64::MAX,
+                    reason: e.to_string(),
+                });
                 ending = Ending::Fault(e.to_string());
                 break;
             }
@@ -173,7 +182,10 @@ pub fn run_lockstep(
         let rec = tick(track, control, &frame);
         if let Err(e) = driver.apply(rec.command()) {
             driver.safe_stop();
-            control.guard.trip(Fault::Upstream { tick: rec.tick, reason: e.to_string() });
+            control.guard.trip(Fault::Upstream {
+                tick: rec.tick,
+                reason: e.to_string(),
+            });
         }
         let fault = control.guard.fault().map(|f| f.to_string());
         if let Err(e) = sink(&frame, &rec) {
@@ -210,7 +222,7 @@ where
     let (pos_tx, pos_rx) = Edge::new("positions", 1, Overflow::LatestValue);
     let (cmd_tx, cmd_rx) = Edge::new("commands", 1, Overflow::LatestValue);
     let (rec_tx, rec_rx) = Edge::<(Frame, TickRecord)>::new("records", 256, Overflow::Block);
-    let drop_counters = vec![
+    let drop_counters = [
         frames_tx.drop_counter(),
         pos_tx.drop_counter(),
         cmd_tx.drop_counter(),
@@ -256,7 +268,10 @@ where
         while let Ok((frame, out)) = pos_rx.recv() {
             let t0 = Instant::now();
             let out: Result<_, Fault> = out;
-            let c = control.process(frame.index, out.as_ref().map(|o| &o.position).map_err(Clone::clone));
+            let c = control.process(
+                frame.index,
+                out.as_ref().map(|o| &o.position).map_err(Clone::clone),
+            );
             lat.push(t0.elapsed());
             let fault = control.guard.fault().map(|f| f.to_string());
             let rec = TickRecord {
@@ -266,7 +281,10 @@ where
                 control: c,
                 fault: fault.clone(),
             };
-            if cmd_tx.send(rec.command().clone()).is_err() || rec_tx.send((frame, rec)).is_err() || fault.is_some() {
+            if cmd_tx.send(rec.command().clone()).is_err()
+                || rec_tx.send((frame, rec)).is_err()
+                || fault.is_some()
+            {
                 break;
             }
         }
@@ -324,8 +342,16 @@ where
         return Err(e);
     }
     let report = LiveReport {
-        stages: vec![("camera", cam_lat), ("tracker", trk_lat), ("control", ctl_lat), ("coils", coil_lat)],
-        drops: drop_counters.iter().map(|(n, d)| (*n, d.load(Ordering::Relaxed))).collect(),
+        stages: vec![
+            ("camera", cam_lat),
+            ("tracker", trk_lat),
+            ("control", ctl_lat),
+            ("coils", coil_lat),
+        ],
+        drops: drop_counters
+            .iter()
+            .map(|(n, d)| (*n, d.load(Ordering::Relaxed)))
+            .collect(),
     };
     let ending = match (cam_end, coil_why, last_fault) {
         (Ending::Fault(f), _, _) => Ending::Fault(f),

@@ -95,7 +95,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     }
     #[cfg(not(feature = "rerun"))]
     if args.rerun.is_some() {
-        bail!("--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)");
+        bail!(
+            "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
+        );
     }
 
     let dt = rig.dt_s();
@@ -112,20 +114,44 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let (camera, coils, handle) = twin.into_handles();
 
     let mut head = String::new();
-    writeln!(head, "magservo servo: hexapole twin, seed {}, {} ticks at {} Hz ({} s), {} mode",
-        args.seed, ticks, rig.loop_.rate_hz, args.seconds, if args.live { "threaded live" } else { "lock-step" })?;
+    writeln!(
+        head,
+        "magservo servo: hexapole twin, seed {}, {} ticks at {} Hz ({} s), {} mode",
+        args.seed,
+        ticks,
+        rig.loop_.rate_hz,
+        args.seconds,
+        if args.live {
+            "threaded live"
+        } else {
+            "lock-step"
+        }
+    )?;
     writeln!(head, "probe r = {} um, drag {:.4e} N s/m, K_p = {:.3} pN/um ({:.2} of the Jury bound {:.3} pN/um), delay {} ticks",
         rig.probe.radius_um, gamma, kp * 1e6, kp / bound, bound * 1e6, rig.loop_.delay_ticks)?;
-    writeln!(head, "z look-up table {:.2}..{:.2} um, {} entries, leave-one-out {:.2} nm rms",
-        lut.range_m.0 * 1e6, lut.range_m.1 * 1e6, lut.entries, lut.step_consistency_nm)?;
+    writeln!(
+        head,
+        "z look-up table {:.2}..{:.2} um, {} entries, leave-one-out {:.2} nm rms",
+        lut.range_m.0 * 1e6,
+        lut.range_m.1 * 1e6,
+        lut.entries,
+        lut.step_consistency_nm
+    )?;
 
     let mut recorder = match &args.record {
-        Some(dir) => Some(Recorder::create(dir, &format!("# seed = {}\n{}", args.seed, rig.to_toml()?), args.record_frame_every)?),
+        Some(dir) => Some(Recorder::create(
+            dir,
+            &format!("# seed = {}\n{}", args.seed, rig.to_toml()?),
+            args.record_frame_every,
+        )?),
         None => None,
     };
     #[cfg(feature = "rerun")]
     let mut rr = match &args.rerun {
-        Some(p) => Some(crate::rerun_log::RerunLogger::create(p, args.record_frame_every)?),
+        Some(p) => Some(crate::rerun_log::RerunLogger::create(
+            p,
+            args.record_frame_every,
+        )?),
         None => None,
     };
 
@@ -163,13 +189,31 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let (ending, live_report) = if args.live {
         // Watchdog: 20 ticks or 25 ms, whichever is longer (the twin renders slower than real time).
         let watchdog = Duration::from_secs_f64((20.0 * dt).max(0.025));
-        let (e, r) = run_threaded(BoxSource(source), coils, track, control, ticks, watchdog, &mut sink)?;
+        let (e, r) = run_threaded(
+            BoxSource(source),
+            coils,
+            track,
+            control,
+            ticks,
+            watchdog,
+            &mut sink,
+        )?;
         (e, Some(r))
     } else {
         let (mut track, mut control) = (track, control);
         let mut source = source;
         let mut coils = coils;
-        (run_lockstep(source.as_mut(), &mut coils, &mut track, &mut control, ticks, &mut sink)?, None)
+        (
+            run_lockstep(
+                source.as_mut(),
+                &mut coils,
+                &mut track,
+                &mut control,
+                ticks,
+                &mut sink,
+            )?,
+            None,
+        )
     };
     let wall = started.elapsed();
     #[cfg(feature = "rerun")]
@@ -189,24 +233,52 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
 
     let mut out = head;
     let theory_std = theory_var.map(f64::sqrt).unwrap_or(f64::INFINITY);
-    writeln!(out, "\naxis  mean_error_nm  std_measured_nm  std_theory_nm  ratio  std_true_nm  tracker_rms_nm")?;
+    writeln!(
+        out,
+        "\naxis  mean_error_nm  std_measured_nm  std_theory_nm  ratio  std_true_nm  tracker_rms_nm"
+    )?;
     let (m, s, st, te) = (error.mean(), error.std(), truth.std(), tracker_error.std());
     let te_mean = tracker_error.mean();
     for (k, name) in ["x", "y", "z"].iter().enumerate() {
         let trk = (te[k].powi(2) + te_mean[k].powi(2)).sqrt();
-        writeln!(out, "{name:<4} {:>14.3} {:>16.3} {:>14.3} {:>6.3} {:>12.3} {:>15.3}",
-            m[k] * 1e9, s[k] * 1e9, theory_std * 1e9, s[k] / theory_std, st[k] * 1e9, trk * 1e9)?;
+        writeln!(
+            out,
+            "{name:<4} {:>14.3} {:>16.3} {:>14.3} {:>6.3} {:>12.3} {:>15.3}",
+            m[k] * 1e9,
+            s[k] * 1e9,
+            theory_std * 1e9,
+            s[k] / theory_std,
+            st[k] * 1e9,
+            trk * 1e9
+        )?;
     }
     writeln!(out, "\ntheory: x[k+1] = x[k] - a x[k-{d}] + w, a = K_p T/gamma = {a:.4}, var(w) = 2DT; stationary variance from the discrete Lyapunov equation (tracker noise not included)",
         d = rig.loop_.delay_ticks)?;
     if theory_var.is_none() {
-        writeln!(out, "theory: the loop is UNSTABLE at this gain (above the Jury bound 001:(18))")?;
+        writeln!(
+            out,
+            "theory: the loop is UNSTABLE at this gain (above the Jury bound 001:(18))"
+        )?;
     }
-    writeln!(out, "samples after settling: {} of {} ticks; wall time {:.2} s ({:.0} ticks/s)",
-        error.count(), ran, wall.as_secs_f64(), ran as f64 / wall.as_secs_f64())?;
+    writeln!(
+        out,
+        "samples after settling: {} of {} ticks; wall time {:.2} s ({:.0} ticks/s)",
+        error.count(),
+        ran,
+        wall.as_secs_f64(),
+        ran as f64 / wall.as_secs_f64()
+    )?;
     if let Some(r) = &recorder {
-        writeln!(out, "recorded {} frames and {} ticks into {}", r.frames_written(), ran,
-            args.record.as_ref().map(|p| p.display().to_string()).unwrap_or_default())?;
+        writeln!(
+            out,
+            "recorded {} frames and {} ticks into {}",
+            r.frames_written(),
+            ran,
+            args.record
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
+        )?;
     }
     if let Some(r) = &live_report {
         writeln!(out, "\n{}", r.table())?;
@@ -215,8 +287,11 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     match &ending {
         Ending::Completed => writeln!(out, "run completed; coils at zero")?,
         Ending::EndOfStream => writeln!(out, "frame source ended; coils at zero")?,
-        Ending::Fault(f) => writeln!(out, "SAFE STOP: {f}; coils at zero since tick {}",
-            stopped_at_tick.map(|t| t.to_string()).unwrap_or("-".into()))?,
+        Ending::Fault(f) => writeln!(
+            out,
+            "SAFE STOP: {f}; coils at zero since tick {}",
+            stopped_at_tick.map(|t| t.to_string()).unwrap_or("-".into())
+        )?,
     }
     Ok(ServoSummary {
         report: out,

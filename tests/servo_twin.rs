@@ -22,7 +22,11 @@ fn args(seconds: f64, seed: u64) -> ServoArgs {
 }
 
 fn table(report: &str) -> String {
-    report.lines().filter(|l| !l.contains("wall time")).collect::<Vec<_>>().join("\n")
+    report
+        .lines()
+        .filter(|l| !l.contains("wall time"))
+        .collect::<Vec<_>>()
+        .join("\n")
 }
 
 #[test]
@@ -33,8 +37,20 @@ fn servo_holds_the_bead_with_the_predicted_brownian_motion() {
     for k in 0..3 {
         // ~2900 samples with a correlation time of a few ticks: the std is known to ~3%, the
         // mean to ~1 nm. "Well under" the Brownian std: a quarter of it.
-        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}: mean {} std {}\n{}", m[k], sd[k], s.report);
-        assert!((sd[k] / s.theory_std_m - 1.0).abs() < 0.2, "axis {k}: std {} theory {}\n{}", sd[k], s.theory_std_m, s.report);
+        assert!(
+            m[k].abs() < 0.25 * sd[k],
+            "axis {k}: mean {} std {}\n{}",
+            m[k],
+            sd[k],
+            s.report
+        );
+        assert!(
+            (sd[k] / s.theory_std_m - 1.0).abs() < 0.2,
+            "axis {k}: std {} theory {}\n{}",
+            sd[k],
+            s.theory_std_m,
+            s.report
+        );
         // The tracker itself is far more precise than the motion it measures.
         assert!(s.tracker_error.std()[k] < 0.3 * sd[k], "{}", s.report);
     }
@@ -69,12 +85,21 @@ fn cutting_the_frame_source_in_live_mode_zeroes_the_coils_within_one_tick() {
     a.cut_after = Some(200);
     a.live = true;
     let s = run(&a).unwrap();
-    assert!(matches!(s.ending, Ending::Fault(_)), "{:?}\n{}", s.ending, s.report);
+    assert!(
+        matches!(s.ending, Ending::Fault(_)),
+        "{:?}\n{}",
+        s.ending,
+        s.report
+    );
     assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
     let last = s.last_frame_tick.unwrap();
     let stop = s.stopped_at_tick.unwrap();
     assert!(stop <= last + 1, "stopped at {stop}, last frame {last}");
-    assert!(s.report.contains("tracker") && s.report.contains("dropped"), "{}", s.report);
+    assert!(
+        s.report.contains("tracker") && s.report.contains("dropped"),
+        "{}",
+        s.report
+    );
 }
 
 #[test]
@@ -85,7 +110,11 @@ fn live_mode_holds_the_bead() {
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
     let (m, sd) = (s.error.mean(), s.error.std());
     for k in 0..3 {
-        assert!(m[k].abs() < sd[k] && sd[k] < 3.0 * s.theory_std_m, "{}", s.report);
+        assert!(
+            m[k].abs() < sd[k] && sd[k] < 3.0 * s.theory_std_m,
+            "{}",
+            s.report
+        );
     }
 }
 
@@ -110,7 +139,8 @@ fn recording_writes_frames_ticks_and_config() {
     a.record_frame_every = 10;
     let s = run(&a).unwrap();
     let rec = dir.path().join("rec");
-    let frames = magservo_datasets::tiff_stack::TiffStackSource::read_all(&rec.join("frames.tif")).unwrap();
+    let frames =
+        magservo_datasets::tiff_stack::TiffStackSource::read_all(&rec.join("frames.tif")).unwrap();
     assert_eq!(frames.len() as u64, s.ticks.div_ceil(10));
     assert_eq!((frames[0].width, frames[0].height), (512, 512));
     let csv = std::fs::read_to_string(rec.join("ticks.csv")).unwrap();

@@ -77,7 +77,7 @@ impl DualBeadTracker {
         let (x, y) =
             symmetric_centre(frame, x0, y0, self.config.half_window_px).ok_or_else(outside)?;
         let jump = ((x - x0).powi(2) + (y - y0).powi(2)).sqrt();
-        if !(jump <= self.config.max_jump_px) {
+        if jump.is_nan() || jump > self.config.max_jump_px {
             return Err(VisionError::Lost {
                 frame: frame.index,
                 bead,

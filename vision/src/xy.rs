@@ -41,12 +41,12 @@ fn profiles(frame: &Frame, x: f64, y: f64, half: usize) -> Option<(Vec<f64>, Vec
     let h = half as f64;
     let mut col = vec![0.0; n];
     let mut row = vec![0.0; n];
-    for i in 0..n {
+    for (i, r) in row.iter_mut().enumerate() {
         let yy = y - h + i as f64;
         for (j, c) in col.iter_mut().enumerate() {
             let v = bilinear(frame, x - h + j as f64, yy)?;
             *c += v;
-            row[i] += v;
+            *r += v;
         }
     }
     for p in [&mut col, &mut row] {

@@ -123,7 +123,7 @@ impl ZLut {
                 profiles.len()
             ));
         }
-        if let Some(i) = z_m.windows(2).position(|w| !(w[1] > w[0])) {
+        if let Some(i) = z_m.windows(2).position(|w| w[1].is_nan() || w[1] <= w[0]) {
             return bad(format!("z is not strictly increasing at entry {}", i + 1));
         }
         let n = profiles[0].len();
@@ -134,7 +134,7 @@ impl ZLut {
                 ));
             }
         }
-        if !(bin_px > 0.0) {
+        if bin_px.is_nan() || bin_px <= 0.0 {
             return bad(format!("bin size {bin_px} px"));
         }
         Ok(Self {
