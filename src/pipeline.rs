@@ -7,7 +7,7 @@ use magservo_actuation::{Allocator, CoilGuard, ConstantConstraintAllocator, Faul
 use magservo_calibration::{zlut_from_zstack, ZLutReport};
 use magservo_core::frames::ActuationFromMeasurement;
 use magservo_core::{CoilCommand, Frame, PositionEstimate};
-use magservo_servo::PositionServo;
+use magservo_servo::{PositionServo, SetpointRamp};
 use magservo_sim::HexapoleTwin;
 use magservo_vision::drift::DriftCompensator;
 use magservo_vision::tracker::{DualBeadTracker, TrackOutput};
@@ -47,6 +47,8 @@ pub struct ControlStage {
     pub frames: ActuationFromMeasurement,
     /// Target, m (frame M).
     pub target_m: Vector3<f64>,
+    /// Slew-limited set-point towards the target.
+    pub ramp: SetpointRamp,
 }
 
 /// What the control stage decided in one tick.
@@ -54,6 +56,8 @@ pub struct ControlStage {
 pub struct ControlOutput {
     /// Desired force, N (frame M); `None` when no position was available.
     pub force_m: Option<Vector3<f64>>,
+    /// The set-point of this tick, m (frame M).
+    pub setpoint_m: Vector3<f64>,
     /// The guarded command for the coils.
     pub guard: GuardOutput,
 }
@@ -66,8 +70,9 @@ impl ControlStage {
         position: Result<&PositionEstimate, Fault>,
     ) -> ControlOutput {
         let mut force_m = None;
+        let setpoint_m = self.ramp.step(&self.target_m);
         let request = position.and_then(|p| {
-            let f = self.servo.step(p, &self.target_m).force_m;
+            let f = self.servo.step(p, &setpoint_m).force_m;
             force_m = Some(f);
             let force_a = self.frames.a_from_m(&f);
             let pos_a = self.frames.a_from_m(&p.pos_m);
@@ -80,6 +85,7 @@ impl ControlStage {
         });
         ControlOutput {
             force_m,
+            setpoint_m,
             guard: self.guard.command(tick, request),
         }
     }
@@ -163,6 +169,11 @@ pub fn build_stages(
         guard: CoilGuard::new(rig.actuator.max_current_a),
         frames: rig.frames()?,
         target_m: rig.target_m(),
+        ramp: SetpointRamp::new(
+            cfg.start_pos_m,
+            rig.servo.max_speed_um_per_s * 1e-6,
+            rig.dt_s(),
+        ),
     };
     Ok((TrackStage { tracker }, control, report))
 }

@@ -16,7 +16,7 @@ use crate::pipeline::TickRecord;
 /// Column names of `ticks.csv`, in order.
 pub const CSV_HEADER: &str = "tick,t_s,\
 ctrl_x_px,ctrl_y_px,ctrl_z_um,ctrl_quality,ref_x_px,ref_y_px,ref_z_um,ref_quality,\
-pos_x_um,pos_y_um,pos_z_um,target_x_um,target_y_um,target_z_um,\
+pos_x_um,pos_y_um,pos_z_um,setpoint_x_um,setpoint_y_um,setpoint_z_um,\
 force_x_pn,force_y_pn,force_z_pn,i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_scale,\
 true_x_um,true_y_um,true_z_um,drift_x_um,drift_y_um,drift_z_um,fault";
 
@@ -58,7 +58,6 @@ impl Recorder {
         &mut self,
         frame: &Frame,
         rec: &TickRecord,
-        target_m: &nalgebra::Vector3<f64>,
         truth: Option<&TwinTruth>,
     ) -> Result<()> {
         if frame.index.is_multiple_of(self.frame_every) {
@@ -75,7 +74,7 @@ impl Recorder {
             }
             None => row += &",".repeat(11),
         }
-        let tg = target_m * 1e6;
+        let tg = rec.control.setpoint_m * 1e6;
         row += &format!(",{},{},{}", tg.x, tg.y, tg.z);
         match rec.control.force_m {
             Some(f) => row += &format!(",{},{},{}", f.x * 1e12, f.y * 1e12, f.z * 1e12),

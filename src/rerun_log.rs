@@ -39,10 +39,10 @@ impl RerunLogger {
         &mut self,
         frame: &Frame,
         rec: &TickRecord,
-        target_m: &Vector3<f64>,
         truth: Option<&TwinTruth>,
     ) -> Result<()> {
         let r = &self.rec;
+        let target_m = &rec.control.setpoint_m;
         r.set_time_sequence("tick", rec.tick as i64);
         r.set_duration_secs("time", rec.timestamp_s);
         r.log(

@@ -138,8 +138,12 @@ pub struct Servo {
     pub gain_pn_per_um: Option<f64>,
     /// Target, µm (frame M). Default the workspace centre.
     pub target_um: [f64; 3],
-    /// Ticks discarded from the statistics while the loop settles. Default 320 (0.2 s).
+    /// Ticks discarded from the statistics, after the set-point reached the target, while the
+    /// loop settles. Default 320 (0.2 s).
     pub settle_ticks: usize,
+    /// Set-point speed towards a distant target, µm/s. Default 5 (001 IV.B: "steered at
+    /// 5 µm/s").
+    pub max_speed_um_per_s: f64,
 }
 impl Default for Servo {
     fn default() -> Self {
@@ -148,6 +152,7 @@ impl Default for Servo {
             gain_pn_per_um: None,
             target_um: [0.0; 3],
             settle_ticks: 320,
+            max_speed_um_per_s: 5.0,
         }
     }
 }
@@ -331,6 +336,7 @@ impl Rig {
             "servo.gain_fraction_of_bound",
             self.servo.gain_fraction_of_bound,
         )?;
+        pos("servo.max_speed_um_per_s", self.servo.max_speed_um_per_s)?;
         if let Some(g) = self.servo.gain_pn_per_um {
             pos("servo.gain_pn_per_um", g)?;
         }

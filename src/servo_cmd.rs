@@ -159,36 +159,48 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let mut error = AxisStats::default();
     let mut tracker_error = AxisStats::default();
     let mut last_frame_tick = None;
+    let mut reached_tick: Option<u64> = None;
     let sink_handle = handle.clone();
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         last_frame_tick = Some(rec.tick);
         // The frame shows the bead at its capture time.
         let capture_tick = (frame.timestamp_s / dt).round() as usize;
         let truth = sink_handle.lock().truth().get(capture_tick).copied();
-        if let (Some(t), true) = (&rec.track, rec.tick >= settle) {
+        if reached_tick.is_none() && rec.control.setpoint_m == target {
+            reached_tick = Some(rec.tick);
+        }
+        let settled = reached_tick.is_some_and(|r| rec.tick >= r + settle);
+        if let (Some(t), true) = (&rec.track, settled) {
             error.push(t.position.pos_m - target);
             if let Some(tr) = truth {
                 tracker_error.push(t.position.pos_m - tr.pos_m);
             }
         }
         if let Some(r) = recorder.as_mut() {
-            r.push(frame, rec, &target, truth.as_ref())?;
+            r.push(frame, rec, truth.as_ref())?;
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
-            r.log(frame, rec, &target, truth.as_ref())?;
+            r.log(frame, rec, truth.as_ref())?;
         }
         Ok(())
     };
 
+    let camera = if args.live {
+        camera.paced(Duration::from_millis(100))
+    } else {
+        camera
+    };
     let source: Box<dyn FrameSource + Send> = match args.cut_after {
         Some(n) => Box::new(CutAfter::new(camera, n)),
         None => Box::new(camera),
     };
     let started = Instant::now();
     let (ending, live_report) = if args.live {
-        // Watchdog: 20 ticks or 25 ms, whichever is longer (the twin renders slower than real time).
-        let watchdog = Duration::from_secs_f64((20.0 * dt).max(0.025));
+        // Watchdog: the twin renders slower than real time and a shared machine can stall a
+        // thread for a tenth of a second, so the twin's watchdog is 2 s (a real rig would use
+        // a few ticks). A failing source still stops the coils at once: its channel closes.
+        let watchdog = Duration::from_secs(2);
         let (e, r) = run_threaded(
             BoxSource(source),
             coils,
@@ -223,7 +235,8 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
 
     let twin = handle.lock();
     let mut truth = AxisStats::default();
-    for t in twin.truth().iter().skip(settle as usize) {
+    let first = reached_tick.map_or(u64::MAX, |r| r + settle) as usize;
+    for t in twin.truth().iter().skip(first) {
         truth.push(t.pos_m);
     }
     let final_currents_a: [f64; 6] = twin.currents_a().into();

@@ -153,3 +153,24 @@ fn recording_writes_frames_ticks_and_config() {
     assert!(toml.contains("seed = 1"));
     let _: Rig = ::toml::from_str(&toml).unwrap();
 }
+
+#[test]
+fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
+    // 2 µm at 5 µm/s (001 IV.B) takes 0.4 s; a step would saturate the coils and outrun the
+    // tracker's 4 px jump limit.
+    let mut a = args(1.0, 6);
+    a.target_um = Some([2.0, 0.0, -1.0]);
+    let s = run(&a).unwrap();
+    assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+    let (m, sd) = (s.error.mean(), s.error.std());
+    let target = nalgebra::Vector3::new(2e-6, 0.0, -1e-6);
+    for k in 0..3 {
+        // ~600 correlated samples: the mean is known to a few nm.
+        assert!(m[k].abs() < 0.5 * sd[k], "axis {k}\n{}", s.report);
+        assert!(
+            (s.truth.mean()[k] - target[k]).abs() < 10e-9,
+            "axis {k}\n{}",
+            s.report
+        );
+    }
+}

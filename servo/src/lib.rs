@@ -65,9 +65,59 @@ impl PositionServo {
     }
 }
 
+/// A slew-limited set-point: moves towards the target at most `max_speed_m_per_s`, so a distant
+/// target is approached as 001 IV.B steers the bead ("steered at 5 µm/s") instead of by a step
+/// that would saturate the coils and outrun the tracker.
+#[derive(Debug, Clone)]
+pub struct SetpointRamp {
+    setpoint_m: Vector3<f64>,
+    max_step_m: f64,
+}
+
+impl SetpointRamp {
+    /// Start at `start_m`; `max_speed_m_per_s` (m/s) at tick `dt_s` (s).
+    pub fn new(start_m: Vector3<f64>, max_speed_m_per_s: f64, dt_s: f64) -> Self {
+        Self {
+            setpoint_m: start_m,
+            max_step_m: (max_speed_m_per_s * dt_s).max(0.0),
+        }
+    }
+
+    /// Advance one tick towards `target_m`; returns the new set-point, m.
+    pub fn step(&mut self, target_m: &Vector3<f64>) -> Vector3<f64> {
+        let d = target_m - self.setpoint_m;
+        let n = d.norm();
+        self.setpoint_m = if n <= self.max_step_m || !n.is_finite() {
+            *target_m
+        } else {
+            self.setpoint_m + d * (self.max_step_m / n)
+        };
+        self.setpoint_m
+    }
+
+    /// True once the set-point equals `target_m`.
+    pub fn reached(&self, target_m: &Vector3<f64>) -> bool {
+        self.setpoint_m == *target_m
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ramp_moves_at_the_speed_limit_then_holds() {
+        let mut r = SetpointRamp::new(Vector3::zeros(), 5e-6, 0.01);
+        let target = Vector3::new(3e-7, 4e-7, 0.0); // 0.5 µm away, 0.05 µm per tick
+        let first = r.step(&target);
+        assert!((first.norm() - 5e-8).abs() < 1e-20);
+        assert!(!r.reached(&target));
+        for _ in 0..10 {
+            r.step(&target);
+        }
+        assert!(r.reached(&target));
+        assert_eq!(r.step(&target), target);
+    }
 
     #[test]
     fn proportional_law_per_axis() {

@@ -107,6 +107,7 @@ pub struct HexapoleTwin {
     truth: Vec<TwinTruth>,
     stopped_at_tick: Option<u64>,
     commands_applied: u64,
+    last_command_tick: Option<u64>,
 }
 
 impl HexapoleTwin {
@@ -153,13 +154,14 @@ impl HexapoleTwin {
             truth: Vec::new(),
             stopped_at_tick: None,
             commands_applied: 0,
+            last_command_tick: None,
         })
     }
 
     /// Share the twin between a camera handle and a coil handle.
     pub fn into_handles(self) -> (TwinCamera, TwinCoils, TwinHandle) {
         let h = TwinHandle(Arc::new(Mutex::new(self)));
-        (TwinCamera(h.clone()), TwinCoils(h.clone()), h)
+        (TwinCamera(h.clone(), None), TwinCoils(h.clone()), h)
     }
 
     /// The configuration.
@@ -324,6 +326,7 @@ impl HexapoleTwin {
             return Err(e.into());
         }
         self.currents_a = Currents::from_column_slice(&cmd.currents_a);
+        self.last_command_tick = Some(self.tick);
         if cmd.is_zero() {
             self.stopped_at_tick.get_or_insert(self.tick);
         } else {
@@ -333,6 +336,7 @@ impl HexapoleTwin {
     }
 
     fn safe_stop(&mut self) {
+        self.last_command_tick = Some(self.tick);
         self.currents_a = Currents::zeros();
         self.stopped_at_tick.get_or_insert(self.tick);
     }
@@ -350,11 +354,39 @@ impl TwinHandle {
 }
 
 /// The twin's camera.
+///
+/// In threaded mode the twin's clock is paced by the pipeline: before advancing to the next tick
+/// the camera waits (up to `pace_timeout`) until the coils received a command for the current
+/// tick, as if the pipeline always met its deadline. Without this a loaded machine would drop
+/// frames and lengthen the loop delay, which the simulated physics would faithfully turn into
+/// instability. Lock-step mode needs no pacing.
 #[derive(Debug, Clone)]
-pub struct TwinCamera(pub TwinHandle);
+pub struct TwinCamera(pub TwinHandle, pub Option<std::time::Duration>);
+
+impl TwinCamera {
+    /// Pace the twin by the pipeline (threaded mode), waiting at most `timeout` per tick.
+    pub fn paced(self, timeout: std::time::Duration) -> Self {
+        Self(self.0, Some(timeout))
+    }
+}
 
 impl FrameSource for TwinCamera {
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        if let Some(timeout) = self.1 {
+            let start = std::time::Instant::now();
+            loop {
+                {
+                    let t = self.0.lock();
+                    if !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick) {
+                        break;
+                    }
+                }
+                if start.elapsed() > timeout {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_micros(20));
+            }
+        }
         Ok(Some(self.0.lock().next_frame()))
     }
 }
