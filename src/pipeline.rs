@@ -91,6 +91,23 @@ impl ControlStage {
     }
 }
 
+impl ControlStage {
+    /// One control step on the tracker's result for `frame`, with everything recorded.
+    pub fn record(&mut self, frame: &Frame, track: Result<TrackOutput, Fault>) -> TickRecord {
+        let control = self.process(
+            frame.index,
+            track.as_ref().map(|o| &o.position).map_err(Clone::clone),
+        );
+        TickRecord {
+            tick: frame.index,
+            timestamp_s: frame.timestamp_s,
+            track: track.ok(),
+            fault: self.guard.fault().map(|f| f.to_string()),
+            control,
+        }
+    }
+}
+
 /// Everything that happened in one tick, for recording and statistics.
 #[derive(Debug, Clone)]
 pub struct TickRecord {
@@ -115,18 +132,7 @@ impl TickRecord {
 
 /// Run both stages on one frame (lock-step).
 pub fn tick(track: &mut TrackStage, control: &mut ControlStage, frame: &Frame) -> TickRecord {
-    let t = track.process(frame);
-    let out = control.process(
-        frame.index,
-        t.as_ref().map(|o| &o.position).map_err(Clone::clone),
-    );
-    TickRecord {
-        tick: frame.index,
-        timestamp_s: frame.timestamp_s,
-        track: t.ok(),
-        fault: control.guard.fault().map(|f| f.to_string()),
-        control: out,
-    }
+    control.record(frame, track.process(frame))
 }
 
 /// Build the stages for a rig; the z look-up table is calibrated from a z-stack that the twin

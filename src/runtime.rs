@@ -162,6 +162,8 @@ pub fn run_lockstep(
     sink: &mut dyn FnMut(&Frame, &TickRecord) -> Result<()>,
 ) -> Result<Ending> {
     let mut ending = Ending::Completed;
+    // The tick a failing source was asked for: one past the last frame it delivered.
+    let mut next_tick = 0;
     for _ in 0..ticks {
         let frame = match source.next_frame() {
             Ok(Some(f)) => f,
@@ -172,13 +174,14 @@ pub fn run_lockstep(
             Err(e) => {
                 driver.safe_stop();
                 control.guard.trip(Fault::Upstream {
-                    tick: u64::MAX,
+                    tick: next_tick,
                     reason: e.to_string(),
                 });
                 ending = Ending::Fault(e.to_string());
                 break;
             }
         };
+        next_tick = frame.index + 1;
         let rec = tick(track, control, &frame);
         if let Err(e) = driver.apply(rec.command()) {
             driver.safe_stop();
@@ -267,23 +270,12 @@ where
         let mut lat = LatencyStats::default();
         while let Ok((frame, out)) = pos_rx.recv() {
             let t0 = Instant::now();
-            let out: Result<_, Fault> = out;
-            let c = control.process(
-                frame.index,
-                out.as_ref().map(|o| &o.position).map_err(Clone::clone),
-            );
+            let rec = control.record(&frame, out);
             lat.push(t0.elapsed());
-            let fault = control.guard.fault().map(|f| f.to_string());
-            let rec = TickRecord {
-                tick: frame.index,
-                timestamp_s: frame.timestamp_s,
-                track: out.ok(),
-                control: c,
-                fault: fault.clone(),
-            };
+            let faulted = rec.fault.is_some();
             if cmd_tx.send(rec.command().clone()).is_err()
                 || rec_tx.send((frame, rec)).is_err()
-                || fault.is_some()
+                || faulted
             {
                 break;
             }

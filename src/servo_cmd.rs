@@ -5,7 +5,6 @@ use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
-use magservo_core::constants::BOLTZMANN_J_PER_K;
 use magservo_core::{Frame, FrameSource};
 use magservo_servo::theory;
 use magservo_sim::testing::CutAfter;
@@ -108,7 +107,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let kp = rig.gain_n_per_m();
     let bound = theory::jury_max_gain_n_per_m(gamma, dt);
     let a = kp * dt / gamma;
-    let brownian = 2.0 * BOLTZMANN_J_PER_K * rig.medium.temperature_k / gamma * dt;
+    let brownian = theory::brownian_increment_var_m2(gamma, rig.medium.temperature_k, dt);
     let theory_var = theory::delayed_p_loop_variance_m2(a, rig.loop_.delay_ticks, brownian, 0.0);
     let target = rig.target_m();
     let (camera, coils, handle) = twin.into_handles();
@@ -201,15 +200,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         // thread for a tenth of a second, so the twin's watchdog is 2 s (a real rig would use
         // a few ticks). A failing source still stops the coils at once: its channel closes.
         let watchdog = Duration::from_secs(2);
-        let (e, r) = run_threaded(
-            BoxSource(source),
-            coils,
-            track,
-            control,
-            ticks,
-            watchdog,
-            &mut sink,
-        )?;
+        let (e, r) = run_threaded(source, coils, track, control, ticks, watchdog, &mut sink)?;
         (e, Some(r))
     } else {
         let (mut track, mut control) = (track, control);
@@ -319,13 +310,4 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         stopped_at_tick,
         last_frame_tick,
     })
-}
-
-/// A boxed frame source as a sized `Send` type for the camera thread.
-struct BoxSource(Box<dyn FrameSource + Send>);
-
-impl FrameSource for BoxSource {
-    fn next_frame(&mut self) -> Result<Option<Frame>, magservo_core::SourceError> {
-        self.0.next_frame()
-    }
 }

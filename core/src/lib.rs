@@ -231,6 +231,12 @@ pub trait FrameSource {
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError>;
 }
 
+impl<T: FrameSource + ?Sized> FrameSource for Box<T> {
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        (**self).next_frame()
+    }
+}
+
 /// Why a coil driver refused a command.
 #[derive(Debug, thiserror::Error)]
 pub enum DriverError {

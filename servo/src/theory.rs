@@ -35,6 +35,11 @@ pub fn thermal_force_std_n(gamma_n_s_per_m: f64, temperature_k: f64, dt_s: f64) 
     (2.0 * BOLTZMANN_J_PER_K * temperature_k * gamma_n_s_per_m / dt_s).sqrt()
 }
 
+/// Variance of the Brownian displacement over one tick, `2 D Δt` with `D = k_B T / γ`, m².
+pub fn brownian_increment_var_m2(gamma_n_s_per_m: f64, temperature_k: f64, dt_s: f64) -> f64 {
+    2.0 * BOLTZMANN_J_PER_K * temperature_k / gamma_n_s_per_m * dt_s
+}
+
 /// Stationary variance (m²) of the bead position sampled at the ticks, for loop gain
 /// `a = K_p T/γ`, a `delay_ticks`-tick measurement delay, Brownian increment variance
 /// `brownian_var_m2 = 2 D T` per tick and tracker noise variance `tracker_var_m2`.
