@@ -29,6 +29,7 @@
 
 pub mod allocation;
 pub mod current_model;
+pub mod flux_control;
 pub mod guard;
 pub mod pole_model;
 
