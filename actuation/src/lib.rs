@@ -29,12 +29,15 @@
 
 pub mod allocation;
 pub mod current_model;
+pub mod exact;
 pub mod flux_control;
+pub mod force_model;
 pub mod guard;
 pub mod pole_model;
 
 pub use allocation::{Allocator, ConstantConstraintAllocator};
 pub use current_model::CurrentForceModel;
+pub use force_model::{saturate_keeping_direction, FluxForceModel, QuadraticForceModel};
 pub use guard::{CoilGuard, Fault};
 
 /// Number of poles (and coils) of the hexapole actuator.

@@ -26,6 +26,12 @@ pub const TIPS_HAT: [[f64; 3]; N_POLES] = [
     [0.0, 0.0, -1.0],
 ];
 
+/// Normalised position `s_i` of tip i.
+#[inline]
+pub fn tip_vector(i: usize) -> Vector3<f64> {
+    tip(i)
+}
+
 #[inline]
 fn tip(i: usize) -> Vector3<f64> {
     Vector3::new(TIPS_HAT[i][0], TIPS_HAT[i][1], TIPS_HAT[i][2])

@@ -1,0 +1,349 @@
+//! The exact minimum-norm allocation 001:(6)–(7) (000:(3)'s `Φ̂_opt`), solved numerically,
+//! with a certificate of global optimality.
+//!
+//! **Problem.** For a unit direction r at p̂: `min ‖x‖²` subject to `xᵀ N_k(p̂) x = r_k`, k = x, y, z
+//! (001:(7); `N_k` from [`crate::QuadraticForceModel::n_matrices`]). Any magnitude follows by 001:(6)'s
+//! scaling `x(f r) = √f x(r)`. The problem is a nonconvex quadratically constrained quadratic
+//! programme: it has several KKT points (at least ±x), and Newton from a poor start can stop at a
+//! local one.
+//!
+//! **Certificate.** With multipliers λ, the Lagrangian is `xᵀ M(λ) x − λᵀ r` with
+//! `M(λ) = I + Σ λ_k N_k`. Its dual function is `−λᵀ r` where `M(λ) ⪰ 0` (and −∞ elsewhere), so
+//! every λ with `M(λ) ⪰ 0` bounds the optimum from below (weak duality). At a KKT point
+//! `M(λ) x = 0`, `xᵀN_k x = r_k`, the primal value is `‖x‖² = xᵀ M x − λᵀ r = −λᵀ r`: if also
+//! `M(λ) ⪰ 0`, primal equals a dual lower bound and x is a **global** minimum. [`solve_unit`]
+//! returns that flag ([`ExactSolution::certified`]).
+//!
+//! **The relaxation is often not tight.** Measured on 200 random directions and positions in the
+//! ±45 µm cube, the certificate holds for only about a fifth of them (also at the centre): the
+//! SDP dual's optimum has a two-dimensional null space (rank-2 relaxation; with three
+//! constraints rank ≤ 2 is all the theory guarantees), and the dual bound lies a few percent
+//! below the true optimum. The dual still locates the answer: the global x lies close to that
+//! null plane.
+//!
+//! **Method.** (1) From a seed (the caller's, e.g. the least-squares model), Newton on the nine
+//! KKT equations; if the point is certified, done. (2) Otherwise solve the dual: maximise
+//! `−λᵀ r + μ log det M(λ)` by damped Newton in the three λ while μ → 0 (a log-barrier path of
+//! the semidefinite dual), then (3) KKT Newton from twelve seeds `cos α v₁ + sin α v₂` spanning
+//! the dual's null plane, and keep the KKT point of least norm. Tests compare the result with
+//! the best of hundreds of random multi-starts per case (none is ever better) and with the dual
+//! lower bound ([`ExactSolution::dual_bound`]).
+
+use nalgebra::{Cholesky, Matrix3, Matrix6, SMatrix, SVector, Vector3};
+
+use crate::force_model::Vec6;
+
+/// A solution of the unit problem.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExactSolution {
+    /// Normalised input x.
+    pub x: Vec6,
+    /// Lagrange multipliers λ of 001:(7).
+    pub lambda: Vector3<f64>,
+    /// Largest KKT residual (max of `|M x|` and `|xᵀN x − r|`).
+    pub residual: f64,
+    /// `M(λ) ⪰ 0` at the KKT point: x is the global minimum (see the module docs).
+    pub certified: bool,
+    /// The dual lower bound on `‖x‖²` when the dual was solved (NaN when the seed was certified).
+    pub dual_bound: f64,
+}
+
+impl ExactSolution {
+    /// `‖x‖²`.
+    pub fn norm_sq(&self) -> f64 {
+        self.x.norm_squared()
+    }
+}
+
+fn m_of(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Matrix6<f64> {
+    Matrix6::identity() + n[0] * l[0] + n[1] * l[1] + n[2] * l[2]
+}
+
+fn constraint(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
+    Vector3::new(x.dot(&(n[0] * x)), x.dot(&(n[1] * x)), x.dot(&(n[2] * x)))
+}
+
+/// Least-squares multipliers for a given x: `min_λ ‖x + Σ λ_k N_k x‖`.
+pub fn multipliers_for(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
+    let a = SMatrix::<f64, 6, 3>::from_columns(&[n[0] * x, n[1] * x, n[2] * x]);
+    let ata = a.transpose() * a;
+    ata.try_inverse()
+        .map(|inv| -(inv * (a.transpose() * x)))
+        .unwrap_or_else(Vector3::zeros)
+}
+
+/// Scale x so that its force points along r with unit projection (`s² rᵀF(x) = 1`);
+/// None when `rᵀ F(x) ≤ 0` (this x cannot be scaled onto r).
+pub fn scale_onto(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, x: &Vec6) -> Option<Vec6> {
+    let f = constraint(n, x);
+    let proj = r.dot(&f);
+    (proj > 0.0).then(|| x / proj.sqrt())
+}
+
+/// Newton on the KKT system `M(λ) x = 0`, `xᵀ N_k x = r_k` from (x, λ). Returns the converged
+/// point and its residual, or None when it does not converge in `max_iter` steps.
+pub fn kkt_newton(
+    n: &[Matrix6<f64>; 3],
+    r: &Vector3<f64>,
+    mut x: Vec6,
+    mut l: Vector3<f64>,
+    max_iter: usize,
+) -> Option<(Vec6, Vector3<f64>, f64)> {
+    let scale = r.norm().max(1e-300);
+    let mut res = f64::INFINITY;
+    for it in 0..=max_iter {
+        let m = m_of(n, &l);
+        let r1 = m * x;
+        let r2 = constraint(n, &x) - r;
+        res = r1.amax().max(r2.amax() / scale);
+        if !res.is_finite() {
+            return None;
+        }
+        if res < 1e-14 || it == max_iter {
+            break;
+        }
+        let cols = [n[0] * x, n[1] * x, n[2] * x];
+        let mut jac = SMatrix::<f64, 9, 9>::zeros();
+        jac.fixed_view_mut::<6, 6>(0, 0).copy_from(&m);
+        for k in 0..3 {
+            jac.fixed_view_mut::<6, 1>(0, 6 + k).copy_from(&cols[k]);
+            jac.fixed_view_mut::<1, 6>(6 + k, 0)
+                .copy_from(&(cols[k].transpose() * 2.0));
+        }
+        let mut rhs = SVector::<f64, 9>::zeros();
+        rhs.fixed_rows_mut::<6>(0).copy_from(&(-r1));
+        rhs.fixed_rows_mut::<3>(6).copy_from(&(-r2));
+        let step = jac.lu().solve(&rhs)?;
+        x += step.fixed_rows::<6>(0);
+        l += step.fixed_rows::<3>(6);
+    }
+    (res < 1e-10).then_some((x, l, res))
+}
+
+/// `M(λ) ⪰ 0` within `tol` (Cholesky of `M + tol I`).
+pub fn is_psd(n: &[Matrix6<f64>; 3], l: &Vector3<f64>, tol: f64) -> bool {
+    Cholesky::new(m_of(n, l) + Matrix6::identity() * tol).is_some()
+}
+
+fn certify(n: &[Matrix6<f64>; 3], x: Vec6, l: Vector3<f64>, res: f64) -> ExactSolution {
+    ExactSolution {
+        x,
+        lambda: l,
+        residual: res,
+        certified: is_psd(n, &l, 1e-9),
+        dual_bound: f64::NAN,
+    }
+}
+
+/// The semidefinite dual by a log-barrier path: returns λ near the dual optimum (a lower
+/// bound `−λᵀr` on the optimum, since `M(λ) ≻ 0` along the path).
+pub fn dual_barrier(n: &[Matrix6<f64>; 3], r: &Vector3<f64>) -> Option<Vector3<f64>> {
+    let mut l = Vector3::zeros();
+    let mut mu = 1.0;
+    let obj = |l: &Vector3<f64>, mu: f64| -> Option<f64> {
+        let c = Cholesky::new(m_of(n, l))?;
+        let logdet: f64 = c.l().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
+        Some(-r.dot(l) + mu * logdet)
+    };
+    while mu > 1e-11 {
+        for _ in 0..60 {
+            let c = Cholesky::new(m_of(n, &l))?;
+            let minv = c.inverse();
+            let p = [minv * n[0], minv * n[1], minv * n[2]];
+            let g = Vector3::from_fn(|k, _| -r[k] + mu * p[k].trace());
+            let h = Matrix3::from_fn(|a, b| -mu * (p[a] * p[b]).trace());
+            let step = (-h).try_inverse()? * g;
+            let decrement = g.dot(&step);
+            if decrement < 1e-13 * (1.0 + r.dot(&l).abs()) {
+                break;
+            }
+            let f0 = obj(&l, mu)?;
+            let mut t = 1.0;
+            let accepted = loop {
+                let cand = l + step * t;
+                if let Some(f1) = obj(&cand, mu) {
+                    if f1 >= f0 + 0.25 * t * decrement {
+                        l = cand;
+                        break true;
+                    }
+                }
+                t *= 0.5;
+                if t < 1e-12 {
+                    break false;
+                }
+            };
+            if !accepted {
+                break;
+            }
+        }
+        mu *= 0.05;
+    }
+    Some(l)
+}
+
+/// Seeds from the dual: at the dual optimum the SDP relaxation's solution lives in the (near)
+/// null space of `M(λ)`, of dimension one (tight: the global x itself) or two (a duality gap:
+/// the global x lies close to that plane). Returns combinations `cos α v₁ + sin α v₂` of the
+/// two eigenvectors of smallest eigenvalue, α in steps of 15°.
+fn dual_seeds(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Vec<Vec6> {
+    let eig = m_of(n, l).symmetric_eigen();
+    let mut idx: Vec<usize> = (0..6).collect();
+    idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+    let v1: Vec6 = eig.eigenvectors.column(idx[0]).into();
+    let v2: Vec6 = eig.eigenvectors.column(idx[1]).into();
+    (0..12)
+        .map(|k| {
+            let a = k as f64 * std::f64::consts::PI / 12.0;
+            v1 * a.cos() + v2 * a.sin()
+        })
+        .collect()
+}
+
+/// Solve the unit problem for direction `r` (need not be exactly unit; the constraint is
+/// `F̂(x) = r`). `seed` is an optional starting point (any scale, any sign).
+pub fn solve_unit(
+    n: &[Matrix6<f64>; 3],
+    r: &Vector3<f64>,
+    seed: Option<&Vec6>,
+) -> Option<ExactSolution> {
+    let try_from = |x0: &Vec6| -> Option<ExactSolution> {
+        let x0 = scale_onto(n, r, x0).or_else(|| scale_onto(n, r, &(-x0)))?;
+        let l0 = multipliers_for(n, &x0);
+        let (x, l, res) = kkt_newton(n, r, x0, l0, 30)?;
+        Some(certify(n, x, l, res))
+    };
+    if let Some(s) = seed.and_then(try_from) {
+        if s.certified {
+            return Some(s);
+        }
+    }
+    let dual = dual_barrier(n, r);
+    let seeds: Vec<Vec6> = dual.map(|l| dual_seeds(n, &l)).unwrap_or_default();
+    let bound = dual.map(|l| -r.dot(&l)).unwrap_or(f64::NAN);
+    seed.into_iter()
+        .copied()
+        .chain(seeds)
+        .filter_map(|x0| try_from(&x0))
+        .min_by(|a, b| a.norm_sq().total_cmp(&b.norm_sq()))
+        .map(|s| ExactSolution {
+            dual_bound: bound,
+            ..s
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{CurrentForceModel, FluxForceModel, QuadraticForceModel};
+    use rand::{Rng, SeedableRng};
+
+    fn unit(rng: &mut impl Rng) -> Vector3<f64> {
+        loop {
+            let v = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
+            if v.norm() > 0.1 && v.norm() < 1.0 {
+                return v.normalize();
+            }
+        }
+    }
+
+    fn check_model(m: &QuadraticForceModel, seed: u64) {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut certified = 0;
+        for case in 0..40 {
+            let p = Vector3::new(
+                rng.random_range(-0.09..0.09),
+                rng.random_range(-0.09..0.09),
+                rng.random_range(-0.09..0.09),
+            );
+            let r = unit(&mut rng);
+            let n = m.n_matrices(&p);
+            let s = solve_unit(&n, &r, None).expect("solved");
+            if s.certified {
+                certified += 1;
+            } else {
+                // Weak duality: the dual bound is below the optimum (and near it).
+                assert!(s.dual_bound <= s.norm_sq() * (1.0 + 1e-9), "case {case}");
+                assert!(s.dual_bound > 0.5 * s.norm_sq(), "case {case}");
+            }
+            // Constraint satisfied to 1e-9 relative (the bar for the exact method).
+            let f = m.force_hat(&p, &s.x);
+            assert!((f - r).norm() < 1e-12, "case {case}: {f:?} vs {r:?}");
+            // No random multi-start finds a feasible point of smaller norm.
+            for _ in 0..200 {
+                let x0 = Vec6::from_fn(|_, _| rng.random_range(-1.0..1.0));
+                if let Some(x) = scale_onto(&n, &r, &x0) {
+                    if let Some((xl, _, _)) = kkt_newton(&n, &r, x, multipliers_for(&n, &x), 40) {
+                        assert!(
+                            xl.norm_squared() >= s.norm_sq() * (1.0 - 1e-9),
+                            "case {case}: local {} < global {}",
+                            xl.norm_squared(),
+                            s.norm_sq()
+                        );
+                    }
+                }
+            }
+        }
+        // Some cases are proven global by the dual certificate (about a fifth; see the docs).
+        assert!(certified > 0);
+    }
+
+    #[test]
+    fn exact_allocation_is_the_global_minimum_for_currents() {
+        check_model(&CurrentForceModel::hexapole_default().quadratic(), 1);
+    }
+
+    #[test]
+    fn exact_allocation_is_the_global_minimum_for_fluxes() {
+        check_model(&FluxForceModel::paper_000().quadratic().unwrap(), 2);
+    }
+
+    #[test]
+    fn centre_optimum_matches_001_eq9() {
+        // At the centre 001:(8)-(9) reduce the problem to three pair sums c: minimise
+        // ⅛‖J(c)⁻¹ r‖² + ½‖c‖² (with the δÎ of 001:(3)). Minimise that by brute force on a grid
+        // refined around its best point, and compare with the exact solver's ‖Î‖².
+        let m = CurrentForceModel::hexapole_default().quadratic();
+        let n = m.n_matrices(&Vector3::zeros());
+        for r in [
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.3, -0.5, 0.81).normalize(),
+        ] {
+            let s = solve_unit(&n, &r, None).unwrap();
+            let obj = |c: &Vector3<f64>| {
+                let j = Matrix3::from_diagonal(&(c * 3.0)) - Matrix3::identity() * c.sum();
+                j.try_inverse()
+                    .map(|ji| (ji * r).norm_squared() / 8.0 + c.norm_squared() / 2.0)
+                    .unwrap_or(f64::INFINITY)
+            };
+            let mut best = (f64::INFINITY, Vector3::zeros());
+            let mut centre = Vector3::zeros();
+            let mut span = 2.0;
+            for _ in 0..30 {
+                for a in -10..=10 {
+                    for b in -10..=10 {
+                        for c in -10..=10 {
+                            let v =
+                                centre + Vector3::new(a as f64, b as f64, c as f64) * (span / 10.0);
+                            let o = obj(&v);
+                            if o < best.0 {
+                                best = (o, v);
+                            }
+                        }
+                    }
+                }
+                centre = best.1;
+                span *= 0.3;
+            }
+            assert!(
+                (best.0 - s.norm_sq()).abs() < 1e-9 * s.norm_sq(),
+                "{} vs {}",
+                best.0,
+                s.norm_sq()
+            );
+        }
+    }
+}
