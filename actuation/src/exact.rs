@@ -105,10 +105,10 @@ pub fn kkt_newton(
         let cols = [n[0] * x, n[1] * x, n[2] * x];
         let mut jac = SMatrix::<f64, 9, 9>::zeros();
         jac.fixed_view_mut::<6, 6>(0, 0).copy_from(&m);
-        for k in 0..3 {
-            jac.fixed_view_mut::<6, 1>(0, 6 + k).copy_from(&cols[k]);
+        for (k, col) in cols.iter().enumerate() {
+            jac.fixed_view_mut::<6, 1>(0, 6 + k).copy_from(col);
             jac.fixed_view_mut::<1, 6>(6 + k, 0)
-                .copy_from(&(cols[k].transpose() * 2.0));
+                .copy_from(&(col.transpose() * 2.0));
         }
         let mut rhs = SVector::<f64, 9>::zeros();
         rhs.fixed_rows_mut::<6>(0).copy_from(&(-r1));

@@ -636,7 +636,7 @@ mod tests {
         // d = 2: 0.6546 at 20 kHz, 0.707 at 18.2 kHz (the text's "0.707 at 20 kHz" is loose).
         let d2 = FluxLoopDesign::paper_000(2);
         assert!((d2.theoretical_response(20e3).0 - 0.6546).abs() < 5e-5);
-        assert!((d2.theoretical_response(18.2e3).0 - 0.7071).abs() < 2e-3);
+        assert!((d2.theoretical_response(18.2e3).0 - std::f64::consts::FRAC_1_SQRT_2).abs() < 2e-3);
         assert!(d2.theoretical_response(1e3).1.abs() < 1e-12);
         // d = 0 at 4 kHz: 0.9843 and −28.8°.
         let d0 = FluxLoopDesign::paper_000(0);

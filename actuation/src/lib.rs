@@ -29,13 +29,18 @@
 
 pub mod allocation;
 pub mod current_model;
+pub mod evaluation;
 pub mod exact;
 pub mod flux_control;
 pub mod force_model;
 pub mod guard;
+pub mod inverse_table;
 pub mod pole_model;
 
-pub use allocation::{Allocator, ConstantConstraintAllocator};
+pub use allocation::{
+    optimal_allocator, table_for, AllocationMethod, Allocator, ConstantConstraintAllocator,
+    ExactAllocator, TableAllocator, TableConfig,
+};
 pub use current_model::CurrentForceModel;
 pub use force_model::{saturate_keeping_direction, FluxForceModel, QuadraticForceModel};
 pub use guard::{CoilGuard, Fault};
@@ -55,6 +60,12 @@ pub enum ActuationError {
     /// A force or position is NaN or infinite.
     #[error("non-finite {what}: {value:?}")]
     NonFinite { what: &'static str, value: [f64; 3] },
+    /// A numerical solver did not converge.
+    #[error("{what} did not converge for direction {direction:?}")]
+    Unsolved {
+        what: &'static str,
+        direction: [f64; 3],
+    },
     /// A parameter is out of its physical range.
     #[error("parameter {name} = {value} is invalid: {why}")]
     BadParameter {

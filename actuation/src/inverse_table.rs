@@ -1,0 +1,594 @@
+//! Direction-dependent quadratic inverse models 001:(10)–(12) (000:(3)): the real-time
+//! approximations of the exact allocation.
+//!
+//! For the unit force direction r(φ, θ) each normalised input is a quadratic form in the
+//! augmented position `𝒫 = [x̂, ŷ, ẑ, 1]ᵀ`: `x_i ≈ 𝒫ᵀ D_i(φ, θ) 𝒫` with a symmetric 4×4 `D_i`
+//! (ten coefficients: `x̂², ŷ², ẑ², x̂ŷ, x̂ẑ, ŷẑ, x̂, ŷ, ẑ, 1`).
+//!
+//! * **Taylor** 001:(10)–(11): `D_i = [½H_i ½G_i; ½G_iᵀ x_i(0)]` from the exact optimum at the
+//!   centre, its gradient `G_i` and Hessian `H_i` in p̂, taken by central differences of the exact
+//!   solution (step `step_m`; the truncation error, O(step²), is far below the model's own error).
+//! * **Least squares** 001:(12): the ten coefficients fitted to the optimal allocation at an
+//!   `n × n × n` grid of positions filling a cube of half-width `half_range_m` (the paper fits
+//!   the 45 µm cube of the first octant; we fit the whole ±45 µm cube so that one table serves
+//!   every octant; fitting only the octant was measured to be no better).
+//!
+//! **What is fitted: the optimal branch, followed.** The global minimum-norm allocation is
+//! only piecewise smooth in position and direction: several KKT branches compete and exchange
+//! the minimum (mostly near the diagonal planes between two pole axes), and a branch can end
+//! in a fold inside the cube. A quadratic cannot fit a jump, so each node fits the branch that
+//! is globally optimal at the centre, followed outwards by continuation (Newton on the KKT
+//! equations in small steps), over the positions that branch reaches; seam cells keep every
+//! branch present at their corners (see [`InverseTable::unit_input`]). Measured on the rig's
+//! model over the ±45 µm cube (3000 random positions and directions): the LS model's force
+//! error is about 1–2% typically, above 5% for about 2% of the samples, worst about 16%, where
+//! the optimum switches to a branch the node's fit does not hold; its current norm is within
+//! 15% of the exact minimum. The `ls-newton` default removes the force error.
+//!
+//! **Direction dependence.** `D(φ, θ)` is tabulated on a regular grid of the polar angle θ
+//! (from +z_a, `n_theta` nodes including both poles) and the azimuth φ (`n_phi` nodes,
+//! periodic), and interpolated bilinearly in (θ, φ). Because the force is quadratic, `x` and
+//! `−x` give the same force; the table picks the sign continuously over the sphere (each node
+//! is aligned with its already-built neighbour). The table is a pure function of the force
+//! model and of these four numbers, so the rig file stores the numbers (`[allocation]`:
+//! `direction_step_deg`, `ls_half_range_um`, `ls_points_per_axis`) and the table is rebuilt when
+//! the rig loads; [`InverseTable::to_csv`] writes it (one row per node and input: θ, φ, i, the
+//! ten coefficients) for inspection or for a controller that cannot compute it.
+
+use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
+
+use crate::exact::{kkt_newton, multipliers_for, solve_unit};
+use crate::force_model::{QuadraticForceModel, Vec6};
+use crate::{ActuationError, N_POLES};
+
+/// Number of coefficients of one quadratic form in 𝒫.
+pub const N_COEFF: usize = 10;
+
+/// Monomials `[x̂², ŷ², ẑ², x̂ŷ, x̂ẑ, ŷẑ, x̂, ŷ, ẑ, 1]`.
+#[inline]
+pub fn monomials(p: &Vector3<f64>) -> [f64; N_COEFF] {
+    [
+        p.x * p.x,
+        p.y * p.y,
+        p.z * p.z,
+        p.x * p.y,
+        p.x * p.z,
+        p.y * p.z,
+        p.x,
+        p.y,
+        p.z,
+        1.0,
+    ]
+}
+
+/// The regular (θ, φ) grid of unit directions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DirectionGrid {
+    /// Nodes in θ ∈ [0, π], both ends included.
+    pub n_theta: usize,
+    /// Nodes in φ ∈ [0, 2π), periodic.
+    pub n_phi: usize,
+}
+
+impl DirectionGrid {
+    /// A grid with the given angular step in degrees (θ and φ).
+    pub fn with_step_deg(step_deg: f64) -> Result<Self, ActuationError> {
+        if !(step_deg.is_finite() && step_deg > 0.5 && step_deg <= 45.0) {
+            return Err(ActuationError::BadParameter {
+                name: "direction_step_deg",
+                value: step_deg,
+                why: "must be in (0.5, 45] degrees",
+            });
+        }
+        Ok(Self {
+            n_theta: (180.0 / step_deg).round() as usize + 1,
+            n_phi: (360.0 / step_deg).round() as usize,
+        })
+    }
+
+    /// Number of nodes.
+    pub fn len(&self) -> usize {
+        self.n_theta * self.n_phi
+    }
+
+    /// Always false (a grid has nodes).
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    fn d_theta(&self) -> f64 {
+        std::f64::consts::PI / (self.n_theta - 1) as f64
+    }
+
+    fn d_phi(&self) -> f64 {
+        2.0 * std::f64::consts::PI / self.n_phi as f64
+    }
+
+    /// (θ, φ) of node `(t, p)`, rad.
+    pub fn angles(&self, t: usize, p: usize) -> (f64, f64) {
+        (t as f64 * self.d_theta(), p as f64 * self.d_phi())
+    }
+
+    /// Unit direction of node `(t, p)`.
+    pub fn direction(&self, t: usize, p: usize) -> Vector3<f64> {
+        let (th, ph) = self.angles(t, p);
+        Vector3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos())
+    }
+
+    /// The cell (index of its first corner) around unit direction `r`, and its four corner
+    /// nodes `(t0,q0), (t0,q1), (t0+1,q0), (t0+1,q1)` with their bilinear weights.
+    #[inline]
+    pub fn locate(&self, r: &Vector3<f64>) -> (usize, [(usize, f64); 4]) {
+        let th = r.z.clamp(-1.0, 1.0).acos();
+        let mut ph = r.y.atan2(r.x);
+        if ph < 0.0 {
+            ph += 2.0 * std::f64::consts::PI;
+        }
+        let t = th / self.d_theta();
+        let q = ph / self.d_phi();
+        let t0 = (t.floor() as usize).min(self.n_theta - 2);
+        let q0 = q.floor() as usize;
+        let (ft, fq) = (t - t0 as f64, q - q0 as f64);
+        let q0 = q0 % self.n_phi;
+        let q1 = (q0 + 1) % self.n_phi;
+        let idx = |t: usize, q: usize| t * self.n_phi + q;
+        (
+            idx(t0, q0),
+            [
+                (idx(t0, q0), (1.0 - ft) * (1.0 - fq)),
+                (idx(t0, q1), (1.0 - ft) * fq),
+                (idx(t0 + 1, q0), ft * (1.0 - fq)),
+                (idx(t0 + 1, q1), ft * fq),
+            ],
+        )
+    }
+}
+
+/// Which inverse model a table holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TableKind {
+    /// 001:(10)–(11).
+    Taylor,
+    /// 001:(12).
+    LeastSquares,
+}
+
+/// A direction-tabulated quadratic inverse model (see the module docs).
+#[derive(Debug, Clone)]
+pub struct InverseTable {
+    /// Taylor or least squares.
+    pub kind: TableKind,
+    /// The direction grid.
+    pub grid: DirectionGrid,
+    /// LS: half-width of the fitted cube; Taylor: the finite-difference step, m.
+    pub range_m: f64,
+    /// LS: grid points per axis of the fit (1 for Taylor).
+    pub points_per_axis: usize,
+    /// Per node: ten coefficients for each of the six inputs.
+    coeffs: Vec<NodeCoeffs>,
+    /// Seam cells (index `t·n_phi + q` of the cell's first corner): one complete set of corner
+    /// coefficients per branch present in the cell.
+    seams: std::collections::HashMap<usize, Vec<[NodeCoeffs; 4]>>,
+}
+
+fn scale_coeffs(c: &NodeCoeffs, s: f64) -> NodeCoeffs {
+    c.map(|row| row.map(|v| v * s))
+}
+
+/// Exact unit solutions at the centre for every node, signs aligned continuously.
+fn centre_solutions(
+    model: &QuadraticForceModel,
+    grid: DirectionGrid,
+) -> Result<Vec<Vec6>, ActuationError> {
+    let n0 = model.n_matrices(&Vector3::zeros());
+    let mut out: Vec<Vec6> = Vec::with_capacity(grid.len());
+    for t in 0..grid.n_theta {
+        for p in 0..grid.n_phi {
+            let pole = t == 0 || t == grid.n_theta - 1;
+            if pole && p > 0 {
+                let first = out[t * grid.n_phi];
+                out.push(first);
+                continue;
+            }
+            let r = grid.direction(t, p);
+            let prev = if p > 0 {
+                Some(out[t * grid.n_phi + p - 1])
+            } else if t > 0 {
+                Some(out[(t - 1) * grid.n_phi])
+            } else {
+                None
+            };
+            let s = solve_unit(&n0, &r, prev.as_ref()).ok_or(ActuationError::Unsolved {
+                what: "exact allocation at the centre",
+                direction: r.into(),
+            })?;
+            let mut x = s.x;
+            if let Some(prev) = prev {
+                if prev.dot(&x) < 0.0 {
+                    x = -x;
+                }
+            }
+            out.push(x);
+        }
+    }
+    Ok(out)
+}
+
+/// The KKT branch through the centre solution `x0`, followed to `p̂` by continuation: Newton on
+/// the KKT equations along `p̂·t`, t from 0 to 1 in `steps` steps, halving a step that fails
+/// (down to 1/256 of the path). None where the branch cannot be followed: it folds (meets
+/// another KKT branch and ends) before `p̂`.
+fn track(
+    model: &QuadraticForceModel,
+    p_hat: &Vector3<f64>,
+    r: &Vector3<f64>,
+    x0: &Vec6,
+    steps: usize,
+) -> Option<Vec6> {
+    let mut x = *x0;
+    let mut l = multipliers_for(&model.n_matrices(&Vector3::zeros()), &x);
+    let mut t = 0.0;
+    let mut dt = 1.0 / steps as f64;
+    while t < 1.0 - 1e-12 {
+        let tn = (t + dt).min(1.0);
+        let n = model.n_matrices(&(p_hat * tn));
+        match kkt_newton(&n, r, x, l, 30) {
+            Some((xn, ln, _)) if (xn - x).norm() < 0.2 * x.norm() => {
+                x = xn;
+                l = ln;
+                t = tn;
+            }
+            _ if dt > 1.0 / 256.0 => dt *= 0.5,
+            _ => return None,
+        }
+    }
+    Some(x)
+}
+
+/// [`track`], or where the branch ends, the exact optimum seeded there, sign-aligned.
+fn track_or_exact(
+    model: &QuadraticForceModel,
+    p_hat: &Vector3<f64>,
+    r: &Vector3<f64>,
+    x0: &Vec6,
+) -> Result<Vec6, ActuationError> {
+    if let Some(x) = track(model, p_hat, r, x0, 1) {
+        return Ok(x);
+    }
+    let s = solve_unit(&model.n_matrices(p_hat), r, Some(x0)).ok_or(ActuationError::Unsolved {
+        what: "optimal allocation",
+        direction: (*r).into(),
+    })?;
+    Ok(if s.x.dot(x0) < 0.0 { -s.x } else { s.x })
+}
+
+/// The ten coefficients of each input at one node.
+pub type NodeCoeffs = [[f64; N_COEFF]; N_POLES];
+
+/// How one node's coefficients are obtained from its direction and centre solution.
+type NodeFit<'a> = dyn Fn(&Vector3<f64>, &Vec6) -> Result<NodeCoeffs, ActuationError> + 'a;
+
+/// Follow the centre KKT branch through `x_from` (direction `r_from`) to direction `r_to`
+/// in small steps of the direction.
+fn track_direction(
+    n0: &[nalgebra::Matrix6<f64>; 3],
+    r_from: &Vector3<f64>,
+    r_to: &Vector3<f64>,
+    x_from: &Vec6,
+) -> Option<Vec6> {
+    let steps = 8;
+    let mut x = *x_from;
+    let mut l = multipliers_for(n0, &x);
+    for k in 1..=steps {
+        let t = k as f64 / steps as f64;
+        let r = (r_from * (1.0 - t) + r_to * t).normalize();
+        let (xn, ln, _) = kkt_newton(n0, &r, x, l, 30)?;
+        x = xn;
+        l = ln;
+    }
+    Some(x)
+}
+
+impl InverseTable {
+    fn build(
+        model: &QuadraticForceModel,
+        grid: DirectionGrid,
+        kind: TableKind,
+        range_m: f64,
+        points_per_axis: usize,
+        fit: &NodeFit<'_>,
+    ) -> Result<Self, ActuationError> {
+        let centre = centre_solutions(model, grid)?;
+        let mut coeffs: Vec<NodeCoeffs> = Vec::with_capacity(grid.len());
+        for t in 0..grid.n_theta {
+            for p in 0..grid.n_phi {
+                let node = t * grid.n_phi + p;
+                let pole = t == 0 || t == grid.n_theta - 1;
+                if pole && p > 0 {
+                    let first = coeffs[t * grid.n_phi];
+                    coeffs.push(first);
+                    continue;
+                }
+                coeffs.push(fit(&grid.direction(t, p), &centre[node])?);
+            }
+        }
+        // Cells whose corners lie on different branches (or whose signs disagree: the sign choice
+        // cannot be continuous across a seam) get one complete, sign-aligned corner set per branch.
+        let n0 = model.n_matrices(&Vector3::zeros());
+        let mut seams = std::collections::HashMap::new();
+        for t in 0..grid.n_theta - 1 {
+            for q in 0..grid.n_phi {
+                let q1 = (q + 1) % grid.n_phi;
+                let corners = [(t, q), (t, q1), (t + 1, q), (t + 1, q1)];
+                let ids = corners.map(|(a, b)| a * grid.n_phi + b);
+                // Branch membership by continuation in the direction at the centre: corner c is on
+                // representative g's branch when following g's solution to c's direction lands on
+                // ±x_c. `tracked[g][c]` is that continued solution (sign as it arrives).
+                let dirs = corners.map(|(a, b)| grid.direction(a, b));
+                let mut groups: Vec<usize> = Vec::new();
+                let mut tracked: Vec<[Option<Vec6>; 4]> = Vec::new();
+                for c in 0..4 {
+                    let joined = (0..groups.len()).find(|&k| {
+                        tracked[k][c].is_some_and(|x| {
+                            let xc = centre[ids[c]];
+                            (x.dot(&xc) / (x.norm() * xc.norm())).abs() > 0.999
+                        })
+                    });
+                    if joined.is_none() {
+                        let rep = centre[ids[c]];
+                        let row = std::array::from_fn(|d| {
+                            if d == c {
+                                Some(rep)
+                            } else {
+                                track_direction(&n0, &dirs[c], &dirs[d], &rep)
+                            }
+                        });
+                        groups.push(c);
+                        tracked.push(row);
+                    }
+                }
+                let sign_of = |k: usize, c: usize| -> f64 {
+                    let x = tracked[k][c].unwrap_or(centre[ids[c]]);
+                    x.dot(&centre[ids[c]]).signum()
+                };
+                let flipped = (0..4).any(|c| sign_of(0, c) < 0.0);
+                if groups.len() < 2 && !flipped {
+                    continue;
+                }
+                let mut sets: Vec<[NodeCoeffs; 4]> = Vec::new();
+                for (k, &g) in groups.iter().enumerate() {
+                    let mut set = [coeffs[ids[g]]; 4];
+                    let mut complete = true;
+                    for c in 0..4 {
+                        let on_branch = tracked[k][c].is_some_and(|x| {
+                            let xc = centre[ids[c]];
+                            (x.dot(&xc) / (x.norm() * xc.norm())).abs() > 0.999
+                        });
+                        if on_branch {
+                            set[c] = scale_coeffs(&coeffs[ids[c]], sign_of(k, c));
+                        } else if let Some(x) = tracked[k][c] {
+                            set[c] = fit(&dirs[c], &x)?;
+                        } else {
+                            complete = false;
+                        }
+                    }
+                    if complete {
+                        sets.push(set);
+                    }
+                }
+                if !sets.is_empty() {
+                    seams.insert(t * grid.n_phi + q, sets);
+                }
+            }
+        }
+        Ok(Self {
+            kind,
+            grid,
+            range_m,
+            points_per_axis,
+            coeffs,
+            seams,
+        })
+    }
+
+    /// The least-squares model 001:(12), fitted over `[−half_range_m, half_range_m]³` with
+    /// `points_per_axis`³ positions per direction node.
+    pub fn least_squares(
+        model: &QuadraticForceModel,
+        grid: DirectionGrid,
+        half_range_m: f64,
+        points_per_axis: usize,
+    ) -> Result<Self, ActuationError> {
+        if !(half_range_m.is_finite()
+            && half_range_m > 0.0
+            && half_range_m < 0.5 * model.pole_distance_m)
+        {
+            return Err(ActuationError::BadParameter {
+                name: "ls_half_range_um",
+                value: half_range_m * 1e6,
+                why: "must be > 0 and well inside the pole tips (< ℓ/2)",
+            });
+        }
+        if points_per_axis < 3 {
+            return Err(ActuationError::BadParameter {
+                name: "ls_points_per_axis",
+                value: points_per_axis as f64,
+                why: "a quadratic needs at least 3 points per axis",
+            });
+        }
+        let h = half_range_m / model.pole_distance_m;
+        let axis: Vec<f64> = (0..points_per_axis)
+            .map(|k| -h + 2.0 * h * k as f64 / (points_per_axis - 1) as f64)
+            .collect();
+        let mut positions = Vec::new();
+        for &x in &axis {
+            for &y in &axis {
+                for &z in &axis {
+                    positions.push(Vector3::new(x, y, z));
+                }
+            }
+        }
+        let rows: Vec<SVector<f64, N_COEFF>> = positions
+            .iter()
+            .map(|p| SVector::from(monomials(p)))
+            .collect();
+        // The fit uses the positions the node's branch reaches (see `track`); beyond a fold the
+        // quadratic extrapolates the branch, and a seam cell's other branch takes over.
+        let fit = |r: &Vector3<f64>, x0: &Vec6| -> Result<NodeCoeffs, ActuationError> {
+            let mut ata = SMatrix::<f64, N_COEFF, N_COEFF>::zeros();
+            let mut atb = [SVector::<f64, N_COEFF>::zeros(); N_POLES];
+            for (pos, row) in positions.iter().zip(&rows) {
+                let Some(x) = track(model, pos, r, x0, 4) else {
+                    continue;
+                };
+                ata += row * row.transpose();
+                for i in 0..N_POLES {
+                    atb[i] += row * x[i];
+                }
+            }
+            let ata_inv = ata.try_inverse().ok_or(ActuationError::Unsolved {
+                what: "least-squares fit (the optimal branch ends too close to the centre)",
+                direction: (*r).into(),
+            })?;
+            let mut c = [[0.0; N_COEFF]; N_POLES];
+            for i in 0..N_POLES {
+                c[i] = (ata_inv * atb[i]).into();
+            }
+            Ok(c)
+        };
+        Self::build(
+            model,
+            grid,
+            TableKind::LeastSquares,
+            half_range_m,
+            points_per_axis,
+            &fit,
+        )
+    }
+
+    /// The Taylor model 001:(10)–(11) with gradient and Hessian by central differences of
+    /// step `step_m`.
+    pub fn taylor(
+        model: &QuadraticForceModel,
+        grid: DirectionGrid,
+        step_m: f64,
+    ) -> Result<Self, ActuationError> {
+        if !(step_m.is_finite() && step_m > 0.0 && step_m < 0.1 * model.pole_distance_m) {
+            return Err(ActuationError::BadParameter {
+                name: "taylor_step_m",
+                value: step_m,
+                why: "must be > 0 and < ℓ/10",
+            });
+        }
+        let h = step_m / model.pole_distance_m;
+        let e = [Vector3::x(), Vector3::y(), Vector3::z()];
+        let fit = |r: &Vector3<f64>, x0: &Vec6| -> Result<NodeCoeffs, ActuationError> {
+            let at = |d: Vector3<f64>| track_or_exact(model, &d, r, x0);
+            let mut plus = [Vec6::zeros(); 3];
+            let mut minus = [Vec6::zeros(); 3];
+            for a in 0..3 {
+                plus[a] = at(e[a] * h)?;
+                minus[a] = at(-e[a] * h)?;
+            }
+            let mut cross = [Vec6::zeros(); 3]; // xy, xz, yz
+            for (slot, (a, b)) in [(0usize, 1usize), (0, 2), (1, 2)].into_iter().enumerate() {
+                let pp = at((e[a] + e[b]) * h)?;
+                let pm = at((e[a] - e[b]) * h)?;
+                let mp = at((-e[a] + e[b]) * h)?;
+                let mm = at((-e[a] - e[b]) * h)?;
+                cross[slot] = (pp - pm - mp + mm) / (4.0 * h * h);
+            }
+            let mut c = [[0.0; N_COEFF]; N_POLES];
+            for i in 0..N_POLES {
+                for a in 0..3 {
+                    // ½ H_aa p_a² and G_a p_a.
+                    c[i][a] = 0.5 * (plus[a][i] - 2.0 * x0[i] + minus[a][i]) / (h * h);
+                    c[i][6 + a] = (plus[a][i] - minus[a][i]) / (2.0 * h);
+                }
+                for slot in 0..3 {
+                    c[i][3 + slot] = cross[slot][i];
+                }
+                c[i][9] = x0[i];
+            }
+            Ok(c)
+        };
+        Self::build(model, grid, TableKind::Taylor, step_m, 1, &fit)
+    }
+
+    /// Whether the cell around `r` is a seam cell, and how many branch sets it holds.
+    pub fn seam_sets(&self, r: &Vector3<f64>) -> usize {
+        self.seams
+            .get(&self.grid.locate(r).0)
+            .map_or(0, |s| s.len())
+    }
+
+    /// Number of seam cells (cells whose corners are on different branches).
+    pub fn seam_cells(&self) -> usize {
+        self.seams.len()
+    }
+
+    /// The model's normalised input for unit direction `r` at `p̂`: the four surrounding
+    /// nodes' quadratic forms, blended bilinearly.
+    ///
+    /// **Branches.** The minimum-norm allocation is not continuous over the sphere of
+    /// directions: where two KKT branches exchange the global minimum (for example on the
+    /// diagonal planes between two pole axes) the optimum jumps, and blending across the jump
+    /// gives an input that produces neither force. Cells whose corners are on different branches
+    /// (seams) hold every branch at all four corners (each branch followed by continuation in
+    /// the direction); there each branch is blended on its own and the smaller input wins, which
+    /// is where the global optimum switches.
+    #[inline]
+    pub fn unit_input(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> Vec6 {
+        let m = monomials(p_hat);
+        let (cell, nodes) = self.grid.locate(r);
+        let eval =
+            |c: &NodeCoeffs| Vec6::from_fn(|i, _| c[i].iter().zip(&m).map(|(a, b)| a * b).sum());
+        match self.seams.get(&cell) {
+            None => nodes.iter().fold(Vec6::zeros(), |acc, &(node, w)| {
+                acc + eval(&self.coeffs[node]) * w
+            }),
+            Some(sets) => sets
+                .iter()
+                .map(|set| (0..4).fold(Vec6::zeros(), |acc, k| acc + eval(&set[k]) * nodes[k].1))
+                .min_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()))
+                .unwrap_or_else(Vec6::zeros),
+        }
+    }
+
+    /// `D_i` of 001:(10)/(12) at node `(t, p)` for input `i`, as the symmetric 4×4 matrix.
+    pub fn d_matrix(&self, t: usize, p: usize, i: usize) -> Matrix4<f64> {
+        let c = &self.coeffs[t * self.grid.n_phi + p][i];
+        #[rustfmt::skip]
+        let d = Matrix4::new(
+            c[0], c[3] / 2.0, c[4] / 2.0, c[6] / 2.0,
+            c[3] / 2.0, c[1], c[5] / 2.0, c[7] / 2.0,
+            c[4] / 2.0, c[5] / 2.0, c[2], c[8] / 2.0,
+            c[6] / 2.0, c[7] / 2.0, c[8] / 2.0, c[9],
+        );
+        d
+    }
+
+    /// The table as CSV: `theta_deg,phi_deg,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1`.
+    pub fn to_csv(&self) -> String {
+        let mut s =
+            String::from("theta_deg,phi_deg,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1\n");
+        for t in 0..self.grid.n_theta {
+            for p in 0..self.grid.n_phi {
+                let (th, ph) = self.grid.angles(t, p);
+                for i in 0..N_POLES {
+                    s.push_str(&format!(
+                        "{:.3},{:.3},{}",
+                        th.to_degrees(),
+                        ph.to_degrees(),
+                        i + 1
+                    ));
+                    for c in &self.coeffs[t * self.grid.n_phi + p][i] {
+                        s.push_str(&format!(",{c:.17e}"));
+                    }
+                    s.push('\n');
+                }
+            }
+        }
+        s
+    }
+}
