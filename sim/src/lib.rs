@@ -8,6 +8,8 @@
 //! [`hexapole::TwinCoils`] expose it behind the `FrameSource` and `CoilDriver` traits, so the
 //! pipeline cannot tell it from hardware.
 
+pub mod actuator;
+pub mod flux_rig;
 pub mod hexapole;
 pub mod testing;
 
