@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
+use magservo_actuation::AllocationMethod;
 
 /// magservo: track magnetic micro-beads in microscope images and servo them with electromagnets.
 ///
@@ -21,11 +22,24 @@ enum Command {
     /// Hold a bead at a target with the hexapole position servo (papers 001 IV.A, 000 II).
     ///
     /// Runs camera → 3-D dual-bead tracker → drift compensation → proportional servo
-    /// 001:(15) → constant-constraint current allocation 001:(2)-(5) → current limits and safe
-    /// stop → coils, on the hexapole digital twin. Prints per axis the mean position error and
+    /// 001:(15) → current allocation (default: the least-squares inverse model 001:(12) refined
+    /// by Newton on the exact force equations) → current limits and safe stop → coils, on the
+    /// hexapole digital twin. Prints per axis the mean position error and
     /// the standard deviation of the bead's Brownian motion beside the value theory predicts for
     /// the gain and the two-tick delay (001:(17)).
     Servo(ServoArgs),
+    /// Allocate coil currents (or Hall voltages) for a force at a position (001 III, 000 II.B).
+    ///
+    /// Inverts the force model with the chosen method - constant constraints 001:(2)-(5), the
+    /// exact minimum-norm allocation 001:(7) solved numerically, the Taylor model 001:(10)-(11),
+    /// the least-squares model 001:(12), or ls-newton (the LS model refined by Newton on the
+    /// exact force equations; the default) - applies the coil limit keeping the force
+    /// direction, and prints the inputs, the force they produce through the forward model and
+    /// the percent error. `--sweep` prints 001:Fig.6 (max error against distance from the centre
+    /// for every method), `--volume` 001:Fig.7 (force production volumes).
+    ///
+    /// Example: magservo allocate --pos-um 20,0,0 --force-pn 0,0,5 --json
+    Allocate(crate::allocate_cmd::AllocateArgs),
 }
 
 /// Options of `magservo servo`.
@@ -58,12 +72,17 @@ pub struct ServoArgs {
     /// Threaded live mode (one thread per stage) instead of deterministic lock-step.
     #[arg(long)]
     pub live: bool,
+    /// Allocation method: constant (001:(2)-(5)), exact (001:(7)), taylor (001:(10)-(11)),
+    /// ls (001:(12)) or ls-newton. Default: the rig's `[allocation] method` (ls-newton).
+    #[arg(long, value_name = "METHOD")]
+    pub allocation: Option<AllocationMethod>,
     /// Cut the frame source after N frames (fault injection: shows the safe stop).
     #[arg(long, value_name = "N", hide = true)]
     pub cut_after: Option<u64>,
 }
 
-fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+/// Parse `x,y,z` (three finite numbers).
+pub fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
         .split(',')
         .map(|p| p.trim().parse::<f64>().map_err(|e| format!("{p:?}: {e}")))
@@ -81,6 +100,10 @@ pub fn main() -> ExitCode {
         Command::Servo(args) => crate::servo_cmd::run(&args).map(|s| {
             print!("{}", s.report);
             s.exit_ok
+        }),
+        Command::Allocate(args) => crate::allocate_cmd::run(&args).map(|s| {
+            print!("{s}");
+            true
         }),
     };
     match result {

@@ -6,6 +6,7 @@
 //! ([`servo_cmd`]). Algorithms live in the library crates; this crate holds only glue,
 //! threads, files and clocks.
 
+pub mod allocate_cmd;
 pub mod cli;
 pub mod pipeline;
 pub mod record;

@@ -3,7 +3,9 @@
 
 use anyhow::Result;
 use magservo_actuation::guard::GuardOutput;
-use magservo_actuation::{Allocator, CoilGuard, ConstantConstraintAllocator, Fault};
+use magservo_actuation::{
+    optimal_allocator, AllocationMethod, Allocator, CoilGuard, ConstantConstraintAllocator, Fault,
+};
 use magservo_calibration::{zlut_from_zstack, ZLutReport};
 use magservo_core::frames::ActuationFromMeasurement;
 use magservo_core::{CoilCommand, Frame, PositionEstimate};
@@ -34,13 +36,29 @@ impl TrackStage {
     }
 }
 
-/// The control stage: position → force (001:(15)) → currents (001:(2)–(5)) → limits/safe stop.
+/// The current allocator of `method` for the rig's current model (001:(1)).
+pub fn current_allocator(rig: &Rig, method: AllocationMethod) -> Result<Box<dyn Allocator + Send>> {
+    let model = rig.force_model()?;
+    Ok(match method {
+        AllocationMethod::Constant => {
+            let c = rig.actuator.constraints;
+            Box::new(ConstantConstraintAllocator::new(
+                model,
+                Vector3::new(c[0], c[1], c[2]),
+            )?)
+        }
+        m => optimal_allocator(&model.quadratic(), m, &rig.table_config())?,
+    })
+}
+
+/// The control stage: position → force (001:(15)) → currents (the rig's allocation method,
+/// 001 III) → limits/safe stop.
 #[derive(Debug)]
 pub struct ControlStage {
     /// Position servo.
     pub servo: PositionServo,
     /// Current allocation.
-    pub allocator: ConstantConstraintAllocator,
+    pub allocator: Box<dyn Allocator + Send>,
     /// Limits and safe stop.
     pub guard: CoilGuard,
     /// A-to-M rotation.
@@ -167,11 +185,9 @@ pub fn build_stages(
         (start.0, start.1),
         (reference.0, reference.1),
     );
-    let model = rig.force_model()?;
-    let c = rig.actuator.constraints;
     let control = ControlStage {
         servo: PositionServo::new(Vector3::repeat(rig.gain_n_per_m()))?,
-        allocator: ConstantConstraintAllocator::new(model, Vector3::new(c[0], c[1], c[2]))?,
+        allocator: current_allocator(rig, rig.allocation.method)?,
         guard: CoilGuard::new(rig.actuator.max_current_a),
         frames: rig.frames()?,
         target_m: rig.target_m(),

@@ -8,9 +8,13 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use magservo_actuation::current_model::ProbeMagnetics;
-use magservo_actuation::CurrentForceModel;
+use magservo_actuation::flux_control::{
+    b_paper_000, pole_from_bandwidth, FluxLoopDesign, SecondOrderPlant, ZohModel,
+};
+use magservo_actuation::{AllocationMethod, CurrentForceModel, FluxForceModel, TableConfig};
 use magservo_core::frames::ActuationFromMeasurement;
 use magservo_datasets::beads::{BeadOptics, Sensor};
+use magservo_sim::actuator::ActuatorTwinConfig;
 use magservo_sim::HexapoleTwinConfig;
 use magservo_vision::tracker::TrackerConfig;
 use nalgebra::{Matrix3, Matrix6, Vector3};
@@ -37,6 +41,117 @@ pub struct Rig {
     pub tracker: Tracker,
     /// Digital-twin-only settings.
     pub twin: Twin,
+    /// Current/voltage allocation.
+    pub allocation: Allocation,
+    /// The 100 kHz Hall-sensor flux loop (000 III).
+    pub flux: Flux,
+    /// The actuator twin behind the flux loop.
+    pub flux_twin: FluxTwin,
+}
+
+/// `[allocation]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Allocation {
+    /// `constant`, `exact`, `taylor`, `ls` or `ls-newton`. Default `ls-newton`: the
+    /// least-squares model 001:(12) refined by Newton on the exact force equations.
+    pub method: AllocationMethod,
+    /// Direction grid step of the Taylor/LS tables, degrees. Default 10.
+    pub direction_step_deg: f64,
+    /// Half-width of the cube the LS model is fitted over, µm. Default 45 (001 III.C).
+    pub ls_half_range_um: f64,
+    /// Fit positions per axis of that cube. Default 5.
+    pub ls_points_per_axis: usize,
+    /// Finite-difference step of the Taylor model, µm. Default 5.
+    pub taylor_step_um: f64,
+}
+impl Default for Allocation {
+    fn default() -> Self {
+        let t = TableConfig::default();
+        Self {
+            method: AllocationMethod::LsNewton,
+            direction_step_deg: t.direction_step_deg,
+            ls_half_range_um: t.ls_half_range_m * 1e6,
+            ls_points_per_axis: t.ls_points_per_axis,
+            taylor_step_um: t.taylor_step_m * 1e6,
+        }
+    }
+}
+
+/// `[flux]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Flux {
+    /// Flux-loop rate, Hz. Default 100000 (000 III.A).
+    pub rate_hz: f64,
+    /// Bandwidth of the reference error pole λ_c, Hz. Default 3200 (000 III.C: λ_c = 0.8179).
+    pub lambda_c_hz: f64,
+    /// Bandwidth of the estimator poles λ_e, Hz. Default 16000 (000 III.C: λ_e = 0.3659).
+    pub lambda_e_hz: f64,
+    /// Preview steps d of the prefilter 000:(20). Default 0 (000 III.C).
+    pub preview: usize,
+    /// ω² of 000:(7), s⁻². Default 1.4848e7.
+    pub omega_sq_per_s2: f64,
+    /// Damping c of 000:(7), s⁻¹. Default 8187.7.
+    pub damping_per_s: f64,
+    /// Coupling matrix B of 000:(7), 6 rows of 6; empty: 000:(7)'s.
+    pub coupling: Vec<Vec<f64>>,
+    /// Diagonal of the normalised Hall gains D̄_H. Default 000 IV.C's.
+    pub d_bar_h: [f64; 6],
+    /// Force gain g_H, pN/V². Default 4.741 (000 IV.C, 2.25 µm probe).
+    pub g_h_pn_per_v2: f64,
+}
+impl Default for Flux {
+    fn default() -> Self {
+        let p = SecondOrderPlant::PAPER_000;
+        let f = FluxForceModel::paper_000();
+        Self {
+            rate_hz: 100_000.0,
+            lambda_c_hz: 3200.0,
+            lambda_e_hz: 16000.0,
+            preview: 0,
+            omega_sq_per_s2: p.omega_sq_per_s2,
+            damping_per_s: p.damping_per_s,
+            coupling: Vec::new(),
+            d_bar_h: f.d_bar_h,
+            g_h_pn_per_v2: f.g_h_n_per_v2 * 1e12,
+        }
+    }
+}
+
+/// `[flux_twin]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FluxTwin {
+    /// Amplifier gain k_A, A per V of command. Default 0.04 (assumed; see `magservo_sim::actuator`).
+    pub amplifier_gain_a_per_v: f64,
+    /// Error of the twin's true B against the controller's, ± percent per entry (deterministic
+    /// pattern). Default 0.5.
+    pub coupling_error_percent: f64,
+    /// Remanent offsets of the six sensor signals, mV. Default a 15–30 mV pattern (assumed).
+    pub remanence_mv: [f64; 6],
+    /// Prandtl–Ishlinskii play thresholds on each pole's flux signal, mV.
+    pub hysteresis_thresholds_mv: Vec<f64>,
+    /// Play weights (their sum is the loop's share of the flux). Default 0.008, 0.007, 0.005.
+    pub hysteresis_weights: Vec<f64>,
+    /// Hall-sensor noise, mV rms per sample. Default 1.
+    pub hall_noise_mv: f64,
+    /// Surface-to-tip Hall-sensor ratio. Default 0.47 (000 II.C).
+    pub sensor_to_tip: f64,
+}
+impl Default for FluxTwin {
+    fn default() -> Self {
+        let r = ActuatorTwinConfig::realistic(Matrix6::identity(), 0);
+        Self {
+            amplifier_gain_a_per_v: r.amplifier_gain_a_per_v,
+            coupling_error_percent: 0.5,
+            remanence_mv: std::array::from_fn(|i| r.remanence_v[i] * 1e3),
+            hysteresis_thresholds_mv: r.hysteresis_thresholds_v.iter().map(|v| v * 1e3).collect(),
+            hysteresis_weights: r.hysteresis_weights.clone(),
+            hall_noise_mv: r.hall_noise_v * 1e3,
+            sensor_to_tip: r.sensor_to_tip,
+        }
+    }
 }
 
 /// `[probe]`
@@ -378,7 +493,145 @@ impl Rig {
         )?;
         self.k_i()?;
         self.frames()?;
+        let a = &self.allocation;
+        pos("allocation.direction_step_deg", a.direction_step_deg)?;
+        pos("allocation.ls_half_range_um", a.ls_half_range_um)?;
+        pos("allocation.taylor_step_um", a.taylor_step_um)?;
+        check(
+            a.ls_points_per_axis >= 3,
+            "allocation.ls_points_per_axis",
+            a.ls_points_per_axis,
+            "must be >= 3 (a quadratic fit)",
+        )?;
+        let f = &self.flux;
+        pos("flux.rate_hz", f.rate_hz)?;
+        pos("flux.lambda_c_hz", f.lambda_c_hz)?;
+        pos("flux.lambda_e_hz", f.lambda_e_hz)?;
+        pos("flux.g_h_pn_per_v2", f.g_h_pn_per_v2)?;
+        for d in f.d_bar_h {
+            pos("flux.d_bar_h", d)?;
+        }
+        self.flux_design()?;
+        self.coupling()?;
+        let t = &self.flux_twin;
+        pos("flux_twin.amplifier_gain_a_per_v", t.amplifier_gain_a_per_v)?;
+        pos("flux_twin.sensor_to_tip", t.sensor_to_tip)?;
+        check(
+            t.hall_noise_mv.is_finite() && t.hall_noise_mv >= 0.0,
+            "flux_twin.hall_noise_mv",
+            t.hall_noise_mv,
+            "must be >= 0",
+        )?;
+        check(
+            t.hysteresis_thresholds_mv.len() == t.hysteresis_weights.len(),
+            "flux_twin.hysteresis_weights",
+            t.hysteresis_weights.len(),
+            "need one weight per threshold",
+        )?;
         Ok(())
+    }
+
+    /// The allocation tables' parameters.
+    pub fn table_config(&self) -> TableConfig {
+        let a = &self.allocation;
+        TableConfig {
+            direction_step_deg: a.direction_step_deg,
+            ls_half_range_m: a.ls_half_range_um * 1e-6,
+            ls_points_per_axis: a.ls_points_per_axis,
+            taylor_step_m: a.taylor_step_um * 1e-6,
+        }
+    }
+
+    /// The flux loop's design (000:(8), (10)-(11), (17), (20)) at `flux.rate_hz`.
+    pub fn flux_design(&self) -> Result<FluxLoopDesign> {
+        let f = &self.flux;
+        let dt = 1.0 / f.rate_hz;
+        let zoh = ZohModel::exact(
+            SecondOrderPlant {
+                omega_sq_per_s2: f.omega_sq_per_s2,
+                damping_per_s: f.damping_per_s,
+            },
+            dt,
+        )
+        .context("flux.omega_sq_per_s2 / flux.damping_per_s")?;
+        FluxLoopDesign::new(
+            zoh,
+            pole_from_bandwidth(f.lambda_c_hz, dt),
+            pole_from_bandwidth(f.lambda_e_hz, dt),
+            f.preview,
+        )
+        .context("flux.lambda_c_hz / lambda_e_hz / preview")
+    }
+
+    /// The controller's coupling matrix B (V per V of command).
+    pub fn coupling(&self) -> Result<Matrix6<f64>> {
+        let b = &self.flux.coupling;
+        if b.is_empty() {
+            return Ok(b_paper_000());
+        }
+        check(
+            b.len() == 6 && b.iter().all(|r| r.len() == 6),
+            "flux.coupling",
+            format!("{} rows", b.len()),
+            "must be 6 rows of 6 numbers",
+        )?;
+        let m = Matrix6::from_fn(|r, c| b[r][c]);
+        check(
+            m.try_inverse().is_some(),
+            "flux.coupling",
+            "matrix",
+            "must be invertible",
+        )?;
+        Ok(m)
+    }
+
+    /// The flux force model 000:(5).
+    pub fn flux_force_model(&self) -> FluxForceModel {
+        FluxForceModel {
+            pole_distance_m: self.actuator.pole_distance_um * 1e-6,
+            d_bar_h: self.flux.d_bar_h,
+            g_h_n_per_v2: self.flux.g_h_pn_per_v2 * 1e-12,
+        }
+    }
+
+    /// The actuator twin: `ideal` gives the exact discrete model with the controller's B.
+    pub fn flux_twin_config(&self, seed: u64, ideal: bool) -> Result<ActuatorTwinConfig> {
+        let b = self.coupling()?;
+        let design = self.flux_design()?;
+        let plant = SecondOrderPlant {
+            omega_sq_per_s2: self.flux.omega_sq_per_s2,
+            damping_per_s: self.flux.damping_per_s,
+        };
+        let t = &self.flux_twin;
+        let base = ActuatorTwinConfig {
+            dt_s: design.zoh.dt_s,
+            plant,
+            amplifier_gain_a_per_v: t.amplifier_gain_a_per_v,
+            sensor_to_tip: t.sensor_to_tip,
+            ..ActuatorTwinConfig::ideal(b)
+        };
+        if ideal {
+            return Ok(base);
+        }
+        let e = t.coupling_error_percent / 100.0;
+        // A fixed ±e pattern over the entries (deterministic, not tuned).
+        let b_true = b.map_with_location(|r, c, v| {
+            v * (1.0 + e * ((((r * 7 + c * 3) % 5) as f64) - 2.0) / 2.0)
+        });
+        Ok(ActuatorTwinConfig {
+            coupling: b_true,
+            current_limit_a: self.actuator.max_current_a,
+            remanence_v: nalgebra::SVector::<f64, 6>::from_fn(|i, _| t.remanence_mv[i] * 1e-3),
+            hysteresis_thresholds_v: t
+                .hysteresis_thresholds_mv
+                .iter()
+                .map(|v| v * 1e-3)
+                .collect(),
+            hysteresis_weights: t.hysteresis_weights.clone(),
+            hall_noise_v: t.hall_noise_mv * 1e-3,
+            seed,
+            ..base
+        })
     }
 
     /// K_I from the file or the common-yoke default.

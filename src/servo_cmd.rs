@@ -88,6 +88,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let Some(t) = args.target_um {
         rig.servo.target_um = t;
     }
+    if let Some(m) = args.allocation {
+        rig.allocation.method = m;
+    }
     rig.validate()?;
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         bail!("--seconds {} must be > 0", args.seconds);
@@ -128,6 +131,12 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     )?;
     writeln!(head, "probe r = {} um, drag {:.4e} N s/m, K_p = {:.3} pN/um ({:.2} of the Jury bound {:.3} pN/um), delay {} ticks",
         rig.probe.radius_um, gamma, kp * 1e6, kp / bound, bound * 1e6, rig.loop_.delay_ticks)?;
+    writeln!(
+        head,
+        "current allocation: {} (001 III), coil limit {} A",
+        rig.allocation.method.name(),
+        rig.actuator.max_current_a
+    )?;
     writeln!(
         head,
         "z look-up table {:.2}..{:.2} um, {} entries, leave-one-out {:.2} nm rms",

@@ -33,7 +33,7 @@ use crate::inverse_table::InverseTable;
 use crate::{ActuationError, CurrentForceModel, Currents};
 
 /// Maps a desired force at a probe position (both in the actuation frame) to coil currents.
-pub trait Allocator {
+pub trait Allocator: std::fmt::Debug {
     /// Currents (A) that produce `force_a` (N) on a probe at `pos_a` (m). The result is not yet
     /// limited; pass it through [`crate::CoilGuard`].
     fn allocate(

@@ -19,15 +19,25 @@
 //! in a fold inside the cube. A quadratic cannot fit a jump, so each node fits the branch that
 //! is globally optimal at the centre, followed outwards by continuation (Newton on the KKT
 //! equations in small steps), over the positions that branch reaches; seam cells keep every
-//! branch present at their corners (see [`InverseTable::unit_input`]). Measured on the rig's
-//! model over the ±45 µm cube (3000 random positions and directions): the LS model's force
-//! error is about 1–2% typically, above 5% for about 2% of the samples, worst about 16%, where
-//! the optimum switches to a branch the node's fit does not hold; its current norm is within
-//! 15% of the exact minimum. The `ls-newton` default removes the force error.
+//! branch present at their corners (see [`InverseTable::unit_input`]).
+//!
+//! **Measured accuracy** (`magservo allocate --sweep`, the rig's model, ±45 µm cube): at the
+//! table's own directions the fit's force error is 2–3% inside the cube; between directions
+//! the interpolation adds up to about 4% near the seams; where a node's branch folds inside
+//! the cube the error reaches 9–14% (R 20–45 µm) and 15–19% in the cube's corners (R up to
+//! 78 µm). So our LS model does **not** hold 001:Fig.6's "under 5% everywhere": the minimum-norm
+//! allocation of this model switches branch inside the cube, which no quadratic follows. A 5°
+//! direction grid (4× the build time) changes the figures by under 1%. Its current norm is
+//! within 15% of the exact minimum. The `ls-newton` default removes the force error.
+//!
+//! **Position dependence.** Each octant of p̂ has its own ten coefficients per input (the
+//! paper fits one octant; eight fits with the centre planes shared keep the quadratic local), and
+//! falls back to the whole-cube fit where the branch folds inside the octant.
 //!
 //! **Direction dependence.** `D(φ, θ)` is tabulated on a regular grid of the polar angle θ
 //! (from +z_a, `n_theta` nodes including both poles) and the azimuth φ (`n_phi` nodes,
-//! periodic), and interpolated bilinearly in (θ, φ). Because the force is quadratic, `x` and
+//! periodic), and interpolated bicubically (Catmull–Rom) in (θ, φ) where the whole 4×4 stencil is
+//! on one branch, bilinearly otherwise. Because the force is quadratic, `x` and
 //! `−x` give the same force; the table picks the sign continuously over the sphere (each node
 //! is aligned with its already-built neighbour). The table is a pure function of the force
 //! model and of these four numbers, so the rig file stores the numbers (`[allocation]`:
@@ -115,6 +125,32 @@ impl DirectionGrid {
         Vector3::new(th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos())
     }
 
+    /// Cell corner `(t0, q0)` and fractional position `(ft, fq)` of unit direction `r`.
+    #[inline]
+    pub fn locate_frac(&self, r: &Vector3<f64>) -> (usize, usize, f64, f64) {
+        let th = r.z.clamp(-1.0, 1.0).acos();
+        let mut ph = r.y.atan2(r.x);
+        if ph < 0.0 {
+            ph += 2.0 * std::f64::consts::PI;
+        }
+        let t = th / self.d_theta();
+        let q = ph / self.d_phi();
+        let t0 = (t.floor() as usize).min(self.n_theta - 2);
+        let q0 = q.floor() as usize;
+        (t0, q0 % self.n_phi, t - t0 as f64, q - q0 as f64)
+    }
+
+    /// The 4×4 stencil of node indices around cell `(t0, q0)` (θ clamped at the poles, φ
+    /// periodic), row-major in (θ, φ) from `(t0 − 1, q0 − 1)`.
+    pub fn stencil(&self, t0: usize, q0: usize) -> [usize; 16] {
+        std::array::from_fn(|k| {
+            let t =
+                (t0 as isize + (k / 4) as isize - 1).clamp(0, self.n_theta as isize - 1) as usize;
+            let q = (q0 as isize + (k % 4) as isize - 1).rem_euclid(self.n_phi as isize) as usize;
+            t * self.n_phi + q
+        })
+    }
+
     /// The cell (index of its first corner) around unit direction `r`, and its four corner
     /// nodes `(t0,q0), (t0,q1), (t0+1,q0), (t0+1,q1)` with their bilinear weights.
     #[inline]
@@ -169,10 +205,25 @@ pub struct InverseTable {
     /// Seam cells (index `t·n_phi + q` of the cell's first corner): one complete set of corner
     /// coefficients per branch present in the cell.
     seams: std::collections::HashMap<usize, Vec<[NodeCoeffs; 4]>>,
+    /// Per cell: the signs aligning its 4×4 stencil to the cell's first corner when the whole
+    /// stencil is on one branch (bicubic interpolation), None otherwise (bilinear).
+    stencil_signs: Vec<Option<[f64; 16]>>,
+}
+
+/// Catmull–Rom weights for the four samples around fraction `f` ∈ [0, 1].
+#[inline]
+fn catmull_rom(f: f64) -> [f64; 4] {
+    let (f2, f3) = (f * f, f * f * f);
+    [
+        0.5 * (-f3 + 2.0 * f2 - f),
+        0.5 * (3.0 * f3 - 5.0 * f2 + 2.0),
+        0.5 * (-3.0 * f3 + 4.0 * f2 + f),
+        0.5 * (f3 - f2),
+    ]
 }
 
 fn scale_coeffs(c: &NodeCoeffs, s: f64) -> NodeCoeffs {
-    c.map(|row| row.map(|v| v * s))
+    c.map(|oct| oct.map(|row| row.map(|v| v * s)))
 }
 
 /// Exact unit solutions at the centre for every node, signs aligned continuously.
@@ -262,8 +313,19 @@ fn track_or_exact(
     Ok(if s.x.dot(x0) < 0.0 { -s.x } else { s.x })
 }
 
-/// The ten coefficients of each input at one node.
-pub type NodeCoeffs = [[f64; N_COEFF]; N_POLES];
+/// Number of octants with their own coefficients.
+pub const N_OCT: usize = 8;
+
+/// The ten coefficients of each input at one node, per octant of p̂ (index: bit 0 set for
+/// x̂ < 0, bit 1 for ŷ < 0, bit 2 for ẑ < 0). The Taylor model has the same coefficients in all
+/// eight.
+pub type NodeCoeffs = [[[f64; N_COEFF]; N_POLES]; N_OCT];
+
+/// The octant index of p̂ (see [`NodeCoeffs`]).
+#[inline]
+pub fn octant(p: &Vector3<f64>) -> usize {
+    usize::from(p.x < 0.0) | (usize::from(p.y < 0.0) << 1) | (usize::from(p.z < 0.0) << 2)
+}
 
 /// How one node's coefficients are obtained from its direction and centre solution.
 type NodeFit<'a> = dyn Fn(&Vector3<f64>, &Vec6) -> Result<NodeCoeffs, ActuationError> + 'a;
@@ -381,6 +443,29 @@ impl InverseTable {
                 }
             }
         }
+        // Bicubic stencils: every node on the first corner's branch (|cos| > 0.95 between the
+        // centre solutions) and not a seam cell.
+        let mut stencil_signs = Vec::with_capacity((grid.n_theta - 1) * grid.n_phi);
+        for t in 0..grid.n_theta - 1 {
+            for q in 0..grid.n_phi {
+                let cell = t * grid.n_phi + q;
+                if seams.contains_key(&cell) {
+                    stencil_signs.push(None);
+                    continue;
+                }
+                let xr = centre[cell];
+                let nodes = grid.stencil(t, q);
+                let signs: Option<Vec<f64>> = nodes
+                    .iter()
+                    .map(|&n| {
+                        let x = centre[n];
+                        let cos = x.dot(&xr) / (x.norm() * xr.norm());
+                        (cos.abs() > 0.95).then_some(cos.signum())
+                    })
+                    .collect();
+                stencil_signs.push(signs.map(|v| std::array::from_fn(|k| v[k])));
+            }
+        }
         Ok(Self {
             kind,
             grid,
@@ -388,6 +473,7 @@ impl InverseTable {
             points_per_axis,
             coeffs,
             seams,
+            stencil_signs,
         })
     }
 
@@ -409,11 +495,11 @@ impl InverseTable {
                 why: "must be > 0 and well inside the pole tips (< ℓ/2)",
             });
         }
-        if points_per_axis < 3 {
+        if points_per_axis < 5 || points_per_axis.is_multiple_of(2) {
             return Err(ActuationError::BadParameter {
                 name: "ls_points_per_axis",
                 value: points_per_axis as f64,
-                why: "a quadratic needs at least 3 points per axis",
+                why: "must be odd and >= 5 (each octant's quadratic needs 3 points per axis, the centre plane shared)",
             });
         }
         let h = half_range_m / model.pole_distance_m;
@@ -434,27 +520,58 @@ impl InverseTable {
             .collect();
         // The fit uses the positions the node's branch reaches (see `track`); beyond a fold the
         // quadratic extrapolates the branch, and a seam cell's other branch takes over.
-        let fit = |r: &Vector3<f64>, x0: &Vec6| -> Result<NodeCoeffs, ActuationError> {
+        // Which octants each position belongs to (a zero coordinate belongs to both sides).
+        let member = |p: &Vector3<f64>, o: usize| {
+            (0..3).all(|a| {
+                let neg = o >> a & 1 == 1;
+                if neg {
+                    p[a] <= 0.0
+                } else {
+                    p[a] >= 0.0
+                }
+            })
+        };
+        let solve = |xs: &[Option<Vec6>], keep: &dyn Fn(&Vector3<f64>) -> bool| {
             let mut ata = SMatrix::<f64, N_COEFF, N_COEFF>::zeros();
             let mut atb = [SVector::<f64, N_COEFF>::zeros(); N_POLES];
-            for (pos, row) in positions.iter().zip(&rows) {
-                let Some(x) = track(model, pos, r, x0, 4) else {
+            let (mut used, mut wanted) = (0usize, 0usize);
+            for ((pos, row), x) in positions.iter().zip(&rows).zip(xs) {
+                if !keep(pos) {
                     continue;
-                };
+                }
+                wanted += 1;
+                let Some(x) = x else { continue };
+                used += 1;
                 ata += row * row.transpose();
                 for i in 0..N_POLES {
                     atb[i] += row * x[i];
                 }
             }
-            let ata_inv = ata.try_inverse().ok_or(ActuationError::Unsolved {
+            let inv = ata.try_inverse()?;
+            let mut c = [[0.0; N_COEFF]; N_POLES];
+            for i in 0..N_POLES {
+                c[i] = (inv * atb[i]).into();
+            }
+            Some((c, used == wanted))
+        };
+        let fit = |r: &Vector3<f64>, x0: &Vec6| -> Result<NodeCoeffs, ActuationError> {
+            let xs: Vec<Option<Vec6>> = positions
+                .iter()
+                .map(|pos| track(model, pos, r, x0, 4))
+                .collect();
+            let (whole, _) = solve(&xs, &|_| true).ok_or(ActuationError::Unsolved {
                 what: "least-squares fit (the optimal branch ends too close to the centre)",
                 direction: (*r).into(),
             })?;
-            let mut c = [[0.0; N_COEFF]; N_POLES];
-            for i in 0..N_POLES {
-                c[i] = (ata_inv * atb[i]).into();
-            }
-            Ok(c)
+            // Each octant gets its own fit where its branch covers the whole octant; where the
+            // branch folds inside the octant, the whole-cube fit (fewer points per coefficient
+            // would make the octant's fit ill-conditioned).
+            Ok(std::array::from_fn(|o| {
+                match solve(&xs, &|p| member(p, o)) {
+                    Some((c, true)) => c,
+                    _ => whole,
+                }
+            }))
         };
         Self::build(
             model,
@@ -510,7 +627,7 @@ impl InverseTable {
                 }
                 c[i][9] = x0[i];
             }
-            Ok(c)
+            Ok([c; N_OCT])
         };
         Self::build(model, grid, TableKind::Taylor, step_m, 1, &fit)
     }
@@ -520,6 +637,18 @@ impl InverseTable {
         self.seams
             .get(&self.grid.locate(r).0)
             .map_or(0, |s| s.len())
+    }
+
+    /// 0: bicubic cell, 1: bilinear single-branch cell, 2: seam cell (for diagnostics).
+    pub fn cell_kind(&self, r: &Vector3<f64>) -> u8 {
+        let cell = self.grid.locate(r).0;
+        if self.stencil_signs[cell].is_some() {
+            0
+        } else if self.seams.contains_key(&cell) {
+            2
+        } else {
+            1
+        }
     }
 
     /// Number of seam cells (cells whose corners are on different branches).
@@ -540,9 +669,20 @@ impl InverseTable {
     #[inline]
     pub fn unit_input(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> Vec6 {
         let m = monomials(p_hat);
+        let o = octant(p_hat);
         let (cell, nodes) = self.grid.locate(r);
         let eval =
-            |c: &NodeCoeffs| Vec6::from_fn(|i, _| c[i].iter().zip(&m).map(|(a, b)| a * b).sum());
+            |c: &NodeCoeffs| Vec6::from_fn(|i, _| c[o][i].iter().zip(&m).map(|(a, b)| a * b).sum());
+        if let Some(signs) = &self.stencil_signs[cell] {
+            let (t0, q0, ft, fq) = self.grid.locate_frac(r);
+            let (wt, wq) = (catmull_rom(ft), catmull_rom(fq));
+            let nodes16 = self.grid.stencil(t0, q0);
+            let mut acc = Vec6::zeros();
+            for k in 0..16 {
+                acc += eval(&self.coeffs[nodes16[k]]) * (wt[k / 4] * wq[k % 4] * signs[k]);
+            }
+            return acc;
+        }
         match self.seams.get(&cell) {
             None => nodes.iter().fold(Vec6::zeros(), |acc, &(node, w)| {
                 acc + eval(&self.coeffs[node]) * w
@@ -555,9 +695,10 @@ impl InverseTable {
         }
     }
 
-    /// `D_i` of 001:(10)/(12) at node `(t, p)` for input `i`, as the symmetric 4×4 matrix.
-    pub fn d_matrix(&self, t: usize, p: usize, i: usize) -> Matrix4<f64> {
-        let c = &self.coeffs[t * self.grid.n_phi + p][i];
+    /// `D_i` of 001:(10)/(12) at node `(t, p)` in `octant` for input `i`, as the symmetric
+    /// 4×4 matrix.
+    pub fn d_matrix(&self, t: usize, p: usize, octant: usize, i: usize) -> Matrix4<f64> {
+        let c = &self.coeffs[t * self.grid.n_phi + p][octant][i];
         #[rustfmt::skip]
         let d = Matrix4::new(
             c[0], c[3] / 2.0, c[4] / 2.0, c[6] / 2.0,
@@ -568,24 +709,27 @@ impl InverseTable {
         d
     }
 
-    /// The table as CSV: `theta_deg,phi_deg,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1`.
+    /// The table as CSV: `theta_deg,phi_deg,octant,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1`.
     pub fn to_csv(&self) -> String {
-        let mut s =
-            String::from("theta_deg,phi_deg,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1\n");
+        let mut s = String::from(
+            "theta_deg,phi_deg,octant,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1\n",
+        );
         for t in 0..self.grid.n_theta {
             for p in 0..self.grid.n_phi {
                 let (th, ph) = self.grid.angles(t, p);
-                for i in 0..N_POLES {
-                    s.push_str(&format!(
-                        "{:.3},{:.3},{}",
-                        th.to_degrees(),
-                        ph.to_degrees(),
-                        i + 1
-                    ));
-                    for c in &self.coeffs[t * self.grid.n_phi + p][i] {
-                        s.push_str(&format!(",{c:.17e}"));
+                for o in 0..N_OCT {
+                    for i in 0..N_POLES {
+                        s.push_str(&format!(
+                            "{:.3},{:.3},{o},{}",
+                            th.to_degrees(),
+                            ph.to_degrees(),
+                            i + 1
+                        ));
+                        for c in &self.coeffs[t * self.grid.n_phi + p][o][i] {
+                            s.push_str(&format!(",{c:.17e}"));
+                        }
+                        s.push('\n');
                     }
-                    s.push('\n');
                 }
             }
         }

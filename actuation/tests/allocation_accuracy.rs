@@ -42,9 +42,10 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
         let ratio =
             ls_newton.allocate(&f, &p).unwrap().norm() / exact.allocate(&f, &p).unwrap().norm();
         worst_norm_ratio = worst_norm_ratio.max(ratio);
-        // Never below the exact minimum (to rounding): the exact method is the reference.
+        // Never below the exact minimum: ls-newton stops at a relative force residual of 1e-5,
+        // and ‖x‖ ∝ √|F|, so it may undercut the minimum by at most about half that.
         assert!(
-            ratio > 1.0 - 1e-9,
+            ratio > 1.0 - 1e-5,
             "ls-newton beat the exact minimum: {ratio}"
         );
     }

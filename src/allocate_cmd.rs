@@ -1,0 +1,344 @@
+//! `magservo allocate`: one allocation through the forward model, the 001:Fig.6 error sweep,
+//! and the 001:Fig.7 force production volumes.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use magservo_actuation::evaluation::{error_sweep, force_volume};
+use magservo_actuation::{
+    optimal_allocator, saturate_keeping_direction, AllocationMethod, Allocator, QuadraticForceModel,
+};
+use nalgebra::Vector3;
+
+use crate::pipeline::current_allocator;
+use crate::rig::Rig;
+
+/// Which force model the allocation inverts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModelKind {
+    /// Current-based model 001:(1): coil currents, A.
+    Current,
+    /// Flux-based model 000:(5): Hall-sensor voltages, V (voltage allocation 000:(6)).
+    Flux,
+}
+
+/// Coordinates of `--pos-um` and `--force-pn`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Frame {
+    /// The actuation frame A (pole axes; the papers' allocation frame).
+    Actuation,
+    /// The measurement frame M (z along the optical axis).
+    Measurement,
+}
+
+/// Options of `magservo allocate`.
+#[derive(Debug, Clone, Args)]
+pub struct AllocateArgs {
+    /// Rig file (TOML). Default: the built-in hexapole rig.
+    #[arg(long, value_name = "FILE")]
+    pub rig: Option<PathBuf>,
+    /// Probe position, µm.
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true, default_value = "0,0,0")]
+    pub pos_um: [f64; 3],
+    /// Desired force, pN.
+    #[arg(long, value_name = "FX,FY,FZ", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true)]
+    pub force_pn: Option<[f64; 3]>,
+    /// constant, exact, taylor, ls or ls-newton. Default: the rig's (ls-newton).
+    #[arg(long, value_name = "METHOD")]
+    pub method: Option<AllocationMethod>,
+    /// Force model: current (001:(1), currents in A) or flux (000:(5), voltages in V).
+    #[arg(long, value_enum, default_value_t = ModelKind::Current)]
+    pub model: ModelKind,
+    /// Frame of --pos-um and --force-pn.
+    #[arg(long, value_enum, default_value_t = Frame::Actuation)]
+    pub frame: Frame,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Print 001:Fig.6: max percent error against distance from the centre, every method.
+    #[arg(long, conflicts_with_all = ["volume", "force_pn"])]
+    pub sweep: bool,
+    /// Print 001:Fig.7: force production volume at (0,0,0), (20,0,0), (40,0,0) µm, optimal
+    /// (the chosen method) against constant constraints, under the coil limit.
+    #[arg(long, conflicts_with_all = ["sweep", "force_pn"])]
+    pub volume: bool,
+    /// Sweep/volume: grid points per axis of the ±45 µm cube (sweep) / force directions (volume).
+    #[arg(long, value_name = "N")]
+    pub points: Option<usize>,
+    /// Sweep: magnitude of the desired force, pN (matters for the constant-constraint model).
+    #[arg(long, default_value_t = 10.0, value_name = "PN")]
+    pub sweep_force_pn: f64,
+    /// Sweep/volume: also write the table as CSV.
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: Option<PathBuf>,
+}
+
+fn load_rig(path: &Option<PathBuf>) -> Result<Rig> {
+    let rig = match path {
+        Some(p) => Rig::load(p)?,
+        None => Rig::default(),
+    };
+    rig.validate()?;
+    Ok(rig)
+}
+
+type Vec6 = nalgebra::SVector<f64, 6>;
+
+/// The model, its allocator, and the map from its inputs to the static coil currents (A) that
+/// the coil limit applies to: identity for currents; `k_A B⁻¹ v` for Hall voltages (the DC
+/// gain of 000:(7) is B).
+type Inverse = (
+    QuadraticForceModel,
+    Box<dyn Allocator + Send>,
+    Box<dyn Fn(&Vec6) -> Vec6>,
+);
+
+fn allocator_for(rig: &Rig, kind: ModelKind, method: AllocationMethod) -> Result<Inverse> {
+    match kind {
+        ModelKind::Current => Ok((
+            rig.force_model()?.quadratic(),
+            current_allocator(rig, method)?,
+            Box::new(|u: &Vec6| *u),
+        )),
+        ModelKind::Flux => {
+            if method == AllocationMethod::Constant {
+                bail!("--method constant exists only for the current model (001:(2)-(5)); use --model current");
+            }
+            let m = rig.flux_force_model().quadratic()?;
+            let a = optimal_allocator(&m, method, &rig.table_config())?;
+            let b_inv = rig
+                .coupling()?
+                .try_inverse()
+                .context("flux.coupling must be invertible")?;
+            let ka = rig.flux_twin.amplifier_gain_a_per_v;
+            Ok((m, a, Box::new(move |v: &Vec6| b_inv * v * ka)))
+        }
+    }
+}
+
+/// Run `magservo allocate`; returns the text to print.
+pub fn run(args: &AllocateArgs) -> Result<String> {
+    let rig = load_rig(&args.rig)?;
+    let method = args.method.unwrap_or(rig.allocation.method);
+    if args.sweep {
+        return sweep(&rig, args);
+    }
+    if args.volume {
+        return volume(&rig, args, method);
+    }
+    let Some(force_pn) = args.force_pn else {
+        bail!("give --force-pn fx,fy,fz (or --sweep / --volume)");
+    };
+    let frames = rig.frames()?;
+    let to_a = |v: [f64; 3]| {
+        let v = Vector3::new(v[0], v[1], v[2]);
+        match args.frame {
+            Frame::Actuation => v,
+            Frame::Measurement => frames.a_from_m(&v),
+        }
+    };
+    let pos_a = to_a(args.pos_um) * 1e-6;
+    let force_a = to_a(force_pn) * 1e-12;
+    let (model, alloc, to_currents) = allocator_for(&rig, args.model, method)?;
+    let t0 = Instant::now();
+    let raw = alloc.allocate(&force_a, &pos_a).context("allocation")?;
+    let took = t0.elapsed();
+    // Direction-keeping saturation at the coil limit: inputs and currents scale together.
+    let (_, scale) = saturate_keeping_direction(&to_currents(&raw), rig.actuator.max_current_a);
+    let inputs = raw * scale;
+    let currents = to_currents(&inputs);
+    let achieved_a = model.force_a(&pos_a, &inputs);
+    let error_percent = if force_a.norm() > 0.0 {
+        (achieved_a - force_a).norm() / force_a.norm() * 100.0
+    } else {
+        achieved_a.norm() * 1e12 * 100.0
+    };
+    let from_a = |v: Vector3<f64>| match args.frame {
+        Frame::Actuation => v,
+        Frame::Measurement => frames.m_from_a(&v),
+    };
+    let achieved = from_a(achieved_a) * 1e12;
+    let (key, unit) = match args.model {
+        ModelKind::Current => ("currents_a", "A"),
+        ModelKind::Flux => ("voltages_v", "V"),
+    };
+    if args.json {
+        let mut obj = serde_json::json!({
+            "method": method.name(),
+            "model": format!("{:?}", args.model).to_lowercase(),
+            "frame": format!("{:?}", args.frame).to_lowercase(),
+            "pos_um": args.pos_um,
+            "requested_force_pn": force_pn,
+            key: inputs.as_slice(),
+            "force_pn": achieved.as_slice(),
+            "error_percent": error_percent,
+            "saturated": scale < 1.0,
+            "scale": scale,
+            "input_norm": inputs.norm(),
+            "elapsed_us": took.as_secs_f64() * 1e6,
+        });
+        if scale < 1.0 {
+            obj["unlimited_inputs"] = serde_json::json!(raw.as_slice());
+        }
+        if args.model == ModelKind::Flux {
+            obj["coil_currents_a"] = serde_json::json!(currents.as_slice());
+        }
+        return Ok(format!("{obj}\n"));
+    }
+    let mut s = String::new();
+    writeln!(
+        s,
+        "magservo allocate: {} allocation, {} model, {} frame",
+        method.name(),
+        format!("{:?}", args.model).to_lowercase(),
+        format!("{:?}", args.frame).to_lowercase()
+    )?;
+    writeln!(
+        s,
+        "position  {:>9.3} {:>9.3} {:>9.3} um",
+        args.pos_um[0], args.pos_um[1], args.pos_um[2]
+    )?;
+    writeln!(
+        s,
+        "requested {:>9.4} {:>9.4} {:>9.4} pN",
+        force_pn[0], force_pn[1], force_pn[2]
+    )?;
+    writeln!(
+        s,
+        "achieved  {:>9.4} {:>9.4} {:>9.4} pN  (forward model)",
+        achieved[0], achieved[1], achieved[2]
+    )?;
+    writeln!(s, "error     {error_percent:.6} %")?;
+    write!(s, "{key:<9}")?;
+    for v in inputs.iter() {
+        write!(s, " {v:>9.5}")?;
+    }
+    writeln!(s, " {unit}   (norm {:.5} {unit})", inputs.norm())?;
+    if args.model == ModelKind::Flux {
+        write!(s, "{:<9}", "currents")?;
+        for v in currents.iter() {
+            write!(s, " {v:>9.5}")?;
+        }
+        writeln!(s, " A   (static, k_A B^-1 v)")?;
+    }
+    if scale < 1.0 {
+        writeln!(s, "saturated: the request needs {:.3} A in one coil; all inputs scaled by {scale:.4}, force by {:.4} (direction kept)", to_currents(&raw).amax(), scale * scale)?;
+    }
+    writeln!(s, "allocation took {:.2} us", took.as_secs_f64() * 1e6)?;
+    Ok(s)
+}
+
+fn sweep(rig: &Rig, args: &AllocateArgs) -> Result<String> {
+    let model = rig.force_model()?.quadratic();
+    let methods = AllocationMethod::ALL;
+    let allocs: Vec<Box<dyn Allocator + Send>> = methods
+        .iter()
+        .map(|&m| current_allocator(rig, m))
+        .collect::<Result<_>>()?;
+    let refs: Vec<&dyn Allocator> = allocs
+        .iter()
+        .map(|a| a.as_ref() as &dyn Allocator)
+        .collect();
+    let n = args.points.unwrap_or(7);
+    let half = rig.allocation.ls_half_range_um * 1e-6;
+    let rows = error_sweep(
+        &model,
+        &refs,
+        half,
+        n,
+        100,
+        args.sweep_force_pn * 1e-12,
+        5e-6,
+    )?;
+    let mut s = String::new();
+    writeln!(
+        s,
+        "001:Fig.6 - max percent error |F_real - F_d|/|F_d| x 100 against R = |p|"
+    )?;
+    writeln!(
+        s,
+        "{n}^3 positions in the +-{:.0} um cube (frame A) x 100 directions, |F_d| = {} pN",
+        half * 1e6,
+        args.sweep_force_pn
+    )?;
+    write!(s, "{:>12} {:>8}", "R [um]", "samples")?;
+    for m in methods {
+        write!(s, " {:>12}", m.name())?;
+    }
+    writeln!(s)?;
+    let mut csv = String::from("r_min_um,r_max_um,samples");
+    for m in methods {
+        write!(csv, ",{}_max_error_percent", m.name())?;
+    }
+    csv.push('\n');
+    for r in &rows {
+        write!(s, "{:>5.0} - {:<4.0} {:>8}", r.r_um.0, r.r_um.1, r.samples)?;
+        write!(csv, "{},{},{}", r.r_um.0, r.r_um.1, r.samples)?;
+        for e in &r.max_error_percent {
+            write!(s, " {e:>12.4}")?;
+            write!(csv, ",{e}")?;
+        }
+        writeln!(s)?;
+        csv.push('\n');
+    }
+    if let Some(p) = &args.out {
+        std::fs::write(p, csv).with_context(|| format!("writing {}", p.display()))?;
+        writeln!(s, "wrote {}", p.display())?;
+    }
+    Ok(s)
+}
+
+fn volume(rig: &Rig, args: &AllocateArgs, method: AllocationMethod) -> Result<String> {
+    if method == AllocationMethod::Constant {
+        bail!("--volume compares an optimal method with constant constraints; choose --method exact, taylor, ls or ls-newton");
+    }
+    let opt = current_allocator(rig, method)?;
+    let constant = current_allocator(rig, AllocationMethod::Constant)?;
+    let limit = rig.actuator.max_current_a;
+    let n = args.points.unwrap_or(200);
+    let mut s = String::new();
+    writeln!(
+        s,
+        "001:Fig.7 - force production volume under the {limit} A coil limit ({n} directions)"
+    )?;
+    writeln!(
+        s,
+        "{:>16} {:>10} {:>14} {:>9} {:>9} {:>9} {:>8}",
+        "position [um]", "method", "volume [pN^3]", "min [pN]", "mean [pN]", "max [pN]", "ratio"
+    )?;
+    let mut csv = String::from("x_um,y_um,z_um,method,volume_pn3,min_pn,mean_pn,max_pn\n");
+    for x in [0.0, 20.0, 40.0] {
+        let p = Vector3::new(x * 1e-6, 0.0, 0.0);
+        let vo = force_volume(opt.as_ref(), &p, limit, n, 1e-9)?;
+        let vc = force_volume(constant.as_ref(), &p, limit, n, 1e-9)?;
+        for (name, v, ratio) in [
+            (method.name(), &vo, vo.volume_pn3 / vc.volume_pn3),
+            ("constant", &vc, 1.0),
+        ] {
+            writeln!(
+                s,
+                "{:>16} {:>10} {:>14.1} {:>9.2} {:>9.2} {:>9.2} {:>8.2}",
+                format!("({x:.0},0,0)"),
+                name,
+                v.volume_pn3,
+                v.min_pn,
+                v.mean_pn,
+                v.max_pn,
+                ratio
+            )?;
+            writeln!(
+                csv,
+                "{x},0,0,{name},{},{},{},{}",
+                v.volume_pn3, v.min_pn, v.mean_pn, v.max_pn
+            )?;
+        }
+    }
+    if let Some(p) = &args.out {
+        std::fs::write(p, csv).with_context(|| format!("writing {}", p.display()))?;
+        writeln!(s, "wrote {}", p.display())?;
+    }
+    Ok(s)
+}
