@@ -17,6 +17,7 @@ fn args(seconds: f64, seed: u64) -> ServoArgs {
         record_frame_every: 16,
         rerun: None,
         live: false,
+        allocation: None,
         cut_after: None,
     }
 }
