@@ -40,6 +40,26 @@ enum Command {
     ///
     /// Example: magservo allocate --pos-um 20,0,0 --force-pn 0,0,5 --json
     Allocate(crate::allocate_cmd::AllocateArgs),
+    /// Frequency response of the 100 kHz six-channel flux control (000 III.C, Fig.6).
+    ///
+    /// Drives one pole's desired Hall voltage with a sine at log-spaced frequencies through the
+    /// prefilter 000:(20), the ringing-pole-free feedback 000:(10)-(11) and the disturbance
+    /// estimator 000:(15)-(18) on the actuator twin (coupling B, remanence, hysteresis, 3 A
+    /// limit, Hall noise), and prints magnitude and phase of the driven pole beside the design's
+    /// response e^{j(d-2)θ}(1+2b cos θ+b²)/(1+b)², and the largest coupling into the other five.
+    ///
+    /// Example: magservo flux-response --pole 5 --amplitude-v 2 --f-min-hz 100 --f-max-hz 4000 --points 12 --out fig6.csv
+    FluxResponse(crate::flux_cmd::FluxResponseArgs),
+    /// Frequency response of 3-axis force generation: voltage allocation 000:(6) + flux
+    /// control (000 III.D, Fig.7).
+    ///
+    /// Example: magservo force-response --axis x --amplitude-pn 5 --out fig7.csv
+    ForceResponse(crate::flux_cmd::ForceResponseArgs),
+    /// Bias and hysteresis of current-based flux generation versus closed-loop flux control
+    /// under a sinusoidal force request (000 III.B, Fig.5 and Fig.8).
+    ///
+    /// Example: magservo flux-hysteresis --amplitude-pn 5 --freq-hz 50 --out fig5.csv
+    FluxHysteresis(crate::flux_cmd::FluxHysteresisArgs),
 }
 
 /// Options of `magservo servo`.
@@ -102,6 +122,18 @@ pub fn main() -> ExitCode {
             s.exit_ok
         }),
         Command::Allocate(args) => crate::allocate_cmd::run(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::FluxResponse(args) => crate::flux_cmd::run_flux_response(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::ForceResponse(args) => crate::flux_cmd::run_force_response(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::FluxHysteresis(args) => crate::flux_cmd::run_flux_hysteresis(&args).map(|s| {
             print!("{s}");
             true
         }),

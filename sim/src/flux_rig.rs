@@ -193,6 +193,8 @@ pub struct ForceSetup<'a> {
     pub direction_a: Vector3<f64>,
     /// Samples between allocations (1: allocate every 100 kHz sample; 62 ≈ the 1.6 kHz tick).
     pub allocation_every: usize,
+    /// Rotation from frame A to the frame the force components are reported in.
+    pub to_report: nalgebra::Matrix3<f64>,
 }
 
 impl std::fmt::Debug for ForceSetup<'_> {
@@ -241,7 +243,7 @@ fn run_force(
         }
         let (vm, _) = rig.step(&held);
         if k >= SETTLE_SAMPLES {
-            let fm = setup.model.force_a(&setup.pos_a, &vm);
+            let fm = setup.to_report * setup.model.force_a(&setup.pos_a, &vm);
             for a in 0..3 {
                 forces[a].push(fm[a]);
             }
@@ -345,7 +347,8 @@ pub struct HysteresisRun {
     pub f_d: Vec<f64>,
     /// Force from the Hall readings, N (frame A).
     pub f_m: Vec<Vector3<f64>>,
-    /// Per-channel bias and loop width over the last `cycles` cycles.
+    /// Per-channel bias and loop width over the last `cycles` cycles, from the last sample of
+    /// each allocation hold.
     pub channels: [ChannelHysteresis; 6],
     /// Mean of the force error along the desired direction, N.
     pub force_bias_n: f64,
@@ -420,9 +423,13 @@ pub fn hysteresis_run(
         };
         let fm = setup.model.force_a(&setup.pos_a, &vm);
         if k >= per {
-            for i in 0..6 {
-                vd_win[i].push(held[i]);
-                vm_win[i].push(vm[i]);
+            // Loop metrics from the last sample of each allocation hold (the flux loop has
+            // settled onto the held v_d there; open loop, what is left is the plant's lag).
+            if (k + 1) % every == 0 {
+                for i in 0..6 {
+                    vd_win[i].push(held[i]);
+                    vm_win[i].push(vm[i]);
+                }
             }
             let e = fm - setup.direction_a * fd(k);
             bias_sum += e.dot(&setup.direction_a);
