@@ -6,7 +6,7 @@
 //! | `exact` | 001:(6)–(7) exact minimum norm (the reference) | [`ExactAllocator`] |
 //! | `taylor` | 001:(10)–(11) | [`TableAllocator`] over a Taylor [`InverseTable`] |
 //! | `ls` | 001:(12), 000:(3)–(4), (6) | [`TableAllocator`] over a least-squares table |
-//! | `ls-newton` (default) | 001:(12) refined by Newton on the exact force constraints | [`TableAllocator`] with `newton_steps = 3` |
+//! | `ls-newton` (default) | 001:(12) refined by Newton on the exact force constraints | [`TableAllocator`] with `newton_steps = 4` |
 //!
 //! The optimal allocators work on any [`QuadraticForceModel`]: with the current model they
 //! return currents (A, 001), with the flux model 000:(5) Hall voltages `v_d` (V, 000:(6)). All
@@ -15,13 +15,14 @@
 //!
 //! **`ls-newton`.** The LS seed `x₀` is refined by minimum-norm Newton steps on the three
 //! exact force equations, `x ← x + Jᵀ(JJᵀ)⁻¹(r − F̂(x))`, `J = ∂F̂/∂x` (analytic), until the
-//! relative force residual is below 1e-5 (at most three steps; convergence is quadratic, so a
-//! 2% seed needs two or three). A seed that needs an implausibly large step (it sits on a
-//! branch that does not hold at this position, see [`crate::inverse_table`]) or does not
-//! converge goes to the exact solver seeded with it: measured, about 1% of random requests in
-//! the ±45 µm cube, which then take the exact solver's time instead of well under 1 µs. The
-//! force error is thus below 0.001% everywhere; the current norm stays within the LS model's
-//! 15% of the minimum.
+//! relative force residual is below 1e-5 (at most four steps; convergence is quadratic, so a
+//! 2% seed needs two or three). A seed that needs an implausibly large step (over 60% of ‖x‖:
+//! it sits on a branch that does not hold at this position, see [`crate::inverse_table`]) or
+//! does not converge goes to the exact solver seeded with it. Measured over 2000 random
+//! requests in the ±45 µm cube: 0.2% fall back (1.3% with three steps and a 30% guard; a looser
+//! guard lets Newton wander to solutions up to 1.7× the minimum norm), and those take the exact
+//! solver's time instead of well under 1 µs. The force error is below 0.001% everywhere; the
+//! current norm stays within 16% of the minimum.
 
 use std::sync::Arc;
 
@@ -213,7 +214,7 @@ pub fn optimal_allocator(
         AllocationMethod::LsNewton => Box::new(TableAllocator::new(
             model.clone(),
             table_for(model, cfg, TableKind::LeastSquares)?,
-            3,
+            4,
         )),
     })
 }
@@ -382,7 +383,7 @@ pub fn refine(
             return Some(x);
         }
         let dx = j.transpose() * ((j * j.transpose()).try_inverse()? * res);
-        if dx.norm() > 0.3 * x.norm() {
+        if dx.norm() > 0.6 * x.norm() {
             return None;
         }
         x += dx;

@@ -24,8 +24,9 @@
 //! **Method.** (1) From a seed (the caller's, e.g. the least-squares model), Newton on the nine
 //! KKT equations; if the point is certified, done. (2) Otherwise solve the dual: maximise
 //! `−λᵀ r + μ log det M(λ)` by damped Newton in the three λ while μ → 0 (a log-barrier path of
-//! the semidefinite dual), then (3) KKT Newton from twelve seeds `cos α v₁ + sin α v₂` spanning
-//! the dual's null plane, and keep the KKT point of least norm. Tests compare the result with
+//! the semidefinite dual; self-concordance makes the damped step safe without a line search),
+//! then (3) KKT Newton from six seeds `cos α v₁ + sin α v₂` spanning the dual's null plane, and
+//! keep the KKT point of least norm. Tests compare the result with
 //! the best of hundreds of random multi-starts per case (none is ever better) and with the dual
 //! lower bound ([`ExactSolution::dual_bound`]).
 
@@ -138,48 +139,38 @@ fn certify(n: &[Matrix6<f64>; 3], x: Vec6, l: Vector3<f64>, res: f64) -> ExactSo
 /// The semidefinite dual by a log-barrier path: returns λ near the dual optimum (a lower
 /// bound `−λᵀr` on the optimum, since `M(λ) ≻ 0` along the path).
 pub fn dual_barrier(n: &[Matrix6<f64>; 3], r: &Vector3<f64>) -> Option<Vector3<f64>> {
+    // Maximise −rᵀλ/μ + log det M(λ), a self-concordant function of λ: the damped Newton step
+    // t = 1/(1 + δ) (δ the Newton decrement) stays inside M ≻ 0 and increases it, so no line
+    // search is needed; full steps once δ < 1/4 (quadratic convergence).
     let mut l = Vector3::zeros();
-    let mut mu = 1.0;
-    let obj = |l: &Vector3<f64>, mu: f64| -> Option<f64> {
-        let c = Cholesky::new(m_of(n, l))?;
-        let logdet: f64 = c.l().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
-        Some(-r.dot(l) + mu * logdet)
-    };
-    while mu > 1e-11 {
-        for _ in 0..60 {
+    let mut mu = 0.1;
+    while mu > 1e-9 {
+        for _ in 0..50 {
             let c = Cholesky::new(m_of(n, &l))?;
             let minv = c.inverse();
             let p = [minv * n[0], minv * n[1], minv * n[2]];
-            let g = Vector3::from_fn(|k, _| -r[k] + mu * p[k].trace());
-            let h = Matrix3::from_fn(|a, b| -mu * (p[a] * p[b]).trace());
-            let step = (-h).try_inverse()? * g;
-            let decrement = g.dot(&step);
-            if decrement < 1e-13 * (1.0 + r.dot(&l).abs()) {
+            let g = Vector3::from_fn(|k, _| -r[k] / mu + p[k].trace());
+            let h = Matrix3::from_fn(|a, b| p[a].component_mul(&p[b].transpose()).sum());
+            let step = h.try_inverse()? * g;
+            let delta2 = g.dot(&step);
+            if delta2 < 1e-8 {
                 break;
             }
-            let f0 = obj(&l, mu)?;
-            let mut t = 1.0;
-            let accepted = loop {
-                let cand = l + step * t;
-                if let Some(f1) = obj(&cand, mu) {
-                    if f1 >= f0 + 0.25 * t * decrement {
-                        l = cand;
-                        break true;
-                    }
-                }
-                t *= 0.5;
-                if t < 1e-12 {
-                    break false;
-                }
+            let delta = delta2.sqrt();
+            let t = if delta > 0.25 {
+                1.0 / (1.0 + delta)
+            } else {
+                1.0
             };
-            if !accepted {
-                break;
-            }
+            l += step * t;
         }
-        mu *= 0.05;
+        mu *= 0.02;
     }
     Some(l)
 }
+
+/// Number of seeds spread over the dual's null plane (half a turn: ±x are the same seed).
+const DUAL_SEEDS: usize = 6;
 
 /// Seeds from the dual: at the dual optimum the SDP relaxation's solution lives in the (near)
 /// null space of `M(λ)`, of dimension one (tight: the global x itself) or two (a duality gap:
@@ -191,9 +182,9 @@ fn dual_seeds(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Vec<Vec6> {
     idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
     let v1: Vec6 = eig.eigenvectors.column(idx[0]).into();
     let v2: Vec6 = eig.eigenvectors.column(idx[1]).into();
-    (0..12)
+    (0..DUAL_SEEDS)
         .map(|k| {
-            let a = k as f64 * std::f64::consts::PI / 12.0;
+            let a = k as f64 * std::f64::consts::PI / DUAL_SEEDS as f64;
             v1 * a.cos() + v2 * a.sin()
         })
         .collect()
