@@ -96,6 +96,10 @@ pub struct ServoArgs {
     /// ls (001:(12)) or ls-newton. Default: the rig's `[allocation] method` (ls-newton).
     #[arg(long, value_name = "METHOD")]
     pub allocation: Option<AllocationMethod>,
+    /// Coil drive: current (coil currents, 001) or flux (desired Hall voltages through voltage
+    /// allocation 000:(6) and the 100 kHz flux loop, 000). Default: the rig's (current).
+    #[arg(long, value_enum, value_name = "DRIVE")]
+    pub drive: Option<crate::rig::Drive>,
     /// Cut the frame source after N frames (fault injection: shows the safe stop).
     #[arg(long, value_name = "N", hide = true)]
     pub cut_after: Option<u64>,

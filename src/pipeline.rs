@@ -4,7 +4,8 @@
 use anyhow::Result;
 use magservo_actuation::guard::GuardOutput;
 use magservo_actuation::{
-    optimal_allocator, AllocationMethod, Allocator, CoilGuard, ConstantConstraintAllocator, Fault,
+    optimal_allocator, saturate_keeping_direction, AllocationMethod, Allocator, CoilGuard,
+    ConstantConstraintAllocator, Fault,
 };
 use magservo_calibration::{zlut_from_zstack, ZLutReport};
 use magservo_core::frames::ActuationFromMeasurement;
@@ -15,7 +16,7 @@ use magservo_vision::drift::DriftCompensator;
 use magservo_vision::tracker::{DualBeadTracker, TrackOutput};
 use nalgebra::Vector3;
 
-use crate::rig::Rig;
+use crate::rig::{Drive, Rig};
 
 /// The vision stage: frame → drift-compensated position.
 #[derive(Debug)]
@@ -33,6 +34,26 @@ impl TrackStage {
                 tick: frame.index,
                 reason: e.to_string(),
             })
+    }
+}
+
+/// The allocator the servo uses: currents (001:(1)) in current drive, desired Hall voltages
+/// (000:(5)-(6)) in flux drive.
+pub fn drive_allocator(rig: &Rig) -> Result<Box<dyn Allocator + Send>> {
+    match rig.actuator.drive {
+        Drive::Current => current_allocator(rig, rig.allocation.method),
+        Drive::Flux => {
+            if rig.allocation.method == AllocationMethod::Constant {
+                anyhow::bail!(
+                    "allocation.method = constant exists only for actuator.drive = current"
+                );
+            }
+            Ok(optimal_allocator(
+                &rig.flux_force_model().quadratic()?,
+                rig.allocation.method,
+                &rig.table_config(),
+            )?)
+        }
     }
 }
 
@@ -61,6 +82,9 @@ pub struct ControlStage {
     pub allocator: Box<dyn Allocator + Send>,
     /// Limits and safe stop.
     pub guard: CoilGuard,
+    /// Flux drive: the map from desired Hall voltages to the static coil currents (k_A B⁻¹)
+    /// and the coil limit, A; the request is scaled (direction kept) to stay within it.
+    pub static_currents: Option<(nalgebra::Matrix6<f64>, f64)>,
     /// A-to-M rotation.
     pub frames: ActuationFromMeasurement,
     /// Target, m (frame M).
@@ -94,12 +118,17 @@ impl ControlStage {
             force_m = Some(f);
             let force_a = self.frames.a_from_m(&f);
             let pos_a = self.frames.a_from_m(&p.pos_m);
-            self.allocator
+            let u = self
+                .allocator
                 .allocate(&force_a, &pos_a)
                 .map_err(|e| Fault::Allocation {
                     tick,
                     reason: e.to_string(),
-                })
+                })?;
+            Ok(match &self.static_currents {
+                Some((map, limit)) => u * saturate_keeping_direction(&(map * u), *limit).1,
+                None => u,
+            })
         });
         ControlOutput {
             force_m,
@@ -187,8 +216,21 @@ pub fn build_stages(
     );
     let control = ControlStage {
         servo: PositionServo::new(Vector3::repeat(rig.gain_n_per_m()))?,
-        allocator: current_allocator(rig, rig.allocation.method)?,
-        guard: CoilGuard::new(rig.actuator.max_current_a),
+        allocator: drive_allocator(rig)?,
+        guard: match rig.actuator.drive {
+            Drive::Current => CoilGuard::new(rig.actuator.max_current_a),
+            Drive::Flux => CoilGuard::new(rig.actuator.hall_limit_v),
+        },
+        static_currents: match rig.actuator.drive {
+            Drive::Current => None,
+            Drive::Flux => Some((
+                rig.coupling()?
+                    .try_inverse()
+                    .ok_or_else(|| anyhow::anyhow!("flux.coupling is singular"))?
+                    * rig.flux_twin.amplifier_gain_a_per_v,
+                rig.actuator.max_current_a,
+            )),
+        },
         frames: rig.frames()?,
         target_m: rig.target_m(),
         ramp: SetpointRamp::new(

@@ -15,6 +15,7 @@ use magservo_actuation::{AllocationMethod, CurrentForceModel, FluxForceModel, Ta
 use magservo_core::frames::ActuationFromMeasurement;
 use magservo_datasets::beads::{BeadOptics, Sensor};
 use magservo_sim::actuator::ActuatorTwinConfig;
+use magservo_sim::hexapole::FluxDrive;
 use magservo_sim::HexapoleTwinConfig;
 use magservo_vision::tracker::TrackerConfig;
 use nalgebra::{Matrix3, Matrix6, Vector3};
@@ -210,6 +211,22 @@ pub struct Actuator {
     /// Rotation mapping actuation-frame to measurement-frame coordinates, 3 rows of 3;
     /// empty: the default of `magservo_core::frames`.
     pub m_from_a: Vec<Vec<f64>>,
+    /// `current`: the servo sets coil currents through the current model 001:(1) (001's rig);
+    /// `flux`: it sets desired Hall voltages through voltage allocation 000:(6) and the 100 kHz
+    /// flux loop drives the coils (000's rig). Default `current`.
+    pub drive: Drive,
+    /// Largest desired Hall voltage accepted in flux drive, V. Default 10 (sensor range, assumed).
+    pub hall_limit_v: f64,
+}
+
+/// How the servo drives the coils.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Drive {
+    /// Coil currents (001).
+    Current,
+    /// Desired Hall voltages through the flux loop (000).
+    Flux,
 }
 impl Default for Actuator {
     fn default() -> Self {
@@ -220,6 +237,8 @@ impl Default for Actuator {
             k_i: Vec::new(),
             constraints: [0.1, 0.1, -0.1],
             m_from_a: Vec::new(),
+            drive: Drive::Current,
+            hall_limit_v: 10.0,
         }
     }
 }
@@ -442,6 +461,7 @@ impl Rig {
         pos("medium.temperature_k", self.medium.temperature_k)?;
         pos("actuator.pole_distance_um", self.actuator.pole_distance_um)?;
         pos("actuator.max_current_a", self.actuator.max_current_a)?;
+        pos("actuator.hall_limit_v", self.actuator.hall_limit_v)?;
         pos(
             "actuator.centre_field_per_amp_t",
             self.actuator.centre_field_per_amp_t,
@@ -785,6 +805,16 @@ impl Rig {
             vibration_amplitude_m: um(t.vibration_nm) * 1e-3,
             vibration_hz: t.vibration_hz,
             seed,
+            flux_drive: match self.actuator.drive {
+                Drive::Current => None,
+                Drive::Flux => Some(FluxDrive {
+                    design: self.flux_design()?,
+                    b_model: self.coupling()?,
+                    twin: self.flux_twin_config(seed ^ 0x5EED_F1A5, false)?,
+                    model: self.flux_force_model().quadratic()?,
+                    v_limit: self.actuator.hall_limit_v,
+                }),
+            },
         })
     }
 

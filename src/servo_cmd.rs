@@ -91,6 +91,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let Some(m) = args.allocation {
         rig.allocation.method = m;
     }
+    if let Some(d) = args.drive {
+        rig.actuator.drive = d;
+    }
     rig.validate()?;
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         bail!("--seconds {} must be > 0", args.seconds);
@@ -131,12 +134,27 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     )?;
     writeln!(head, "probe r = {} um, drag {:.4e} N s/m, K_p = {:.3} pN/um ({:.2} of the Jury bound {:.3} pN/um), delay {} ticks",
         rig.probe.radius_um, gamma, kp * 1e6, kp / bound, bound * 1e6, rig.loop_.delay_ticks)?;
-    writeln!(
-        head,
-        "current allocation: {} (001 III), coil limit {} A",
-        rig.allocation.method.name(),
-        rig.actuator.max_current_a
-    )?;
+    match rig.actuator.drive {
+        crate::rig::Drive::Current => writeln!(
+            head,
+            "current drive: {} current allocation (001 III), coil limit {} A",
+            rig.allocation.method.name(),
+            rig.actuator.max_current_a
+        )?,
+        crate::rig::Drive::Flux => {
+            let d = rig.flux_design()?;
+            writeln!(
+                head,
+                "flux drive: {} voltage allocation 000:(6), {:.0} Hz flux loop (lambda_c {:.4}, lambda_e {:.4}, d = {}), coil limit {} A",
+                rig.allocation.method.name(),
+                1.0 / d.zoh.dt_s,
+                d.lambda_c,
+                d.lambda_e,
+                d.preview,
+                rig.actuator.max_current_a
+            )?
+        }
+    }
     writeln!(
         head,
         "z look-up table {:.2}..{:.2} um, {} entries, leave-one-out {:.2} nm rms",

@@ -18,6 +18,7 @@ fn args(seconds: f64, seed: u64) -> ServoArgs {
         rerun: None,
         live: false,
         allocation: None,
+        drive: None,
         cut_after: None,
     }
 }
@@ -56,6 +57,28 @@ fn servo_holds_the_bead_with_the_predicted_brownian_motion() {
         assert!(s.tracker_error.std()[k] < 0.3 * sd[k], "{}", s.report);
     }
     assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
+}
+
+#[test]
+fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
+    // 000's rig: voltage allocation 000:(6) and the flux loop (with B error, remanence,
+    // hysteresis and Hall noise in the actuator twin) inside every servo tick. The loop is
+    // fast and accurate enough that the Brownian statistics are those of the current drive.
+    let mut a = args(1.0, 5);
+    a.drive = Some(magservo::rig::Drive::Flux);
+    let s = run(&a).unwrap();
+    assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+    assert!(s.report.contains("flux drive"), "{}", s.report);
+    let (m, sd) = (s.error.mean(), s.error.std());
+    for k in 0..3 {
+        // ~1300 samples: the std is known to ~5%; 20% as for the current drive.
+        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
+        assert!(
+            (sd[k] / s.theory_std_m - 1.0).abs() < 0.2,
+            "axis {k}\n{}",
+            s.report
+        );
+    }
 }
 
 #[test]

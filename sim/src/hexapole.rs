@@ -19,7 +19,11 @@
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 
-use magservo_actuation::{CurrentForceModel, Currents, N_POLES};
+use magservo_actuation::flux_control::FluxLoopDesign;
+use magservo_actuation::{CurrentForceModel, Currents, QuadraticForceModel, N_POLES};
+
+use crate::actuator::ActuatorTwinConfig;
+use crate::flux_rig::FluxRig;
 use magservo_core::constants::BOLTZMANN_J_PER_K;
 use magservo_core::frames::ActuationFromMeasurement;
 use magservo_core::{CoilCommand, CoilDriver, DriverError, Frame, FrameSource, SourceError};
@@ -71,6 +75,25 @@ pub struct HexapoleTwinConfig {
     pub vibration_hz: f64,
     /// Seed of the thermal force and the image noise.
     pub seed: u64,
+    /// Drive the coils through the 100 kHz Hall-sensor flux loop (000 III) instead of setting
+    /// their currents: coil commands are then desired Hall voltages v_d (V).
+    pub flux_drive: Option<FluxDrive>,
+}
+
+/// The flux-controlled actuator inside the servo tick: controller, actuator twin, and the flux
+/// force model 000:(5) that turns the true Hall voltages into the force on the probe.
+#[derive(Debug, Clone)]
+pub struct FluxDrive {
+    /// The loop's design (000:(8), (10)–(11), (17), (20)).
+    pub design: FluxLoopDesign,
+    /// The controller's coupling model B.
+    pub b_model: nalgebra::Matrix6<f64>,
+    /// The actuator twin.
+    pub twin: ActuatorTwinConfig,
+    /// The flux force model 000:(5) (inputs: Hall voltages).
+    pub model: QuadraticForceModel,
+    /// Largest accepted |v_d|, V (the Hall sensors' range).
+    pub v_limit: f64,
 }
 
 /// Ground truth of one tick.
@@ -108,6 +131,21 @@ pub struct HexapoleTwin {
     stopped_at_tick: Option<u64>,
     commands_applied: u64,
     last_command_tick: Option<u64>,
+    flux: Option<FluxState>,
+}
+
+/// The running flux drive.
+#[derive(Debug)]
+struct FluxState {
+    rig: FluxRig,
+    model: QuadraticForceModel,
+    v_limit: f64,
+    /// Desired Hall voltages held over the tick, V.
+    v_d: Currents,
+    /// Amplifiers off (safe stop): the command is 0 V and the controller is bypassed.
+    off: bool,
+    /// Flux samples per servo tick.
+    per_tick: usize,
 }
 
 impl HexapoleTwin {
@@ -140,6 +178,27 @@ impl HexapoleTwin {
         // configuration changes.
         let physics_rng = seeded_rng(cfg.seed);
         let image_rng = seeded_rng(cfg.seed ^ 0x9E37_79B9_7F4A_7C15);
+        let flux = match &cfg.flux_drive {
+            None => None,
+            Some(fd) => {
+                let per_tick = (cfg.dt_s / fd.design.zoh.dt_s).round() as usize;
+                if per_tick < cfg.substeps {
+                    return Err(SimError::BadParameter {
+                        name: "flux rate",
+                        value: 1.0 / fd.design.zoh.dt_s,
+                        why: "the flux loop must run at least `substeps` samples per servo tick",
+                    });
+                }
+                Some(FluxState {
+                    rig: FluxRig::new(fd.design, &fd.b_model, fd.twin.clone())?,
+                    model: fd.model.clone(),
+                    v_limit: fd.v_limit,
+                    v_d: Currents::zeros(),
+                    off: false,
+                    per_tick,
+                })
+            }
+        };
         Ok(Self {
             pos_m: cfg.start_pos_m,
             gamma,
@@ -155,6 +214,7 @@ impl HexapoleTwin {
             stopped_at_tick: None,
             commands_applied: 0,
             last_command_tick: None,
+            flux,
         })
     }
 
@@ -176,9 +236,17 @@ impl HexapoleTwin {
     pub fn truth(&self) -> &[TwinTruth] {
         &self.truth
     }
-    /// Currents now in the coils, A.
+    /// Currents now in the coils, A (in flux drive, the actuator twin's coil currents).
     pub fn currents_a(&self) -> Currents {
-        self.currents_a
+        match &self.flux {
+            Some(f) => f.rig.twin.currents(),
+            None => self.currents_a,
+        }
+    }
+
+    /// True Hall voltages in flux drive, V.
+    pub fn hall_voltages(&self) -> Option<Currents> {
+        self.flux.as_ref().map(|f| f.rig.twin.true_voltages())
     }
     /// Tick at which the coils were last put to the safe state, if they were.
     pub fn stopped_at_tick(&self) -> Option<u64> {
@@ -199,18 +267,38 @@ impl HexapoleTwin {
         self.cfg.drift_velocity_m_per_s * t_s + self.cfg.vibration_amplitude_m * w.sin()
     }
 
-    /// Magnetic force on the probe at `pos_m` with the present currents, N (frame M).
+    /// Magnetic force on the probe at `pos_m` with the present currents (or, in flux drive,
+    /// the present true Hall voltages through 000:(5)), N (frame M).
     pub fn magnetic_force_m(&self, pos_m: &Vector3<f64>) -> Vector3<f64> {
         let pos_a = self.cfg.frames.a_from_m(pos_m);
-        self.cfg
-            .frames
-            .m_from_a(&self.cfg.model.force_a(&pos_a, &self.currents_a))
+        let f_a = match &self.flux {
+            Some(f) => f.model.force_a(&pos_a, &f.rig.twin.true_voltages()),
+            None => self.cfg.model.force_a(&pos_a, &self.currents_a),
+        };
+        self.cfg.frames.m_from_a(&f_a)
+    }
+
+    /// Run the flux loop for `n` samples (no-op without flux drive).
+    fn advance_flux(&mut self, n: usize) {
+        if let Some(f) = &mut self.flux {
+            for _ in 0..n {
+                if f.off {
+                    f.rig.twin.advance(&Currents::zeros());
+                } else {
+                    f.rig.step(&f.v_d);
+                }
+            }
+        }
     }
 
     fn advance_physics(&mut self) {
         let h = self.cfg.dt_s / self.cfg.substeps as f64;
         let sigma = (2.0 * self.diffusion_m2_per_s * h).sqrt();
-        for _ in 0..self.cfg.substeps {
+        let per_tick = self.flux.as_ref().map_or(0, |f| f.per_tick);
+        for s in 0..self.cfg.substeps {
+            // Flux samples of this substep (the tick's samples spread evenly over the substeps).
+            let n = (s + 1) * per_tick / self.cfg.substeps - s * per_tick / self.cfg.substeps;
+            self.advance_flux(n);
             let f = self.magnetic_force_m(&self.pos_m);
             let xi = Vector3::new(
                 self.physics_rng.sample::<f64, _>(StandardNormal),
@@ -319,13 +407,22 @@ impl HexapoleTwin {
                 got: cmd.currents_a.len(),
             });
         }
-        let max = self.cfg.model.max_current_a;
+        let max = match &self.flux {
+            Some(f) => f.v_limit,
+            None => self.cfg.model.max_current_a,
+        };
         // Defence in depth: re-validate; an invalid command leaves the coils at zero.
         if let Err(e) = CoilCommand::new(cmd.tick, cmd.currents_a.clone(), max) {
             self.safe_stop();
             return Err(e.into());
         }
-        self.currents_a = Currents::from_column_slice(&cmd.currents_a);
+        match &mut self.flux {
+            Some(f) => {
+                f.v_d = Currents::from_column_slice(&cmd.currents_a);
+                f.off = cmd.is_zero();
+            }
+            None => self.currents_a = Currents::from_column_slice(&cmd.currents_a),
+        }
         self.last_command_tick = Some(self.tick);
         if cmd.is_zero() {
             self.stopped_at_tick.get_or_insert(self.tick);
@@ -338,6 +435,12 @@ impl HexapoleTwin {
     fn safe_stop(&mut self) {
         self.last_command_tick = Some(self.tick);
         self.currents_a = Currents::zeros();
+        if let Some(f) = &mut self.flux {
+            // Amplifiers off: 0 V to the coils, not "zero flux" (which would need current
+            // against the remanence); the coil currents decay with their L/R time.
+            f.v_d = Currents::zeros();
+            f.off = true;
+        }
         self.stopped_at_tick.get_or_insert(self.tick);
     }
 }
@@ -432,6 +535,7 @@ mod tests {
             vibration_amplitude_m: Vector3::zeros(),
             vibration_hz: 1.0,
             seed: 7,
+            flux_drive: None,
         }
     }
 
