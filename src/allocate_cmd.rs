@@ -71,6 +71,10 @@ pub struct AllocateArgs {
     /// Sweep: magnitude of the desired force, pN (matters for the constant-constraint model).
     #[arg(long, default_value_t = 10.0, value_name = "PN")]
     pub sweep_force_pn: f64,
+    /// Write the method's direction table D(φ, θ) (taylor, ls, ls-newton) as CSV and exit:
+    /// one row per node, octant and input with the ten coefficients of 𝒫ᵀD𝒫.
+    #[arg(long, value_name = "FILE.csv", conflicts_with_all = ["sweep", "volume", "force_pn"])]
+    pub write_table: Option<PathBuf>,
     /// Sweep/volume: also write the table as CSV.
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
@@ -128,6 +132,29 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
     }
     if args.volume {
         return volume(&rig, args, method);
+    }
+    if let Some(p) = &args.write_table {
+        use magservo_actuation::inverse_table::TableKind;
+        let kind = match method {
+            AllocationMethod::Taylor => TableKind::Taylor,
+            AllocationMethod::Ls | AllocationMethod::LsNewton => TableKind::LeastSquares,
+            m => bail!(
+                "--write-table: method {} has no table (use taylor, ls or ls-newton)",
+                m.name()
+            ),
+        };
+        let model = match args.model {
+            ModelKind::Current => rig.force_model()?.quadratic(),
+            ModelKind::Flux => rig.flux_force_model().quadratic()?,
+        };
+        let table = magservo_actuation::table_for(&model, &rig.table_config(), kind)?;
+        std::fs::write(p, table.to_csv()).with_context(|| format!("writing {}", p.display()))?;
+        return Ok(format!(
+            "wrote {} ({} directions x 8 octants x 6 inputs, {} seam cells)\n",
+            p.display(),
+            table.grid.len(),
+            table.seam_cells()
+        ));
     }
     let Some(force_pn) = args.force_pn else {
         bail!("give --force-pn fx,fy,fz (or --sweep / --volume)");

@@ -82,6 +82,24 @@ fn bad_allocation_input_is_a_clear_error() {
 }
 
 #[test]
+fn allocate_writes_its_direction_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("dls.csv");
+    let Sub::Allocate(a) = parse(&["allocate", "--write-table", csv.to_str().unwrap()]) else {
+        unreachable!()
+    };
+    magservo::allocate_cmd::run(&a).unwrap();
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert!(lines
+        .next()
+        .unwrap()
+        .starts_with("theta_deg,phi_deg,octant,input,c_xx"));
+    // 19 x 36 nodes (10°) x 8 octants x 6 inputs.
+    assert_eq!(lines.count(), 19 * 36 * 8 * 6);
+}
+
+#[test]
 fn flux_response_csv_matches_theory_on_the_ideal_twin() {
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("fig6.csv");

@@ -457,6 +457,7 @@ pub fn hysteresis_run(
 mod tests {
     use super::*;
     use magservo_actuation::flux_control::b_paper_000;
+    use nalgebra::Vector3;
 
     fn ideal() -> Result<FluxRig, SimError> {
         FluxRig::new(
@@ -476,6 +477,47 @@ mod tests {
             } else {
                 assert!(p.magnitude < 1e-9, "{p:?}");
             }
+        }
+    }
+
+    #[test]
+    fn force_generation_follows_the_request_and_the_design() {
+        // 000:Fig.7: 5 pN along one axis through voltage allocation (exact, at 100 kHz) and
+        // the realistic twin: within 1% of the ideal loop in magnitude, 1° in phase, cross-axis
+        // forces below 1% of the request, at 10 Hz and 1 kHz.
+        use magservo_actuation::{ExactAllocator, FluxForceModel};
+        let model = FluxForceModel::paper_000().quadratic().unwrap();
+        let alloc = ExactAllocator::new(model.clone(), None);
+        let setup = ForceSetup {
+            model: &model,
+            allocator: &alloc,
+            pos_a: Vector3::zeros(),
+            direction_a: Vector3::new(1.0, -1.0, 0.0).normalize(),
+            allocation_every: 1,
+            to_report: nalgebra::Matrix3::identity(),
+        };
+        let make = || {
+            FluxRig::new(
+                FluxLoopDesign::paper_000(0),
+                &b_paper_000(),
+                ActuatorTwinConfig::realistic(b_paper_000(), 3),
+            )
+        };
+        let pts = force_response(&make, &ideal, &setup, 0, 5e-12, &[10.0, 1000.0]).unwrap();
+        let d = setup.direction_a;
+        for f in pts.chunks(3) {
+            // Project onto the request direction: components along d should carry the response.
+            let along: f64 = f.iter().map(|p| p.magnitude * d[p.output].abs()).sum();
+            let theory: f64 = f
+                .iter()
+                .map(|p| p.theory_magnitude * d[p.output].abs())
+                .sum();
+            assert!((along / theory - 1.0).abs() < 0.01, "{f:?}");
+            assert!(f[2].magnitude < 0.01, "cross-axis {f:?}");
+            assert!(
+                (f[0].phase_deg - f[0].theory_phase_deg).abs() < 1.0,
+                "{f:?}"
+            );
         }
     }
 
