@@ -270,6 +270,21 @@ struct FluxForce {
     a_from_m: Matrix3<f64>,
 }
 
+impl FluxForce {
+    /// A sinusoidal-force setup along measurement axis `axis`, reported in frame M.
+    fn setup(&self, axis: usize, allocation_every: usize) -> ForceSetup<'_> {
+        let dir_m = Vector3::from_fn(|i, _| if i == axis { 1.0 } else { 0.0 });
+        ForceSetup {
+            model: &self.model,
+            allocator: self.allocator.as_ref(),
+            pos_a: self.pos_a,
+            direction_a: self.a_from_m * dir_m,
+            allocation_every,
+            to_report: self.a_from_m.transpose(),
+        }
+    }
+}
+
 fn flux_force(rig: &Rig, pos_um: [f64; 3], method: AllocationMethod) -> Result<FluxForce> {
     if method == AllocationMethod::Constant {
         bail!("voltage allocation 000:(6) needs an optimal method (exact, taylor, ls, ls-newton)");
@@ -298,15 +313,7 @@ pub fn run_force_response(args: &ForceResponseArgs) -> Result<String> {
         args.method.unwrap_or(rig.allocation.method),
     )?;
     let axis = args.axis.index();
-    let dir_m = Vector3::from_fn(|i, _| if i == axis { 1.0 } else { 0.0 });
-    let setup = ForceSetup {
-        model: &ff.model,
-        allocator: ff.allocator.as_ref(),
-        pos_a: ff.pos_a,
-        direction_a: ff.a_from_m * dir_m,
-        allocation_every: args.allocate_every,
-        to_report: ff.a_from_m.transpose(),
-    };
+    let setup = ff.setup(axis, args.allocate_every);
     let seed = args.common.seed;
     let to_sim = |e: anyhow::Error| magservo_sim::SimError::BadParameter {
         name: "rig",
@@ -381,15 +388,7 @@ pub fn run_flux_hysteresis(args: &FluxHysteresisArgs) -> Result<String> {
     }
     let ff = flux_force(&rig, [0.0; 3], rig.allocation.method)?;
     let axis = args.axis.index();
-    let dir_m = Vector3::from_fn(|i, _| if i == axis { 1.0 } else { 0.0 });
-    let setup = ForceSetup {
-        model: &ff.model,
-        allocator: ff.allocator.as_ref(),
-        pos_a: ff.pos_a,
-        direction_a: ff.a_from_m * dir_m,
-        allocation_every: args.allocate_every,
-        to_report: ff.a_from_m.transpose(),
-    };
+    let setup = ff.setup(axis, args.allocate_every);
     let b = rig.coupling()?;
     let request = SineForce {
         amplitude_n: args.amplitude_pn * 1e-12,

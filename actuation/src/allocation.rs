@@ -267,10 +267,19 @@ impl std::str::FromStr for AllocationMethod {
     }
 }
 
-/// Unit direction and magnitude of a normalised force; None for a zero force.
-fn split(f_hat: &Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
+/// A checked request in the model's normalised units: unit direction r, magnitude |F̂| and
+/// p̂; None for a zero force (whose allocation is zero).
+#[allow(clippy::type_complexity)]
+fn request(
+    model: &QuadraticForceModel,
+    force_a: &Vector3<f64>,
+    pos_a: &Vector3<f64>,
+) -> Result<Option<(Vector3<f64>, f64, Vector3<f64>)>, ActuationError> {
+    finite("force", force_a)?;
+    finite("position", pos_a)?;
+    let f_hat = force_a / model.force_scale_n;
     let m = f_hat.norm();
-    (m > 0.0).then(|| (f_hat / m, m))
+    Ok((m > 0.0).then(|| (f_hat / m, m, model.p_hat(pos_a))))
 }
 
 /// The exact minimum-norm allocation 001:(7) ([`crate::exact`]), optionally seeded by a table.
@@ -298,12 +307,9 @@ impl Allocator for ExactAllocator {
         force_a: &Vector3<f64>,
         pos_a: &Vector3<f64>,
     ) -> Result<Currents, ActuationError> {
-        finite("force", force_a)?;
-        finite("position", pos_a)?;
-        let Some((r, mag)) = split(&(force_a / self.model.force_scale_n)) else {
+        let Some((r, mag, p)) = request(&self.model, force_a, pos_a)? else {
             return Ok(Currents::zeros());
         };
-        let p = self.model.p_hat(pos_a);
         let seed = self.seed.as_ref().map(|t| t.unit_input(&r, &p));
         let s = solve_unit(&self.model.n_matrices(&p), &r, seed.as_ref()).ok_or(
             ActuationError::Unsolved {
@@ -397,12 +403,10 @@ impl Allocator for TableAllocator {
         force_a: &Vector3<f64>,
         pos_a: &Vector3<f64>,
     ) -> Result<Currents, ActuationError> {
-        finite("force", force_a)?;
-        finite("position", pos_a)?;
-        let Some((r, mag)) = split(&(force_a / self.model.force_scale_n)) else {
+        let Some((r, mag, p)) = request(&self.model, force_a, pos_a)? else {
             return Ok(Currents::zeros());
         };
-        let x = self.unit_input(&r, &self.model.p_hat(pos_a)) * mag.sqrt();
+        let x = self.unit_input(&r, &p) * mag.sqrt();
         Ok(self.model.denormalise(&x))
     }
 }
