@@ -18,11 +18,12 @@
 //! relative force residual is below 1e-5 (at most four steps; convergence is quadratic, so a
 //! 2% seed needs two or three). A seed that needs an implausibly large step (over 60% of ‖x‖:
 //! it sits on a branch that does not hold at this position, see [`crate::inverse_table`]) or
-//! does not converge goes to the exact solver seeded with it. Measured over 2000 random
-//! requests in the ±45 µm cube: 0.2% fall back (1.3% with three steps and a 30% guard; a looser
-//! guard lets Newton wander to solutions up to 1.7× the minimum norm), and those take the exact
-//! solver's time instead of well under 1 µs. The force error is below 0.001% everywhere; the
-//! current norm stays within 16% of the minimum.
+//! does not converge goes to the exact solver seeded with it. At seams of the table the seed is
+//! the lowest-current branch whose force is within 10% (the refinement fixes the rest). Measured
+//! over 3000 random requests in the ±45 µm cube: 0.1% fall back to the exact solver (those take
+//! its time instead of well under 1 µs); the force error is below 0.001% everywhere; the current
+//! norm is the minimum for the median request, within 3.4% of it at the 95th percentile and 16%
+//! at the 99th, worst 1.63× where the optimum sits on a branch the table does not hold.
 
 use std::sync::Arc;
 
@@ -152,7 +153,7 @@ type CacheEntry = (
 );
 
 /// Build (or fetch from a process-wide memo) the table of `kind` for `model` and `cfg`. The
-/// least-squares table takes about two seconds to build (hundreds of thousands of Newton
+/// least-squares table takes a few seconds to build (hundreds of thousands of Newton
 /// solves); the memo makes a second pipeline in the same process free.
 pub fn table_for(
     model: &QuadraticForceModel,
@@ -353,10 +354,11 @@ impl TableAllocator {
     /// Normalised unit-direction input at p̂ (refined when `newton_steps > 0`).
     #[inline]
     pub fn unit_input(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> Vec6 {
-        let x = self.table.unit_input(r, p_hat);
         if self.newton_steps == 0 {
-            return x;
+            return self.table.unit_input(r, p_hat);
         }
+        // Refined: at seams, the lowest-current branch whose seed is within 10% in force.
+        let x = self.table.unit_input_with_slack(r, p_hat, 0.1);
         refine(&self.model, r, p_hat, x, self.newton_steps).unwrap_or_else(|| {
             REFINE_FALLBACKS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             solve_unit(&self.model.n_matrices(p_hat), r, Some(&x)).map_or(x, |s| s.x)

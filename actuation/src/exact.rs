@@ -176,7 +176,7 @@ const DUAL_SEEDS: usize = 6;
 /// null space of `M(λ)`, of dimension one (tight: the global x itself) or two (a duality gap:
 /// the global x lies close to that plane). Returns combinations `cos α v₁ + sin α v₂` of the
 /// two eigenvectors of smallest eigenvalue, α in steps of 15°.
-fn dual_seeds(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Vec<Vec6> {
+pub fn dual_seeds(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Vec<Vec6> {
     let eig = m_of(n, l).symmetric_eigen();
     let mut idx: Vec<usize> = (0..6).collect();
     idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));

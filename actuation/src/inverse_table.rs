@@ -21,33 +21,23 @@
 //! equations in small steps), over the positions that branch reaches; seam cells keep every
 //! branch present at their corners (see [`InverseTable::unit_input`]).
 //!
-//! **Measured accuracy** (`magservo allocate --sweep`, the rig's model, ±45 µm cube): at the
-//! table's own directions the fit's force error is 2–3% inside the cube; between directions
-//! the interpolation adds up to about 4% near the seams; where a node's branch folds inside
-//! the cube the error reaches 9–14% (R 20–45 µm) and 15–19% in the cube's corners (R up to
-//! 78 µm). So our LS model does **not** hold 001:Fig.6's "under 5% everywhere": the minimum-norm
-//! allocation of this model switches branch inside the cube, which no quadratic follows. A 5°
-//! direction grid (4× the build time) changes the figures by under 1%. Its current norm is
-//! within 15% of the exact minimum. The `ls-newton` default removes the force error.
+//! **Which branch a node fits.** The centre-optimal branch when it reaches every fit position;
+//! otherwise the least-norm centre KKT point whose branch does (a branch that folds inside the
+//! cube cannot be fitted), and the cell keeps the folding one and the branches that take over
+//! the optimum beyond its fold as further candidates (seam sets). Among a seam cell's
+//! candidates, the smallest input whose force is within 1% of the best wins (10% for
+//! `ls-newton`, whose refinement fixes the rest).
 //!
-//! **Position dependence.** Each octant of p̂ has its own ten coefficients per input (the
-//! paper fits one octant; eight fits with the centre planes shared keep the quadratic local), and
-//! falls back to the whole-cube fit where the branch folds inside the octant.
-//!
-//! **Direction dependence.** `D(φ, θ)` is tabulated on a regular grid of the polar angle θ
-//! (from +z_a, `n_theta` nodes including both poles) and the azimuth φ (`n_phi` nodes,
-//! periodic), and interpolated bicubically (Catmull–Rom) in (θ, φ) where the whole 4×4 stencil is
-//! on one branch, bilinearly otherwise. Because the force is quadratic, `x` and
-//! `−x` give the same force; the table picks the sign continuously over the sphere (each node
-//! is aligned with its already-built neighbour). The table is a pure function of the force
-//! model and of these four numbers, so the rig file stores the numbers (`[allocation]`:
-//! `direction_step_deg`, `ls_half_range_um`, `ls_points_per_axis`) and the table is rebuilt when
-//! the rig loads; [`InverseTable::to_csv`] writes it (one row per node and input: θ, φ, i, the
-//! ten coefficients) for inspection or for a controller that cannot compute it.
+//! **Measured accuracy** (`magservo allocate --sweep`; 3000 random requests in the ±45 µm cube):
+//! force error median 0.74%, 95th percentile 1.8%, 99th 2.6%, worst 5.4% (one sample); the sweep's
+//! per-distance maxima stay under 5% up to R = 60 µm, 5.1% at 60–65 µm and 7.5% in the cube's
+//! corners (R up to 78 µm); 4.4% at the centre, where only the direction interpolation near
+//! seams is left. So 001:Fig.6's "under 5%" holds in the sphere of 60 µm but not in the corners. Without the branch handling (fitting the centre-optimal branch through its folds) the
+//! worst errors were 9–19%. A 5° direction grid (4× the build time) does not improve this.
 
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
 
-use crate::exact::{kkt_newton, multipliers_for, solve_unit};
+use crate::exact::{dual_barrier, dual_seeds, kkt_newton, multipliers_for, scale_onto, solve_unit};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::{ActuationError, N_POLES};
 
@@ -208,6 +198,8 @@ pub struct InverseTable {
     /// Per cell: the signs aligning its 4×4 stencil to the cell's first corner when the whole
     /// stencil is on one branch (bicubic interpolation), None otherwise (bilinear).
     stencil_signs: Vec<Option<[f64; 16]>>,
+    /// The model the table inverts (seam cells check each branch's force with it).
+    model: QuadraticForceModel,
 }
 
 /// Catmull–Rom weights for the four samples around fraction `f` ∈ [0, 1].
@@ -267,7 +259,8 @@ fn centre_solutions(
 
 /// The KKT branch through the centre solution `x0`, followed to `p̂` by continuation: Newton on
 /// the KKT equations along `p̂·t`, t from 0 to 1 in `steps` steps, halving a step that fails
-/// (down to 1/256 of the path). None where the branch cannot be followed: it folds (meets
+/// (down to 1/64 of the path; a continuation step that needs more than ten Newton iterations
+/// has left the branch). None where the branch cannot be followed: it folds (meets
 /// another KKT branch and ends) before `p̂`.
 fn track(
     model: &QuadraticForceModel,
@@ -276,20 +269,32 @@ fn track(
     x0: &Vec6,
     steps: usize,
 ) -> Option<Vec6> {
+    track_between(model, &Vector3::zeros(), p_hat, r, x0, steps)
+}
+
+/// [`track`] from `from` (where `x0` is a KKT point) to `to`.
+fn track_between(
+    model: &QuadraticForceModel,
+    from: &Vector3<f64>,
+    to: &Vector3<f64>,
+    r: &Vector3<f64>,
+    x0: &Vec6,
+    steps: usize,
+) -> Option<Vec6> {
     let mut x = *x0;
-    let mut l = multipliers_for(&model.n_matrices(&Vector3::zeros()), &x);
+    let mut l = multipliers_for(&model.n_matrices(from), &x);
     let mut t = 0.0;
     let mut dt = 1.0 / steps as f64;
     while t < 1.0 - 1e-12 {
         let tn = (t + dt).min(1.0);
-        let n = model.n_matrices(&(p_hat * tn));
-        match kkt_newton(&n, r, x, l, 30) {
+        let n = model.n_matrices(&(from + (to - from) * tn));
+        match kkt_newton(&n, r, x, l, 10) {
             Some((xn, ln, _)) if (xn - x).norm() < 0.2 * x.norm() => {
                 x = xn;
                 l = ln;
                 t = tn;
             }
-            _ if dt > 1.0 / 256.0 => dt *= 0.5,
+            _ if dt > 1.0 / 64.0 => dt *= 0.5,
             _ => return None,
         }
     }
@@ -327,6 +332,10 @@ pub fn octant(p: &Vector3<f64>) -> usize {
     usize::from(p.x < 0.0) | (usize::from(p.y < 0.0) << 1) | (usize::from(p.z < 0.0) << 2)
 }
 
+/// For a node's direction and centre optimum: the branch to fit (its centre point) and further
+/// branches its cells should hold.
+type Analyse<'a> = dyn Fn(&Vector3<f64>, &Vec6) -> (Vec6, Vec<Vec6>) + 'a;
+
 /// How one node's coefficients are obtained from its direction and centre solution.
 type NodeFit<'a> = dyn Fn(&Vector3<f64>, &Vec6) -> Result<NodeCoeffs, ActuationError> + 'a;
 
@@ -359,8 +368,26 @@ impl InverseTable {
         range_m: f64,
         points_per_axis: usize,
         fit: &NodeFit<'_>,
+        analyse: &Analyse<'_>,
     ) -> Result<Self, ActuationError> {
-        let centre = centre_solutions(model, grid)?;
+        let optimal = centre_solutions(model, grid)?;
+        let mut centre = optimal.clone();
+        let mut extra: Vec<Vec<Vec6>> = vec![Vec::new(); grid.len()];
+        for t in 0..grid.n_theta {
+            for p in 0..grid.n_phi {
+                let node = t * grid.n_phi + p;
+                let pole = t == 0 || t == grid.n_theta - 1;
+                if pole && p > 0 {
+                    let first = t * grid.n_phi;
+                    centre[node] = centre[first];
+                    extra[node] = extra[first].clone();
+                    continue;
+                }
+                let (chosen, more) = analyse(&grid.direction(t, p), &optimal[node]);
+                centre[node] = chosen;
+                extra[node] = more;
+            }
+        }
         let mut coeffs: Vec<NodeCoeffs> = Vec::with_capacity(grid.len());
         for t in 0..grid.n_theta {
             for p in 0..grid.n_phi {
@@ -378,35 +405,42 @@ impl InverseTable {
         // cannot be continuous across a seam) get one complete, sign-aligned corner set per branch.
         let n0 = model.n_matrices(&Vector3::zeros());
         let mut seams = std::collections::HashMap::new();
+        let mut fit_cache: Vec<Vec<(Vec6, NodeCoeffs)>> = vec![Vec::new(); grid.len()];
         for t in 0..grid.n_theta - 1 {
             for q in 0..grid.n_phi {
                 let q1 = (q + 1) % grid.n_phi;
                 let corners = [(t, q), (t, q1), (t + 1, q), (t + 1, q1)];
                 let ids = corners.map(|(a, b)| a * grid.n_phi + b);
-                // Branch membership by continuation in the direction at the centre: corner c is on
-                // representative g's branch when following g's solution to c's direction lands on
-                // ±x_c. `tracked[g][c]` is that continued solution (sign as it arrives).
+                // Branches present in the cell: each corner's fitted branch and, where the
+                // chooser replaced it, also its centre-optimal one. Membership by continuation in
+                // the direction at the centre: corner c's point x is on representative k's branch
+                // when following k's solution to c's direction lands on ±x.
+                // `tracked[k][c]` is that continued solution (sign as it arrives).
                 let dirs = corners.map(|(a, b)| grid.direction(a, b));
-                let mut groups: Vec<usize> = Vec::new();
+                let same = |x: &Vec6, y: &Vec6| (x.dot(y) / (x.norm() * y.norm())).abs() > 0.999;
                 let mut tracked: Vec<[Option<Vec6>; 4]> = Vec::new();
+                let mut rep_corner: Vec<usize> = Vec::new();
                 for c in 0..4 {
-                    let joined = (0..groups.len()).find(|&k| {
-                        tracked[k][c].is_some_and(|x| {
-                            let xc = centre[ids[c]];
-                            (x.dot(&xc) / (x.norm() * xc.norm())).abs() > 0.999
-                        })
-                    });
-                    if joined.is_none() {
-                        let rep = centre[ids[c]];
-                        let row = std::array::from_fn(|d| {
+                    let mut points = vec![centre[ids[c]]];
+                    if !same(&optimal[ids[c]], &centre[ids[c]]) {
+                        points.push(optimal[ids[c]]);
+                    }
+                    points.extend(extra[ids[c]].iter().copied());
+                    for rep in points {
+                        if tracked
+                            .iter()
+                            .any(|row| row[c].is_some_and(|x| same(&x, &rep)))
+                        {
+                            continue;
+                        }
+                        tracked.push(std::array::from_fn(|d| {
                             if d == c {
                                 Some(rep)
                             } else {
                                 track_direction(&n0, &dirs[c], &dirs[d], &rep)
                             }
-                        });
-                        groups.push(c);
-                        tracked.push(row);
+                        }));
+                        rep_corner.push(c);
                     }
                 }
                 let sign_of = |k: usize, c: usize| -> f64 {
@@ -414,24 +448,43 @@ impl InverseTable {
                     x.dot(&centre[ids[c]]).signum()
                 };
                 let flipped = (0..4).any(|c| sign_of(0, c) < 0.0);
-                if groups.len() < 2 && !flipped {
+                if tracked.len() < 2 && !flipped {
                     continue;
                 }
                 let mut sets: Vec<[NodeCoeffs; 4]> = Vec::new();
-                for (k, &g) in groups.iter().enumerate() {
-                    let mut set = [coeffs[ids[g]]; 4];
+                for (k, row) in tracked.iter().enumerate() {
+                    let mut set = [coeffs[ids[rep_corner[k]]]; 4];
                     let mut complete = true;
                     for c in 0..4 {
-                        let on_branch = tracked[k][c].is_some_and(|x| {
-                            let xc = centre[ids[c]];
-                            (x.dot(&xc) / (x.norm() * xc.norm())).abs() > 0.999
-                        });
-                        if on_branch {
-                            set[c] = scale_coeffs(&coeffs[ids[c]], sign_of(k, c));
-                        } else if let Some(x) = tracked[k][c] {
-                            set[c] = fit(&dirs[c], &x)?;
-                        } else {
-                            complete = false;
+                        match row[c] {
+                            Some(x) if same(&x, &centre[ids[c]]) => {
+                                set[c] = scale_coeffs(&coeffs[ids[c]], sign_of(k, c));
+                            }
+                            Some(x) => {
+                                // Neighbouring cells share corners: fit each (node, branch) once.
+                                let cache = &mut fit_cache[ids[c]];
+                                let hit = cache
+                                    .iter()
+                                    .find(|(y, _)| same(y, &x))
+                                    .map(|(y, co)| scale_coeffs(co, y.dot(&x).signum()));
+                                let co = match hit {
+                                    Some(co) => Some(co),
+                                    None => {
+                                        // A branch that ends near this corner cannot be
+                                        // fitted there; the set is then incomplete.
+                                        let co = fit(&dirs[c], &x).ok();
+                                        if let Some(co) = co {
+                                            cache.push((x, co));
+                                        }
+                                        co
+                                    }
+                                };
+                                match co {
+                                    Some(co) => set[c] = co,
+                                    None => complete = false,
+                                }
+                            }
+                            None => complete = false,
                         }
                     }
                     if complete {
@@ -474,6 +527,7 @@ impl InverseTable {
             coeffs,
             seams,
             stencil_signs,
+            model: model.clone(),
         })
     }
 
@@ -514,6 +568,57 @@ impl InverseTable {
                 }
             }
         }
+        // Every position is reached from a grid neighbour one step nearer the centre (the
+        // index k along each axis moves one step towards the middle), in two continuation steps:
+        // half the work of following each position's ray from the centre.
+        let n = points_per_axis;
+        let mid = n / 2;
+        let index = |i: usize, j: usize, k: usize| (i * n + j) * n + k;
+        let toward = |a: usize| {
+            if a > mid {
+                a - 1
+            } else if a < mid {
+                a + 1
+            } else {
+                a
+            }
+        };
+        let mut order: Vec<(usize, usize, usize)> = Vec::with_capacity(n * n * n);
+        for i in 0..n {
+            for j in 0..n {
+                for k in 0..n {
+                    order.push((i, j, k));
+                }
+            }
+        }
+        let dist = |&(i, j, k): &(usize, usize, usize)| {
+            i.abs_diff(mid) + j.abs_diff(mid) + k.abs_diff(mid)
+        };
+        order.sort_by_key(dist);
+        let track_grid = |r: &Vector3<f64>, x0: &Vec6| -> Vec<Option<Vec6>> {
+            let mut xs: Vec<Option<Vec6>> = vec![None; positions.len()];
+            for &(i, j, k) in &order {
+                let here = index(i, j, k);
+                if (i, j, k) == (mid, mid, mid) {
+                    xs[here] = Some(*x0);
+                    continue;
+                }
+                // Step along the axis farthest from the middle first (a straight-ish path).
+                let (fi, fj, fk) =
+                    if i.abs_diff(mid) >= j.abs_diff(mid) && i.abs_diff(mid) >= k.abs_diff(mid) {
+                        (toward(i), j, k)
+                    } else if j.abs_diff(mid) >= k.abs_diff(mid) {
+                        (i, toward(j), k)
+                    } else {
+                        (i, j, toward(k))
+                    };
+                let from = index(fi, fj, fk);
+                xs[here] = xs[from].and_then(|x| {
+                    track_between(model, &positions[from], &positions[here], r, &x, 2)
+                });
+            }
+            xs
+        };
         let rows: Vec<SVector<f64, N_COEFF>> = positions
             .iter()
             .map(|p| SVector::from(monomials(p)))
@@ -555,10 +660,7 @@ impl InverseTable {
             Some((c, used == wanted))
         };
         let fit = |r: &Vector3<f64>, x0: &Vec6| -> Result<NodeCoeffs, ActuationError> {
-            let xs: Vec<Option<Vec6>> = positions
-                .iter()
-                .map(|pos| track(model, pos, r, x0, 4))
-                .collect();
+            let xs = track_grid(r, x0);
             let (whole, _) = solve(&xs, &|_| true).ok_or(ActuationError::Unsolved {
                 what: "least-squares fit (the optimal branch ends too close to the centre)",
                 direction: (*r).into(),
@@ -573,6 +675,70 @@ impl InverseTable {
                 }
             }))
         };
+        // The branch each node fits: the centre optimum when its branch reaches every fit
+        // position; otherwise the least-norm centre KKT point whose branch does (a branch that
+        // folds inside the cube cannot be fitted, and beyond its fold the optimum is elsewhere),
+        // with the folding branch and the ones that take over the optimum beyond its fold (the
+        // exact optimum at the first two positions it misses, followed back to the centre) kept
+        // as further candidates.
+        let reaches_all =
+            |r: &Vector3<f64>, x0: &Vec6| track_grid(r, x0).iter().all(Option::is_some);
+        let n0 = model.n_matrices(&Vector3::zeros());
+        let analyse = |r: &Vector3<f64>, x_opt: &Vec6| -> (Vec6, Vec<Vec6>) {
+            let reached = track_grid(r, x_opt);
+            let missed: Vec<&Vector3<f64>> = positions
+                .iter()
+                .zip(&reached)
+                .filter(|(_, x)| x.is_none())
+                .map(|(p, _)| p)
+                .collect();
+            if missed.is_empty() {
+                return (*x_opt, Vec::new());
+            }
+            let same = |a: &Vec6, b: &Vec6| (a.dot(b) / (a.norm() * b.norm())).abs() > 0.999;
+            let mut found: Vec<Vec6> = Vec::new();
+            for p in missed.iter().take(1) {
+                let Some(g) = solve_unit(&model.n_matrices(p), r, None) else {
+                    continue;
+                };
+                let Some(x) = track_between(model, p, &Vector3::zeros(), r, &g.x, 4) else {
+                    continue;
+                };
+                if !same(x_opt, &x) && !found.iter().any(|y| same(y, &x)) {
+                    found.push(x);
+                }
+            }
+            let mut cands: Vec<Vec6> = Vec::new();
+            if let Some(l) = dual_barrier(&n0, r) {
+                for seed in dual_seeds(&n0, &l) {
+                    let Some(x0) =
+                        scale_onto(&n0, r, &seed).or_else(|| scale_onto(&n0, r, &(-seed)))
+                    else {
+                        continue;
+                    };
+                    if let Some((x, _, _)) = kkt_newton(&n0, r, x0, multipliers_for(&n0, &x0), 30) {
+                        if !same(x_opt, &x) && !cands.iter().any(|c| same(c, &x)) {
+                            cands.push(x);
+                        }
+                    }
+                }
+            }
+            cands.sort_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()));
+            let chosen = cands.into_iter().find(|x| reaches_all(r, x)).map(|x| {
+                if x.dot(x_opt) < 0.0 {
+                    -x
+                } else {
+                    x
+                }
+            });
+            match chosen {
+                Some(x) => {
+                    found.retain(|y| !same(y, &x));
+                    (x, found)
+                }
+                None => (*x_opt, found),
+            }
+        };
         Self::build(
             model,
             grid,
@@ -580,6 +746,7 @@ impl InverseTable {
             half_range_m,
             points_per_axis,
             &fit,
+            &analyse,
         )
     }
 
@@ -629,7 +796,9 @@ impl InverseTable {
             }
             Ok([c; N_OCT])
         };
-        Self::build(model, grid, TableKind::Taylor, step_m, 1, &fit)
+        Self::build(model, grid, TableKind::Taylor, step_m, 1, &fit, &|_, x| {
+            (*x, Vec::new())
+        })
     }
 
     /// Whether the cell around `r` is a seam cell, and how many branch sets it holds.
@@ -668,6 +837,19 @@ impl InverseTable {
     /// is where the global optimum switches.
     #[inline]
     pub fn unit_input(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> Vec6 {
+        self.unit_input_with_slack(r, p_hat, 0.01)
+    }
+
+    /// [`InverseTable::unit_input`] where, in seam cells, any branch whose relative force
+    /// residual is within `slack` of the best one's may win on norm (a caller that refines the
+    /// result, like `ls-newton`, takes a larger slack and so the lower-current branch).
+    #[inline]
+    pub fn unit_input_with_slack(
+        &self,
+        r: &Vector3<f64>,
+        p_hat: &Vector3<f64>,
+        slack: f64,
+    ) -> Vec6 {
         let m = monomials(p_hat);
         let o = octant(p_hat);
         let (cell, nodes) = self.grid.locate(r);
@@ -687,11 +869,25 @@ impl InverseTable {
             None => nodes.iter().fold(Vec6::zeros(), |acc, &(node, w)| {
                 acc + eval(&self.coeffs[node]) * w
             }),
-            Some(sets) => sets
-                .iter()
-                .map(|set| (0..4).fold(Vec6::zeros(), |acc, k| acc + eval(&set[k]) * nodes[k].1))
-                .min_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()))
-                .unwrap_or_else(Vec6::zeros),
+            Some(sets) => {
+                // Each branch blended on its own; the smallest input among those whose force is
+                // about as right as the best one's (a branch past its fold extrapolates to a
+                // small but wrong input).
+                let cands: Vec<(Vec6, f64)> = sets
+                    .iter()
+                    .map(|set| {
+                        let x =
+                            (0..4).fold(Vec6::zeros(), |acc, k| acc + eval(&set[k]) * nodes[k].1);
+                        (x, (self.model.force_hat(p_hat, &x) - r).norm())
+                    })
+                    .collect();
+                let best = cands.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+                cands
+                    .into_iter()
+                    .filter(|c| c.1 <= best + slack)
+                    .min_by(|a, b| a.0.norm_squared().total_cmp(&b.0.norm_squared()))
+                    .map_or_else(Vec6::zeros, |c| c.0)
+            }
         }
     }
 

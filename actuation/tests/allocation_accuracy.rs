@@ -36,12 +36,12 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
         optimal_allocator(&m, AllocationMethod::LsNewton, &TableConfig::default()).unwrap();
     let exact = ExactAllocator::new(m.clone(), None);
     let mut worst = 0.0f64;
-    let mut worst_norm_ratio = 0.0f64;
+    let mut ratios = Vec::new();
     for (p, f) in samples(600, 11) {
         worst = worst.max(percent_error(&m, ls_newton.as_ref(), &f, &p).unwrap());
         let ratio =
             ls_newton.allocate(&f, &p).unwrap().norm() / exact.allocate(&f, &p).unwrap().norm();
-        worst_norm_ratio = worst_norm_ratio.max(ratio);
+        ratios.push(ratio);
         // Never below the exact minimum: ls-newton stops at a relative force residual of 1e-5,
         // and ‖x‖ ∝ √|F|, so it may undercut the minimum by at most about half that.
         assert!(
@@ -50,8 +50,13 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
         );
     }
     assert!(worst < 0.1, "ls-newton worst {worst}%");
-    // Measured 1.14–1.15 (the LS branch is not the global one everywhere; module docs).
-    assert!(worst_norm_ratio < 1.2, "{worst_norm_ratio}");
+    // Current norm against the minimum (module docs: median 1, 95th percentile 1.034, 99th
+    // 1.16 over 3000 samples; the table does not hold every branch the optimum visits).
+    ratios.sort_by(f64::total_cmp);
+    let q = |f: f64| ratios[((ratios.len() - 1) as f64 * f) as usize];
+    assert!(q(0.5) < 1.001, "median {}", q(0.5));
+    assert!(q(0.95) < 1.05, "95th percentile {}", q(0.95));
+    assert!(q(0.99) < 1.25, "99th percentile {}", q(0.99));
 }
 
 #[test]
@@ -66,9 +71,10 @@ fn exact_allocation_meets_the_force_to_1e_9() {
 
 #[test]
 fn ls_model_is_within_5_percent_nearly_everywhere() {
-    // 001:Fig.6 claims < 5% everywhere in its cube. Ours: typical 1–2%, above 5% for about 2%
-    // of random samples, where the optimum switches branch (see `inverse_table`'s docs). The test
-    // pins that finding: median below 2%, at most 4% of the samples above 5%.
+    // 001:Fig.6 claims < 5% everywhere in its cube. Ours (3000 random samples over the ±45 µm
+    // cube): median 0.74%, 99th percentile 2.6%, one sample of 3000 at 5.4% (see
+    // `inverse_table`'s docs). Pinned here on 600 samples: median below 1%, 99th percentile
+    // below 3%, none above 6%.
     let m = model();
     let ls = optimal_allocator(&m, AllocationMethod::Ls, &TableConfig::default()).unwrap();
     let mut errs: Vec<f64> = samples(600, 13)
@@ -77,9 +83,14 @@ fn ls_model_is_within_5_percent_nearly_everywhere() {
         .collect();
     errs.sort_by(f64::total_cmp);
     let median = errs[errs.len() / 2];
-    let over5 = errs.iter().filter(|&&e| e > 5.0).count() as f64 / errs.len() as f64;
-    assert!(median < 2.0, "median {median}%");
-    assert!(over5 <= 0.04, "{:.1}% of samples above 5%", over5 * 100.0);
+    let p99 = errs[errs.len() * 99 / 100];
+    assert!(median < 1.0, "median {median}%");
+    assert!(p99 < 3.0, "99th percentile {p99}%");
+    assert!(
+        errs[errs.len() - 1] < 6.0,
+        "worst {}%",
+        errs[errs.len() - 1]
+    );
 }
 
 #[test]
