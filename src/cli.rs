@@ -77,6 +77,9 @@ pub struct ServoArgs {
     /// Proportional gain K_p, pN/µm. Default: half the Jury bound 001:(18) for the rig.
     #[arg(long, value_name = "PN_PER_UM")]
     pub gain: Option<f64>,
+    /// Integral time T_i of a PI law (K_i = K_p/T_i, 001 IV.C), ms. Default: the rig's (P law).
+    #[arg(long, value_name = "MS")]
+    pub integral_time_ms: Option<f64>,
     /// Target position, µm, in the measurement frame (z along the optical axis).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz, allow_hyphen_values = true)]
     pub target_um: Option<[f64; 3]>,

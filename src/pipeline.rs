@@ -215,7 +215,7 @@ pub fn build_stages(
         (reference.0, reference.1),
     );
     let control = ControlStage {
-        servo: PositionServo::new(Vector3::repeat(rig.gain_n_per_m()))?,
+        servo: rig.position_servo()?,
         allocator: drive_allocator(rig)?,
         guard: match rig.actuator.drive {
             Drive::Current => CoilGuard::new(rig.actuator.max_current_a),

@@ -270,6 +270,10 @@ pub struct Servo {
     pub gain_fraction_of_bound: f64,
     /// Proportional gain, pN/µm; overrides the fraction.
     pub gain_pn_per_um: Option<f64>,
+    /// Integral time T_i of the PI law (K_i = K_p/T_i), ms; unset: the P law of 001:(15).
+    pub integral_time_ms: Option<f64>,
+    /// Anti-windup limit of the integral force per axis, pN. Default 20.
+    pub integral_limit_pn: f64,
     /// Target, µm (frame M). Default the workspace centre.
     pub target_um: [f64; 3],
     /// Ticks discarded from the statistics, after the set-point reached the target, while the
@@ -284,6 +288,8 @@ impl Default for Servo {
         Self {
             gain_fraction_of_bound: 0.5,
             gain_pn_per_um: None,
+            integral_time_ms: None,
+            integral_limit_pn: 20.0,
             target_um: [0.0; 3],
             settle_ticks: 320,
             max_speed_um_per_s: 5.0,
@@ -475,6 +481,10 @@ impl Rig {
         if let Some(g) = self.servo.gain_pn_per_um {
             pos("servo.gain_pn_per_um", g)?;
         }
+        if let Some(t) = self.servo.integral_time_ms {
+            pos("servo.integral_time_ms", t)?;
+        }
+        pos("servo.integral_limit_pn", self.servo.integral_limit_pn)?;
         check(
             self.camera.width_px >= 64 && self.camera.height_px >= 64,
             "camera.width_px/height_px",
@@ -714,6 +724,20 @@ impl Rig {
     }
 
     /// The current-based force model.
+    /// The servo law: P, or PI when `servo.integral_time_ms` is set.
+    pub fn position_servo(&self) -> Result<magservo_servo::PositionServo> {
+        let kp = Vector3::repeat(self.gain_n_per_m());
+        Ok(match self.servo.integral_time_ms {
+            None => magservo_servo::PositionServo::new(kp)?,
+            Some(ti) => magservo_servo::PositionServo::with_integral(
+                kp,
+                kp / (ti * 1e-3),
+                self.dt_s(),
+                self.servo.integral_limit_pn * 1e-12,
+            )?,
+        })
+    }
+
     pub fn force_model(&self) -> Result<CurrentForceModel> {
         Ok(CurrentForceModel::from_physics(
             self.actuator.pole_distance_um * 1e-6,

@@ -88,6 +88,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let Some(t) = args.target_um {
         rig.servo.target_um = t;
     }
+    if let Some(t) = args.integral_time_ms {
+        rig.servo.integral_time_ms = Some(t);
+    }
     if let Some(m) = args.allocation {
         rig.allocation.method = m;
     }
@@ -289,6 +292,15 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         writeln!(
             out,
             "theory: the loop is UNSTABLE at this gain (above the Jury bound 001:(18))"
+        )?;
+    }
+    if let Some(ti) = rig.servo.integral_time_ms {
+        let c = a * dt / (ti * 1e-3);
+        let rho = theory::pi_loop_spectral_radius(a, c, rig.loop_.delay_ticks);
+        writeln!(
+            out,
+            "PI law: T_i = {ti} ms, c = K_i T^2/gamma = {c:.5}, spectral radius {rho:.4}{} (std_theory above is the P loop's)",
+            if rho >= 1.0 { " - UNSTABLE" } else { "" }
         )?;
     }
     writeln!(

@@ -12,6 +12,7 @@ fn args(seconds: f64, seed: u64) -> ServoArgs {
         seconds,
         seed,
         gain: None,
+        integral_time_ms: None,
         target_um: None,
         record: None,
         record_frame_every: 16,
@@ -75,6 +76,31 @@ fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
         assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
         assert!(
             (sd[k] / s.theory_std_m - 1.0).abs() < 0.2,
+            "axis {k}\n{}",
+            s.report
+        );
+    }
+}
+
+#[test]
+fn pi_law_holds_the_bead_with_zero_mean_error() {
+    // 001 IV.C's PI law, T_i = 12 ms (about 19 ticks): stable (spectral radius < 1), the mean
+    // error well under the Brownian std, the std close to the P loop's (the integral acts
+    // far below the loop's bandwidth).
+    let mut a = args(1.0, 6);
+    a.integral_time_ms = Some(12.0);
+    let s = run(&a).unwrap();
+    assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+    assert!(
+        s.report.contains("PI law") && !s.report.contains("UNSTABLE"),
+        "{}",
+        s.report
+    );
+    let (m, sd) = (s.error.mean(), s.error.std());
+    for k in 0..3 {
+        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
+        assert!(
+            (sd[k] / s.theory_std_m - 1.0).abs() < 0.3,
             "axis {k}\n{}",
             s.report
         );

@@ -33,11 +33,19 @@ pub enum ServoError {
     BadGain { axis: usize, value: f64 },
 }
 
-/// The proportional position law of 001:(15): `F_d[k] = K_p (p_d[k] − p_m[k])`, where `p_m[k]`
-/// is the measured position (two ticks old on the hexapole rig, 001:(17)).
+/// The position law of 001:(15): `F_d[k] = K_p e[k] + K_i T Σ_{j≤k} e[j]` with
+/// `e = p_d[k] − p_m[k]`, where `p_m[k]` is the measured position (two ticks old on the hexapole
+/// rig, 001:(17)). `K_i = 0` is the P law of 001 IV.A–B; the PI law is 001 IV.C's trajectory
+/// controller. The integral force is clamped to ±`integral_limit_n` per axis (anti-windup while
+/// the coils saturate or the bead is steered far); stability of the delayed PI loop:
+/// [`theory::pi_loop_spectral_radius`].
 #[derive(Debug, Clone)]
 pub struct PositionServo {
     kp_n_per_m: Vector3<f64>,
+    ki_n_per_m_s: Vector3<f64>,
+    dt_s: f64,
+    integral_limit_n: f64,
+    integral_n: Vector3<f64>,
 }
 
 impl PositionServo {
@@ -48,7 +56,47 @@ impl PositionServo {
                 return Err(ServoError::BadGain { axis, value });
             }
         }
-        Ok(Self { kp_n_per_m })
+        Ok(Self {
+            kp_n_per_m,
+            ki_n_per_m_s: Vector3::zeros(),
+            dt_s: 1.0,
+            integral_limit_n: 0.0,
+            integral_n: Vector3::zeros(),
+        })
+    }
+
+    /// A PI servo: `ki_n_per_m_s` in N/(m·s), tick `dt_s` (s), integral force limit (N).
+    pub fn with_integral(
+        kp_n_per_m: Vector3<f64>,
+        ki_n_per_m_s: Vector3<f64>,
+        dt_s: f64,
+        integral_limit_n: f64,
+    ) -> Result<Self, ServoError> {
+        let mut s = Self::new(kp_n_per_m)?;
+        for (axis, &value) in ki_n_per_m_s.iter().enumerate() {
+            if !value.is_finite() || value < 0.0 {
+                return Err(ServoError::BadGain { axis, value });
+            }
+        }
+        if !(dt_s.is_finite()
+            && dt_s > 0.0
+            && integral_limit_n.is_finite()
+            && integral_limit_n >= 0.0)
+        {
+            return Err(ServoError::BadGain {
+                axis: 0,
+                value: dt_s,
+            });
+        }
+        s.ki_n_per_m_s = ki_n_per_m_s;
+        s.dt_s = dt_s;
+        s.integral_limit_n = integral_limit_n;
+        Ok(s)
+    }
+
+    /// The integral force now, N (frame M).
+    pub fn integral_force_n(&self) -> Vector3<f64> {
+        self.integral_n
     }
 
     /// Gains, N/m.
@@ -58,9 +106,13 @@ impl PositionServo {
 
     /// Desired force (N, frame M) from the measured position and the target (m, frame M).
     pub fn step(&mut self, measured: &PositionEstimate, target_m: &Vector3<f64>) -> ForceCommand {
+        let e = target_m - measured.pos_m;
+        let lim = self.integral_limit_n;
+        self.integral_n = (self.integral_n + e.component_mul(&self.ki_n_per_m_s) * self.dt_s)
+            .map(|v| v.clamp(-lim, lim));
         ForceCommand {
             tick: measured.tick,
-            force_m: (target_m - measured.pos_m).component_mul(&self.kp_n_per_m),
+            force_m: e.component_mul(&self.kp_n_per_m) + self.integral_n,
         }
     }
 }

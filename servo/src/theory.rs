@@ -74,9 +74,62 @@ pub fn delayed_p_loop_variance_m2(
     None
 }
 
+/// Spectral radius of the PI loop with a `delay_ticks`-tick measurement delay (001:(15)–(17)
+/// with an integral term): with `x = p − p_d`, `a = K_p T/γ` and `c = K_i T²/γ`,
+/// `x[k+1] = x[k] − a x[k−d] − c Σ_{j ≤ k−d} x[j]`, whose characteristic polynomial is
+/// `(z − 1)² z^d + a (z − 1) + c z`. The loop is stable when the radius is below 1; `c = 0`
+/// is the P loop (its root at 1 from the added integrator state cancels), so only `c > 0` is
+/// meaningful here.
+pub fn pi_loop_spectral_radius(a: f64, c: f64, delay_ticks: usize) -> f64 {
+    // Coefficients of z^(d+2) + q_{d+1} z^(d+1) + ... + q_0, highest first after the leading 1.
+    let d = delay_ticks;
+    let n = d + 2;
+    let mut q = vec![0.0; n + 1]; // q[i] multiplies z^i
+    q[n] = 1.0;
+    q[n - 1] += -2.0;
+    q[n - 2] += 1.0;
+    q[1] += a + c;
+    q[0] += -a;
+    let mut comp = DMatrix::<f64>::zeros(n, n);
+    for i in 0..n {
+        comp[(0, i)] = -q[n - 1 - i];
+    }
+    for i in 1..n {
+        comp[(i, i - 1)] = 1.0;
+    }
+    comp.complex_eigenvalues()
+        .iter()
+        .map(|e| e.norm())
+        .fold(0.0, f64::max)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pi_loop_theory_matches_a_direct_simulation() {
+        // Half the Jury gain, an integral time of 20 ticks: the radius from the polynomial
+        // equals the decay rate of the simulated loop, and a constant disturbance is removed.
+        let a = 0.5 * (5f64.sqrt() - 1.0) / 2.0;
+        let c = a / 20.0;
+        let rho = pi_loop_spectral_radius(a, c, 2);
+        assert!(rho < 1.0, "{rho}");
+        let (mut x, mut sum) = (vec![1.0, 1.0, 1.0], 0.0);
+        let disturbance = 0.01; // per tick, in position units
+        for k in 2..4000 {
+            sum += x[k - 2];
+            let next = x[k] - a * x[k - 2] - c * sum + disturbance;
+            x.push(next);
+        }
+        assert!(x[3999].abs() < 1e-9, "PI leaves {}", x[3999]);
+        // The envelope decays at rho per tick (measured over 200 ticks well after the start).
+        let env = |k: usize| x[k..k + 40].iter().map(|v| v.abs()).fold(0.0, f64::max);
+        let ratio = (env(600) / env(400)).powf(1.0 / 200.0);
+        assert!((ratio - rho).abs() < 0.02, "{ratio} vs {rho}");
+        // Far too much integral gain destabilises it.
+        assert!(pi_loop_spectral_radius(a, 0.5, 2) > 1.0);
+    }
 
     #[test]
     fn jury_bound_for_the_papers_probe() {
