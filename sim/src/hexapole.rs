@@ -107,6 +107,18 @@ pub struct TwinTruth {
     pub drift_m: Vector3<f64>,
 }
 
+/// The magnetic force over one tick `[t_k, t_{k+1})`, frame M.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickForce {
+    /// Tick k.
+    pub tick: u64,
+    /// Mean of the force actually applied to the probe over the tick's substeps, N.
+    pub applied_m: Vector3<f64>,
+    /// Flux drive: mean over the tick's flux samples of 000:(5) evaluated on the *measured*
+    /// Hall voltages at the probe's position (what the rig's FPGA computes), N.
+    pub hall_m: Option<Vector3<f64>>,
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Capture {
     tick: u64,
@@ -132,6 +144,7 @@ pub struct HexapoleTwin {
     commands_applied: u64,
     last_command_tick: Option<u64>,
     flux: Option<FluxState>,
+    tick_forces: Vec<TickForce>,
 }
 
 /// The running flux drive.
@@ -215,6 +228,7 @@ impl HexapoleTwin {
             commands_applied: 0,
             last_command_tick: None,
             flux,
+            tick_forces: Vec::new(),
         })
     }
 
@@ -278,28 +292,44 @@ impl HexapoleTwin {
         self.cfg.frames.m_from_a(&f_a)
     }
 
-    /// Run the flux loop for `n` samples (no-op without flux drive).
-    fn advance_flux(&mut self, n: usize) {
+    /// The magnetic force of every completed tick (index = tick).
+    pub fn tick_forces(&self) -> &[TickForce] {
+        &self.tick_forces
+    }
+
+    /// Run the flux loop for `n` samples (no-op without flux drive); returns the sum of 000:(5)
+    /// on the measured Hall voltages at the probe's position (frame A) and the sample count.
+    fn advance_flux(&mut self, n: usize) -> (Vector3<f64>, usize) {
+        let pos_a = self.cfg.frames.a_from_m(&self.pos_m);
+        let mut sum = Vector3::zeros();
         if let Some(f) = &mut self.flux {
             for _ in 0..n {
-                if f.off {
+                let vm = if f.off {
+                    let vm = f.rig.twin.measure();
                     f.rig.twin.advance(&Currents::zeros());
+                    vm
                 } else {
-                    f.rig.step(&f.v_d);
-                }
+                    f.rig.step(&f.v_d).0
+                };
+                sum += f.model.force_a(&pos_a, &vm);
             }
         }
+        (sum, n)
     }
 
     fn advance_physics(&mut self) {
         let h = self.cfg.dt_s / self.cfg.substeps as f64;
         let sigma = (2.0 * self.diffusion_m2_per_s * h).sqrt();
         let per_tick = self.flux.as_ref().map_or(0, |f| f.per_tick);
+        let (mut applied, mut hall, mut hall_n) = (Vector3::zeros(), Vector3::zeros(), 0usize);
         for s in 0..self.cfg.substeps {
             // Flux samples of this substep (the tick's samples spread evenly over the substeps).
             let n = (s + 1) * per_tick / self.cfg.substeps - s * per_tick / self.cfg.substeps;
-            self.advance_flux(n);
+            let (hall_sum, k) = self.advance_flux(n);
+            hall += hall_sum;
+            hall_n += k;
             let f = self.magnetic_force_m(&self.pos_m);
+            applied += f;
             let xi = Vector3::new(
                 self.physics_rng.sample::<f64, _>(StandardNormal),
                 self.physics_rng.sample::<f64, _>(StandardNormal),
@@ -307,6 +337,11 @@ impl HexapoleTwin {
             );
             self.pos_m += f * (h / self.gamma) + xi * sigma;
         }
+        self.tick_forces.push(TickForce {
+            tick: self.tick,
+            applied_m: applied / self.cfg.substeps as f64,
+            hall_m: (hall_n > 0).then(|| self.cfg.frames.m_from_a(&(hall / hall_n as f64))),
+        });
         self.tick += 1;
     }
 
@@ -573,6 +608,50 @@ mod tests {
         assert_eq!(frames[4].pixels, expected.pixels);
         assert_eq!(frames[4].index, 4);
         assert_ne!(frames[4].pixels, frames[3].pixels);
+    }
+
+    #[test]
+    fn flux_drive_applies_and_reports_the_hall_force() {
+        // Flux drive: a constant desired Hall pattern; after the loop settles, the force the
+        // probe feels (mean over the tick) and the force 000:(5) computes from the measured Hall
+        // voltages agree to the Hall noise, and both follow the pattern's force.
+        use magservo_actuation::flux_control::{b_paper_000, FluxLoopDesign};
+        use magservo_actuation::FluxForceModel;
+        let model = FluxForceModel::paper_000().quadratic().unwrap();
+        let mut cfg = config();
+        cfg.dt_s = 1.0 / 1606.0;
+        cfg.flux_drive = Some(FluxDrive {
+            design: FluxLoopDesign::paper_000(0),
+            b_model: b_paper_000(),
+            twin: ActuatorTwinConfig::realistic(b_paper_000(), 2),
+            model: model.clone(),
+            v_limit: 10.0,
+        });
+        let frames = cfg.frames;
+        let twin = HexapoleTwin::new(cfg).unwrap();
+        let (mut cam, mut coils, h) = twin.into_handles();
+        let v = [0.9, -0.1, -0.2, -0.2, -0.25, -0.2];
+        for k in 0..40 {
+            cam.next_frame().unwrap();
+            coils
+                .apply(&CoilCommand {
+                    tick: k,
+                    currents_a: v.to_vec(),
+                })
+                .unwrap();
+        }
+        let twin = h.lock();
+        let want =
+            frames.m_from_a(&model.force_a(&Vector3::zeros(), &Currents::from_column_slice(&v)));
+        for f in &twin.tick_forces()[20..] {
+            let hall = f.hall_m.unwrap();
+            assert!((hall - f.applied_m).norm() < 0.01 * want.norm(), "{f:?}");
+            // The probe moves little in 40 ticks: the force is the centre's to a few percent.
+            assert!(
+                (f.applied_m - want).norm() < 0.05 * want.norm(),
+                "{f:?} vs {want:?}"
+            );
+        }
     }
 
     #[test]
