@@ -62,9 +62,27 @@ enum Command {
     FluxHysteresis(crate::flux_cmd::FluxHysteresisArgs),
 }
 
+/// What `magservo servo` does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// Hold the bead at the target; Brownian statistics against theory (001 IV.A).
+    Hold,
+    /// 000 IV.C: flux drive, k_p = 0.1 pN/µm, 0.5 pN at 1 Hz on each axis then 5 pN at 10 Hz;
+    /// drag force from the measured velocity minus the magnetic force from the Hall sensors,
+    /// against the thermal force. `--seconds` is per phase.
+    ForceVerify,
+}
+
 /// Options of `magservo servo`.
 #[derive(Debug, Clone, Args)]
 pub struct ServoArgs {
+    /// The task.
+    #[arg(long, value_enum, default_value_t = Task::Hold)]
+    pub task: Task,
+    /// Print the summary as one JSON object (field names carry their units).
+    #[arg(long)]
+    pub json: bool,
     /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.
     #[arg(long, value_name = "FILE")]
     pub rig: Option<PathBuf>,
@@ -125,7 +143,11 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Servo(args) => crate::servo_cmd::run(&args).map(|s| {
-            print!("{}", s.report);
+            if args.json {
+                println!("{}", s.json);
+            } else {
+                print!("{}", s.report);
+            }
             s.exit_ok
         }),
         Command::Allocate(args) => crate::allocate_cmd::run(&args).map(|s| {

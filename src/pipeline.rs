@@ -82,6 +82,8 @@ pub struct ControlStage {
     pub allocator: Box<dyn Allocator + Send>,
     /// Limits and safe stop.
     pub guard: CoilGuard,
+    /// Feed-forward forces added to the servo's (tasks such as `force-verify`).
+    pub feedforward: Vec<FeedForward>,
     /// Flux drive: the map from desired Hall voltages to the static coil currents (k_A B⁻¹)
     /// and the coil limit, A; the request is scaled (direction kept) to stay within it.
     pub static_currents: Option<(nalgebra::Matrix6<f64>, f64)>,
@@ -91,6 +93,33 @@ pub struct ControlStage {
     pub target_m: Vector3<f64>,
     /// Slew-limited set-point towards the target.
     pub ramp: SetpointRamp,
+}
+
+/// A sinusoidal feed-forward force `amplitude_n · sin(2π f (k − start) T)` over ticks
+/// `[start_tick, end_tick)`, frame M (000 IV.C's desired force `f_Id`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedForward {
+    /// First tick.
+    pub start_tick: u64,
+    /// One past the last tick.
+    pub end_tick: u64,
+    /// Amplitude per axis, N.
+    pub amplitude_n: Vector3<f64>,
+    /// Frequency, Hz.
+    pub freq_hz: f64,
+    /// Servo tick, s.
+    pub dt_s: f64,
+}
+
+impl FeedForward {
+    /// The force at tick `k` (zero outside the segment).
+    pub fn at(&self, k: u64) -> Vector3<f64> {
+        if k < self.start_tick || k >= self.end_tick {
+            return Vector3::zeros();
+        }
+        let t = (k - self.start_tick) as f64 * self.dt_s;
+        self.amplitude_n * (2.0 * std::f64::consts::PI * self.freq_hz * t).sin()
+    }
 }
 
 /// What the control stage decided in one tick.
@@ -113,8 +142,9 @@ impl ControlStage {
     ) -> ControlOutput {
         let mut force_m = None;
         let setpoint_m = self.ramp.step(&self.target_m);
+        let ff: Vector3<f64> = self.feedforward.iter().map(|s| s.at(tick)).sum();
         let request = position.and_then(|p| {
-            let f = self.servo.step(p, &setpoint_m).force_m;
+            let f = self.servo.step(p, &setpoint_m).force_m + ff;
             force_m = Some(f);
             let force_a = self.frames.a_from_m(&f);
             let pos_a = self.frames.a_from_m(&p.pos_m);
@@ -216,6 +246,7 @@ pub fn build_stages(
     );
     let control = ControlStage {
         servo: rig.position_servo()?,
+        feedforward: Vec::new(),
         allocator: drive_allocator(rig)?,
         guard: match rig.actuator.drive {
             Drive::Current => CoilGuard::new(rig.actuator.max_current_a),

@@ -12,7 +12,7 @@ use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
 
 use crate::cli::ServoArgs;
-use crate::pipeline::{build_stages, TickRecord};
+use crate::pipeline::{build_stages, FeedForward, TickRecord};
 use crate::record::Recorder;
 use crate::rig::Rig;
 use crate::runtime::{run_lockstep, run_threaded, Ending};
@@ -74,7 +74,38 @@ pub struct ServoSummary {
     pub stopped_at_tick: Option<u64>,
     /// Last tick whose frame the pipeline received.
     pub last_frame_tick: Option<u64>,
+    /// `force-verify`: one entry per phase.
+    pub force_verify: Vec<PhaseStats>,
+    /// The summary as one JSON object (`--json`).
+    pub json: serde_json::Value,
 }
+
+/// `force-verify` statistics of one phase (000 IV.C), per axis x, y, z (frame M).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PhaseStats {
+    /// Phase name.
+    pub phase: String,
+    /// Ticks analysed.
+    pub samples: u64,
+    /// Mean of drag (measured velocity) minus magnetic force (Hall sensors), pN.
+    pub mean_pn: [f64; 3],
+    /// Standard deviation of the same, pN.
+    pub std_pn: [f64; 3],
+    /// Thermal force for the tick, `sqrt(2 k_B T γ / Δt)`, pN.
+    pub thermal_pn: f64,
+    /// Thermal force with the position measurement noise added, `sqrt(σ_T² + 2 γ² σ_m²/Δt²)`, pN.
+    pub thermal_with_noise_pn: [f64; 3],
+    /// Tracker noise σ_m against the twin's truth, nm.
+    pub tracker_noise_nm: [f64; 3],
+    /// The same difference with the twin's true velocity and applied force (checks the twin), pN.
+    pub true_std_pn: [f64; 3],
+    /// RMS of the magnetic force (Hall) minus the desired force, pN.
+    pub force_following_rms_pn: [f64; 3],
+}
+
+/// 000 IV.C's phases: (name, amplitude per axis in pN, frequency in Hz).
+const FORCE_VERIFY_PHASES: [(&str, f64, f64); 2] =
+    [("0.5 pN at 1 Hz", 0.5, 1.0), ("5 pN at 10 Hz", 5.0, 10.0)];
 
 /// Run `magservo servo`.
 pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
@@ -97,6 +128,15 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let Some(d) = args.drive {
         rig.actuator.drive = d;
     }
+    let force_verify = args.task == crate::cli::Task::ForceVerify;
+    if force_verify {
+        // 000 IV.C: flux control (the magnetic force is computed from the Hall sensors) and a
+        // weak trap, k_p = 0.1 pN/µm, so that the desired force moves the probe.
+        rig.actuator.drive = crate::rig::Drive::Flux;
+        if args.gain.is_none() {
+            rig.servo.gain_pn_per_um = Some(0.1);
+        }
+    }
     rig.validate()?;
     if !(args.seconds.is_finite() && args.seconds > 0.0) {
         bail!("--seconds {} must be > 0", args.seconds);
@@ -109,9 +149,27 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     }
 
     let dt = rig.dt_s();
-    let ticks = (args.seconds / dt).round() as u64;
+    let phase_ticks = (args.seconds / dt).round() as u64;
+    let ticks = if force_verify {
+        phase_ticks * FORCE_VERIFY_PHASES.len() as u64
+    } else {
+        phase_ticks
+    };
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
-    let (track, control, lut) = build_stages(&rig, &mut twin)?;
+    let (track, mut control, lut) = build_stages(&rig, &mut twin)?;
+    if force_verify {
+        control.feedforward = FORCE_VERIFY_PHASES
+            .iter()
+            .enumerate()
+            .map(|(i, &(_, amp_pn, f_hz))| FeedForward {
+                start_tick: i as u64 * phase_ticks,
+                end_tick: (i as u64 + 1) * phase_ticks,
+                amplitude_n: Vector3::repeat(amp_pn * 1e-12),
+                freq_hz: f_hz,
+                dt_s: dt,
+            })
+            .collect();
+    }
     let gamma = twin.drag_n_s_per_m();
     let kp = rig.gain_n_per_m();
     let bound = theory::jury_max_gain_n_per_m(gamma, dt);
@@ -124,11 +182,13 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let mut head = String::new();
     writeln!(
         head,
-        "magservo servo: hexapole twin, seed {}, {} ticks at {} Hz ({} s), {} mode",
+        "magservo servo: hexapole twin, task {:?}, seed {}, {} ticks at {} Hz ({} s{}), {} mode",
+        args.task,
         args.seed,
         ticks,
         rig.loop_.rate_hz,
         args.seconds,
+        if force_verify { " per phase" } else { "" },
         if args.live {
             "threaded live"
         } else {
@@ -190,10 +250,24 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let mut last_frame_tick = None;
     let mut reached_tick: Option<u64> = None;
     let sink_handle = handle.clone();
+    // Measured position and desired force by capture tick (force-verify).
+    let mut measured: Vec<Option<Vector3<f64>>> = Vec::new();
+    let mut desired: Vec<Option<Vector3<f64>>> = Vec::new();
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         last_frame_tick = Some(rec.tick);
         // The frame shows the bead at its capture time.
         let capture_tick = (frame.timestamp_s / dt).round() as usize;
+        if force_verify {
+            if measured.len() <= capture_tick {
+                measured.resize(capture_tick + 1, None);
+            }
+            measured[capture_tick] = rec.track.as_ref().map(|t| t.position.pos_m);
+            let k = rec.tick as usize;
+            if desired.len() <= k {
+                desired.resize(k + 1, None);
+            }
+            desired[k] = rec.control.force_m;
+        }
         let truth = sink_handle.lock().truth().get(capture_tick).copied();
         if reached_tick.is_none() && rec.control.setpoint_m == target {
             reached_tick = Some(rec.tick);
@@ -263,17 +337,70 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let final_currents_a: [f64; 6] = twin.currents_a().into();
     let stopped_at_tick = twin.stopped_at_tick();
     let ran = twin.tick() + 1;
+    let phases = if force_verify {
+        let true_pos: Vec<Vector3<f64>> = twin.truth().iter().map(|t| t.pos_m).collect();
+        FORCE_VERIFY_PHASES
+            .iter()
+            .enumerate()
+            .map(|(i, &(name, _, _))| {
+                let from = i as u64 * phase_ticks + rig.servo.settle_ticks as u64;
+                let to = (i as u64 + 1) * phase_ticks;
+                phase_stats(
+                    name,
+                    from..to,
+                    &measured,
+                    &desired,
+                    &true_pos,
+                    twin.tick_forces(),
+                    gamma,
+                    dt,
+                    rig.medium.temperature_k,
+                )
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     drop(twin);
 
     let mut out = head;
     let theory_std = theory_var.map(f64::sqrt).unwrap_or(f64::INFINITY);
-    writeln!(
-        out,
-        "\naxis  mean_error_nm  std_measured_nm  std_theory_nm  ratio  std_true_nm  tracker_rms_nm"
-    )?;
+    if force_verify {
+        writeln!(out, "\nforce-verify (000 IV.C): drag from the measured velocity minus the magnetic force from the Hall sensors")?;
+        writeln!(
+            out,
+            "{:<16} {:<4} {:>9} {:>9} {:>10} {:>12} {:>7} {:>10} {:>10} {:>11}",
+            "phase",
+            "axis",
+            "mean pN",
+            "std pN",
+            "thermal",
+            "thermal+meas",
+            "ratio",
+            "trk nm",
+            "true std",
+            "follow rms"
+        )?;
+        for p in &phases {
+            for (k, name) in ["x", "y", "z"].iter().enumerate() {
+                writeln!(out, "{:<16} {:<4} {:>9.4} {:>9.4} {:>10.4} {:>12.4} {:>7.3} {:>10.2} {:>10.4} {:>11.4}",
+                    p.phase, name, p.mean_pn[k], p.std_pn[k], p.thermal_pn, p.thermal_with_noise_pn[k],
+                    p.std_pn[k] / p.thermal_with_noise_pn[k], p.tracker_noise_nm[k], p.true_std_pn[k], p.force_following_rms_pn[k])?;
+            }
+        }
+        writeln!(out, "thermal = sqrt(2 k_B T gamma / dt) for the {:.0} Hz tick; thermal+meas adds the velocity noise of the tracker, sqrt(2) gamma sigma_m / dt; \"true std\" uses the twin's true velocity and applied force (= thermal up to sampling); k_p = {:.3} pN/um", 1.0 / dt, kp * 1e6)?;
+        writeln!(out, "left: 000 IV.C's third phase (5 pN at 1 Hz at (30, 30, 15) um) moves the probe about 20 um per axis, beyond this camera's field and z look-up table")?;
+    }
+    let hold_rows = if force_verify { 0 } else { 3 };
+    if !force_verify {
+        writeln!(
+            out,
+            "\naxis  mean_error_nm  std_measured_nm  std_theory_nm  ratio  std_true_nm  tracker_rms_nm"
+        )?;
+    }
     let (m, s, st, te) = (error.mean(), error.std(), truth.std(), tracker_error.std());
     let te_mean = tracker_error.mean();
-    for (k, name) in ["x", "y", "z"].iter().enumerate() {
+    for (k, name) in ["x", "y", "z"].iter().enumerate().take(hold_rows) {
         let trk = (te[k].powi(2) + te_mean[k].powi(2)).sqrt();
         writeln!(
             out,
@@ -286,8 +413,10 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             trk * 1e9
         )?;
     }
-    writeln!(out, "\ntheory: x[k+1] = x[k] - a x[k-{d}] + w, a = K_p T/gamma = {a:.4}, var(w) = 2DT; stationary variance from the discrete Lyapunov equation (tracker noise not included)",
-        d = rig.loop_.delay_ticks)?;
+    if !force_verify {
+        writeln!(out, "\ntheory: x[k+1] = x[k] - a x[k-{d}] + w, a = K_p T/gamma = {a:.4}, var(w) = 2DT; stationary variance from the discrete Lyapunov equation (tracker noise not included)",
+            d = rig.loop_.delay_ticks)?;
+    }
     if theory_var.is_none() {
         writeln!(
             out,
@@ -336,6 +465,26 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             stopped_at_tick.map(|t| t.to_string()).unwrap_or("-".into())
         )?,
     }
+    let nm = |v: Vector3<f64>| [v[0] * 1e9, v[1] * 1e9, v[2] * 1e9];
+    let json = serde_json::json!({
+        "task": args.task,
+        "seed": args.seed,
+        "ticks": ran,
+        "rate_hz": rig.loop_.rate_hz,
+        "drive": rig.actuator.drive,
+        "allocation": rig.allocation.method.name(),
+        "gain_pn_per_um": kp * 1e6,
+        "jury_bound_pn_per_um": bound * 1e6,
+        "completed": exit_ok,
+        "ending": format!("{ending:?}"),
+        "mean_error_nm": nm(error.mean()),
+        "std_measured_nm": nm(error.std()),
+        "std_theory_nm": theory_std * 1e9,
+        "std_true_nm": nm(truth.std()),
+        "tracker_error_std_nm": nm(tracker_error.std()),
+        "final_currents_a": final_currents_a,
+        "force_verify": phases,
+    });
     Ok(ServoSummary {
         report: out,
         exit_ok,
@@ -348,5 +497,65 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         final_currents_a,
         stopped_at_tick,
         last_frame_tick,
+        force_verify: phases,
+        json,
     })
+}
+
+/// 000 IV.C's statistics over capture ticks `range`: drag `γ (p[j+1] − p[j])/Δt` from the
+/// measured positions minus the tick's magnetic force from the Hall sensors.
+#[allow(clippy::too_many_arguments)]
+fn phase_stats(
+    name: &str,
+    range: std::ops::Range<u64>,
+    measured: &[Option<Vector3<f64>>],
+    desired: &[Option<Vector3<f64>>],
+    true_pos: &[Vector3<f64>],
+    forces: &[magservo_sim::hexapole::TickForce],
+    gamma: f64,
+    dt: f64,
+    temperature_k: f64,
+) -> PhaseStats {
+    let (mut d, mut dt_true, mut trk, mut follow) = (
+        AxisStats::default(),
+        AxisStats::default(),
+        AxisStats::default(),
+        AxisStats::default(),
+    );
+    for j in range.start as usize..range.end as usize {
+        let (Some(Some(p0)), Some(Some(p1)), Some(f)) =
+            (measured.get(j), measured.get(j + 1), forces.get(j))
+        else {
+            continue;
+        };
+        let Some(hall) = f.hall_m else { continue };
+        d.push((p1 - p0) * (gamma / dt) - hall);
+        if let (Some(t0), Some(t1)) = (true_pos.get(j), true_pos.get(j + 1)) {
+            dt_true.push((t1 - t0) * (gamma / dt) - f.applied_m);
+            trk.push(p0 - t0);
+        }
+        // The command of tick k acts over tick k: compare it with that tick's Hall force.
+        if let Some(Some(want)) = desired.get(j) {
+            follow.push(hall - want);
+        }
+    }
+    let pn = |v: Vector3<f64>| [v[0] * 1e12, v[1] * 1e12, v[2] * 1e12];
+    let thermal = theory::thermal_force_std_n(gamma, temperature_k, dt);
+    let s_m = trk.std();
+    let with_noise = s_m.map(|s| (thermal * thermal + 2.0 * (gamma * s / dt).powi(2)).sqrt());
+    let rms = |a: &AxisStats| {
+        let (m, s) = (a.mean(), a.std());
+        Vector3::from_fn(|k, _| (m[k] * m[k] + s[k] * s[k]).sqrt())
+    };
+    PhaseStats {
+        phase: name.to_string(),
+        samples: d.count(),
+        mean_pn: pn(d.mean()),
+        std_pn: pn(d.std()),
+        thermal_pn: thermal * 1e12,
+        thermal_with_noise_pn: pn(with_noise),
+        tracker_noise_nm: [s_m[0] * 1e9, s_m[1] * 1e9, s_m[2] * 1e9],
+        true_std_pn: pn(dt_true.std()),
+        force_following_rms_pn: pn(rms(&follow)),
+    }
 }

@@ -8,6 +8,8 @@ use magservo::servo_cmd::run;
 
 fn args(seconds: f64, seed: u64) -> ServoArgs {
     ServoArgs {
+        task: magservo::cli::Task::Hold,
+        json: false,
         rig: None,
         seconds,
         seed,
@@ -105,6 +107,37 @@ fn pi_law_holds_the_bead_with_zero_mean_error() {
             s.report
         );
     }
+}
+
+#[test]
+fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
+    // 000 IV.C on the twin: mean of (drag from the measured velocity − Hall-sensor force)
+    // within 0.05 pN of zero, std within 5% of the thermal force of the tick with the
+    // tracker's velocity noise added (about 1300 samples per phase: the std is known to 2%);
+    // with the twin's true velocity and applied force, the thermal force itself.
+    let mut a = args(1.0, 8);
+    a.task = magservo::cli::Task::ForceVerify;
+    let s = run(&a).unwrap();
+    assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+    assert_eq!(s.force_verify.len(), 2);
+    for p in &s.force_verify {
+        assert!(p.samples > 1000, "{p:?}");
+        for k in 0..3 {
+            assert!(p.mean_pn[k].abs() < 0.05, "{p:?}\n{}", s.report);
+            assert!(
+                (p.std_pn[k] / p.thermal_with_noise_pn[k] - 1.0).abs() < 0.05,
+                "{p:?}\n{}",
+                s.report
+            );
+            assert!(
+                (p.true_std_pn[k] / p.thermal_pn - 1.0).abs() < 0.05,
+                "{p:?}"
+            );
+            // The Hall force follows the desired force to a small fraction of the request.
+            assert!(p.force_following_rms_pn[k] < 0.05, "{p:?}");
+        }
+    }
+    assert_eq!(s.json["force_verify"].as_array().map(Vec::len), Some(2));
 }
 
 #[test]
