@@ -72,6 +72,14 @@ pub enum Task {
     /// drag force from the measured velocity minus the magnetic force from the Hall sensors,
     /// against the thermal force. `--seconds` is per phase.
     ForceVerify,
+    /// 001:Fig.9–12: 75 positions in three planes, zig-zag at 5 µm/s in 10 µm steps, a hold at
+    /// each (`--seconds`, default 10; statistics over its last 70%); steady-state error,
+    /// Brownian std and currents per position for the optimal and the constant-constraint
+    /// allocation. Default measurement: ideal (fast); `--measurement image` for the full path.
+    Grid,
+    /// 001:Fig.13–15: circles of 40 µm diameter in three xy planes and of 10 µm in xz and yz
+    /// planes at 5 µm/s with the PI law; tracking error mean and std per axis, both allocations.
+    Circles,
 }
 
 /// Options of `magservo servo`.
@@ -83,18 +91,28 @@ pub struct ServoArgs {
     /// Print the summary as one JSON object (field names carry their units).
     #[arg(long)]
     pub json: bool,
+    /// grid/circles: write the per-position (per-circle) table as CSV.
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: Option<PathBuf>,
     /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.
     #[arg(long, value_name = "FILE")]
     pub rig: Option<PathBuf>,
-    /// Seconds of servo time to run.
-    #[arg(long, default_value_t = 3.0)]
-    pub seconds: f64,
+    /// Seconds of servo time: the run (hold; default 3), each phase (force-verify; default 3),
+    /// each hold (grid; default 10, as 001 IV.B), or a cap on the whole schedule (circles;
+    /// default: all thirteen circles).
+    #[arg(long, value_name = "S")]
+    pub seconds: Option<f64>,
     /// Seed of the thermal force and the camera noise (printed with every run).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Proportional gain K_p, pN/µm. Default: half the Jury bound 001:(18) for the rig.
     #[arg(long, value_name = "PN_PER_UM")]
     pub gain: Option<f64>,
+    /// How the position reaches the servo: image (rendered frames, tracker, drift
+    /// compensation) or ideal (the twin's true position at capture time plus the rig's
+    /// `twin.ideal_noise_nm`; fast, skips the image path). Default: the rig's (image).
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub measurement: Option<crate::rig::Measurement>,
     /// Integral time T_i of a PI law (K_i = K_p/T_i, 001 IV.C), ms. Default: the rig's (P law).
     #[arg(long, value_name = "MS")]
     pub integral_time_ms: Option<f64>,

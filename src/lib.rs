@@ -16,3 +16,4 @@ pub mod rerun_log;
 pub mod rig;
 pub mod runtime;
 pub mod servo_cmd;
+pub mod tasks;

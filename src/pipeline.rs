@@ -23,11 +23,59 @@ use crate::rig::{Drive, Rig};
 pub struct TrackStage {
     /// The dual-bead tracker.
     pub tracker: DualBeadTracker,
+    /// Twin only: skip the images and report the true position at capture time plus noise.
+    pub ideal: Option<IdealMeasurement>,
+}
+
+/// The "ideal measurement plus noise" mode for long twin runs: the position the tracker would
+/// report is the twin's true position at the frame's capture tick (so the measurement delay
+/// stays) plus white Gaussian noise of `noise_m` per axis. It skips rendering, bead finding,
+/// registration, the z look-up table and drift compensation (stage drift is taken as perfectly
+/// removed), so it says nothing about the tracker; use it for the servo's behaviour.
+#[derive(Debug)]
+pub struct IdealMeasurement {
+    /// The twin.
+    pub handle: magservo_sim::TwinHandle,
+    /// Noise std per axis, m (000 IV.C: 0.7, 0.7, 2.3 nm at 60x).
+    pub noise_m: Vector3<f64>,
+    /// Servo tick, s.
+    pub dt_s: f64,
+    /// Noise generator.
+    pub rng: magservo_datasets::beads::ImageRng,
 }
 
 impl TrackStage {
     /// Track one frame; a failure is lost tracking.
     pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, Fault> {
+        if let Some(m) = &mut self.ideal {
+            use rand::Rng;
+            let capture = (frame.timestamp_s / m.dt_s).round() as usize;
+            let truth = m.handle.lock().truth().get(capture).copied();
+            let Some(t) = truth else {
+                return Err(Fault::LostTracking {
+                    tick: frame.index,
+                    reason: format!("no twin truth for capture tick {capture}"),
+                });
+            };
+            let noise = Vector3::from_fn(|k, _| {
+                m.noise_m[k] * m.rng.sample::<f64, _>(rand_distr::StandardNormal)
+            });
+            let obs = |bead| magservo_core::BeadObservation {
+                bead,
+                x_px: f64::NAN,
+                y_px: f64::NAN,
+                z_m: None,
+                quality: 1.0,
+            };
+            return Ok(TrackOutput {
+                observations: [obs(0), obs(1)],
+                position: PositionEstimate {
+                    tick: frame.index,
+                    timestamp_s: frame.timestamp_s,
+                    pos_m: t.pos_m + noise,
+                },
+            });
+        }
         self.tracker
             .process(frame)
             .map_err(|e| Fault::LostTracking {
@@ -84,6 +132,8 @@ pub struct ControlStage {
     pub guard: CoilGuard,
     /// Feed-forward forces added to the servo's (tasks such as `force-verify`).
     pub feedforward: Vec<FeedForward>,
+    /// A scheduled target (tasks `grid`, `circles`); overrides `target_m` every tick.
+    pub path: Option<Path>,
     /// Flux drive: the map from desired Hall voltages to the static coil currents (k_A B⁻¹)
     /// and the coil limit, A; the request is scaled (direction kept) to stay within it.
     pub static_currents: Option<(nalgebra::Matrix6<f64>, f64)>,
@@ -122,6 +172,90 @@ impl FeedForward {
     }
 }
 
+/// One piece of a scheduled target, from `start_tick` until the next segment starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PathSegment {
+    /// Hold a point (the set-point ramp steers there at the rig's speed).
+    Hold {
+        /// First tick.
+        start_tick: u64,
+        /// Target, m (frame M).
+        target_m: Vector3<f64>,
+    },
+    /// Go round a circle at constant speed, starting at angle 0 (`centre + r·e_a`).
+    Circle {
+        /// First tick.
+        start_tick: u64,
+        /// Centre, m (frame M).
+        centre_m: Vector3<f64>,
+        /// Radius, m.
+        radius_m: f64,
+        /// The circle's plane: axes (a, b) of frame M, angle measured from a towards b.
+        axes: (usize, usize),
+        /// Speed along the circle, m/s.
+        speed_m_per_s: f64,
+        /// Servo tick, s.
+        dt_s: f64,
+    },
+}
+
+impl PathSegment {
+    /// First tick.
+    pub fn start_tick(&self) -> u64 {
+        match self {
+            PathSegment::Hold { start_tick, .. } | PathSegment::Circle { start_tick, .. } => {
+                *start_tick
+            }
+        }
+    }
+
+    /// The target at tick `k` (≥ the start).
+    pub fn target_at(&self, k: u64) -> Vector3<f64> {
+        match *self {
+            PathSegment::Hold { target_m, .. } => target_m,
+            PathSegment::Circle {
+                start_tick,
+                centre_m,
+                radius_m,
+                axes,
+                speed_m_per_s,
+                dt_s,
+            } => {
+                let phi = (k.saturating_sub(start_tick)) as f64 * dt_s * speed_m_per_s / radius_m;
+                let mut p = centre_m;
+                p[axes.0] += radius_m * phi.cos();
+                p[axes.1] += radius_m * phi.sin();
+                p
+            }
+        }
+    }
+}
+
+/// Segments in order of their start ticks.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Path {
+    /// The segments.
+    pub segments: Vec<PathSegment>,
+}
+
+impl Path {
+    /// The segment index active at tick `k`, if any.
+    pub fn segment_at(&self, k: u64) -> Option<usize> {
+        self.segments.iter().rposition(|s| s.start_tick() <= k)
+    }
+
+    /// The target at tick `k` (the first segment's before it starts).
+    pub fn target_at(&self, k: u64) -> Vector3<f64> {
+        match self.segment_at(k) {
+            Some(i) => self.segments[i].target_at(k),
+            None => self
+                .segments
+                .first()
+                .map_or(Vector3::zeros(), |s| s.target_at(s.start_tick())),
+        }
+    }
+}
+
 /// What the control stage decided in one tick.
 #[derive(Debug, Clone)]
 pub struct ControlOutput {
@@ -141,6 +275,9 @@ impl ControlStage {
         position: Result<&PositionEstimate, Fault>,
     ) -> ControlOutput {
         let mut force_m = None;
+        if let Some(p) = &self.path {
+            self.target_m = p.target_at(tick);
+        }
         let setpoint_m = self.ramp.step(&self.target_m);
         let ff: Vector3<f64> = self.feedforward.iter().map(|s| s.at(tick)).sum();
         let request = position.and_then(|p| {
@@ -247,6 +384,7 @@ pub fn build_stages(
     let control = ControlStage {
         servo: rig.position_servo()?,
         feedforward: Vec::new(),
+        path: None,
         allocator: drive_allocator(rig)?,
         guard: match rig.actuator.drive {
             Drive::Current => CoilGuard::new(rig.actuator.max_current_a),
@@ -270,5 +408,12 @@ pub fn build_stages(
             rig.dt_s(),
         ),
     };
-    Ok((TrackStage { tracker }, control, report))
+    Ok((
+        TrackStage {
+            tracker,
+            ideal: None,
+        },
+        control,
+        report,
+    ))
 }

@@ -411,6 +411,21 @@ pub struct Twin {
     pub vibration_nm: [f64; 3],
     /// Stage vibration frequency, Hz. Default 7.
     pub vibration_hz: f64,
+    /// `image`: the servo measures through rendered frames and the tracker; `ideal`: the true
+    /// position at capture time plus noise (fast; skips the images, see `pipeline::IdealMeasurement`).
+    pub measurement: Measurement,
+    /// Noise of the ideal measurement per axis, nm. Default 0.7, 0.7, 2.3 (000 IV.C at 60x).
+    pub ideal_noise_nm: [f64; 3],
+}
+
+/// How the twin's position reaches the servo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Measurement {
+    /// Rendered frames through the tracker.
+    Image,
+    /// True position plus noise.
+    Ideal,
 }
 impl Default for Twin {
     fn default() -> Self {
@@ -423,6 +438,8 @@ impl Default for Twin {
             drift_nm_per_s: [20.0, -10.0, 5.0],
             vibration_nm: [3.0, 3.0, 1.0],
             vibration_hz: 7.0,
+            measurement: Measurement::Image,
+            ideal_noise_nm: [0.7, 0.7, 2.3],
         }
     }
 }
@@ -829,6 +846,7 @@ impl Rig {
             vibration_amplitude_m: um(t.vibration_nm) * 1e-3,
             vibration_hz: t.vibration_hz,
             seed,
+            render_frames: self.twin.measurement == Measurement::Image,
             flux_drive: match self.actuator.drive {
                 Drive::Current => None,
                 Drive::Flux => Some(FluxDrive {

@@ -26,7 +26,8 @@ pub struct AxisStats {
 }
 
 impl AxisStats {
-    fn push(&mut self, v: Vector3<f64>) {
+    /// Add a sample.
+    pub fn push(&mut self, v: Vector3<f64>) {
         self.n += 1;
         let d = v - self.mean;
         self.mean += d / self.n as f64;
@@ -128,6 +129,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let Some(d) = args.drive {
         rig.actuator.drive = d;
     }
+    if let Some(m) = args.measurement {
+        rig.twin.measurement = m;
+    }
     let force_verify = args.task == crate::cli::Task::ForceVerify;
     if force_verify {
         // 000 IV.C: flux control (the magnetic force is computed from the Hall sensors) and a
@@ -137,9 +141,20 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             rig.servo.gain_pn_per_um = Some(0.1);
         }
     }
+    if matches!(
+        args.task,
+        crate::cli::Task::Grid | crate::cli::Task::Circles
+    ) {
+        if args.measurement.is_none() {
+            rig.twin.measurement = crate::rig::Measurement::Ideal;
+        }
+        rig.validate()?;
+        return crate::tasks::run(args, rig);
+    }
     rig.validate()?;
-    if !(args.seconds.is_finite() && args.seconds > 0.0) {
-        bail!("--seconds {} must be > 0", args.seconds);
+    let seconds = args.seconds.unwrap_or(3.0);
+    if !(seconds.is_finite() && seconds > 0.0) {
+        bail!("--seconds {seconds} must be > 0");
     }
     #[cfg(not(feature = "rerun"))]
     if args.rerun.is_some() {
@@ -149,7 +164,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     }
 
     let dt = rig.dt_s();
-    let phase_ticks = (args.seconds / dt).round() as u64;
+    let phase_ticks = (seconds / dt).round() as u64;
     let ticks = if force_verify {
         phase_ticks * FORCE_VERIFY_PHASES.len() as u64
     } else {
@@ -178,6 +193,15 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let theory_var = theory::delayed_p_loop_variance_m2(a, rig.loop_.delay_ticks, brownian, 0.0);
     let target = rig.target_m();
     let (camera, coils, handle) = twin.into_handles();
+    let mut track = track;
+    if rig.twin.measurement == crate::rig::Measurement::Ideal {
+        track.ideal = Some(crate::pipeline::IdealMeasurement {
+            handle: handle.clone(),
+            noise_m: Vector3::from_column_slice(&rig.twin.ideal_noise_nm) * 1e-9,
+            dt_s: dt,
+            rng: magservo_datasets::beads::seeded_rng(args.seed ^ 0x1DEA_1000),
+        });
+    }
 
     let mut head = String::new();
     writeln!(
@@ -187,7 +211,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         args.seed,
         ticks,
         rig.loop_.rate_hz,
-        args.seconds,
+        seconds,
         if force_verify { " per phase" } else { "" },
         if args.live {
             "threaded live"

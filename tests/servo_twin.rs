@@ -10,11 +10,13 @@ fn args(seconds: f64, seed: u64) -> ServoArgs {
     ServoArgs {
         task: magservo::cli::Task::Hold,
         json: false,
+        out: None,
         rig: None,
-        seconds,
+        seconds: Some(seconds),
         seed,
         gain: None,
         integral_time_ms: None,
+        measurement: None,
         target_um: None,
         record: None,
         record_frame_every: 16,
@@ -255,5 +257,49 @@ fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
             "axis {k}\n{}",
             s.report
         );
+    }
+}
+
+#[test]
+fn grid_task_visits_75_positions_with_smaller_currents_for_the_optimal_allocation() {
+    // 001 IV.B, shortened holds (0.5 s) in the ideal-measurement mode.
+    let mut a = args(0.5, 9);
+    a.task = magservo::cli::Task::Grid;
+    let s = run(&a).unwrap();
+    assert!(s.exit_ok, "{}", s.report);
+    let methods = s.json["methods"].as_array().unwrap();
+    assert_eq!(methods.len(), 2);
+    let rows = |m: usize| methods[m]["windows"].as_array().unwrap().clone();
+    let (opt, con) = (rows(0), rows(1));
+    assert_eq!(opt.len(), 75);
+    for (a, b) in opt.iter().zip(&con) {
+        let norm = |r: &serde_json::Value| r["mean_current_norm_a"].as_f64().unwrap();
+        assert!(norm(a) < norm(b), "{a} vs {b}");
+        for k in 0..3 {
+            // Steady state: within a few nm of the target (the Brownian std is ~23 nm and each
+            // window has ~560 correlated samples).
+            assert!(a["mean_error_nm"][k].as_f64().unwrap().abs() < 6.0, "{a}");
+        }
+    }
+    assert_eq!(s.json["optimal_smaller_currents"], 75);
+}
+
+#[test]
+fn circles_task_tracks_with_the_pi_law() {
+    // 001 IV.C: the first 40 µm circle (the schedule capped at 40 s), PI law.
+    let mut a = args(40.0, 10);
+    a.task = magservo::cli::Task::Circles;
+    let s = run(&a).unwrap();
+    assert!(s.exit_ok, "{}", s.report);
+    assert!(s.report.contains("PI with T_i"), "{}", s.report);
+    let opt = s.json["methods"][0]["windows"].as_array().unwrap().clone();
+    assert_eq!(opt.len(), 1, "{}", s.report);
+    for k in 0..3 {
+        assert!(
+            opt[0]["mean_error_nm"][k].as_f64().unwrap().abs() < 3.0,
+            "{}",
+            s.report
+        );
+        assert!(opt[0]["std_nm"][k].as_f64().unwrap() < 40.0, "{}", s.report);
     }
 }

@@ -75,6 +75,9 @@ pub struct HexapoleTwinConfig {
     pub vibration_hz: f64,
     /// Seed of the thermal force and the image noise.
     pub seed: u64,
+    /// Render camera frames (false: frames carry only index and time stamp, for the "ideal
+    /// measurement" mode that reads the true position instead of tracking images).
+    pub render_frames: bool,
     /// Drive the coils through the 100 kHz Hall-sensor flux loop (000 III) instead of setting
     /// their currents: coil commands are then desired Hall voltages v_d (V).
     pub flux_drive: Option<FluxDrive>,
@@ -357,6 +360,16 @@ impl HexapoleTwin {
     }
 
     fn render_capture(&mut self, c: Capture) -> Frame {
+        if !self.cfg.render_frames {
+            return Frame {
+                index: c.tick,
+                timestamp_s: c.tick as f64 * self.cfg.dt_s,
+                width: 0,
+                height: 0,
+                bit_depth: self.cfg.sensor.bit_depth,
+                pixels: Vec::new(),
+            };
+        }
         let control = self.project(&c.pos_m, &c.drift_m);
         let reference = self.project(&self.cfg.reference_pos_m, &c.drift_m);
         let scene = BeadScene {
@@ -570,6 +583,7 @@ mod tests {
             vibration_amplitude_m: Vector3::zeros(),
             vibration_hz: 1.0,
             seed: 7,
+            render_frames: true,
             flux_drive: None,
         }
     }
