@@ -294,12 +294,15 @@ fn circles_task_tracks_with_the_pi_law() {
     assert!(s.report.contains("PI with T_i"), "{}", s.report);
     let opt = s.json["methods"][0]["windows"].as_array().unwrap().clone();
     assert_eq!(opt.len(), 1, "{}", s.report);
-    for k in 0..3 {
-        assert!(
-            opt[0]["mean_error_nm"][k].as_f64().unwrap().abs() < 3.0,
-            "{}",
-            s.report
-        );
-        assert!(opt[0]["std_nm"][k].as_f64().unwrap() < 40.0, "{}", s.report);
-    }
-}
+    let w = &opt[0];
+    let axis = |key: &str| -> Vec<f64> {
+        w[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    assert!(axis("mean_error_nm").iter().all(|e| e.abs() < 3.0), "{}", s.report);
+    assert!(axis("std_nm").iter().all(|&e| e < 40.0), "{}", s.report);
+}}
