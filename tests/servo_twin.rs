@@ -303,6 +303,10 @@ fn circles_task_tracks_with_the_pi_law() {
             .map(|v| v.as_f64().unwrap())
             .collect()
     };
-    assert!(axis("mean_error_nm").iter().all(|e| e.abs() < 3.0), "{}", s.report);
+    assert!(
+        axis("mean_error_nm").iter().all(|e| e.abs() < 3.0),
+        "{}",
+        s.report
+    );
     assert!(axis("std_nm").iter().all(|&e| e < 40.0), "{}", s.report);
-}}
+}
