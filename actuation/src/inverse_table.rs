@@ -32,7 +32,9 @@
 //! force error median 0.74%, 95th percentile 1.8%, 99th 2.6%, worst 5.4% (one sample); the sweep's
 //! per-distance maxima stay under 5% up to R = 60 µm, 5.1% at 60–65 µm and 7.5% in the cube's
 //! corners (R up to 78 µm); 4.4% at the centre, where only the direction interpolation near
-//! seams is left. So 001:Fig.6's "under 5%" holds in the sphere of 60 µm but not in the corners. Without the branch handling (fitting the centre-optimal branch through its folds) the
+//! seams is left. In the paper's own cube, the first octant [0, 45 µm]³ (001:Fig.5), the worst
+//! over 20,000 random requests is 4.95%: 001:Fig.6's "under 5%" holds there, narrowly; over the
+//! whole ±45 µm cube it does not in the corners of the other octants. Without the branch handling (fitting the centre-optimal branch through its folds) the
 //! worst errors were 9–19%. A 5° direction grid (4× the build time) does not improve this.
 
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};

@@ -139,3 +139,21 @@ fn optimal_allocation_produces_larger_force_volumes_than_constant_constraints() 
         );
     }
 }
+
+#[test]
+fn ls_model_is_within_5_percent_in_the_papers_cube() {
+    // 001 III.C's cube is the first octant, [0, 45 µm]³ (its Fig.5). Measured over 20,000
+    // random requests there: worst 4.95%, none above 5%; this test draws 4000 of them. (Over
+    // the whole ±45 µm cube the worst is 7.5%, in the corners of other octants; see the
+    // previous test and `inverse_table`'s docs.)
+    let m = model();
+    let ls = optimal_allocator(&m, AllocationMethod::Ls, &TableConfig::default()).unwrap();
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(21);
+    let mut worst: f64 = 0.0;
+    for _ in 0..4000 {
+        let p = Vector3::from_fn(|_, _| rng.random_range(0.0..45e-6));
+        let d = Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0f64)).normalize() * 10e-12;
+        worst = worst.max(percent_error(&m, ls.as_ref(), &d, &p).unwrap());
+    }
+    assert!(worst < 5.0, "worst {worst}% in the first-octant cube");
+}
