@@ -190,7 +190,15 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let bound = theory::jury_max_gain_n_per_m(gamma, dt);
     let a = kp * dt / gamma;
     let brownian = theory::brownian_increment_var_m2(gamma, rig.medium.temperature_k, dt);
-    let theory_var = theory::delayed_p_loop_variance_m2(a, rig.loop_.delay_ticks, brownian, 0.0);
+    let theory_var = match rig.servo.integral_time_ms {
+        None => theory::delayed_p_loop_variance_m2(a, rig.loop_.delay_ticks, brownian, 0.0),
+        Some(ti) => theory::delayed_pi_loop_variance_m2(
+            a,
+            a * dt / (ti * 1e-3),
+            rig.loop_.delay_ticks,
+            brownian,
+        ),
+    };
     let target = rig.target_m();
     let (camera, coils, handle) = twin.into_handles();
     let mut track = track;
@@ -452,7 +460,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         let rho = theory::pi_loop_spectral_radius(a, c, rig.loop_.delay_ticks);
         writeln!(
             out,
-            "PI law: T_i = {ti} ms, c = K_i T^2/gamma = {c:.5}, spectral radius {rho:.4}{} (std_theory above is the P loop's)",
+            "PI law: T_i = {ti} ms, c = K_i T^2/gamma = {c:.5}, spectral radius {rho:.4}{}; std_theory is the PI loop's (x[k+1] = x[k] - a x[k-d] - c sum x[j<=k-d] + w)",
             if rho >= 1.0 { " - UNSTABLE" } else { "" }
         )?;
     }

@@ -89,8 +89,8 @@ fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
 #[test]
 fn pi_law_holds_the_bead_with_zero_mean_error() {
     // 001 IV.C's PI law, T_i = 12 ms (about 19 ticks): stable (spectral radius < 1), the mean
-    // error well under the Brownian std, the std close to the P loop's (the integral acts
-    // far below the loop's bandwidth).
+    // error well under the Brownian std, the std within 20% of the delayed PI loop's theory
+    // (as for the P law; ~1300 samples).
     let mut a = args(1.0, 6);
     a.integral_time_ms = Some(12.0);
     let s = run(&a).unwrap();
@@ -104,7 +104,7 @@ fn pi_law_holds_the_bead_with_zero_mean_error() {
     for k in 0..3 {
         assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
         assert!(
-            (sd[k] / s.theory_std_m - 1.0).abs() < 0.3,
+            (sd[k] / s.theory_std_m - 1.0).abs() < 0.2,
             "axis {k}\n{}",
             s.report
         );

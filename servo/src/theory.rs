@@ -74,6 +74,44 @@ pub fn delayed_p_loop_variance_m2(
     None
 }
 
+/// Stationary variance (m²) of the PI loop `x[k+1] = x[k] − a x[k−d] − c Σ_{j≤k−d} x[j] + w`
+/// (see [`pi_loop_spectral_radius`]) driven by white `w` of variance `brownian_var_m2`; `None`
+/// when unstable. State `(x[k], …, x[k−d], S[k−d−1])` with `S` the running sum, so that
+/// `x[k+1] = x[k] − (a + c) x[k−d] − c S[k−d−1] + w` and `S[k−d] = S[k−d−1] + x[k−d]`; the
+/// discrete Lyapunov equation is solved by doubling as in [`delayed_p_loop_variance_m2`].
+pub fn delayed_pi_loop_variance_m2(
+    a: f64,
+    c: f64,
+    delay_ticks: usize,
+    brownian_var_m2: f64,
+) -> Option<f64> {
+    let d = delay_ticks;
+    let n = d + 2;
+    let mut m = DMatrix::<f64>::zeros(n, n);
+    m[(0, 0)] = 1.0;
+    m[(0, d)] -= a + c;
+    m[(0, n - 1)] -= c;
+    for i in 1..=d {
+        m[(i, i - 1)] = 1.0;
+    }
+    m[(n - 1, d)] = 1.0;
+    m[(n - 1, n - 1)] = 1.0;
+    let mut p = DMatrix::<f64>::zeros(n, n);
+    p[(0, 0)] = brownian_var_m2;
+    for _ in 0..80 {
+        p = &p + &m * &p * m.transpose();
+        m = &m * &m;
+        let norm = m.norm();
+        if !norm.is_finite() || norm > 1e150 {
+            return None;
+        }
+        if norm < 1e-30 {
+            return Some(p[(0, 0)]);
+        }
+    }
+    None
+}
+
 /// Spectral radius of the PI loop with a `delay_ticks`-tick measurement delay (001:(15)–(17)
 /// with an integral term): with `x = p − p_d`, `a = K_p T/γ` and `c = K_i T²/γ`,
 /// `x[k+1] = x[k] − a x[k−d] − c Σ_{j ≤ k−d} x[j]`, whose characteristic polynomial is
@@ -129,6 +167,40 @@ mod tests {
         assert!((ratio - rho).abs() < 0.02, "{ratio} vs {rho}");
         // Far too much integral gain destabilises it.
         assert!(pi_loop_spectral_radius(a, 0.5, 2) > 1.0);
+        assert!(delayed_pi_loop_variance_m2(a, 0.5, 2, 1.0).is_none());
+    }
+
+    #[test]
+    fn pi_variance_matches_a_long_simulation() {
+        // As for the P loop: Monte-Carlo with a seeded LCG + Box–Muller, T_i = 20 ticks.
+        let (a, d) = (0.309, 2usize);
+        let c = a / 20.0;
+        let mut state: u64 = 987654321;
+        let mut uni = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let mut x = vec![0.0f64; d + 1];
+        let mut sum = 0.0; // Σ x[j], j ≤ k − d
+        let (mut s2, mut n) = (0.0, 0usize);
+        for k in 0..400_000 {
+            let w = (-2.0 * uni().ln()).sqrt() * (2.0 * std::f64::consts::PI * uni()).cos();
+            sum += x[d];
+            let next = x[0] - a * x[d] - c * sum + w;
+            x.rotate_right(1);
+            x[0] = next;
+            if k > 2000 {
+                s2 += next * next;
+                n += 1;
+            }
+        }
+        let sim = s2 / n as f64;
+        let th = delayed_pi_loop_variance_m2(a, c, d, 1.0).unwrap();
+        assert!((sim / th - 1.0).abs() < 0.04, "sim {sim} theory {th}");
+        // The integral term costs variance: above the P loop's.
+        assert!(th > delayed_p_loop_variance_m2(a, d, 1.0, 0.0).unwrap());
     }
 
     #[test]
