@@ -57,9 +57,16 @@ pub fn delayed_p_loop_variance_m2(
     for i in 1..n {
         m[(i, i - 1)] = 1.0;
     }
+    stationary_first_variance(m, brownian_var_m2 + a * a * tracker_var_m2)
+}
+
+/// `P[0,0]` of the stationary solution of `P = M P Mᵀ + q e₀e₀ᵀ` (a loop driven by white
+/// noise of variance `q` in its first state), by doubling: `P ← P + M P Mᵀ`, `M ← M²`, which
+/// converges iff the spectral radius of M is below 1; `None` otherwise.
+fn stationary_first_variance(mut m: DMatrix<f64>, q: f64) -> Option<f64> {
+    let n = m.nrows();
     let mut p = DMatrix::<f64>::zeros(n, n);
-    p[(0, 0)] = brownian_var_m2 + a * a * tracker_var_m2;
-    // Doubling: P ← P + M P Mᵀ, M ← M²; converges iff the spectral radius of M is below 1.
+    p[(0, 0)] = q;
     for _ in 0..80 {
         p = &p + &m * &p * m.transpose();
         m = &m * &m;
@@ -96,20 +103,7 @@ pub fn delayed_pi_loop_variance_m2(
     }
     m[(n - 1, d)] = 1.0;
     m[(n - 1, n - 1)] = 1.0;
-    let mut p = DMatrix::<f64>::zeros(n, n);
-    p[(0, 0)] = brownian_var_m2;
-    for _ in 0..80 {
-        p = &p + &m * &p * m.transpose();
-        m = &m * &m;
-        let norm = m.norm();
-        if !norm.is_finite() || norm > 1e150 {
-            return None;
-        }
-        if norm < 1e-30 {
-            return Some(p[(0, 0)]);
-        }
-    }
-    None
+    stationary_first_variance(m, brownian_var_m2)
 }
 
 /// Spectral radius of the PI loop with a `delay_ticks`-tick measurement delay (001:(15)–(17)
