@@ -167,6 +167,13 @@ fn make_rig(rig: &Rig, seed: u64, ideal: bool) -> Result<FluxRig> {
     )?)
 }
 
+fn to_sim(e: anyhow::Error) -> magservo_sim::SimError {
+    magservo_sim::SimError::Failed {
+        what: "rig",
+        reason: format!("{e:#}"),
+    }
+}
+
 fn nyquist_check(design: &FluxLoopDesign, f_max: f64) -> Result<()> {
     let nyq = 0.5 / design.zoh.dt_s;
     if f_max >= nyq {
@@ -215,13 +222,7 @@ pub fn run_flux_response(args: &FluxResponseArgs) -> Result<String> {
     nyquist_check(&design, args.f_max_hz)?;
     let freqs = log_space(args.f_min_hz, args.f_max_hz, args.points)?;
     let (seed, ideal) = (args.common.seed, args.common.ideal);
-    let make = || {
-        make_rig(&rig, seed, ideal).map_err(|e| magservo_sim::SimError::BadParameter {
-            name: "rig",
-            value: f64::NAN,
-            why: Box::leak(e.to_string().into_boxed_str()),
-        })
-    };
+    let make = || make_rig(&rig, seed, ideal).map_err(to_sim);
     let pts = flux_response(&make, args.pole - 1, args.amplitude_v, &freqs)?;
     let mut s = String::new();
     writeln!(s, "000:Fig.6 - flux control response, {} V on P{}; lambda_c {:.4}, lambda_e {:.4}, d = {}, {:.0} Hz loop, {} twin",
@@ -315,11 +316,6 @@ pub fn run_force_response(args: &ForceResponseArgs) -> Result<String> {
     let axis = args.axis.index();
     let setup = ff.setup(axis, args.allocate_every);
     let seed = args.common.seed;
-    let to_sim = |e: anyhow::Error| magservo_sim::SimError::BadParameter {
-        name: "rig",
-        value: f64::NAN,
-        why: Box::leak(e.to_string().into_boxed_str()),
-    };
     let make = || make_rig(&rig, seed, args.common.ideal).map_err(to_sim);
     let ideal = || make_rig(&rig, seed, true).map_err(to_sim);
     let pts = force_response(

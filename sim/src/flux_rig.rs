@@ -33,12 +33,10 @@ impl FluxRig {
         b_model: &Matrix6<f64>,
         twin: ActuatorTwinConfig,
     ) -> Result<Self, SimError> {
-        let controller =
-            FluxController::new(design, b_model).map_err(|e| SimError::BadParameter {
-                name: "flux controller",
-                value: f64::NAN,
-                why: leak(e.to_string()),
-            })?;
+        let controller = FluxController::new(design, b_model).map_err(|e| SimError::Failed {
+            what: "flux controller",
+            reason: e.to_string(),
+        })?;
         Ok(Self {
             controller,
             twin: ActuatorTwin::new(twin)?,
@@ -63,8 +61,15 @@ impl FluxRig {
     }
 }
 
-fn leak(s: String) -> &'static str {
-    Box::leak(s.into_boxed_str())
+/// Voltage allocation 000:(6) of the force `f` (N) along the setup's direction.
+fn allocate_along(setup: &ForceSetup<'_>, f: f64) -> Result<Vec6, SimError> {
+    setup
+        .allocator
+        .allocate(&(setup.direction_a * f), &setup.pos_a)
+        .map_err(|e| SimError::Failed {
+            what: "allocation",
+            reason: e.to_string(),
+        })
 }
 
 /// One frequency of a response (one input, one output).
@@ -221,11 +226,6 @@ fn run_force(
     let d = rig.controller.design().preview;
     let w = 2.0 * std::f64::consts::PI * f;
     let every = setup.allocation_every.max(1);
-    let alloc_err = |e: magservo_actuation::ActuationError| SimError::BadParameter {
-        name: "allocation",
-        value: f64::NAN,
-        why: leak(e.to_string()),
-    };
     let desired = |k: usize| amplitude_n * (w * (k as f64 - SETTLE_SAMPLES as f64) * dt).sin();
     let mut held = Vec6::zeros();
     let mut forces = [
@@ -236,10 +236,7 @@ fn run_force(
     let mut reference = Vec::with_capacity(n);
     for k in 0..SETTLE_SAMPLES + n {
         if k % every == 0 {
-            held = setup
-                .allocator
-                .allocate(&(setup.direction_a * desired(k + d)), &setup.pos_a)
-                .map_err(alloc_err)?;
+            held = allocate_along(setup, desired(k + d))?;
         }
         let (vm, _) = rig.step(&held);
         if k >= SETTLE_SAMPLES {
@@ -403,18 +400,13 @@ pub fn hysteresis_run(
     for k in 0..total {
         let fd = |k: usize| amplitude_n * (w * k as f64 * dt).sin();
         if k % every == 0 {
-            let alloc = |f: f64| {
-                setup
-                    .allocator
-                    .allocate(&(setup.direction_a * f), &setup.pos_a)
-                    .map_err(|e| SimError::BadParameter {
-                        name: "allocation",
-                        value: f64::NAN,
-                        why: leak(e.to_string()),
-                    })
+            held = allocate_along(setup, fd(k))?;
+            // Without preview the request d steps ahead is the same one.
+            held_ahead = if d == 0 {
+                held
+            } else {
+                allocate_along(setup, fd(k + d))?
             };
-            held = alloc(fd(k))?;
-            held_ahead = alloc(fd(k + d))?;
         }
         let vm = if closed_loop {
             rig.step(&held_ahead).0

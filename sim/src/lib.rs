@@ -25,4 +25,7 @@ pub enum SimError {
         value: f64,
         why: &'static str,
     },
+    /// A step inside a twin experiment failed (allocation, controller set-up, rig building).
+    #[error("{what}: {reason}")]
+    Failed { what: &'static str, reason: String },
 }
