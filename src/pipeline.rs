@@ -44,6 +44,19 @@ pub struct IdealMeasurement {
     pub rng: magservo_datasets::beads::ImageRng,
 }
 
+impl IdealMeasurement {
+    /// The rig's ideal measurement (`twin.ideal_noise_nm`) of the twin behind `handle`; the
+    /// noise stream is derived from the run's seed.
+    pub fn for_rig(rig: &Rig, handle: &magservo_sim::TwinHandle, seed: u64) -> Self {
+        Self {
+            handle: handle.clone(),
+            noise_m: Vector3::from_column_slice(&rig.twin.ideal_noise_nm) * 1e-9,
+            dt_s: rig.dt_s(),
+            rng: magservo_datasets::beads::seeded_rng(seed ^ 0x1DEA_1000),
+        }
+    }
+}
+
 impl TrackStage {
     /// Track one frame; a failure is lost tracking.
     pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, Fault> {

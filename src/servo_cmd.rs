@@ -203,12 +203,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let (camera, coils, handle) = twin.into_handles();
     let mut track = track;
     if rig.twin.measurement == crate::rig::Measurement::Ideal {
-        track.ideal = Some(crate::pipeline::IdealMeasurement {
-            handle: handle.clone(),
-            noise_m: Vector3::from_column_slice(&rig.twin.ideal_noise_nm) * 1e-9,
-            dt_s: dt,
-            rng: magservo_datasets::beads::seeded_rng(args.seed ^ 0x1DEA_1000),
-        });
+        track.ideal = Some(crate::pipeline::IdealMeasurement::for_rig(
+            &rig, &handle, args.seed,
+        ));
     }
 
     let mut head = String::new();

@@ -178,12 +178,7 @@ fn run_once(
     control.path = Some(path.clone());
     let (camera, coils, handle) = twin.into_handles();
     if rig.twin.measurement == Measurement::Ideal {
-        track.ideal = Some(IdealMeasurement {
-            handle: handle.clone(),
-            noise_m: Vector3::from_column_slice(&rig.twin.ideal_noise_nm) * 1e-9,
-            dt_s: dt,
-            rng: magservo_datasets::beads::seeded_rng(args.seed ^ 0x1DEA_1000),
-        });
+        track.ideal = Some(IdealMeasurement::for_rig(rig, &handle, args.seed));
     }
     let mut acc: Vec<Acc> = windows.iter().map(|_| Acc::default()).collect();
     let mut wi = 0usize;
