@@ -64,6 +64,20 @@ fn servo_holds_the_bead_with_the_predicted_brownian_motion() {
     assert!(s.final_currents_a.iter().all(|&c| c == 0.0));
 }
 
+/// Per axis: the mean error well under the Brownian std (a quarter of it) and the std within
+/// `tolerance` of the theory the run reports.
+fn assert_holds_at_theory(s: &magservo::servo_cmd::ServoSummary, tolerance: f64) {
+    let (m, sd) = (s.error.mean(), s.error.std());
+    for k in 0..3 {
+        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
+        assert!(
+            (sd[k] / s.theory_std_m - 1.0).abs() < tolerance,
+            "axis {k}\n{}",
+            s.report
+        );
+    }
+}
+
 #[test]
 fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
     // 000's rig: voltage allocation 000:(6) and the flux loop (with B error, remanence,
@@ -74,16 +88,8 @@ fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
     assert!(s.report.contains("flux drive"), "{}", s.report);
-    let (m, sd) = (s.error.mean(), s.error.std());
-    for k in 0..3 {
-        // ~1300 samples: the std is known to ~5%; 20% as for the current drive.
-        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
-        assert!(
-            (sd[k] / s.theory_std_m - 1.0).abs() < 0.2,
-            "axis {k}\n{}",
-            s.report
-        );
-    }
+    // ~1300 samples: the std is known to ~5%; 20% as for the current drive.
+    assert_holds_at_theory(&s, 0.2);
 }
 
 #[test]
@@ -100,15 +106,7 @@ fn pi_law_holds_the_bead_with_zero_mean_error() {
         "{}",
         s.report
     );
-    let (m, sd) = (s.error.mean(), s.error.std());
-    for k in 0..3 {
-        assert!(m[k].abs() < 0.25 * sd[k], "axis {k}\n{}", s.report);
-        assert!(
-            (sd[k] / s.theory_std_m - 1.0).abs() < 0.2,
-            "axis {k}\n{}",
-            s.report
-        );
-    }
+    assert_holds_at_theory(&s, 0.2);
 }
 
 #[test]
