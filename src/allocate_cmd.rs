@@ -9,11 +9,11 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use magservo_actuation::evaluation::{error_sweep, force_volume};
 use magservo_actuation::{
-    optimal_allocator, saturate_keeping_direction, AllocationMethod, Allocator, QuadraticForceModel,
+    saturate_keeping_direction, AllocationMethod, Allocator, QuadraticForceModel,
 };
 use nalgebra::Vector3;
 
-use crate::pipeline::current_allocator;
+use crate::pipeline::{current_allocator, voltage_allocator};
 use crate::rig::Rig;
 
 /// Which force model the allocation inverts.
@@ -108,11 +108,8 @@ fn allocator_for(rig: &Rig, kind: ModelKind, method: AllocationMethod) -> Result
             Box::new(|u: &Vec6| *u),
         )),
         ModelKind::Flux => {
-            if method == AllocationMethod::Constant {
-                bail!("--method constant exists only for the current model (001:(2)-(5)); use --model current");
-            }
+            let a = voltage_allocator(rig, method)?;
             let m = rig.flux_force_model().quadratic()?;
-            let a = optimal_allocator(&m, method, &rig.table_config())?;
             let b_inv = rig
                 .coupling()?
                 .try_inverse()

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use magservo_actuation::flux_control::FluxLoopDesign;
-use magservo_actuation::{optimal_allocator, AllocationMethod};
+use magservo_actuation::AllocationMethod;
 use magservo_sim::flux_rig::{
     flux_response, force_response, hysteresis_run, FluxRig, ForceSetup, HysteresisRun,
     ResponsePoint, SineForce,
@@ -287,11 +287,8 @@ impl FluxForce {
 }
 
 fn flux_force(rig: &Rig, pos_um: [f64; 3], method: AllocationMethod) -> Result<FluxForce> {
-    if method == AllocationMethod::Constant {
-        bail!("voltage allocation 000:(6) needs an optimal method (exact, taylor, ls, ls-newton)");
-    }
     let model = rig.flux_force_model().quadratic()?;
-    let allocator = optimal_allocator(&model, method, &rig.table_config())?;
+    let allocator = crate::pipeline::voltage_allocator(rig, method)?;
     let frames = rig.frames()?;
     let pos_a = frames.a_from_m(&(Vector3::new(pos_um[0], pos_um[1], pos_um[2]) * 1e-6));
     Ok(FluxForce {

@@ -103,19 +103,23 @@ impl TrackStage {
 pub fn drive_allocator(rig: &Rig) -> Result<Box<dyn Allocator + Send>> {
     match rig.actuator.drive {
         Drive::Current => current_allocator(rig, rig.allocation.method),
-        Drive::Flux => {
-            if rig.allocation.method == AllocationMethod::Constant {
-                anyhow::bail!(
-                    "allocation.method = constant exists only for actuator.drive = current"
-                );
-            }
-            Ok(optimal_allocator(
-                &rig.flux_force_model().quadratic()?,
-                rig.allocation.method,
-                &rig.table_config(),
-            )?)
-        }
+        Drive::Flux => voltage_allocator(rig, rig.allocation.method),
     }
+}
+
+/// Voltage allocation 000:(6) of `method` on the rig's flux model 000:(5): desired Hall voltages.
+pub fn voltage_allocator(rig: &Rig, method: AllocationMethod) -> Result<Box<dyn Allocator + Send>> {
+    if method == AllocationMethod::Constant {
+        anyhow::bail!(
+            "voltage allocation 000:(6) needs an optimal method (exact, taylor, ls or ls-newton); \
+             constant constraints 001:(2)-(5) exist only for coil currents (actuator.drive = current, --model current)"
+        );
+    }
+    Ok(optimal_allocator(
+        &rig.flux_force_model().quadratic()?,
+        method,
+        &rig.table_config(),
+    )?)
 }
 
 /// The current allocator of `method` for the rig's current model (001:(1)).
