@@ -354,20 +354,27 @@ impl TableAllocator {
     /// Normalised unit-direction input at p̂ (refined when `newton_steps > 0`).
     #[inline]
     pub fn unit_input(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> Vec6 {
+        self.unit_input_traced(r, p_hat).0
+    }
+
+    /// [`TableAllocator::unit_input`], and whether the refinement had to fall back to the
+    /// exact solver (the rare slow path; the accuracy tests count it).
+    #[inline]
+    pub fn unit_input_traced(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> (Vec6, bool) {
         if self.newton_steps == 0 {
-            return self.table.unit_input(r, p_hat);
+            return (self.table.unit_input(r, p_hat), false);
         }
         // Refined: at seams, the lowest-current branch whose seed is within 10% in force.
         let x = self.table.unit_input_with_slack(r, p_hat, 0.1);
-        refine(&self.model, r, p_hat, x, self.newton_steps).unwrap_or_else(|| {
-            REFINE_FALLBACKS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            solve_unit(&self.model.n_matrices(p_hat), r, Some(&x)).map_or(x, |s| s.x)
-        })
+        match refine(&self.model, r, p_hat, x, self.newton_steps) {
+            Some(x) => (x, false),
+            None => (
+                solve_unit(&self.model.n_matrices(p_hat), r, Some(&x)).map_or(x, |s| s.x),
+                true,
+            ),
+        }
     }
 }
-
-/// How many `ls-newton` allocations fell back to the exact solver (process-wide counter).
-pub static REFINE_FALLBACKS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// Relative force residual below which the Newton refinement stops (the default method's
 /// target is 0.1%; this leaves two orders of margin).

@@ -803,25 +803,6 @@ impl InverseTable {
         })
     }
 
-    /// Whether the cell around `r` is a seam cell, and how many branch sets it holds.
-    pub fn seam_sets(&self, r: &Vector3<f64>) -> usize {
-        self.seams
-            .get(&self.grid.locate(r).0)
-            .map_or(0, |s| s.len())
-    }
-
-    /// 0: bicubic cell, 1: bilinear single-branch cell, 2: seam cell (for diagnostics).
-    pub fn cell_kind(&self, r: &Vector3<f64>) -> u8 {
-        let cell = self.grid.locate(r).0;
-        if self.stencil_signs[cell].is_some() {
-            0
-        } else if self.seams.contains_key(&cell) {
-            2
-        } else {
-            1
-        }
-    }
-
     /// Number of seam cells (cells whose corners are on different branches).
     pub fn seam_cells(&self) -> usize {
         self.seams.len()

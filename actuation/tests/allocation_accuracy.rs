@@ -2,9 +2,10 @@
 //! 001 III.C (001:Fig.6, Fig.7).
 
 use magservo_actuation::evaluation::{error_sweep, force_volume, percent_error};
+use magservo_actuation::inverse_table::TableKind;
 use magservo_actuation::{
     optimal_allocator, AllocationMethod, Allocator, ConstantConstraintAllocator, CurrentForceModel,
-    ExactAllocator, TableConfig,
+    ExactAllocator, TableAllocator, TableConfig,
 };
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -50,6 +51,21 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
         );
     }
     assert!(worst < 0.1, "ls-newton worst {worst}%");
+    // The exact-solver fallback is rare (measured 0.1% of 3000 requests): at most 1%.
+    let table = magservo_actuation::table_for(&m, &TableConfig::default(), TableKind::LeastSquares)
+        .unwrap();
+    let refined = TableAllocator::new(m.clone(), table, 4);
+    let fallbacks = samples(600, 11)
+        .iter()
+        .filter(|(p, f)| {
+            let f_hat = f / m.force_scale_n;
+            refined.unit_input_traced(&f_hat.normalize(), &m.p_hat(p)).1
+        })
+        .count();
+    assert!(
+        fallbacks <= 6,
+        "{fallbacks} of 600 fell back to the exact solver"
+    );
     // Current norm against the minimum (module docs: median 1, 95th percentile 1.034, 99th
     // 1.16 over 3000 samples; the table does not hold every branch the optimum visits).
     ratios.sort_by(f64::total_cmp);
