@@ -60,6 +60,24 @@ enum Command {
     ///
     /// Example: magservo flux-hysteresis --amplitude-pn 5 --freq-hz 50 --out fig5.csv
     FluxHysteresis(crate::flux_cmd::FluxHysteresisArgs),
+    /// Generate synthetic data with ground truth (bead image stacks).
+    #[command(subcommand)]
+    Generate(crate::vision_cmd::GenerateWhat),
+    /// Calibrate from measurements (z look-up tables from z-stacks).
+    #[command(subcommand)]
+    Calibrate(crate::vision_cmd::CalibrateWhat),
+    /// Track beads in 3-D in an image file: x-y by continuous registration against the bead's
+    /// own radial template, z by matching against a look-up table (001 II.B); with a reference
+    /// bead, drift-free positions relative to it (001 II.C).
+    ///
+    /// Writes frame,bead,x_px,y_px,z_um,quality (x the column, y the row, the centre of pixel
+    /// (row 0, col 0) at (0, 0); z_um empty without --lut or outside its range) and, with
+    /// --reference-roi, x_rel_px,y_rel_px,z_rel_um (bead minus reference). A lost bead leaves an
+    /// empty row and is searched again; an unreadable frame is reported with its index and
+    /// skipped.
+    ///
+    /// Example: magservo track beads/stack.tif --lut bead.lut.csv --out positions.csv
+    Track(crate::vision_cmd::TrackArgs),
 }
 
 /// What `magservo servo` does.
@@ -181,6 +199,18 @@ pub fn main() -> ExitCode {
             true
         }),
         Command::FluxHysteresis(args) => crate::flux_cmd::run_flux_hysteresis(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::Generate(what) => crate::vision_cmd::run_generate(&what).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::Calibrate(what) => crate::vision_cmd::run_calibrate(&what).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::Track(args) => crate::vision_cmd::run_track(&args).map(|s| {
             print!("{s}");
             true
         }),

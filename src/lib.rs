@@ -2,8 +2,9 @@
 //!
 //! The command-line program and the pipeline runtime of magservo: rig files ([`rig`]), the
 //! stages wired per tick ([`pipeline`]), lock-step and threaded runtimes ([`runtime`]),
-//! recordings ([`record`]), rerun logging (feature `rerun`) and the `servo` verb
-//! ([`servo_cmd`]). Algorithms live in the library crates; this crate holds only glue,
+//! recordings ([`record`]), rerun logging (feature `rerun`), the `servo` verb
+//! ([`servo_cmd`]) and the image-file verbs `generate beads`, `calibrate zlut`, `track`
+//! ([`vision_cmd`]). Algorithms live in the library crates; this crate holds only glue,
 //! threads, files and clocks.
 
 pub mod allocate_cmd;
@@ -17,3 +18,4 @@ pub mod rig;
 pub mod runtime;
 pub mod servo_cmd;
 pub mod tasks;
+pub mod vision_cmd;

@@ -21,8 +21,9 @@ use crate::rig::{Drive, Rig};
 /// The vision stage: frame → drift-compensated position.
 #[derive(Debug)]
 pub struct TrackStage {
-    /// The dual-bead tracker.
-    pub tracker: DualBeadTracker,
+    /// The dual-bead tracker (None in the twin's ideal-measurement mode, which renders no
+    /// frames and so calibrates no look-up table).
+    pub tracker: Option<DualBeadTracker>,
     /// Twin only: skip the images and report the true position at capture time plus noise.
     pub ideal: Option<IdealMeasurement>,
 }
@@ -89,12 +90,18 @@ impl TrackStage {
                 },
             });
         }
-        self.tracker
-            .process(frame)
-            .map_err(|e| Fault::LostTracking {
+        let Some(tracker) = &mut self.tracker else {
+            return Err(Fault::LostTracking {
                 tick: frame.index,
-                reason: e.to_string(),
-            })
+                reason: "no tracker: the twin renders no frames (ideal mode) but no ideal \
+                         measurement is set"
+                    .into(),
+            });
+        };
+        tracker.process(frame).map_err(|e| Fault::LostTracking {
+            tick: frame.index,
+            reason: e.to_string(),
+        })
     }
 }
 
@@ -366,12 +373,9 @@ pub fn tick(track: &mut TrackStage, control: &mut ControlStage, frame: &Frame) -
     control.record(frame, track.process(frame))
 }
 
-/// Build the stages for a rig; the z look-up table is calibrated from a z-stack that the twin
-/// renders (as a piezo z-stack of a bead would be recorded on the real rig).
-pub fn build_stages(
-    rig: &Rig,
-    twin: &mut HexapoleTwin,
-) -> Result<(TrackStage, ControlStage, ZLutReport)> {
+/// The dual-bead tracker with a z look-up table calibrated from a z-stack that the twin renders
+/// (as a piezo z-stack of a bead would be recorded on the real rig).
+fn calibrated_tracker(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(DualBeadTracker, ZLutReport)> {
     let z = rig.lut_z_m();
     let per_step = rig.tracker.lut_frames_per_step;
     let stack = twin.render_zstack(&z, per_step);
@@ -398,6 +402,21 @@ pub fn build_stages(
         (start.0, start.1),
         (reference.0, reference.1),
     );
+    Ok((tracker, report))
+}
+
+/// Build the stages for a rig. When the twin renders frames, the tracker's z look-up table is
+/// calibrated from a twin z-stack; in ideal-measurement mode there is neither.
+pub fn build_stages(
+    rig: &Rig,
+    twin: &mut HexapoleTwin,
+) -> Result<(TrackStage, ControlStage, Option<ZLutReport>)> {
+    let (tracker, report) = if twin.config().render_frames {
+        let (t, r) = calibrated_tracker(rig, twin)?;
+        (Some(t), Some(r))
+    } else {
+        (None, None)
+    };
     let control = ControlStage {
         servo: rig.position_servo()?,
         feedforward: Vec::new(),
@@ -420,7 +439,7 @@ pub fn build_stages(
         frames: rig.frames()?,
         target_m: rig.target_m(),
         ramp: SetpointRamp::new(
-            cfg.start_pos_m,
+            twin.config().start_pos_m,
             rig.servo.max_speed_um_per_s * 1e-6,
             rig.dt_s(),
         ),

@@ -315,13 +315,17 @@ pub struct Camera {
     pub wavelength_nm: f64,
     /// Refractive index of the medium. Default 1.33.
     pub medium_index: f64,
-    /// Bead image contrast (see `magservo_datasets::beads`). Default 0.03.
-    pub contrast: f64,
-    /// Scattering-core radius setting the ring envelope, µm. Default 0.5.
-    pub core_radius_um: f64,
+    /// Spectral FWHM of the illumination, nm. Default 10 (an SLD).
+    pub bandwidth_nm: f64,
+    /// Refractive index of the bead (real part). Default 1.59 (polystyrene matrix).
+    pub particle_index: f64,
+    /// Absorption of the bead (imaginary index). Default 0.
+    pub particle_absorption: f64,
+    /// Radius out to which the twin draws a bead's rings, px. Default 100.
+    pub render_radius_px: f64,
     /// Photo-electrons per background pixel. Default 1e4.
     pub background_e: f64,
-    /// Electrons per digital number. Default 4.
+    /// Electrons per digital number. Default 10.
     pub gain_e_per_dn: f64,
     /// Read noise, e⁻ rms. Default 10.
     pub read_noise_e: f64,
@@ -340,8 +344,10 @@ impl Default for Camera {
             numerical_aperture: o.numerical_aperture,
             wavelength_nm: o.wavelength_m * 1e9,
             medium_index: o.medium_index,
-            contrast: o.contrast,
-            core_radius_um: o.core_radius_m * 1e6,
+            bandwidth_nm: o.bandwidth_m * 1e9,
+            particle_index: o.particle_index,
+            particle_absorption: o.particle_absorption,
+            render_radius_px: o.render_radius_px,
             background_e: s.background_e,
             gain_e_per_dn: s.gain_e_per_dn,
             read_noise_e: s.read_noise_e,
@@ -354,21 +360,23 @@ impl Default for Camera {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Tracker {
-    /// Registration window half-size, px. Default 24.
-    pub half_window_px: usize,
+    /// Registration passes per frame (each fits x-y and refits z). Default 2.
+    pub passes: usize,
     /// Minimum z-match correlation before the bead counts as lost. Default 0.9.
     pub min_quality: f64,
     /// Largest plausible bead jump between frames, px. Default 4.
     pub max_jump_px: f64,
-    /// First defocus of the z look-up table, µm. Default 1.5.
+    /// First defocus of the z look-up table, µm. Default -10.5 (the table's first and last
+    /// two entries only support the interpolation: z is reported from -10.3 to -1.7 µm).
     pub lut_z_start_um: f64,
-    /// Last defocus of the table, µm. Default 9.0.
+    /// Last defocus of the table, µm. Default -1.5.
     pub lut_z_stop_um: f64,
     /// Table step, µm. Default 0.1.
     pub lut_z_step_um: f64,
     /// Frames averaged per z step of the calibration stack. Default 4.
     pub lut_frames_per_step: usize,
-    /// Radial bins. Default 44.
+    /// Radial knots of the profile; (lut_bins - 1) x lut_bin_px is the fitted disc's radius.
+    /// Default 121 (60 px).
     pub lut_bins: usize,
     /// Radial bin width, px. Default 0.5.
     pub lut_bin_px: f64,
@@ -376,14 +384,14 @@ pub struct Tracker {
 impl Default for Tracker {
     fn default() -> Self {
         Self {
-            half_window_px: 24,
+            passes: 2,
             min_quality: 0.9,
             max_jump_px: 4.0,
-            lut_z_start_um: 1.5,
-            lut_z_stop_um: 9.0,
+            lut_z_start_um: -10.5,
+            lut_z_stop_um: -1.5,
             lut_z_step_um: 0.1,
             lut_frames_per_step: 4,
-            lut_bins: 44,
+            lut_bins: 121,
             lut_bin_px: 0.5,
         }
     }
@@ -400,8 +408,10 @@ pub struct Twin {
     /// Reference bead position, µm (frame M). Default [-25, 0, -3]: stuck on the coverslip
     /// 3 µm below and 25 µm beside the workspace centre.
     pub reference_um: [f64; 3],
-    /// Focal plane z, µm (frame M). Default -6: the control bead at the centre is 6 µm and the
-    /// reference bead 3 µm above focus, both well inside the default z look-up table.
+    /// Focal plane z, µm (frame M). Default 6: the control bead at the centre is 6 µm and the
+    /// reference bead 9 µm below focus (defocus -6 and -9 µm), both well inside the default z
+    /// look-up table. Below focus the rings stay within ~2.6x the background; 2-7 µm above
+    /// it the bead focuses the light into a caustic up to 60x the background.
     pub focus_z_um: f64,
     /// Image of the workspace origin (column, row), px. Default [320, 256].
     pub origin_px: [f64; 2],
@@ -433,7 +443,7 @@ impl Default for Twin {
             substeps: 8,
             start_um: [0.0; 3],
             reference_um: [-25.0, 0.0, -3.0],
-            focus_z_um: -6.0,
+            focus_z_um: 6.0,
             origin_px: [320.0, 256.0],
             drift_nm_per_s: [20.0, -10.0, 5.0],
             vibration_nm: [3.0, 3.0, 1.0],
@@ -521,11 +531,26 @@ impl Rig {
         pos("tracker.lut_z_step_um", self.tracker.lut_z_step_um)?;
         check(
             self.tracker.lut_z_stop_um
-                > self.tracker.lut_z_start_um + 2.0 * self.tracker.lut_z_step_um,
+                >= self.tracker.lut_z_start_um + 5.0 * self.tracker.lut_z_step_um,
             "tracker.lut_z_stop_um",
             self.tracker.lut_z_stop_um,
-            "must exceed lut_z_start_um by at least two steps",
+            "must exceed lut_z_start_um by at least five steps (six entries)",
         )?;
+        check(
+            self.tracker.lut_bins >= 8,
+            "tracker.lut_bins",
+            self.tracker.lut_bins,
+            "must be >= 8",
+        )?;
+        check(
+            self.tracker.passes >= 1,
+            "tracker.passes",
+            self.tracker.passes,
+            "must be >= 1",
+        )?;
+        self.optics()
+            .validate()
+            .map_err(|e| anyhow::anyhow!("[camera]/[probe]: {e}"))?;
         check(
             self.tracker.lut_frames_per_step >= 1,
             "tracker.lut_frames_per_step",
@@ -778,8 +803,10 @@ impl Rig {
             numerical_aperture: c.numerical_aperture,
             magnification: c.magnification,
             pixel_pitch_m: c.pixel_pitch_um * 1e-6,
-            contrast: c.contrast,
-            core_radius_m: c.core_radius_um * 1e-6,
+            bandwidth_m: c.bandwidth_nm * 1e-9,
+            particle_index: c.particle_index,
+            particle_absorption: c.particle_absorption,
+            render_radius_px: c.render_radius_px,
         }
     }
 
@@ -798,7 +825,7 @@ impl Rig {
     /// Tracker settings.
     pub fn tracker_config(&self) -> TrackerConfig {
         TrackerConfig {
-            half_window_px: self.tracker.half_window_px,
+            passes: self.tracker.passes,
             min_quality: self.tracker.min_quality,
             max_jump_px: self.tracker.max_jump_px,
         }

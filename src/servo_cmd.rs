@@ -247,14 +247,17 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             )?
         }
     }
-    writeln!(
-        head,
-        "z look-up table {:.2}..{:.2} um, {} entries, leave-one-out {:.2} nm rms",
-        lut.range_m.0 * 1e6,
-        lut.range_m.1 * 1e6,
-        lut.entries,
-        lut.step_consistency_nm
-    )?;
+    match &lut {
+        Some(lut) => writeln!(
+            head,
+            "z look-up table {:.2}..{:.2} um, {} entries, leave-one-out {:.2} nm rms",
+            lut.range_m.0 * 1e6,
+            lut.range_m.1 * 1e6,
+            lut.entries,
+            lut.step_consistency_nm
+        )?,
+        None => writeln!(head, "no z look-up table (ideal measurement: no frames)")?,
+    }
 
     let mut recorder = match &args.record {
         Some(dir) => Some(Recorder::create(

@@ -10,12 +10,13 @@
 //! z-stack come in order of increasing z, `frames_per_step` consecutive frames per z.
 //!
 //! ```
-//! use magservo_datasets::beads::{zstack, BeadOptics, Sensor, seeded_rng};
-//! let z: Vec<f64> = (0..11).map(|i| 4e-6 + i as f64 * 100e-9).collect();
-//! let frames = zstack(&BeadOptics::default(), &Sensor::default(), 64, 32.0, 32.0, &z, &mut seeded_rng(1));
-//! let (lut, report) = magservo_calibration::zlut_from_zstack(&frames, &z, 1, (32.0, 32.0), 40, 0.5).unwrap();
-//! assert!((lut.range_m().1 - 5e-6).abs() < 1e-15);
-//! assert!(report.step_consistency_nm < 20.0);
+//! use magservo_datasets::beads::{zstack, BeadModel, BeadOptics, Sensor, seeded_rng};
+//! let z: Vec<f64> = (0..11).map(|i| -6e-6 + i as f64 * 100e-9).collect();
+//! let model = BeadModel::new(&BeadOptics::default()).unwrap();
+//! let frames = zstack(&model, &Sensor::default(), 96, 48.0, 48.0, &z, &mut seeded_rng(1));
+//! let (lut, report) = magservo_calibration::zlut_from_zstack(&frames, &z, 1, (48.0, 48.0), 81, 0.5).unwrap();
+//! assert!((lut.range_m().1 + 5e-6).abs() < 1e-15);
+//! assert!(report.step_consistency_nm < 5.0);
 //! ```
 
 use magservo_core::Frame;
@@ -73,15 +74,14 @@ pub fn zlut_from_zstack(
     // Leave-one-out consistency.
     let mut s2 = 0.0;
     let mut n = 0usize;
-    for k in 1..z_m.len().saturating_sub(1) {
-        let (zs, ps): (Vec<f64>, Vec<Vec<f64>>) = (0..z_m.len())
+    for k in 0..z_m.len() {
+        let (zs, ts): (Vec<f64>, Vec<Vec<f64>>) = (0..z_m.len())
             .filter(|&i| i != k)
-            .map(|i| (z_m[i], lut.profile(i).to_vec()))
+            .map(|i| (z_m[i], lut.template_bins(i).to_vec()))
             .unzip();
-        if zs.len() < 3 {
+        let Ok(loo) = ZLut::new(zs, ts, bin_px) else {
             break;
-        }
-        let loo = ZLut::new(zs, ps, bin_px)?;
+        };
         if let Some(z) = loo.match_profile(lut.profile(k)).z_m {
             s2 += (z - z_m[k]).powi(2);
             n += 1;

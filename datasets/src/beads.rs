@@ -1,27 +1,57 @@
-//! Synthetic off-focus bead images with ground truth (first version; issue 4 deepens it).
+//! Synthetic off-focus bead images with ground truth: a physical image model of a microsphere
+//! under coherent in-line (SLD) illumination, seen through a high-NA objective.
 //!
-//! **Physics implemented.** Coherent in-line illumination (a super-luminescent diode, 001 II.B)
-//! of a weakly scattering sphere a distance `z` (defocus, m) from the focal plane. In the Fresnel
-//! approximation the scattered wave in the focal plane is a spherical wave
-//! `E_s/E_0 = (s/(iλz)) exp(ikρ²/(2z))`, `λ = λ₀/n_m`, `k = 2π/λ`, and the recorded intensity is
-//! the in-line hologram `I(ρ) = 1 + 2|s|/(λ|z|) · sin(kρ²/(2z)) + O(|s|²)`: rings at
-//! `ρ_n = √(nλ|z|)` whose spacing encodes z (the basis of 001's off-focus z matching).
+//! **Physics implemented.**
+//! 1. *Scattering*: the bead is a homogeneous sphere (radius `a`, complex index `n_p`) in a
+//!    medium of index `n_m`, lit by a plane wave travelling along the optical axis towards the
+//!    objective. Its scattered far field is the exact Lorenz–Mie solution ([`crate::mie`]):
+//!    `E_s = e^{ikr}/(−ikr) (S₂(θ) cos φ θ̂ − S₁(θ) sin φ φ̂)` for x-polarised light.
+//! 2. *Propagation to the focal plane*: the scattered wave is written as its angular spectrum
+//!    (plane waves `e^{i(k_x x + k_y y + k_z z)}` with amplitude `A = iF/(2πk_z)` from the far
+//!    field `F`), which is exact for every propagating component and gives the field in any
+//!    plane, in front of the bead or behind it (a virtual plane, which is what the objective
+//!    images when the focus lies inside or beyond the bead). `z` is the **defocus**: the
+//!    distance from the bead centre to the focal plane along the light's direction, so z > 0
+//!    is a bead above the focal plane of an inverted microscope lit from above.
+//! 3. *Imaging*: an aplanatic objective (sine condition) passes the plane waves with
+//!    `sin θ < NA/n_m` and maps each to a paraxial wave at the camera (M = 40–60 makes the
+//!    image-side angles tiny); energy conservation gives the apodisation `√cos θ` on `A`, and
+//!    the object-side `θ̂` polarisation becomes the image-side radial one. Integrating over the
+//!    azimuth gives, with `u = kρ sin θ`,
+//!    `E₀(ρ) = −½ ∫ (S₂+S₁) J₀(u) √cosθ sinθ e^{ikz(cosθ−1)} dθ` and
+//!    `E₂(ρ) = ½ ∫ (S₂−S₁) J₂(u) √cosθ sinθ e^{ikz(cosθ−1)} dθ`, the image field being
+//!    `(1 + E₀ + E₂ cos 2φ, E₂ sin 2φ)` relative to the unscattered wave.
+//! 4. *Illumination*: an SLD is spatially coherent but depolarised and broadband. Averaging
+//!    x- and y-polarised light gives the radially symmetric intensity
+//!    `I(ρ) = |1 + E₀|² + |E₂|²`; the spectrum is a Gaussian of the given FWHM, sampled at
+//!    three Gauss–Hermite wavelengths (one when the bandwidth is zero).
+//! 5. *Camera*: each pixel integrates the intensity over its area (2×2 Gauss–Legendre points,
+//!    exact for cubics across the pixel); photo-electrons are Poisson (exact below 1000 e⁻,
+//!    the normal approximation above, where it is exact to well under 0.1%), plus Gaussian
+//!    read noise, gain and 8- to 16-bit quantisation with clipping.
 //!
-//! **Approximations.** The bead enters as one scattering amplitude `s = contrast · π a²` (the
-//! geometric cross-section scaled by a contrast factor) rather than a Mie solution. A large bead
-//! also acts as a lens, which spreads its rings far wider than a weak scatterer of its size
-//! would; the model stands for that with a smaller scattering core of radius `a_s`
-//! (`core_radius_m`) whose Airy factor `2J₁(u)/u`, `u = 2π f a_s`, with the local fringe
-//! frequency `f = ρ/(λ|z|)`, is approximated by `exp(−u²/8)` (same curvature at 0); the objective passes fringe frequencies up to `NA/λ₀`
-//! (smooth 8th-order cut-off); pixel integration is the `sinc(f p)` of the pixel pitch `p` at
-//! the sample. Photon shot noise is Poisson, drawn in the normal approximation (exact to well
-//! under 1% for the ≥10³ electrons per pixel used here), plus Gaussian read noise.
+//! **Approximations.** The objective is ideal (no aberrations, no spherical aberration from an
+//! index mismatch at the coverslip) and its pupil cut is sharp. There is no coverslip or wall
+//! (no reflections, no image of the bead in a surface). Several beads in a frame add their
+//! intensity changes `I − 1` (no multiple scattering between beads, and the weak cross term of
+//! two beads' scattered fields is left out). The fields are computed on a 0.25 px radial grid
+//! and interpolated (cubic) to 0.05 px; each bead is drawn out to [`BeadOptics::render_radius_px`]
+//! with a raised-cosine taper over the last 10% (the outermost, high-angle rings are weak).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 use magservo_core::Frame;
+use nalgebra::Complex;
 use rand::Rng;
-use rand_distr::StandardNormal;
+use rand_distr::{Distribution, Poisson, StandardNormal};
 use rand_xoshiro::rand_core::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
+
+use crate::mie;
+use crate::DatasetError;
+
+type C = Complex<f64>;
 
 /// The generator's seeded random number generator (stable across platforms and versions).
 pub type ImageRng = Xoshiro256PlusPlus;
@@ -36,8 +66,14 @@ pub fn seeded_rng(seed: u64) -> ImageRng {
 pub struct BeadOptics {
     /// Bead radius, m (default 2.25 µm, the probe of 000 IV.C).
     pub radius_m: f64,
-    /// Vacuum wavelength of the illumination, m (default 680 nm, a red SLD).
+    /// Real part of the bead's refractive index (default 1.59, polystyrene matrix).
+    pub particle_index: f64,
+    /// Imaginary part of the bead's refractive index (absorption; default 0).
+    pub particle_absorption: f64,
+    /// Centre vacuum wavelength of the illumination, m (default 680 nm, a red SLD).
     pub wavelength_m: f64,
+    /// Spectral FWHM of the illumination, m (default 10 nm; 0 for a laser).
+    pub bandwidth_m: f64,
     /// Refractive index of the medium (default 1.33, water).
     pub medium_index: f64,
     /// Objective numerical aperture (default 1.2, water immersion 60x).
@@ -46,24 +82,23 @@ pub struct BeadOptics {
     pub magnification: f64,
     /// Camera pixel pitch, m (default 8 µm, 001 II.B).
     pub pixel_pitch_m: f64,
-    /// Scattering contrast: |s| = contrast · π a² (default 0.03).
-    pub contrast: f64,
-    /// Radius of the effective scattering core a_s that sets the ring envelope, m
-    /// (default 0.5 µm; see the module docs).
-    pub core_radius_m: f64,
+    /// Radius out to which a bead is drawn, px (default 100).
+    pub render_radius_px: f64,
 }
 
 impl Default for BeadOptics {
     fn default() -> Self {
         Self {
             radius_m: 2.25e-6,
+            particle_index: 1.59,
+            particle_absorption: 0.0,
             wavelength_m: 680e-9,
+            bandwidth_m: 10e-9,
             medium_index: 1.33,
             numerical_aperture: 1.2,
             magnification: 60.0,
             pixel_pitch_m: 8e-6,
-            contrast: 0.03,
-            core_radius_m: 0.5e-6,
+            render_radius_px: 100.0,
         }
     }
 }
@@ -74,36 +109,314 @@ impl BeadOptics {
         self.pixel_pitch_m / self.magnification
     }
 
-    /// Relative intensity modulation `I/I_bg − 1` at distance `rho_m` from the bead axis for a
-    /// bead `defocus_m` from the focal plane (see module docs).
-    pub fn modulation(&self, rho_m: f64, defocus_m: f64) -> f64 {
-        let lambda = self.wavelength_m / self.medium_index;
-        let z = if defocus_m.abs() < 0.2e-6 {
-            0.2e-6f64.copysign(defocus_m)
-        } else {
-            defocus_m
+    /// Check every parameter; the error names the field.
+    pub fn validate(&self) -> Result<(), DatasetError> {
+        let bad = |what: &str, v: f64| {
+            Err(DatasetError::Parameter(format!(
+                "optics: {what} = {v} is out of range"
+            )))
         };
-        let k = 2.0 * std::f64::consts::PI / lambda;
-        let s = self.contrast * std::f64::consts::PI * self.radius_m * self.radius_m;
-        let amp = 2.0 * s / (lambda * z.abs());
-        let f = rho_m / (lambda * z.abs()); // local fringe frequency, 1/m
-        let u = 2.0 * std::f64::consts::PI * f * self.core_radius_m;
-        let bead = (-u * u / 8.0).exp();
-        let f_cut = self.numerical_aperture / self.wavelength_m;
-        let aperture = 1.0 / (1.0 + (f / f_cut).powi(8));
-        let x = std::f64::consts::PI * f * self.sample_pixel_m();
-        let pixel = if x.abs() < 1e-9 { 1.0 } else { x.sin() / x };
-        amp * (k * rho_m * rho_m / (2.0 * z)).sin() * bead * aperture * pixel
+        let positive = [
+            ("radius_m", self.radius_m),
+            ("wavelength_m", self.wavelength_m),
+            ("medium_index", self.medium_index),
+            ("numerical_aperture", self.numerical_aperture),
+            ("magnification", self.magnification),
+            ("pixel_pitch_m", self.pixel_pitch_m),
+            ("render_radius_px", self.render_radius_px),
+            ("particle_index", self.particle_index),
+        ];
+        for (what, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(what, v);
+            }
+        }
+        if !(self.bandwidth_m.is_finite()
+            && (0.0..self.wavelength_m / 4.0).contains(&self.bandwidth_m))
+        {
+            return bad("bandwidth_m", self.bandwidth_m);
+        }
+        if !(self.particle_absorption.is_finite() && self.particle_absorption >= 0.0) {
+            return bad("particle_absorption", self.particle_absorption);
+        }
+        if self.numerical_aperture >= self.medium_index {
+            return Err(DatasetError::Parameter(format!(
+                "optics: numerical_aperture {} must be below the medium index {} (the model \
+                 collects propagating waves only)",
+                self.numerical_aperture, self.medium_index
+            )));
+        }
+        if self.render_radius_px > 2000.0 {
+            return bad("render_radius_px", self.render_radius_px);
+        }
+        Ok(())
+    }
+}
+
+/// Radial step of the computed fields, px.
+const FIELD_STEP_PX: f64 = 0.25;
+/// Radial step of the intensity tables, px.
+pub const PROFILE_STEP_PX: f64 = 0.05;
+/// Gauss–Legendre nodes per panel over the collected angles.
+const THETA_NODES: usize = 10;
+/// The largest defocus the default model resolves, m: its angular quadrature has at least
+/// 2.5 panels of 10 nodes per 2π of phase `kz(1 − cos θ) + kρ sin θ` up to this z.
+pub const MAX_DEFOCUS_M: f64 = 30e-6;
+
+#[derive(Debug)]
+struct Spectral {
+    weight: f64,
+    /// k (cos θ_j − 1), rad/m.
+    k_cos1: Vec<f64>,
+    /// Quadrature-weighted angular factors of E₀ and E₂.
+    g0: Vec<C>,
+    g2: Vec<C>,
+    /// J₀ and J₂ of k ρ_i sin θ_j, row-major [i][j].
+    bj0: Vec<f64>,
+    bj2: Vec<f64>,
+}
+
+/// The precomputed image model of one bead type in one microscope: the intensity profile
+/// `I(ρ; z)` relative to the background (see the module docs). Optionally caches profiles
+/// on a z grid and interpolates between them (for the twin, which needs a new z every tick).
+#[derive(Debug)]
+pub struct BeadModel {
+    optics: BeadOptics,
+    spectral: Vec<Spectral>,
+    n_field: usize,
+    n_theta: usize,
+    n_profile: usize,
+    z_cache_step_m: Option<f64>,
+    cache: Mutex<HashMap<i64, Arc<Vec<f64>>>>,
+}
+
+const CACHE_LIMIT: usize = 8192;
+
+impl BeadModel {
+    /// Build the model (about 0.1 s: Mie amplitudes and the Bessel tables of every wavelength).
+    pub fn new(optics: &BeadOptics) -> Result<Self, DatasetError> {
+        Self::with_max_defocus(optics, MAX_DEFOCUS_M)
     }
 
-    /// The radial modulation profile sampled every `step_px` pixels out to `max_px`.
-    pub fn radial_table(&self, defocus_m: f64, step_px: f64, max_px: f64) -> Vec<f64> {
-        let n = (max_px / step_px).ceil() as usize + 2;
-        let px = self.sample_pixel_m();
-        (0..n)
-            .map(|i| self.modulation(i as f64 * step_px * px, defocus_m))
-            .collect()
+    /// A model whose quadrature resolves defocus up to `max_defocus_m` (cost grows with it).
+    pub fn with_max_defocus(optics: &BeadOptics, max_defocus_m: f64) -> Result<Self, DatasetError> {
+        optics.validate()?;
+        let o = *optics;
+        let px = o.sample_pixel_m();
+        let theta_max = (o.numerical_aperture / o.medium_index).asin();
+        let k_max = 2.0 * std::f64::consts::PI * o.medium_index / (o.wavelength_m - o.bandwidth_m);
+        let phase = k_max
+            * (max_defocus_m.abs() * (1.0 - theta_max.cos())
+                + o.render_radius_px * px * theta_max.sin());
+        let panels = ((2.5 * phase / (2.0 * std::f64::consts::PI)).ceil() as usize).max(16);
+        let nodes: Vec<(f64, f64)> = (0..panels)
+            .flat_map(|p| {
+                let h = theta_max / panels as f64;
+                mie::gauss_legendre(THETA_NODES, p as f64 * h, (p + 1) as f64 * h)
+            })
+            .collect();
+        let n_theta = nodes.len();
+        let n_field = (o.render_radius_px / FIELD_STEP_PX).ceil() as usize + 4;
+        let n_profile = (o.render_radius_px / PROFILE_STEP_PX).ceil() as usize + 2;
+        let wavelengths: Vec<(f64, f64)> = if o.bandwidth_m > 0.0 {
+            let sigma = o.bandwidth_m / (8.0 * 2f64.ln()).sqrt();
+            let d = 3f64.sqrt() * sigma;
+            vec![
+                (o.wavelength_m - d, 1.0 / 6.0),
+                (o.wavelength_m, 2.0 / 3.0),
+                (o.wavelength_m + d, 1.0 / 6.0),
+            ]
+        } else {
+            vec![(o.wavelength_m, 1.0)]
+        };
+        let m = C::new(o.particle_index, o.particle_absorption) / o.medium_index;
+        let spectral = wavelengths
+            .iter()
+            .map(|&(lambda0, weight)| {
+                let k = 2.0 * std::f64::consts::PI * o.medium_index / lambda0;
+                let coeffs = mie::coefficients(k * o.radius_m, m);
+                let mut k_cos1 = Vec::with_capacity(n_theta);
+                let mut g0 = Vec::with_capacity(n_theta);
+                let mut g2 = Vec::with_capacity(n_theta);
+                for &(theta, w) in &nodes {
+                    let (s1, s2) = mie::amplitudes(&coeffs, theta.cos());
+                    let f = w * theta.sin() * theta.cos().sqrt();
+                    k_cos1.push(k * (theta.cos() - 1.0));
+                    g0.push(-(s2 + s1) * (0.5 * f));
+                    g2.push((s2 - s1) * (0.5 * f));
+                }
+                let mut bj0 = Vec::with_capacity(n_field * n_theta);
+                let mut bj2 = Vec::with_capacity(n_field * n_theta);
+                for i in 0..n_field {
+                    let rho = i as f64 * FIELD_STEP_PX * px;
+                    for &(theta, _) in &nodes {
+                        let u = k * rho * theta.sin();
+                        bj0.push(mie::j0(u));
+                        bj2.push(mie::j2(u));
+                    }
+                }
+                Spectral {
+                    weight,
+                    k_cos1,
+                    g0,
+                    g2,
+                    bj0,
+                    bj2,
+                }
+            })
+            .collect();
+        Ok(Self {
+            optics: o,
+            spectral,
+            n_field,
+            n_theta,
+            n_profile,
+            z_cache_step_m: None,
+            cache: Mutex::new(HashMap::new()),
+        })
     }
+
+    /// Cache profiles every `step_m` in z and interpolate (cubic) between them; 10 nm keeps
+    /// the interpolation error below 10⁻⁵ of the background.
+    pub fn with_z_cache(mut self, step_m: f64) -> Self {
+        self.z_cache_step_m = (step_m.is_finite() && step_m > 0.0).then_some(step_m);
+        self
+    }
+
+    /// A process-wide model for `optics` with a 10 nm z cache, built on first use and shared
+    /// (digital twins render a new z every tick; tests build many twins of the same rig).
+    pub fn shared(optics: &BeadOptics) -> Result<Arc<BeadModel>, DatasetError> {
+        static MODELS: Mutex<Vec<Arc<BeadModel>>> = Mutex::new(Vec::new());
+        let mut models = MODELS.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(m) = models.iter().find(|m| m.optics == *optics) {
+            return Ok(m.clone());
+        }
+        let m = Arc::new(BeadModel::new(optics)?.with_z_cache(10e-9));
+        if models.len() >= 8 {
+            models.remove(0);
+        }
+        models.push(m.clone());
+        Ok(m)
+    }
+
+    /// The optics this model was built for.
+    pub fn optics(&self) -> &BeadOptics {
+        &self.optics
+    }
+
+    /// The image fields (E₀, E₂) of one wavelength on the field grid.
+    fn fields(&self, s: &Spectral, z_m: f64) -> (Vec<C>, Vec<C>) {
+        let h0: Vec<C> = (0..self.n_theta)
+            .map(|j| s.g0[j] * C::from_polar(1.0, s.k_cos1[j] * z_m))
+            .collect();
+        let h2: Vec<C> = (0..self.n_theta)
+            .map(|j| s.g2[j] * C::from_polar(1.0, s.k_cos1[j] * z_m))
+            .collect();
+        let mut e0 = Vec::with_capacity(self.n_field);
+        let mut e2 = Vec::with_capacity(self.n_field);
+        for i in 0..self.n_field {
+            let r0 = &s.bj0[i * self.n_theta..(i + 1) * self.n_theta];
+            let r2 = &s.bj2[i * self.n_theta..(i + 1) * self.n_theta];
+            let (mut a, mut b) = (C::new(0.0, 0.0), C::new(0.0, 0.0));
+            for j in 0..self.n_theta {
+                a += h0[j] * r0[j];
+                b += h2[j] * r2[j];
+            }
+            e0.push(a);
+            e2.push(b);
+        }
+        (e0, e2)
+    }
+
+    /// The relative intensity profile `I(ρ)/I_background − 1` at defocus `z_m`, sampled every
+    /// [`PROFILE_STEP_PX`] from ρ = 0, computed directly (no cache).
+    pub fn exact_profile(&self, z_m: f64) -> Vec<f64> {
+        let mut out = vec![0.0; self.n_profile];
+        let ratio = FIELD_STEP_PX / PROFILE_STEP_PX;
+        for s in &self.spectral {
+            let (e0, e2) = self.fields(s, z_m);
+            for (i, o) in out.iter_mut().enumerate() {
+                let t = i as f64 / ratio;
+                let a = catmull_rom_c(&e0, t);
+                let b = catmull_rom_c(&e2, t);
+                *o += s.weight * ((C::new(1.0, 0.0) + a).norm_sqr() + b.norm_sqr() - 1.0);
+            }
+        }
+        // Raised-cosine taper over the last 10% of the drawn radius.
+        let r_max = self.optics.render_radius_px;
+        let r_taper = 0.9 * r_max;
+        for (i, o) in out.iter_mut().enumerate() {
+            let r = i as f64 * PROFILE_STEP_PX;
+            if r >= r_max {
+                *o = 0.0;
+            } else if r > r_taper {
+                let u = (r - r_taper) / (r_max - r_taper);
+                *o *= 0.5 * (1.0 + (std::f64::consts::PI * u).cos());
+            }
+        }
+        out
+    }
+
+    fn cached(&self, k: i64, step: f64) -> Arc<Vec<f64>> {
+        let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(p) = cache.get(&k) {
+            return p.clone();
+        }
+        if cache.len() >= CACHE_LIMIT {
+            cache.clear();
+        }
+        let p = Arc::new(self.exact_profile(k as f64 * step));
+        cache.insert(k, p.clone());
+        p
+    }
+
+    /// The relative intensity profile at `z_m` (from the z cache where one is set).
+    pub fn profile(&self, z_m: f64) -> Arc<Vec<f64>> {
+        let Some(step) = self.z_cache_step_m else {
+            return Arc::new(self.exact_profile(z_m));
+        };
+        let t = z_m / step;
+        let k = t.round();
+        if (t - k).abs() < 1e-9 {
+            // On a grid node (z-stacks at multiples of the step): that table alone.
+            return self.cached(k as i64, step);
+        }
+        let k = t.floor();
+        let u = t - k;
+        let k = k as i64;
+        let p: Vec<Arc<Vec<f64>>> = (-1..=2).map(|d| self.cached(k + d, step)).collect();
+        let w = catmull_rom_weights(u);
+        Arc::new(
+            (0..self.n_profile)
+                .map(|i| w[0] * p[0][i] + w[1] * p[1][i] + w[2] * p[2][i] + w[3] * p[3][i])
+                .collect(),
+        )
+    }
+}
+
+/// Catmull–Rom weights of the four samples around a fractional position `u` ∈ [0, 1).
+#[inline]
+pub fn catmull_rom_weights(u: f64) -> [f64; 4] {
+    let u2 = u * u;
+    let u3 = u2 * u;
+    [
+        0.5 * (-u3 + 2.0 * u2 - u),
+        0.5 * (3.0 * u3 - 5.0 * u2 + 2.0),
+        0.5 * (-3.0 * u3 + 4.0 * u2 + u),
+        0.5 * (u3 - u2),
+    ]
+}
+
+/// Catmull–Rom interpolation of complex samples at fractional index `t` (even extension at
+/// the start: the fields are even functions of ρ).
+fn catmull_rom_c(v: &[C], t: f64) -> C {
+    let i = t.floor() as i64;
+    let w = catmull_rom_weights(t - i as f64);
+    let at = |k: i64| -> C {
+        let k = k.unsigned_abs() as usize;
+        v[k.min(v.len() - 1)]
+    };
+    at(i - 1) * w[0] + at(i) * w[1] + at(i + 1) * w[2] + at(i + 2) * w[3]
 }
 
 /// Camera sensor: background level, gain, read noise and bit depth.
@@ -111,11 +424,12 @@ impl BeadOptics {
 pub struct Sensor {
     /// Mean photo-electrons per background pixel per frame (default 10⁴).
     pub background_e: f64,
-    /// Electrons per digital number (default 4: 10⁴ e⁻ ↦ 2500 DN of 4095).
+    /// Electrons per digital number (default 10: 10⁴ e⁻ ↦ 1000 DN of 4095, headroom for the
+    /// bright rings, up to ~2.6× the background between 1.5 and 10 µm below focus).
     pub gain_e_per_dn: f64,
     /// Read noise, electrons rms (default 10).
     pub read_noise_e: f64,
-    /// Output bits (8, 12 or 16; default 12).
+    /// Output bits (8 to 16; default 12).
     pub bit_depth: u8,
     /// No noise at all (for look-up tables and exact tests).
     pub noiseless: bool,
@@ -125,11 +439,39 @@ impl Default for Sensor {
     fn default() -> Self {
         Self {
             background_e: 1e4,
-            gain_e_per_dn: 4.0,
+            gain_e_per_dn: 10.0,
             read_noise_e: 10.0,
             bit_depth: 12,
             noiseless: false,
         }
+    }
+}
+
+impl Sensor {
+    /// Digital number of the mean background.
+    pub fn background_dn(&self) -> f64 {
+        self.background_e / self.gain_e_per_dn
+    }
+
+    /// One noisy (or exact, when noiseless) digital number for `e` expected electrons.
+    fn sample(&self, e: f64, rng: &mut ImageRng) -> u16 {
+        let max = ((1u32 << self.bit_depth.clamp(1, 16)) - 1) as f64;
+        let e = e.max(0.0);
+        let electrons = if self.noiseless {
+            e
+        } else {
+            let shot = if e < 1000.0 {
+                Poisson::new(e.max(1e-12))
+                    .map(|p| p.sample(rng))
+                    .unwrap_or(0.0)
+            } else {
+                let xi: f64 = rng.sample(StandardNormal);
+                e + e.sqrt() * xi
+            };
+            let xi: f64 = rng.sample(StandardNormal);
+            shot + self.read_noise_e * xi
+        };
+        (electrons / self.gain_e_per_dn).round().clamp(0.0, max) as u16
     }
 }
 
@@ -140,14 +482,35 @@ pub struct BeadScene {
     pub beads: Vec<(f64, f64, f64)>,
 }
 
-/// Radius (px) out to which a bead's rings are drawn.
-pub const RENDER_RADIUS_PX: f64 = 48.0;
-const TABLE_STEP_PX: f64 = 0.05;
+/// The expected electrons of every pixel of a `width`×`height` frame showing `scene`.
+pub fn expected_electrons(
+    model: &BeadModel,
+    background_e: f64,
+    width: usize,
+    height: usize,
+    scene: &BeadScene,
+) -> Vec<f64> {
+    let mut expected = vec![background_e; width * height];
+    for &(x, y, z) in &scene.beads {
+        let profile = model.profile(z);
+        add_bead(
+            &profile,
+            model.optics.render_radius_px,
+            background_e,
+            width,
+            height,
+            x,
+            y,
+            &mut expected,
+        );
+    }
+    expected
+}
 
 /// Render one frame of `width`×`height` px.
 #[allow(clippy::too_many_arguments)]
 pub fn render(
-    optics: &BeadOptics,
+    model: &BeadModel,
     sensor: &Sensor,
     width: usize,
     height: usize,
@@ -156,34 +519,8 @@ pub fn render(
     timestamp_s: f64,
     rng: &mut ImageRng,
 ) -> Frame {
-    let mut expected = vec![sensor.background_e; width * height];
-    for &(x, y, z) in &scene.beads {
-        add_bead(
-            optics,
-            sensor.background_e,
-            width,
-            height,
-            x,
-            y,
-            z,
-            &mut expected,
-        );
-    }
-    let max = ((1u32 << sensor.bit_depth) - 1) as f64;
-    let read_var = sensor.read_noise_e * sensor.read_noise_e;
-    let pixels = expected
-        .iter()
-        .map(|&e| {
-            let electrons = if sensor.noiseless {
-                e
-            } else {
-                // Shot and read noise are independent normals: one draw of their summed variance.
-                let xi: f64 = rng.sample(StandardNormal);
-                e + (e.max(0.0) + read_var).sqrt() * xi
-            };
-            (electrons / sensor.gain_e_per_dn).round().clamp(0.0, max) as u16
-        })
-        .collect();
+    let expected = expected_electrons(model, sensor.background_e, width, height, scene);
+    let pixels = expected.iter().map(|&e| sensor.sample(e, rng)).collect();
     Frame {
         index,
         timestamp_s,
@@ -194,47 +531,68 @@ pub fn render(
     }
 }
 
-/// Add one bead's expected electrons (background × modulation) into `expected`.
+/// 2-point Gauss–Legendre offsets across a pixel, px.
+const GL2: [f64; 2] = [-0.288_675_134_594_812_9, 0.288_675_134_594_812_9];
+
+/// Add one bead's expected electrons (background × (I − 1), pixel-integrated).
 #[allow(clippy::too_many_arguments)]
 fn add_bead(
-    optics: &BeadOptics,
+    profile: &[f64],
+    radius_px: f64,
     background_e: f64,
     width: usize,
     height: usize,
     x: f64,
     y: f64,
-    defocus_m: f64,
     expected: &mut [f64],
 ) {
-    let table = optics.radial_table(defocus_m, TABLE_STEP_PX, RENDER_RADIUS_PX);
-    let r = RENDER_RADIUS_PX;
-    let c0 = (x - r).floor().max(0.0) as usize;
-    let c1 = ((x + r).ceil() as usize).min(width.saturating_sub(1));
-    let r0 = (y - r).floor().max(0.0) as usize;
-    let r1 = ((y + r).ceil() as usize).min(height.saturating_sub(1));
-    if x + r < 0.0 || y + r < 0.0 || c0 > c1 || r0 > r1 {
+    let r = radius_px;
+    if !(x.is_finite() && y.is_finite()) || x + r < 0.0 || y + r < 0.0 {
         return;
     }
+    let c0 = (x - r).floor().max(0.0) as usize;
+    let c1 = ((x + r).ceil().max(0.0) as usize).min(width.saturating_sub(1));
+    let r0 = (y - r).floor().max(0.0) as usize;
+    let r1 = ((y + r).ceil().max(0.0) as usize).min(height.saturating_sub(1));
+    if c0 > c1 || r0 > r1 || width == 0 || height == 0 {
+        return;
+    }
+    let inv = 1.0 / PROFILE_STEP_PX;
+    let last = profile.len() - 2;
+    let lookup = |rho: f64| -> f64 {
+        let t = rho * inv;
+        let i = t as usize;
+        if i >= last {
+            return 0.0;
+        }
+        let w = t - i as f64;
+        profile[i] + w * (profile[i + 1] - profile[i])
+    };
     for row in r0..=r1 {
         let dy = row as f64 - y;
+        if dy.abs() > r + 1.0 {
+            continue;
+        }
         for col in c0..=c1 {
             let dx = col as f64 - x;
-            let rho = (dx * dx + dy * dy).sqrt();
-            if rho >= r {
+            if dx * dx + dy * dy > (r + 1.0) * (r + 1.0) {
                 continue;
             }
-            let t = rho / TABLE_STEP_PX;
-            let i = t as usize;
-            let w = t - i as f64;
-            let m = table[i] * (1.0 - w) + table[i + 1] * w;
-            expected[row * width + col] += background_e * m;
+            let mut m = 0.0;
+            for oy in GL2 {
+                for ox in GL2 {
+                    let (a, b) = (dx + ox, dy + oy);
+                    m += lookup((a * a + b * b).sqrt());
+                }
+            }
+            expected[row * width + col] += background_e * 0.25 * m;
         }
     }
 }
 
-/// A z-stack of one bead at (x, y) px, one frame per defocus, noiseless or not.
+/// A z-stack of one bead at (x, y) px in a `size`×`size` frame, one frame per defocus.
 pub fn zstack(
-    optics: &BeadOptics,
+    model: &BeadModel,
     sensor: &Sensor,
     size: usize,
     x_px: f64,
@@ -249,7 +607,7 @@ pub fn zstack(
             let scene = BeadScene {
                 beads: vec![(x_px, y_px, z)],
             };
-            render(optics, sensor, size, size, &scene, i as u64, 0.0, rng)
+            render(model, sensor, size, size, &scene, i as u64, 0.0, rng)
         })
         .collect()
 }
@@ -257,21 +615,76 @@ pub fn zstack(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::OnceLock;
+
+    /// One model for the tests of this module (building it takes ~0.1 s).
+    fn model() -> &'static BeadModel {
+        static M: OnceLock<BeadModel> = OnceLock::new();
+        M.get_or_init(|| BeadModel::new(&BeadOptics::default()).unwrap())
+    }
 
     #[test]
-    fn rings_follow_sqrt_n_lambda_z() {
-        // Zero crossings of sin(kρ²/2z) at ρ_n = √(nλz): the first one at n = 1.
-        let o = BeadOptics::default();
-        let z = 5e-6;
-        let lambda = o.wavelength_m / o.medium_index;
-        let rho1 = (lambda * z).sqrt();
-        assert!(o.modulation(rho1 * 0.99, z) > 0.0);
-        assert!(o.modulation(rho1 * 1.01, z) < 0.0);
+    fn far_defocus_on_axis_field_is_the_mie_far_field() {
+        // Stationary phase of the angular spectrum at θ = 0 for kz ≫ 1: the on-axis image
+        // field tends to S(0) e^{ikz}/(−ikz), the Mie far field, relative to the incident wave.
+        // Checks the spectrum normalisation A = iF/(2πk_z) and the apodisation (1 at θ = 0).
+        // A 1 µm bead (forward lobe ~1/x ≈ 0.08 rad) at z = 200 µm (stationary-phase width
+        // 1/√(kz) ≈ 0.02 rad): the far field is reached to a few percent.
+        let o = BeadOptics {
+            bandwidth_m: 0.0,
+            radius_m: 1e-6,
+            render_radius_px: 4.0,
+            ..BeadOptics::default()
+        };
+        let z = 200e-6;
+        let m = BeadModel::with_max_defocus(&o, z).unwrap();
+        let s = &m.spectral[0];
+        let k = 2.0 * std::f64::consts::PI * o.medium_index / o.wavelength_m;
+        let coeffs = mie::coefficients(k * o.radius_m, C::new(1.59, 0.0) / 1.33);
+        let (s0, _) = mie::amplitudes(&coeffs, 1.0);
+        let (e0, _) = m.fields(s, z);
+        let far = s0 / C::new(0.0, -k * z);
+        // Next-order terms: (lobe curvature × width²) ≈ (0.02/0.08)² ≈ 6%.
+        assert!(
+            (e0[0] - far).norm() < 0.08 * far.norm(),
+            "{} vs {}",
+            e0[0],
+            far
+        );
+    }
+
+    #[test]
+    fn rings_and_background() {
+        let p = model().exact_profile(5e-6);
+        // Far out the profile is (nearly) flat; near the axis the bead modulates strongly.
+        let tail = p[1800..1850].iter().fold(0f64, |a, v| a.max(v.abs()));
+        let core = p[..400].iter().fold(0f64, |a, v| a.max(v.abs()));
+        assert!(core > 0.2, "core modulation {core}");
+        assert!(tail < 0.2 * core, "tail {tail} core {core}");
+        // Zero crossings exist (rings), spaced more closely outwards (chirp).
+        let crossings: Vec<usize> = (1..p.len() - 2)
+            .filter(|&i| p[i] * p[i + 1] < 0.0)
+            .collect();
+        assert!(crossings.len() > 10, "{}", crossings.len());
+    }
+
+    #[test]
+    fn z_cache_interpolates_the_exact_profile() {
+        let cached = BeadModel::new(&BeadOptics::default())
+            .unwrap()
+            .with_z_cache(10e-9);
+        let z = 4.123_456e-6;
+        let a = cached.profile(z);
+        let b = model().exact_profile(z);
+        let err = a
+            .iter()
+            .zip(&b)
+            .fold(0f64, |m, (x, y)| m.max((x - y).abs()));
+        assert!(err < 1e-5, "{err}");
     }
 
     #[test]
     fn noiseless_frame_has_background_far_from_bead() {
-        let o = BeadOptics::default();
         let s = Sensor {
             noiseless: true,
             ..Sensor::default()
@@ -279,69 +692,80 @@ mod tests {
         let scene = BeadScene {
             beads: vec![(20.0, 20.0, 4e-6)],
         };
-        let f = render(&o, &s, 200, 120, &scene, 0, 0.0, &mut seeded_rng(0));
-        assert_eq!(f.get(110, 190), 2500);
+        let f = render(model(), &s, 300, 160, &scene, 0, 0.0, &mut seeded_rng(0));
+        assert_eq!(f.get(150, 290), 1000);
         assert_ne!(f.get(20, 21), 2500);
     }
 
     #[test]
     fn shot_noise_has_poisson_variance() {
-        let o = BeadOptics::default();
-        let s = Sensor {
-            gain_e_per_dn: 1.0,
-            read_noise_e: 0.0,
-            bit_depth: 16,
-            ..Sensor::default()
-        };
-        let f = render(
-            &o,
-            &s,
-            256,
-            256,
-            &BeadScene { beads: vec![] },
-            0,
-            0.0,
-            &mut seeded_rng(3),
-        );
-        let n = f.pixels.len() as f64;
-        let mean = f.pixels.iter().map(|&p| p as f64).sum::<f64>() / n;
-        let var = f
-            .pixels
-            .iter()
-            .map(|&p| (p as f64 - mean).powi(2))
-            .sum::<f64>()
-            / n;
-        // 65536 samples: the variance's relative standard error is √(2/n) ≈ 0.6%.
-        assert!((mean - 1e4).abs() < 2.0, "{mean}");
-        assert!((var / 1e4 - 1.0).abs() < 0.03, "{var}");
+        for bg in [50.0, 1e4] {
+            let s = Sensor {
+                background_e: bg,
+                gain_e_per_dn: 1.0,
+                read_noise_e: 0.0,
+                bit_depth: 16,
+                ..Sensor::default()
+            };
+            let f = render(
+                model(),
+                &s,
+                256,
+                256,
+                &BeadScene { beads: vec![] },
+                0,
+                0.0,
+                &mut seeded_rng(3),
+            );
+            let n = f.pixels.len() as f64;
+            let mean = f.pixels.iter().map(|&p| p as f64).sum::<f64>() / n;
+            let var = f
+                .pixels
+                .iter()
+                .map(|&p| (p as f64 - mean).powi(2))
+                .sum::<f64>()
+                / n;
+            // 65536 samples: the mean's standard error is √(bg/n), the variance's relative
+            // standard error √(2/n) ≈ 0.6%; the bound is 5 of them.
+            assert!((mean - bg).abs() < 5.0 * (bg / n).sqrt() + 0.01, "{mean}");
+            assert!((var / bg - 1.0).abs() < 0.03, "{bg}: {var}");
+        }
     }
 
     #[test]
     fn same_seed_same_frame() {
-        let o = BeadOptics::default();
         let scene = BeadScene {
             beads: vec![(30.2, 28.7, 3e-6)],
         };
-        let a = render(
-            &o,
-            &Sensor::default(),
-            64,
-            64,
-            &scene,
-            0,
-            0.0,
-            &mut seeded_rng(9),
-        );
-        let b = render(
-            &o,
-            &Sensor::default(),
-            64,
-            64,
-            &scene,
-            0,
-            0.0,
-            &mut seeded_rng(9),
-        );
-        assert_eq!(a, b);
+        let r = |seed| {
+            render(
+                model(),
+                &Sensor::default(),
+                64,
+                64,
+                &scene,
+                0,
+                0.0,
+                &mut seeded_rng(seed),
+            )
+        };
+        assert_eq!(r(9), r(9));
+        assert_ne!(r(9), r(10));
+    }
+
+    #[test]
+    fn bad_optics_name_the_field() {
+        let e = BeadModel::new(&BeadOptics {
+            numerical_aperture: 1.4,
+            ..BeadOptics::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("numerical_aperture"), "{e}");
+        let e = BeadModel::new(&BeadOptics {
+            radius_m: -1.0,
+            ..BeadOptics::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("radius_m"), "{e}");
     }
 }

@@ -3,7 +3,7 @@
 //! Frame sources and sinks: multi-page TIFF stacks ([`tiff_stack`]: writer, reader and the
 //! replay [`tiff_stack::TiffStackSource`]), video files and live cameras through OpenCV
 //! (feature `opencv`, [`video`]), and the synthetic off-focus bead image generator with ground
-//! truth ([`beads`]).
+//! truth ([`beads`], on the Lorenz–Mie scattering of [`mie`]).
 //!
 //! # Conventions
 //!
@@ -12,15 +12,17 @@
 //! pixel pitch convert them to pixels.
 //!
 //! ```
-//! use magservo_datasets::beads::{BeadOptics, Sensor, BeadScene, render};
-//! let optics = BeadOptics::default();
+//! use magservo_datasets::beads::{BeadModel, BeadOptics, Sensor, BeadScene, render};
+//! let model = BeadModel::new(&BeadOptics::default()).unwrap();
 //! let scene = BeadScene { beads: vec![(32.3, 31.8, 5e-6)] };
 //! let mut rng = magservo_datasets::beads::seeded_rng(1);
-//! let frame = render(&optics, &Sensor::default(), 64, 48, &scene, 0, 0.0, &mut rng);
+//! let frame = render(&model, &Sensor::default(), 64, 48, &scene, 0, 0.0, &mut rng);
 //! assert_eq!((frame.width, frame.height), (64, 48));
 //! ```
 
 pub mod beads;
+pub mod folder;
+pub mod mie;
 pub mod tiff_stack;
 #[cfg(feature = "opencv")]
 pub mod video;
@@ -45,6 +47,9 @@ pub enum DatasetError {
     /// A video file or camera could not be opened or read.
     #[error("{what}: {reason}")]
     Video { what: String, reason: String },
+    /// A generator or model parameter is out of range.
+    #[error("{0}")]
+    Parameter(String),
     /// A frame does not fit the sink (size changed mid-stack).
     #[error("frame {index}: {reason}")]
     Frame { index: u64, reason: String },

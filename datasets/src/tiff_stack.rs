@@ -27,7 +27,8 @@ fn tiff_err(path: &Path, page: usize, e: impl std::fmt::Display) -> DatasetError
     }
 }
 
-/// Writes frames as pages of one 16-bit grey TIFF file.
+/// Writes frames as pages of one grey TIFF file: 8-bit pages for frames of 8 bits or fewer,
+/// 16-bit pages otherwise.
 pub struct TiffStackWriter {
     path: PathBuf,
     // Unbuffered on purpose: every page is on disk (in the OS) when `push` returns.
@@ -73,13 +74,16 @@ impl TiffStackWriter {
                 ),
             });
         }
-        self.encoder
-            .write_image::<colortype::Gray16>(
-                frame.width as u32,
-                frame.height as u32,
-                &frame.pixels,
-            )
-            .map_err(|e| tiff_err(&self.path, self.pages, e))?;
+        let (w, h) = (frame.width as u32, frame.height as u32);
+        let written = if frame.bit_depth <= 8 {
+            // 8-bit frames as 8-bit pages (values above 255 are clipped).
+            let bytes: Vec<u8> = frame.pixels.iter().map(|&p| p.min(255) as u8).collect();
+            self.encoder.write_image::<colortype::Gray8>(w, h, &bytes)
+        } else {
+            self.encoder
+                .write_image::<colortype::Gray16>(w, h, &frame.pixels)
+        };
+        written.map_err(|e| tiff_err(&self.path, self.pages, e))?;
         self.pages += 1;
         Ok(())
     }
@@ -89,6 +93,9 @@ impl TiffStackWriter {
         self.pages
     }
 }
+
+/// One page of a stack: its index and its frame, or why it could not be decoded.
+pub type Page = (usize, Result<Frame, DatasetError>);
 
 /// Reads a multi-page grey TIFF (8- or 16-bit) page by page.
 pub struct TiffStackSource {
@@ -161,6 +168,36 @@ impl TiffStackSource {
             self.decoder = None;
         }
         Ok(Some(frame))
+    }
+
+    /// The next page, tolerating a corrupt one: `Ok(Some((page, Err(e))))` reports a page that
+    /// could not be decoded and moves past it when the file's page chain allows;
+    /// `Ok(None)` at the end; `Err` when the chain itself is broken (nothing further readable).
+    pub fn next_page(&mut self) -> Result<Option<Page>, DatasetError> {
+        if self.decoder.is_none() {
+            return Ok(None);
+        }
+        let page = self.page;
+        match self.read_page() {
+            Ok(Some(f)) => Ok(Some((page, Ok(f)))),
+            Ok(None) => Ok(None),
+            Err(e) => {
+                // Skip the broken page if another follows.
+                let Some(dec) = self.decoder.as_mut() else {
+                    return Ok(Some((page, Err(e))));
+                };
+                self.page += 1;
+                if dec.more_images() {
+                    if let Err(e2) = dec.next_image() {
+                        self.decoder = None;
+                        return Err(tiff_err(&self.path, page + 1, e2));
+                    }
+                } else {
+                    self.decoder = None;
+                }
+                Ok(Some((page, Err(e))))
+            }
+        }
     }
 
     /// Read every page of `path`.

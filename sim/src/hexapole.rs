@@ -27,7 +27,9 @@ use crate::flux_rig::FluxRig;
 use magservo_core::constants::BOLTZMANN_J_PER_K;
 use magservo_core::frames::ActuationFromMeasurement;
 use magservo_core::{CoilCommand, CoilDriver, DriverError, Frame, FrameSource, SourceError};
-use magservo_datasets::beads::{render, seeded_rng, BeadOptics, BeadScene, ImageRng, Sensor};
+use magservo_datasets::beads::{
+    render, seeded_rng, BeadModel, BeadOptics, BeadScene, ImageRng, Sensor,
+};
 use nalgebra::Vector3;
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -148,6 +150,8 @@ pub struct HexapoleTwin {
     last_command_tick: Option<u64>,
     flux: Option<FluxState>,
     tick_forces: Vec<TickForce>,
+    /// The bead image model (None when frames are not rendered).
+    model: Option<Arc<BeadModel>>,
 }
 
 /// The running flux drive.
@@ -194,6 +198,16 @@ impl HexapoleTwin {
         // configuration changes.
         let physics_rng = seeded_rng(cfg.seed);
         let image_rng = seeded_rng(cfg.seed ^ 0x9E37_79B9_7F4A_7C15);
+        let model = if cfg.render_frames {
+            Some(
+                BeadModel::shared(&cfg.optics).map_err(|e| SimError::Failed {
+                    what: "bead image model",
+                    reason: e.to_string(),
+                })?,
+            )
+        } else {
+            None
+        };
         let flux = match &cfg.flux_drive {
             None => None,
             Some(fd) => {
@@ -232,6 +246,7 @@ impl HexapoleTwin {
             last_command_tick: None,
             flux,
             tick_forces: Vec::new(),
+            model,
         })
     }
 
@@ -360,7 +375,7 @@ impl HexapoleTwin {
     }
 
     fn render_capture(&mut self, c: Capture) -> Frame {
-        if !self.cfg.render_frames {
+        let Some(model) = self.model.clone() else {
             return Frame {
                 index: c.tick,
                 timestamp_s: c.tick as f64 * self.cfg.dt_s,
@@ -369,7 +384,7 @@ impl HexapoleTwin {
                 bit_depth: self.cfg.sensor.bit_depth,
                 pixels: Vec::new(),
             };
-        }
+        };
         let control = self.project(&c.pos_m, &c.drift_m);
         let reference = self.project(&self.cfg.reference_pos_m, &c.drift_m);
         let scene = BeadScene {
@@ -378,7 +393,7 @@ impl HexapoleTwin {
         let (w, h) = self.cfg.frame_size;
         let t = c.tick as f64 * self.cfg.dt_s;
         render(
-            &self.cfg.optics,
+            &model,
             &self.cfg.sensor,
             w,
             h,
@@ -427,13 +442,16 @@ impl HexapoleTwin {
         let (w, h) = self.cfg.frame_size;
         let (x, y) = (w as f64 / 2.0, h as f64 / 2.0);
         let mut out = Vec::new();
+        let Some(model) = self.model.clone() else {
+            return out;
+        };
         for (i, &z) in defocus_m.iter().enumerate() {
             for _ in 0..frames_per_step {
                 let scene = BeadScene {
                     beads: vec![(x, y, z)],
                 };
                 out.push(render(
-                    &self.cfg.optics,
+                    &model,
                     &self.cfg.sensor,
                     w,
                     h,
@@ -574,7 +592,7 @@ mod tests {
             frames: ActuationFromMeasurement::hexapole_default(),
             start_pos_m: Vector3::zeros(),
             reference_pos_m: Vector3::new(-20e-6, 0.0, -3e-6),
-            focus_z_m: -6e-6,
+            focus_z_m: 6e-6,
             origin_px: (48.0, 40.0),
             frame_size: (96, 80),
             optics: BeadOptics::default(),

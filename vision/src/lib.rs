@@ -1,34 +1,46 @@
 //! # magservo-vision
 //!
-//! Bead localisation from camera frames (first versions; issue 4 deepens each):
-//! * [`xy::symmetric_centre`]: sub-pixel x-y of a bead ROI by mirror registration — the ROI's
-//!   row and column profiles are registered against their own mirror images, iterated with
-//!   bilinear re-sampling until the window is centred on the bead, so no centroid bias remains;
-//! * [`zlut::ZLut`]: a z look-up table of normalised radial profiles built from a z-stack at known
-//!   z, and sub-step z by least-squares matching with parabolic interpolation; out-of-range z is
-//!   reported as `None`, never extrapolated;
-//! * [`drift::DriftCompensator`]: dual-bead drift compensation (001 II.C), control minus reference;
-//! * [`tracker::DualBeadTracker`]: the per-frame stage that combines them.
+//! Bead localisation from camera frames (001 II.B–C):
+//! * [`register`]: continuous image registration — sub-pixel x-y of a bead ROI by a
+//!   Gauss–Newton fit of the bead's own radial template (no re-sampling of the image), and the
+//!   least-squares spline radial profile, in one pass; plus [`register::find_beads`], the fast
+//!   coarse locator that finds and re-acquires beads in the full frame;
+//! * [`zlut::ZLut`]: a z look-up table of radial profiles built from a z-stack at known z, and
+//!   sub-step z by optimal matching on the table's six-point interpolation; out-of-range z is
+//!   `None`, never extrapolated;
+//! * [`locate::Localizer`]: the 3-D localisation of one bead that combines them;
+//! * [`xy::symmetric_centre`]: mirror-symmetry centre (~0.01 px), the coarse refinement step;
+//! * [`drift::DriftCompensator`]: dual-bead drift compensation (001 II.C), control minus
+//!   reference;
+//! * [`tracker::DualBeadTracker`]: the per-frame stage of the servo pipeline.
 //!
 //! # Conventions
 //!
 //! * Pixel (row 0, col 0) has its centre at (x, y) = (0, 0); x is the column, y the row.
-//! * z from a look-up table is the bead's **defocus**: its height above the focal plane along the
-//!   optical axis z_m, m. The difference of two beads' defocus is their height difference.
+//! * z from a look-up table is the bead's **defocus**: the distance from the bead centre to the
+//!   focal plane along the light's direction (see `magservo_datasets::beads`). The difference of
+//!   two beads' defocus is their height difference.
 //! * Positions out of the tracker are in the measurement frame M, m: x_m along columns, y_m along
 //!   rows, z_m along the optical axis.
 //!
 //! ```
-//! use magservo_datasets::beads::{BeadOptics, Sensor, BeadScene, render, seeded_rng};
-//! use magservo_vision::xy::symmetric_centre;
-//! let scene = BeadScene { beads: vec![(40.3, 37.6, 5e-6)] };
-//! let noiseless = Sensor { noiseless: true, ..Sensor::default() };
-//! let f = render(&BeadOptics::default(), &noiseless, 80, 76, &scene, 0, 0.0, &mut seeded_rng(0));
-//! let (x, y) = symmetric_centre(&f, 40.0, 38.0, 20).unwrap();
-//! assert!((x - 40.3).abs() < 0.01 && (y - 37.6).abs() < 0.01);
+//! use magservo_datasets::beads::{render, seeded_rng, zstack, BeadModel, BeadOptics, BeadScene, Sensor};
+//! use magservo_vision::{locate::Localizer, zlut::ZLut};
+//! let model = BeadModel::new(&BeadOptics::default()).unwrap();
+//! let exact = Sensor { noiseless: true, bit_depth: 16, gain_e_per_dn: 1.0, ..Sensor::default() };
+//! let z: Vec<f64> = (0..12).map(|i| -6e-6 + i as f64 * 100e-9).collect();
+//! let stack = zstack(&model, &exact, 96, 48.0, 48.0, &z, &mut seeded_rng(0));
+//! let lut = ZLut::from_stack(&stack, &z, 48.0, 48.0, 81, 0.5).unwrap();
+//! let scene = BeadScene { beads: vec![(48.3, 47.6, -5.43e-6)] };
+//! let f = render(&model, &exact, 96, 96, &scene, 0, 0.0, &mut seeded_rng(0));
+//! let l = Localizer::new(lut).locate(&f, 48.0, 48.0, None).unwrap();
+//! assert!((l.x_px - 48.3).abs() < 1e-3 && (l.y_px - 47.6).abs() < 1e-3);
+//! assert!((l.z_m.unwrap() + 5.43e-6).abs() < 1e-9);
 //! ```
 
 pub mod drift;
+pub mod locate;
+pub mod register;
 pub mod tracker;
 pub mod xy;
 pub mod zlut;

@@ -3,15 +3,15 @@
 use magservo_core::{BeadObservation, Frame, PositionEstimate};
 
 use crate::drift::DriftCompensator;
-use crate::xy::symmetric_centre;
+use crate::locate::{Localizer, LocateFailure};
 use crate::zlut::ZLut;
 use crate::VisionError;
 
 /// Configuration of [`DualBeadTracker`].
 #[derive(Debug, Clone)]
 pub struct TrackerConfig {
-    /// Registration window half-size, px.
-    pub half_window_px: usize,
+    /// Registration passes per frame (see [`Localizer::passes`]).
+    pub passes: usize,
     /// Matches below this correlation count as lost tracking.
     pub min_quality: f64,
     /// Largest plausible jump of a bead between frames, px; a larger one counts as lost.
@@ -21,7 +21,7 @@ pub struct TrackerConfig {
 impl Default for TrackerConfig {
     fn default() -> Self {
         Self {
-            half_window_px: 24,
+            passes: 2,
             min_quality: 0.9,
             max_jump_px: 4.0,
         }
@@ -41,10 +41,11 @@ pub struct TrackOutput {
 /// returns the drift-compensated control position (001 II.B–C).
 #[derive(Debug, Clone)]
 pub struct DualBeadTracker {
-    lut: ZLut,
+    localizer: Localizer,
     config: TrackerConfig,
     compensator: DriftCompensator,
     last_px: [(f64, f64); 2],
+    last_z: [Option<f64>; 2],
 }
 
 impl DualBeadTracker {
@@ -56,27 +57,38 @@ impl DualBeadTracker {
         control_px: (f64, f64),
         reference_px: (f64, f64),
     ) -> Self {
+        let mut localizer = Localizer::new(lut);
+        localizer.passes = config.passes;
         Self {
-            lut,
+            localizer,
             config,
             compensator,
             last_px: [control_px, reference_px],
+            last_z: [None, None],
         }
     }
 
     fn observe(&self, frame: &Frame, bead: usize) -> Result<BeadObservation, VisionError> {
         let (x0, y0) = self.last_px[bead];
-        let outside = || VisionError::RoiOutside {
-            frame: frame.index,
-            bead,
-            x: x0,
-            y: y0,
-            width: frame.width,
-            height: frame.height,
-        };
-        let (x, y) =
-            symmetric_centre(frame, x0, y0, self.config.half_window_px).ok_or_else(outside)?;
-        let jump = ((x - x0).powi(2) + (y - y0).powi(2)).sqrt();
+        let l = self
+            .localizer
+            .locate(frame, x0, y0, self.last_z[bead])
+            .map_err(|e| match e {
+                LocateFailure::Outside => VisionError::RoiOutside {
+                    frame: frame.index,
+                    bead,
+                    x: x0,
+                    y: y0,
+                    width: frame.width,
+                    height: frame.height,
+                },
+                LocateFailure::NoFit => VisionError::Lost {
+                    frame: frame.index,
+                    bead,
+                    reason: "no registration fit (flat or saturated ROI)".into(),
+                },
+            })?;
+        let jump = ((l.x_px - x0).powi(2) + (l.y_px - y0).powi(2)).sqrt();
         if jump.is_nan() || jump > self.config.max_jump_px {
             return Err(VisionError::Lost {
                 frame: frame.index,
@@ -84,24 +96,23 @@ impl DualBeadTracker {
                 reason: format!("jumped {jump:.1} px (limit {} px)", self.config.max_jump_px),
             });
         }
-        let m = self.lut.locate_z(frame, x, y).ok_or_else(outside)?;
-        if m.quality < self.config.min_quality {
+        if l.quality.is_nan() || l.quality < self.config.min_quality {
             return Err(VisionError::Lost {
                 frame: frame.index,
                 bead,
                 reason: format!(
                     "match quality {:.3} below {}",
-                    m.quality, self.config.min_quality
+                    l.quality, self.config.min_quality
                 ),
             });
         }
-        let Some(z) = m.z_m else {
-            let (lo, hi) = self.lut.range_m();
+        let Some(z) = l.z_m else {
+            let (lo, hi) = self.localizer.lut().usable_range_m();
             return Err(VisionError::Lost {
                 frame: frame.index,
                 bead,
                 reason: format!(
-                    "z outside the look-up table [{:.2}, {:.2}] µm",
+                    "z outside the look-up table's usable range [{:.2}, {:.2}] µm",
                     lo * 1e6,
                     hi * 1e6
                 ),
@@ -109,10 +120,10 @@ impl DualBeadTracker {
         };
         Ok(BeadObservation {
             bead,
-            x_px: x,
-            y_px: y,
+            x_px: l.x_px,
+            y_px: l.y_px,
             z_m: Some(z),
-            quality: m.quality,
+            quality: l.quality,
         })
     }
 
@@ -125,6 +136,7 @@ impl DualBeadTracker {
             (control.x_px, control.y_px),
             (reference.x_px, reference.y_px),
         ];
+        self.last_z = [control.z_m, reference.z_m];
         let pos_m = self
             .compensator
             .compensate(&control, &reference)

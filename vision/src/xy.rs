@@ -1,4 +1,5 @@
-//! Sub-pixel lateral position by mirror registration of the ROI's profiles.
+//! Coarse sub-pixel lateral position by mirror registration of the ROI's profiles (~0.01 px;
+//! the coarse step before [`crate::register`]'s continuous registration).
 //!
 //! A bead image is radially symmetric about its centre, so the column profile
 //! `p(j) = Σ_i I(y₀+i, x₀+j)` over a square window centred at `x₀` is symmetric about the bead's
@@ -106,22 +107,23 @@ pub fn symmetric_centre(frame: &Frame, x0: f64, y0: f64, half: usize) -> Option<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use magservo_datasets::beads::{render, seeded_rng, BeadOptics, BeadScene, Sensor};
+    use magservo_datasets::beads::{render, seeded_rng, BeadModel, BeadOptics, BeadScene, Sensor};
 
     #[test]
     fn noiseless_sub_pixel_offsets_are_recovered() {
         let noiseless = Sensor {
             noiseless: true,
             bit_depth: 16,
-            gain_e_per_dn: 0.25,
+            gain_e_per_dn: 1.0,
             ..Sensor::default()
         };
+        let model = BeadModel::new(&BeadOptics::default()).unwrap();
         for (x, y) in [(50.0, 44.0), (50.25, 44.5), (49.9, 44.13), (50.45, 43.61)] {
             let scene = BeadScene {
-                beads: vec![(x, y, 5e-6)],
+                beads: vec![(x, y, -5e-6)],
             };
             let f = render(
-                &BeadOptics::default(),
+                &model,
                 &noiseless,
                 100,
                 90,
@@ -131,11 +133,13 @@ mod tests {
                 &mut seeded_rng(0),
             );
             let (ex, ey) = symmetric_centre(&f, 51.0, 43.0, 24).unwrap();
-            // Measured: up to 0.006 px at quarter-pixel offsets. Bilinear re-sampling is a
-            // slightly asymmetric kernel away from half and whole pixels, which leaves this
-            // bias (about 0.8 nm at 60x); issue 4 replaces it to reach its 0.0005 px.
+            // Bilinear re-sampling is a slightly asymmetric kernel away from half and whole
+            // pixels, and the 49 px window cuts the physical model's wide rings: measured up
+            // to 0.012 px. This is the coarse step only; it must land well inside the
+            // Gauss–Newton registration's basin (crate::register, which does the precise
+            // work), for which 0.05 px is ample.
             assert!(
-                (ex - x).abs() < 0.01 && (ey - y).abs() < 0.01,
+                (ex - x).abs() < 0.05 && (ey - y).abs() < 0.05,
                 "{ex},{ey} vs {x},{y}"
             );
         }

@@ -1,151 +1,180 @@
-//! Axial position by matching the bead's radial profile against a z look-up table.
+//! Axial position by matching the bead's radial profile against a z look-up table (001 II.B,
+//! its ref. [31]: the off-focus image is compared with an object-specific model).
 //!
-//! **Why radial profiles.** The off-focus image of a sphere is radially symmetric, so its whole
-//! z-information sits in the radial profile; averaging each ring over its ~2πr pixels raises the
-//! signal-to-noise ratio by that factor and makes the match independent of the sub-pixel x-y
-//! (the profile is taken about the registered centre). The full 2-D model would cost ~50× more
-//! per frame for no extra information on a symmetric bead.
+//! **Why radial profiles.** The off-focus image of a sphere on the optical axis of the
+//! illumination is radially symmetric, so its whole z-information sits in the radial profile;
+//! averaging each ring over its ~2πr pixels raises the signal-to-noise ratio by that factor and
+//! makes the match independent of the sub-pixel x-y (the profile is taken about the registered
+//! centre). A full 2-D model would cost more per frame for no extra information on a symmetric
+//! bead, and the same profiles give the x-y registration its template ([`crate::register`]).
 //!
-//! **Profile.** Pixels within `n_bins · bin_px` of the centre are split linearly between the two
-//! nearest radial bins (no binning staircase). A bin at radius r averages ~2πr·Δr pixels, so its
-//! noise variance falls as 1/r: the bin means are weighted by √r (the least-squares match is
-//! then the maximum-likelihood one), and bins inside 2 px, which hold too few pixels to be
-//! reliable and depend on the sub-pixel position, are left out (weight 0). Each profile is
-//! normalised to zero mean and unit norm, which removes illumination level and gain.
+//! **Table.** Each entry keeps the bead's mean radial profile (bins of `bin_px`, each pixel split
+//! linearly between its two nearest bins) divided by its mean — the x-y template — and, for the
+//! match, the same profile weighted by √r, zero-mean and unit-norm: a bin at radius r averages
+//! ~2πr·Δr pixels, so its noise variance falls as 1/r and the √r weight makes the least-squares
+//! match the maximum-likelihood one; the normalisation removes illumination level and gain.
+//! Bins inside 2 px (too few pixels) are left out of the match.
 //!
-//! **Match.** The squared distance to every table entry, its minimum, and the parabola through
-//! the minimum and its neighbours (sub-step z, as in 001's optimal matching [31]). A minimum at
-//! the first or last entry means the bead is outside the table: `None`, never an extrapolation.
+//! **Sub-step z.** Between entries the table is a continuous function of z: six-point
+//! Lagrange interpolation of the profiles across the entries around each step (error
+//! O(h⁶) in the step h; cubic interpolation's O(h⁴) left ~0.5 nm of periodic bias at 100 nm
+//! steps). The match minimises `‖q − L(z)‖²` over z with Newton's method on the two steps next
+//! to the best entry, using the 6×6 Gram matrix of the entries and their dot products with the
+//! measured profile `q` (a handful of flops per iteration). A minimum within two entries of
+//! either end of the table is reported as out of range, never extrapolated.
 
 use magservo_core::Frame;
 
+use crate::register::{pass, Bins, Template};
 use crate::VisionError;
 
-/// Radial profile of the frame about (x, y) px: `n_bins` bins of `bin_px` px, normalised
-/// (zero mean, unit norm). `None` when the disc leaves the frame or the profile is flat.
-pub fn radial_profile(
-    frame: &Frame,
-    x: f64,
-    y: f64,
-    n_bins: usize,
-    bin_px: f64,
-) -> Option<Vec<f64>> {
-    let r_max = n_bins as f64 * bin_px;
-    let c0 = (x - r_max).floor();
-    let r0 = (y - r_max).floor();
-    let c1 = (x + r_max).ceil();
-    let r1 = (y + r_max).ceil();
-    if c0 < 0.0 || r0 < 0.0 || c1 >= frame.width as f64 || r1 >= frame.height as f64 {
-        return None;
-    }
-    let mut sum = vec![0.0; n_bins + 1];
-    let mut wsum = vec![0.0; n_bins + 1];
-    for row in r0 as usize..=r1 as usize {
-        let dy = row as f64 - y;
-        for col in c0 as usize..=c1 as usize {
-            let dx = col as f64 - x;
-            let t = (dx * dx + dy * dy).sqrt() / bin_px;
-            if t >= n_bins as f64 {
-                continue;
-            }
-            let i = t as usize;
-            let w = t - i as f64;
-            let v = frame.pixels[row * frame.width + col] as f64;
-            sum[i] += v * (1.0 - w);
-            wsum[i] += 1.0 - w;
-            sum[i + 1] += v * w;
-            wsum[i + 1] += w;
-        }
-    }
-    let mut p: Vec<f64> = (0..n_bins)
-        .map(|i| {
-            let r = i as f64 * bin_px;
-            if r < MIN_RADIUS_PX || wsum[i] <= 0.0 {
-                0.0
-            } else {
-                sum[i] / wsum[i] * r.sqrt()
-            }
-        })
-        .collect();
-    // Zero mean over the used bins only, then unit norm.
-    let used: Vec<usize> = (0..n_bins)
-        .filter(|&i| i as f64 * bin_px >= MIN_RADIUS_PX)
-        .collect();
-    if used.is_empty() {
-        return None;
-    }
-    let m = used.iter().map(|&i| p[i]).sum::<f64>() / used.len() as f64;
-    used.iter().for_each(|&i| p[i] -= m);
-    normalise(&mut p).then_some(p)
-}
-
-/// Bins closer to the centre than this are left out of the profile, px.
+/// Bins closer to the centre than this are left out of the z match, px.
 pub const MIN_RADIUS_PX: f64 = 2.0;
 
-fn normalise(p: &mut [f64]) -> bool {
-    let n = p.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if n <= 0.0 || !n.is_finite() {
-        return false;
-    }
-    p.iter_mut().for_each(|v| *v /= n);
-    true
-}
+/// Entries of the Lagrange interpolation across z.
+const LAGRANGE: usize = 6;
 
 /// Result of matching a profile against the table.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ZMatch {
     /// Defocus, m; `None` outside the table's range.
     pub z_m: Option<f64>,
-    /// Correlation of the profile with the best entry, in [−1, 1].
+    /// Correlation of the profile with the table at the matched z, in [−1, 1].
     pub quality: f64,
 }
 
-/// A z look-up table: normalised radial profiles at strictly increasing z.
+/// A z look-up table: radial profiles at strictly increasing z.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ZLut {
     z_m: Vec<f64>,
+    /// Normalised match profiles.
     profiles: Vec<Vec<f64>>,
+    /// x-y templates (mean profile / its mean).
+    templates: Vec<Vec<f64>>,
     bin_px: f64,
 }
 
-impl ZLut {
-    /// A validated table: at least 3 entries, strictly increasing z, equal-length finite profiles.
-    pub fn new(
-        z_m: Vec<f64>,
-        mut profiles: Vec<Vec<f64>>,
-        bin_px: f64,
-    ) -> Result<Self, VisionError> {
-        let bad = |s: String| Err(VisionError::BadLut(s));
-        if z_m.len() < 3 || z_m.len() != profiles.len() {
-            return bad(format!(
-                "{} z values for {} profiles (need >= 3)",
-                z_m.len(),
-                profiles.len()
-            ));
-        }
-        if let Some(i) = z_m.windows(2).position(|w| w[1].is_nan() || w[1] <= w[0]) {
-            return bad(format!("z is not strictly increasing at entry {}", i + 1));
-        }
-        let n = profiles[0].len();
-        for (i, p) in profiles.iter_mut().enumerate() {
-            if p.len() != n || p.iter().any(|v| !v.is_finite()) || !normalise(p) {
-                return bad(format!(
-                    "profile {i} has the wrong length, a NaN, or is flat"
-                ));
+/// Normalise a mean profile for matching: √r weight, bins inside [`MIN_RADIUS_PX`] zeroed,
+/// zero mean over the used bins, unit norm. `None` when flat or not finite.
+pub fn match_profile_of(mean: &[f64], bin_px: f64) -> Option<Vec<f64>> {
+    if mean.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let used = |i: usize| i as f64 * bin_px >= MIN_RADIUS_PX;
+    let mut p: Vec<f64> = mean
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            if used(i) {
+                v * (i as f64 * bin_px).sqrt()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let n_used = (0..p.len()).filter(|&i| used(i)).count();
+    if n_used == 0 {
+        return None;
+    }
+    let m = (0..p.len()).filter(|&i| used(i)).map(|i| p[i]).sum::<f64>() / n_used as f64;
+    (0..p.len()).filter(|&i| used(i)).for_each(|i| p[i] -= m);
+    let n = p.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !(n > 0.0 && n.is_finite()) {
+        return None;
+    }
+    p.iter_mut().for_each(|v| *v /= n);
+    Some(p)
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Lagrange weights and their first two derivatives at z for nodes `zs`.
+fn lagrange(zs: &[f64], z: f64) -> ([f64; LAGRANGE], [f64; LAGRANGE], [f64; LAGRANGE]) {
+    let n = zs.len();
+    let mut w = [0.0; LAGRANGE];
+    let mut d1 = [0.0; LAGRANGE];
+    let mut d2 = [0.0; LAGRANGE];
+    for j in 0..n {
+        let denom: f64 = (0..n).filter(|&m| m != j).map(|m| zs[j] - zs[m]).product();
+        let f: Vec<f64> = (0..n).filter(|&m| m != j).map(|m| z - zs[m]).collect();
+        let prod = |skip: &[usize]| -> f64 {
+            f.iter()
+                .enumerate()
+                .filter(|(i, _)| !skip.contains(i))
+                .map(|(_, v)| v)
+                .product()
+        };
+        w[j] = prod(&[]) / denom;
+        let mut s1 = 0.0;
+        let mut s2 = 0.0;
+        for a in 0..f.len() {
+            s1 += prod(&[a]);
+            for b in 0..f.len() {
+                if b != a {
+                    s2 += prod(&[a, b]);
+                }
             }
         }
-        if bin_px.is_nan() || bin_px <= 0.0 {
+        d1[j] = s1 / denom;
+        d2[j] = s2 / denom;
+    }
+    (w, d1, d2)
+}
+
+impl ZLut {
+    /// A validated table from x-y templates (mean radial profiles, any gain) at strictly
+    /// increasing z: at least 6 entries, equal lengths, finite, not flat.
+    pub fn new(z_m: Vec<f64>, templates: Vec<Vec<f64>>, bin_px: f64) -> Result<Self, VisionError> {
+        let bad = |s: String| Err(VisionError::BadLut(s));
+        if z_m.len() < LAGRANGE || z_m.len() != templates.len() {
+            return bad(format!(
+                "{} z values for {} profiles (need >= {LAGRANGE})",
+                z_m.len(),
+                templates.len()
+            ));
+        }
+        if let Some(i) = z_m
+            .windows(2)
+            .position(|w| w[0].is_nan() || w[1].is_nan() || w[1] <= w[0])
+        {
+            return bad(format!("z is not strictly increasing at entry {}", i + 1));
+        }
+        if !(bin_px.is_finite() && bin_px > 0.0) {
             return bad(format!("bin size {bin_px} px"));
+        }
+        let n = templates[0].len();
+        if n < 8 {
+            return bad(format!("{n} radial bins (need >= 8)"));
+        }
+        let mut t_out = Vec::with_capacity(templates.len());
+        let mut profiles = Vec::with_capacity(templates.len());
+        for (i, t) in templates.into_iter().enumerate() {
+            let mean = t.iter().sum::<f64>() / n as f64;
+            let p = (t.len() == n && mean.is_finite() && mean != 0.0)
+                .then(|| match_profile_of(&t, bin_px))
+                .flatten();
+            let Some(p) = p else {
+                return bad(format!(
+                    "profile {i} (z = {:.4} µm) has the wrong length, a NaN, or is flat",
+                    z_m[i] * 1e6
+                ));
+            };
+            profiles.push(p);
+            t_out.push(t.iter().map(|v| v / mean).collect());
         }
         Ok(Self {
             z_m,
             profiles,
+            templates: t_out,
             bin_px,
         })
     }
 
-    /// Build a table from a z-stack: frame i shows the bead at defocus `z_m[i]`, at (about)
-    /// (x, y) px; each frame's centre is registered first.
+    /// Build a table from a z-stack: frame i shows the bead at defocus `z_m[i]`, near (x, y)
+    /// px, with `n_bins` bins of `bin_px`. Each frame's centre is registered against the
+    /// frame's own radial profile (three passes), so the table needs no model.
     pub fn from_stack(
         frames: &[Frame],
         z_m: &[f64],
@@ -161,27 +190,32 @@ impl ZLut {
                 z_m.len()
             )));
         }
-        let half = (n_bins as f64 * bin_px).ceil() as usize;
-        let profiles = frames
+        let bins = Bins { n: n_bins, bin_px };
+        let templates = frames
             .iter()
             .map(|f| {
-                let (cx, cy) = crate::xy::symmetric_centre(f, x, y, half).ok_or_else(|| {
+                own_profile(f, x, y, bins).ok_or_else(|| {
                     VisionError::BadLut(format!(
-                        "z-stack frame {}: bead window leaves the frame",
-                        f.index
+                        "z-stack frame {}: the bead's {:.0} px disc near ({x:.1}, {y:.1}) \
+                         leaves the {}x{} frame or has no profile",
+                        f.index,
+                        bins.r_max_px(),
+                        f.width,
+                        f.height
                     ))
-                })?;
-                radial_profile(f, cx, cy, n_bins, bin_px).ok_or_else(|| {
-                    VisionError::BadLut(format!("z-stack frame {}: no profile", f.index))
                 })
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Self::new(z_m.to_vec(), profiles, bin_px)
+        Self::new(z_m.to_vec(), templates, bin_px)
     }
 
-    /// Normalised profile of entry `i`.
+    /// Normalised match profile of entry `i`.
     pub fn profile(&self, i: usize) -> &[f64] {
         &self.profiles[i]
+    }
+    /// x-y template bins of entry `i` (mean profile / its mean).
+    pub fn template_bins(&self, i: usize) -> &[f64] {
+        &self.templates[i]
     }
     /// The z of every entry, m.
     pub fn z_values_m(&self) -> &[f64] {
@@ -195,137 +229,297 @@ impl ZLut {
     pub fn bin_px(&self) -> f64 {
         self.bin_px
     }
+    /// The radial binning.
+    pub fn bins(&self) -> Bins {
+        Bins {
+            n: self.n_bins(),
+            bin_px: self.bin_px,
+        }
+    }
     /// (first, last) z of the table, m.
     pub fn range_m(&self) -> (f64, f64) {
         (self.z_m[0], self.z_m[self.z_m.len() - 1])
     }
+    /// (first, last) z the match reports, m: two entries in from each end, where the
+    /// six-point interpolation has its nodes on both sides.
+    pub fn usable_range_m(&self) -> (f64, f64) {
+        let n = self.z_m.len();
+        (self.z_m[2], self.z_m[n - 3])
+    }
 
-    /// Match a normalised profile (from [`radial_profile`] with this table's bins).
-    pub fn match_profile(&self, profile: &[f64]) -> ZMatch {
+    /// The first node of the six-point stencil of the step [z_k, z_{k+1}].
+    fn stencil(&self, k: usize) -> Option<usize> {
+        let n = self.z_m.len();
+        (k >= 2 && k + 3 < n).then(|| k - 2)
+    }
+
+    /// Minimise ‖q − L(z)‖² over the step [z_k, z_{k+1}]: (z, distance²).
+    // Index loops over the 6×6 Gram matrix read like the formulas.
+    #[allow(clippy::needless_range_loop)]
+    fn refine_in_step(&self, q: &[f64], k: usize) -> Option<(f64, f64)> {
+        let s = self.stencil(k)?;
+        let zs = &self.z_m[s..s + LAGRANGE];
+        let c: Vec<f64> = (0..LAGRANGE)
+            .map(|j| dot(q, &self.profiles[s + j]))
+            .collect();
+        let mut g = [[0.0; LAGRANGE]; LAGRANGE];
+        for a in 0..LAGRANGE {
+            for b in a..LAGRANGE {
+                let v = dot(&self.profiles[s + a], &self.profiles[s + b]);
+                g[a][b] = v;
+                g[b][a] = v;
+            }
+        }
+        let qq = dot(q, q);
+        let d2 = |w: &[f64; LAGRANGE]| -> f64 {
+            let mut v = qq;
+            for a in 0..LAGRANGE {
+                v -= 2.0 * w[a] * c[a];
+                for b in 0..LAGRANGE {
+                    v += w[a] * w[b] * g[a][b];
+                }
+            }
+            v
+        };
+        let (lo, hi) = (self.z_m[k], self.z_m[k + 1]);
+        // Start from the better end or the middle, then Newton (clamped to the step).
+        let mut z = [lo, 0.5 * (lo + hi), hi]
+            .into_iter()
+            .min_by(|a, b| d2(&lagrange(zs, *a).0).total_cmp(&d2(&lagrange(zs, *b).0)))
+            .unwrap_or(lo);
+        for _ in 0..20 {
+            let (w, w1, w2) = lagrange(zs, z);
+            // f = ‖q − Σ w P‖²: f' = −2 Σ w1 c + 2 Σ w1 G w; f'' = −2 Σ w2 c + 2(Σ w2 G w + Σ w1 G w1).
+            let mut f1 = 0.0;
+            let mut f2 = 0.0;
+            for a in 0..LAGRANGE {
+                f1 -= 2.0 * w1[a] * c[a];
+                f2 -= 2.0 * w2[a] * c[a];
+                for b in 0..LAGRANGE {
+                    f1 += 2.0 * w1[a] * g[a][b] * w[b];
+                    f2 += 2.0 * (w2[a] * g[a][b] * w[b] + w1[a] * g[a][b] * w1[b]);
+                }
+            }
+            if f2.is_nan() || f2 <= 0.0 {
+                break;
+            }
+            let next = (z - f1 / f2).clamp(lo, hi);
+            let done = (next - z).abs() < 1e-6 * (hi - lo);
+            z = next;
+            if done {
+                break;
+            }
+        }
+        Some((z, d2(&lagrange(zs, z).0)))
+    }
+
+    /// Match a normalised profile (from [`match_profile_of`] with this table's bins).
+    pub fn match_profile(&self, q: &[f64]) -> ZMatch {
         let d2: Vec<f64> = self
             .profiles
             .iter()
-            .map(|q| q.iter().zip(profile).map(|(a, b)| (a - b) * (a - b)).sum())
+            .map(|p| 2.0 - 2.0 * dot(p, q))
             .collect();
         let (k, &best) = d2
             .iter()
             .enumerate()
             .min_by(|a, b| a.1.total_cmp(b.1))
             .unwrap_or((0, &f64::INFINITY));
-        // Both unit vectors: |a − b|² = 2 − 2 a·b.
-        let quality = 1.0 - best / 2.0;
-        if k == 0 || k == d2.len() - 1 {
-            return ZMatch { z_m: None, quality };
+        let grid_quality = 1.0 - best / 2.0;
+        let candidates = [k.checked_sub(1), Some(k)];
+        let refined = candidates
+            .into_iter()
+            .flatten()
+            .filter_map(|s| self.refine_in_step(q, s))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        match refined {
+            Some((z, e)) => {
+                let (lo, hi) = self.usable_range_m();
+                // At the usable range's ends the minimum is clamped: out of range.
+                let inside = z > lo && z < hi;
+                ZMatch {
+                    z_m: inside.then_some(z),
+                    quality: (1.0 - e / 2.0).max(grid_quality),
+                }
+            }
+            None => ZMatch {
+                z_m: None,
+                quality: grid_quality,
+            },
         }
-        let (l, c, r) = (d2[k - 1], d2[k], d2[k + 1]);
-        let denom = l - 2.0 * c + r;
-        let frac = if denom > 0.0 {
-            (0.5 * (l - r) / denom).clamp(-0.5, 0.5)
-        } else {
-            0.0
-        };
-        // Non-uniform steps: interpolate z along the fractional index.
-        let z = if frac >= 0.0 {
-            self.z_m[k] + frac * (self.z_m[k + 1] - self.z_m[k])
-        } else {
-            self.z_m[k] + frac * (self.z_m[k] - self.z_m[k - 1])
-        };
-        ZMatch {
-            z_m: Some(z),
-            quality,
-        }
+    }
+
+    /// The table's x-y template at z (Lagrange across entries; nearest usable step outside).
+    pub fn template_at(&self, z_m: f64) -> Template {
+        let n = self.z_m.len();
+        let k = self
+            .z_m
+            .windows(2)
+            .position(|w| z_m < w[1])
+            .unwrap_or(n - 2)
+            .clamp(2, n - 4);
+        let s = k - 2;
+        let z = z_m.clamp(self.z_m[2], self.z_m[n - 3]);
+        let (w, _, _) = lagrange(&self.z_m[s..s + LAGRANGE], z);
+        let bins: Vec<f64> = (0..self.n_bins())
+            .map(|i| (0..LAGRANGE).map(|j| w[j] * self.templates[s + j][i]).sum())
+            .collect();
+        Template::from_bins(&bins, self.bin_px)
     }
 
     /// Profile the frame about (x, y) and match it. `None` when the disc leaves the frame.
     pub fn locate_z(&self, frame: &Frame, x: f64, y: f64) -> Option<ZMatch> {
-        radial_profile(frame, x, y, self.n_bins(), self.bin_px).map(|p| self.match_profile(&p))
+        let p = pass(frame, x, y, self.bins(), None)?;
+        let q = match_profile_of(&p.profile, self.bin_px)?;
+        Some(self.match_profile(&q))
     }
+
+    /// Write the table as CSV: `# magservo z-lut v1` and `# bin_px = ...` comment lines, a
+    /// header `z_um,r_0.00,r_0.50,...` (bin radii in px), one row per entry with the template.
+    pub fn to_csv(&self) -> String {
+        let mut s = String::from("# magservo z-lut v1\n");
+        s += &format!("# bin_px = {}\n", self.bin_px);
+        s += "z_um";
+        for i in 0..self.n_bins() {
+            s += &format!(",r_{:.2}", i as f64 * self.bin_px);
+        }
+        s += "\n";
+        for (z, t) in self.z_m.iter().zip(&self.templates) {
+            s += &format!("{}", z * 1e6);
+            for v in t {
+                s += &format!(",{v:.9}");
+            }
+            s += "\n";
+        }
+        s
+    }
+
+    /// Read a table written by [`ZLut::to_csv`]; errors name the line.
+    pub fn from_csv(text: &str) -> Result<Self, VisionError> {
+        let bad = |line: usize, why: String| VisionError::BadLut(format!("line {line}: {why}"));
+        let mut bin_px = None;
+        let mut z = Vec::new();
+        let mut t = Vec::new();
+        let mut header = false;
+        for (i, line) in text.lines().enumerate() {
+            let n = i + 1;
+            let line = line.trim();
+            if line.is_empty() {
+                continue;
+            }
+            if let Some(c) = line.strip_prefix('#') {
+                if let Some(v) = c.trim().strip_prefix("bin_px =") {
+                    bin_px = Some(
+                        v.trim()
+                            .parse::<f64>()
+                            .map_err(|e| bad(n, format!("bin_px: {e}")))?,
+                    );
+                }
+                continue;
+            }
+            if !header {
+                if !line.starts_with("z_um") {
+                    return Err(bad(n, "expected the header z_um,r_...".into()));
+                }
+                header = true;
+                continue;
+            }
+            let vals: Vec<f64> = line
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|e| bad(n, format!("{e}")))?;
+            if vals.len() < 2 {
+                return Err(bad(n, "no profile values".into()));
+            }
+            z.push(vals[0] * 1e-6);
+            t.push(vals[1..].to_vec());
+        }
+        let bin_px = bin_px.ok_or_else(|| VisionError::BadLut("no '# bin_px = ' line".into()))?;
+        Self::new(z, t, bin_px)
+    }
+}
+
+/// The mean radial profile of a bead near (x, y), centred by registering the frame against its
+/// own profile (three Gauss–Newton passes from the mirror-symmetry centre).
+pub fn own_profile(frame: &Frame, x: f64, y: f64, bins: Bins) -> Option<Vec<f64>> {
+    let half = (bins.r_max_px() * 0.5).max(4.0) as usize;
+    let (mut cx, mut cy) = crate::xy::symmetric_centre(frame, x, y, half).unwrap_or((x, y));
+    let mut profile = pass(frame, cx, cy, bins, None)?.profile;
+    for _ in 0..3 {
+        if profile.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let t = Template::from_bins(&profile, bins.bin_px);
+        let p = pass(frame, cx, cy, bins, Some(&t))?;
+        let step = p.step?;
+        cx += step.dx;
+        cy += step.dy;
+        profile = pass(frame, cx, cy, bins, None)?.profile;
+    }
+    profile.iter().all(|v| v.is_finite()).then_some(profile)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use magservo_datasets::beads::{render, seeded_rng, zstack, BeadOptics, BeadScene, Sensor};
 
-    fn lut() -> ZLut {
-        let z: Vec<f64> = (0..41).map(|i| 3e-6 + i as f64 * 100e-9).collect();
-        let s = Sensor {
-            noiseless: true,
-            bit_depth: 16,
-            gain_e_per_dn: 0.25,
-            ..Sensor::default()
-        };
-        let stack = zstack(
-            &BeadOptics::default(),
-            &s,
-            64,
-            32.0,
-            32.0,
-            &z,
-            &mut seeded_rng(0),
-        );
-        ZLut::from_stack(&stack, &z, 32.0, 32.0, 40, 0.5).unwrap()
+    #[test]
+    fn lagrange_reproduces_quintics_and_its_derivatives() {
+        let zs = [0.0, 1.0, 2.5, 3.0, 4.2, 5.0];
+        let f = |z: f64| 1.0 + z - 0.3 * z.powi(3) + 0.01 * z.powi(5);
+        let f1 = |z: f64| 1.0 - 0.9 * z * z + 0.05 * z.powi(4);
+        let f2 = |z: f64| -1.8 * z + 0.2 * z.powi(3);
+        let z = 2.7;
+        let (w, d1, d2) = lagrange(&zs, z);
+        let s = |w: &[f64; 6]| -> f64 { (0..6).map(|j| w[j] * f(zs[j])).sum() };
+        assert!((s(&w) - f(z)).abs() < 1e-10);
+        assert!((s(&d1) - f1(z)).abs() < 1e-9);
+        assert!((s(&d2) - f2(z)).abs() < 1e-8);
     }
 
     #[test]
-    fn between_steps_and_off_grid_xy() {
-        let lut = lut();
-        let s = Sensor {
-            noiseless: true,
-            bit_depth: 16,
-            gain_e_per_dn: 0.25,
-            ..Sensor::default()
+    fn rejects_bad_tables_with_the_reason() {
+        let t = |k: f64| {
+            (0..20)
+                .map(|i| 1.0 + (i as f64 * k).cos())
+                .collect::<Vec<f64>>()
         };
-        for z in [4.03e-6, 5.55e-6, 6.21e-6] {
-            let scene = BeadScene {
-                beads: vec![(40.37, 36.81, z)],
-            };
-            let f = render(
-                &BeadOptics::default(),
-                &s,
-                80,
-                72,
-                &scene,
-                0,
-                0.0,
-                &mut seeded_rng(0),
-            );
-            let (x, y) = crate::xy::symmetric_centre(&f, 40.0, 37.0, 20).unwrap();
-            let m = lut.locate_z(&f, x, y).unwrap();
-            let got = m.z_m.unwrap();
-            // Parabolic interpolation between 100 nm entries of a smooth profile: a few nm.
-            assert!((got - z).abs() < 5e-9, "z {z} got {got}");
-            assert!(m.quality > 0.999);
+        let good: Vec<Vec<f64>> = (0..6).map(|i| t(0.1 + i as f64 * 0.05)).collect();
+        let z: Vec<f64> = (0..6).map(|i| i as f64 * 1e-7).collect();
+        assert!(ZLut::new(z.clone(), good.clone(), 0.5).is_ok());
+        let mut zbad = z.clone();
+        zbad.swap(2, 3);
+        let e = ZLut::new(zbad, good.clone(), 0.5).unwrap_err();
+        assert!(e.to_string().contains("entry 3"), "{e}");
+        let mut nan = good.clone();
+        nan[4][3] = f64::NAN;
+        let e = ZLut::new(z.clone(), nan, 0.5).unwrap_err();
+        assert!(e.to_string().contains("profile 4"), "{e}");
+        assert!(ZLut::new(z[..5].to_vec(), good[..5].to_vec(), 0.5).is_err());
+    }
+
+    #[test]
+    fn csv_round_trip_and_line_numbers_in_errors() {
+        let t = |k: f64| {
+            (0..20)
+                .map(|i| 1.0 + (i as f64 * k).cos())
+                .collect::<Vec<f64>>()
+        };
+        let lut = ZLut::new(
+            (0..7).map(|i| 1e-6 + i as f64 * 1e-7).collect(),
+            (0..7).map(|i| t(0.1 + i as f64 * 0.05)).collect(),
+            0.5,
+        )
+        .unwrap();
+        let back = ZLut::from_csv(&lut.to_csv()).unwrap();
+        assert_eq!(back.n_bins(), 20);
+        for (a, b) in back.z_values_m().iter().zip(lut.z_values_m()) {
+            assert!((a - b).abs() < 1e-15);
         }
-    }
-
-    #[test]
-    fn outside_the_table_is_none() {
-        let lut = lut();
-        let s = Sensor {
-            noiseless: true,
-            ..Sensor::default()
-        };
-        let scene = BeadScene {
-            beads: vec![(32.0, 32.0, 8e-6)],
-        };
-        let f = render(
-            &BeadOptics::default(),
-            &s,
-            64,
-            64,
-            &scene,
-            0,
-            0.0,
-            &mut seeded_rng(0),
-        );
-        assert_eq!(lut.locate_z(&f, 32.0, 32.0).unwrap().z_m, None);
-    }
-
-    #[test]
-    fn rejects_non_monotonic_z() {
-        let p = vec![vec![1.0, 0.0, -1.0]; 3];
-        assert!(ZLut::new(vec![0.0, 2.0, 1.0], p.clone(), 1.0).is_err());
-        assert!(ZLut::new(vec![0.0, 1.0, 2.0], p, 1.0).is_ok());
+        let mut text = lut.to_csv();
+        text = text.replacen("1.1,", "1.1,oops,", 1);
+        let e = ZLut::from_csv(&text).unwrap_err();
+        assert!(e.to_string().contains("line 5"), "{e}");
     }
 }

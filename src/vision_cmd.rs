@@ -1,0 +1,856 @@
+//! `magservo generate beads`, `magservo calibrate zlut` and `magservo track`: the vision half of
+//! the rig on image files (001 II.B–C).
+
+use std::fmt::Write as _;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use magservo_calibration::zlut_from_zstack;
+use magservo_core::Frame;
+use magservo_datasets::beads::{render, seeded_rng, BeadModel, BeadOptics, BeadScene, Sensor};
+use magservo_datasets::tiff_stack::{TiffStackSource, TiffStackWriter};
+use magservo_vision::locate::{locate_xy_own, Localizer, LocateFailure};
+use magservo_vision::register::{find_beads, Bins};
+use magservo_vision::zlut::ZLut;
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+/// What `magservo generate` makes.
+#[derive(Debug, Subcommand)]
+pub enum GenerateWhat {
+    /// Synthetic off-focus bead images with ground truth: multi-page TIFF + truth CSV.
+    ///
+    /// The images come from the physical model of `magservo_datasets::beads`: Lorenz–Mie
+    /// scattering of the bead, the angular spectrum of the scattered wave in the focal plane,
+    /// an aplanatic objective cutting at NA, a depolarised broadband SLD, pixel integration,
+    /// Poisson and read noise, 8- to 16-bit quantisation.
+    ///
+    /// Kinds: `zstack` (one bead, z stepped per frame: for `calibrate zlut`), `track` (one bead
+    /// diffusing in 3-D), `dual` (a control bead diffusing beside a reference bead, both moved by
+    /// stage drift and vibration: for `track --reference-roi`). Writes DIR/stack.tif,
+    /// DIR/truth.csv (frame,bead,x_px,y_px,z_um) and, for a z-stack, DIR/z.csv (frame,z_um).
+    ///
+    /// Example: magservo generate beads --kind zstack --out lutstack --z-start-um -8 --z-step-um 0.1 --frames 61
+    Beads(GenerateBeadsArgs),
+}
+
+/// Kinds of generated stacks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StackKind {
+    /// One bead, z = start + i·step in frame i.
+    Zstack,
+    /// One bead diffusing in 3-D.
+    Track,
+    /// A diffusing control bead and a reference bead, with stage drift and vibration.
+    Dual,
+}
+
+/// Options of `magservo generate beads`.
+#[derive(Debug, Clone, Args)]
+pub struct GenerateBeadsArgs {
+    /// Output folder (created).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// What to generate.
+    #[arg(long, value_enum, default_value_t = StackKind::Zstack)]
+    pub kind: StackKind,
+    /// Frames (default: 61 for a z-stack, 200 otherwise).
+    #[arg(long, value_name = "N")]
+    pub frames: Option<usize>,
+    /// Frame size, px (default 128x128; dual 512x256).
+    #[arg(long, value_name = "WxH", value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+    /// z-stack: defocus of the first frame, µm (negative: the bead below the focal plane).
+    #[arg(long, value_name = "UM", default_value_t = -8.0, allow_hyphen_values = true)]
+    pub z_start_um: f64,
+    /// z-stack: defocus step per frame, µm.
+    #[arg(
+        long,
+        value_name = "UM",
+        default_value_t = 0.1,
+        allow_hyphen_values = true
+    )]
+    pub z_step_um: f64,
+    /// track/dual: mean defocus of the (control) bead, µm.
+    #[arg(long, value_name = "UM", default_value_t = -5.5, allow_hyphen_values = true)]
+    pub z_um: f64,
+    /// track/dual: Brownian step per frame, px laterally (rms per axis); z gets the same in nm
+    /// times the sample pixel.
+    #[arg(long, value_name = "PX", default_value_t = 0.2)]
+    pub step_px: f64,
+    /// dual: stage drift per frame, nm (x, y, z).
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true, default_value = "2,-1,0.5")]
+    pub drift_nm_per_frame: [f64; 3],
+    /// Seed of the positions and the noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Output bits per pixel (8 to 16).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u8).range(8..=16))]
+    pub bit_depth: u8,
+    /// Photo-electrons per background pixel.
+    #[arg(long, value_name = "E", default_value_t = 1e4)]
+    pub background_e: f64,
+    /// Electrons per digital number (default: the background at a quarter of full scale).
+    #[arg(long, value_name = "E")]
+    pub gain_e_per_dn: Option<f64>,
+    /// Read noise, electrons rms.
+    #[arg(long, value_name = "E", default_value_t = 10.0)]
+    pub read_noise_e: f64,
+    /// No noise at all.
+    #[arg(long)]
+    pub noiseless: bool,
+    /// Bead radius, µm.
+    #[arg(long, value_name = "UM", default_value_t = 2.25)]
+    pub radius_um: f64,
+    /// Bead refractive index.
+    #[arg(long, default_value_t = 1.59)]
+    pub bead_index: f64,
+    /// Medium refractive index.
+    #[arg(long, default_value_t = 1.33)]
+    pub medium_index: f64,
+    /// Objective magnification.
+    #[arg(long, default_value_t = 60.0)]
+    pub magnification: f64,
+    /// Objective numerical aperture.
+    #[arg(long, default_value_t = 1.2)]
+    pub na: f64,
+    /// Camera pixel pitch, µm.
+    #[arg(long, value_name = "UM", default_value_t = 8.0)]
+    pub pixel_um: f64,
+    /// Centre wavelength, nm.
+    #[arg(long, value_name = "NM", default_value_t = 680.0)]
+    pub wavelength_nm: f64,
+    /// Spectral FWHM, nm (0: a laser).
+    #[arg(long, value_name = "NM", default_value_t = 10.0)]
+    pub bandwidth_nm: f64,
+}
+
+/// What `magservo calibrate` calibrates.
+#[derive(Debug, Subcommand)]
+pub enum CalibrateWhat {
+    /// Build a z look-up table from a z-stack of one bead at known z (001 II.B).
+    ///
+    /// The bead is found in the ROI (or the whole frame), each frame is registered against the
+    /// bead's own radial profile, and the table keeps the radial profile of every frame
+    /// (frames of one z step averaged). Prints the table's range, the range `track` reports z
+    /// in (two entries in from each end, for the six-point interpolation), and a quality figure:
+    /// the leave-one-out error (each entry matched against the table without it), nm rms.
+    ///
+    /// Example: magservo calibrate zlut lutstack/stack.tif --z-csv lutstack/z.csv --out bead.lut.csv
+    Zlut(CalibrateZlutArgs),
+}
+
+/// Options of `magservo calibrate zlut`.
+#[derive(Debug, Clone, Args)]
+pub struct CalibrateZlutArgs {
+    /// The z-stack: a multi-page TIFF (8 or 16 bit).
+    #[arg(value_name = "ZSTACK.tif")]
+    pub zstack: PathBuf,
+    /// z of the first frame, µm (with --z-step-um).
+    #[arg(
+        long,
+        value_name = "UM",
+        allow_hyphen_values = true,
+        requires = "z_step_um",
+        conflicts_with = "z_csv"
+    )]
+    pub z_start_um: Option<f64>,
+    /// z step between frames, µm.
+    #[arg(
+        long,
+        value_name = "UM",
+        allow_hyphen_values = true,
+        requires = "z_start_um"
+    )]
+    pub z_step_um: Option<f64>,
+    /// CSV with a column `z_um`, one row per frame (or per z step with --frames-per-step).
+    #[arg(long, value_name = "FILE")]
+    pub z_csv: Option<PathBuf>,
+    /// Region of the bead, px: column, row, width, height.
+    #[arg(long, value_name = "X,Y,W,H", value_parser = parse_roi)]
+    pub roi: Option<Roi>,
+    /// Consecutive frames per z step (averaged).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub frames_per_step: usize,
+    /// Radial knot spacing, px.
+    #[arg(long, value_name = "PX", default_value_t = 0.5)]
+    pub bin_px: f64,
+    /// Radius of the profiled disc, px (default: the largest that stays inside the ROI, up to 100).
+    #[arg(long, value_name = "PX")]
+    pub radius_px: Option<f64>,
+    /// Output table (CSV).
+    #[arg(long, value_name = "LUT")]
+    pub out: PathBuf,
+}
+
+/// Options of `magservo track`.
+#[derive(Debug, Clone, Args)]
+pub struct TrackArgs {
+    /// Input: a multi-page TIFF (8 or 16 bit), a folder of PNG/TIFF frames, or (feature
+    /// `opencv`) a video file.
+    #[arg(value_name = "INPUT")]
+    pub input: PathBuf,
+    /// z look-up table from `calibrate zlut` (without it z_um stays empty).
+    #[arg(long, value_name = "LUT")]
+    pub lut: Option<PathBuf>,
+    /// Region of one bead, px: column, row, width, height (repeat for several beads). Without
+    /// any, the strongest bead of the first frame is found automatically.
+    #[arg(long, value_name = "X,Y,W,H", value_parser = parse_roi)]
+    pub roi: Vec<Roi>,
+    /// Region of the reference bead (stuck to the coverslip): its position is subtracted from
+    /// every bead's (drift compensation, 001 II.C) in the x_rel_px, y_rel_px, z_rel_um columns.
+    #[arg(long, value_name = "X,Y,W,H", value_parser = parse_roi)]
+    pub reference_roi: Option<Roi>,
+    /// Without a table: radius of the registered disc, px.
+    #[arg(long, value_name = "PX", default_value_t = 30.0)]
+    pub radius_px: f64,
+    /// Registration passes per frame.
+    #[arg(long, default_value_t = 2)]
+    pub passes: usize,
+    /// Output CSV: frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um.
+    #[arg(long, value_name = "positions.csv")]
+    pub out: PathBuf,
+}
+
+/// A rectangle of the frame, px.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Roi {
+    /// First column.
+    pub x: usize,
+    /// First row.
+    pub y: usize,
+    /// Width.
+    pub w: usize,
+    /// Height.
+    pub h: usize,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
+    let p = |v: &str| v.trim().parse::<usize>().map_err(|e| format!("{v:?}: {e}"));
+    let (w, h) = (p(w)?, p(h)?);
+    if w < 16 || h < 16 {
+        return Err(format!("{w}x{h}: frames must be at least 16x16"));
+    }
+    Ok((w, h))
+}
+
+fn parse_roi(s: &str) -> Result<Roi, String> {
+    let v: Vec<usize> = s
+        .split(',')
+        .map(|p| p.trim().parse::<usize>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, w, h] if *w >= 8 && *h >= 8 => Ok(Roi {
+            x: *x,
+            y: *y,
+            w: *w,
+            h: *h,
+        }),
+        _ => Err(format!("expected x,y,w,h with w, h >= 8, got {s:?}")),
+    }
+}
+
+impl Roi {
+    fn check(&self, frame: &Frame, what: &str) -> Result<()> {
+        if self.x + self.w > frame.width || self.y + self.h > frame.height {
+            bail!(
+                "{what} {},{},{},{} leaves the {}x{} frame",
+                self.x,
+                self.y,
+                self.w,
+                self.h,
+                frame.width,
+                frame.height
+            );
+        }
+        Ok(())
+    }
+
+    fn crop(&self, f: &Frame) -> Frame {
+        let mut pixels = Vec::with_capacity(self.w * self.h);
+        for r in self.y..self.y + self.h {
+            pixels
+                .extend_from_slice(&f.pixels[r * f.width + self.x..r * f.width + self.x + self.w]);
+        }
+        Frame {
+            index: f.index,
+            timestamp_s: f.timestamp_s,
+            width: self.w,
+            height: self.h,
+            bit_depth: f.bit_depth,
+            pixels,
+        }
+    }
+
+    fn centre(&self) -> (f64, f64) {
+        (
+            self.x as f64 + (self.w as f64 - 1.0) / 2.0,
+            self.y as f64 + (self.h as f64 - 1.0) / 2.0,
+        )
+    }
+}
+
+/// The strongest bead in `roi` of `frame` (the ROI's centre when none stands out), frame px.
+fn find_in(frame: &Frame, roi: Option<Roi>) -> (f64, f64) {
+    match roi {
+        Some(r) => {
+            let crop = r.crop(frame);
+            let radius = (r.w.min(r.h) as f64 / 8.0).clamp(4.0, 16.0);
+            find_beads(&crop, radius, 1)
+                .first()
+                .map(|&(x, y)| (x + r.x as f64, y + r.y as f64))
+                .unwrap_or_else(|| r.centre())
+        }
+        None => find_beads(frame, 12.0, 1).first().copied().unwrap_or((
+            (frame.width as f64 - 1.0) / 2.0,
+            (frame.height as f64 - 1.0) / 2.0,
+        )),
+    }
+}
+
+fn optics_of(a: &GenerateBeadsArgs) -> BeadOptics {
+    BeadOptics {
+        radius_m: a.radius_um * 1e-6,
+        particle_index: a.bead_index,
+        medium_index: a.medium_index,
+        magnification: a.magnification,
+        numerical_aperture: a.na,
+        pixel_pitch_m: a.pixel_um * 1e-6,
+        wavelength_m: a.wavelength_nm * 1e-9,
+        bandwidth_m: a.bandwidth_nm * 1e-9,
+        ..BeadOptics::default()
+    }
+}
+
+/// Run `generate beads`; returns the summary.
+pub fn run_generate(what: &GenerateWhat) -> Result<String> {
+    let GenerateWhat::Beads(a) = what;
+    let optics = optics_of(a);
+    let model = BeadModel::new(&optics).context("bead model")?;
+    let full_scale = ((1u32 << a.bit_depth) - 1) as f64;
+    let sensor = Sensor {
+        background_e: a.background_e,
+        gain_e_per_dn: a
+            .gain_e_per_dn
+            .unwrap_or(4.0 * a.background_e / (full_scale + 1.0)),
+        read_noise_e: a.read_noise_e,
+        bit_depth: a.bit_depth,
+        noiseless: a.noiseless,
+    };
+    if !(sensor.gain_e_per_dn > 0.0 && sensor.background_e > 0.0) {
+        bail!("--gain-e-per-dn and --background-e must be > 0");
+    }
+    let (w, h) = a.size.unwrap_or(match a.kind {
+        StackKind::Dual => (512, 256),
+        _ => (128, 128),
+    });
+    let n = a.frames.unwrap_or(match a.kind {
+        StackKind::Zstack => 61,
+        _ => 200,
+    });
+    std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    let stack_path = a.out.join("stack.tif");
+    let mut writer = TiffStackWriter::create(&stack_path)?;
+    let mut truth = String::from("frame,bead,x_px,y_px,z_um\n");
+    let mut zcsv = String::from("frame,z_um\n");
+    let mut pos_rng = seeded_rng(a.seed);
+    let mut img_rng = seeded_rng(a.seed ^ 0x5EED_1A6E);
+    // A random sub-pixel start so that no table or test sits on the pixel grid by accident.
+    let mut sub = || pos_rng.random::<f64>() - 0.5;
+    let (cx, cy) = (w as f64 / 2.0 + sub(), h as f64 / 2.0 + sub());
+    let px_m = optics.sample_pixel_m();
+    let step_z_m = a.step_px * px_m;
+    let mut control = (cx, cy, a.z_um * 1e-6);
+    let reference0 = (w as f64 * 0.2 + sub(), cy + sub(), a.z_um * 1e-6 - 1e-6);
+    if a.kind == StackKind::Dual {
+        control.0 = w as f64 * 0.65 + sub();
+    }
+    let d = a.drift_nm_per_frame;
+    for i in 0..n {
+        let beads: Vec<(f64, f64, f64)> = match a.kind {
+            StackKind::Zstack => {
+                let z = (a.z_start_um + i as f64 * a.z_step_um) * 1e-6;
+                writeln!(zcsv, "{i},{}", z * 1e6)?;
+                vec![(cx, cy, z)]
+            }
+            StackKind::Track | StackKind::Dual => {
+                if i > 0 {
+                    let mut g = || -> f64 { pos_rng.sample(StandardNormal) };
+                    control.0 += a.step_px * g();
+                    control.1 += a.step_px * g();
+                    control.2 += step_z_m * g();
+                }
+                if a.kind == StackKind::Track {
+                    vec![control]
+                } else {
+                    let t = i as f64;
+                    let vib = 0.5 * (2.0 * std::f64::consts::PI * t / 7.3).sin();
+                    let drift = (
+                        (d[0] * t + 10.0 * vib) * 1e-9 / px_m,
+                        (d[1] * t + 10.0 * vib) * 1e-9 / px_m,
+                        (d[2] * t + 10.0 * vib) * 1e-9,
+                    );
+                    let shift = |p: (f64, f64, f64)| (p.0 + drift.0, p.1 + drift.1, p.2 + drift.2);
+                    vec![shift(control), shift(reference0)]
+                }
+            }
+        };
+        for (b, &(x, y, z)) in beads.iter().enumerate() {
+            writeln!(truth, "{i},{b},{x:.6},{y:.6},{:.6}", z * 1e6)?;
+        }
+        let scene = BeadScene { beads };
+        let f = render(&model, &sensor, w, h, &scene, i as u64, 0.0, &mut img_rng);
+        writer.push(&f)?;
+    }
+    std::fs::write(a.out.join("truth.csv"), truth)?;
+    if a.kind == StackKind::Zstack {
+        std::fs::write(a.out.join("z.csv"), zcsv)?;
+    }
+    let mut s = format!(
+        "wrote {} ({n} frames {w}x{h}, {}-bit, {} e-/DN, background {:.0} e-{}) and {}\n",
+        stack_path.display(),
+        a.bit_depth,
+        sensor.gain_e_per_dn,
+        a.background_e,
+        if a.noiseless { ", noiseless" } else { "" },
+        a.out.join("truth.csv").display()
+    );
+    if a.kind == StackKind::Zstack {
+        writeln!(
+            s,
+            "z from {} to {} um in {} um steps: {}",
+            a.z_start_um,
+            a.z_start_um + (n as f64 - 1.0) * a.z_step_um,
+            a.z_step_um,
+            a.out.join("z.csv").display()
+        )?;
+    }
+    writeln!(
+        s,
+        "bead: radius {} um, index {} in {}; {}x NA {} with {} um pixels ({:.1} nm at the sample), {} nm SLD ({} nm FWHM)",
+        a.radius_um,
+        a.bead_index,
+        a.medium_index,
+        a.magnification,
+        a.na,
+        a.pixel_um,
+        px_m * 1e9,
+        a.wavelength_nm,
+        a.bandwidth_nm
+    )?;
+    Ok(s)
+}
+
+/// z values from a CSV with a `z_um` column, m; errors name the file and line.
+fn read_z_csv(path: &Path) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let (_, header) = lines
+        .next()
+        .ok_or_else(|| anyhow::anyhow!("{}: empty file", path.display()))?;
+    let col = header
+        .split(',')
+        .position(|c| c.trim() == "z_um")
+        .ok_or_else(|| {
+            anyhow::anyhow!("{}: line 1: no column `z_um` in {header:?}", path.display())
+        })?;
+    lines
+        .map(|(i, l)| {
+            l.split(',')
+                .nth(col)
+                .and_then(|v| v.trim().parse::<f64>().ok())
+                .filter(|v| v.is_finite())
+                .map(|v| v * 1e-6)
+                .ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{}: line {}: no number in column z_um",
+                        path.display(),
+                        i + 1
+                    )
+                })
+        })
+        .collect()
+}
+
+/// Run `calibrate zlut`; returns the report.
+pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
+    let CalibrateWhat::Zlut(a) = what;
+    let frames = TiffStackSource::read_all(&a.zstack)?;
+    if frames.is_empty() {
+        bail!("{}: no frames", a.zstack.display());
+    }
+    let steps = frames.len() / a.frames_per_step.max(1);
+    let z = match (&a.z_csv, a.z_start_um, a.z_step_um) {
+        (Some(p), _, _) => read_z_csv(p)?,
+        (None, Some(z0), Some(dz)) => (0..steps).map(|i| (z0 + i as f64 * dz) * 1e-6).collect(),
+        _ => bail!("give the frames' z: --z-start-um and --z-step-um, or --z-csv FILE"),
+    };
+    if z.len() * a.frames_per_step != frames.len() {
+        bail!(
+            "{}: {} frames, but {} z values x {} frames per step",
+            a.zstack.display(),
+            frames.len(),
+            z.len(),
+            a.frames_per_step
+        );
+    }
+    if let Some(w) = z.windows(2).position(|w| w[1] == w[0]) {
+        bail!(
+            "z values {} and {} are equal (z must change every step)",
+            w,
+            w + 1
+        );
+    }
+    // Decreasing z (a stack recorded downwards): reverse to increasing.
+    let (frames, z) = if z.len() > 1 && z[1] < z[0] {
+        let mut f = frames;
+        let chunks: Vec<Vec<Frame>> = f
+            .chunks_mut(a.frames_per_step)
+            .rev()
+            .map(|c| c.to_vec())
+            .collect();
+        (chunks.concat(), z.into_iter().rev().collect::<Vec<_>>())
+    } else {
+        (frames, z)
+    };
+    let first = &frames[0];
+    if let Some(r) = a.roi {
+        r.check(first, "--roi")?;
+    }
+    let (bx, by) = find_in(first, a.roi);
+    let (x0, y0, x1, y1) = match a.roi {
+        Some(r) => (
+            r.x as f64,
+            r.y as f64,
+            (r.x + r.w) as f64 - 1.0,
+            (r.y + r.h) as f64 - 1.0,
+        ),
+        None => (
+            0.0,
+            0.0,
+            first.width as f64 - 1.0,
+            first.height as f64 - 1.0,
+        ),
+    };
+    let fit = (bx - x0).min(x1 - bx).min(by - y0).min(y1 - by) - 2.0;
+    let radius = a.radius_px.unwrap_or(fit.min(100.0));
+    if !(radius >= 4.0 * a.bin_px && radius >= 4.0) {
+        bail!(
+            "the bead at ({bx:.1}, {by:.1}) px leaves only a {radius:.1} px disc inside the \
+             {}; give a larger --roi or move it onto the bead",
+            if a.roi.is_some() { "ROI" } else { "frame" }
+        );
+    }
+    let n_bins = (radius / a.bin_px).floor() as usize + 1;
+    let (lut, report) =
+        zlut_from_zstack(&frames, &z, a.frames_per_step, (bx, by), n_bins, a.bin_px)
+            .with_context(|| format!("{}", a.zstack.display()))?;
+    std::fs::write(&a.out, lut.to_csv()).with_context(|| format!("{}", a.out.display()))?;
+    let (lo, hi) = lut.range_m();
+    let (ulo, uhi) = lut.usable_range_m();
+    Ok(format!(
+        "z look-up table {}: {} entries from {:.3} to {:.3} um; z is reported from {:.3} to {:.3} um\n\
+         bead at ({bx:.2}, {by:.2}) px, {:.1} px disc in {} knots of {} px\n\
+         quality: leave-one-out {:.2} nm rms (each entry matched against the table without it)\n",
+        a.out.display(),
+        report.entries,
+        lo * 1e6,
+        hi * 1e6,
+        ulo * 1e6,
+        uhi * 1e6,
+        (n_bins - 1) as f64 * a.bin_px,
+        n_bins,
+        a.bin_px,
+        report.step_consistency_nm
+    ))
+}
+
+/// Frames of a `track` input, one at a time; a corrupt frame is an `Err` item with its index.
+enum Input {
+    Tiff(Box<TiffStackSource>),
+    Folder(Vec<PathBuf>, usize),
+    #[cfg(feature = "opencv")]
+    Video(magservo_datasets::video::VideoSource),
+}
+
+impl Input {
+    fn open(path: &Path) -> Result<Self> {
+        if path.is_dir() {
+            let files = magservo_datasets::folder::image_files(path)?;
+            if files.is_empty() {
+                bail!("{}: no .png/.tif/.tiff files", path.display());
+            }
+            return Ok(Input::Folder(files, 0));
+        }
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .unwrap_or_default();
+        if matches!(ext.as_str(), "tif" | "tiff") {
+            return Ok(Input::Tiff(Box::new(TiffStackSource::open(path, 0.0)?)));
+        }
+        #[cfg(feature = "opencv")]
+        {
+            Ok(Input::Video(
+                magservo_datasets::video::VideoSource::open_file(path)?,
+            ))
+        }
+        #[cfg(not(feature = "opencv"))]
+        bail!(
+            "{}: not a TIFF stack or a folder; videos need the `opencv` feature \
+             (cargo run --features opencv -- track ...)",
+            path.display()
+        )
+    }
+
+    /// Next item: (frame index, frame or the reason it is unreadable); None at the end.
+    fn next(&mut self) -> Result<Option<(usize, Result<Frame, String>)>> {
+        match self {
+            Input::Tiff(t) => Ok(t
+                .next_page()?
+                .map(|(i, r)| (i, r.map_err(|e| e.to_string())))),
+            Input::Folder(files, k) => {
+                let Some(p) = files.get(*k).cloned() else {
+                    return Ok(None);
+                };
+                let i = *k;
+                *k += 1;
+                Ok(Some((
+                    i,
+                    magservo_datasets::folder::read_image(&p, i as u64).map_err(|e| e.to_string()),
+                )))
+            }
+            #[cfg(feature = "opencv")]
+            Input::Video(v) => {
+                use magservo_core::FrameSource;
+                match v.next_frame() {
+                    Ok(Some(f)) => Ok(Some((f.index as usize, Ok(f)))),
+                    Ok(None) => Ok(None),
+                    Err(e) => Err(anyhow::anyhow!("{e}")),
+                }
+            }
+        }
+    }
+
+    fn len(&self) -> Option<usize> {
+        match self {
+            Input::Folder(f, _) => Some(f.len()),
+            _ => None,
+        }
+    }
+}
+
+/// (x px, y px, z m, quality) of one bead in one frame.
+type Located = (f64, f64, Option<f64>, f64);
+
+/// One bead being tracked.
+struct Track {
+    roi: Option<Roi>,
+    pos: Option<(f64, f64)>,
+    z: Option<f64>,
+}
+
+/// Run `track`; returns the summary.
+pub fn run_track(a: &TrackArgs) -> Result<String> {
+    let lut = match &a.lut {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+            Some(ZLut::from_csv(&text).with_context(|| format!("{}", p.display()))?)
+        }
+        None => None,
+    };
+    let localizer = lut.map(|l| {
+        let mut loc = Localizer::new(l);
+        loc.passes = a.passes.max(1);
+        loc
+    });
+    let own_bins = Bins {
+        n: (a.radius_px / 0.5).floor() as usize + 1,
+        bin_px: 0.5,
+    };
+    let mut input = Input::open(&a.input)?;
+    let mut tracks: Vec<Track> = if a.roi.is_empty() {
+        vec![Track {
+            roi: None,
+            pos: None,
+            z: None,
+        }]
+    } else {
+        a.roi
+            .iter()
+            .map(|&r| Track {
+                roi: Some(r),
+                pos: None,
+                z: None,
+            })
+            .collect()
+    };
+    let n_beads = tracks.len();
+    if let Some(r) = a.reference_roi {
+        tracks.push(Track {
+            roi: Some(r),
+            pos: None,
+            z: None,
+        });
+    }
+    let mut out = std::io::BufWriter::new(
+        std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?,
+    );
+    writeln!(
+        out,
+        "frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um"
+    )?;
+    let total = input.len();
+    let progress = std::io::stderr().is_terminal();
+    let start = std::time::Instant::now();
+    let (mut frames, mut corrupt, mut lost) = (0usize, Vec::new(), 0usize);
+    let mut rois_checked = false;
+    while let Some((i, item)) = input
+        .next()
+        .with_context(|| format!("{}", a.input.display()))?
+    {
+        let frame = match item {
+            Ok(f) => f,
+            Err(e) => {
+                eprintln!("frame {i}: skipped: {e}");
+                corrupt.push(i);
+                continue;
+            }
+        };
+        if !rois_checked {
+            for (k, t) in tracks.iter().enumerate() {
+                if let Some(r) = t.roi {
+                    r.check(
+                        &frame,
+                        if k < n_beads {
+                            "--roi"
+                        } else {
+                            "--reference-roi"
+                        },
+                    )?;
+                }
+            }
+            rois_checked = true;
+        }
+        frames += 1;
+        let mut results: Vec<Option<Located>> = Vec::with_capacity(tracks.len());
+        for (k, t) in tracks.iter_mut().enumerate() {
+            let (x0, y0) = t.pos.unwrap_or_else(|| find_in(&frame, t.roi));
+            let r = match &localizer {
+                Some(loc) => loc
+                    .locate(&frame, x0, y0, t.z)
+                    .map(|l| (l.x_px, l.y_px, l.z_m, l.quality)),
+                None => locate_xy_own(&frame, x0, y0, own_bins, a.passes)
+                    .map(|(x, y, q)| (x, y, None, q)),
+            };
+            match r {
+                Ok(v) if (v.0 - x0).hypot(v.1 - y0) < 10.0 => {
+                    t.pos = Some((v.0, v.1));
+                    t.z = v.2;
+                    results.push(Some(v));
+                }
+                other => {
+                    let why = match other {
+                        Err(LocateFailure::Outside) => "its disc leaves the frame".to_string(),
+                        Err(LocateFailure::NoFit) => "no registration fit".to_string(),
+                        Ok(v) => format!("jumped {:.1} px", (v.0 - x0).hypot(v.1 - y0)),
+                    };
+                    eprintln!("frame {i}: bead {k} lost ({why}); searching again next frame");
+                    t.pos = None;
+                    t.z = None;
+                    lost += 1;
+                    results.push(None);
+                }
+            }
+        }
+        let reference = if a.reference_roi.is_some() {
+            results.last().copied().flatten()
+        } else {
+            None
+        };
+        for (k, r) in results.iter().enumerate() {
+            let id = if k < n_beads {
+                k.to_string()
+            } else {
+                "ref".into()
+            };
+            match r {
+                Some((x, y, z, q)) => {
+                    let zs = z.map(|z| format!("{:.6}", z * 1e6)).unwrap_or_default();
+                    let rel = match (reference, k < n_beads) {
+                        (Some((rx, ry, rz, _)), true) => format!(
+                            "{:.6},{:.6},{}",
+                            x - rx,
+                            y - ry,
+                            match (z, rz) {
+                                (Some(z), Some(rz)) => format!("{:.6}", (z - rz) * 1e6),
+                                _ => String::new(),
+                            }
+                        ),
+                        _ => ",,".into(),
+                    };
+                    writeln!(out, "{i},{id},{x:.6},{y:.6},{zs},{q:.6},{rel}")?;
+                }
+                None => writeln!(out, "{i},{id},,,,0,,,")?,
+            }
+        }
+        // Flushed per frame: a crash mid-run leaves every finished frame on disk.
+        out.flush()?;
+        if progress && frames % 50 == 0 {
+            let rate = frames as f64 / start.elapsed().as_secs_f64().max(1e-9);
+            match total {
+                Some(n) => eprint!("\rtrack: frame {}/{n} ({rate:.0} frames/s)", i + 1),
+                None => eprint!("\rtrack: frame {} ({rate:.0} frames/s)", i + 1),
+            }
+        }
+    }
+    if progress && frames >= 50 {
+        eprintln!();
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let mut s = format!(
+        "tracked {} bead(s){} in {frames} frames of {} -> {} ({:.0} frames/s)\n",
+        n_beads,
+        if a.reference_roi.is_some() {
+            " and the reference bead"
+        } else {
+            ""
+        },
+        a.input.display(),
+        a.out.display(),
+        frames as f64 / secs.max(1e-9)
+    );
+    if !corrupt.is_empty() {
+        writeln!(
+            s,
+            "skipped {} unreadable frame(s): {:?}",
+            corrupt.len(),
+            corrupt
+        )?;
+    }
+    if lost > 0 {
+        writeln!(
+            s,
+            "{lost} bead-frame(s) lost (empty rows; see the messages above)"
+        )?;
+    }
+    if localizer.is_none() {
+        writeln!(
+            s,
+            "no --lut: z_um is empty; quality is the R² of the symmetric fit"
+        )?;
+    }
+    if frames == 0 {
+        bail!("{}: no readable frame", a.input.display());
+    }
+    Ok(s)
+}

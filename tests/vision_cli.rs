@@ -1,0 +1,290 @@
+//! `generate beads`, `calibrate zlut` and `track` end to end through the binary.
+
+use std::path::Path;
+use std::process::Command;
+
+fn magservo(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
+        .args(args)
+        .output()
+        .expect("run magservo");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// Rows of a CSV as maps of column → value.
+fn rows(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| {
+            head.iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
+        .collect()
+}
+
+fn num(r: &std::collections::HashMap<String, String>, k: &str) -> f64 {
+    r[k].parse().unwrap_or_else(|_| panic!("{k} = {:?}", r[k]))
+}
+
+#[test]
+fn zstack_table_and_3d_track_against_the_truth() {
+    let d = tempfile::tempdir().unwrap();
+    let (z, t) = (d.path().join("z"), d.path().join("t"));
+    let lut = d.path().join("bead.lut.csv");
+    let pos = d.path().join("pos.csv");
+    let (ok, out, err) = magservo(&[
+        "generate",
+        "beads",
+        "--kind",
+        "zstack",
+        "--out",
+        p(&z),
+        "--z-start-um",
+        "-7",
+        "--frames",
+        "31",
+        "--seed",
+        "3",
+    ]);
+    assert!(ok, "{out}{err}");
+    let (ok, out, err) = magservo(&[
+        "calibrate",
+        "zlut",
+        p(&z.join("stack.tif")),
+        "--z-csv",
+        p(&z.join("z.csv")),
+        "--out",
+        p(&lut),
+    ]);
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("31 entries from -7.000 to -4.000 um"), "{out}");
+    assert!(out.contains("reported from -6.800 to -4.200 um"), "{out}");
+    // The same table from --z-start-um/--z-step-um.
+    let (ok, out2, err) = magservo(&[
+        "calibrate",
+        "zlut",
+        p(&z.join("stack.tif")),
+        "--z-start-um",
+        "-7",
+        "--z-step-um",
+        "0.1",
+        "--out",
+        p(&d.path().join("lut2.csv")),
+    ]);
+    assert!(ok, "{out2}{err}");
+    let (ok, out, err) = magservo(&[
+        "generate",
+        "beads",
+        "--kind",
+        "track",
+        "--out",
+        p(&t),
+        "--frames",
+        "40",
+        "--z-um",
+        "-5.5",
+        "--seed",
+        "4",
+    ]);
+    assert!(ok, "{out}{err}");
+    let (ok, out, err) = magservo(&[
+        "track",
+        p(&t.join("stack.tif")),
+        "--lut",
+        p(&lut),
+        "--out",
+        p(&pos),
+    ]);
+    assert!(ok, "{out}{err}");
+    let got = rows(&pos);
+    let truth = rows(&t.join("truth.csv"));
+    assert_eq!(got.len(), 40);
+    for (g, w) in got.iter().zip(&truth) {
+        assert_eq!(g["frame"], w["frame"]);
+        // Shot noise at 10⁴ e⁻: ~0.0006 px and ~0.2 nm rms; the bounds are > 10σ.
+        assert!(
+            (num(g, "x_px") - num(w, "x_px")).abs() < 0.01,
+            "{g:?} {w:?}"
+        );
+        assert!(
+            (num(g, "y_px") - num(w, "y_px")).abs() < 0.01,
+            "{g:?} {w:?}"
+        );
+        assert!(
+            (num(g, "z_um") - num(w, "z_um")).abs() < 0.005,
+            "{g:?} {w:?}"
+        );
+        assert!(num(g, "quality") > 0.99);
+    }
+    // Without a table: x-y only, z empty.
+    let (ok, out, err) = magservo(&["track", p(&t.join("stack.tif")), "--out", p(&pos)]);
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("z_um is empty"), "{out}");
+    for (g, w) in rows(&pos).iter().zip(&truth) {
+        assert_eq!(g["z_um"], "");
+        assert!(
+            (num(g, "x_px") - num(w, "x_px")).abs() < 0.02,
+            "{g:?} {w:?}"
+        );
+    }
+}
+
+#[test]
+fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
+    let d = tempfile::tempdir().unwrap();
+    let (z, s) = (d.path().join("z"), d.path().join("s"));
+    let lut = d.path().join("lut.csv");
+    let pos = d.path().join("pos.csv");
+    for (args, dir) in [
+        (
+            vec![
+                "--kind",
+                "zstack",
+                "--z-start-um",
+                "-8",
+                "--frames",
+                "41",
+                "--bit-depth",
+                "8",
+            ],
+            &z,
+        ),
+        (
+            vec![
+                "--kind",
+                "dual",
+                "--frames",
+                "60",
+                "--bit-depth",
+                "8",
+                "--drift-nm-per-frame",
+                "5,-3,2",
+            ],
+            &s,
+        ),
+    ] {
+        let mut a = vec!["generate", "beads", "--out", p(dir)];
+        a.extend(args);
+        let (ok, out, err) = magservo(&a);
+        assert!(ok, "{out}{err}");
+    }
+    let (ok, out, err) = magservo(&[
+        "calibrate",
+        "zlut",
+        p(&z.join("stack.tif")),
+        "--z-csv",
+        p(&z.join("z.csv")),
+        "--roi",
+        "24,24,80,80",
+        "--out",
+        p(&lut),
+    ]);
+    assert!(ok, "{out}{err}");
+    let truth = rows(&s.join("truth.csv"));
+    let (cx, rx) = (num(&truth[0], "x_px"), num(&truth[1], "x_px"));
+    let roi = |x: f64| format!("{},88,80,80", x as i64 - 40);
+    let (ok, out, err) = magservo(&[
+        "track",
+        p(&s.join("stack.tif")),
+        "--lut",
+        p(&lut),
+        "--roi",
+        &roi(cx),
+        "--reference-roi",
+        &roi(rx),
+        "--out",
+        p(&pos),
+    ]);
+    assert!(ok, "{out}{err}");
+    let got = rows(&pos);
+    assert_eq!(got.len(), 120);
+    let control: Vec<_> = got.iter().filter(|r| r["bead"] == "0").collect();
+    let ctruth: Vec<_> = truth.iter().filter(|r| r["bead"] == "0").collect();
+    let rtruth: Vec<_> = truth.iter().filter(|r| r["bead"] == "1").collect();
+    for ((g, c), r) in control.iter().zip(&ctruth).zip(&rtruth) {
+        // The relative position is the true separation: the common drift (up to 0.3 µm here)
+        // cancels. 8-bit quantisation adds noise: bounds are > 5σ.
+        let dx = num(c, "x_px") - num(r, "x_px");
+        let dz = num(c, "z_um") - num(r, "z_um");
+        assert!((num(g, "x_rel_px") - dx).abs() < 0.02, "{g:?}");
+        assert!((num(g, "z_rel_um") - dz).abs() < 0.01, "{g:?}");
+    }
+}
+
+#[test]
+fn unreadable_frame_is_reported_and_skipped_and_bad_input_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    let t = d.path().join("t");
+    let (ok, out, err) = magservo(&[
+        "generate",
+        "beads",
+        "--kind",
+        "track",
+        "--out",
+        p(&t),
+        "--frames",
+        "4",
+    ]);
+    assert!(ok, "{out}{err}");
+    // Explode the stack into a folder of PNGs with one broken file.
+    let frames = d.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let stack =
+        magservo_datasets::tiff_stack::TiffStackSource::read_all(&t.join("stack.tif")).unwrap();
+    for (i, f) in stack.iter().enumerate() {
+        magservo_datasets::folder::write_png(&frames.join(format!("f{i}.png")), f).unwrap();
+    }
+    std::fs::write(frames.join("f2.png"), b"not a png").unwrap();
+    let pos = d.path().join("pos.csv");
+    let (ok, out, err) = magservo(&["track", p(&frames), "--out", p(&pos)]);
+    assert!(ok, "{out}{err}");
+    assert!(err.contains("frame 2: skipped"), "{err}");
+    assert!(out.contains("skipped 1 unreadable frame(s): [2]"), "{out}");
+    let got = rows(&pos);
+    assert_eq!(
+        got.iter().map(|r| r["frame"].as_str()).collect::<Vec<_>>(),
+        ["0", "1", "3"]
+    );
+    // A table that is not one, and a missing z column: errors name the file and line.
+    let bad = d.path().join("bad.csv");
+    std::fs::write(
+        &bad,
+        "# magservo z-lut v1\n# bin_px = 0.5\nz_um,r_0\n1.0,abc\n",
+    )
+    .unwrap();
+    let (ok, _, err) = magservo(&[
+        "track",
+        p(&t.join("stack.tif")),
+        "--lut",
+        p(&bad),
+        "--out",
+        p(&pos),
+    ]);
+    assert!(
+        !ok && err.contains("bad.csv") && err.contains("line 4"),
+        "{err}"
+    );
+    std::fs::write(&bad, "frame,depth\n0,1\n").unwrap();
+    let (ok, _, err) = magservo(&[
+        "calibrate",
+        "zlut",
+        p(&t.join("stack.tif")),
+        "--z-csv",
+        p(&bad),
+        "--out",
+        p(&pos),
+    ]);
+    assert!(!ok && err.contains("no column `z_um`"), "{err}");
+}

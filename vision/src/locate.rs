@@ -1,0 +1,160 @@
+//! 3-D localisation of one bead: x-y by continuous registration against the bead's template
+//! ([`crate::register`]), z by matching its radial profile against the look-up table
+//! ([`crate::zlut`]), both from the same passes over the ROI.
+//!
+//! Each pass works about the current centre `c`: it bins the radial profile (→ z) and
+//! accumulates the Gauss–Newton step of `c` against the table's template at the current z.
+//! Tracking from the previous frame's position needs two passes (the first step is already
+//! sub-0.01 px for a bead that moved a fraction of a pixel, and the second one is weighted by
+//! the first one's fitted shot noise); [`Localizer::passes`] sets it.
+
+use magservo_core::Frame;
+
+use crate::register::{pass, pass_weighted, Template};
+use crate::zlut::{match_profile_of, ZLut};
+
+/// One bead's position in one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Localization {
+    /// Column of the centre, px.
+    pub x_px: f64,
+    /// Row of the centre, px.
+    pub y_px: f64,
+    /// Defocus, m; `None` outside the table's usable range.
+    pub z_m: Option<f64>,
+    /// Correlation of the profile with the table at z.
+    pub quality: f64,
+    /// Size of the last centre correction, px (a convergence figure).
+    pub last_step_px: f64,
+}
+
+/// Why a bead could not be located.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LocateFailure {
+    /// The disc around the bead leaves the frame.
+    Outside,
+    /// The fit broke down (flat ROI, singular equations).
+    NoFit,
+}
+
+/// 3-D localiser built on a z look-up table.
+#[derive(Debug, Clone)]
+pub struct Localizer {
+    lut: ZLut,
+    /// Registration passes per frame (default 2; the bias tests use 6).
+    pub passes: usize,
+}
+
+impl Localizer {
+    /// A localiser with two passes per frame.
+    pub fn new(lut: ZLut) -> Self {
+        Self { lut, passes: 2 }
+    }
+
+    /// The table.
+    pub fn lut(&self) -> &ZLut {
+        &self.lut
+    }
+
+    /// Locate the bead near (x0, y0) px; `z_hint` (m) is the bead's z in the previous frame.
+    pub fn locate(
+        &self,
+        frame: &Frame,
+        x0: f64,
+        y0: f64,
+        z_hint: Option<f64>,
+    ) -> Result<Localization, LocateFailure> {
+        let bins = self.lut.bins();
+        let (mut cx, mut cy) = (x0, y0);
+        let mut z = z_hint;
+        let mut quality = f64::NAN;
+        if z.is_none() {
+            let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
+            let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
+            let m = self.lut.match_profile(&q);
+            z = m.z_m;
+            quality = m.quality;
+        }
+        let mut last = f64::NAN;
+        // The first registration pass is unweighted; later ones weight by the fitted model.
+        let mut weights = None;
+        for _ in 0..self.passes.max(1) {
+            let template: Template = match z {
+                Some(z) => self.lut.template_at(z),
+                // Outside the table: the bead's own profile is its template.
+                None => {
+                    let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
+                    if p.profile.iter().any(|v| !v.is_finite()) {
+                        return Err(LocateFailure::NoFit);
+                    }
+                    Template::from_bins(&p.profile, bins.bin_px)
+                }
+            };
+            let p = pass_weighted(frame, cx, cy, bins, Some(&template), weights)
+                .ok_or(LocateFailure::Outside)?;
+            let step = p.step.ok_or(LocateFailure::NoFit)?;
+            weights = (step.gain > 0.0).then_some((step.gain, step.background));
+            if !(step.dx.is_finite() && step.dy.is_finite()) {
+                return Err(LocateFailure::NoFit);
+            }
+            let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
+            let m = self.lut.match_profile(&q);
+            z = m.z_m;
+            quality = m.quality;
+            // A wild step (lost bead, wrong template) is capped; the next pass refines.
+            let len = step.dx.hypot(step.dy);
+            let cap = if len > 2.0 { 2.0 / len } else { 1.0 };
+            cx += step.dx * cap;
+            cy += step.dy * cap;
+            last = len;
+        }
+        Ok(Localization {
+            x_px: cx,
+            y_px: cy,
+            z_m: z,
+            quality,
+            last_step_px: last,
+        })
+    }
+}
+
+/// x-y of a bead without a look-up table: each pass registers the ROI against the bead's own
+/// radial profile in this frame (measured about the current centre; unweighted fit). Returns
+/// (x, y, R²), R² the
+/// fraction of the disc's variance the symmetric model explains (1 for a clean bead).
+pub fn locate_xy_own(
+    frame: &Frame,
+    x0: f64,
+    y0: f64,
+    bins: crate::register::Bins,
+    passes: usize,
+) -> Result<(f64, f64, f64), LocateFailure> {
+    let (mut cx, mut cy) = (x0, y0);
+    let mut r2 = f64::NAN;
+    for _ in 0..passes.max(1) {
+        let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
+        if p.profile.iter().any(|v| !v.is_finite()) {
+            return Err(LocateFailure::NoFit);
+        }
+        let t = Template::from_bins(&p.profile, bins.bin_px);
+        let p = pass(frame, cx, cy, bins, Some(&t)).ok_or(LocateFailure::Outside)?;
+        let step = p.step.ok_or(LocateFailure::NoFit)?;
+        if !(step.dx.is_finite() && step.dy.is_finite()) {
+            return Err(LocateFailure::NoFit);
+        }
+        let spread = {
+            let m = p.profile.iter().sum::<f64>() / p.profile.len() as f64;
+            p.profile.iter().map(|v| (v - m).powi(2)).sum::<f64>() / p.profile.len() as f64
+        };
+        r2 = if spread > 0.0 {
+            (1.0 - step.residual_rms.powi(2) / spread).clamp(-1.0, 1.0)
+        } else {
+            0.0
+        };
+        let len = step.dx.hypot(step.dy);
+        let cap = if len > 2.0 { 2.0 / len } else { 1.0 };
+        cx += step.dx * cap;
+        cy += step.dy * cap;
+    }
+    Ok((cx, cy, r2))
+}
