@@ -16,14 +16,19 @@ fn magservo(args: &[&str]) -> (bool, String, String) {
 }
 
 fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
+    path.to_str().expect("UTF-8 temp path")
 }
 
 /// Rows of a CSV as maps of column → value.
 fn rows(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
-    let text = std::fs::read_to_string(path).unwrap();
+    let text = std::fs::read_to_string(path).expect("CSV written");
     let mut lines = text.lines();
-    let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    let head: Vec<String> = lines
+        .next()
+        .expect("CSV header")
+        .split(',')
+        .map(String::from)
+        .collect();
     lines
         .map(|l| {
             head.iter()
