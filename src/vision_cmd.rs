@@ -177,7 +177,9 @@ pub struct CalibrateZlutArgs {
     /// Radial knot spacing, px.
     #[arg(long, value_name = "PX", default_value_t = 0.5)]
     pub bin_px: f64,
-    /// Radius of the profiled disc, px (default: the largest that stays inside the ROI, up to 100).
+    /// Radius of the profiled disc, px. Default: the largest that stays inside the ROI with
+    /// 4 px to spare for the bead's motion when tracking, up to 100. `track` needs the whole
+    /// disc inside the frame around the bead.
     #[arg(long, value_name = "PX")]
     pub radius_px: Option<f64>,
     /// Output table (CSV).
@@ -541,7 +543,7 @@ pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
         ),
     };
     let fit = (bx - x0).min(x1 - bx).min(by - y0).min(y1 - by) - 2.0;
-    let radius = a.radius_px.unwrap_or(fit.min(100.0));
+    let radius = a.radius_px.unwrap_or((fit - 4.0).min(100.0));
     if !(radius >= 4.0 * a.bin_px && radius >= 4.0) {
         bail!(
             "the bead at ({bx:.1}, {by:.1}) px leaves only a {radius:.1} px disc inside the \

@@ -2,15 +2,15 @@
 //! ([`crate::register`]), z by matching its radial profile against the look-up table
 //! ([`crate::zlut`]), both from the same passes over the ROI.
 //!
-//! Each pass works about the current centre `c`: it bins the radial profile (→ z) and
-//! accumulates the Gauss–Newton step of `c` against the table's template at the current z.
-//! Tracking from the previous frame's position needs two passes (the first step is already
-//! sub-0.01 px for a bead that moved a fraction of a pixel, and the second one is weighted by
-//! the first one's fitted shot noise); [`Localizer::passes`] sets it.
+//! Each pass works about the current centre `c` and takes one Gauss–Newton step of `c`
+//! against the table's template at the z known before the frame; the last pass also fits the
+//! radial profile (→ z). Tracking from the previous frame's position needs two passes (the
+//! first step is already sub-0.01 px for a bead that moved a fraction of a pixel, and the
+//! second one is weighted by the first one's fitted shot noise); [`Localizer::passes`] sets it.
 
 use magservo_core::Frame;
 
-use crate::register::{pass, pass_weighted, Template};
+use crate::register::{pass, pass_weighted, register_step, Template};
 use crate::zlut::{match_profile_of, ZLut};
 
 /// One bead's position in one frame.
@@ -76,31 +76,49 @@ impl Localizer {
             quality = m.quality;
         }
         let mut last = f64::NAN;
-        // The first registration pass is unweighted; later ones weight by the fitted model.
-        let mut weights = None;
-        for _ in 0..self.passes.max(1) {
-            let template: Template = match z {
-                Some(z) => self.lut.template_at(z),
-                // Outside the table: the bead's own profile is its template.
-                None => {
-                    let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
-                    if p.profile.iter().any(|v| !v.is_finite()) {
-                        return Err(LocateFailure::NoFit);
-                    }
-                    Template::from_bins(&p.profile, bins.bin_px)
+        let r_max = bins.r_max_px();
+        // The template at the z known before this frame (the previous frame's, or the first
+        // profile's); a template a few tens of nm off in z is still symmetric: no bias.
+        let own;
+        let template: &Template = match z {
+            Some(z) => {
+                own = self.lut.template_at(z);
+                &own
+            }
+            // Outside the table: the bead's own profile is its template.
+            None => {
+                let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
+                if p.profile.iter().any(|v| !v.is_finite()) {
+                    return Err(LocateFailure::NoFit);
                 }
+                own = Template::from_bins(&p.profile, bins.bin_px);
+                &own
+            }
+        };
+        // Registration passes; the first is unweighted, later ones weight by the fitted
+        // model's shot noise. The last pass also fits the radial profile for z.
+        let mut weights = None;
+        let passes = self.passes.max(1);
+        for k in 0..passes {
+            let (step, profile) = if k + 1 < passes {
+                let step = register_step(frame, cx, cy, r_max, template, weights)
+                    .ok_or(LocateFailure::Outside)?;
+                (step, None)
+            } else {
+                let p = pass_weighted(frame, cx, cy, bins, Some(template), weights)
+                    .ok_or(LocateFailure::Outside)?;
+                (p.step.ok_or(LocateFailure::NoFit)?, Some(p.profile))
             };
-            let p = pass_weighted(frame, cx, cy, bins, Some(&template), weights)
-                .ok_or(LocateFailure::Outside)?;
-            let step = p.step.ok_or(LocateFailure::NoFit)?;
-            weights = (step.gain > 0.0).then_some((step.gain, step.background));
             if !(step.dx.is_finite() && step.dy.is_finite()) {
                 return Err(LocateFailure::NoFit);
             }
-            let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
-            let m = self.lut.match_profile(&q);
-            z = m.z_m;
-            quality = m.quality;
+            weights = (step.gain > 0.0).then_some((step.gain, step.background));
+            if let Some(profile) = profile {
+                let q = match_profile_of(&profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
+                let m = self.lut.match_profile(&q);
+                z = m.z_m;
+                quality = m.quality;
+            }
             // A wild step (lost bead, wrong template) is capped; the next pass refines.
             let len = step.dx.hypot(step.dy);
             let cap = if len > 2.0 { 2.0 / len } else { 1.0 };

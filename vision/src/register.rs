@@ -153,6 +153,35 @@ pub fn pass_weighted(
     template: Option<&Template>,
     model: Option<(f64, f64)>,
 ) -> Option<Pass> {
+    pass_impl(frame, cx, cy, bins, template, model, true)
+}
+
+/// Only the registration step of [`pass_weighted`] (no radial profile: ~40% of the cost),
+/// for the first of a frame's passes when z comes from the previous frame.
+pub fn register_step(
+    frame: &Frame,
+    cx: f64,
+    cy: f64,
+    r_max_px: f64,
+    template: &Template,
+    model: Option<(f64, f64)>,
+) -> Option<Step> {
+    let bins = Bins {
+        n: 2,
+        bin_px: r_max_px,
+    };
+    pass_impl(frame, cx, cy, bins, Some(template), model, false)?.step
+}
+
+fn pass_impl(
+    frame: &Frame,
+    cx: f64,
+    cy: f64,
+    bins: Bins,
+    template: Option<&Template>,
+    model: Option<(f64, f64)>,
+    with_profile: bool,
+) -> Option<Pass> {
     let r_max = match template {
         Some(t) => bins.r_max_px().min(t.r_max_px()),
         None => bins.r_max_px(),
@@ -180,9 +209,11 @@ pub fn pass_weighted(
     }
     let (c0, c1, r0, r1) = (c0 as usize, c1 as usize, r0 as usize, r1 as usize);
     let n = bins.n;
-    // Banded normal equations of the least-squares radial spline (upper band, width 4).
-    let mut nm = vec![[0.0f64; 4]; n];
-    let mut rhs = vec![0.0f64; n];
+    // Banded normal equations of the least-squares radial spline (upper band, width 4), in two
+    // copies for even and odd columns: neighbouring pixels often hit the same knots, and one
+    // copy would serialise their updates.
+    let mut nm2 = vec![[0.0f64; 4]; if with_profile { 2 * n } else { 0 }];
+    let mut rhs2 = vec![0.0f64; if with_profile { 2 * n } else { 0 }];
     let inv_bin = 1.0 / bins.bin_px;
     let r2_max = r_max * r_max;
     let inv_t = 1.0 / TEMPLATE_STEP_PX;
@@ -193,11 +224,15 @@ pub fn pass_weighted(
     for row in r0..=r1 {
         let dy = row as f64 - cy;
         let dy2 = dy * dy;
-        if dy2 > r2_max {
+        if dy2 >= r2_max {
             continue;
         }
+        // This row's columns inside the disc.
+        let half = (r2_max - dy2).sqrt();
+        let a0 = ((cx - half).ceil().max(c0 as f64)) as usize;
+        let a1 = ((cx + half).floor().min(c1 as f64)) as usize;
         let line = &frame.pixels[row * width..(row + 1) * width];
-        for (col, &pix) in line.iter().enumerate().take(c1 + 1).skip(c0) {
+        for (col, &pix) in line.iter().enumerate().take(a1 + 1).skip(a0) {
             let dx = col as f64 - cx;
             let r2 = dx * dx + dy2;
             if r2 >= r2_max {
@@ -205,38 +240,45 @@ pub fn pass_weighted(
             }
             let r = r2.sqrt();
             let v = pix as f64;
-            let tb = r * inv_bin;
-            let i = tb as usize;
-            let bw = bspline_weights(tb - i as f64);
-            if i >= 1 && i + 2 < n {
-                let k0 = i - 1;
-                for a in 0..4 {
-                    rhs[k0 + a] += bw[a] * v;
-                    for b in a..4 {
-                        nm[k0 + a][b - a] += bw[a] * bw[b];
-                    }
-                }
-            } else {
-                // Near the centre (mirrored knots) and the edge (clamped): merge repeats.
-                let mut idx = [0usize; 4];
-                let mut wts = [0.0f64; 4];
-                let mut m = 0;
-                for (a, &wa) in bw.iter().enumerate() {
-                    let k = knot(i as i64 - 1 + a as i64, n);
-                    match idx[..m].iter().position(|&q| q == k) {
-                        Some(p) => wts[p] += wa,
-                        None => {
-                            idx[m] = k;
-                            wts[m] = wa;
-                            m += 1;
+            let inv_r = if r > 1e-9 { 1.0 / r } else { 0.0 };
+            if with_profile {
+                let base = (col & 1) * n;
+                let (nm, rhs) = (&mut nm2[base..base + n], &mut rhs2[base..base + n]);
+                let tb = r * inv_bin;
+                let i = tb as usize;
+                let bw = bspline_weights(tb - i as f64);
+                if i >= 1 && i + 2 < n {
+                    let k0 = i - 1;
+                    let (nk, rk) = (&mut nm[k0..k0 + 4], &mut rhs[k0..k0 + 4]);
+                    for a in 0..4 {
+                        rk[a] += bw[a] * v;
+                        let row = &mut nk[a];
+                        for b in a..4 {
+                            row[b - a] += bw[a] * bw[b];
                         }
                     }
-                }
-                for a in 0..m {
-                    rhs[idx[a]] += wts[a] * v;
-                    for b in 0..m {
-                        if idx[b] >= idx[a] {
-                            nm[idx[a]][idx[b] - idx[a]] += wts[a] * wts[b];
+                } else {
+                    // Near the centre (mirrored knots) and the edge (clamped): merge repeats.
+                    let mut idx = [0usize; 4];
+                    let mut wts = [0.0f64; 4];
+                    let mut m = 0;
+                    for (a, &wa) in bw.iter().enumerate() {
+                        let k = knot(i as i64 - 1 + a as i64, n);
+                        match idx[..m].iter().position(|&q| q == k) {
+                            Some(p) => wts[p] += wa,
+                            None => {
+                                idx[m] = k;
+                                wts[m] = wa;
+                                m += 1;
+                            }
+                        }
+                    }
+                    for a in 0..m {
+                        rhs[idx[a]] += wts[a] * v;
+                        for b in 0..m {
+                            if idx[b] >= idx[a] {
+                                nm[idx[a]][idx[b] - idx[a]] += wts[a] * wts[b];
+                            }
                         }
                     }
                 }
@@ -252,7 +294,7 @@ pub fn pass_weighted(
                     wt /= (b + a * t).max(1.0);
                 }
                 // Position columns without the gain: g = −T'(r) (dx, dy)/r.
-                let q = if r > 1e-9 { -d / r } else { 0.0 };
+                let q = -d * inv_r;
                 let (gx, gy) = (q * dx, q * dy);
                 let (wt_t, wgx, wgy, wv) = (wt * t, wt * gx, wt * gy, wt * v);
                 s[0] += wt_t * t;
@@ -273,6 +315,20 @@ pub fn pass_weighted(
             }
         }
     }
+    let step = template.and_then(|_| solve_step(&s));
+    if !with_profile {
+        return Some(Pass {
+            profile: Vec::new(),
+            step,
+        });
+    }
+    let mut nm: Vec<[f64; 4]> = (0..n)
+        .map(|k| {
+            let (a, b) = (nm2[k], nm2[n + k]);
+            [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]]
+        })
+        .collect();
+    let mut rhs: Vec<f64> = (0..n).map(|k| rhs2[k] + rhs2[n + k]).collect();
     // A faint curvature penalty keeps knots with few pixels (the centre) determined.
     let scale = nm.iter().map(|r| r[0]).fold(0.0, f64::max).max(1e-12);
     let lambda = 1e-6 * scale;
@@ -294,7 +350,6 @@ pub fn pass_weighted(
     } else {
         vec![f64::NAN; n]
     };
-    let step = template.and_then(|_| solve_step(&s));
     Some(Pass { profile, step })
 }
 
