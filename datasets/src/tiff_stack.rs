@@ -97,7 +97,8 @@ impl TiffStackWriter {
 /// One page of a stack: its index and its frame, or why it could not be decoded.
 pub type Page = (usize, Result<Frame, DatasetError>);
 
-/// Reads a multi-page grey TIFF (8- or 16-bit) page by page.
+/// Reads a multi-page TIFF page by page: grey (8 or 16 bit as they are), RGB/RGBA (to
+/// luminance), 32-bit integer and float pages (scaled per page onto 16 bit).
 pub struct TiffStackSource {
     path: PathBuf,
     decoder: Option<Decoder<BufReader<File>>>,
@@ -137,19 +138,81 @@ impl TiffStackSource {
         let (w, h) = dec
             .dimensions()
             .map_err(|e| tiff_err(&self.path, page, e))?;
-        let (pixels, depth) = match dec
+        let channels = match dec.colortype().map_err(|e| tiff_err(&self.path, page, e))? {
+            tiff::ColorType::Gray(_) => 1,
+            tiff::ColorType::GrayA(_) => 2,
+            tiff::ColorType::RGB(_) => 3,
+            tiff::ColorType::RGBA(_) => 4,
+            other => {
+                return Err(tiff_err(
+                    &self.path,
+                    page,
+                    format!("colour type {other:?} is not supported (grey, grey+alpha, RGB, RGBA)"),
+                ))
+            }
+        };
+        let (values, depth, integer): (Vec<f64>, u8, bool) = match dec
             .read_image()
             .map_err(|e| tiff_err(&self.path, page, e))?
         {
-            DecodingResult::U8(v) => (v.into_iter().map(u16::from).collect(), 8),
-            DecodingResult::U16(v) => (v, 16),
+            DecodingResult::U8(v) => (v.into_iter().map(f64::from).collect(), 8, true),
+            DecodingResult::U16(v) => (v.into_iter().map(f64::from).collect(), 16, true),
+            DecodingResult::U32(v) => (v.into_iter().map(f64::from).collect(), 32, false),
+            DecodingResult::I16(v) => (v.into_iter().map(f64::from).collect(), 16, false),
+            DecodingResult::I32(v) => (v.into_iter().map(f64::from).collect(), 32, false),
+            DecodingResult::F32(v) => (v.into_iter().map(f64::from).collect(), 32, false),
+            DecodingResult::F64(v) => (v, 64, false),
             _ => {
                 return Err(tiff_err(
                     &self.path,
                     page,
-                    "only 8- and 16-bit grey pages are supported",
+                    "sample format not supported (8/16/32-bit integers, 32/64-bit floats)",
                 ))
             }
+        };
+        let n = (w as usize) * (h as usize);
+        if values.len() < n * channels {
+            return Err(tiff_err(&self.path, page, "truncated page"));
+        }
+        // Colour to luminance (Rec. 601), alpha dropped.
+        let grey: Vec<f64> = (0..n)
+            .map(|p| match channels {
+                1 | 2 => values[p * channels],
+                _ => {
+                    let c = &values[p * channels..p * channels + 3];
+                    0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
+                }
+            })
+            .collect();
+        // 8- and 16-bit pages keep their values; wider, signed or float pages are scaled
+        // linearly from their own minimum..maximum onto 0..65535 (gain and offset drop out of
+        // the tracker's fits).
+        let (pixels, depth): (Vec<u16>, u8) = if integer {
+            (grey.iter().map(|&v| v.round() as u16).collect(), depth)
+        } else {
+            let lo = grey
+                .iter()
+                .cloned()
+                .filter(|v| v.is_finite())
+                .fold(f64::MAX, f64::min);
+            let hi = grey
+                .iter()
+                .cloned()
+                .filter(|v| v.is_finite())
+                .fold(f64::MIN, f64::max);
+            let span = if hi > lo { hi - lo } else { 1.0 };
+            (
+                grey.iter()
+                    .map(|&v| {
+                        if v.is_finite() {
+                            ((v - lo) / span * 65535.0).round() as u16
+                        } else {
+                            0
+                        }
+                    })
+                    .collect(),
+                16,
+            )
         };
         let frame = Frame::new(
             page as u64,
@@ -268,6 +331,28 @@ mod tests {
         std::mem::forget(w);
         let back = TiffStackSource::read_all(&path).unwrap();
         assert_eq!(back.len(), 2);
+    }
+
+    #[test]
+    fn rgb_and_float_pages_read_as_grey() {
+        // Files as other software writes them: RGB 8-bit and 32-bit float grey.
+        let dir = tempfile::tempdir().unwrap();
+        let rgb = dir.path().join("rgb.tif");
+        let mut e = TiffEncoder::new(File::create(&rgb).unwrap()).unwrap();
+        let px: Vec<u8> = (0..6).flat_map(|i| [10 * i, 10 * i, 10 * i]).collect();
+        e.write_image::<colortype::RGB8>(3, 2, &px).unwrap();
+        drop(e);
+        let f = &TiffStackSource::read_all(&rgb).unwrap()[0];
+        assert_eq!((f.width, f.height, f.bit_depth), (3, 2, 8));
+        assert_eq!(f.pixels, vec![0, 10, 20, 30, 40, 50]);
+        let fl = dir.path().join("float.tif");
+        let mut e = TiffEncoder::new(File::create(&fl).unwrap()).unwrap();
+        let px: Vec<f32> = vec![0.5, 1.0, 1.5, 2.5];
+        e.write_image::<colortype::Gray32Float>(2, 2, &px).unwrap();
+        drop(e);
+        let f = &TiffStackSource::read_all(&fl).unwrap()[0];
+        assert_eq!(f.bit_depth, 16);
+        assert_eq!(f.pixels, vec![0, 16384, 32768, 65535]);
     }
 
     #[test]
