@@ -360,7 +360,8 @@ impl Default for Camera {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Tracker {
-    /// Registration passes per frame (each fits x-y and refits z). Default 2.
+    /// Most registration passes per frame (each fits x-y and refits z; a shot-noise-weighted
+    /// step under 0.05 px ends the frame). Default 3.
     pub passes: usize,
     /// Minimum z-match correlation before the bead counts as lost. Default 0.9.
     pub min_quality: f64,
@@ -384,7 +385,7 @@ pub struct Tracker {
 impl Default for Tracker {
     fn default() -> Self {
         Self {
-            passes: 2,
+            passes: 3,
             min_quality: 0.9,
             max_jump_px: 4.0,
             lut_z_start_um: -10.5,

@@ -208,8 +208,8 @@ pub struct TrackArgs {
     /// Without a table: radius of the registered disc, px.
     #[arg(long, value_name = "PX", default_value_t = 30.0)]
     pub radius_px: f64,
-    /// Registration passes per frame.
-    #[arg(long, default_value_t = 2)]
+    /// Most registration passes per frame (a shot-noise-weighted step under 0.05 px ends it).
+    #[arg(long, default_value_t = 3)]
     pub passes: usize,
     /// Output CSV: frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um.
     #[arg(long, value_name = "positions.csv")]
@@ -659,6 +659,7 @@ struct Track {
     roi: Option<Roi>,
     pos: Option<(f64, f64)>,
     z: Option<f64>,
+    fit: Option<(f64, f64)>,
 }
 
 /// Run `track`; returns the summary.
@@ -685,6 +686,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             roi: None,
             pos: None,
             z: None,
+            fit: None,
         }]
     } else {
         a.roi
@@ -693,6 +695,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                 roi: Some(r),
                 pos: None,
                 z: None,
+                fit: None,
             })
             .collect()
     };
@@ -702,6 +705,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             roi: Some(r),
             pos: None,
             z: None,
+            fit: None,
         });
     }
     let mut out = std::io::BufWriter::new(
@@ -748,9 +752,10 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         for (k, t) in tracks.iter_mut().enumerate() {
             let (x0, y0) = t.pos.unwrap_or_else(|| find_in(&frame, t.roi));
             let r = match &localizer {
-                Some(loc) => loc
-                    .locate(&frame, x0, y0, t.z)
-                    .map(|l| (l.x_px, l.y_px, l.z_m, l.quality)),
+                Some(loc) => loc.locate_tracked(&frame, x0, y0, t.z, t.fit).map(|l| {
+                    t.fit = l.fit;
+                    (l.x_px, l.y_px, l.z_m, l.quality)
+                }),
                 None => locate_xy_own(&frame, x0, y0, own_bins, a.passes)
                     .map(|(x, y, q)| (x, y, None, q)),
             };
@@ -769,6 +774,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                     eprintln!("frame {i}: bead {k} lost ({why}); searching again next frame");
                     t.pos = None;
                     t.z = None;
+                    t.fit = None;
                     lost += 1;
                     results.push(None);
                 }

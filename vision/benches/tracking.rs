@@ -1,10 +1,12 @@
 //! Speed of the 3-D bead localisation (001 II.B–C), single core:
-//! * `locate_3d_roi128`: one bead, 128×128 ROI, tracking from the previous frame's x-y-z
-//!   (two registration passes + z match) — issue 4 target 20,000/s;
+//! * `locate_3d_roi128`: one bead, 128×128 ROI, tracked from the previous frame's x-y-z and fit
+//!   with the bead 0.03 px away (the servo's per-tick Brownian step is ~0.035 px rms): one
+//!   registration pass with the radial profile and z match — issue 4 target 20,000/s;
 //! * `frame_256x120_with_search`: a 256×120 frame, coarse bead search over the whole frame
 //!   then 3-D localisation — the paper's FPGA rate is 10,000 frames/s;
 //! * `dual_512x512`: the servo's dual-bead frame (control + reference bead), both in 3-D and
-//!   drift-compensated — target 5,000 frames/s;
+//!   drift-compensated, alternating between two frames with the control bead 0.03 px apart —
+//!   target 5,000 frames/s;
 //! * `sum_roi128` (baseline): one pass summing the 128×128 ROI's pixels, the memory-bound floor
 //!   that the figures above are quoted against (ratios survive a noisy shared machine).
 //!
@@ -64,8 +66,9 @@ fn benches(c: &mut Criterion) {
         })
     });
     let loc = Localizer::new(lut(&model, 121));
+    let prev = loc.locate(&f128, 64.3, 63.8, Some(z)).expect("located");
     c.bench_function("locate_3d_roi128", |b| {
-        b.iter(|| loc.locate(black_box(&f128), 64.25, 63.85, Some(z + 3e-9)))
+        b.iter(|| loc.locate_tracked(black_box(&f128), 64.32, 63.78, Some(z + 3e-9), prev.fit))
     });
 
     // 256×120: the disc must fit the 120 rows (56 px radius).
@@ -79,12 +82,15 @@ fn benches(c: &mut Criterion) {
         })
     });
 
-    let f512 = frame(
-        &model,
-        512,
-        512,
-        vec![(320.2, 256.7, z), (132.6, 255.1, z - 1.0e-6)],
-    );
+    let dual = |dx: f64| {
+        frame(
+            &model,
+            512,
+            512,
+            vec![(320.2 + dx, 256.7 - dx, z), (132.6, 255.1, z - 1.0e-6)],
+        )
+    };
+    let (f512a, f512b) = (dual(0.0), dual(0.03));
     let mut tracker = DualBeadTracker::new(
         lut(&model, 121),
         TrackerConfig::default(),
@@ -95,8 +101,13 @@ fn benches(c: &mut Criterion) {
         (320.0, 256.5),
         (132.5, 255.0),
     );
+    let mut flip = false;
     c.bench_function("dual_512x512", |b| {
-        b.iter(|| tracker.process(black_box(&f512)).expect("tracked"))
+        b.iter(|| {
+            flip = !flip;
+            let f = if flip { &f512a } else { &f512b };
+            tracker.process(black_box(f)).expect("tracked")
+        })
     });
 }
 

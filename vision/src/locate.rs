@@ -2,15 +2,16 @@
 //! ([`crate::register`]), z by matching its radial profile against the look-up table
 //! ([`crate::zlut`]), both from the same passes over the ROI.
 //!
-//! Each pass works about the current centre `c` and takes one Gauss–Newton step of `c`
-//! against the table's template at the z known before the frame; the last pass also fits the
-//! radial profile (→ z). Tracking from the previous frame's position needs two passes (the
-//! first step is already sub-0.01 px for a bead that moved a fraction of a pixel, and the
-//! second one is weighted by the first one's fitted shot noise); [`Localizer::passes`] sets it.
+//! Each pass works about the current centre `c`: one Gauss–Newton step of `c` against the
+//! table's template at the z known before the frame, weighted by the shot noise of the last
+//! fitted model, and the radial profile (→ z). A weighted step below
+//! [`Localizer::converged_px`] ends the frame: tracking a bead that moves a few hundredths of a
+//! pixel per frame (the servo's) takes one pass when the previous frame's fit is passed in
+//! ([`Localizer::locate_tracked`]), a larger move two or three.
 
 use magservo_core::Frame;
 
-use crate::register::{pass, pass_weighted, register_step, Template};
+use crate::register::{pass, pass_weighted, Template};
 use crate::zlut::{match_profile_of, ZLut};
 
 /// One bead's position in one frame.
@@ -26,6 +27,9 @@ pub struct Localization {
     pub quality: f64,
     /// Size of the last centre correction, px (a convergence figure).
     pub last_step_px: f64,
+    /// The fitted (gain, background): pass it to the next frame's
+    /// [`Localizer::locate_tracked`].
+    pub fit: Option<(f64, f64)>,
 }
 
 /// Why a bead could not be located.
@@ -41,14 +45,22 @@ pub enum LocateFailure {
 #[derive(Debug, Clone)]
 pub struct Localizer {
     lut: ZLut,
-    /// Registration passes per frame (default 2; the bias tests use 6).
+    /// Most registration passes per frame (default 3; the bias tests use 6).
     pub passes: usize,
+    /// A weighted pass whose centre correction is below this ends the frame, px (default 0.05:
+    /// one Gauss–Newton step leaves ~0.2% of its start offset, measured with a template 20 nm
+    /// off in z, so ≤ 1e-4 px, a sixth of the shot-noise std at 10⁴ e⁻; 0 runs every pass).
+    pub converged_px: f64,
 }
 
 impl Localizer {
-    /// A localiser with two passes per frame.
+    /// A localiser with up to three passes per frame, ending at a 0.05 px step.
     pub fn new(lut: ZLut) -> Self {
-        Self { lut, passes: 2 }
+        Self {
+            lut,
+            passes: 3,
+            converged_px: 0.05,
+        }
     }
 
     /// The table.
@@ -64,6 +76,19 @@ impl Localizer {
         y0: f64,
         z_hint: Option<f64>,
     ) -> Result<Localization, LocateFailure> {
+        self.locate_tracked(frame, x0, y0, z_hint, None)
+    }
+
+    /// [`Localizer::locate`] with the previous frame's fitted (gain, background), which
+    /// weights the first pass by shot noise too (see [`Localization::fit`]).
+    pub fn locate_tracked(
+        &self,
+        frame: &Frame,
+        x0: f64,
+        y0: f64,
+        z_hint: Option<f64>,
+        fit_hint: Option<(f64, f64)>,
+    ) -> Result<Localization, LocateFailure> {
         let bins = self.lut.bins();
         let (mut cx, mut cy) = (x0, y0);
         let mut z = z_hint;
@@ -76,7 +101,6 @@ impl Localizer {
             quality = m.quality;
         }
         let mut last = f64::NAN;
-        let r_max = bins.r_max_px();
         // The template at the z known before this frame (the previous frame's, or the first
         // profile's); a template a few tens of nm off in z is still symmetric: no bias.
         let own;
@@ -95,36 +119,32 @@ impl Localizer {
                 &own
             }
         };
-        // Registration passes; the first is unweighted, later ones weight by the fitted
-        // model's shot noise. The last pass also fits the radial profile for z.
-        let mut weights = None;
-        let passes = self.passes.max(1);
-        for k in 0..passes {
-            let (step, profile) = if k + 1 < passes {
-                let step = register_step(frame, cx, cy, r_max, template, weights)
-                    .ok_or(LocateFailure::Outside)?;
-                (step, None)
-            } else {
-                let p = pass_weighted(frame, cx, cy, bins, Some(template), weights)
-                    .ok_or(LocateFailure::Outside)?;
-                (p.step.ok_or(LocateFailure::NoFit)?, Some(p.profile))
-            };
+        // Each pass: one Gauss–Newton step (weighted by the last fitted model's shot noise,
+        // unweighted when there is none) and the radial profile for z.
+        let mut weights = fit_hint.filter(|w| w.0 > 0.0);
+        for _ in 0..self.passes.max(1) {
+            let p = pass_weighted(frame, cx, cy, bins, Some(template), weights)
+                .ok_or(LocateFailure::Outside)?;
+            let step = p.step.ok_or(LocateFailure::NoFit)?;
             if !(step.dx.is_finite() && step.dy.is_finite()) {
                 return Err(LocateFailure::NoFit);
             }
+            let was_weighted = weights.is_some();
             weights = (step.gain > 0.0).then_some((step.gain, step.background));
-            if let Some(profile) = profile {
-                let q = match_profile_of(&profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
-                let m = self.lut.match_profile(&q);
-                z = m.z_m;
-                quality = m.quality;
-            }
+            let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
+            let m = self.lut.match_profile(&q);
+            z = m.z_m;
+            quality = m.quality;
             // A wild step (lost bead, wrong template) is capped; the next pass refines.
             let len = step.dx.hypot(step.dy);
             let cap = if len > 2.0 { 2.0 / len } else { 1.0 };
             cx += step.dx * cap;
             cy += step.dy * cap;
             last = len;
+            // Done once a shot-noise-weighted step is small.
+            if was_weighted && len < self.converged_px {
+                break;
+            }
         }
         Ok(Localization {
             x_px: cx,
@@ -132,6 +152,7 @@ impl Localizer {
             z_m: z,
             quality,
             last_step_px: last,
+            fit: weights,
         })
     }
 }

@@ -10,7 +10,8 @@ use crate::VisionError;
 /// Configuration of [`DualBeadTracker`].
 #[derive(Debug, Clone)]
 pub struct TrackerConfig {
-    /// Registration passes per frame (see [`Localizer::passes`]).
+    /// Most registration passes per frame (see [`Localizer::passes`]; a weighted step under
+    /// 0.05 px ends the frame).
     pub passes: usize,
     /// Matches below this correlation count as lost tracking.
     pub min_quality: f64,
@@ -21,7 +22,7 @@ pub struct TrackerConfig {
 impl Default for TrackerConfig {
     fn default() -> Self {
         Self {
-            passes: 2,
+            passes: 3,
             min_quality: 0.9,
             max_jump_px: 4.0,
         }
@@ -46,6 +47,7 @@ pub struct DualBeadTracker {
     compensator: DriftCompensator,
     last_px: [(f64, f64); 2],
     last_z: [Option<f64>; 2],
+    last_fit: [Option<(f64, f64)>; 2],
 }
 
 impl DualBeadTracker {
@@ -65,14 +67,19 @@ impl DualBeadTracker {
             compensator,
             last_px: [control_px, reference_px],
             last_z: [None, None],
+            last_fit: [None, None],
         }
     }
 
-    fn observe(&self, frame: &Frame, bead: usize) -> Result<BeadObservation, VisionError> {
+    fn observe(
+        &self,
+        frame: &Frame,
+        bead: usize,
+    ) -> Result<(BeadObservation, Option<(f64, f64)>), VisionError> {
         let (x0, y0) = self.last_px[bead];
         let l = self
             .localizer
-            .locate(frame, x0, y0, self.last_z[bead])
+            .locate_tracked(frame, x0, y0, self.last_z[bead], self.last_fit[bead])
             .map_err(|e| match e {
                 LocateFailure::Outside => VisionError::RoiOutside {
                     frame: frame.index,
@@ -118,20 +125,24 @@ impl DualBeadTracker {
                 ),
             });
         };
-        Ok(BeadObservation {
-            bead,
-            x_px: l.x_px,
-            y_px: l.y_px,
-            z_m: Some(z),
-            quality: l.quality,
-        })
+        Ok((
+            BeadObservation {
+                bead,
+                x_px: l.x_px,
+                y_px: l.y_px,
+                z_m: Some(z),
+                quality: l.quality,
+            },
+            l.fit,
+        ))
     }
 
     /// Track both beads in `frame`. Any failure is an error: the caller must treat it as lost
     /// tracking and stop the coils.
     pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, VisionError> {
-        let control = self.observe(frame, 0)?;
-        let reference = self.observe(frame, 1)?;
+        let (control, fit_c) = self.observe(frame, 0)?;
+        let (reference, fit_r) = self.observe(frame, 1)?;
+        self.last_fit = [fit_c, fit_r];
         self.last_px = [
             (control.x_px, control.y_px),
             (reference.x_px, reference.y_px),

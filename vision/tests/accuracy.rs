@@ -63,6 +63,7 @@ fn frame(sensor: &Sensor, x: f64, y: f64, z: f64, seed: u64) -> Frame {
 fn lateral_and_axial_bias_on_noiseless_images() {
     let mut loc = Localizer::new(lut().clone());
     loc.passes = 6;
+    loc.converged_px = 0.0;
     let mut worst_xy: f64 = 0.0;
     let mut worst_z: f64 = 0.0;
     for (i, &(fx, fy)) in [
