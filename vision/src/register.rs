@@ -32,10 +32,10 @@ pub const TEMPLATE_STEP_PX: f64 = 0.05;
 /// A continuous radial template `T(r)` and its derivative, tabulated finely.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Template {
-    t: Vec<f64>,
-    d: Vec<f64>,
-    /// Fit weight: 1 inside, a raised-cosine taper to 0 over the outer [`TAPER_PX`].
-    w: Vec<f64>,
+    /// Per entry j: T, T', and the fit weight (1 inside, a raised-cosine taper to 0 over the
+    /// outer [`TAPER_PX`]), each with its increment to entry j+1, interleaved so that one
+    /// lookup reads one cache line.
+    lut: Vec<[f64; 6]>,
     r_max_px: f64,
 }
 
@@ -64,12 +64,13 @@ impl Template {
             let e = ((r - (r_max_px - taper)) / taper).clamp(0.0, 1.0);
             wt.push(0.5 * (1.0 + (std::f64::consts::PI * e).cos()));
         }
-        Self {
-            t,
-            d,
-            w: wt,
-            r_max_px,
-        }
+        let lut = (0..m)
+            .map(|j| {
+                let k = (j + 1).min(m - 1);
+                [t[j], t[k] - t[j], d[j], d[k] - d[j], wt[j], wt[k] - wt[j]]
+            })
+            .collect();
+        Self { lut, r_max_px }
     }
 
     /// Largest radius the template covers, px.
@@ -80,9 +81,9 @@ impl Template {
     /// T(r).
     pub fn value(&self, r: f64) -> f64 {
         let s = r / TEMPLATE_STEP_PX;
-        let i = (s as usize).min(self.t.len() - 2);
+        let i = (s as usize).min(self.lut.len() - 2);
         let w = s - i as f64;
-        self.t[i] + w * (self.t[i + 1] - self.t[i])
+        self.lut[i][0] + w * self.lut[i][1]
     }
 }
 
@@ -287,9 +288,10 @@ fn pass_impl(
                 let st = r * inv_t;
                 let j = st as usize;
                 let u = st - j as f64;
-                let t = tp.t[j] + u * (tp.t[j + 1] - tp.t[j]);
-                let d = tp.d[j] + u * (tp.d[j + 1] - tp.d[j]);
-                let mut wt = tp.w[j] + u * (tp.w[j + 1] - tp.w[j]);
+                let e = &tp.lut[j];
+                let t = e[0] + u * e[1];
+                let d = e[2] + u * e[3];
+                let mut wt = e[4] + u * e[5];
                 if let Some((a, b)) = model {
                     wt /= (b + a * t).max(1.0);
                 }
@@ -623,7 +625,7 @@ mod tests {
             let s = r / TEMPLATE_STEP_PX;
             let j = s as usize;
             let u = s - j as f64;
-            let d = t.d[j] + u * (t.d[j + 1] - t.d[j]);
+            let d = t.lut[j][2] + u * t.lut[j][3];
             assert!((num - d).abs() < 0.02, "{r}: {num} vs {d}");
         }
         // Reproduces the bins at their radii.
