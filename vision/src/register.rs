@@ -525,9 +525,10 @@ fn solve_step(s: &[f64; 15]) -> Option<Step> {
 ///
 /// A bead's rings make the frame deviate from its background over a disc of tens of pixels.
 /// The frame is reduced to 4×4-pixel blocks of mean absolute deviation from the frame's median,
-/// smoothed over `radius_px`, and the local maxima above `threshold` times the median block
-/// deviation, at least `2·radius_px` apart, are returned with their mirror-symmetry centre
-/// ([`crate::xy::symmetric_centre`], ~0.01 px) when the window fits the frame.
+/// smoothed over `radius_px`, and the local maxima above 3 times the median block deviation,
+/// at least `2·radius_px` apart, are returned with their mirror-symmetry centre
+/// ([`crate::xy::symmetric_centre`] over a ±`radius_px` window, within ~0.1 px) when the window
+/// fits the frame.
 pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, f64)> {
     const B: usize = 4;
     let (w, h) = (frame.width / B, frame.height / B);
@@ -615,6 +616,59 @@ fn box_blur(src: &[f64], w: usize, h: usize, r: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn coarse_locator_finds_every_bead() {
+        use magservo_datasets::beads::{
+            render, seeded_rng, BeadModel, BeadOptics, BeadScene, Sensor,
+        };
+        let model = BeadModel::new(&BeadOptics::default()).unwrap();
+        let beads = vec![
+            (70.3, 60.8, -5e-6),
+            (250.6, 90.2, -7e-6),
+            (160.1, 150.4, -3e-6),
+        ];
+        let scene = BeadScene {
+            beads: beads.clone(),
+        };
+        let f = render(
+            &model,
+            &Sensor::default(),
+            320,
+            200,
+            &scene,
+            0,
+            0.0,
+            &mut seeded_rng(2),
+        );
+        let found = find_beads(&f, 12.0, 5);
+        assert_eq!(found.len(), 3, "{found:?}");
+        for &(x, y, _) in &beads {
+            // The mirror-symmetry refinement over a 25 px window lands within 0.12 px
+            // (measured): well inside the registration's basin (it converges from 0.5 px off,
+            // tests/accuracy.rs).
+            let best = found
+                .iter()
+                .map(|&(a, b)| (a - x).hypot(b - y))
+                .fold(f64::MAX, f64::min);
+            assert!(
+                best < 0.3,
+                "bead at ({x}, {y}): nearest found {best} px away"
+            );
+        }
+        // A flat frame has none.
+        let blank = render(
+            &model,
+            &Sensor::default(),
+            128,
+            128,
+            &BeadScene { beads: vec![] },
+            0,
+            0.0,
+            &mut seeded_rng(3),
+        );
+        assert!(find_beads(&blank, 12.0, 5).is_empty());
+    }
 
     #[test]
     fn template_is_continuous_and_its_derivative_matches() {
