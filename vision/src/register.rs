@@ -64,13 +64,38 @@ impl Template {
             let e = ((r - (r_max_px - taper)) / taper).clamp(0.0, 1.0);
             wt.push(0.5 * (1.0 + (std::f64::consts::PI * e).cos()));
         }
-        let lut = (0..m)
+        // g = T'(r)/r, smooth through the centre (T is even): g(0) is taken from the first
+        // step (its error is O(step²) there and the pixel at r = 0 has no position lever).
+        let mut g: Vec<f64> = (0..m)
             .map(|j| {
-                let k = (j + 1).min(m - 1);
-                [t[j], t[k] - t[j], d[j], d[k] - d[j], wt[j], wt[k] - wt[j]]
+                let r = j as f64 * TEMPLATE_STEP_PX;
+                if j == 0 {
+                    0.0
+                } else {
+                    d[j] / r
+                }
             })
             .collect();
-        Self { lut, r_max_px }
+        if m > 1 {
+            g[0] = g[1];
+        }
+        Self {
+            lut: interleave(&t, &g, &wt),
+            r_max_px,
+        }
+    }
+
+    /// The table with the fit weight divided by the shot-noise variance `background + gain·T`
+    /// of each radius (one division per entry instead of one per pixel).
+    fn weighted(&self, gain: f64, background: f64) -> Vec<[f64; 6]> {
+        let t: Vec<f64> = self.lut.iter().map(|e| e[0]).collect();
+        let g: Vec<f64> = self.lut.iter().map(|e| e[2]).collect();
+        let w: Vec<f64> = self
+            .lut
+            .iter()
+            .map(|e| e[4] / (background + gain * e[0]).max(1.0))
+            .collect();
+        interleave(&t, &g, &w)
     }
 
     /// Largest radius the template covers, px.
@@ -85,6 +110,17 @@ impl Template {
         let w = s - i as f64;
         self.lut[i][0] + w * self.lut[i][1]
     }
+}
+
+/// Entries [t, Δt, g, Δg, w, Δw] (Δ: the increment to the next entry).
+fn interleave(t: &[f64], g: &[f64], w: &[f64]) -> Vec<[f64; 6]> {
+    let m = t.len();
+    (0..m)
+        .map(|j| {
+            let k = (j + 1).min(m - 1);
+            [t[j], t[k] - t[j], g[j], g[k] - g[j], w[j], w[k] - w[j]]
+        })
+        .collect()
 }
 
 /// Radial binning of a pass: `n_bins` bins of `bin_px`.
@@ -222,6 +258,15 @@ fn pass_impl(
     // without a (applied after), so one pass needs no gain guess.
     let mut s = [0.0f64; 15];
     let width = frame.width;
+    let weighted;
+    let table: &[[f64; 6]] = match (template, model) {
+        (Some(tp), Some((a, b))) => {
+            weighted = tp.weighted(a, b);
+            &weighted
+        }
+        (Some(tp), None) => &tp.lut,
+        (None, _) => &[],
+    };
     for row in r0..=r1 {
         let dy = row as f64 - cy;
         let dy2 = dy * dy;
@@ -241,7 +286,6 @@ fn pass_impl(
             }
             let r = r2.sqrt();
             let v = pix as f64;
-            let inv_r = if r > 1e-9 { 1.0 / r } else { 0.0 };
             if with_profile {
                 let base = (col & 1) * n;
                 let (nm, rhs) = (&mut nm2[base..base + n], &mut rhs2[base..base + n]);
@@ -284,19 +328,15 @@ fn pass_impl(
                     }
                 }
             }
-            if let Some(tp) = template {
+            if template.is_some() {
                 let st = r * inv_t;
                 let j = st as usize;
                 let u = st - j as f64;
-                let e = &tp.lut[j];
+                let e = &table[j];
                 let t = e[0] + u * e[1];
-                let d = e[2] + u * e[3];
-                let mut wt = e[4] + u * e[5];
-                if let Some((a, b)) = model {
-                    wt /= (b + a * t).max(1.0);
-                }
-                // Position columns without the gain: g = −T'(r) (dx, dy)/r.
-                let q = -d * inv_r;
+                let q = -(e[2] + u * e[3]);
+                let wt = e[4] + u * e[5];
+                // Position columns without the gain: −T'(r) (dx, dy)/r = −g(r) (dx, dy).
                 let (gx, gy) = (q * dx, q * dy);
                 let (wt_t, wgx, wgy, wv) = (wt * t, wt * gx, wt * gy, wt * v);
                 s[0] += wt_t * t;
@@ -358,14 +398,16 @@ fn pass_impl(
 /// Cubic B-spline weights of the knots i−1, i, i+1, i+2 at fractional position u ∈ [0, 1).
 #[inline]
 fn bspline_weights(u: f64) -> [f64; 4] {
+    // Multiplications by 1/6, not divisions (a division costs ~20 cycles in this hot loop).
+    const SIXTH: f64 = 1.0 / 6.0;
     let v = 1.0 - u;
     let u2 = u * u;
     let u3 = u2 * u;
     [
-        v * v * v / 6.0,
-        (3.0 * u3 - 6.0 * u2 + 4.0) / 6.0,
-        (-3.0 * u3 + 3.0 * u2 + 3.0 * u + 1.0) / 6.0,
-        u3 / 6.0,
+        v * v * v * SIXTH,
+        (0.5 * u3 - u2) + 4.0 * SIXTH,
+        (-0.5 * u3 + 0.5 * u2 + 0.5 * u) + SIXTH,
+        u3 * SIXTH,
     ]
 }
 
@@ -679,7 +721,7 @@ mod tests {
             let s = r / TEMPLATE_STEP_PX;
             let j = s as usize;
             let u = s - j as f64;
-            let d = t.lut[j][2] + u * t.lut[j][3];
+            let d = (t.lut[j][2] + u * t.lut[j][3]) * r;
             assert!((num - d).abs() < 0.02, "{r}: {num} vs {d}");
         }
         // Reproduces the bins at their radii.
