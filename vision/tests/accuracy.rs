@@ -20,7 +20,7 @@ const C: f64 = 64.0;
 
 fn model() -> &'static BeadModel {
     static M: OnceLock<BeadModel> = OnceLock::new();
-    M.get_or_init(|| BeadModel::new(&BeadOptics::default()).unwrap())
+    M.get_or_init(|| BeadModel::new(&BeadOptics::default()).expect("default optics"))
 }
 
 /// 16-bit, 1 e⁻/DN: quantisation is 10⁻⁴ of the background.
@@ -39,7 +39,7 @@ fn lut() -> &'static ZLut {
     L.get_or_init(|| {
         let z: Vec<f64> = (0..31).map(|i| -7e-6 + i as f64 * 100e-9).collect();
         let stack = zstack(model(), &exact(), SIZE, C, C, &z, &mut seeded_rng(0));
-        ZLut::from_stack(&stack, &z, C, C, 125, 0.5).unwrap()
+        ZLut::from_stack(&stack, &z, C, C, 125, 0.5).expect("table from the z-stack")
     })
 }
 
@@ -154,7 +154,7 @@ fn precision_near_the_cramer_rao_bound() {
     // z: under 1 nm rms (measured 0.22 nm), mean within 4 standard errors and 0.5 nm.
     assert!(sz < 1e-9, "z std {} nm", sz * 1e9);
     assert!(
-        mz.abs() < (4.0 * sz / (n as f64).sqrt()).max(0.1e-9).min(0.5e-9),
+        mz.abs() < (4.0 * sz / (n as f64).sqrt()).clamp(0.1e-9, 0.5e-9),
         "z mean {mz}"
     );
 }
