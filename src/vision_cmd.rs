@@ -767,7 +767,17 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                 }
                 other => {
                     let why = match other {
-                        Err(LocateFailure::Outside) => "its disc leaves the frame".to_string(),
+                        Err(LocateFailure::Outside) => format!(
+                            "its {:.0} px disc around ({x0:.1}, {y0:.1}) leaves the {}x{} frame; \
+                             a table built with a smaller `calibrate zlut --radius-px` (or \
+                             `--radius-px` without a table) tracks closer to the edge",
+                            match &localizer {
+                                Some(l) => l.lut().bins().r_max_px(),
+                                None => own_bins.r_max_px(),
+                            },
+                            frame.width,
+                            frame.height
+                        ),
                         Err(LocateFailure::NoFit) => "no registration fit".to_string(),
                         Ok(v) => format!("jumped {:.1} px", (v.0 - x0).hypot(v.1 - y0)),
                     };
