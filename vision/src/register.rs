@@ -190,35 +190,6 @@ pub fn pass_weighted(
     template: Option<&Template>,
     model: Option<(f64, f64)>,
 ) -> Option<Pass> {
-    pass_impl(frame, cx, cy, bins, template, model, true)
-}
-
-/// Only the registration step of [`pass_weighted`] (no radial profile: ~40% of the cost),
-/// for the first of a frame's passes when z comes from the previous frame.
-pub fn register_step(
-    frame: &Frame,
-    cx: f64,
-    cy: f64,
-    r_max_px: f64,
-    template: &Template,
-    model: Option<(f64, f64)>,
-) -> Option<Step> {
-    let bins = Bins {
-        n: 2,
-        bin_px: r_max_px,
-    };
-    pass_impl(frame, cx, cy, bins, Some(template), model, false)?.step
-}
-
-fn pass_impl(
-    frame: &Frame,
-    cx: f64,
-    cy: f64,
-    bins: Bins,
-    template: Option<&Template>,
-    model: Option<(f64, f64)>,
-    with_profile: bool,
-) -> Option<Pass> {
     let r_max = match template {
         Some(t) => bins.r_max_px().min(t.r_max_px()),
         None => bins.r_max_px(),
@@ -249,8 +220,8 @@ fn pass_impl(
     // Banded normal equations of the least-squares radial spline (upper band, width 4), in two
     // copies for even and odd columns: neighbouring pixels often hit the same knots, and one
     // copy would serialise their updates.
-    let mut nm2 = vec![[0.0f64; 4]; if with_profile { 2 * n } else { 0 }];
-    let mut rhs2 = vec![0.0f64; if with_profile { 2 * n } else { 0 }];
+    let mut nm2 = vec![[0.0f64; 4]; 2 * n];
+    let mut rhs2 = vec![0.0f64; 2 * n];
     let inv_bin = 1.0 / bins.bin_px;
     let r2_max = r_max * r_max;
     let inv_t = 1.0 / TEMPLATE_STEP_PX;
@@ -286,44 +257,42 @@ fn pass_impl(
             }
             let r = r2.sqrt();
             let v = pix as f64;
-            if with_profile {
-                let base = (col & 1) * n;
-                let (nm, rhs) = (&mut nm2[base..base + n], &mut rhs2[base..base + n]);
-                let tb = r * inv_bin;
-                let i = tb as usize;
-                let bw = bspline_weights(tb - i as f64);
-                if i >= 1 && i + 2 < n {
-                    let k0 = i - 1;
-                    let (nk, rk) = (&mut nm[k0..k0 + 4], &mut rhs[k0..k0 + 4]);
-                    for a in 0..4 {
-                        rk[a] += bw[a] * v;
-                        let row = &mut nk[a];
-                        for b in a..4 {
-                            row[b - a] += bw[a] * bw[b];
+            let base = (col & 1) * n;
+            let (nm, rhs) = (&mut nm2[base..base + n], &mut rhs2[base..base + n]);
+            let tb = r * inv_bin;
+            let i = tb as usize;
+            let bw = bspline_weights(tb - i as f64);
+            if i >= 1 && i + 2 < n {
+                let k0 = i - 1;
+                let (nk, rk) = (&mut nm[k0..k0 + 4], &mut rhs[k0..k0 + 4]);
+                for a in 0..4 {
+                    rk[a] += bw[a] * v;
+                    let row = &mut nk[a];
+                    for b in a..4 {
+                        row[b - a] += bw[a] * bw[b];
+                    }
+                }
+            } else {
+                // Near the centre (mirrored knots) and the edge (clamped): merge repeats.
+                let mut idx = [0usize; 4];
+                let mut wts = [0.0f64; 4];
+                let mut m = 0;
+                for (a, &wa) in bw.iter().enumerate() {
+                    let k = knot(i as i64 - 1 + a as i64, n);
+                    match idx[..m].iter().position(|&q| q == k) {
+                        Some(p) => wts[p] += wa,
+                        None => {
+                            idx[m] = k;
+                            wts[m] = wa;
+                            m += 1;
                         }
                     }
-                } else {
-                    // Near the centre (mirrored knots) and the edge (clamped): merge repeats.
-                    let mut idx = [0usize; 4];
-                    let mut wts = [0.0f64; 4];
-                    let mut m = 0;
-                    for (a, &wa) in bw.iter().enumerate() {
-                        let k = knot(i as i64 - 1 + a as i64, n);
-                        match idx[..m].iter().position(|&q| q == k) {
-                            Some(p) => wts[p] += wa,
-                            None => {
-                                idx[m] = k;
-                                wts[m] = wa;
-                                m += 1;
-                            }
-                        }
-                    }
-                    for a in 0..m {
-                        rhs[idx[a]] += wts[a] * v;
-                        for b in 0..m {
-                            if idx[b] >= idx[a] {
-                                nm[idx[a]][idx[b] - idx[a]] += wts[a] * wts[b];
-                            }
+                }
+                for a in 0..m {
+                    rhs[idx[a]] += wts[a] * v;
+                    for b in 0..m {
+                        if idx[b] >= idx[a] {
+                            nm[idx[a]][idx[b] - idx[a]] += wts[a] * wts[b];
                         }
                     }
                 }
@@ -358,12 +327,6 @@ fn pass_impl(
         }
     }
     let step = template.and_then(|_| solve_step(&s));
-    if !with_profile {
-        return Some(Pass {
-            profile: Vec::new(),
-            step,
-        });
-    }
     let mut nm: Vec<[f64; 4]> = (0..n)
         .map(|k| {
             let (a, b) = (nm2[k], nm2[n + k]);
