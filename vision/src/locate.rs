@@ -111,11 +111,7 @@ impl Localizer {
             }
             // Outside the table: the bead's own profile is its template.
             None => {
-                let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
-                if p.profile.iter().any(|v| !v.is_finite()) {
-                    return Err(LocateFailure::NoFit);
-                }
-                own = Template::from_bins(&p.profile, bins.bin_px);
+                own = own_template(frame, cx, cy, bins)?;
                 &own
             }
         };
@@ -157,6 +153,20 @@ impl Localizer {
     }
 }
 
+/// The bead's own radial profile about (cx, cy) as a registration template.
+pub fn own_template(
+    frame: &Frame,
+    cx: f64,
+    cy: f64,
+    bins: crate::register::Bins,
+) -> Result<Template, LocateFailure> {
+    let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
+    if p.profile.iter().any(|v| !v.is_finite()) {
+        return Err(LocateFailure::NoFit);
+    }
+    Ok(Template::from_bins(&p.profile, bins.bin_px))
+}
+
 /// x-y of a bead without a look-up table: each pass registers the ROI against the bead's own
 /// radial profile in this frame (measured about the current centre; unweighted fit). Returns
 /// (x, y, R²), R² the
@@ -171,11 +181,7 @@ pub fn locate_xy_own(
     let (mut cx, mut cy) = (x0, y0);
     let mut r2 = f64::NAN;
     for _ in 0..passes.max(1) {
-        let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
-        if p.profile.iter().any(|v| !v.is_finite()) {
-            return Err(LocateFailure::NoFit);
-        }
-        let t = Template::from_bins(&p.profile, bins.bin_px);
+        let t = own_template(frame, cx, cy, bins)?;
         let p = pass(frame, cx, cy, bins, Some(&t)).ok_or(LocateFailure::Outside)?;
         let step = p.step.ok_or(LocateFailure::NoFit)?;
         if !(step.dx.is_finite() && step.dy.is_finite()) {

@@ -444,19 +444,9 @@ impl ZLut {
 /// own profile (three Gauss–Newton passes from the mirror-symmetry centre).
 pub fn own_profile(frame: &Frame, x: f64, y: f64, bins: Bins) -> Option<Vec<f64>> {
     let half = (bins.r_max_px() * 0.5).max(4.0) as usize;
-    let (mut cx, mut cy) = crate::xy::symmetric_centre(frame, x, y, half).unwrap_or((x, y));
-    let mut profile = pass(frame, cx, cy, bins, None)?.profile;
-    for _ in 0..3 {
-        if profile.iter().any(|v| !v.is_finite()) {
-            return None;
-        }
-        let t = Template::from_bins(&profile, bins.bin_px);
-        let p = pass(frame, cx, cy, bins, Some(&t))?;
-        let step = p.step?;
-        cx += step.dx;
-        cy += step.dy;
-        profile = pass(frame, cx, cy, bins, None)?.profile;
-    }
+    let (cx, cy) = crate::xy::symmetric_centre(frame, x, y, half).unwrap_or((x, y));
+    let (cx, cy, _) = crate::locate::locate_xy_own(frame, cx, cy, bins, 3).ok()?;
+    let profile = pass(frame, cx, cy, bins, None)?.profile;
     profile.iter().all(|v| v.is_finite()).then_some(profile)
 }
 
