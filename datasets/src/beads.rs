@@ -306,12 +306,13 @@ impl BeadModel {
 
     /// The image fields (E₀, E₂) of one wavelength on the field grid.
     fn fields(&self, s: &Spectral, z_m: f64) -> (Vec<C>, Vec<C>) {
-        let h0: Vec<C> = (0..self.n_theta)
-            .map(|j| s.g0[j] * C::from_polar(1.0, s.k_cos1[j] * z_m))
+        let phase: Vec<C> = s
+            .k_cos1
+            .iter()
+            .map(|&k| C::from_polar(1.0, k * z_m))
             .collect();
-        let h2: Vec<C> = (0..self.n_theta)
-            .map(|j| s.g2[j] * C::from_polar(1.0, s.k_cos1[j] * z_m))
-            .collect();
+        let h0: Vec<C> = s.g0.iter().zip(&phase).map(|(g, p)| g * p).collect();
+        let h2: Vec<C> = s.g2.iter().zip(&phase).map(|(g, p)| g * p).collect();
         let mut e0 = Vec::with_capacity(self.n_field);
         let mut e2 = Vec::with_capacity(self.n_field);
         for i in 0..self.n_field {
