@@ -15,6 +15,13 @@ fn magservo(args: &[&str]) -> (bool, String, String) {
     )
 }
 
+/// Run magservo, require success, and return its standard output.
+fn magservo_ok(args: &[&str]) -> String {
+    let (ok, out, err) = magservo(args);
+    assert!(ok, "magservo {args:?} failed:\n{out}{err}");
+    out
+}
+
 fn p(path: &Path) -> &str {
     path.to_str().expect("UTF-8 temp path")
 }
@@ -49,7 +56,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
     let (z, t) = (d.path().join("z"), d.path().join("t"));
     let lut = d.path().join("bead.lut.csv");
     let pos = d.path().join("pos.csv");
-    let (ok, out, err) = magservo(&[
+    magservo_ok(&[
         "generate",
         "beads",
         "--kind",
@@ -63,8 +70,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
         "--seed",
         "3",
     ]);
-    assert!(ok, "{out}{err}");
-    let (ok, out, err) = magservo(&[
+    let out = magservo_ok(&[
         "calibrate",
         "zlut",
         p(&z.join("stack.tif")),
@@ -73,11 +79,10 @@ fn zstack_table_and_3d_track_against_the_truth() {
         "--out",
         p(&lut),
     ]);
-    assert!(ok, "{out}{err}");
     assert!(out.contains("31 entries from -7.000 to -4.000 um"), "{out}");
     assert!(out.contains("reported from -6.800 to -4.200 um"), "{out}");
     // The same table from --z-start-um/--z-step-um.
-    let (ok, out2, err) = magservo(&[
+    magservo_ok(&[
         "calibrate",
         "zlut",
         p(&z.join("stack.tif")),
@@ -88,8 +93,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
         "--out",
         p(&d.path().join("lut2.csv")),
     ]);
-    assert!(ok, "{out2}{err}");
-    let (ok, out, err) = magservo(&[
+    magservo_ok(&[
         "generate",
         "beads",
         "--kind",
@@ -103,8 +107,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
         "--seed",
         "4",
     ]);
-    assert!(ok, "{out}{err}");
-    let (ok, out, err) = magservo(&[
+    magservo_ok(&[
         "track",
         p(&t.join("stack.tif")),
         "--lut",
@@ -112,7 +115,6 @@ fn zstack_table_and_3d_track_against_the_truth() {
         "--out",
         p(&pos),
     ]);
-    assert!(ok, "{out}{err}");
     let got = rows(&pos);
     let truth = rows(&t.join("truth.csv"));
     assert_eq!(got.len(), 40);
@@ -134,8 +136,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
         assert!(num(g, "quality") > 0.99);
     }
     // Without a table: x-y only, z empty.
-    let (ok, out, err) = magservo(&["track", p(&t.join("stack.tif")), "--out", p(&pos)]);
-    assert!(ok, "{out}{err}");
+    let out = magservo_ok(&["track", p(&t.join("stack.tif")), "--out", p(&pos)]);
     assert!(out.contains("z_um is empty"), "{out}");
     for (g, w) in rows(&pos).iter().zip(&truth) {
         assert_eq!(g["z_um"], "");
@@ -182,10 +183,9 @@ fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
     ] {
         let mut a = vec!["generate", "beads", "--out", p(dir)];
         a.extend(args);
-        let (ok, out, err) = magservo(&a);
-        assert!(ok, "{out}{err}");
+        magservo_ok(&a);
     }
-    let (ok, out, err) = magservo(&[
+    magservo_ok(&[
         "calibrate",
         "zlut",
         p(&z.join("stack.tif")),
@@ -196,11 +196,10 @@ fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
         "--out",
         p(&lut),
     ]);
-    assert!(ok, "{out}{err}");
     let truth = rows(&s.join("truth.csv"));
     let (cx, rx) = (num(&truth[0], "x_px"), num(&truth[1], "x_px"));
     let roi = |x: f64| format!("{},88,80,80", x as i64 - 40);
-    let (ok, out, err) = magservo(&[
+    magservo_ok(&[
         "track",
         p(&s.join("stack.tif")),
         "--lut",
@@ -212,7 +211,6 @@ fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
         "--out",
         p(&pos),
     ]);
-    assert!(ok, "{out}{err}");
     let got = rows(&pos);
     assert_eq!(got.len(), 120);
     let control: Vec<_> = got.iter().filter(|r| r["bead"] == "0").collect();
@@ -232,7 +230,7 @@ fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
 fn unreadable_frame_is_reported_and_skipped_and_bad_input_is_named() {
     let d = tempfile::tempdir().unwrap();
     let t = d.path().join("t");
-    let (ok, out, err) = magservo(&[
+    magservo_ok(&[
         "generate",
         "beads",
         "--kind",
@@ -242,7 +240,6 @@ fn unreadable_frame_is_reported_and_skipped_and_bad_input_is_named() {
         "--frames",
         "4",
     ]);
-    assert!(ok, "{out}{err}");
     // Explode the stack into a folder of PNGs with one broken file.
     let frames = d.path().join("frames");
     std::fs::create_dir(&frames).unwrap();
