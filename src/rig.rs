@@ -885,6 +885,7 @@ impl Rig {
                     v_limit: self.actuator.hall_limit_v,
                 }),
             },
+            cell: None,
         })
     }
 

@@ -20,6 +20,7 @@
 //! assert!(f.force_m.x < 0.0); // pulls back towards the target
 //! ```
 
+pub mod indent;
 pub mod theory;
 
 use magservo_core::{ForceCommand, PositionEstimate};

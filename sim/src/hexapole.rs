@@ -23,6 +23,7 @@ use magservo_actuation::flux_control::FluxLoopDesign;
 use magservo_actuation::{CurrentForceModel, Currents, QuadraticForceModel, N_POLES};
 
 use crate::actuator::ActuatorTwinConfig;
+use crate::cell::CellSurface;
 use crate::flux_rig::FluxRig;
 use magservo_core::constants::BOLTZMANN_J_PER_K;
 use magservo_core::frames::ActuationFromMeasurement;
@@ -83,6 +84,8 @@ pub struct HexapoleTwinConfig {
     /// Drive the coils through the 100 kHz Hall-sensor flux loop (000 III) instead of setting
     /// their currents: coil commands are then desired Hall voltages v_d (V).
     pub flux_drive: Option<FluxDrive>,
+    /// A cell surface below the probe (task `indent`, 000 IV.D); None: free medium.
+    pub cell: Option<CellSurface>,
 }
 
 /// The flux-controlled actuator inside the servo tick: controller, actuator twin, and the flux
@@ -122,6 +125,22 @@ pub struct TickForce {
     /// Flux drive: mean over the tick's flux samples of 000:(5) evaluated on the *measured*
     /// Hall voltages at the probe's position (what the rig's FPGA computes), N.
     pub hall_m: Option<Vector3<f64>>,
+    /// With a cell: the surface's state over the tick.
+    pub cell: Option<CellTick>,
+}
+
+/// The cell surface over one tick (ground truth for the `indent` task).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CellTick {
+    /// Deformation at the tick's start, m.
+    pub deformation_m: f64,
+    /// Elastic force on the probe (+z) at the tick's start, N: 000:(22)'s f_E[k].
+    pub elastic_force_n: f64,
+    /// Mean over the substeps of the surface's whole force on the probe (elastic plus
+    /// damping), N: the interaction force.
+    pub interaction_force_n: f64,
+    /// The indentation gain 000:(25) at the tick's start, m/N.
+    pub indentation_gain_m_per_n: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -184,6 +203,9 @@ impl HexapoleTwin {
                     why: "must be finite and > 0",
                 });
             }
+        }
+        if let Some(c) = &cfg.cell {
+            c.validate()?;
         }
         if cfg.substeps == 0 {
             return Err(SimError::BadParameter {
@@ -338,8 +360,22 @@ impl HexapoleTwin {
     fn advance_physics(&mut self) {
         let h = self.cfg.dt_s / self.cfg.substeps as f64;
         let sigma = (2.0 * self.diffusion_m2_per_s * h).sqrt();
+        let kt = BOLTZMANN_J_PER_K * self.cfg.temperature_k;
         let per_tick = self.flux.as_ref().map_or(0, |f| f.per_tick);
         let (mut applied, mut hall, mut hall_n) = (Vector3::zeros(), Vector3::zeros(), 0usize);
+        let cell_start = self.cfg.cell.map(|c| {
+            let at = c.at(self.pos_m.z);
+            // k_mz = −∂f_mz/∂z of the present currents, by a central difference over 10 nm.
+            let dz = Vector3::new(0.0, 0.0, 5e-9);
+            let kmz = -(self.magnetic_force_m(&(self.pos_m + dz)).z
+                - self.magnetic_force_m(&(self.pos_m - dz)).z)
+                / 1e-8;
+            (
+                at,
+                c.indentation_gain_m_per_n(self.pos_m.z, self.gamma, kmz, self.cfg.dt_s),
+            )
+        });
+        let mut interaction = 0.0;
         for s in 0..self.cfg.substeps {
             // Flux samples of this substep (the tick's samples spread evenly over the substeps).
             let n = (s + 1) * per_tick / self.cfg.substeps - s * per_tick / self.cfg.substeps;
@@ -353,12 +389,32 @@ impl HexapoleTwin {
                 self.physics_rng.sample::<f64, _>(StandardNormal),
                 self.physics_rng.sample::<f64, _>(StandardNormal),
             );
-            self.pos_m += f * (h / self.gamma) + xi * sigma;
+            let step = f * (h / self.gamma) + xi * sigma;
+            match &self.cfg.cell {
+                None => self.pos_m += step,
+                Some(c) => {
+                    // z: γ_z ż = f_mz + f_E(δ) + f_T with γ_z = γ + γ_s(δ) (module `cell`).
+                    let at = c.at(self.pos_m.z);
+                    let gz = self.gamma + at.damping_n_s_per_m;
+                    let dz =
+                        (f.z + at.elastic_force_n) * h / gz + xi.z * (2.0 * kt * h / gz).sqrt();
+                    interaction += at.elastic_force_n - at.damping_n_s_per_m * dz / h;
+                    self.pos_m.x += step.x;
+                    self.pos_m.y += step.y;
+                    self.pos_m.z += dz;
+                }
+            }
         }
         self.tick_forces.push(TickForce {
             tick: self.tick,
             applied_m: applied / self.cfg.substeps as f64,
             hall_m: (hall_n > 0).then(|| self.cfg.frames.m_from_a(&(hall / hall_n as f64))),
+            cell: cell_start.map(|(at, a)| CellTick {
+                deformation_m: at.deformation_m,
+                elastic_force_n: at.elastic_force_n,
+                interaction_force_n: interaction / self.cfg.substeps as f64,
+                indentation_gain_m_per_n: a,
+            }),
         });
         self.tick += 1;
     }
@@ -603,6 +659,7 @@ mod tests {
             seed: 7,
             render_frames: true,
             flux_drive: None,
+            cell: None,
         }
     }
 

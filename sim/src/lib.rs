@@ -9,6 +9,7 @@
 //! pipeline cannot tell it from hardware.
 
 pub mod actuator;
+pub mod cell;
 pub mod flux_rig;
 pub mod hexapole;
 pub mod testing;
