@@ -98,6 +98,11 @@ pub enum Task {
     /// 001:Fig.13–15: circles of 40 µm diameter in three xy planes and of 10 µm in xz and yz
     /// planes at 5 µm/s with the PI law; tracking error mean and std per axis, both allocations.
     Circles,
+    /// 000 IV.D: interaction-force control on the twin's cell surface (`[cell]`): approach at
+    /// 0.5 pN, contact, f_Id = 0.5 + 10 (1 - cos wt) pN at 1, 10 and 100 Hz (`--seconds` of
+    /// cycles each, default 1), release; force error, indentation-gain estimate. Default
+    /// measurement: ideal.
+    Indent,
 }
 
 /// Options of `magservo servo`.

@@ -10,6 +10,7 @@
 pub mod allocate_cmd;
 pub mod cli;
 pub mod flux_cmd;
+pub mod indent_cmd;
 pub mod pipeline;
 pub mod record;
 #[cfg(feature = "rerun")]

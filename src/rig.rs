@@ -48,6 +48,34 @@ pub struct Rig {
     pub flux: Flux,
     /// The actuator twin behind the flux loop.
     pub flux_twin: FluxTwin,
+    /// The cell surface of the twin (task `indent`).
+    pub cell: Cell,
+}
+
+/// `[cell]`: the twin's cell surface under the probe for `servo --task indent` (000 IV.D);
+/// the model is `magservo_sim::cell` (Hertz elastic force, Kelvin–Voigt damping).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Cell {
+    /// Young's modulus, Pa. Default 500 (a soft adherent cell).
+    pub youngs_modulus_pa: f64,
+    /// Poisson's ratio. Default 0.5 (incompressible).
+    pub poisson_ratio: f64,
+    /// Kelvin–Voigt retardation time η_c/E, ms. Default 1.
+    pub retardation_time_ms: f64,
+    /// Gap from the probe's start position down (−z) to first contact, µm. Default 0.2.
+    pub gap_um: f64,
+}
+
+impl Default for Cell {
+    fn default() -> Self {
+        Self {
+            youngs_modulus_pa: 500.0,
+            poisson_ratio: 0.5,
+            retardation_time_ms: 1.0,
+            gap_um: 0.2,
+        }
+    }
 }
 
 /// `[allocation]`
@@ -381,6 +409,10 @@ pub struct Tracker {
     pub lut_bins: usize,
     /// Radial bin width, px. Default 0.5.
     pub lut_bin_px: f64,
+    /// The tracker's z noise per frame, nm, for estimators that weigh the measurement (task
+    /// `indent`'s Kalman filter). Default 0.5 (the twin's tracker: 0.41 nm rms against the
+    /// true z in `servo --task hold`).
+    pub z_noise_nm: f64,
 }
 impl Default for Tracker {
     fn default() -> Self {
@@ -394,6 +426,7 @@ impl Default for Tracker {
             lut_frames_per_step: 4,
             lut_bins: 121,
             lut_bin_px: 0.5,
+            z_noise_nm: 0.5,
         }
     }
 }
@@ -513,6 +546,21 @@ impl Rig {
             pos("servo.integral_time_ms", t)?;
         }
         pos("servo.integral_limit_pn", self.servo.integral_limit_pn)?;
+        pos("tracker.z_noise_nm", self.tracker.z_noise_nm)?;
+        pos("cell.youngs_modulus_pa", self.cell.youngs_modulus_pa)?;
+        check(
+            (0.0..=0.5).contains(&self.cell.poisson_ratio),
+            "cell.poisson_ratio",
+            self.cell.poisson_ratio,
+            "must be within [0, 0.5]",
+        )?;
+        check(
+            self.cell.retardation_time_ms >= 0.0 && self.cell.retardation_time_ms.is_finite(),
+            "cell.retardation_time_ms",
+            self.cell.retardation_time_ms,
+            "must be finite and >= 0",
+        )?;
+        pos("cell.gap_um", self.cell.gap_um)?;
         check(
             self.camera.width_px >= 64 && self.camera.height_px >= 64,
             "camera.width_px/height_px",
@@ -849,6 +897,17 @@ impl Rig {
         (0..n)
             .map(|i| (t.lut_z_start_um + i as f64 * t.lut_z_step_um) * 1e-6)
             .collect()
+    }
+
+    /// The twin's cell surface (first contact `cell.gap_um` below the start position).
+    pub fn cell_surface(&self) -> magservo_sim::cell::CellSurface {
+        magservo_sim::cell::CellSurface {
+            contact_z_m: (self.twin.start_um[2] - self.cell.gap_um) * 1e-6,
+            youngs_modulus_pa: self.cell.youngs_modulus_pa,
+            poisson_ratio: self.cell.poisson_ratio,
+            retardation_time_s: self.cell.retardation_time_ms * 1e-3,
+            probe_radius_m: self.probe.radius_um * 1e-6,
+        }
     }
 
     /// The twin's configuration with `seed`.

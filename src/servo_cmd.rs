@@ -141,6 +141,13 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             rig.servo.gain_pn_per_um = Some(0.1);
         }
     }
+    if args.task == crate::cli::Task::Indent {
+        if args.measurement.is_none() {
+            rig.twin.measurement = crate::rig::Measurement::Ideal;
+        }
+        rig.validate()?;
+        return crate::indent_cmd::run(args, rig);
+    }
     if matches!(
         args.task,
         crate::cli::Task::Grid | crate::cli::Task::Circles

@@ -8,31 +8,49 @@
 //!   indentation gain `a_z` of 000:(25) (`Δt/γ` in free medium, much smaller in contact);
 //! * **deformation predictor** 000:(26): `q_I[k+1] = q_I[k] + â_z[k] (f_Id[k] − f̂_E[k])`;
 //! * **motion stabiliser**: `f_d[k] = f_Id[k] + k_p δq_m[k]`, `δq_m[k] = q_I[k−2] − q_m[k]`
-//!   (the measurement `q_m[k] = q[k−2] + n[k]` is two ticks old, 001:(17));
-//! * **estimator** 000:(30)–(34): a Kalman filter of the seven states
+//!   (the measurement `q_m[k] = q[k−2] + n[k]` is two ticks old, 001:(17)); the force error
+//!   `f_d − f_Id = k_p δq_m` is what 000 Fig.12 shows;
+//! * **estimator** 000:(30)–(34): an extended Kalman filter of the seven states
 //!   `x = [δq₁, δq₂, δq₃, f_E, s, a_z, δa_z]` (`δq₁ = δq[k−2]`, `δq₂ = δq[k−1]`, `δq₃ = δq[k]`
 //!   with `δq = q_I − q`), measurements `y = [δq_m, a_z[k−2] measured]` and
-//!   `H = [e₁ᵀ; e₆ᵀ]` (000:(31)).
+//!   `H = [e₁ᵀ; e₆ᵀ]` (000:(31)); the mean follows (32), the covariance the Jacobian (34).
 //!
 //! **The sign of 000:(28).** From (26) and (27), `δq[k+1] = δq[k] − â k_p δq[k−2] − f̂_D e_a
 //! + â e_fE − a r` with `e_fE = f_E − f̂_E`: the elastic-force error enters with `+â`, not the
 //! printed `−â` (a larger true force than estimated holds the probe back, so the predicted
 //! deformation runs ahead and δq grows). Row 3 of 000:(34) is therefore
 //! `[−â k_p, 0, 1, +â, 0, −f̂_D, 0]` ([`transition_matrix`]); with the printed sign the filter
-//! diverges even without noise (test `printed_sign_of_28_diverges`).
+//! diverges even without noise (test `printed_sign_of_28_diverges_even_without_noise`).
 //!
-//! **The elastic force's process model** ([`ElasticModel`]). 000:(30) models `f_E` as a double
-//! integrator, `f_E[k+1] = f_E[k] + δf_E[k]`, `δf_E` a random walk (`s = δf_E`:
-//! [`ElasticModel::Paper`]). Its information about `f_E` is three ticks old (the delay plus one
-//! tick of motion), and a constant-rate extrapolation over three ticks of `10 (1 + cos ωt)` pN
-//! errs by `(3 ω Δt)²/2 · 10 pN`: 0.01 pN at 1 Hz, 1 pN at 10 Hz and 7 pN at 100 Hz, which is
-//! what loses the fast cycles. What the filter is not told is that the elastic force follows
-//! the *known* applied force through the sample's own mechanics: from (22)–(24),
-//! `f_E[k+1] − f_E[k] = k_s (q[k+1] − q[k]) = β (f_m[k] − f_E[k] + f_T[k])` with the relaxation
-//! fraction `β = k_s a_z = 1 − exp(−k_z Δt/γ_z)` per tick. [`ElasticModel::Relaxation`] uses
-//! this with `s = β` (a slowly varying parameter, 0 out of contact): the elastic force is then
-//! predicted from the force actually commanded, and `k̂_s = β̂/â_z` is the estimated contact
-//! stiffness. This is what makes 10 and 100 Hz work (`magservo servo --task indent`).
+//! **What makes 10 and 100 Hz work** ([`ElasticModel`]). Two things, both about what the
+//! elastic force in (26) is:
+//!
+//! 1. *Drive f_E by the known applied force.* 000:(30) models `f_E` as a double integrator,
+//!    `f_E[k+1] = f_E[k] + δf_E[k]`, `δf_E` a random walk (`s = δf_E`, [`ElasticModel::Paper`]).
+//!    Its information about `f_E` is three ticks old (the delay plus one tick of motion), and a
+//!    constant-rate extrapolation over three ticks of `10 (1 + cos ωt)` pN errs by
+//!    `(3ωΔt)²/2 · 10 pN`: 0.01 pN at 1 Hz, 1 pN at 10 Hz, 7 pN at 100 Hz; a walk loose
+//!    enough to follow 100 Hz lets the filter read the thermal force as elastic force. But
+//!    from (22)–(24) the elastic force follows the *commanded* force through the sample's own
+//!    mechanics: `f_E[k+1] − f_E[k] = k_s (q[k+1] − q[k]) = β (f_m[k] − f_E[k] + f_T[k])` with
+//!    the relaxation fraction `β = k_s a_z = 1 − exp(−k_z Δt/γ_z)` per tick.
+//!    [`ElasticModel::Relaxation`] uses this with `s = β`, a slowly varying parameter
+//!    (0.38–0.44 over 0.5–20 pN on the twin's cell, where k_s and γ_s both grow with δ).
+//! 2. *Predict with the deterministic elastic force.* f_E is the force at the probe, thermal
+//!    excursions included (k_s × 3 nm ≈ 1.4 pN at 20 pN on the twin's cell); fed to (26) it
+//!    makes the expected deformation chase the noise (0.3 pN force error even with the true
+//!    f_E). The predictor uses the force at the *expected* deformation,
+//!    `f̂_E + k̂_s δq̂₃` with `k̂_s = β̂/â_z` (the probe is δq₃ short of q_I). With the true
+//!    force–deformation curve evaluated at q_I the 1-D test plant reaches 0.09, 0.09 and 0.15 pN
+//!    at 1, 10 and 100 Hz: the floor set by k_p, the noise and the thermal force.
+//!
+//! **Free medium and contact.** Out of contact f_E = 0, β = 0 and a_z = Δt/γ are known; the
+//! filter keeps them pinned (a loose f_E model in water reads the thermal force as elastic
+//! force) and tracks only δq. Contact is detected from the motion: over the last 48 ticks the
+//! measured probe moved less than 30 % of what the commanded forces move a free probe (a false
+//! alarm needs a 3.3σ thermal excursion). At detection the expected deformation restarts at
+//! the probe, f̂_E starts at the commanded force (the surface holds the probe), and f_E, β and
+//! a_z get broad priors; the a_z samples below wait 48 ticks for the contact transient.
 //!
 //! **Measuring a_z from the random component** (000 IV.B says only that "the variance of the
 //! random component is used to calculate a_z[k−2]"). For a probe held by a spring k and a
@@ -41,13 +59,15 @@
 //! is the Einstein `2DΔt`. The first difference of the measured motion error,
 //! `d[k] = δq_m[k] − δq_m[k−1]`, is the negated increment `q[k−2] − q[k−3]` less the
 //! predictor's own (deterministic) increment, plus the differenced measurement noise of
-//! variance `2σ_n²`. Each tick therefore gives the unbiased sample
-//! `(d² − 2σ_n²)/(2 k_B T)` of `a_z[k−2]`, of variance `2 (2k_BT â + 2σ_n²)² / (2k_BT)²`
-//! (d Gaussian); the Kalman filter does the averaging, weighted by that variance, with the
-//! second-order model of a_z. A running variance over a window (the naive version) adds the
-//! window's delay and, treated as independent measurements, correlated samples: the filter
-//! becomes overconfident and unstable. Here the filter also learns a_z from the deterministic
-//! motion (the `−f̂_D` entry of (34)) whenever the net force is not small.
+//! variance `2σ_n²`. Each tick therefore gives the sample `(d² − 2σ_n²)/(2 k_B T)` of
+//! `a_z[k−2]`, of variance `2 (2k_BT â + 2σ_n²)² / (2k_BT)²` (d Gaussian); the Kalman filter
+//! does the averaging, weighted by that variance, with the second-order model of a_z.
+//! Samples beyond 4σ of *free-medium* motion are motion the model did not predict and are
+//! dropped; gating on â's own spread instead rejects the large samples of an underestimated
+//! gain and drives it to zero, and a running variance over a window (the naive version) adds
+//! the window's delay and, fed as independent measurements, correlated samples — the filter
+//! becomes overconfident and unstable. The filter also learns a_z from the deterministic motion
+//! (the `−f̂_D` entry of (34)) exactly when the net force is large, which is when â matters.
 //!
 //! **Noise covariances.** `R = diag(σ_n², var of the a_z sample)`. The process noise is the
 //! thermal force's kick on (δq₃, f_E): in the model the random motion per tick is

@@ -1,0 +1,431 @@
+//! `magservo servo --task indent`: interaction-force control of the probe on the twin's cell
+//! surface, 000 IV.D — approach at 0.5 pN, contact, `f_Id = 0.5 pN + 10 pN (1 − cos ωt)` at
+//! 1, 10 and 100 Hz (one run each), release. The controller is
+//! `magservo_servo::indent` (predictor 000:(26), motion stabiliser, Kalman estimator
+//! 000:(30)–(34)); the sample is `magservo_sim::cell` (`[cell]` of the rig).
+//!
+//! Reported per frequency over the indentation cycles: the force error `f_m − f_Id` (f_m the
+//! magnetic force the twin actually applied over the tick: the allocation's error is in it),
+//! the interaction force's error (the surface's elastic plus damping force on the probe,
+//! which also carries the thermal force and the probe's drag), the indentation-gain estimate
+//! against the twin's true 000:(25) (shallow versus deep, and its lag by cross-correlation).
+
+use std::fmt::Write as _;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use magservo_core::Frame;
+use magservo_servo::indent::{IndentConfig, IndentController};
+use magservo_sim::HexapoleTwin;
+
+use crate::cli::ServoArgs;
+use crate::pipeline::{
+    build_stages, IdealMeasurement, IndentPhase, IndentRecord, IndentSchedule, IndentStage,
+    TickRecord,
+};
+use crate::rig::{Measurement, Rig};
+use crate::runtime::{run_lockstep, Ending};
+use crate::servo_cmd::{AxisStats, ServoSummary};
+
+/// 000 IV.D: the three indentation frequencies, Hz.
+pub const INDENT_FREQUENCIES_HZ: [f64; 3] = [1.0, 10.0, 100.0];
+/// 000 IV.D: contact force, N.
+const CONTACT_FORCE_N: f64 = 0.5e-12;
+/// 000 IV.D: amplitude of `10 pN (1 + cos ωt)`, N.
+const AMPLITUDE_N: f64 = 10e-12;
+
+/// The statistics of one frequency's run, over its indentation cycles.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct IndentStats {
+    /// Indentation frequency, Hz.
+    pub freq_hz: f64,
+    /// Whole cycles run.
+    pub cycles: u64,
+    /// Ticks in the statistics.
+    pub samples: u64,
+    /// Whether the run went through its whole schedule without a fault.
+    pub completed: bool,
+    /// Mean of the magnetic force applied minus the desired force, pN.
+    pub force_error_mean_pn: f64,
+    /// Standard deviation of the same, pN.
+    pub force_error_std_pn: f64,
+    /// Mean of the surface's force on the probe minus the desired force, pN.
+    pub interaction_error_mean_pn: f64,
+    /// Standard deviation of the same, pN.
+    pub interaction_error_std_pn: f64,
+    /// Largest deformation of the cell, nm.
+    pub max_deformation_nm: f64,
+    /// Mean estimated indentation gain where the deformation is under a third of its maximum,
+    /// m/N.
+    pub gain_shallow_m_per_n: f64,
+    /// The same where it is over two thirds of its maximum, m/N.
+    pub gain_deep_m_per_n: f64,
+    /// The twin's true gain 000:(25) over the same ticks, shallow, m/N.
+    pub true_gain_shallow_m_per_n: f64,
+    /// The twin's true gain over the same ticks, deep, m/N.
+    pub true_gain_deep_m_per_n: f64,
+    /// Lag (ticks, 0–12) at which the estimated gain correlates best with the true one.
+    pub gain_lag_ticks: u64,
+    /// Ticks from the true first contact to its detection.
+    pub contact_detection_ticks: Option<u64>,
+    /// Largest |f̂_E − f_E| over the cycles, pN (f_E: the true elastic force).
+    pub max_elastic_estimate_error_pn: f64,
+}
+
+/// One tick of a run, for `--out`.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    tick: u64,
+    rec: IndentRecord,
+    /// Magnetic force along −z over the tick, N.
+    f_m_n: f64,
+    cell: Option<magservo_sim::hexapole::CellTick>,
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    (
+        m,
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt(),
+    )
+}
+
+/// The lag (ticks) in 0..=max at which `est` correlates best with `truth`.
+fn best_lag(est: &[f64], truth: &[f64], max: usize) -> u64 {
+    let corr = |l: usize| {
+        if est.len() <= l + 2 {
+            return f64::NEG_INFINITY;
+        }
+        let a = &est[l..];
+        let b = &truth[..truth.len() - l];
+        let ((ma, sa), (mb, sb)) = (mean_std(a), mean_std(b));
+        if sa == 0.0 || sb == 0.0 {
+            return f64::NEG_INFINITY;
+        }
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - ma) * (y - mb))
+            .sum::<f64>()
+            / a.len() as f64
+            / sa
+            / sb
+    };
+    (0..=max)
+        .map(|l| (l, corr(l)))
+        .fold((0, f64::NEG_INFINITY), |b, c| if c.1 > b.1 { c } else { b })
+        .0 as u64
+}
+
+fn run_once(
+    args: &ServoArgs,
+    rig: &Rig,
+    freq_hz: f64,
+    seconds: f64,
+) -> Result<(IndentStats, Vec<Row>, Ending, f64)> {
+    let dt = rig.dt_s();
+    let ticks_of = |s: f64| (s / dt).round() as u64;
+    let cycles = ((seconds * freq_hz).round() as u64).max(1);
+    let schedule = IndentSchedule {
+        contact_force_n: CONTACT_FORCE_N,
+        amplitude_n: AMPLITUDE_N,
+        freq_hz,
+        contact_ticks: ticks_of(0.3),
+        indent_ticks: ticks_of(cycles as f64 / freq_hz),
+        release_ticks: ticks_of(0.2),
+        approach_limit_ticks: ticks_of(0.25),
+        dt_s: dt,
+    };
+    let mut cfg = rig.twin_config(args.seed)?;
+    cfg.cell = Some(rig.cell_surface());
+    let start_z = cfg.start_pos_m.z;
+    let mut twin = HexapoleTwin::new(cfg)?;
+    let gamma = twin.drag_n_s_per_m();
+    let (mut track, mut control, _) = build_stages(rig, &mut twin)?;
+    let ctl_cfg = IndentConfig::new(
+        rig.gain_n_per_m(),
+        dt,
+        gamma,
+        rig.medium.temperature_k,
+        z_noise_nm(rig) * 1e-9,
+    );
+    control.indent = Some(IndentStage::new(
+        IndentController::new(ctl_cfg, -start_z).context("indentation controller")?,
+        schedule,
+    ));
+    let (camera, coils, handle) = twin.into_handles();
+    if rig.twin.measurement == Measurement::Ideal {
+        track.ideal = Some(IdealMeasurement::for_rig(rig, &handle, args.seed));
+    }
+    // The approach over the default 0.2 µm gap at 0.5 pN takes ~30 ticks; the runtime runs
+    // the longest schedule and the ticks after `Done` are left out.
+    let total = schedule.approach_limit_ticks
+        + schedule.contact_ticks
+        + schedule.indent_ticks
+        + schedule.release_ticks;
+    let mut records: Vec<(u64, IndentRecord)> = Vec::new();
+    let mut done_at = None;
+    let mut sink = |_frame: &Frame, rec: &TickRecord| -> Result<()> {
+        if let Some(r) = rec.control.indent {
+            if r.phase == IndentPhase::Done && done_at.is_none() {
+                done_at = Some(rec.tick);
+            }
+            records.push((rec.tick, r));
+        }
+        Ok(())
+    };
+    let (mut source, mut coils) = (camera, coils);
+    let started = Instant::now();
+    let ending = run_lockstep(
+        &mut source,
+        &mut coils,
+        &mut track,
+        &mut control,
+        total,
+        &mut sink,
+    )?;
+    let wall = started.elapsed().as_secs_f64();
+    let twin = handle.lock();
+    let forces = twin.tick_forces();
+    let rows: Vec<Row> = records
+        .iter()
+        .filter(|(t, _)| done_at.is_none_or(|d| *t <= d))
+        .filter_map(|&(tick, rec)| {
+            forces.get(tick as usize).map(|f| Row {
+                tick,
+                rec,
+                f_m_n: -f.applied_m.z,
+                cell: f.cell,
+            })
+        })
+        .collect();
+    let first_contact = forces
+        .iter()
+        .position(|f| f.cell.is_some_and(|c| c.deformation_m > 0.0))
+        .map(|i| i as u64);
+    let detected = control
+        .indent
+        .as_ref()
+        .and_then(|i| i.controller.contact_tick());
+    drop(twin);
+
+    let cyc: Vec<&Row> = rows
+        .iter()
+        .filter(|r| r.rec.phase == IndentPhase::Indent)
+        .collect();
+    let err: Vec<f64> = cyc.iter().map(|r| r.f_m_n - r.rec.step.f_id_n).collect();
+    let inter: Vec<f64> = cyc
+        .iter()
+        .filter_map(|r| r.cell.map(|c| c.interaction_force_n - r.rec.step.f_id_n))
+        .collect();
+    let (em, es) = mean_std(&err);
+    let (im, is) = mean_std(&inter);
+    let deform: Vec<f64> = cyc
+        .iter()
+        .map(|r| r.cell.map_or(0.0, |c| c.deformation_m))
+        .collect();
+    let max_d = deform.iter().cloned().fold(0.0, f64::max);
+    let a_hat: Vec<f64> = cyc.iter().map(|r| r.rec.step.a_hat_m_per_n).collect();
+    let a_true: Vec<f64> = cyc
+        .iter()
+        .map(|r| r.cell.map_or(f64::NAN, |c| c.indentation_gain_m_per_n))
+        .collect();
+    let band = |v: &[f64], lo: f64, hi: f64| {
+        let x: Vec<f64> = v
+            .iter()
+            .zip(&deform)
+            .filter(|(_, d)| (lo..hi).contains(*d))
+            .map(|(a, _)| *a)
+            .collect();
+        mean_std(&x).0
+    };
+    let max_fe = cyc
+        .iter()
+        .filter_map(|r| {
+            r.cell
+                .map(|c| (r.rec.step.f_e_hat_n - c.elastic_force_n).abs())
+        })
+        .fold(0.0, f64::max);
+    let stats = IndentStats {
+        freq_hz,
+        cycles,
+        samples: err.len() as u64,
+        completed: matches!(ending, Ending::Completed)
+            && rows.iter().any(|r| r.rec.phase == IndentPhase::Release),
+        force_error_mean_pn: em * 1e12,
+        force_error_std_pn: es * 1e12,
+        interaction_error_mean_pn: im * 1e12,
+        interaction_error_std_pn: is * 1e12,
+        max_deformation_nm: max_d * 1e9,
+        gain_shallow_m_per_n: band(&a_hat, 0.0, max_d / 3.0),
+        gain_deep_m_per_n: band(&a_hat, 2.0 * max_d / 3.0, f64::INFINITY),
+        true_gain_shallow_m_per_n: band(&a_true, 0.0, max_d / 3.0),
+        true_gain_deep_m_per_n: band(&a_true, 2.0 * max_d / 3.0, f64::INFINITY),
+        gain_lag_ticks: best_lag(&a_hat, &a_true, 12),
+        contact_detection_ticks: match (first_contact, detected) {
+            (Some(c), Some(d)) => Some(d.saturating_sub(c)),
+            _ => None,
+        },
+        max_elastic_estimate_error_pn: max_fe * 1e12,
+    };
+    Ok((stats, rows, ending, wall))
+}
+
+/// The z measurement noise the estimator assumes: the ideal measurement's, or the tracker's.
+fn z_noise_nm(rig: &Rig) -> f64 {
+    match rig.twin.measurement {
+        Measurement::Ideal => rig.twin.ideal_noise_nm[2],
+        Measurement::Image => rig.tracker.z_noise_nm,
+    }
+}
+
+/// Run the three indentation experiments.
+pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
+    let seconds = args.seconds.unwrap_or(1.0);
+    anyhow::ensure!(
+        seconds > 0.0 && seconds.is_finite(),
+        "--seconds {seconds} must be > 0"
+    );
+    let mut s = String::new();
+    let cell = rig.cell_surface();
+    writeln!(
+        s,
+        "magservo servo --task indent (000 IV.D): hexapole twin, seed {}, {} measurement (z noise {} nm), K_p = {:.3} pN/um",
+        args.seed,
+        if rig.twin.measurement == Measurement::Ideal { "ideal" } else { "image" },
+        z_noise_nm(&rig),
+        rig.gain_n_per_m() * 1e6,
+    )?;
+    writeln!(
+        s,
+        "cell: Hertz + Kelvin-Voigt, E = {} Pa, nu = {}, tau = {} ms (k_H = {:.3} N/m^1.5), first contact {} um below the start",
+        rig.cell.youngs_modulus_pa,
+        rig.cell.poisson_ratio,
+        rig.cell.retardation_time_ms,
+        cell.hertz_coefficient(),
+        rig.cell.gap_um
+    )?;
+    writeln!(
+        s,
+        "sequence: approach at 0.5 pN, contact detected, 0.3 s at 0.5 pN, f_Id = 0.5 + 10 (1 - cos wt) pN for {seconds} s, release 0.2 s"
+    )?;
+    let mut all = Vec::new();
+    let mut csv = String::from("freq_hz,tick,phase,theta_rad,f_id_pn,f_m_pn,f_d_pn,f_e_hat_pn,f_e_true_pn,interaction_pn,a_hat_m_per_n,a_true_m_per_n,deformation_nm,q_i_nm,dq_m_nm\n");
+    let mut ok = true;
+    for f in INDENT_FREQUENCIES_HZ {
+        let (st, rows, ending, wall) =
+            run_once(args, &rig, f, seconds).with_context(|| format!("indentation at {f} Hz"))?;
+        writeln!(
+            s,
+            "{f} Hz: {} ticks in {wall:.1} s wall, {ending:?}",
+            rows.len()
+        )?;
+        ok &= st.completed;
+        if args.out.is_some() {
+            for r in &rows {
+                let c = r.cell;
+                writeln!(
+                    csv,
+                    "{f},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.2},{},{},{:.4},{:.4}",
+                    r.tick,
+                    serde_json::to_value(r.rec.phase)?.as_str().unwrap_or(""),
+                    r.rec.theta_rad,
+                    r.rec.step.f_id_n * 1e12,
+                    r.f_m_n * 1e12,
+                    r.rec.step.f_d_n * 1e12,
+                    r.rec.step.f_e_hat_n * 1e12,
+                    c.map_or(String::new(), |c| format!(
+                        "{:.5}",
+                        c.elastic_force_n * 1e12
+                    )),
+                    c.map_or(String::new(), |c| format!(
+                        "{:.5}",
+                        c.interaction_force_n * 1e12
+                    )),
+                    r.rec.step.a_hat_m_per_n,
+                    c.map_or(String::new(), |c| format!(
+                        "{:.2}",
+                        c.indentation_gain_m_per_n
+                    )),
+                    c.map_or(String::new(), |c| format!("{:.4}", c.deformation_m * 1e9)),
+                    r.rec.step.q_i_m * 1e9,
+                    r.rec.step.dq_m * 1e9,
+                )?;
+            }
+        }
+        all.push(st);
+    }
+    writeln!(s, "\nforce error f_m - f_Id over the cycles (000 Fig.12; paper: std about 0.1 pN at all three)")?;
+    writeln!(
+        s,
+        "{:>7} {:>6} {:>8} {:>9} {:>9} | {:>10} {:>9} | {:>7} | {:>17} {:>17} {:>4} | {:>8}",
+        "freq",
+        "cycles",
+        "samples",
+        "mean pN",
+        "std pN",
+        "inter mean",
+        "inter std",
+        "max nm",
+        "a_hat shal/deep",
+        "true shal/deep",
+        "lag",
+        "contact"
+    )?;
+    for st in &all {
+        writeln!(
+            s,
+            "{:>5} Hz {:>6} {:>8} {:>9.4} {:>9.4} | {:>10.4} {:>9.4} | {:>7.1} | {:>8.0}/{:>8.0} {:>8.0}/{:>8.0} {:>4} | {:>8}",
+            st.freq_hz,
+            st.cycles,
+            st.samples,
+            st.force_error_mean_pn,
+            st.force_error_std_pn,
+            st.interaction_error_mean_pn,
+            st.interaction_error_std_pn,
+            st.max_deformation_nm,
+            st.gain_shallow_m_per_n,
+            st.gain_deep_m_per_n,
+            st.true_gain_shallow_m_per_n,
+            st.true_gain_deep_m_per_n,
+            st.gain_lag_ticks,
+            st.contact_detection_ticks.map_or("-".into(), |t| format!("{t} tk")),
+        )?;
+    }
+    writeln!(
+        s,
+        "(inter: the surface's force on the probe minus f_Id; it carries the thermal force and the drag. a_hat in m/N; free medium {:.0} m/N; lag: ticks of best correlation with the true gain)",
+        rig.dt_s() / magservo_servo::theory::stokes_drag_n_s_per_m(rig.probe.radius_um * 1e-6, rig.medium.viscosity_pa_s)
+    )?;
+    if let Some(p) = &args.out {
+        std::fs::write(p, &csv).with_context(|| format!("writing {}", p.display()))?;
+        writeln!(s, "wrote {}", p.display())?;
+    }
+    let json = serde_json::json!({
+        "task": args.task,
+        "seed": args.seed,
+        "measurement": rig.twin.measurement,
+        "gain_pn_per_um": rig.gain_n_per_m() * 1e6,
+        "completed": ok,
+        "runs": all,
+    });
+    Ok(ServoSummary {
+        report: s,
+        exit_ok: ok,
+        ending: if ok {
+            Ending::Completed
+        } else {
+            Ending::Fault("an indentation run stopped early".into())
+        },
+        error: AxisStats::default(),
+        truth: AxisStats::default(),
+        tracker_error: AxisStats::default(),
+        theory_std_m: f64::NAN,
+        ticks: 0,
+        final_currents_a: [0.0; 6],
+        stopped_at_tick: None,
+        last_frame_tick: None,
+        force_verify: Vec::new(),
+        json,
+    })
+}
