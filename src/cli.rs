@@ -78,6 +78,16 @@ enum Command {
     ///
     /// Example: magservo track beads/stack.tif --lut bead.lut.csv --out positions.csv
     Track(crate::vision_cmd::TrackArgs),
+    /// Draw a run's CSV as the papers' figures (PNG).
+    ///
+    /// Reads `servo --task indent --out` (000 Fig.12: magnetic against desired force over the
+    /// cycle phase with the error; Fig.13: the indentation-gain estimate), a recording's
+    /// `ticks.csv` (`servo --record`: position error per axis and the coil currents over time)
+    /// or `servo --task grid|circles --out` (Brownian std and current norm per window for both
+    /// allocations).
+    ///
+    /// Example: magservo servo --task indent --out indent.csv && magservo report indent.csv
+    Report(crate::report_cmd::ReportArgs),
 }
 
 /// What `magservo servo` does.
@@ -216,6 +226,10 @@ pub fn main() -> ExitCode {
             true
         }),
         Command::Track(args) => crate::vision_cmd::run_track(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::Report(args) => crate::report_cmd::run(&args).map(|s| {
             print!("{s}");
             true
         }),

@@ -13,6 +13,7 @@ pub mod flux_cmd;
 pub mod indent_cmd;
 pub mod pipeline;
 pub mod record;
+pub mod report_cmd;
 #[cfg(feature = "rerun")]
 pub mod rerun_log;
 pub mod rig;

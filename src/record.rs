@@ -60,7 +60,8 @@ impl Recorder {
         rec: &TickRecord,
         truth: Option<&TwinTruth>,
     ) -> Result<()> {
-        if frame.index.is_multiple_of(self.frame_every) {
+        // Ideal-measurement frames carry no pixels: nothing to store.
+        if frame.index.is_multiple_of(self.frame_every) && !frame.pixels.is_empty() {
             self.frames.push(frame)?;
         }
         let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
