@@ -124,7 +124,8 @@ pub struct ServoArgs {
     /// Print the summary as one JSON object (field names carry their units).
     #[arg(long)]
     pub json: bool,
-    /// grid/circles: write the per-position (per-circle) table as CSV.
+    /// Write a CSV: hold and force-verify, every tick (the columns of a recording's ticks.csv);
+    /// indent, every tick of the three runs; grid/circles, the per-position (per-circle) table.
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
     /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.

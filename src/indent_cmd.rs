@@ -165,7 +165,25 @@ fn run_once(
         + schedule.release_ticks;
     let mut records: Vec<(u64, IndentRecord)> = Vec::new();
     let mut done_at = None;
-    let mut sink = |_frame: &Frame, rec: &TickRecord| -> Result<()> {
+    #[cfg(feature = "rerun")]
+    let mut rr = match &args.rerun {
+        Some(p) => Some(crate::rerun_log::RerunLogger::create(
+            &crate::rerun_log::RerunLogger::path_for(p, &format!("{freq_hz}hz")),
+            args.record_frame_every,
+        )?),
+        None => None,
+    };
+    #[cfg(feature = "rerun")]
+    let rr_handle = handle.clone();
+    let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
+        #[cfg(not(feature = "rerun"))]
+        let _ = frame;
+        #[cfg(feature = "rerun")]
+        if let Some(r) = rr.as_mut() {
+            let capture = (frame.timestamp_s / dt).round() as usize;
+            let truth = rr_handle.lock().truth().get(capture).copied();
+            r.log(frame, rec, truth.as_ref())?;
+        }
         if let Some(r) = rec.control.indent {
             if r.phase == IndentPhase::Done && done_at.is_none() {
                 done_at = Some(rec.tick);
@@ -185,6 +203,10 @@ fn run_once(
         &mut sink,
     )?;
     let wall = started.elapsed().as_secs_f64();
+    #[cfg(feature = "rerun")]
+    if let Some(r) = rr.take() {
+        r.finish()?;
+    }
     let twin = handle.lock();
     let forces = twin.tick_forces();
     let rows: Vec<Row> = records

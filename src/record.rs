@@ -23,9 +23,11 @@ true_x_um,true_y_um,true_z_um,drift_x_um,drift_y_um,drift_z_um,fault";
 /// Writes a recording directory.
 #[derive(Debug)]
 pub struct Recorder {
-    dir: PathBuf,
+    /// Where ticks.csv goes (for error messages).
+    csv_path: PathBuf,
     csv: BufWriter<File>,
-    frames: TiffStackWriter,
+    /// None: the per-tick CSV alone (`servo --out`).
+    frames: Option<TiffStackWriter>,
     frame_every: u64,
 }
 
@@ -46,10 +48,25 @@ impl Recorder {
         writeln!(csv, "{CSV_HEADER}")?;
         let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
         Ok(Self {
-            dir: dir.to_path_buf(),
+            csv_path,
             csv,
-            frames,
+            frames: Some(frames),
             frame_every: frame_every.max(1),
+        })
+    }
+
+    /// The per-tick CSV alone, at `path` (`servo --out` for hold and force-verify); the same
+    /// columns as a recording's ticks.csv.
+    pub fn csv_only(path: &Path) -> Result<Self> {
+        let mut csv = BufWriter::new(
+            File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        );
+        writeln!(csv, "{CSV_HEADER}")?;
+        Ok(Self {
+            csv_path: path.to_path_buf(),
+            csv,
+            frames: None,
+            frame_every: 1,
         })
     }
 
@@ -61,8 +78,10 @@ impl Recorder {
         truth: Option<&TwinTruth>,
     ) -> Result<()> {
         // Ideal-measurement frames carry no pixels: nothing to store.
-        if frame.index.is_multiple_of(self.frame_every) && !frame.pixels.is_empty() {
-            self.frames.push(frame)?;
+        if let Some(frames) = &mut self.frames {
+            if frame.index.is_multiple_of(self.frame_every) && !frame.pixels.is_empty() {
+                frames.push(frame)?;
+            }
         }
         let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
         match &rec.track {
@@ -99,13 +118,13 @@ impl Recorder {
             .replace([',', '"', '\n'], ";");
         row += &format!(",{fault}");
         writeln!(self.csv, "{row}")
-            .with_context(|| format!("writing {}/ticks.csv", self.dir.display()))?;
+            .with_context(|| format!("writing {}", self.csv_path.display()))?;
         self.csv.flush()?;
         Ok(())
     }
 
     /// Frames written to the TIFF stack.
     pub fn frames_written(&self) -> usize {
-        self.frames.pages()
+        self.frames.as_ref().map_or(0, |f| f.pages())
     }
 }

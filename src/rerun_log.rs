@@ -75,7 +75,20 @@ impl RerunLogger {
         for (i, c) in rec.command().currents_a.iter().enumerate() {
             r.log(format!("currents_a/I{}", i + 1), &rerun::Scalars::new([*c]))?;
         }
-        if frame.index.is_multiple_of(self.frame_every) {
+        if let Some(ind) = &rec.control.indent {
+            let st = &ind.step;
+            for (name, v) in [
+                ("indent/f_id_pn", st.f_id_n * 1e12),
+                ("indent/f_d_pn", st.f_d_n * 1e12),
+                ("indent/f_e_hat_pn", st.f_e_hat_n * 1e12),
+                ("indent/a_hat_m_per_n", st.a_hat_m_per_n),
+                ("indent/dq_m_nm", st.dq_m * 1e9),
+            ] {
+                r.log(name, &rerun::Scalars::new([v]))?;
+            }
+        }
+        // Ideal-measurement frames carry no pixels.
+        if frame.index.is_multiple_of(self.frame_every) && !frame.pixels.is_empty() {
             r.log(
                 "camera/frame",
                 &rerun::Image::from_elements(
@@ -86,6 +99,15 @@ impl RerunLogger {
             )?;
         }
         Ok(())
+    }
+
+    /// The recording of one run of a multi-run task: `run.rrd` + `1hz` → `run-1hz.rrd`.
+    pub fn path_for(base: &Path, label: &str) -> std::path::PathBuf {
+        let stem = base
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
+        base.with_file_name(format!("{stem}-{label}.rrd"))
     }
 
     /// Flush everything to the file.

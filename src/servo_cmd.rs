@@ -132,6 +132,12 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let Some(m) = args.measurement {
         rig.twin.measurement = m;
     }
+    #[cfg(not(feature = "rerun"))]
+    if args.rerun.is_some() {
+        bail!(
+            "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
+        );
+    }
     let force_verify = args.task == crate::cli::Task::ForceVerify;
     if force_verify {
         // 000 IV.C: flux control (the magnetic force is computed from the Hall sensors) and a
@@ -162,12 +168,6 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let seconds = args.seconds.unwrap_or(3.0);
     if !(seconds.is_finite() && seconds > 0.0) {
         bail!("--seconds {seconds} must be > 0");
-    }
-    #[cfg(not(feature = "rerun"))]
-    if args.rerun.is_some() {
-        bail!(
-            "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
-        );
     }
 
     let dt = rig.dt_s();
@@ -274,6 +274,11 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         )?),
         None => None,
     };
+    // hold / force-verify: `--out` is the per-tick CSV (a recording's ticks.csv columns).
+    let mut out_csv = match &args.out {
+        Some(p) => Some(Recorder::csv_only(p)?),
+        None => None,
+    };
     #[cfg(feature = "rerun")]
     let mut rr = match &args.rerun {
         Some(p) => Some(crate::rerun_log::RerunLogger::create(
@@ -319,6 +324,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             }
         }
         if let Some(r) = recorder.as_mut() {
+            r.push(frame, rec, truth.as_ref())?;
+        }
+        if let Some(r) = out_csv.as_mut() {
             r.push(frame, rec, truth.as_ref())?;
         }
         #[cfg(feature = "rerun")]

@@ -112,3 +112,22 @@ fn unknown_csv_is_an_error_naming_file_and_header() {
     .to_string();
     assert!(e.contains("ragged.csv line 2"), "{e}");
 }
+
+#[test]
+fn hold_out_is_the_per_tick_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("hold.csv");
+    let mut a = args(Task::Hold, 0.05);
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
+    a.out = Some(csv.clone());
+    let s = servo(&a).unwrap();
+    assert!(s.exit_ok, "{}", s.report);
+    let body = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = body.lines();
+    assert_eq!(lines.next().unwrap(), magservo::record::CSV_HEADER);
+    // 0.05 s at 1606 Hz: 80 ticks (the first has no frame yet only in live mode).
+    let rows = lines.count();
+    assert!((79..=81).contains(&rows), "{rows} rows");
+    report(&ReportArgs { csv, out_dir: None }).unwrap();
+    assert_eq!(png_size(&dir.path().join("positions.png")), (1200, 1000));
+}
