@@ -108,6 +108,10 @@ pub struct PhaseStats {
 const FORCE_VERIFY_PHASES: [(&str, f64, f64); 2] =
     [("0.5 pN at 1 Hz", 0.5, 1.0), ("5 pN at 10 Hz", 5.0, 10.0)];
 
+/// 000 IV.C's third experiment: the probe stabilised at (30, 30, 15) µm, 5 pN at 1 Hz.
+const FORCE_VERIFY_FAR_UM: [f64; 3] = [30.0, 30.0, 15.0];
+const FORCE_VERIFY_FAR_PHASE: [(&str, f64, f64); 1] = [("5 pN at 1 Hz at (30,30,15) um", 5.0, 1.0)];
+
 /// Run `magservo servo`.
 pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let mut rig = match &args.rig {
@@ -165,6 +169,45 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         return crate::tasks::run(args, rig);
     }
     rig.validate()?;
+    if !force_verify {
+        return run_rig(args, &rig, &[]);
+    }
+    // 000 IV.C's first two experiments at the rig's target, then the third at (30, 30, 15) µm.
+    let mut s = run_rig(args, &rig, &FORCE_VERIFY_PHASES)?;
+    let mut far = rig.clone();
+    far.twin.start_um = FORCE_VERIFY_FAR_UM;
+    far.servo.target_um = FORCE_VERIFY_FAR_UM;
+    // The 5 pN, 1 Hz force swings the weakly trapped probe ±21 µm per axis: out to 51 µm, past
+    // the camera's 68 µm field (−43..+26 µm in x about the origin pixel) and the z table, and
+    // past the ±45 µm cube of the allocation's least-squares fit.
+    far.twin.measurement = crate::rig::Measurement::Ideal;
+    far.allocation.ls_half_range_um = far.allocation.ls_half_range_um.max(60.0);
+    far.validate()?;
+    let mut far_args = args.clone();
+    (far_args.record, far_args.rerun, far_args.out) = (None, None, None);
+    let s3 = run_rig(&far_args, &far, &FORCE_VERIFY_FAR_PHASE)?;
+    s.force_verify.extend(s3.force_verify);
+    s.exit_ok &= s3.exit_ok;
+    s.json["force_verify"] = serde_json::to_value(&s.force_verify)?;
+    s.json["completed"] = serde_json::Value::Bool(s.exit_ok);
+    let dt = rig.dt_s();
+    s.report += &force_verify_table(&s.force_verify, dt, rig.gain_n_per_m())?;
+    s.report += &format!(
+        "phase 3 ran in a second twin started at (30, 30, 15) um with the ideal measurement \
+         ({} ticks; the probe swings to 51 um, out of the camera field and the z table) and the \
+         allocation's LS fit over +-{} um\n",
+        s3.ticks, far.allocation.ls_half_range_um
+    );
+    if !s3.exit_ok {
+        s.report += &format!("phase 3 did not complete:\n{}", s3.report);
+    }
+    Ok(s)
+}
+
+/// One servo run of `rig`; `phases` non-empty: force-verify's feed-forward phases.
+fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Result<ServoSummary> {
+    let rig = rig.clone();
+    let force_verify = !phases_of.is_empty();
     let seconds = args.seconds.unwrap_or(3.0);
     if !(seconds.is_finite() && seconds > 0.0) {
         bail!("--seconds {seconds} must be > 0");
@@ -173,14 +216,14 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let dt = rig.dt_s();
     let phase_ticks = (seconds / dt).round() as u64;
     let ticks = if force_verify {
-        phase_ticks * FORCE_VERIFY_PHASES.len() as u64
+        phase_ticks * phases_of.len() as u64
     } else {
         phase_ticks
     };
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
     let (track, mut control, lut) = build_stages(&rig, &mut twin)?;
     if force_verify {
-        control.feedforward = FORCE_VERIFY_PHASES
+        control.feedforward = phases_of
             .iter()
             .enumerate()
             .map(|(i, &(_, amp_pn, f_hz))| FeedForward {
@@ -386,7 +429,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let ran = twin.tick() + 1;
     let phases = if force_verify {
         let true_pos: Vec<Vector3<f64>> = twin.truth().iter().map(|t| t.pos_m).collect();
-        FORCE_VERIFY_PHASES
+        phases_of
             .iter()
             .enumerate()
             .map(|(i, &(name, _, _))| {
@@ -412,32 +455,6 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
 
     let mut out = head;
     let theory_std = theory_var.map(f64::sqrt).unwrap_or(f64::INFINITY);
-    if force_verify {
-        writeln!(out, "\nforce-verify (000 IV.C): drag from the measured velocity minus the magnetic force from the Hall sensors")?;
-        writeln!(
-            out,
-            "{:<16} {:<4} {:>9} {:>9} {:>10} {:>12} {:>7} {:>10} {:>10} {:>11}",
-            "phase",
-            "axis",
-            "mean pN",
-            "std pN",
-            "thermal",
-            "thermal+meas",
-            "ratio",
-            "trk nm",
-            "true std",
-            "follow rms"
-        )?;
-        for p in &phases {
-            for (k, name) in ["x", "y", "z"].iter().enumerate() {
-                writeln!(out, "{:<16} {:<4} {:>9.4} {:>9.4} {:>10.4} {:>12.4} {:>7.3} {:>10.2} {:>10.4} {:>11.4}",
-                    p.phase, name, p.mean_pn[k], p.std_pn[k], p.thermal_pn, p.thermal_with_noise_pn[k],
-                    p.std_pn[k] / p.thermal_with_noise_pn[k], p.tracker_noise_nm[k], p.true_std_pn[k], p.force_following_rms_pn[k])?;
-            }
-        }
-        writeln!(out, "thermal = sqrt(2 k_B T gamma / dt) for the {:.0} Hz tick; thermal+meas adds the velocity noise of the tracker, sqrt(2) gamma sigma_m / dt; \"true std\" uses the twin's true velocity and applied force (= thermal up to sampling); k_p = {:.3} pN/um", 1.0 / dt, kp * 1e6)?;
-        writeln!(out, "left: 000 IV.C's third phase (5 pN at 1 Hz at (30, 30, 15) um) moves the probe about 20 um per axis, beyond this camera's field and z look-up table")?;
-    }
     let hold_rows = if force_verify { 0 } else { 3 };
     if !force_verify {
         writeln!(
@@ -547,6 +564,46 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         force_verify: phases,
         json,
     })
+}
+
+/// The force-verify table of `phases`.
+fn force_verify_table(phases: &[PhaseStats], dt: f64, kp: f64) -> Result<String> {
+    let mut out = String::new();
+    writeln!(out, "\nforce-verify (000 IV.C): drag from the measured velocity minus the magnetic force from the Hall sensors")?;
+    writeln!(
+        out,
+        "{:<30} {:<4} {:>9} {:>9} {:>10} {:>12} {:>7} {:>10} {:>10} {:>11}",
+        "phase",
+        "axis",
+        "mean pN",
+        "std pN",
+        "thermal",
+        "thermal+meas",
+        "ratio",
+        "trk nm",
+        "true std",
+        "follow rms"
+    )?;
+    for p in phases {
+        for (k, name) in ["x", "y", "z"].iter().enumerate() {
+            writeln!(
+                out,
+                "{:<30} {:<4} {:>9.4} {:>9.4} {:>10.4} {:>12.4} {:>7.3} {:>10.2} {:>10.4} {:>11.4}",
+                p.phase,
+                name,
+                p.mean_pn[k],
+                p.std_pn[k],
+                p.thermal_pn,
+                p.thermal_with_noise_pn[k],
+                p.std_pn[k] / p.thermal_with_noise_pn[k],
+                p.tracker_noise_nm[k],
+                p.true_std_pn[k],
+                p.force_following_rms_pn[k]
+            )?;
+        }
+    }
+    writeln!(out, "thermal = sqrt(2 k_B T gamma / dt) for the {:.0} Hz tick; thermal+meas adds the velocity noise of the tracker, sqrt(2) gamma sigma_m / dt; \"true std\" uses the twin's true velocity and applied force (= thermal up to sampling); k_p = {:.3} pN/um", 1.0 / dt, kp * 1e6)?;
+    Ok(out)
 }
 
 /// 000 IV.C's statistics over capture ticks `range`: drag `γ (p[j+1] − p[j])/Δt` from the

@@ -119,7 +119,9 @@ fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
     a.task = magservo::cli::Task::ForceVerify;
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
-    assert_eq!(s.force_verify.len(), 2);
+    // Phases 1-2 at the centre through the image path, phase 3 at (30, 30, 15) µm (ideal
+    // measurement: the probe swings out of the camera field there).
+    assert_eq!(s.force_verify.len(), 3, "{}", s.report);
     for p in &s.force_verify {
         assert!(p.samples > 1000, "{p:?}");
         for k in 0..3 {
@@ -137,7 +139,7 @@ fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
             assert!(p.force_following_rms_pn[k] < 0.05, "{p:?}");
         }
     }
-    assert_eq!(s.json["force_verify"].as_array().map(Vec::len), Some(2));
+    assert_eq!(s.json["force_verify"].as_array().map(Vec::len), Some(3));
 }
 
 #[test]
