@@ -142,6 +142,17 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
         );
     }
+    if args.live
+        && matches!(
+            args.task,
+            crate::cli::Task::Grid | crate::cli::Task::Circles | crate::cli::Task::Indent
+        )
+    {
+        bail!(
+            "--live runs the hold and force-verify tasks; {:?} runs lock-step",
+            args.task
+        );
+    }
     let force_verify = args.task == crate::cli::Task::ForceVerify;
     if force_verify {
         // 000 IV.C: flux control (the magnetic force is computed from the Hall sensors) and a
