@@ -25,7 +25,7 @@ use crate::pipeline::{
 };
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
-use crate::servo_cmd::{AxisStats, ServoSummary};
+use crate::servo_cmd::ServoSummary;
 
 /// 000 IV.D: the three indentation frequencies, Hz.
 pub const INDENT_FREQUENCIES_HZ: [f64; 3] = [1.0, 10.0, 100.0];
@@ -431,23 +431,10 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         "completed": ok,
         "runs": all,
     });
-    Ok(ServoSummary {
-        report: s,
-        exit_ok: ok,
-        ending: if ok {
-            Ending::Completed
-        } else {
-            Ending::Fault("an indentation run stopped early".into())
-        },
-        error: AxisStats::default(),
-        truth: AxisStats::default(),
-        tracker_error: AxisStats::default(),
-        theory_std_m: f64::NAN,
-        ticks: 0,
-        final_currents_a: [0.0; 6],
-        stopped_at_tick: None,
-        last_frame_tick: None,
-        force_verify: Vec::new(),
+    Ok(ServoSummary::of_task(
+        s,
+        ok,
+        "an indentation run stopped early",
         json,
-    })
+    ))
 }

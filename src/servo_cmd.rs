@@ -81,6 +81,32 @@ pub struct ServoSummary {
     pub json: serde_json::Value,
 }
 
+impl ServoSummary {
+    /// The summary of a multi-run task (grid, circles, indent): its report and JSON, the hold
+    /// statistics empty; `failed` names what stopped early when not `ok`.
+    pub fn of_task(report: String, ok: bool, failed: &str, json: serde_json::Value) -> Self {
+        Self {
+            report,
+            exit_ok: ok,
+            ending: if ok {
+                Ending::Completed
+            } else {
+                Ending::Fault(failed.into())
+            },
+            error: AxisStats::default(),
+            truth: AxisStats::default(),
+            tracker_error: AxisStats::default(),
+            theory_std_m: f64::NAN,
+            ticks: 0,
+            final_currents_a: [0.0; 6],
+            stopped_at_tick: None,
+            last_frame_tick: None,
+            force_verify: Vec::new(),
+            json,
+        }
+    }
+}
+
 /// `force-verify` statistics of one phase (000 IV.C), per axis x, y, z (frame M).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PhaseStats {

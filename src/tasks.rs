@@ -419,23 +419,10 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
         "optimal_smaller_currents": smaller_i,
         "optimal_smaller_std": smaller_std,
     });
-    Ok(ServoSummary {
-        report: s,
-        exit_ok: all_completed,
-        ending: if all_completed {
-            Ending::Completed
-        } else {
-            Ending::Fault("a task run stopped early".into())
-        },
-        error: AxisStats::default(),
-        truth: AxisStats::default(),
-        tracker_error: AxisStats::default(),
-        theory_std_m: f64::NAN,
-        ticks: 0,
-        final_currents_a: [0.0; 6],
-        stopped_at_tick: None,
-        last_frame_tick: None,
-        force_verify: Vec::new(),
+    Ok(ServoSummary::of_task(
+        s,
+        all_completed,
+        "a task run stopped early",
         json,
-    })
+    ))
 }

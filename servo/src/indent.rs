@@ -760,30 +760,19 @@ mod tests {
     #[test]
     fn gain_estimate_falls_as_the_cell_stiffens() {
         let r = run(cfg(ElasticModel::Relaxation), 1.0, 1, 2, true).unwrap();
-        let pick = |lo: f64, hi: f64| {
-            let v: Vec<f64> = r
+        // Mean of `v` over the ticks whose deformation is within [lo, hi).
+        let band = |v: &[f64], lo: f64, hi: f64| {
+            let x: Vec<f64> = r
                 .deformation
                 .iter()
-                .zip(&r.a_hat)
+                .zip(v)
                 .filter(|(d, _)| (lo..hi).contains(*d))
                 .map(|(_, a)| *a)
                 .collect();
-            mean_std(&v).0
+            mean_std(&x).0
         };
-        let (shallow, deep) = (pick(0.0, 20e-9), pick(45e-9, 1.0));
-        let (true_shallow, true_deep) = {
-            let v = |lo: f64, hi: f64| {
-                let x: Vec<f64> = r
-                    .deformation
-                    .iter()
-                    .zip(&r.a_true)
-                    .filter(|(d, _)| (lo..hi).contains(*d))
-                    .map(|(_, a)| *a)
-                    .collect();
-                mean_std(&x).0
-            };
-            (v(0.0, 20e-9), v(45e-9, 1.0))
-        };
+        let (shallow, deep) = (band(&r.a_hat, 0.0, 20e-9), band(&r.a_hat, 45e-9, 1.0));
+        let (true_shallow, true_deep) = (band(&r.a_true, 0.0, 20e-9), band(&r.a_true, 45e-9, 1.0));
         assert!(
             deep < 0.8 * shallow,
             "â: {shallow} m/N shallow, {deep} m/N deep (true {true_shallow}, {true_deep})"
