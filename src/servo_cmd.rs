@@ -222,6 +222,8 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     far.validate()?;
     let mut far_args = args.clone();
     (far_args.record, far_args.rerun, far_args.out) = (None, None, None);
+    // Its own thermal and noise streams (the same seed would replay phase 1's).
+    far_args.seed = args.seed ^ 0x3F0F_3;
     let s3 = run_rig(&far_args, &far, &FORCE_VERIFY_FAR_PHASE)?;
     s.force_verify.extend(s3.force_verify);
     s.exit_ok &= s3.exit_ok;
@@ -230,10 +232,10 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let dt = rig.dt_s();
     s.report += &force_verify_table(&s.force_verify, dt, rig.gain_n_per_m())?;
     s.report += &format!(
-        "phase 3 ran in a second twin started at (30, 30, 15) um with the ideal measurement \
-         ({} ticks; the probe swings to 51 um, out of the camera field and the z table) and the \
-         allocation's LS fit over +-{} um\n",
-        s3.ticks, far.allocation.ls_half_range_um
+        "phase 3 ran in a second twin (seed {}) started at (30, 30, 15) um with the ideal \
+         measurement ({} ticks; the probe swings to 51 um, out of the camera field and the z \
+         table) and the allocation's LS fit over +-{} um\n",
+        far_args.seed, s3.ticks, far.allocation.ls_half_range_um
     );
     if !s3.exit_ok {
         s.report += &format!("phase 3 did not complete:\n{}", s3.report);
