@@ -223,7 +223,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let mut far_args = args.clone();
     (far_args.record, far_args.rerun, far_args.out) = (None, None, None);
     // Its own thermal and noise streams (the same seed would replay phase 1's).
-    far_args.seed = args.seed ^ 0x3F0F_3;
+    far_args.seed = args.seed ^ 0x0003_F0F3;
     let s3 = run_rig(&far_args, &far, &FORCE_VERIFY_FAR_PHASE)?;
     s.force_verify.extend(s3.force_verify);
     s.exit_ok &= s3.exit_ok;
