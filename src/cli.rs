@@ -132,8 +132,9 @@ pub struct ServoArgs {
     #[arg(long, value_name = "FILE")]
     pub rig: Option<PathBuf>,
     /// Seconds of servo time: the run (hold; default 3), each phase (force-verify; default 3),
-    /// each hold (grid; default 10, as 001 IV.B), or a cap on the whole schedule (circles;
-    /// default: all thirteen circles).
+    /// each hold (grid; default 10, as 001 IV.B), a cap on the whole schedule (circles;
+    /// default: all thirteen circles), or the indentation cycles per frequency (indent;
+    /// default 1, rounded to whole cycles).
     #[arg(long, value_name = "S")]
     pub seconds: Option<f64>,
     /// Seed of the thermal force and the camera noise (printed with every run).
