@@ -166,23 +166,25 @@ fn run_once(
     let mut records: Vec<(u64, IndentRecord)> = Vec::new();
     let mut done_at = None;
     #[cfg(feature = "rerun")]
-    let mut rr = match &args.rerun {
-        Some(p) => Some(crate::rerun_log::RerunLogger::create(
-            &crate::rerun_log::RerunLogger::path_for(p, &format!("{freq_hz}hz")),
-            args.record_frame_every,
-        )?),
-        None => None,
-    };
-    #[cfg(feature = "rerun")]
-    let rr_handle = handle.clone();
+    let mut rr = args
+        .rerun
+        .as_ref()
+        .map(|p| {
+            crate::rerun_log::TwinRunLog::create(
+                p,
+                &format!("{freq_hz}hz"),
+                args.record_frame_every,
+                &handle,
+                dt,
+            )
+        })
+        .transpose()?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         #[cfg(not(feature = "rerun"))]
         let _ = frame;
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
-            let capture = (frame.timestamp_s / dt).round() as usize;
-            let truth = rr_handle.lock().truth().get(capture).copied();
-            r.log(frame, rec, truth.as_ref())?;
+            r.log(frame, rec)?;
         }
         if let Some(r) = rec.control.indent {
             if r.phase == IndentPhase::Done && done_at.is_none() {

@@ -231,13 +231,35 @@ fn indent(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
             .map(|((v, _), _)| *v)
             .collect()
     };
+    let gain_labels: Vec<String> = freqs.iter().map(|f| format!("{f} Hz a_hat")).collect();
+    let true_label = freqs
+        .first()
+        .map(|f| format!("true a_z ({f} Hz)"))
+        .unwrap_or_default();
+    let gain_colors = [RED, GREEN, BLUE_];
     let mut panels = Vec::new();
-    for &f in &freqs {
-        let theta = pick(f, "theta_rad");
-        let wrapped: Vec<f64> = theta
+    let mut gain_series = Vec::new();
+    for (i, &f) in freqs.iter().enumerate() {
+        let wrapped: Vec<f64> = pick(f, "theta_rad")
             .iter()
             .map(|t| t.rem_euclid(2.0 * std::f64::consts::PI))
             .collect();
+        gain_series.push(Series {
+            label: &gain_labels[i],
+            x: wrapped.clone(),
+            y: pick(f, "a_hat_m_per_n"),
+            color: gain_colors[i % 3],
+            points: true,
+        });
+        if i == 0 {
+            gain_series.push(Series {
+                label: &true_label,
+                x: wrapped.clone(),
+                y: pick(f, "a_true_m_per_n"),
+                color: GREY,
+                points: true,
+            });
+        }
         let f_id = pick(f, "f_id_pn");
         let f_m = pick(f, "f_m_pn");
         let err: Vec<f64> = f_m.iter().zip(&f_id).map(|(a, b)| a - b).collect();
@@ -286,34 +308,6 @@ fn indent(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
         2,
         &panels,
     )?;
-    let colors = [RED, GREEN, BLUE_];
-    let mut series = Vec::new();
-    for (i, &f) in freqs.iter().enumerate() {
-        let theta = pick(f, "theta_rad");
-        let wrapped: Vec<f64> = theta
-            .iter()
-            .map(|t| t.rem_euclid(2.0 * std::f64::consts::PI))
-            .collect();
-        series.push(Series {
-            label: ["1 Hz a_hat", "10 Hz a_hat", "100 Hz a_hat"]
-                .get(i)
-                .copied()
-                .unwrap_or("a_hat"),
-            x: wrapped.clone(),
-            y: pick(f, "a_hat_m_per_n"),
-            color: colors[i % 3],
-            points: true,
-        });
-        if i == 0 {
-            series.push(Series {
-                label: "true a_z (1 Hz)",
-                x: wrapped,
-                y: pick(f, "a_true_m_per_n"),
-                color: GREY,
-                points: true,
-            });
-        }
-    }
     let gain = dir.join("indent_gain.png");
     draw(
         &gain,
@@ -324,7 +318,7 @@ fn indent(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
             title: "indentation gain estimate over the cycle (000 Fig.13)".into(),
             x_label: "theta = wt [rad]",
             y_label: "a_z [m/N]",
-            series,
+            series: gain_series,
         }],
     )?;
     Ok(vec![force, gain])
@@ -385,56 +379,36 @@ fn windows(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
             methods.push(m.clone());
         }
     }
-    let per = |m: &str, f: &dyn Fn(usize) -> f64| -> (Vec<f64>, Vec<f64>) {
-        let idx: Vec<usize> = (0..method.len()).filter(|&i| method[i] == m).collect();
-        (
-            (1..=idx.len()).map(|i| i as f64).collect(),
-            idx.iter().map(|&i| f(i)).collect(),
-        )
-    };
     let colors = [BLUE_, RED, GREEN];
-    let mut std_panels = Vec::new();
-    for (k, axis) in ["x", "y", "z"].iter().enumerate() {
-        let col = t.col(&format!("std_{axis}_nm"));
-        let series = methods
+    // One line per allocation method of column `col` against the window number.
+    let per_method = |col: &[f64]| -> Vec<Series> {
+        methods
             .iter()
             .enumerate()
             .map(|(i, m)| {
-                let (x, y) = per(m, &|j| col[j]);
+                let idx: Vec<usize> = (0..method.len()).filter(|&j| method[j] == *m).collect();
                 Series {
                     label: m.as_str(),
-                    x,
-                    y,
+                    x: (1..=idx.len()).map(|n| n as f64).collect(),
+                    y: idx.iter().map(|&j| col[j]).collect(),
                     color: colors[i % 3],
                     points: false,
                 }
             })
-            .collect();
-        std_panels.push(Panel {
+            .collect()
+    };
+    let std_panels: Vec<Panel> = ["x", "y", "z"]
+        .iter()
+        .map(|axis| Panel {
             title: format!("Brownian std, {axis}"),
             x_label: "window",
             y_label: "std [nm]",
-            series,
-        });
-        let _ = k;
-    }
-    let std_path = dir.join("windows_std.png");
-    draw(&std_path, (1200, 1000), 3, 1, &std_panels)?;
-    let norm = t.col("current_norm_a");
-    let series = methods
-        .iter()
-        .enumerate()
-        .map(|(i, m)| {
-            let (x, y) = per(m, &|j| norm[j]);
-            Series {
-                label: m.as_str(),
-                x,
-                y,
-                color: colors[i % 3],
-                points: false,
-            }
+            series: per_method(t.col(&format!("std_{axis}_nm"))),
         })
         .collect();
+    let std_path = dir.join("windows_std.png");
+    draw(&std_path, (1200, 1000), 3, 1, &std_panels)?;
+    let series = per_method(t.col("current_norm_a"));
     let cur = dir.join("windows_current.png");
     draw(
         &cur,

@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use magservo_core::Frame;
 use magservo_sim::hexapole::TwinTruth;
+use magservo_sim::TwinHandle;
 use nalgebra::Vector3;
 use rerun::{ColorModel, RecordingStream, RecordingStreamBuilder};
 
@@ -116,5 +117,43 @@ impl RerunLogger {
             .flush_blocking()
             .context("flushing the rerun recording")?;
         Ok(())
+    }
+}
+
+/// The recording of one run of a multi-run task (`run.rrd` + label → `run-label.rrd`), each
+/// frame logged with the twin's truth at its capture tick.
+#[derive(Debug)]
+pub struct TwinRunLog {
+    log: RerunLogger,
+    handle: TwinHandle,
+    dt_s: f64,
+}
+
+impl TwinRunLog {
+    /// Create `base`'s recording for run `label` of the twin behind `handle`.
+    pub fn create(
+        base: &Path,
+        label: &str,
+        frame_every: u64,
+        handle: &TwinHandle,
+        dt_s: f64,
+    ) -> Result<Self> {
+        Ok(Self {
+            log: RerunLogger::create(&RerunLogger::path_for(base, label), frame_every)?,
+            handle: handle.clone(),
+            dt_s,
+        })
+    }
+
+    /// Log one tick.
+    pub fn log(&mut self, frame: &Frame, rec: &TickRecord) -> Result<()> {
+        let capture = (frame.timestamp_s / self.dt_s).round() as usize;
+        let truth = self.handle.lock().truth().get(capture).copied();
+        self.log.log(frame, rec, truth.as_ref())
+    }
+
+    /// Flush everything to the file.
+    pub fn finish(self) -> Result<()> {
+        self.log.finish()
     }
 }

@@ -183,21 +183,23 @@ fn run_once(
     let mut acc: Vec<Acc> = windows.iter().map(|_| Acc::default()).collect();
     let mut wi = 0usize;
     #[cfg(feature = "rerun")]
-    let mut rr = match &args.rerun {
-        Some(p) => Some(crate::rerun_log::RerunLogger::create(
-            &crate::rerun_log::RerunLogger::path_for(p, method.name()),
-            args.record_frame_every,
-        )?),
-        None => None,
-    };
-    #[cfg(feature = "rerun")]
-    let rr_handle = handle.clone();
+    let mut rr = args
+        .rerun
+        .as_ref()
+        .map(|p| {
+            crate::rerun_log::TwinRunLog::create(
+                p,
+                method.name(),
+                args.record_frame_every,
+                &handle,
+                dt,
+            )
+        })
+        .transpose()?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
-            let capture = (frame.timestamp_s / dt).round() as usize;
-            let truth = rr_handle.lock().truth().get(capture).copied();
-            r.log(frame, rec, truth.as_ref())?;
+            r.log(frame, rec)?;
         }
         let capture = (frame.timestamp_s / dt).round() as u64;
         while wi < windows.len() && capture >= windows[wi].to {

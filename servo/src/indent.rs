@@ -442,9 +442,8 @@ impl IndentController {
             beta = self.x[4];
             f[(3, 3)] = 1.0 - beta;
             f[(3, 4)] = f_d - f_e_hat;
-            f[(4, 4)] = 1.0;
             x[3] = f_e_hat + beta * (f_d - f_e_hat);
-            x[4] = beta;
+            // Row 5 (β' = β) is the identity row of (34) already, for mean and Jacobian.
         }
         let mut q = M7::zeros();
         // The tick's thermal kick a f_T on δq₃ and β f_T on f_E, with the variance that gives
