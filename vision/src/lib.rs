@@ -39,6 +39,10 @@
 //! ```
 
 pub mod drift;
+pub mod fit3d;
+pub mod kernel;
+#[cfg(target_arch = "x86_64")]
+mod kernel_avx2;
 pub mod locate;
 pub mod register;
 pub mod tracker;

@@ -11,6 +11,7 @@
 
 use magservo_core::Frame;
 
+use crate::fit3d::pass_3d;
 use crate::register::{pass, pass_weighted, Template};
 use crate::zlut::{match_profile_of, ZLut};
 
@@ -51,6 +52,9 @@ pub struct Localizer {
     /// one Gauss–Newton step leaves ~0.2% of its start offset, measured with a template 20 nm
     /// off in z, so ≤ 1e-4 px, a sixth of the shot-noise std at 10⁴ e⁻; 0 runs every pass).
     pub converged_px: f64,
+    /// ... and whose z correction is below this, m (default 2 nm: the next Gauss–Newton step
+    /// would move z by well under 0.1 nm, measured in the tests; 0 runs every pass).
+    pub converged_z_m: f64,
 }
 
 impl Localizer {
@@ -60,6 +64,7 @@ impl Localizer {
             lut,
             passes: 3,
             converged_px: 0.05,
+            converged_z_m: 10e-9,
         }
     }
 
@@ -100,26 +105,73 @@ impl Localizer {
             z = m.z_m;
             quality = m.quality;
         }
-        let mut last = f64::NAN;
-        // The template at the z known before this frame (the previous frame's, or the first
-        // profile's); a template a few tens of nm off in z is still symmetric: no bias.
-        let own;
-        let template: &Template = match z {
-            Some(z) => {
-                own = self.lut.template_at(z);
-                &own
-            }
-            // Outside the table: the bead's own profile is its template.
-            None => {
-                own = own_template(frame, cx, cy, bins)?;
-                &own
-            }
+        let Some(z0) = z else {
+            // Outside the table: x-y against the bead's own profile, z reported as None.
+            return self.locate_outside(frame, cx, cy, quality);
         };
-        // Each pass: one Gauss–Newton step (weighted by the last fitted model's shot noise,
-        // unweighted when there is none) and the radial profile for z.
+        // Each pass: one Gauss–Newton step of (a, b, c, z) against the table's 2-D model at the
+        // current z (weighted by the last fitted model's shot noise, unweighted when there is
+        // none).
+        let mut z = z0;
         let mut weights = fit_hint.filter(|w| w.0 > 0.0);
+        let mut last = f64::NAN;
+        let mut inside = true;
         for _ in 0..self.passes.max(1) {
-            let p = pass_weighted(frame, cx, cy, bins, Some(template), weights)
+            let Some(table) = self.lut.frame_table(z, weights) else {
+                inside = false;
+                break;
+            };
+            let step = pass_3d(frame, cx, cy, &table).ok_or_else(|| {
+                if crate::kernel::Disc::new(frame, cx, cy, table.r_max_px).is_none() {
+                    LocateFailure::Outside
+                } else {
+                    LocateFailure::NoFit
+                }
+            })?;
+            if !(step.dx.is_finite() && step.dy.is_finite() && step.dz_m.is_finite()) {
+                return Err(LocateFailure::NoFit);
+            }
+            let was_weighted = weights.is_some();
+            weights = (step.gain > 0.0).then_some((step.gain, step.background));
+            quality = step.r_squared;
+            // A wild step (lost bead, wrong template) is capped; the next pass refines.
+            let len = step.dx.hypot(step.dy);
+            let cap = if len > 2.0 { 2.0 / len } else { 1.0 };
+            cx += step.dx * cap;
+            cy += step.dy * cap;
+            z += step.dz_m.clamp(-table.dz_m, table.dz_m);
+            last = len;
+            // Done once a shot-noise-weighted step is small in x-y and z.
+            if was_weighted && len < self.converged_px && step.dz_m.abs() < self.converged_z_m {
+                break;
+            }
+        }
+        let (lo, hi) = self.lut.usable_range_m();
+        Ok(Localization {
+            x_px: cx,
+            y_px: cy,
+            z_m: (inside && z > lo && z < hi).then_some(z),
+            quality,
+            last_step_px: last,
+            fit: weights,
+        })
+    }
+
+    /// x-y of a bead outside the table: registered against its own profile, z `None`.
+    fn locate_outside(
+        &self,
+        frame: &Frame,
+        x0: f64,
+        y0: f64,
+        quality: f64,
+    ) -> Result<Localization, LocateFailure> {
+        let bins = self.lut.bins();
+        let template = own_template(frame, x0, y0, bins)?;
+        let (mut cx, mut cy) = (x0, y0);
+        let mut weights = None;
+        let mut last = f64::NAN;
+        for _ in 0..self.passes.max(1) {
+            let p = pass_weighted(frame, cx, cy, bins, Some(&template), weights)
                 .ok_or(LocateFailure::Outside)?;
             let step = p.step.ok_or(LocateFailure::NoFit)?;
             if !(step.dx.is_finite() && step.dy.is_finite()) {
@@ -127,17 +179,11 @@ impl Localizer {
             }
             let was_weighted = weights.is_some();
             weights = (step.gain > 0.0).then_some((step.gain, step.background));
-            let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
-            let m = self.lut.match_profile(&q);
-            z = m.z_m;
-            quality = m.quality;
-            // A wild step (lost bead, wrong template) is capped; the next pass refines.
             let len = step.dx.hypot(step.dy);
             let cap = if len > 2.0 { 2.0 / len } else { 1.0 };
             cx += step.dx * cap;
             cy += step.dy * cap;
             last = len;
-            // Done once a shot-noise-weighted step is small.
             if was_weighted && len < self.converged_px {
                 break;
             }
@@ -145,7 +191,7 @@ impl Localizer {
         Ok(Localization {
             x_px: cx,
             y_px: cy,
-            z_m: z,
+            z_m: None,
             quality,
             last_step_px: last,
             fit: weights,

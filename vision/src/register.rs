@@ -35,7 +35,7 @@ pub struct Template {
     /// Per entry j: T, T', and the fit weight (1 inside, a raised-cosine taper to 0 over the
     /// outer [`TAPER_PX`]), each with its increment to entry j+1, interleaved so that one
     /// lookup reads one cache line.
-    lut: Vec<[f64; 6]>,
+    pub(crate) lut: Vec<[f64; 6]>,
     r_max_px: f64,
 }
 

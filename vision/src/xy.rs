@@ -17,8 +17,9 @@ const MAX_ITER: usize = 6;
 const TOL_PX: f64 = 1e-4;
 const SEARCH: i64 = 6;
 
-/// Bilinear sample of the frame at (x, y); `None` outside.
-#[inline]
+/// Bilinear sample of the frame at (x, y); `None` outside (the definition [`profiles`]
+/// implements with sums).
+#[cfg(test)]
 fn bilinear(frame: &Frame, x: f64, y: f64) -> Option<f64> {
     if x < 0.0 || y < 0.0 {
         return None;
@@ -36,20 +37,68 @@ fn bilinear(frame: &Frame, x: f64, y: f64) -> Option<f64> {
     Some(top * (1.0 - fy) + bot * fy)
 }
 
-/// Column and row profiles of the (2h+1)² window centred at (x, y), mean removed.
+/// Column and row profiles of the (2h+1)² window centred at (x, y), bilinearly re-sampled,
+/// mean removed.
+///
+/// The bilinear samples are separable in the profile sums: with the window's first sample at
+/// pixel (r, c) + (fy, fx), the column profile is
+/// `(1−fy)[(1−fx)·top(j) + fx·top(j+1)] + fy[(1−fx)·bot(j) + fx·bot(j+1)]` with `top`/`bot` the
+/// column sums over rows r..r+n−1 / r+1..r+n (and likewise for rows), so one pass of integer
+/// sums over the (n+1)² pixels gives the same profiles as n² bilinear samples.
 fn profiles(frame: &Frame, x: f64, y: f64, half: usize) -> Option<(Vec<f64>, Vec<f64>)> {
     let n = 2 * half + 1;
-    let h = half as f64;
-    let mut col = vec![0.0; n];
-    let mut row = vec![0.0; n];
-    for (i, r) in row.iter_mut().enumerate() {
-        let yy = y - h + i as f64;
-        for (j, c) in col.iter_mut().enumerate() {
-            let v = bilinear(frame, x - h + j as f64, yy)?;
-            *c += v;
-            *r += v;
+    let (x0, y0) = (x - half as f64, y - half as f64);
+    if !(x0 >= 0.0 && y0 >= 0.0) {
+        return None;
+    }
+    let (c, r) = (x0.floor() as usize, y0.floor() as usize);
+    if c + n >= frame.width || r + n >= frame.height {
+        return None;
+    }
+    let (fx, fy) = (x0 - c as f64, y0 - r as f64);
+    // top/bot: column sums over rows r..r+n−1 and r+1..r+n; left/right: row sums over columns
+    // c..c+n−1 and c+1..c+n (j, i = 0..=n).
+    let mut colsum = vec![0u64; n + 1];
+    let mut first_row = vec![0u64; n + 1];
+    let mut left = vec![0u64; n + 1];
+    let mut right = vec![0u64; n + 1];
+    for i in 0..=n {
+        let line = &frame.pixels[(r + i) * frame.width + c..(r + i) * frame.width + c + n + 1];
+        let mut sum = 0u64;
+        for (acc, &p) in colsum.iter_mut().zip(line) {
+            *acc += p as u64;
+            sum += p as u64;
+        }
+        left[i] = sum - line[n] as u64;
+        right[i] = sum - line[0] as u64;
+        if i == 0 {
+            first_row
+                .iter_mut()
+                .zip(line)
+                .for_each(|(a, &p)| *a = p as u64);
         }
     }
+    let last = &frame.pixels[(r + n) * frame.width + c..(r + n) * frame.width + c + n + 1];
+    let top: Vec<f64> = colsum
+        .iter()
+        .zip(last)
+        .map(|(&s, &p)| (s - p as u64) as f64)
+        .collect();
+    let bot: Vec<f64> = colsum
+        .iter()
+        .zip(&first_row)
+        .map(|(&s, &p)| (s - p) as f64)
+        .collect();
+    let mix = |a: &[f64], b: &[f64], f: f64, g: f64, k: usize| {
+        (1.0 - g) * ((1.0 - f) * a[k] + f * a[k + 1]) + g * ((1.0 - f) * b[k] + f * b[k + 1])
+    };
+    let (left, right): (Vec<f64>, Vec<f64>) = (
+        left.iter().map(|&v| v as f64).collect(),
+        right.iter().map(|&v| v as f64).collect(),
+    );
+    let mut col: Vec<f64> = (0..n).map(|j| mix(&top, &bot, fx, fy, j)).collect();
+    // Row i: (1−fx)[(1−fy) L(i) + fy L(i+1)] + fx[(1−fy) R(i) + fy R(i+1)].
+    let mut row: Vec<f64> = (0..n).map(|i| mix(&left, &right, fy, fx, i)).collect();
     for p in [&mut col, &mut row] {
         let m = p.iter().sum::<f64>() / n as f64;
         p.iter_mut().for_each(|v| *v -= m);
@@ -143,6 +192,40 @@ mod tests {
                 "{ex},{ey} vs {x},{y}"
             );
         }
+    }
+
+    #[test]
+    #[allow(clippy::needless_range_loop)]
+    fn profiles_equal_the_sums_of_bilinear_samples() {
+        let (w, h) = (40, 36);
+        let pixels: Vec<u16> = (0..w * h).map(|i| ((i * 7919) % 4093) as u16).collect();
+        let f = Frame::new(0, 0.0, w, h, 12, pixels).unwrap();
+        for (x, y) in [(20.0, 18.0), (19.37, 17.81), (14.02, 20.99)] {
+            let half = 9;
+            let (col, row) = profiles(&f, x, y, half).unwrap();
+            let n = 2 * half + 1;
+            let hh = half as f64;
+            let mut c2 = vec![0.0; n];
+            let mut r2 = vec![0.0; n];
+            for i in 0..n {
+                for j in 0..n {
+                    let v = bilinear(&f, x - hh + j as f64, y - hh + i as f64).unwrap();
+                    c2[j] += v;
+                    r2[i] += v;
+                }
+            }
+            for p in [&mut c2, &mut r2] {
+                let m = p.iter().sum::<f64>() / n as f64;
+                p.iter_mut().for_each(|v| *v -= m);
+            }
+            for k in 0..n {
+                assert!((col[k] - c2[k]).abs() < 1e-6 && (row[k] - r2[k]).abs() < 1e-6);
+            }
+        }
+        // The window's edge: both definitions refuse the same centres.
+        assert!(profiles(&f, 9.0, 18.0, 9).is_some() && bilinear(&f, 0.0, 9.0).is_some());
+        assert!(profiles(&f, 29.9, 18.0, 9).is_some() && bilinear(&f, 38.9, 9.0).is_some());
+        assert!(profiles(&f, 30.0, 18.0, 9).is_none() && bilinear(&f, 39.0, 9.0).is_none());
     }
 
     #[test]

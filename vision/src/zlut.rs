@@ -25,7 +25,8 @@
 
 use magservo_core::Frame;
 
-use crate::register::{pass, Bins, Template};
+use crate::fit3d::FrameTable;
+use crate::register::{pass, Bins, Template, TEMPLATE_STEP_PX};
 use crate::VisionError;
 
 /// Bins closer to the centre than this are left out of the z match, px.
@@ -51,6 +52,8 @@ pub struct ZLut {
     profiles: Vec<Vec<f64>>,
     /// x-y templates (mean profile / its mean).
     templates: Vec<Vec<f64>>,
+    /// The templates as continuous splines in r, for [`ZLut::frame_table`].
+    fine: FineTables,
     bin_px: f64,
 }
 
@@ -148,7 +151,7 @@ impl ZLut {
         if n < 8 {
             return bad(format!("{n} radial bins (need >= 8)"));
         }
-        let mut t_out = Vec::with_capacity(templates.len());
+        let mut t_out: Vec<Vec<f64>> = Vec::with_capacity(templates.len());
         let mut profiles = Vec::with_capacity(templates.len());
         for (i, t) in templates.into_iter().enumerate() {
             let mean = t.iter().sum::<f64>() / n as f64;
@@ -164,10 +167,12 @@ impl ZLut {
             profiles.push(p);
             t_out.push(t.iter().map(|v| v / mean).collect());
         }
+        let fine = FineTables::new(&t_out, bin_px);
         Ok(Self {
             z_m,
             profiles,
             templates: t_out,
+            fine,
             bin_px,
         })
     }
@@ -367,6 +372,71 @@ impl ZLut {
         Template::from_bins(&bins, self.bin_px)
     }
 
+    /// The continuous 2-D model at `z_m` for [`crate::fit3d::pass_3d`]: the template, its
+    /// radial derivative and its z derivative (six-point Lagrange across the entries), with the
+    /// fit weight divided by the shot noise `background + gain·T` of `model = (gain,
+    /// background)` (the taper alone without one). `None` outside the usable range.
+    pub fn frame_table(&self, z_m: f64, model: Option<(f64, f64)>) -> Option<FrameTable> {
+        let (lo, hi) = self.usable_range_m();
+        if !(z_m >= lo && z_m < hi) {
+            return None;
+        }
+        let k = self.z_m.windows(2).position(|w| z_m < w[1])?;
+        let s = self.stencil(k)?;
+        let (w, d1, _) = lagrange(&self.z_m[s..s + LAGRANGE], z_m);
+        let h = self.z_m[k + 1] - self.z_m[k];
+        let f = &self.fine;
+        let m = f.taper.len();
+        let (a0, b0) = model.unwrap_or((0.0, 0.0));
+        let mut t = vec![0.0f32; m + 1];
+        let mut q = vec![0.0f32; m + 1];
+        let mut tz = vec![0.0f32; m + 1];
+        for j in 0..LAGRANGE {
+            let (wj, dj) = (w[j] as f32, (d1[j] * h) as f32);
+            let (tj, gj) = (&f.t[s + j], &f.g[s + j]);
+            for i in 0..m {
+                t[i] += wj * tj[i];
+                q[i] -= wj * gj[i];
+                tz[i] += dj * tj[i];
+            }
+        }
+        // The last entry repeats (its increment is zero, as in the templates).
+        for v in [&mut t, &mut q, &mut tz] {
+            v[m] = v[m - 1];
+        }
+        let mut wt: Vec<f32> = match model {
+            Some(_) => f
+                .taper
+                .iter()
+                .zip(&t)
+                .map(|(&e, &tj)| e / (b0 as f32 + a0 as f32 * tj).max(1.0))
+                .collect(),
+            None => f.taper.clone(),
+        };
+        wt.push(wt[m - 1]);
+        let entries = (0..m)
+            .map(|j| {
+                [
+                    t[j],
+                    t[j + 1] - t[j],
+                    q[j],
+                    q[j + 1] - q[j],
+                    wt[j],
+                    wt[j + 1] - wt[j],
+                    tz[j],
+                    tz[j + 1] - tz[j],
+                ]
+            })
+            .collect();
+        Some(FrameTable {
+            entries,
+            r_max_px: self.bins().r_max_px().min(f.r_max_px),
+            inv_step: 1.0 / TEMPLATE_STEP_PX,
+            model: (a0, b0),
+            dz_m: h,
+        })
+    }
+
     /// Profile the frame about (x, y) and match it. `None` when the disc leaves the frame.
     pub fn locate_z(&self, frame: &Frame, x: f64, y: f64) -> Option<ZMatch> {
         let p = pass(frame, x, y, self.bins(), None)?;
@@ -437,6 +507,32 @@ impl ZLut {
         }
         let bin_px = bin_px.ok_or_else(|| VisionError::BadLut("no '# bin_px = ' line".into()))?;
         Self::new(z, t, bin_px)
+    }
+}
+
+/// Each entry's template as contiguous `f32` tables every [`TEMPLATE_STEP_PX`]: T and T'/r
+/// ([`Template`]), and the common fit-weight taper.
+#[derive(Debug, Clone, PartialEq)]
+struct FineTables {
+    t: Vec<Vec<f32>>,
+    g: Vec<Vec<f32>>,
+    taper: Vec<f32>,
+    r_max_px: f64,
+}
+
+impl FineTables {
+    fn new(templates: &[Vec<f64>], bin_px: f64) -> Self {
+        let fine: Vec<Template> = templates
+            .iter()
+            .map(|t| Template::from_bins(t, bin_px))
+            .collect();
+        let col = |t: &Template, k: usize| t.lut.iter().map(|e| e[k] as f32).collect();
+        Self {
+            t: fine.iter().map(|t| col(t, 0)).collect(),
+            g: fine.iter().map(|t| col(t, 2)).collect(),
+            taper: col(&fine[0], 4),
+            r_max_px: fine[0].r_max_px(),
+        }
     }
 }
 

@@ -233,3 +233,22 @@ fn drift_and_vibration_cancel_in_the_dual_bead_position() {
     );
     assert!((last - truth).norm() < 5e-9, "{last} vs {truth}");
 }
+
+/// One weighted Gauss–Newton pass of the joint x-y-z fit from a z 10 nm off (the
+/// localiser's `converged_z_m`) and a centre 0.03 px off: what is left is well under the
+/// precision figures above (measured: 0.015-0.022 nm and < 6e-5 px; from 20 nm 0.04-0.06 nm).
+#[test]
+fn one_pass_from_ten_nanometres_off_converges() {
+    use magservo_vision::fit3d::pass_3d;
+    for &z in &[-5.37e-6, -6.03e-6, -4.71e-6] {
+        let f = frame(&exact(), C + 0.3, C - 0.2, z, 1);
+        let (x0, y0) = (C + 0.33, C - 0.22);
+        let first = pass_3d(&f, x0, y0, &lut().frame_table(z + 10e-9, None).unwrap()).unwrap();
+        let fit = Some((first.gain, first.background));
+        let s = pass_3d(&f, x0, y0, &lut().frame_table(z + 10e-9, fit).unwrap()).unwrap();
+        let dz = z + 10e-9 + s.dz_m - z;
+        assert!(dz.abs() < 0.05e-9, "z {z}: {} nm left", dz * 1e9);
+        assert!((x0 + s.dx - C - 0.3).abs() < 1e-4 && (y0 + s.dy - C + 0.2).abs() < 1e-4);
+        assert!(s.r_squared > 0.9999, "R² {}", s.r_squared);
+    }
+}

@@ -1,0 +1,196 @@
+//! The per-pixel sums of [`crate::fit3d`]: one table lookup and 23 products per pixel.
+//!
+//! Two implementations of the same sums: [`accumulate_scalar`] in `f64` (the reference, and the
+//! path on CPUs without AVX2), and an AVX2 + FMA kernel ([`crate::kernel_avx2`]) that takes eight
+//! pixels at a time in `f32` and adds each row's sums into `f64`. Single precision is enough
+//! within a row: the residual is formed about the previous fit (`e = v − b₀ − a₀T`, a few DN),
+//! the geometry relative to the centre (`dx` ≤ 60 px: 4·10⁻⁶ px of rounding), and a row adds at
+//! most 16 terms per lane; a test checks the two against each other.
+
+use magservo_core::Frame;
+
+use crate::fit3d::FrameTable;
+
+/// Number of sums: 15 of the normal matrix, 5 of the right-hand side, Σwe², Σwd, Σwd².
+pub const NSUMS: usize = 23;
+
+/// The pixels strictly inside the disc |p − c| < R, row by row.
+#[derive(Debug, Clone, Copy)]
+pub struct Disc<'a> {
+    pub(crate) frame: &'a Frame,
+    pub(crate) cx: f64,
+    pub(crate) cy: f64,
+    pub(crate) r_max: f64,
+    pub(crate) rows: (usize, usize),
+    pub(crate) cols: (usize, usize),
+}
+
+impl<'a> Disc<'a> {
+    /// `None` when the disc leaves the frame (or the centre is not finite).
+    pub fn new(frame: &'a Frame, cx: f64, cy: f64, r_max: f64) -> Option<Self> {
+        // Pixels strictly inside the disc: ceil(c − R) ..= floor(c + R), exclusive at integers.
+        let lo = |c: f64| {
+            let v = (c - r_max).ceil();
+            if v == c - r_max {
+                v + 1.0
+            } else {
+                v
+            }
+        };
+        let hi = |c: f64| {
+            let v = (c + r_max).floor();
+            if v == c + r_max {
+                v - 1.0
+            } else {
+                v
+            }
+        };
+        let (c0, r0, c1, r1) = (lo(cx), lo(cy), hi(cx), hi(cy));
+        if !(c0 >= 0.0 && r0 >= 0.0 && c1 < frame.width as f64 && r1 < frame.height as f64) {
+            return None;
+        }
+        Some(Self {
+            frame,
+            cx,
+            cy,
+            r_max,
+            rows: (r0 as usize, r1 as usize),
+            cols: (c0 as usize, c1 as usize),
+        })
+    }
+
+    /// This row's first and last column inside the disc, with its dy; `None` when it misses.
+    #[inline]
+    pub(crate) fn span(&self, row: usize) -> Option<(usize, usize, f64)> {
+        let dy = row as f64 - self.cy;
+        let r2 = self.r_max * self.r_max;
+        let dy2 = dy * dy;
+        if dy2 >= r2 {
+            return None;
+        }
+        let half = (r2 - dy2).sqrt();
+        let a0 = (self.cx - half).ceil().max(self.cols.0 as f64) as usize;
+        let a1 = (self.cx + half).floor().min(self.cols.1 as f64) as usize;
+        (a0 <= a1).then_some((a0, a1, dy))
+    }
+}
+
+/// The sums over the disc, by the fastest implementation this CPU has.
+pub fn accumulate(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if let Some(s) = crate::kernel_avx2::accumulate(disc, table) {
+            return s;
+        }
+    }
+    accumulate_scalar(disc, table)
+}
+
+/// The sums in scalar `f64`: for u = [T, 1, gx, gy, tz] (gx, gy = −(T'/r)·(dx, dy), tz = ∂T/∂s)
+/// and e = v − b₀ − a₀T, d = v − b₀: Σwuᵢuⱼ (upper triangle, row by row), Σwuᵢe, Σwe², Σwd, Σwd².
+pub fn accumulate_scalar(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
+    let mut s = [0.0f64; NSUMS];
+    let (a0, b0) = table.model;
+    let r2_max = disc.r_max * disc.r_max;
+    let width = disc.frame.width;
+    for row in disc.rows.0..=disc.rows.1 {
+        let Some((c0, c1, dy)) = disc.span(row) else {
+            continue;
+        };
+        let line = &disc.frame.pixels[row * width..(row + 1) * width];
+        for (col, &pix) in line.iter().enumerate().take(c1 + 1).skip(c0) {
+            let dx = col as f64 - disc.cx;
+            let r2 = dx * dx + dy * dy;
+            if r2 >= r2_max {
+                continue;
+            }
+            let st = r2.sqrt() * table.inv_step;
+            let j = st as usize;
+            let u = st - j as f64;
+            let e = &table.entries[j];
+            let at = |k: usize| e[k] as f64 + u * e[k + 1] as f64;
+            let (t, q, w, tz) = (at(0), at(2), at(4), at(6));
+            let v = pix as f64;
+            let d = v - b0;
+            let err = d - a0 * t;
+            let u5 = [t, 1.0, q * dx, q * dy, tz];
+            let mut k = 0;
+            for i in 0..5 {
+                let wi = w * u5[i];
+                for &uj in &u5[i..] {
+                    s[k] += wi * uj;
+                    k += 1;
+                }
+                s[15 + i] += wi * err;
+            }
+            s[20] += w * err * err;
+            s[21] += w * d;
+            s[22] += w * d * d;
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit3d::solve;
+    use crate::zlut::ZLut;
+    use magservo_datasets::beads::{
+        render, seeded_rng, zstack, BeadModel, BeadOptics, BeadScene, Sensor,
+    };
+
+    /// The vector kernel (where this CPU has it) and the scalar reference give the same step:
+    /// single precision within rows costs < 1e-5 px and < 0.01 nm.
+    #[test]
+    fn vector_and_scalar_sums_agree() {
+        let model = BeadModel::new(&BeadOptics::default()).unwrap();
+        let exact = Sensor {
+            noiseless: true,
+            bit_depth: 16,
+            gain_e_per_dn: 1.0,
+            ..Sensor::default()
+        };
+        let z: Vec<f64> = (0..12).map(|i| -6e-6 + i as f64 * 100e-9).collect();
+        let stack = zstack(&model, &exact, 96, 48.0, 48.0, &z, &mut seeded_rng(0));
+        let lut = ZLut::from_stack(&stack, &z, 48.0, 48.0, 81, 0.5).unwrap();
+        let scene = BeadScene {
+            beads: vec![(48.3, 47.6, -5.43e-6)],
+        };
+        // Shot noise, and a centre near the frame's right edge (the vector kernel's copy path).
+        let f = render(
+            &model,
+            &Sensor::default(),
+            96,
+            96,
+            &scene,
+            0,
+            0.0,
+            &mut seeded_rng(4),
+        );
+        for (cx, cy, fit) in [
+            (48.33, 47.58, Some((9000.0, 1000.0))),
+            (48.0, 48.0, None),
+            (55.5, 47.5, Some((9000.0, 1000.0))),
+        ] {
+            let table = lut.frame_table(-5.44e-6, fit).unwrap();
+            let disc = Disc::new(&f, cx, cy, table.r_max_px).unwrap();
+            let (v, s) = (accumulate(&disc, &table), accumulate_scalar(&disc, &table));
+            for k in 0..NSUMS {
+                let scale = s[k].abs().max(1e-3 * s[5].abs());
+                assert!(
+                    (v[k] - s[k]).abs() < 1e-4 * scale,
+                    "sum {k}: {} vs {}",
+                    v[k],
+                    s[k]
+                );
+            }
+            let (a, b) = (solve(&v, &table).unwrap(), solve(&s, &table).unwrap());
+            assert!(
+                (a.dx - b.dx).abs() < 1e-5 && (a.dy - b.dy).abs() < 1e-5,
+                "{a:?} {b:?}"
+            );
+            assert!((a.dz_m - b.dz_m).abs() < 1e-11, "{a:?} {b:?}");
+        }
+    }
+}
