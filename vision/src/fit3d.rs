@@ -16,10 +16,17 @@
 //! **Why it is fast.** The profile path fits a least-squares radial spline per frame, which
 //! scatters every pixel into four knots of a banded normal matrix; here every pixel only reads
 //! one entry of a per-frame table (T, T'/r, the weight and ∂T/∂z every 0.05 px, linearly
-//! interpolated) and adds to 23 fixed sums, which vectorises: [`crate::kernel`] runs the sums
+//! interpolated) and adds to 16 fixed sums, which vectorises: [`crate::kernel`] runs the sums
 //! eight pixels at a time (AVX2 + FMA, `f32` within a row, `f64` across rows) where the CPU
 //! has them, and in scalar `f64` elsewhere. The residual is formed about the previous fit
 //! (`e = v − b₀ − a₀T`), so single precision never takes a difference of large sums.
+//!
+//! **Block solve.** The normal matrix's couplings between the even columns (T, 1, ∂T/∂z) and the
+//! position columns, and between x and y, are sums of odd functions over a disc: they vanish by
+//! symmetry up to the pixel grid's sampling (measured ≤ 7·10⁻⁵ of the diagonal at sub-pixel
+//! centres, a test in [`crate::kernel`]). The step is solved as a 3×3 and a diagonal 2×2 block;
+//! the right-hand side is complete, so the fixed point is the least-squares one and a step
+//! differs from the full Newton step by that 10⁻⁴ of itself.
 //!
 //! **Linearisation.** The sums are linear in the data, so the linear part `(a, b)` is solved
 //! first and the step of `(c, z)` is taken about it (as in [`crate::register`]): one pass needs
@@ -66,62 +73,78 @@ pub struct Step3 {
 /// One pass: the sums of the disc about (cx, cy) against `table`, solved for a step. `None` when
 /// the disc leaves the frame or the equations are singular.
 pub fn pass_3d(frame: &Frame, cx: f64, cy: f64, table: &FrameTable) -> Option<Step3> {
-    let disc = Disc::new(frame, cx, cy, table.r_max_px)?;
+    pass_3d_rows(frame, cx, cy, table, 1)
+}
+
+/// [`pass_3d`] over every `row_step`-th row of the disc only (a coarse first pass, whose fit
+/// only seeds the shot-noise weights of the full one).
+pub fn pass_3d_rows(
+    frame: &Frame,
+    cx: f64,
+    cy: f64,
+    table: &FrameTable,
+    row_step: usize,
+) -> Option<Step3> {
+    let mut disc = Disc::new(frame, cx, cy, table.r_max_px)?;
+    disc.row_step = row_step.max(1);
     let s = accumulate(&disc, table);
     solve(&s, table)
 }
 
-/// Solve the sums of [`accumulate`] (column order `u = [T, 1, gx, gy, tz]`).
-// Index loops over the 5×5 system read like the formulas.
-#[allow(clippy::needless_range_loop)]
+/// Solve the sums of [`accumulate`]: the normal matrix of `u = [T, 1, gx, gy, tz]` as its two
+/// blocks, the even columns (T, 1, ∂T/∂z) and the position diagonal (see the module doc).
 pub(crate) fn solve(s: &[f64; NSUMS], table: &FrameTable) -> Option<Step3> {
-    use nalgebra::{Matrix2, Matrix5, Vector2, Vector5};
+    use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
     let (a0, b0) = table.model;
-    // G = Σ w u uᵀ, h = Σ w u e₀ (e₀ = v − b₀ − a₀T).
-    let idx = [
-        [0, 1, 2, 3, 4],
-        [1, 5, 6, 7, 8],
-        [2, 6, 9, 10, 11],
-        [3, 7, 10, 12, 13],
-        [4, 8, 11, 13, 14],
-    ];
-    let g = Matrix5::from_fn(|i, j| s[idx[i][j]]);
-    let h = Vector5::new(s[15], s[16], s[17], s[18], s[19]);
-    if !(g[(0, 0)] > 0.0 && g[(1, 1)] > 0.0) {
+    if !(s[0] > 0.0 && s[3] > 0.0 && s[6] > 0.0 && s[7] > 0.0) {
         return None;
     }
     // Linear part: (a, b) = (a₀, b₀) + (δa, δb).
-    let lin = Matrix2::new(g[(0, 0)], g[(0, 1)], g[(1, 0)], g[(1, 1)]).try_inverse()?
-        * Vector2::new(h[0], h[1]);
+    let lin = Matrix2::new(s[0], s[1], s[1], s[3]).try_inverse()? * Vector2::new(s[8], s[9]);
     let (da, db) = (lin[0], lin[1]);
     let (a, b) = (a0 + da, b0 + db);
-    // Residuals about (a, b): e = e₀ − δa T − δb.
-    let mut r = h;
-    for i in 0..5 {
-        r[i] -= da * g[(i, 0)] + db * g[(i, 1)];
-    }
-    let e2 = s[20] - 2.0 * da * s[15] - 2.0 * db * s[16]
+    // Right-hand sides about (a, b): e = e₀ − δa T − δb (the position columns are orthogonal
+    // to T and 1).
+    let r_even = Vector3::new(
+        s[8] - da * s[0] - db * s[1],
+        s[9] - da * s[1] - db * s[3],
+        s[12] - da * s[2] - db * s[4],
+    );
+    let e2 = s[13] - 2.0 * da * s[8] - 2.0 * db * s[9]
         + da * da * s[0]
         + 2.0 * da * db * s[1]
-        + db * db * s[5];
+        + db * db * s[3];
     // Full step about (a, b): J = u·diag(1, 1, a, a, a).
-    let d = [1.0, 1.0, a, a, a];
-    let m = Matrix5::from_fn(|i, j| d[i] * g[(i, j)] * d[j]);
-    let rhs = Vector5::from_fn(|i, _| d[i] * r[i]);
-    let delta = m.try_inverse()? * rhs;
-    let explained = rhs.dot(&delta);
-    let var = s[22] - s[21] * s[21] / s[5];
+    let m_even = Matrix3::new(
+        s[0],
+        s[1],
+        a * s[2],
+        s[1],
+        s[3],
+        a * s[4],
+        a * s[2],
+        a * s[4],
+        a * a * s[5],
+    );
+    let rhs_even = Vector3::new(r_even[0], r_even[1], a * r_even[2]);
+    let d_even = m_even.try_inverse()? * rhs_even;
+    if a == 0.0 {
+        return None;
+    }
+    let (dx, dy) = (s[10] / (a * s[6]), s[11] / (a * s[7]));
+    let explained = rhs_even.dot(&d_even) + a * (s[10] * dx + s[11] * dy);
+    let var = s[15] - s[14] * s[14] / s[3];
     let r_squared = if var > 0.0 {
         (1.0 - (e2 - explained).max(0.0) / var).clamp(-1.0, 1.0)
     } else {
         0.0
     };
     Some(Step3 {
-        dx: delta[2],
-        dy: delta[3],
-        dz_m: delta[4] * table.dz_m,
-        gain: a + delta[0],
-        background: b + delta[1],
+        dx,
+        dy,
+        dz_m: d_even[2] * table.dz_m,
+        gain: a + d_even[0],
+        background: b + d_even[1],
         r_squared,
     })
 }

@@ -11,8 +11,9 @@ use magservo_core::Frame;
 
 use crate::fit3d::FrameTable;
 
-/// Number of sums: 15 of the normal matrix, 5 of the right-hand side, Σwe², Σwd, Σwd².
-pub const NSUMS: usize = 23;
+/// Number of sums: 8 of the normal matrix (its even block and the position diagonal, see
+/// [`crate::fit3d`]), 5 of the right-hand side, Σwe², Σwd, Σwd².
+pub const NSUMS: usize = 16;
 
 /// The pixels strictly inside the disc |p − c| < R, row by row.
 #[derive(Debug, Clone, Copy)]
@@ -23,6 +24,8 @@ pub struct Disc<'a> {
     pub(crate) r_max: f64,
     pub(crate) rows: (usize, usize),
     pub(crate) cols: (usize, usize),
+    /// Every `row_step`-th row is summed (1: all).
+    pub(crate) row_step: usize,
 }
 
 impl<'a> Disc<'a> {
@@ -56,6 +59,7 @@ impl<'a> Disc<'a> {
             r_max,
             rows: (r0 as usize, r1 as usize),
             cols: (c0 as usize, c1 as usize),
+            row_step: 1,
         })
     }
 
@@ -87,13 +91,15 @@ pub fn accumulate(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
 }
 
 /// The sums in scalar `f64`: for u = [T, 1, gx, gy, tz] (gx, gy = −(T'/r)·(dx, dy), tz = ∂T/∂s)
-/// and e = v − b₀ − a₀T, d = v − b₀: Σwuᵢuⱼ (upper triangle, row by row), Σwuᵢe, Σwe², Σwd, Σwd².
+/// and e = v − b₀ − a₀T, d = v − b₀:
+/// `[ΣwTT, ΣwT, ΣwTtz, Σw, Σwtz, Σwtz², Σwgx², Σwgy², ΣwTe, Σwe, Σwgxe, Σwgye, Σwtze, Σwe², Σwd,
+/// Σwd²]`.
 pub fn accumulate_scalar(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
     let mut s = [0.0f64; NSUMS];
     let (a0, b0) = table.model;
     let r2_max = disc.r_max * disc.r_max;
     let width = disc.frame.width;
-    for row in disc.rows.0..=disc.rows.1 {
+    for row in (disc.rows.0..=disc.rows.1).step_by(disc.row_step) {
         let Some((c0, c1, dy)) = disc.span(row) else {
             continue;
         };
@@ -113,19 +119,24 @@ pub fn accumulate_scalar(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
             let v = pix as f64;
             let d = v - b0;
             let err = d - a0 * t;
-            let u5 = [t, 1.0, q * dx, q * dy, tz];
-            let mut k = 0;
-            for i in 0..5 {
-                let wi = w * u5[i];
-                for &uj in &u5[i..] {
-                    s[k] += wi * uj;
-                    k += 1;
-                }
-                s[15 + i] += wi * err;
-            }
-            s[20] += w * err * err;
-            s[21] += w * d;
-            s[22] += w * d * d;
+            let (gx, gy) = (q * dx, q * dy);
+            let (wt, wz, we, wd) = (w * t, w * tz, w * err, w * d);
+            s[0] += wt * t;
+            s[1] += wt;
+            s[2] += wt * tz;
+            s[3] += w;
+            s[4] += wz;
+            s[5] += wz * tz;
+            s[6] += w * gx * gx;
+            s[7] += w * gy * gy;
+            s[8] += wt * err;
+            s[9] += we;
+            s[10] += w * gx * err;
+            s[11] += w * gy * err;
+            s[12] += wz * err;
+            s[13] += we * err;
+            s[14] += wd;
+            s[15] += wd * d;
         }
     }
     s
@@ -177,7 +188,7 @@ mod tests {
             let disc = Disc::new(&f, cx, cy, table.r_max_px).unwrap();
             let (v, s) = (accumulate(&disc, &table), accumulate_scalar(&disc, &table));
             for k in 0..NSUMS {
-                let scale = s[k].abs().max(1e-3 * s[5].abs());
+                let scale = s[k].abs().max(1e-3 * s[3].abs());
                 assert!(
                     (v[k] - s[k]).abs() < 1e-4 * scale,
                     "sum {k}: {} vs {}",
@@ -191,6 +202,70 @@ mod tests {
                 "{a:?} {b:?}"
             );
             assert!((a.dz_m - b.dz_m).abs() < 1e-11, "{a:?} {b:?}");
+        }
+    }
+
+    /// The normal matrix's couplings between the even columns (T, 1, ∂T/∂z) and the position
+    /// columns, and between x and y, vanish by the disc's symmetry: what the block solve of
+    /// [`crate::fit3d`] leaves out is below 1e-4 of the diagonal (measured ≤ 7e-5 at sub-pixel
+    /// centres, 1e-17 at whole and half pixels).
+    #[test]
+    fn position_columns_decouple() {
+        let model = BeadModel::new(&BeadOptics::default()).unwrap();
+        let exact = Sensor {
+            noiseless: true,
+            bit_depth: 16,
+            gain_e_per_dn: 1.0,
+            ..Sensor::default()
+        };
+        let z: Vec<f64> = (0..12).map(|i| -6e-6 + i as f64 * 100e-9).collect();
+        let stack = zstack(&model, &exact, 128, 64.0, 64.0, &z, &mut seeded_rng(0));
+        let lut = ZLut::from_stack(&stack, &z, 64.0, 64.0, 121, 0.5).unwrap();
+        let scene = BeadScene {
+            beads: vec![(64.3, 63.8, -5.43e-6)],
+        };
+        let f = render(
+            &model,
+            &Sensor::default(),
+            128,
+            128,
+            &scene,
+            0,
+            0.0,
+            &mut seeded_rng(4),
+        );
+        let table = lut.frame_table(-5.43e-6, Some((9000.0, 1000.0))).unwrap();
+        for (cx, cy) in [(64.3, 63.8), (64.13, 63.71), (64.5, 63.5)] {
+            let disc = Disc::new(&f, cx, cy, table.r_max_px).unwrap();
+            // Full 5×5 normal matrix of u = [T, 1, gx, gy, tz], directly.
+            let mut g = [[0.0f64; 5]; 5];
+            for row in disc.rows.0..=disc.rows.1 {
+                let Some((c0, c1, dy)) = disc.span(row) else {
+                    continue;
+                };
+                for col in c0..=c1 {
+                    let dx = col as f64 - cx;
+                    let r = (dx * dx + dy * dy).sqrt();
+                    if r >= disc.r_max {
+                        continue;
+                    }
+                    let st = r * table.inv_step;
+                    let (j, u) = (st as usize, st - (st as usize) as f64);
+                    let e = &table.entries[j];
+                    let at = |k: usize| e[k] as f64 + u * e[k + 1] as f64;
+                    let (t, q, w, tz) = (at(0), at(2), at(4), at(6));
+                    let u5 = [t, 1.0, q * dx, q * dy, tz];
+                    for a in 0..5 {
+                        for b in 0..5 {
+                            g[a][b] += w * u5[a] * u5[b];
+                        }
+                    }
+                }
+            }
+            for (a, b) in [(0, 2), (0, 3), (1, 2), (1, 3), (4, 2), (4, 3), (2, 3)] {
+                let c = g[a][b] / (g[a][a] * g[b][b]).sqrt();
+                assert!(c.abs() < 1e-4, "({cx}, {cy}) coupling {a}{b}: {c:e}");
+            }
         }
     }
 }

@@ -28,7 +28,7 @@ pub fn accumulate(disc: &Disc, table: &FrameTable) -> Option<[f64; NSUMS]> {
 }
 
 // The same body compiled twice: for AVX2 + FMA, and with AVX-512VL as well, whose 32 vector
-// registers hold all 23 row sums (with 16 the compiler spills them to the stack).
+// registers leave more room beside the 16 row sums.
 macro_rules! sums_body {
     ($disc:ident, $table:ident) => {{
         let disc: &Disc = $disc;
@@ -47,7 +47,7 @@ macro_rules! sums_body {
         let mut total = [_mm256_setzero_pd(); NSUMS];
         let mut tmp: [u16; 8];
         let mut jj = [0i32; 8];
-        for row in disc.rows.0..=disc.rows.1 {
+        for row in (disc.rows.0..=disc.rows.1).step_by(disc.row_step) {
             let Some((c0, c1, dy)) = disc.span(row) else {
                 continue;
             };
@@ -113,37 +113,26 @@ macro_rules! sums_body {
                 let gx = _mm256_mul_ps(q, dx);
                 let gy = _mm256_mul_ps(q, vdy);
                 // Constant indices, so that the sums stay in registers.
-                let (wt, wg, wy, wz) = (
-                    _mm256_mul_ps(w, t),
-                    _mm256_mul_ps(w, gx),
-                    _mm256_mul_ps(w, gy),
-                    _mm256_mul_ps(w, tz),
-                );
+                let (wt, wz) = (_mm256_mul_ps(w, t), _mm256_mul_ps(w, tz));
+                let (wgx, wgy) = (_mm256_mul_ps(w, gx), _mm256_mul_ps(w, gy));
                 let we = _mm256_mul_ps(w, err);
                 let wd = _mm256_mul_ps(w, d);
                 acc[0] = _mm256_fmadd_ps(wt, t, acc[0]);
                 acc[1] = _mm256_add_ps(wt, acc[1]);
-                acc[2] = _mm256_fmadd_ps(wt, gx, acc[2]);
-                acc[3] = _mm256_fmadd_ps(wt, gy, acc[3]);
-                acc[4] = _mm256_fmadd_ps(wt, tz, acc[4]);
-                acc[5] = _mm256_add_ps(w, acc[5]);
-                acc[6] = _mm256_add_ps(wg, acc[6]);
-                acc[7] = _mm256_add_ps(wy, acc[7]);
-                acc[8] = _mm256_add_ps(wz, acc[8]);
-                acc[9] = _mm256_fmadd_ps(wg, gx, acc[9]);
-                acc[10] = _mm256_fmadd_ps(wg, gy, acc[10]);
-                acc[11] = _mm256_fmadd_ps(wg, tz, acc[11]);
-                acc[12] = _mm256_fmadd_ps(wy, gy, acc[12]);
-                acc[13] = _mm256_fmadd_ps(wy, tz, acc[13]);
-                acc[14] = _mm256_fmadd_ps(wz, tz, acc[14]);
-                acc[15] = _mm256_fmadd_ps(wt, err, acc[15]);
-                acc[16] = _mm256_add_ps(we, acc[16]);
-                acc[17] = _mm256_fmadd_ps(wg, err, acc[17]);
-                acc[18] = _mm256_fmadd_ps(wy, err, acc[18]);
-                acc[19] = _mm256_fmadd_ps(wz, err, acc[19]);
-                acc[20] = _mm256_fmadd_ps(we, err, acc[20]);
-                acc[21] = _mm256_add_ps(wd, acc[21]);
-                acc[22] = _mm256_fmadd_ps(wd, d, acc[22]);
+                acc[2] = _mm256_fmadd_ps(wt, tz, acc[2]);
+                acc[3] = _mm256_add_ps(w, acc[3]);
+                acc[4] = _mm256_add_ps(wz, acc[4]);
+                acc[5] = _mm256_fmadd_ps(wz, tz, acc[5]);
+                acc[6] = _mm256_fmadd_ps(wgx, gx, acc[6]);
+                acc[7] = _mm256_fmadd_ps(wgy, gy, acc[7]);
+                acc[8] = _mm256_fmadd_ps(wt, err, acc[8]);
+                acc[9] = _mm256_add_ps(we, acc[9]);
+                acc[10] = _mm256_fmadd_ps(wgx, err, acc[10]);
+                acc[11] = _mm256_fmadd_ps(wgy, err, acc[11]);
+                acc[12] = _mm256_fmadd_ps(wz, err, acc[12]);
+                acc[13] = _mm256_fmadd_ps(we, err, acc[13]);
+                acc[14] = _mm256_add_ps(wd, acc[14]);
+                acc[15] = _mm256_fmadd_ps(wd, d, acc[15]);
                 col += 8;
             }
             for (tot, a) in total.iter_mut().zip(&acc) {

@@ -11,7 +11,7 @@
 
 use magservo_core::Frame;
 
-use crate::fit3d::pass_3d;
+use crate::fit3d::pass_3d_rows;
 use crate::register::{pass, pass_weighted, Template};
 use crate::zlut::{match_profile_of, ZLut};
 
@@ -116,12 +116,20 @@ impl Localizer {
         let mut weights = fit_hint.filter(|w| w.0 > 0.0);
         let mut last = f64::NAN;
         let mut inside = true;
-        for _ in 0..self.passes.max(1) {
+        let passes = self.passes.max(1);
+        for pass in 0..passes {
             let Some(table) = self.lut.frame_table(z, weights) else {
                 inside = false;
                 break;
             };
-            let step = pass_3d(frame, cx, cy, &table).ok_or_else(|| {
+            // Without a fitted model a pass only seeds the weights: every other row does (unless
+            // it is the last).
+            let row_step = if weights.is_some() || pass + 1 == passes {
+                1
+            } else {
+                2
+            };
+            let step = pass_3d_rows(frame, cx, cy, &table, row_step).ok_or_else(|| {
                 if crate::kernel::Disc::new(frame, cx, cy, table.r_max_px).is_none() {
                     LocateFailure::Outside
                 } else {

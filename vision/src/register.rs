@@ -540,18 +540,20 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
     if w < 3 || h < 3 {
         return Vec::new();
     }
-    let mut sample: Vec<u16> = frame.pixels.iter().step_by(7).copied().collect();
-    let mid = sample.len() / 2;
-    let median = *sample.select_nth_unstable(mid).1 as f64;
+    let median = sample_median(&frame.pixels, 7) as i32;
     let mut blocks = vec![0.0; w * h];
-    for row in 0..h * B {
-        let line = &frame.pixels[row * frame.width..row * frame.width + w * B];
-        let out = &mut blocks[(row / B) * w..(row / B + 1) * w];
-        for (k, chunk) in line.chunks_exact(B).enumerate() {
-            out[k] += chunk
-                .iter()
-                .map(|&p| (p as f64 - median).abs())
-                .sum::<f64>();
+    // Per block row: the pixels' absolute deviations summed down the B rows, then across.
+    let mut dev = vec![0u32; w * B];
+    for (by, out) in blocks.chunks_exact_mut(w).enumerate() {
+        dev.fill(0);
+        for row in by * B..(by + 1) * B {
+            let line = &frame.pixels[row * frame.width..row * frame.width + w * B];
+            for (d, &p) in dev.iter_mut().zip(line) {
+                *d += (p as i32 - median).unsigned_abs();
+            }
+        }
+        for (o, c) in out.iter_mut().zip(dev.chunks_exact(B)) {
+            *o = c.iter().sum::<u32>() as f64;
         }
     }
     // Box smoothing over the bead's core (separable running sums).
@@ -592,6 +594,42 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
         }
     }
     out
+}
+
+/// Median of every `step`-th sample (the upper one of an even count), by a two-level
+/// histogram: the high byte's bin, then the low byte within it.
+fn sample_median(pixels: &[u16], step: usize) -> u16 {
+    let n = pixels.len().div_ceil(step);
+    let mid = n / 2;
+    // Four interleaved histograms: most samples fall in one bin, and one histogram would make
+    // every increment wait for the last.
+    let mut hist4 = [[0u32; 256]; 4];
+    for (i, c) in pixels.chunks(step).enumerate() {
+        hist4[i & 3][(c[0] >> 8) as usize] += 1;
+    }
+    let high: Vec<u32> = (0..256).map(|b| hist4.iter().map(|h| h[b]).sum()).collect();
+    let mut below = 0usize;
+    let mut bin = 0;
+    for (b, &c) in high.iter().enumerate() {
+        if below + c as usize > mid {
+            bin = b;
+            break;
+        }
+        below += c as usize;
+    }
+    let mut low = [0u32; 256];
+    pixels
+        .chunks(step)
+        .map(|c| c[0])
+        .filter(|&p| (p >> 8) as usize == bin)
+        .for_each(|p| low[(p & 0xff) as usize] += 1);
+    for (l, &c) in low.iter().enumerate() {
+        if below + c as usize > mid {
+            return ((bin << 8) | l) as u16;
+        }
+        below += c as usize;
+    }
+    (bin << 8) as u16
 }
 
 /// Horizontal running-box blur of a w×h image (radius r), output transposed (h×w → w rows).
@@ -673,6 +711,20 @@ mod tests {
             &mut seeded_rng(3),
         );
         assert!(find_beads(&blank, 12.0, 5).is_empty());
+    }
+
+    #[test]
+    fn sample_median_is_the_selected_middle() {
+        for (n, step) in [(1, 1), (2, 1), (1001, 7), (30720, 7), (500, 3)] {
+            let v: Vec<u16> = (0..n).map(|i| ((i * 7919 + 13) % 65521) as u16).collect();
+            let mut s: Vec<u16> = v.iter().step_by(step).copied().collect();
+            let mid = s.len() / 2;
+            assert_eq!(
+                sample_median(&v, step),
+                *s.select_nth_unstable(mid).1,
+                "{n} {step}"
+            );
+        }
     }
 
     #[test]

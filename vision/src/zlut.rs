@@ -391,14 +391,20 @@ impl ZLut {
         let mut t = vec![0.0f32; m + 1];
         let mut q = vec![0.0f32; m + 1];
         let mut tz = vec![0.0f32; m + 1];
-        for j in 0..LAGRANGE {
-            let (wj, dj) = (w[j] as f32, (d1[j] * h) as f32);
-            let (tj, gj) = (&f.t[s + j], &f.g[s + j]);
-            for i in 0..m {
-                t[i] += wj * tj[i];
-                q[i] -= wj * gj[i];
-                tz[i] += dj * tj[i];
+        let wf: [f32; LAGRANGE] = std::array::from_fn(|j| w[j] as f32);
+        let df: [f32; LAGRANGE] = std::array::from_fn(|j| (d1[j] * h) as f32);
+        let ts: [&[f32]; LAGRANGE] = std::array::from_fn(|j| &f.t[s + j][..m]);
+        let gs: [&[f32]; LAGRANGE] = std::array::from_fn(|j| &f.g[s + j][..m]);
+        for i in 0..m {
+            let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
+            for j in 0..LAGRANGE {
+                a += wf[j] * ts[j][i];
+                b += wf[j] * gs[j][i];
+                c += df[j] * ts[j][i];
             }
+            t[i] = a;
+            q[i] = -b;
+            tz[i] = c;
         }
         // The last entry repeats (its increment is zero, as in the templates).
         for v in [&mut t, &mut q, &mut tz] {
