@@ -122,12 +122,12 @@ impl Localizer {
                 inside = false;
                 break;
             };
-            // Without a fitted model a pass only seeds the weights: every other row does (unless
-            // it is the last).
+            // Without a fitted model a pass only seeds the weights and the start of the next:
+            // every third row does (unless it is the last).
             let row_step = if weights.is_some() || pass + 1 == passes {
                 1
             } else {
-                2
+                3
             };
             let step = pass_3d_rows(frame, cx, cy, &table, row_step).ok_or_else(|| {
                 if crate::kernel::Disc::new(frame, cx, cy, table.r_max_px).is_none() {

@@ -540,7 +540,8 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
     if w < 3 || h < 3 {
         return Vec::new();
     }
-    let median = sample_median(&frame.pixels, 7) as i32;
+    // Every 29th pixel (~1000 of a 256x120 frame): the median to a fraction of a DN.
+    let median = sample_median(&frame.pixels, 29);
     let mut blocks = vec![0.0; w * h];
     // Per block row: the pixels' absolute deviations summed down the B rows, then across.
     let mut dev = vec![0u32; w * B];
@@ -549,7 +550,8 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
         for row in by * B..(by + 1) * B {
             let line = &frame.pixels[row * frame.width..row * frame.width + w * B];
             for (d, &p) in dev.iter_mut().zip(line) {
-                *d += (p as i32 - median).unsigned_abs();
+                // |p − median| as two saturating differences (vectorises on plain SSE2).
+                *d += (p.saturating_sub(median) | median.saturating_sub(p)) as u32;
             }
         }
         for (o, c) in out.iter_mut().zip(dev.chunks_exact(B)) {
@@ -562,17 +564,20 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
     let mut sorted = smooth.clone();
     let mid = sorted.len() / 2;
     let level = *sorted.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1;
-    let mut peaks: Vec<(usize, f64)> = (0..w * h)
-        .filter(|&i| {
-            let (x, y) = (i % w, i / w);
-            let v = smooth[i];
-            v > 3.0 * level.max(1e-9)
+    let threshold = 3.0 * level.max(1e-9);
+    let mut peaks: Vec<(usize, f64)> = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let v = smooth[y * w + x];
+            if v > threshold
                 && (y.saturating_sub(1)..=(y + 1).min(h - 1)).all(|yy| {
                     (x.saturating_sub(1)..=(x + 1).min(w - 1)).all(|xx| smooth[yy * w + xx] <= v)
                 })
-        })
-        .map(|i| (i, smooth[i]))
-        .collect();
+            {
+                peaks.push((y * w + x, v));
+            }
+        }
+    }
     peaks.sort_by(|a, b| b.1.total_cmp(&a.1));
     let mut out: Vec<(f64, f64)> = Vec::new();
     let min_sep = 2.0 * radius_px;
@@ -585,7 +590,7 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
             continue;
         }
         let half = (radius_px as usize).max(4);
-        let refined = crate::xy::symmetric_centre(frame, x, y, half)
+        let refined = crate::xy::symmetric_centre_within(frame, x, y, half, 0.01)
             .filter(|&(a, b)| (a - x).hypot(b - y) < radius_px)
             .unwrap_or((x, y));
         out.push(refined);
@@ -604,8 +609,10 @@ fn sample_median(pixels: &[u16], step: usize) -> u16 {
     // Four interleaved histograms: most samples fall in one bin, and one histogram would make
     // every increment wait for the last.
     let mut hist4 = [[0u32; 256]; 4];
-    for (i, c) in pixels.chunks(step).enumerate() {
-        hist4[i & 3][(c[0] >> 8) as usize] += 1;
+    let mut i = 0;
+    while i < pixels.len() {
+        hist4[(i / step) & 3][(pixels[i] >> 8) as usize] += 1;
+        i += step;
     }
     let high: Vec<u32> = (0..256).map(|b| hist4.iter().map(|h| h[b]).sum()).collect();
     let mut below = 0usize;
@@ -618,11 +625,14 @@ fn sample_median(pixels: &[u16], step: usize) -> u16 {
         below += c as usize;
     }
     let mut low = [0u32; 256];
-    pixels
-        .chunks(step)
-        .map(|c| c[0])
-        .filter(|&p| (p >> 8) as usize == bin)
-        .for_each(|p| low[(p & 0xff) as usize] += 1);
+    let mut i = 0;
+    while i < pixels.len() {
+        let p = pixels[i];
+        if (p >> 8) as usize == bin {
+            low[(p & 0xff) as usize] += 1;
+        }
+        i += step;
+    }
     for (l, &c) in low.iter().enumerate() {
         if below + c as usize > mid {
             return ((bin << 8) | l) as u16;

@@ -139,6 +139,18 @@ fn mirror_offset(p: &[f64]) -> Option<f64> {
 /// Sub-pixel bead centre (x, y) in px near the guess (x0, y0), window half-size `half` px.
 /// `None` when the window leaves the frame.
 pub fn symmetric_centre(frame: &Frame, x0: f64, y0: f64, half: usize) -> Option<(f64, f64)> {
+    symmetric_centre_within(frame, x0, y0, half, TOL_PX)
+}
+
+/// [`symmetric_centre`], iterating until a correction is below `tol_px` (the coarse locator
+/// needs ~0.01 px, not the 10⁻⁴ px of the default).
+pub fn symmetric_centre_within(
+    frame: &Frame,
+    x0: f64,
+    y0: f64,
+    half: usize,
+    tol_px: f64,
+) -> Option<(f64, f64)> {
     let (mut x, mut y) = (x0, y0);
     for _ in 0..MAX_ITER {
         let (col, row) = profiles(frame, x, y, half)?;
@@ -146,7 +158,7 @@ pub fn symmetric_centre(frame: &Frame, x0: f64, y0: f64, half: usize) -> Option<
         let dy = mirror_offset(&row)?;
         x += dx;
         y += dy;
-        if dx.abs() < TOL_PX && dy.abs() < TOL_PX {
+        if dx.abs() < tol_px && dy.abs() < tol_px {
             break;
         }
     }

@@ -420,17 +420,21 @@ impl ZLut {
             None => f.taper.clone(),
         };
         wt.push(wt[m - 1]);
-        let entries = (0..m)
-            .map(|j| {
+        let entries = t
+            .windows(2)
+            .zip(q.windows(2))
+            .zip(wt.windows(2))
+            .zip(tz.windows(2))
+            .map(|(((t, q), w), z)| {
                 [
-                    t[j],
-                    t[j + 1] - t[j],
-                    q[j],
-                    q[j + 1] - q[j],
-                    wt[j],
-                    wt[j + 1] - wt[j],
-                    tz[j],
-                    tz[j + 1] - tz[j],
+                    t[0],
+                    t[1] - t[0],
+                    q[0],
+                    q[1] - q[0],
+                    w[0],
+                    w[1] - w[0],
+                    z[0],
+                    z[1] - z[0],
                 ]
             })
             .collect();
