@@ -10,11 +10,11 @@
 //! * `sum_roi128` (baseline): one pass summing the 128×128 ROI's pixels, the memory-bound floor
 //!   that the figures above are quoted against (ratios survive a noisy shared machine).
 //!
-//! `cargo bench -p magservo-vision`
+//! `cargo bench -p magservo-vision` (criterion prints each rate as `thrpt`, elements/s).
 
 use std::hint::black_box;
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use magservo_core::Frame;
 use magservo_datasets::beads::{
     render, seeded_rng, zstack, BeadModel, BeadOptics, BeadScene, Sensor,
@@ -52,6 +52,9 @@ fn frame(model: &BeadModel, w: usize, h: usize, beads: Vec<(f64, f64, f64)>) -> 
 }
 
 fn benches(c: &mut Criterion) {
+    // One element per iteration: criterion's `thrpt` line is the rate (ROIs or frames per s).
+    let mut c = c.benchmark_group("tracking");
+    c.throughput(Throughput::Elements(1));
     let model = BeadModel::new(&BeadOptics::default()).expect("model");
     let z = -5.43e-6;
 
@@ -109,6 +112,7 @@ fn benches(c: &mut Criterion) {
             tracker.process(black_box(f)).expect("tracked")
         })
     });
+    c.finish();
 }
 
 criterion_group! {

@@ -115,16 +115,16 @@ impl Localizer {
         let mut z = z0;
         let mut weights = fit_hint.filter(|w| w.0 > 0.0);
         let mut last = f64::NAN;
-        let mut inside = true;
+        let mut reseeded = false;
         let passes = self.passes.max(1);
-        for pass in 0..passes {
+        for k in 0..passes {
             let Some(table) = self.lut.frame_table(z, weights) else {
-                inside = false;
-                break;
+                // Left the table's usable range: x-y alone, z reported as None.
+                return self.locate_outside(frame, cx, cy, quality);
             };
             // Without a fitted model a pass only seeds the weights and the start of the next:
             // every third row does (unless it is the last).
-            let row_step = if weights.is_some() || pass + 1 == passes {
+            let row_step = if weights.is_some() || k + 1 == passes {
                 1
             } else {
                 3
@@ -147,8 +147,21 @@ impl Localizer {
             let cap = if len > 2.0 { 2.0 / len } else { 1.0 };
             cx += step.dx * cap;
             cy += step.dy * cap;
-            z += step.dz_m.clamp(-table.dz_m, table.dz_m);
             last = len;
+            if step.dz_m.abs() > table.dz_m && !reseeded {
+                // More than a table step from the hint (a jump in z, or a wrong hint): the
+                // local fit may not reach it, so z restarts from the profile match over the
+                // whole table (once per frame).
+                reseeded = true;
+                let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
+                let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
+                match self.lut.match_profile(&q).z_m {
+                    Some(zm) => z = zm,
+                    None => return self.locate_outside(frame, cx, cy, quality),
+                }
+                continue;
+            }
+            z += step.dz_m;
             // Done once a shot-noise-weighted step is small in x-y and z.
             if was_weighted && len < self.converged_px && step.dz_m.abs() < self.converged_z_m {
                 break;
@@ -158,7 +171,7 @@ impl Localizer {
         Ok(Localization {
             x_px: cx,
             y_px: cy,
-            z_m: (inside && z > lo && z < hi).then_some(z),
+            z_m: (z > lo && z < hi).then_some(z),
             quality,
             last_step_px: last,
             fit: weights,

@@ -252,3 +252,19 @@ fn one_pass_from_ten_nanometres_off_converges() {
         assert!(s.r_squared > 0.9999, "R² {}", s.r_squared);
     }
 }
+
+/// A z hint far from the bead (a jump between frames, a wrong hint): the local fit's step
+/// exceeds a table step, z restarts from the profile match over the table, and the result is
+/// as exact as with a good hint.
+#[test]
+fn a_far_z_hint_is_recovered() {
+    let loc = Localizer::new(lut().clone());
+    let (x, y, z) = (C + 0.2, C - 0.1, -5.37e-6);
+    let f = frame(&exact(), x, y, z, 1);
+    for hint in [z + 1.0e-6, z - 0.8e-6, z + 0.25e-6] {
+        let l = loc.locate(&f, C, C, Some(hint)).unwrap();
+        let dz = l.z_m.unwrap() - z;
+        assert!(dz.abs() < 0.1e-9, "hint {hint}: z off by {} nm", dz * 1e9);
+        assert!((l.x_px - x).abs() < 1e-4 && (l.y_px - y).abs() < 1e-4);
+    }
+}
