@@ -67,7 +67,7 @@ enum Command {
     #[command(subcommand)]
     Calibrate(crate::vision_cmd::CalibrateWhat),
     /// Track beads in 3-D in an image file: x-y by continuous registration against the bead's
-    /// own radial template, z by matching against a look-up table (001 II.B); with a reference
+    /// own radial template, z by fitting the look-up table's model (001 II.B); with a reference
     /// bead, drift-free positions relative to it (001 II.C).
     ///
     /// Writes frame,bead,x_px,y_px,z_um,quality (x the column, y the row, the centre of pixel

@@ -391,7 +391,8 @@ pub struct Tracker {
     /// Most registration passes per frame (each fits x-y and refits z; a shot-noise-weighted
     /// step under 0.05 px ends the frame). Default 3.
     pub passes: usize,
-    /// Minimum z-match correlation before the bead counts as lost. Default 0.9.
+    /// Minimum quality of the fit (its R²: the fraction of the ROI's variance the table's model
+    /// explains) before the bead counts as lost. Default 0.9.
     pub min_quality: f64,
     /// Largest plausible bead jump between frames, px. Default 4.
     pub max_jump_px: f64,
@@ -410,7 +411,7 @@ pub struct Tracker {
     /// Radial bin width, px. Default 0.5.
     pub lut_bin_px: f64,
     /// The tracker's z noise per frame, nm, for estimators that weigh the measurement (task
-    /// `indent`'s Kalman filter). Default 0.5 (the twin's tracker: 0.41 nm rms against the
+    /// `indent`'s Kalman filter). Default 0.5 (the twin's tracker: 0.47 nm rms against the
     /// true z in `servo --task hold`).
     pub z_noise_nm: f64,
 }

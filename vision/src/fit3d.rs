@@ -1,5 +1,5 @@
 //! Registration in x, y **and z** in one pass: the Gauss–Newton fit of the look-up table's
-//! continuous 2-D model to the ROI's pixels (001 II.B, its refs. [30] and [31]), the tracking
+//! continuous 2-D model to the ROI's pixels (001 II.B, its refs. \[30\] and \[31\]), the tracking
 //! path of [`crate::locate::Localizer`].
 //!
 //! **Model.** `I(p) ≈ b + a·T(|p − c|; z)` over the tapered disc `|p − c| < R`, with `T(r; z)`

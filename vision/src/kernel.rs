@@ -1,7 +1,7 @@
 //! The per-pixel sums of [`crate::fit3d`]: one table lookup and 23 products per pixel.
 //!
 //! Two implementations of the same sums: [`accumulate_scalar`] in `f64` (the reference, and the
-//! path on CPUs without AVX2), and an AVX2 + FMA kernel ([`crate::kernel_avx2`]) that takes eight
+//! path on CPUs without AVX2), and an AVX2 + FMA kernel (`kernel_avx2`) that takes eight
 //! pixels at a time in `f32` and adds each row's sums into `f64`. Single precision is enough
 //! within a row: the residual is formed about the previous fit (`e = v − b₀ − a₀T`, a few DN),
 //! the geometry relative to the centre (`dx` ≤ 60 px: 4·10⁻⁶ px of rounding), and a row adds at

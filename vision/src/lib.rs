@@ -8,6 +8,9 @@
 //! * [`zlut::ZLut`]: a z look-up table of radial profiles built from a z-stack at known z, and
 //!   sub-step z by optimal matching on the table's six-point interpolation; out-of-range z is
 //!   `None`, never extrapolated;
+//! * [`fit3d`]: the tracking path — x, y and z in one Gauss–Newton fit of the table's
+//!   continuous 2-D model to the ROI's pixels, its per-pixel sums in [`kernel`] (AVX2 + FMA where
+//!   the CPU has them, scalar `f64` otherwise);
 //! * [`locate::Localizer`]: the 3-D localisation of one bead that combines them;
 //! * [`xy::symmetric_centre`]: mirror-symmetry centre (~0.01 px), the coarse refinement step;
 //! * [`drift::DriftCompensator`]: dual-bead drift compensation (001 II.C), control minus

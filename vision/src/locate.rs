@@ -1,13 +1,15 @@
-//! 3-D localisation of one bead: x-y by continuous registration against the bead's template
-//! ([`crate::register`]), z by matching its radial profile against the look-up table
-//! ([`crate::zlut`]), both from the same passes over the ROI.
+//! 3-D localisation of one bead: x, y and z by the joint fit of the look-up table's 2-D model
+//! ([`crate::fit3d`]; continuous registration in x-y, 001 II.B ref. \[30\], model matching in z,
+//! ref. \[31\]).
 //!
-//! Each pass works about the current centre `c`: one Gauss–Newton step of `c` against the
-//! table's template at the z known before the frame, weighted by the shot noise of the last
-//! fitted model, and the radial profile (→ z). A weighted step below
-//! [`Localizer::converged_px`] ends the frame: tracking a bead that moves a few hundredths of a
-//! pixel per frame (the servo's) takes one pass when the previous frame's fit is passed in
-//! ([`Localizer::locate_tracked`]), a larger move two or three.
+//! Each pass works about the current centre and z: one Gauss–Newton step of (gain, background,
+//! c, z), weighted by the shot noise of the last fitted model. A weighted step below
+//! [`Localizer::converged_px`] and [`Localizer::converged_z_m`] ends the frame: tracking a bead
+//! that moves a few hundredths of a pixel per frame (the servo's) takes one pass when the
+//! previous frame's fit is passed in ([`Localizer::locate_tracked`]), a larger move two or
+//! three. Without a z hint, and when a step in z exceeds a table step, z (re)starts from the
+//! radial profile matched against the whole table ([`crate::zlut`]); outside the table x-y come
+//! from the bead's own profile as template ([`crate::register`]) and z is `None`.
 
 use magservo_core::Frame;
 
@@ -24,7 +26,9 @@ pub struct Localization {
     pub y_px: f64,
     /// Defocus, m; `None` outside the table's usable range.
     pub z_m: Option<f64>,
-    /// Correlation of the profile with the table at z.
+    /// R² of the last pass's fit: the fraction of the disc's shot-noise-weighted variance the
+    /// table's model explains (~1 for a clean bead). Outside the table, the correlation of the
+    /// bead's radial profile with the table's nearest entry.
     pub quality: f64,
     /// Size of the last centre correction, px (a convergence figure).
     pub last_step_px: f64,

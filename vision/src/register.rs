@@ -1,5 +1,5 @@
 //! Continuous image registration of a bead ROI against the bead's own radial model (001 II.B,
-//! its ref. [30]), and the radial profile for z, in one pass over the pixels.
+//! its ref. \[30\]), and the radial profile for z, in one pass over the pixels.
 //!
 //! **Model.** Near its centre `c` the ROI is `I(p) ≈ b + a·T(|p − c|)`: a background `b`, a gain
 //! `a` and the bead's radial template `T` (from the z look-up table at the bead's z, so the

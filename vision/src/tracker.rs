@@ -13,7 +13,8 @@ pub struct TrackerConfig {
     /// Most registration passes per frame (see [`Localizer::passes`]; a weighted step under
     /// 0.05 px ends the frame).
     pub passes: usize,
-    /// Matches below this correlation count as lost tracking.
+    /// A fit whose quality ([`crate::locate::Localization::quality`], the R² of the model) is
+    /// below this counts as lost tracking.
     pub min_quality: f64,
     /// Largest plausible jump of a bead between frames, px; a larger one counts as lost.
     pub max_jump_px: f64,

@@ -8,7 +8,7 @@
 //! neighbours gives it to sub-pixel. Because the parabola is biased unless the peak is centred,
 //! the window is moved to the new estimate and re-sampled bilinearly, and the registration
 //! repeated until δ is below 10⁻⁴ px: at convergence the window is symmetric about the bead and
-//! the estimate carries no interpolation bias (the idea of 001's continuous registration [30],
+//! the estimate carries no interpolation bias (the idea of 001's continuous registration \[30\],
 //! with the bead's own mirror image as the template).
 
 use magservo_core::Frame;

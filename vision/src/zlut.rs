@@ -1,12 +1,21 @@
 //! Axial position by matching the bead's radial profile against a z look-up table (001 II.B,
-//! its ref. [31]: the off-focus image is compared with an object-specific model).
+//! its ref. \[31\]: the off-focus image is compared with an object-specific model).
+//!
+//! **Where it is used.** Profile matching searches the whole table, so it gives the first z of a
+//! bead found from scratch, restarts z after a jump, and scores a table by leave-one-out; the
+//! tracking path then refines z by fitting the table's model to the pixels themselves
+//! ([`crate::fit3d`], via [`ZLut::frame_table`]), which uses each pixel with its own shot-noise
+//! weight and costs no spline fit per frame.
 //!
 //! **Why radial profiles.** The off-focus image of a sphere on the optical axis of the
 //! illumination is radially symmetric, so its whole z-information sits in the radial profile;
 //! averaging each ring over its ~2πr pixels raises the signal-to-noise ratio by that factor and
 //! makes the match independent of the sub-pixel x-y (the profile is taken about the registered
-//! centre). A full 2-D model would cost more per frame for no extra information on a symmetric
-//! bead, and the same profiles give the x-y registration its template ([`crate::register`]).
+//! centre). The table stores radial profiles for the same reason: the 2-D model the tracking
+//! fit uses is `T(|p − c|; z)`, a radial profile swept around the centre, which carries no
+//! extra information on a symmetric bead but can be evaluated at every pixel's own radius (no
+//! binning), and the same profiles give the x-y registration its template
+//! ([`crate::register`]).
 //!
 //! **Table.** Each entry keeps the bead's mean radial profile (bins of `bin_px`, each pixel split
 //! linearly between its two nearest bins) divided by its mean — the x-y template — and, for the
