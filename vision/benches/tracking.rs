@@ -1,9 +1,10 @@
 //! Speed of the 3-D bead localisation (001 II.B–C), single core:
 //! * `locate_3d_roi128`: one bead, 128×128 ROI, tracked from the previous frame's x-y-z and fit
-//!   with the bead 0.03 px away (the servo's per-tick Brownian step is ~0.035 px rms): one
-//!   registration pass with the radial profile and z match — issue 4 target 20,000/s;
+//!   with the bead 0.03 px away (the servo's per-tick Brownian step is ~0.035 px rms): one pass
+//!   of the joint x-y-z fit — issue 4 target 20,000/s;
 //! * `frame_256x120_with_search`: a 256×120 frame, coarse bead search over the whole frame
-//!   then 3-D localisation — the paper's FPGA rate is 10,000 frames/s;
+//!   then 3-D localisation from scratch (no z, no previous fit) — the paper's FPGA rate is
+//!   10,000 frames/s;
 //! * `dual_512x512`: the servo's dual-bead frame (control + reference bead), both in 3-D and
 //!   drift-compensated, alternating between two frames with the control bead 0.03 px apart —
 //!   target 5,000 frames/s;
@@ -81,7 +82,7 @@ fn benches(c: &mut Criterion) {
         b.iter(|| {
             let found = find_beads(black_box(&f256), 12.0, 1);
             let (x, y) = found[0];
-            loc_small.locate(&f256, x, y, Some(z))
+            loc_small.locate(&f256, x, y, None)
         })
     });
 

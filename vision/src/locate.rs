@@ -7,14 +7,14 @@
 //! [`Localizer::converged_px`] and [`Localizer::converged_z_m`] ends the frame: tracking a bead
 //! that moves a few hundredths of a pixel per frame (the servo's) takes one pass when the
 //! previous frame's fit is passed in ([`Localizer::locate_tracked`]), a larger move two or
-//! three. Without a z hint, and when a step in z exceeds a table step, z (re)starts from the
+//! three. Without a z hint, and when a step in z exceeds a table step, z (re)starts from a quick
 //! radial profile matched against the whole table ([`crate::zlut`]); outside the table x-y come
 //! from the bead's own profile as template ([`crate::register`]) and z is `None`.
 
 use magservo_core::Frame;
 
 use crate::fit3d::pass_3d_rows;
-use crate::register::{pass, pass_weighted, Template};
+use crate::register::{binned_profile, pass, pass_weighted, Template};
 use crate::zlut::{match_profile_of, ZLut};
 
 /// One bead's position in one frame.
@@ -98,16 +98,11 @@ impl Localizer {
         z_hint: Option<f64>,
         fit_hint: Option<(f64, f64)>,
     ) -> Result<Localization, LocateFailure> {
-        let bins = self.lut.bins();
         let (mut cx, mut cy) = (x0, y0);
         let mut z = z_hint;
         let mut quality = f64::NAN;
         if z.is_none() {
-            let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
-            let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
-            let m = self.lut.match_profile(&q);
-            z = m.z_m;
-            quality = m.quality;
+            (z, quality) = self.seed_z(frame, cx, cy)?;
         }
         let Some(z0) = z else {
             // Outside the table: x-y against the bead's own profile, z reported as None.
@@ -157,11 +152,9 @@ impl Localizer {
                 // local fit may not reach it, so z restarts from the profile match over the
                 // whole table (once per frame).
                 reseeded = true;
-                let p = pass(frame, cx, cy, bins, None).ok_or(LocateFailure::Outside)?;
-                let q = match_profile_of(&p.profile, bins.bin_px).ok_or(LocateFailure::NoFit)?;
-                match self.lut.match_profile(&q).z_m {
-                    Some(zm) => z = zm,
-                    None => return self.locate_outside(frame, cx, cy, quality),
+                match self.seed_z(frame, cx, cy)? {
+                    (Some(zm), _) => z = zm,
+                    (None, q) => return self.locate_outside(frame, cx, cy, q),
                 }
                 continue;
             }
@@ -180,6 +173,17 @@ impl Localizer {
             last_step_px: last,
             fit: weights,
         })
+    }
+
+    /// z to start the fit from, with the match's correlation: the bead's radial profile by bin
+    /// means over every eighth row (~1/8 of the disc: a seed within a nanometre or two) ([`crate::register::binned_profile`]; a seed within a few nm,
+    /// which the fit then refines) matched against the whole table. `None` outside it.
+    fn seed_z(&self, frame: &Frame, cx: f64, cy: f64) -> Result<(Option<f64>, f64), LocateFailure> {
+        let bins = self.lut.bins();
+        let p = binned_profile(frame, cx, cy, bins, 8).ok_or(LocateFailure::Outside)?;
+        let q = match_profile_of(&p, bins.bin_px).ok_or(LocateFailure::NoFit)?;
+        let m = self.lut.match_profile(&q);
+        Ok((m.z_m, m.quality))
     }
 
     /// x-y of a bead outside the table: registered against its own profile, z `None`.

@@ -358,6 +358,66 @@ pub fn pass_weighted(
     Some(Pass { profile, step })
 }
 
+/// A quick radial profile about (cx, cy): bin means at the knots `i · bin_px`, each pixel of
+/// every `row_step`-th row split linearly between its two nearest knots. Cheaper than the
+/// spline profile of [`pass`] (no normal matrix) but dependent on where the pixels fall (biased
+/// z by ~0.5 nm, measured): the seed of a fit, not a measurement. Knots no pixel reaches take
+/// their neighbour's value. `None` when the disc leaves the frame.
+pub fn binned_profile(
+    frame: &Frame,
+    cx: f64,
+    cy: f64,
+    bins: Bins,
+    row_step: usize,
+) -> Option<Vec<f64>> {
+    let mut disc = crate::kernel::Disc::new(frame, cx, cy, bins.r_max_px())?;
+    disc.row_step = row_step.max(1);
+    let n = bins.n;
+    // Two copies, for even and odd columns: neighbouring pixels often fall in the same knots,
+    // and one copy would make each update wait for the last.
+    let mut sum = vec![0.0f64; 2 * (n + 1)];
+    let mut wsum = vec![0.0f64; 2 * (n + 1)];
+    let inv = 1.0 / bins.bin_px;
+    let r2_max = disc.r_max * disc.r_max;
+    for row in (disc.rows.0..=disc.rows.1).step_by(disc.row_step) {
+        let Some((c0, c1, dy)) = disc.span(row) else {
+            continue;
+        };
+        let line = &frame.pixels[row * frame.width..(row + 1) * frame.width];
+        for (col, &p) in line.iter().enumerate().take(c1 + 1).skip(c0) {
+            let dx = col as f64 - cx;
+            let r2 = dx * dx + dy * dy;
+            if r2 >= r2_max {
+                continue;
+            }
+            let s = r2.sqrt() * inv;
+            let k0 = (s as usize).min(n - 1);
+            let u = s - k0 as f64;
+            let k = k0 + (col & 1) * (n + 1);
+            let v = p as f64;
+            sum[k] += (1.0 - u) * v;
+            wsum[k] += 1.0 - u;
+            sum[k + 1] += u * v;
+            wsum[k + 1] += u;
+        }
+    }
+    let mut out: Vec<Option<f64>> = (0..n)
+        .map(|k| {
+            let (s, w) = (sum[k] + sum[n + 1 + k], wsum[k] + wsum[n + 1 + k]);
+            (w > 0.0).then(|| s / w)
+        })
+        .collect();
+    let first = out.iter().position(|v| v.is_some())?;
+    let mut last = out[first];
+    for v in out.iter_mut() {
+        match v {
+            Some(x) => last = Some(*x),
+            None => *v = last,
+        }
+    }
+    Some(out.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+}
+
 /// Cubic B-spline weights of the knots i−1, i, i+1, i+2 at fractional position u ∈ [0, 1).
 #[inline]
 fn bspline_weights(u: f64) -> [f64; 4] {

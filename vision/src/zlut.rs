@@ -104,33 +104,26 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 
 /// Lagrange weights and their first two derivatives at z for nodes `zs`.
 fn lagrange(zs: &[f64], z: f64) -> ([f64; LAGRANGE], [f64; LAGRANGE], [f64; LAGRANGE]) {
-    let n = zs.len();
+    let n = zs.len().min(LAGRANGE);
     let mut w = [0.0; LAGRANGE];
     let mut d1 = [0.0; LAGRANGE];
     let mut d2 = [0.0; LAGRANGE];
     for j in 0..n {
-        let denom: f64 = (0..n).filter(|&m| m != j).map(|m| zs[j] - zs[m]).product();
-        let f: Vec<f64> = (0..n).filter(|&m| m != j).map(|m| z - zs[m]).collect();
-        let prod = |skip: &[usize]| -> f64 {
-            f.iter()
-                .enumerate()
-                .filter(|(i, _)| !skip.contains(i))
-                .map(|(_, v)| v)
-                .product()
-        };
-        w[j] = prod(&[]) / denom;
-        let mut s1 = 0.0;
-        let mut s2 = 0.0;
-        for a in 0..f.len() {
-            s1 += prod(&[a]);
-            for b in 0..f.len() {
-                if b != a {
-                    s2 += prod(&[a, b]);
-                }
+        // p(z) = Π_{m≠j} (z − z_m) with p' and p'' by the product rule, one factor at a time.
+        let (mut p, mut p1, mut p2) = (1.0, 0.0, 0.0);
+        let mut denom = 1.0;
+        for (m, &zm) in zs.iter().enumerate().take(n) {
+            if m != j {
+                let f = z - zm;
+                p2 = p2 * f + 2.0 * p1;
+                p1 = p1 * f + p;
+                p *= f;
+                denom *= zs[j] - zm;
             }
         }
-        d1[j] = s1 / denom;
-        d2[j] = s2 / denom;
+        w[j] = p / denom;
+        d1[j] = p1 / denom;
+        d2[j] = p2 / denom;
     }
     (w, d1, d2)
 }
