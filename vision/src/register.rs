@@ -784,6 +784,42 @@ mod tests {
     }
 
     #[test]
+    fn binned_profile_follows_the_spline_profile() {
+        use magservo_datasets::beads::{
+            render, seeded_rng, BeadModel, BeadOptics, BeadScene, Sensor,
+        };
+        let model = BeadModel::new(&BeadOptics::default()).unwrap();
+        let exact = Sensor {
+            noiseless: true,
+            bit_depth: 16,
+            gain_e_per_dn: 1.0,
+            ..Sensor::default()
+        };
+        let scene = BeadScene {
+            beads: vec![(48.3, 47.6, -5.4e-6)],
+        };
+        let f = render(&model, &exact, 96, 96, &scene, 0, 0.0, &mut seeded_rng(0));
+        let bins = Bins { n: 81, bin_px: 0.5 };
+        let spline = pass(&f, 48.3, 47.6, bins, None).unwrap().profile;
+        let scale = spline.iter().map(|v| v.abs()).fold(0.0, f64::max);
+        for step in [1, 8] {
+            let quick = binned_profile(&f, 48.3, 47.6, bins, step).unwrap();
+            // Bin means smooth each knot over ±1 bin: within a few % of the profile's range
+            // beyond the first pixels (measured ≤ 1.1%; the seed of a fit, not a measurement).
+            for k in 6..bins.n - 1 {
+                let d = (quick[k] - spline[k]).abs() / scale;
+                assert!(
+                    d < 0.05,
+                    "step {step}, knot {k}: {} vs {}",
+                    quick[k],
+                    spline[k]
+                );
+            }
+        }
+        assert!(binned_profile(&f, 10.0, 47.6, bins, 1).is_none());
+    }
+
+    #[test]
     fn sample_median_is_the_selected_middle() {
         for (n, step) in [(1, 1), (2, 1), (1001, 7), (30720, 7), (500, 3)] {
             let v: Vec<u16> = (0..n).map(|i| ((i * 7919 + 13) % 65521) as u16).collect();
