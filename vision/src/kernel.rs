@@ -151,10 +151,8 @@ mod tests {
         render, seeded_rng, zstack, BeadModel, BeadOptics, BeadScene, Sensor,
     };
 
-    /// The vector kernel (where this CPU has it) and the scalar reference give the same step:
-    /// single precision within rows costs < 1e-5 px and < 0.01 nm.
-    #[test]
-    fn vector_and_scalar_sums_agree() {
+    /// The bead model and a 100 nm table from -6 µm on a `size`² frame, `knots` of 0.5 px.
+    fn fixture(size: usize, knots: usize) -> (BeadModel, ZLut) {
         let model = BeadModel::new(&BeadOptics::default()).unwrap();
         let exact = Sensor {
             noiseless: true,
@@ -162,9 +160,18 @@ mod tests {
             gain_e_per_dn: 1.0,
             ..Sensor::default()
         };
+        let c = size as f64 / 2.0;
         let z: Vec<f64> = (0..12).map(|i| -6e-6 + i as f64 * 100e-9).collect();
-        let stack = zstack(&model, &exact, 96, 48.0, 48.0, &z, &mut seeded_rng(0));
-        let lut = ZLut::from_stack(&stack, &z, 48.0, 48.0, 81, 0.5).unwrap();
+        let stack = zstack(&model, &exact, size, c, c, &z, &mut seeded_rng(0));
+        let lut = ZLut::from_stack(&stack, &z, c, c, knots, 0.5).unwrap();
+        (model, lut)
+    }
+
+    /// The vector kernel (where this CPU has it) and the scalar reference give the same step:
+    /// single precision within rows costs < 1e-5 px and < 0.01 nm.
+    #[test]
+    fn vector_and_scalar_sums_agree() {
+        let (model, lut) = fixture(96, 81);
         let scene = BeadScene {
             beads: vec![(48.3, 47.6, -5.43e-6)],
         };
@@ -211,16 +218,7 @@ mod tests {
     /// centres, 1e-17 at whole and half pixels).
     #[test]
     fn position_columns_decouple() {
-        let model = BeadModel::new(&BeadOptics::default()).unwrap();
-        let exact = Sensor {
-            noiseless: true,
-            bit_depth: 16,
-            gain_e_per_dn: 1.0,
-            ..Sensor::default()
-        };
-        let z: Vec<f64> = (0..12).map(|i| -6e-6 + i as f64 * 100e-9).collect();
-        let stack = zstack(&model, &exact, 128, 64.0, 64.0, &z, &mut seeded_rng(0));
-        let lut = ZLut::from_stack(&stack, &z, 64.0, 64.0, 121, 0.5).unwrap();
+        let (model, lut) = fixture(128, 121);
         let scene = BeadScene {
             beads: vec![(64.3, 63.8, -5.43e-6)],
         };

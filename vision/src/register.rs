@@ -194,28 +194,7 @@ pub fn pass_weighted(
         Some(t) => bins.r_max_px().min(t.r_max_px()),
         None => bins.r_max_px(),
     };
-    // Pixels strictly inside the disc: ceil(c − R) ..= floor(c + R), exclusive at integers.
-    let lo = |c: f64| {
-        let v = (c - r_max).ceil();
-        if v == c - r_max {
-            v + 1.0
-        } else {
-            v
-        }
-    };
-    let hi = |c: f64| {
-        let v = (c + r_max).floor();
-        if v == c + r_max {
-            v - 1.0
-        } else {
-            v
-        }
-    };
-    let (c0, r0, c1, r1) = (lo(cx), lo(cy), hi(cx), hi(cy));
-    if !(c0 >= 0.0 && r0 >= 0.0 && c1 < frame.width as f64 && r1 < frame.height as f64) {
-        return None;
-    }
-    let (c0, c1, r0, r1) = (c0 as usize, c1 as usize, r0 as usize, r1 as usize);
+    let disc = crate::kernel::Disc::new(frame, cx, cy, r_max)?;
     let n = bins.n;
     // Banded normal equations of the least-squares radial spline (upper band, width 4), in two
     // copies for even and odd columns: neighbouring pixels often hit the same knots, and one
@@ -238,16 +217,12 @@ pub fn pass_weighted(
         (Some(tp), None) => &tp.lut,
         (None, _) => &[],
     };
-    for row in r0..=r1 {
-        let dy = row as f64 - cy;
-        let dy2 = dy * dy;
-        if dy2 >= r2_max {
-            continue;
-        }
+    for row in disc.rows.0..=disc.rows.1 {
         // This row's columns inside the disc.
-        let half = (r2_max - dy2).sqrt();
-        let a0 = ((cx - half).ceil().max(c0 as f64)) as usize;
-        let a1 = ((cx + half).floor().min(c1 as f64)) as usize;
+        let Some((a0, a1, dy)) = disc.span(row) else {
+            continue;
+        };
+        let dy2 = dy * dy;
         let line = &frame.pixels[row * width..(row + 1) * width];
         for (col, &pix) in line.iter().enumerate().take(a1 + 1).skip(a0) {
             let dx = col as f64 - cx;
