@@ -53,6 +53,19 @@ pub struct FrameTable {
     pub(crate) dz_m: f64,
 }
 
+impl FrameTable {
+    /// (T, −T'/r, w, ∂T/∂s) at radius `r_px` (≤ the table's radius), linearly interpolated.
+    #[inline]
+    pub(crate) fn at(&self, r_px: f64) -> (f64, f64, f64, f64) {
+        let st = r_px * self.inv_step;
+        let j = st as usize;
+        let u = st - j as f64;
+        let e = &self.entries[j];
+        let at = |k: usize| e[k] as f64 + u * e[k + 1] as f64;
+        (at(0), at(2), at(4), at(6))
+    }
+}
+
 /// One Gauss–Newton step in (a, b, c_x, c_y, z).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Step3 {
@@ -127,10 +140,10 @@ pub(crate) fn solve(s: &[f64; NSUMS], table: &FrameTable) -> Option<Step3> {
         a * a * s[5],
     );
     let rhs_even = Vector3::new(r_even[0], r_even[1], a * r_even[2]);
-    let d_even = m_even.try_inverse()? * rhs_even;
     if a == 0.0 {
         return None;
     }
+    let d_even = m_even.try_inverse()? * rhs_even;
     let (dx, dy) = (s[10] / (a * s[6]), s[11] / (a * s[7]));
     let explained = rhs_even.dot(&d_even) + a * (s[10] * dx + s[11] * dy);
     let var = s[15] - s[14] * s[14] / s[3];

@@ -77,6 +77,28 @@ impl<'a> Disc<'a> {
         let a1 = (self.cx + half).floor().min(self.cols.1 as f64) as usize;
         (a0 <= a1).then_some((a0, a1, dy))
     }
+
+    /// Call `f(col, dx, dy, r², value)` for every pixel strictly inside the disc, row by row
+    /// (every `row_step`-th row): the scalar walk that the sums, the spline profile and the
+    /// binned profile share.
+    #[inline]
+    pub(crate) fn for_each(&self, mut f: impl FnMut(usize, f64, f64, f64, u16)) {
+        let r2_max = self.r_max * self.r_max;
+        let width = self.frame.width;
+        for row in (self.rows.0..=self.rows.1).step_by(self.row_step) {
+            let Some((c0, c1, dy)) = self.span(row) else {
+                continue;
+            };
+            let line = &self.frame.pixels[row * width..(row + 1) * width];
+            for (col, &pix) in line.iter().enumerate().take(c1 + 1).skip(c0) {
+                let dx = col as f64 - self.cx;
+                let r2 = dx * dx + dy * dy;
+                if r2 < r2_max {
+                    f(col, dx, dy, r2, pix);
+                }
+            }
+        }
+    }
 }
 
 /// The sums over the disc, by the fastest implementation this CPU has.
@@ -97,48 +119,30 @@ pub fn accumulate(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
 pub fn accumulate_scalar(disc: &Disc, table: &FrameTable) -> [f64; NSUMS] {
     let mut s = [0.0f64; NSUMS];
     let (a0, b0) = table.model;
-    let r2_max = disc.r_max * disc.r_max;
-    let width = disc.frame.width;
-    for row in (disc.rows.0..=disc.rows.1).step_by(disc.row_step) {
-        let Some((c0, c1, dy)) = disc.span(row) else {
-            continue;
-        };
-        let line = &disc.frame.pixels[row * width..(row + 1) * width];
-        for (col, &pix) in line.iter().enumerate().take(c1 + 1).skip(c0) {
-            let dx = col as f64 - disc.cx;
-            let r2 = dx * dx + dy * dy;
-            if r2 >= r2_max {
-                continue;
-            }
-            let st = r2.sqrt() * table.inv_step;
-            let j = st as usize;
-            let u = st - j as f64;
-            let e = &table.entries[j];
-            let at = |k: usize| e[k] as f64 + u * e[k + 1] as f64;
-            let (t, q, w, tz) = (at(0), at(2), at(4), at(6));
-            let v = pix as f64;
-            let d = v - b0;
-            let err = d - a0 * t;
-            let (gx, gy) = (q * dx, q * dy);
-            let (wt, wz, we, wd) = (w * t, w * tz, w * err, w * d);
-            s[0] += wt * t;
-            s[1] += wt;
-            s[2] += wt * tz;
-            s[3] += w;
-            s[4] += wz;
-            s[5] += wz * tz;
-            s[6] += w * gx * gx;
-            s[7] += w * gy * gy;
-            s[8] += wt * err;
-            s[9] += we;
-            s[10] += w * gx * err;
-            s[11] += w * gy * err;
-            s[12] += wz * err;
-            s[13] += we * err;
-            s[14] += wd;
-            s[15] += wd * d;
-        }
-    }
+    disc.for_each(|_, dx, dy, r2, pix| {
+        let (t, q, w, tz) = table.at(r2.sqrt());
+        let v = pix as f64;
+        let d = v - b0;
+        let err = d - a0 * t;
+        let (gx, gy) = (q * dx, q * dy);
+        let (wt, wz, we, wd) = (w * t, w * tz, w * err, w * d);
+        s[0] += wt * t;
+        s[1] += wt;
+        s[2] += wt * tz;
+        s[3] += w;
+        s[4] += wz;
+        s[5] += wz * tz;
+        s[6] += w * gx * gx;
+        s[7] += w * gy * gy;
+        s[8] += wt * err;
+        s[9] += we;
+        s[10] += w * gx * err;
+        s[11] += w * gy * err;
+        s[12] += wz * err;
+        s[13] += we * err;
+        s[14] += wd;
+        s[15] += wd * d;
+    });
     s
 }
 
@@ -237,29 +241,15 @@ mod tests {
             let disc = Disc::new(&f, cx, cy, table.r_max_px).unwrap();
             // Full 5×5 normal matrix of u = [T, 1, gx, gy, tz], directly.
             let mut g = [[0.0f64; 5]; 5];
-            for row in disc.rows.0..=disc.rows.1 {
-                let Some((c0, c1, dy)) = disc.span(row) else {
-                    continue;
-                };
-                for col in c0..=c1 {
-                    let dx = col as f64 - cx;
-                    let r = (dx * dx + dy * dy).sqrt();
-                    if r >= disc.r_max {
-                        continue;
-                    }
-                    let st = r * table.inv_step;
-                    let (j, u) = (st as usize, st - (st as usize) as f64);
-                    let e = &table.entries[j];
-                    let at = |k: usize| e[k] as f64 + u * e[k + 1] as f64;
-                    let (t, q, w, tz) = (at(0), at(2), at(4), at(6));
-                    let u5 = [t, 1.0, q * dx, q * dy, tz];
-                    for a in 0..5 {
-                        for b in 0..5 {
-                            g[a][b] += w * u5[a] * u5[b];
-                        }
+            disc.for_each(|_, dx, dy, r2, _| {
+                let (t, q, w, tz) = table.at(r2.sqrt());
+                let u5 = [t, 1.0, q * dx, q * dy, tz];
+                for a in 0..5 {
+                    for b in 0..5 {
+                        g[a][b] += w * u5[a] * u5[b];
                     }
                 }
-            }
+            });
             for (a, b) in [(0, 2), (0, 3), (1, 2), (1, 3), (4, 2), (4, 3), (2, 3)] {
                 let c = g[a][b] / (g[a][a] * g[b][b]).sqrt();
                 assert!(c.abs() < 1e-4, "({cx}, {cy}) coupling {a}{b}: {c:e}");

@@ -56,8 +56,8 @@ pub struct Localizer {
     /// one Gauss–Newton step leaves ~0.2% of its start offset, measured with a template 20 nm
     /// off in z, so ≤ 1e-4 px, a sixth of the shot-noise std at 10⁴ e⁻; 0 runs every pass).
     pub converged_px: f64,
-    /// ... and whose z correction is below this, m (default 2 nm: the next Gauss–Newton step
-    /// would move z by well under 0.1 nm, measured in the tests; 0 runs every pass).
+    /// ... and whose z correction is below this, m (default 10 nm: one pass from 10 nm off
+    /// leaves 0.015–0.022 nm, measured in tests/accuracy.rs; 0 runs every pass).
     pub converged_z_m: f64,
 }
 
@@ -176,8 +176,8 @@ impl Localizer {
     }
 
     /// z to start the fit from, with the match's correlation: the bead's radial profile by bin
-    /// means over every eighth row (~1/8 of the disc: a seed within a nanometre or two) ([`crate::register::binned_profile`]; a seed within a few nm,
-    /// which the fit then refines) matched against the whole table. `None` outside it.
+    /// means over every eighth row ([`crate::register::binned_profile`]; a seed within a few
+    /// nm, which the fit then refines) matched against the whole table. `None` outside it.
     fn seed_z(&self, frame: &Frame, cx: f64, cy: f64) -> Result<(Option<f64>, f64), LocateFailure> {
         let bins = self.lut.bins();
         let p = binned_profile(frame, cx, cy, bins, 8).ok_or(LocateFailure::Outside)?;

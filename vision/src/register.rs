@@ -202,12 +202,10 @@ pub fn pass_weighted(
     let mut nm2 = vec![[0.0f64; 4]; 2 * n];
     let mut rhs2 = vec![0.0f64; 2 * n];
     let inv_bin = 1.0 / bins.bin_px;
-    let r2_max = r_max * r_max;
     let inv_t = 1.0 / TEMPLATE_STEP_PX;
     // Normal equations of (a, b, cx, cy): J = [T, 1, −a T' dx/r, −a T' dy/r]; accumulated
     // without a (applied after), so one pass needs no gain guess.
     let mut s = [0.0f64; 15];
-    let width = frame.width;
     let weighted;
     let table: &[[f64; 6]] = match (template, model) {
         (Some(tp), Some((a, b))) => {
@@ -217,90 +215,77 @@ pub fn pass_weighted(
         (Some(tp), None) => &tp.lut,
         (None, _) => &[],
     };
-    for row in disc.rows.0..=disc.rows.1 {
-        // This row's columns inside the disc.
-        let Some((a0, a1, dy)) = disc.span(row) else {
-            continue;
-        };
-        let dy2 = dy * dy;
-        let line = &frame.pixels[row * width..(row + 1) * width];
-        for (col, &pix) in line.iter().enumerate().take(a1 + 1).skip(a0) {
-            let dx = col as f64 - cx;
-            let r2 = dx * dx + dy2;
-            if r2 >= r2_max {
-                continue;
+    disc.for_each(|col, dx, dy, r2, pix| {
+        let r = r2.sqrt();
+        let v = pix as f64;
+        let base = (col & 1) * n;
+        let (nm, rhs) = (&mut nm2[base..base + n], &mut rhs2[base..base + n]);
+        let tb = r * inv_bin;
+        let i = tb as usize;
+        let bw = bspline_weights(tb - i as f64);
+        if i >= 1 && i + 2 < n {
+            let k0 = i - 1;
+            let (nk, rk) = (&mut nm[k0..k0 + 4], &mut rhs[k0..k0 + 4]);
+            for a in 0..4 {
+                rk[a] += bw[a] * v;
+                let row = &mut nk[a];
+                for b in a..4 {
+                    row[b - a] += bw[a] * bw[b];
+                }
             }
-            let r = r2.sqrt();
-            let v = pix as f64;
-            let base = (col & 1) * n;
-            let (nm, rhs) = (&mut nm2[base..base + n], &mut rhs2[base..base + n]);
-            let tb = r * inv_bin;
-            let i = tb as usize;
-            let bw = bspline_weights(tb - i as f64);
-            if i >= 1 && i + 2 < n {
-                let k0 = i - 1;
-                let (nk, rk) = (&mut nm[k0..k0 + 4], &mut rhs[k0..k0 + 4]);
-                for a in 0..4 {
-                    rk[a] += bw[a] * v;
-                    let row = &mut nk[a];
-                    for b in a..4 {
-                        row[b - a] += bw[a] * bw[b];
-                    }
-                }
-            } else {
-                // Near the centre (mirrored knots) and the edge (clamped): merge repeats.
-                let mut idx = [0usize; 4];
-                let mut wts = [0.0f64; 4];
-                let mut m = 0;
-                for (a, &wa) in bw.iter().enumerate() {
-                    let k = knot(i as i64 - 1 + a as i64, n);
-                    match idx[..m].iter().position(|&q| q == k) {
-                        Some(p) => wts[p] += wa,
-                        None => {
-                            idx[m] = k;
-                            wts[m] = wa;
-                            m += 1;
-                        }
-                    }
-                }
-                for a in 0..m {
-                    rhs[idx[a]] += wts[a] * v;
-                    for b in 0..m {
-                        if idx[b] >= idx[a] {
-                            nm[idx[a]][idx[b] - idx[a]] += wts[a] * wts[b];
-                        }
+        } else {
+            // Near the centre (mirrored knots) and the edge (clamped): merge repeats.
+            let mut idx = [0usize; 4];
+            let mut wts = [0.0f64; 4];
+            let mut m = 0;
+            for (a, &wa) in bw.iter().enumerate() {
+                let k = knot(i as i64 - 1 + a as i64, n);
+                match idx[..m].iter().position(|&q| q == k) {
+                    Some(p) => wts[p] += wa,
+                    None => {
+                        idx[m] = k;
+                        wts[m] = wa;
+                        m += 1;
                     }
                 }
             }
-            if template.is_some() {
-                let st = r * inv_t;
-                let j = st as usize;
-                let u = st - j as f64;
-                let e = &table[j];
-                let t = e[0] + u * e[1];
-                let q = -(e[2] + u * e[3]);
-                let wt = e[4] + u * e[5];
-                // Position columns without the gain: −T'(r) (dx, dy)/r = −g(r) (dx, dy).
-                let (gx, gy) = (q * dx, q * dy);
-                let (wt_t, wgx, wgy, wv) = (wt * t, wt * gx, wt * gy, wt * v);
-                s[0] += wt_t * t;
-                s[1] += wt_t;
-                s[2] += wt_t * gx;
-                s[3] += wt_t * gy;
-                s[4] += wt;
-                s[5] += wgx;
-                s[6] += wgy;
-                s[7] += wgx * gx;
-                s[8] += wgx * gy;
-                s[9] += wgy * gy;
-                s[10] += wv * t;
-                s[11] += wv;
-                s[12] += wv * gx;
-                s[13] += wv * gy;
-                s[14] += wv * v;
+            for a in 0..m {
+                rhs[idx[a]] += wts[a] * v;
+                for b in 0..m {
+                    if idx[b] >= idx[a] {
+                        nm[idx[a]][idx[b] - idx[a]] += wts[a] * wts[b];
+                    }
+                }
             }
         }
-    }
+        if template.is_some() {
+            let st = r * inv_t;
+            let j = st as usize;
+            let u = st - j as f64;
+            let e = &table[j];
+            let t = e[0] + u * e[1];
+            let q = -(e[2] + u * e[3]);
+            let wt = e[4] + u * e[5];
+            // Position columns without the gain: −T'(r) (dx, dy)/r = −g(r) (dx, dy).
+            let (gx, gy) = (q * dx, q * dy);
+            let (wt_t, wgx, wgy, wv) = (wt * t, wt * gx, wt * gy, wt * v);
+            s[0] += wt_t * t;
+            s[1] += wt_t;
+            s[2] += wt_t * gx;
+            s[3] += wt_t * gy;
+            s[4] += wt;
+            s[5] += wgx;
+            s[6] += wgy;
+            s[7] += wgx * gx;
+            s[8] += wgx * gy;
+            s[9] += wgy * gy;
+            s[10] += wv * t;
+            s[11] += wv;
+            s[12] += wv * gx;
+            s[13] += wv * gy;
+            s[14] += wv * v;
+        }
+    });
     let step = template.and_then(|_| solve_step(&s));
     let mut nm: Vec<[f64; 4]> = (0..n)
         .map(|k| {
@@ -353,29 +338,17 @@ pub fn binned_profile(
     let mut sum = vec![0.0f64; 2 * (n + 1)];
     let mut wsum = vec![0.0f64; 2 * (n + 1)];
     let inv = 1.0 / bins.bin_px;
-    let r2_max = disc.r_max * disc.r_max;
-    for row in (disc.rows.0..=disc.rows.1).step_by(disc.row_step) {
-        let Some((c0, c1, dy)) = disc.span(row) else {
-            continue;
-        };
-        let line = &frame.pixels[row * frame.width..(row + 1) * frame.width];
-        for (col, &p) in line.iter().enumerate().take(c1 + 1).skip(c0) {
-            let dx = col as f64 - cx;
-            let r2 = dx * dx + dy * dy;
-            if r2 >= r2_max {
-                continue;
-            }
-            let s = r2.sqrt() * inv;
-            let k0 = (s as usize).min(n - 1);
-            let u = s - k0 as f64;
-            let k = k0 + (col & 1) * (n + 1);
-            let v = p as f64;
-            sum[k] += (1.0 - u) * v;
-            wsum[k] += 1.0 - u;
-            sum[k + 1] += u * v;
-            wsum[k + 1] += u;
-        }
-    }
+    disc.for_each(|col, _, _, r2, p| {
+        let s = r2.sqrt() * inv;
+        let k0 = (s as usize).min(n - 1);
+        let u = s - k0 as f64;
+        let k = k0 + (col & 1) * (n + 1);
+        let v = p as f64;
+        sum[k] += (1.0 - u) * v;
+        wsum[k] += 1.0 - u;
+        sum[k + 1] += u * v;
+        wsum[k + 1] += u;
+    });
     let mut out: Vec<Option<f64>> = (0..n)
         .map(|k| {
             let (s, w) = (sum[k] + sum[n + 1 + k], wsum[k] + wsum[n + 1 + k]);

@@ -356,24 +356,6 @@ impl ZLut {
         }
     }
 
-    /// The table's x-y template at z (Lagrange across entries; nearest usable step outside).
-    pub fn template_at(&self, z_m: f64) -> Template {
-        let n = self.z_m.len();
-        let k = self
-            .z_m
-            .windows(2)
-            .position(|w| z_m < w[1])
-            .unwrap_or(n - 2)
-            .clamp(2, n - 4);
-        let s = k - 2;
-        let z = z_m.clamp(self.z_m[2], self.z_m[n - 3]);
-        let (w, _, _) = lagrange(&self.z_m[s..s + LAGRANGE], z);
-        let bins: Vec<f64> = (0..self.n_bins())
-            .map(|i| (0..LAGRANGE).map(|j| w[j] * self.templates[s + j][i]).sum())
-            .collect();
-        Template::from_bins(&bins, self.bin_px)
-    }
-
     /// The continuous 2-D model at `z_m` for [`crate::fit3d::pass_3d`]: the template, its
     /// radial derivative and its z derivative (six-point Lagrange across the entries), with the
     /// fit weight divided by the shot noise `background + gain·T` of `model = (gain,
