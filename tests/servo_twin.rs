@@ -335,17 +335,19 @@ fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
         assert!((55.0..80.0).contains(&d), "deformation {d}\n{}", s.report);
     }
     let (one, ten, hundred) = (&runs[0], &runs[1], &runs[2]);
-    // 000 IV.D: "about 0.1 pN" at 1 Hz (measured 0.084-0.089 over seeds 1-4); the mean of the
-    // deterministic component below 0.02 pN (measured -0.001..0.007).
+    // 000 IV.D: "about 0.1 pN" at 1 Hz (measured 0.088-0.093 over seeds 1-4), and the issue's
+    // goal that the deterministic component follows f_Id: mean below 0.02 pN at every
+    // frequency (measured -0.001..0.001, 0.002-0.003 and 0.007-0.011 pN at 1, 10 and 100 Hz
+    // with the estimator's force offset state; without it 0.015-0.021 and 0.021-0.032 pN).
     assert!(get(one, "force_error_std_pn") <= 0.1, "{}", s.report);
-    assert!(get(one, "force_error_mean_pn").abs() < 0.02, "{}", s.report);
-    // 10 and 100 Hz stay bounded near the paper's 0.1 pN (measured 0.092-0.096 and
-    // 0.103-0.111 over seeds 1-4). Their means (0.015-0.022 and 0.023-0.030 pN) miss the
-    // issue's 0.02 pN: a phase-dependent lag of the predictor in the loading half of the
-    // cycle (see the issue note), so these bounds state what holds, not the goal.
+    for r in [one, ten, hundred] {
+        assert!(get(r, "force_error_mean_pn").abs() < 0.02, "{}", s.report);
+    }
+    // 10 and 100 Hz stay bounded near the paper's 0.1 pN (measured 0.095-0.097 and
+    // 0.097-0.124 over seeds 1-4; at 100 Hz the first 0.1 s, while the estimator adapts to the
+    // fast drive, has 0.26 pN on seed 1 and the rest 0.07-0.11).
     for r in [ten, hundred] {
         assert!(get(r, "force_error_std_pn") < 0.13, "{}", s.report);
-        assert!(get(r, "force_error_mean_pn").abs() < 0.04, "{}", s.report);
     }
     // 000 Fig.13: the gain estimate falls as the deformation grows (1 Hz: quasi-static).
     assert!(

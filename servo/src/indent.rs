@@ -14,6 +14,7 @@
 //!   `x = [δq₁, δq₂, δq₃, f_E, s, a_z, δa_z]` (`δq₁ = δq[k−2]`, `δq₂ = δq[k−1]`, `δq₃ = δq[k]`
 //!   with `δq = q_I − q`), measurements `y = [δq_m, a_z[k−2] measured]` and
 //!   `H = [e₁ᵀ; e₆ᵀ]` (000:(31)); the mean follows (32), the covariance the Jacobian (34).
+//!   With the relaxation model below an eighth state, the force offset `u`, is appended.
 //!
 //! **The sign of 000:(28).** From (26) and (27), `δq[k+1] = δq[k] − â k_p δq[k−2] − f̂_D e_a
 //! + â e_fE − a r` with `e_fE = f_E − f̂_E`: the elastic-force error enters with `+â`, not the
@@ -43,6 +44,32 @@
 //!    `f̂_E + k̂_s δq̂₃` with `k̂_s = β̂/â_z` (the probe is δq₃ short of q_I). With the true
 //!    force–deformation curve evaluated at q_I the 1-D test plant reaches 0.09, 0.09 and 0.15 pN
 //!    at 1, 10 and 100 Hz: the floor set by k_p, the noise and the thermal force.
+//! 3. *Give the filter a state for what the relaxation misses.* The linear relaxation
+//!    `f_E' = f_E + β (f_d − f_E)` is exact only for a linear spring with a known β. On a Hertz
+//!    contact the force grows by `k_s Δq + ½ k_s' Δq²` per tick (the curvature term is positive
+//!    in loading and unloading alike: about 0.35 pN per tick at the 11 nm per tick of the 100 Hz
+//!    cycle), and β̂ lags the β that changes with the deformation, which again leaves f̂_E low in
+//!    both halves. In the relaxation model an f_E error decays by β per tick, so no state could
+//!    carry a persistent one: the innovations stayed biased, the filter's δq̂₃ sat near zero while
+//!    the true q_I − q was 1–3 nm, and the mean force error `k_p δq` was 0.015–0.036 pN at 10
+//!    and 100 Hz on the test plant, 0.015–0.032 on the twin (0.02 is the goal). The offset
+//!    `u`, a random walk ([`IndentConfig::offset_walk_n`], 0.02 pN per tick) added to each
+//!    tick's relaxation, `f_E' = f_E + β (f_d − f_E) + u`, carries it. Fitting the curvature
+//!    term itself was tried: it removes the 100 Hz bias at half weight but overshoots at full,
+//!    and leaves 10 Hz unchanged, where the β lag dominates. With u the means on the twin are
+//!    −0.001..0.001, 0.002–0.003 and 0.007–0.011 pN at 1, 10 and 100 Hz (seeds 1–4), std
+//!    0.088–0.093, 0.095–0.097 and 0.097–0.124 pN.
+//! 4. *No rate for the gain.* (30)'s δa_z lets â ramp. With a random walk on it (3·10⁻⁴ of
+//!    Δt/γ per tick was the default) the filter explains the fast phases' motion error by a
+//!    ramping gain as well as by u, and 100 Hz went back to 0.014–0.023 pN mean and up to
+//!    0.2 pN std; with no walk but the rate's prior left open, the rate read off the contact
+//!    transient ramps â to its upper limit (seen with 0.5 nm measurement noise: 0.7–1.3 pN std
+//!    at 100 Hz). So the rate has no walk and no prior ([`IndentConfig::gain_rate_walk`] 0):
+//!    â is a random walk corrected by the a_z samples and the deterministic motion. Its 1 Hz
+//!    level is then right (2390–2990 m/N shallow, 760–1200 deep; true 2270–2540 and 920–930).
+//!    At 10 and 100 Hz it cannot follow the cycle: one a_z sample has a standard deviation of
+//!    `√2 (a + σ_n²/k_BT)` (3000–5000 m/N here), so a 20 % estimate needs 100–300 ticks of
+//!    samples, more than a 10 Hz half-cycle (80 ticks).
 //!
 //! **Free medium and contact.** Out of contact f_E = 0, β = 0 and a_z = Δt/γ are known; the
 //! filter keeps them pinned (a loose f_E model in water reads the thermal force as elastic
@@ -113,8 +140,12 @@ pub struct IndentConfig {
     pub relaxation_walk: f64,
     /// Random walk of a_z per tick, as a fraction of the free gain Δt/γ.
     pub gain_walk: f64,
-    /// Random walk of δa_z per tick, as a fraction of the free gain Δt/γ.
+    /// Random walk of δa_z per tick, as a fraction of the free gain Δt/γ (0 by default, and
+    /// then δa_z stays 0: module doc, item 4).
     pub gain_rate_walk: f64,
+    /// Relaxation model: random walk per tick of the force offset u, the elastic-force increment
+    /// per tick that the linear relaxation misses (module doc), N.
+    pub offset_walk_n: f64,
     /// Sign of the elastic-force error in row 3 of 000:(34): +1 as derived (module doc); −1
     /// reproduces the printed 000:(28), kept so that a test can show its divergence.
     pub elastic_error_sign: f64,
@@ -141,7 +172,8 @@ impl IndentConfig {
             elastic_rate_walk_n: 0.05e-12,
             relaxation_walk: 2e-3,
             gain_walk: 2e-3,
-            gain_rate_walk: 3e-4,
+            gain_rate_walk: 0.0,
+            offset_walk_n: 0.02e-12,
             elastic_error_sign: 1.0,
         }
     }
@@ -169,6 +201,7 @@ impl IndentConfig {
             ("relaxation_walk", self.relaxation_walk),
             ("gain_walk", self.gain_walk),
             ("gain_rate_walk", self.gain_rate_walk),
+            ("offset_walk_n", self.offset_walk_n),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(IndentError::BadParameter { name, value: v });
@@ -210,8 +243,11 @@ pub enum IndentError {
     },
 }
 
+/// The estimator's states: the seven of 000:(30) and the relaxation's force offset u.
+const N: usize = 8;
 type M7 = SMatrix<f64, 7, 7>;
-type V7 = SVector<f64, 7>;
+type M = SMatrix<f64, N, N>;
+type V = SVector<f64, N>;
 
 /// 000:(34) with the sign of the elastic-force error corrected (module doc), for the paper's
 /// double-integrator f_E: the error dynamics' transition matrix at gain estimate `a_hat`,
@@ -221,7 +257,15 @@ pub fn transition_matrix(a_hat: f64, kp: f64, f_d_hat: f64) -> SMatrix<f64, 7, 7
 }
 
 fn transition_matrix_signed(a_hat: f64, kp: f64, f_d_hat: f64, sign: f64) -> M7 {
-    let mut f = M7::zeros();
+    transition_full(a_hat, kp, f_d_hat, sign)
+        .fixed_view::<7, 7>(0, 0)
+        .into_owned()
+}
+
+/// [`transition_matrix_signed`] with the offset state u appended (identity row; the
+/// relaxation model couples it into f_E in `step`).
+fn transition_full(a_hat: f64, kp: f64, f_d_hat: f64, sign: f64) -> M {
+    let mut f = M::zeros();
     f[(0, 1)] = 1.0;
     f[(1, 2)] = 1.0;
     f[(2, 0)] = -a_hat * kp;
@@ -234,6 +278,7 @@ fn transition_matrix_signed(a_hat: f64, kp: f64, f_d_hat: f64, sign: f64) -> M7 
     f[(5, 5)] = 1.0;
     f[(5, 6)] = 1.0;
     f[(6, 6)] = 1.0;
+    f[(7, 7)] = 1.0;
     f
 }
 
@@ -263,8 +308,8 @@ pub struct IndentTick {
 #[derive(Debug, Clone)]
 pub struct IndentController {
     cfg: IndentConfig,
-    x: V7,
-    p: M7,
+    x: V,
+    p: M,
     /// q_I[k−2], q_I[k−1], q_I[k].
     q_i: [f64; 3],
     /// δq_m[k−1].
@@ -285,10 +330,10 @@ impl IndentController {
     pub fn new(cfg: IndentConfig, q0_m: f64) -> Result<Self, IndentError> {
         cfg.validate()?;
         let a0 = cfg.free_gain_m_per_n();
-        let mut x = V7::zeros();
+        let mut x = V::zeros();
         x[5] = a0;
         let s2 = cfg.noise_m.powi(2);
-        let p = M7::from_diagonal(&V7::from_column_slice(&[
+        let p = M::from_diagonal(&V::from_column_slice(&[
             s2,
             s2,
             s2,
@@ -299,6 +344,7 @@ impl IndentController {
             },
             (0.1 * a0).powi(2),
             (0.01 * a0).powi(2),
+            0.0,
         ]));
         Ok(Self {
             cfg,
@@ -384,7 +430,7 @@ impl IndentController {
                 self.update_scalar(5, a_sample, r_a, 5..7);
             }
         }
-        self.update_scalar(0, dq_m, s2, 0..7);
+        self.update_scalar(0, dq_m, s2, 0..N);
         self.last_dq_m = Some(dq_m);
         // Physical ranges: the gain is positive and at most the free one; 0 ≤ β < 1.
         self.x[5] = self.x[5].clamp(1e-3 * a_free, 1.5 * a_free);
@@ -431,7 +477,7 @@ impl IndentController {
 
         // ---- predict (000:(32)–(34)) ----
         let f_d_hat = c.kp_n_per_m * self.x[0] + f_id_n - f_e_hat;
-        let mut f = transition_matrix_signed(a_hat, c.kp_n_per_m, f_d_hat, c.elastic_error_sign);
+        let mut f = transition_full(a_hat, c.kp_n_per_m, f_d_hat, c.elastic_error_sign);
         let mut x = f * self.x;
         // The linear rows of (34) evaluated at the estimate: the known-input terms cancel
         // (δq₃' = δq₃ − â k_p δq₁), so `f * x` is the mean except rows 3–5 below.
@@ -442,13 +488,15 @@ impl IndentController {
             beta = self.x[4];
             f[(3, 3)] = 1.0 - beta;
             f[(3, 4)] = f_d - f_e_hat;
-            x[3] = f_e_hat + beta * (f_d - f_e_hat);
+            // ... plus the offset u the linear relaxation misses (module doc).
+            f[(3, 7)] = 1.0;
+            x[3] = f_e_hat + beta * (f_d - f_e_hat) + self.x[7];
             // Row 5 (β' = β) is the identity row of (34) already, for mean and Jacobian.
         }
-        let mut q = M7::zeros();
+        let mut q = M::zeros();
         // The tick's thermal kick a f_T on δq₃ and β f_T on f_E, with the variance that gives
         // the contact's stationary k_BT/k_s (module doc); 2 k_BT a free.
-        let g = V7::from_column_slice(&[0.0, 0.0, -a_hat, beta, 0.0, 0.0, 0.0]);
+        let g = V::from_column_slice(&[0.0, 0.0, -a_hat, beta, 0.0, 0.0, 0.0, 0.0]);
         q += g * g.transpose() * (kt * (2.0 - beta) / a_hat);
         q[(2, 2)] += (a_hat * c.kp_n_per_m).powi(2) * s2;
         q[(3, 3)] += c.elastic_walk_n.powi(2);
@@ -458,6 +506,9 @@ impl IndentController {
         };
         q[(5, 5)] += (c.gain_walk * a_free).powi(2);
         q[(6, 6)] += (c.gain_rate_walk * a_free).powi(2);
+        if c.model == ElasticModel::Relaxation {
+            q[(7, 7)] += c.offset_walk_n.powi(2);
+        }
         self.p = f * self.p * f.transpose() + q;
         self.p = (self.p + self.p.transpose()) * 0.5;
         self.x = x;
@@ -477,8 +528,9 @@ impl IndentController {
         self.x[4] = 0.0;
         self.x[5] = self.cfg.free_gain_m_per_n();
         self.x[6] = 0.0;
-        for i in 3..7 {
-            for j in 0..7 {
+        self.x[7] = 0.0;
+        for i in 3..N {
+            for j in 0..N {
                 self.p[(i, j)] = 0.0;
                 self.p[(j, i)] = 0.0;
             }
@@ -537,7 +589,7 @@ impl IndentController {
             self.x[5] = 0.2 * a_free;
             self.x[6] = 0.0;
             let s2 = self.cfg.noise_m.powi(2);
-            self.p = M7::from_diagonal(&V7::from_column_slice(&[
+            self.p = M::from_diagonal(&V::from_column_slice(&[
                 s2,
                 s2,
                 s2,
@@ -547,7 +599,16 @@ impl IndentController {
                     ElasticModel::Relaxation => 0.3f64.powi(2),
                 },
                 (0.2 * a_free).powi(2),
-                (0.01 * a_free).powi(2),
+                // No rate walk: no rate (a constant rate would ramp â without bound).
+                if self.cfg.gain_rate_walk > 0.0 {
+                    (0.01 * a_free).powi(2)
+                } else {
+                    0.0
+                },
+                match self.cfg.model {
+                    ElasticModel::Paper => 0.0,
+                    ElasticModel::Relaxation => (0.05e-12f64).powi(2),
+                },
             ]));
         }
     }
@@ -561,7 +622,7 @@ impl IndentController {
         if !(s.is_finite() && s > 0.0) {
             return;
         }
-        let mut k: V7 = self.p.column(i) / s;
+        let mut k: V = self.p.column(i) / s;
         for (j, kj) in k.iter_mut().enumerate() {
             if !range.contains(&j) {
                 *kj = 0.0;
@@ -569,8 +630,8 @@ impl IndentController {
         }
         let innov = y - self.x[i];
         self.x += k * innov;
-        let mut a = M7::identity();
-        for j in 0..7 {
+        let mut a = M::identity();
+        for j in 0..N {
             a[(j, i)] -= k[j];
         }
         self.p = a * self.p * a.transpose() + k * k.transpose() * r;
@@ -729,12 +790,26 @@ mod tests {
             s_good < 0.05e-12,
             "derived sign: force error std {s_good:e}"
         );
+        // The paper's seven states (no force offset u): the printed sign diverges without noise.
         let mut printed = cfg(ElasticModel::Relaxation);
+        printed.offset_walk_n = 0.0;
         printed.elastic_error_sign = -1.0;
         // An error is a divergence to non-finite values.
         if let Ok(r) = run(printed, 1.0, 1, 1, false) {
             let (_, s) = mean_std(&r.force_error);
             assert!(s > 20.0 * s_good && s > 1e-12, "printed sign: std {s:e}");
+        }
+        // With u the noiseless run survives the printed sign (u absorbs the wrong-signed
+        // correction: 0.008 pN std), but thermal and measurement noise make it diverge (measured
+        // 3e4 pN std), while the derived sign holds 0.09 pN.
+        let mut printed = cfg(ElasticModel::Relaxation);
+        printed.elastic_error_sign = -1.0;
+        let good = run(cfg(ElasticModel::Relaxation), 1.0, 1, 1, true).unwrap();
+        let (_, s_good) = mean_std(&good.force_error);
+        assert!(s_good < 0.1e-12, "derived sign, noisy: std {s_good:e}");
+        if let Ok(r) = run(printed, 1.0, 1, 1, true) {
+            let (_, s) = mean_std(&r.force_error);
+            assert!(s > 1e-12, "printed sign with u, noisy: std {s:e}");
         }
     }
 
@@ -776,5 +851,35 @@ mod tests {
             deep < 0.8 * shallow,
             "â: {shallow} m/N shallow, {deep} m/N deep (true {true_shallow}, {true_deep})"
         );
+    }
+
+    /// Largest |mean| and largest std of the force error over seeds 1–4 at `freq_hz`.
+    fn sweep(c: IndentConfig, freq_hz: f64, cycles: usize) -> (f64, f64) {
+        (1..=4).fold((0.0, 0.0), |(m, s), seed| {
+            let r = run(c, freq_hz, cycles, seed, true).unwrap();
+            let (mi, si) = mean_std(&r.force_error);
+            (f64::max(m, mi.abs()), f64::max(s, si))
+        })
+    }
+
+    #[test]
+    fn the_force_offset_state_removes_the_mean_force_error_at_10_and_100_hz() {
+        // The goal: the deterministic component follows f_Id, mean error below 0.02 pN,
+        // at every frequency (measured over seeds 1-4 on this plant: 0.000-0.001, 0.003-0.004
+        // and 0.006-0.014 pN at 1, 10 and 100 Hz). Without the offset state u the linear
+        // relaxation's misses stay in the innovations (module doc, item 3): 0.026-0.036 pN at
+        // 10 Hz (100 Hz: 0.004-0.014 on this plant, 0.021-0.032 on the twin).
+        let with = cfg(ElasticModel::Relaxation);
+        let mut without = with;
+        without.offset_walk_n = 0.0;
+        for (freq, cycles) in [(1.0, 1), (10.0, 4), (100.0, 40)] {
+            let (m, s) = sweep(with, freq, cycles);
+            assert!(m < 0.02e-12, "{freq} Hz: |mean| up to {m:e} N");
+            // Measured 0.091-0.103, 0.096-0.110 and 0.113-0.199 pN (seed 2 at 100 Hz: 0.184
+            // before u too): bounded; the paper's model loses 100 Hz by pN.
+            assert!(s < 0.25e-12, "{freq} Hz: std up to {s:e} N");
+        }
+        let (m10, _) = sweep(without, 10.0, 4);
+        assert!(m10 > 0.02e-12, "without u: 10 Hz |mean| up to {m10:e} N");
     }
 }
