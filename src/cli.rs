@@ -125,7 +125,8 @@ pub struct ServoArgs {
     #[arg(long)]
     pub json: bool,
     /// Write a CSV: hold and force-verify, every tick (the columns of a recording's ticks.csv);
-    /// indent, every tick of the three runs; grid/circles, the per-position (per-circle) table.
+    /// indent, every tick of the three runs; grid/circles, the per-position (per-circle) table
+    /// (their per-tick rows: --record).
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
     /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.
@@ -155,6 +156,8 @@ pub struct ServoArgs {
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz, allow_hyphen_values = true)]
     pub target_um: Option<[f64; 3]>,
     /// Record into DIR: frames.tif (TIFF stack), ticks.csv (every stage per tick), rig.toml.
+    /// Grid and circles record each allocation into DIR/ls-newton (or the rig's method) and
+    /// DIR/constant, indent each frequency into DIR/1hz, DIR/10hz, DIR/100hz.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
     /// Keep every N-th frame in frames.tif (a 512x512 frame is 0.5 MB; 1606 of them a second).

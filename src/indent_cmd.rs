@@ -179,9 +179,20 @@ fn run_once(
             )
         })
         .transpose()?;
+    let mut recorder = crate::record::Recorder::for_run(
+        args.record.as_deref(),
+        &format!("{freq_hz}hz"),
+        &format!("indent task at {freq_hz} Hz"),
+        rig,
+        args.seed,
+        args.record_frame_every,
+    )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
-        #[cfg(not(feature = "rerun"))]
-        let _ = frame;
+        if let Some(r) = recorder.as_mut() {
+            let capture = (frame.timestamp_s / dt).round() as usize;
+            let truth = handle.lock().truth().get(capture).copied();
+            r.push(frame, rec, truth.as_ref())?;
+        }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
             r.log(frame, rec)?;

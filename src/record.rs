@@ -55,6 +55,24 @@ impl Recorder {
         })
     }
 
+    /// One run's recording of a multi-run task (grid and circles: one per allocation; indent:
+    /// one per frequency) in `root/name`, or None without `--record`. `rig.toml` carries the
+    /// seed and `what` (the run) as comments.
+    pub fn for_run(
+        root: Option<&Path>,
+        name: &str,
+        what: &str,
+        rig: &crate::rig::Rig,
+        seed: u64,
+        frame_every: u64,
+    ) -> Result<Option<Self>> {
+        let Some(root) = root else {
+            return Ok(None);
+        };
+        let toml = format!("# seed = {seed}\n# run: {what}\n{}", rig.to_toml()?);
+        Self::create(&root.join(name), &toml, frame_every).map(Some)
+    }
+
     /// The per-tick CSV alone, at `path` (`servo --out` for hold and force-verify); the same
     /// columns as a recording's ticks.csv.
     pub fn csv_only(path: &Path) -> Result<Self> {

@@ -196,12 +196,24 @@ fn run_once(
             )
         })
         .transpose()?;
+    let mut recorder = crate::record::Recorder::for_run(
+        args.record.as_deref(),
+        method.name(),
+        &format!("{:?} task, {} allocation", args.task, method.name()),
+        rig,
+        args.seed,
+        args.record_frame_every,
+    )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
             r.log(frame, rec)?;
         }
         let capture = (frame.timestamp_s / dt).round() as u64;
+        if let Some(r) = recorder.as_mut() {
+            let truth = handle.lock().truth().get(capture as usize).copied();
+            r.push(frame, rec, truth.as_ref())?;
+        }
         while wi < windows.len() && capture >= windows[wi].to {
             wi += 1;
         }

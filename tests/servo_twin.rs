@@ -240,6 +240,40 @@ fn recording_writes_frames_ticks_and_config() {
 }
 
 #[test]
+fn multi_run_tasks_record_one_directory_per_run() {
+    // Circles: one recording per allocation; indent: one per frequency. Every tick a row with
+    // the twin's true position filled in, the run named in rig.toml.
+    let dir = tempfile::tempdir().unwrap();
+    let mut a = args(0.3, 1);
+    a.task = magservo::cli::Task::Circles;
+    a.record = Some(dir.path().join("c"));
+    let s = run(&a).unwrap();
+    assert!(s.exit_ok, "{}", s.report);
+    let mut b = args(0.02, 1);
+    b.task = magservo::cli::Task::Indent;
+    b.record = Some(dir.path().join("i"));
+    assert!(run(&b).unwrap().exit_ok);
+    for run_dir in ["c/ls-newton", "c/constant", "i/1hz", "i/10hz", "i/100hz"] {
+        let rec = dir.path().join(run_dir);
+        let csv = std::fs::read_to_string(rec.join("ticks.csv")).unwrap();
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines[0], magservo::record::CSV_HEADER, "{run_dir}");
+        assert!(lines.len() > 100, "{run_dir}: {} rows", lines.len());
+        let cols: Vec<&str> = lines[0].split(',').collect();
+        let true_z = cols.iter().position(|c| *c == "true_z_um").unwrap();
+        let last: Vec<&str> = lines[lines.len() - 1].split(',').collect();
+        assert_eq!(last.len(), cols.len(), "{run_dir}");
+        assert!(last[true_z].parse::<f64>().unwrap() != 0.0, "{run_dir}");
+        let toml = std::fs::read_to_string(rec.join("rig.toml")).unwrap();
+        assert!(
+            toml.contains("seed = 1") && toml.contains("# run: "),
+            "{run_dir}"
+        );
+        let _: Rig = ::toml::from_str(&toml).unwrap();
+    }
+}
+
+#[test]
 fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
     // 2 µm at 5 µm/s (001 IV.B) takes 0.4 s; a step would saturate the coils and outrun the
     // tracker's 4 px jump limit.
