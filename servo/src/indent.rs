@@ -815,9 +815,10 @@ mod tests {
 
     #[test]
     fn relaxation_model_keeps_the_100_hz_cycle_the_papers_model_loses() {
-        // 20 cycles at 100 Hz (16 ticks each). The relaxation model stays near the 1 Hz figure
-        // (0.09–0.14 pN over seeds on this plant; a predictor fed the true elastic force at
-        // the expected deformation reaches 0.15 pN here, so 0.2 pN is the bound); the paper's
+        // 20 cycles at 100 Hz (16 ticks each). The relaxation model stays bounded (0.13, 0.26,
+        // 0.14 and 0.15 pN over seeds 1–4 on this plant, the first cycles' adaptation to the
+        // fast drive included; a predictor fed the true elastic force at the expected
+        // deformation reaches 0.15 pN here, so 0.2 pN bounds seed 3); the paper's
         // double-integrator f_E extrapolates three-tick-old information over a cycle of 16.
         let r = run(cfg(ElasticModel::Relaxation), 100.0, 20, 3, true).unwrap();
         let (m, s) = mean_std(&r.force_error);
