@@ -175,7 +175,6 @@ fn run_once(
                 &format!("{freq_hz}hz"),
                 args.record_frame_every,
                 &handle,
-                dt,
             )
         })
         .transpose()?;
@@ -189,9 +188,7 @@ fn run_once(
     )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         if let Some(r) = recorder.as_mut() {
-            let capture = (frame.timestamp_s / dt).round() as usize;
-            let truth = handle.lock().truth().get(capture).copied();
-            r.push(frame, rec, truth.as_ref())?;
+            r.push(frame, rec, handle.truth_at_capture(frame).as_ref())?;
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {

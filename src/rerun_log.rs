@@ -126,29 +126,20 @@ impl RerunLogger {
 pub struct TwinRunLog {
     log: RerunLogger,
     handle: TwinHandle,
-    dt_s: f64,
 }
 
 impl TwinRunLog {
     /// Create `base`'s recording for run `label` of the twin behind `handle`.
-    pub fn create(
-        base: &Path,
-        label: &str,
-        frame_every: u64,
-        handle: &TwinHandle,
-        dt_s: f64,
-    ) -> Result<Self> {
+    pub fn create(base: &Path, label: &str, frame_every: u64, handle: &TwinHandle) -> Result<Self> {
         Ok(Self {
             log: RerunLogger::create(&RerunLogger::path_for(base, label), frame_every)?,
             handle: handle.clone(),
-            dt_s,
         })
     }
 
     /// Log one tick.
     pub fn log(&mut self, frame: &Frame, rec: &TickRecord) -> Result<()> {
-        let capture = (frame.timestamp_s / self.dt_s).round() as usize;
-        let truth = self.handle.lock().truth().get(capture).copied();
+        let truth = self.handle.truth_at_capture(frame);
         self.log.log(frame, rec, truth.as_ref())
     }
 

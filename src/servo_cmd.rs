@@ -394,7 +394,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
             }
             desired[k] = rec.control.force_m;
         }
-        let truth = sink_handle.lock().truth().get(capture_tick).copied();
+        let truth = sink_handle.truth_at_capture(frame);
         if reached_tick.is_none() && rec.control.setpoint_m == target {
             reached_tick = Some(rec.tick);
         }

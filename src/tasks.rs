@@ -187,13 +187,7 @@ fn run_once(
         .rerun
         .as_ref()
         .map(|p| {
-            crate::rerun_log::TwinRunLog::create(
-                p,
-                method.name(),
-                args.record_frame_every,
-                &handle,
-                dt,
-            )
+            crate::rerun_log::TwinRunLog::create(p, method.name(), args.record_frame_every, &handle)
         })
         .transpose()?;
     let mut recorder = crate::record::Recorder::for_run(
@@ -211,8 +205,7 @@ fn run_once(
         }
         let capture = (frame.timestamp_s / dt).round() as u64;
         if let Some(r) = recorder.as_mut() {
-            let truth = handle.lock().truth().get(capture as usize).copied();
-            r.push(frame, rec, truth.as_ref())?;
+            r.push(frame, rec, handle.truth_at_capture(frame).as_ref())?;
         }
         while wi < windows.len() && capture >= windows[wi].to {
             wi += 1;

@@ -290,6 +290,11 @@ impl HexapoleTwin {
     pub fn truth(&self) -> &[TwinTruth] {
         &self.truth
     }
+    /// True state at the tick `frame` was captured (its timestamp over the tick), if simulated.
+    pub fn truth_at_capture(&self, frame: &Frame) -> Option<TwinTruth> {
+        let capture = (frame.timestamp_s / self.cfg.dt_s).round() as usize;
+        self.truth.get(capture).copied()
+    }
     /// Currents now in the coils, A (in flux drive, the actuator twin's coil currents).
     pub fn currents_a(&self) -> Currents {
         match &self.flux {
@@ -575,6 +580,11 @@ impl TwinHandle {
     /// Lock the twin (a poisoned lock is still usable: the twin has no invariants a panic breaks).
     pub fn lock(&self) -> MutexGuard<'_, HexapoleTwin> {
         self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// [`HexapoleTwin::truth_at_capture`] under the lock.
+    pub fn truth_at_capture(&self, frame: &Frame) -> Option<TwinTruth> {
+        self.lock().truth_at_capture(frame)
     }
 }
 
