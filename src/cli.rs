@@ -177,6 +177,11 @@ pub struct ServoArgs {
     /// allocation 000:(6) and the 100 kHz flux loop, 000). Default: the rig's (current).
     #[arg(long, value_enum, value_name = "DRIVE")]
     pub drive: Option<crate::rig::Drive>,
+    /// indent: the force exponent m of the estimator's gain profile a_z = a_ref (f_E/f_ref)^-m
+    /// (0 to 1): 1/3 for a sphere on an elastic surface (Hertz: k_s grows as f_E^1/3), 1/2
+    /// for a cone, 0 for a linear spring (the gain is then one random walk, as in 000:(30)).
+    #[arg(long, value_name = "M", default_value_t = 1.0 / 3.0)]
+    pub gain_exponent: f64,
     /// Cut the frame source after N frames (fault injection: shows the safe stop).
     #[arg(long, value_name = "N", hide = true)]
     pub cut_after: Option<u64>,

@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use magservo_core::Frame;
-use magservo_servo::indent::{IndentConfig, IndentController};
+use magservo_servo::indent::{follow_at_cycle, IndentConfig, IndentController};
 use magservo_sim::HexapoleTwin;
 
 use crate::cli::ServoArgs;
@@ -64,8 +64,15 @@ pub struct IndentStats {
     pub true_gain_shallow_m_per_n: f64,
     /// The twin's true gain over the same ticks, deep, m/N.
     pub true_gain_deep_m_per_n: f64,
-    /// Lag (ticks, 0–12) at which the estimated gain correlates best with the true one.
-    pub gain_lag_ticks: u64,
+    /// Lag of the estimated gain behind the true one at the cycle's frequency (from their
+    /// Fourier components over the cycles), ticks; negative: ahead.
+    pub gain_lag_ticks: f64,
+    /// Amplitude of the estimated gain's swing over the cycle relative to the true one's (from
+    /// the same Fourier components).
+    pub gain_swing_ratio: f64,
+    /// The estimator's force exponent m of the gain at the end of the cycles (module doc of
+    /// `magservo_servo::indent`, item 5).
+    pub gain_exponent: f64,
     /// Ticks from the true first contact to its detection.
     pub contact_detection_ticks: Option<u64>,
     /// Largest |f̂_E − f_E| over the cycles, pN (f_E: the true elastic force).
@@ -89,32 +96,6 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
         m,
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt(),
     )
-}
-
-/// The lag (ticks) in 0..=max at which `est` correlates best with `truth`.
-fn best_lag(est: &[f64], truth: &[f64], max: usize) -> u64 {
-    let corr = |l: usize| {
-        if est.len() <= l + 2 {
-            return f64::NEG_INFINITY;
-        }
-        let a = &est[l..];
-        let b = &truth[..truth.len() - l];
-        let ((ma, sa), (mb, sb)) = (mean_std(a), mean_std(b));
-        if sa == 0.0 || sb == 0.0 {
-            return f64::NEG_INFINITY;
-        }
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - ma) * (y - mb))
-            .sum::<f64>()
-            / a.len() as f64
-            / sa
-            / sb
-    };
-    (0..=max)
-        .map(|l| (l, corr(l)))
-        .fold((0, f64::NEG_INFINITY), |b, c| if c.1 > b.1 { c } else { b })
-        .0 as u64
 }
 
 fn run_once(
@@ -142,13 +123,14 @@ fn run_once(
     let mut twin = HexapoleTwin::new(cfg)?;
     let gamma = twin.drag_n_s_per_m();
     let (mut track, mut control, _) = build_stages(rig, &mut twin)?;
-    let ctl_cfg = IndentConfig::new(
+    let mut ctl_cfg = IndentConfig::new(
         rig.gain_n_per_m(),
         dt,
         gamma,
         rig.medium.temperature_k,
         z_noise_nm(rig) * 1e-9,
     );
+    ctl_cfg.gain_exponent = args.gain_exponent;
     control.indent = Some(IndentStage::new(
         IndentController::new(ctl_cfg, -start_z).context("indentation controller")?,
         schedule,
@@ -262,6 +244,8 @@ fn run_once(
         .iter()
         .map(|r| r.cell.map_or(f64::NAN, |c| c.indentation_gain_m_per_n))
         .collect();
+    let theta: Vec<f64> = cyc.iter().map(|r| r.rec.theta_rad).collect();
+    let (lag, swing) = follow_at_cycle(&a_hat, &a_true, &theta, freq_hz * rig.dt_s());
     let band = |v: &[f64], lo: f64, hi: f64| {
         let x: Vec<f64> = v
             .iter()
@@ -293,7 +277,9 @@ fn run_once(
         gain_deep_m_per_n: band(&a_hat, 2.0 * max_d / 3.0, f64::INFINITY),
         true_gain_shallow_m_per_n: band(&a_true, 0.0, max_d / 3.0),
         true_gain_deep_m_per_n: band(&a_true, 2.0 * max_d / 3.0, f64::INFINITY),
-        gain_lag_ticks: best_lag(&a_hat, &a_true, 12),
+        gain_lag_ticks: lag,
+        gain_swing_ratio: swing,
+        gain_exponent: cyc.last().map_or(f64::NAN, |r| r.rec.step.gain_exponent),
         contact_detection_ticks: match (first_contact, detected) {
             (Some(c), Some(d)) => Some(d.saturating_sub(c)),
             _ => None,
@@ -390,7 +376,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
     writeln!(s, "\nforce error f_m - f_Id over the cycles (000 Fig.12; paper: std about 0.1 pN at all three)")?;
     writeln!(
         s,
-        "{:>7} {:>6} {:>8} {:>9} {:>9} | {:>10} {:>9} | {:>7} | {:>17} {:>17} {:>4} | {:>8}",
+        "{:>7} {:>6} {:>8} {:>9} {:>9} | {:>10} {:>9} | {:>7} | {:>17} {:>17} {:>6} {:>5} {:>5} | {:>8}",
         "freq",
         "cycles",
         "samples",
@@ -401,13 +387,15 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         "max nm",
         "a_hat shal/deep",
         "true shal/deep",
-        "lag",
+        "lag tk",
+        "swing",
+        "m",
         "contact"
     )?;
     for st in &all {
         writeln!(
             s,
-            "{:>5} Hz {:>6} {:>8} {:>9.4} {:>9.4} | {:>10.4} {:>9.4} | {:>7.1} | {:>8.0}/{:>8.0} {:>8.0}/{:>8.0} {:>4} | {:>8}",
+            "{:>5} Hz {:>6} {:>8} {:>9.4} {:>9.4} | {:>10.4} {:>9.4} | {:>7.1} | {:>8.0}/{:>8.0} {:>8.0}/{:>8.0} {:>6.1} {:>5.2} {:>5.2} | {:>8}",
             st.freq_hz,
             st.cycles,
             st.samples,
@@ -421,12 +409,14 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
             st.true_gain_shallow_m_per_n,
             st.true_gain_deep_m_per_n,
             st.gain_lag_ticks,
+            st.gain_swing_ratio,
+            st.gain_exponent,
             st.contact_detection_ticks.map_or("-".into(), |t| format!("{t} tk")),
         )?;
     }
     writeln!(
         s,
-        "(inter: the surface's force on the probe minus f_Id; it carries the thermal force and the drag. a_hat in m/N; free medium {:.0} m/N; lag: ticks of best correlation with the true gain)",
+        "(inter: the surface's force on the probe minus f_Id; it carries the thermal force and the drag. a_hat in m/N; free medium {:.0} m/N; lag tk and swing: the gain estimate's lag behind the true gain and its swing relative to the true one, at the cycle's frequency; m: the gain's force exponent, a = a_ref (f_E/f_ref)^-m)",
         rig.dt_s() / magservo_servo::theory::stokes_drag_n_s_per_m(rig.probe.radius_um * 1e-6, rig.medium.viscosity_pa_s)
     )?;
     if let Some(p) = &args.out {

@@ -25,6 +25,7 @@ fn args(task: Task, seconds: f64) -> ServoArgs {
         live: false,
         allocation: None,
         drive: None,
+        gain_exponent: 1.0 / 3.0,
         cut_after: None,
     }
 }

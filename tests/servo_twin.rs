@@ -24,6 +24,7 @@ fn args(seconds: f64, seed: u64) -> ServoArgs {
         live: false,
         allocation: None,
         drive: None,
+        gain_exponent: 1.0 / 3.0,
         cut_after: None,
     }
 }
@@ -369,21 +370,31 @@ fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
         assert!((55.0..80.0).contains(&d), "deformation {d}\n{}", s.report);
     }
     let (one, ten, hundred) = (&runs[0], &runs[1], &runs[2]);
-    // 000 IV.D: "about 0.1 pN" at 1 Hz (measured 0.088-0.093 over seeds 1-4), and the issue's
-    // goal that the deterministic component follows f_Id: mean below 0.02 pN at every
-    // frequency (measured -0.001..0.001, 0.002-0.003 and 0.007-0.011 pN at 1, 10 and 100 Hz
-    // with the estimator's force offset state; without it 0.015-0.021 and 0.021-0.032 pN).
-    assert!(get(one, "force_error_std_pn") <= 0.1, "{}", s.report);
+    // 000 IV.D: "about 0.1 pN" at all three frequencies (measured over seeds 1-8: 0.086-0.093,
+    // 0.087-0.096 and 0.091-0.098 pN at 1, 10 and 100 Hz; seed 1 0.088, 0.091, 0.097; without
+    // the gain profile 10 and 100 Hz were 0.095-0.097 and 0.097-0.124 over seeds 1-4), and the
+    // issue's goal that the deterministic component follows f_Id: mean below 0.02 pN at every
+    // frequency (measured -0.000..0.001, -0.000..0.001 and 0.002-0.004 pN over seeds 1-4;
+    // without the estimator's force offset state 0.015-0.021 and 0.021-0.032 at 10 and 100 Hz).
     for r in [one, ten, hundred] {
+        assert!(get(r, "force_error_std_pn") <= 0.1, "{}", s.report);
         assert!(get(r, "force_error_mean_pn").abs() < 0.02, "{}", s.report);
     }
-    // 10 and 100 Hz stay bounded near the paper's 0.1 pN (measured 0.095-0.097 and
-    // 0.097-0.124 over seeds 1-4; at 100 Hz the first 0.1 s, while the estimator adapts to the
-    // fast drive, has 0.26 pN on seed 1 and the rest 0.07-0.11).
-    for r in [ten, hundred] {
-        assert!(get(r, "force_error_std_pn") < 0.13, "{}", s.report);
+    // 000 Fig.13: the gain estimate follows the cycle, "with a delay of two steps" at 100 Hz.
+    // Measured over seeds 1-8: lag -0.0..0.1 ticks at 100 Hz and -0.5..2.5 at 10 Hz (seed 1
+    // 2.2), swing 0.92-1.12 and 0.75-1.05 of the true gain's. Bounds: the paper's two ticks
+    // at 100 Hz (-1 for the phase estimate's noise), three at 10 Hz, where the phase of 160
+    // ticks per cycle reads the level's noise too; the swing within 30-40 % (the level is a
+    // noisy average of the a_z samples). Without the profile the swing was 0.05-0.06 at 100 Hz.
+    for (r, lags) in [(ten, -1.0..=3.0), (hundred, -1.0..=2.0)] {
+        let (lag, swing) = (get(r, "gain_lag_ticks"), get(r, "gain_swing_ratio"));
+        assert!(
+            lags.contains(&lag) && (0.7..1.4).contains(&swing),
+            "lag {lag}, swing {swing}\n{}",
+            s.report
+        );
     }
-    // 000 Fig.13: the gain estimate falls as the deformation grows (1 Hz: quasi-static).
+    // The gain estimate falls as the deformation grows (1 Hz: quasi-static).
     assert!(
         get(one, "gain_deep_m_per_n") < 0.8 * get(one, "gain_shallow_m_per_n"),
         "{}",

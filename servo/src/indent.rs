@@ -14,7 +14,9 @@
 //!   `x = [δq₁, δq₂, δq₃, f_E, s, a_z, δa_z]` (`δq₁ = δq[k−2]`, `δq₂ = δq[k−1]`, `δq₃ = δq[k]`
 //!   with `δq = q_I − q`), measurements `y = [δq_m, a_z[k−2] measured]` and
 //!   `H = [e₁ᵀ; e₆ᵀ]` (000:(31)); the mean follows (32), the covariance the Jacobian (34).
-//!   With the relaxation model below an eighth state, the force offset `u`, is appended.
+//!   With the relaxation model below an eighth state, the force offset `u`, is appended, and
+//!   a ninth, the gain's force exponent `m`: the sixth state is then the gain's level
+//!   (item 5).
 //!
 //! **The sign of 000:(28).** From (26) and (27), `δq[k+1] = δq[k] − â k_p δq[k−2] − f̂_D e_a
 //! + â e_fE − a r` with `e_fE = f_E − f̂_E`: the elastic-force error enters with `+â`, not the
@@ -67,9 +69,35 @@
 //!    at 100 Hz). So the rate has no walk and no prior ([`IndentConfig::gain_rate_walk`] 0):
 //!    â is a random walk corrected by the a_z samples and the deterministic motion. Its 1 Hz
 //!    level is then right (2390–2990 m/N shallow, 760–1200 deep; true 2270–2540 and 920–930).
-//!    At 10 and 100 Hz it cannot follow the cycle: one a_z sample has a standard deviation of
-//!    `√2 (a + σ_n²/k_BT)` (3000–5000 m/N here), so a 20 % estimate needs 100–300 ticks of
-//!    samples, more than a 10 Hz half-cycle (80 ticks).
+//!    At 10 and 100 Hz a random walk cannot follow the cycle: one a_z sample has a standard
+//!    deviation of `√2 (a + σ_n²/k_BT)` (3000–5000 m/N here), so a 20 % estimate needs 100–300
+//!    ticks of samples, more than a 10 Hz half-cycle (80 ticks). Item 5 gives it the shape.
+//! 5. *Give the gain its shape over the cycle.* In contact `a_z = β/k_s` (000:(25) with
+//!    `β = 1 − exp(−k_z Δt/γ_z)`), and of the two it is the stiffness that changes with the
+//!    deformation (β stays 0.38–0.44 on the twin's cell, k_s grows 3.5-fold over the cycle). For a
+//!    sphere pressed into an elastic surface (Hertz, `f = k_H δ^{3/2}`) the stiffness is a
+//!    power of the force, `k_s = 3/2 k_H^{2/3} f^{1/3}`, so the estimator's gain is
+//!    `â_z = a_ref (f̂_E/f_ref)^(−m)`: the level a_ref (the sixth state, the random walk of item
+//!    4, at the contact force f_ref) times a profile in the elastic force the filter already
+//!    tracks, with m = 1/3 ([`IndentConfig::gain_exponent`]; 1/2 for a cone, 0 a linear
+//!    spring). The a_z sample of tick k measures `a_ref g` with the profile g of the motion step
+//!    it saw (three ticks back), the motion row of (34) gets `∂/∂a_ref = g ∂/∂â`, and the
+//!    predictor (26) and the stabiliser's model use â at the present f̂_E, which the relaxation
+//!    has propagated from the commanded force: the estimate has no structural delay (000
+//!    reports two ticks, from learning â from a_z[k−2] alone). On the twin (seeds 1–8) the
+//!    estimate's swing over the cycle is 0.92–1.12 of the true gain's at 100 Hz and 0.75–1.05
+//!    at 10 Hz, its lag −0.0..0.1 and −0.5..2.5 ticks (by the cycle's Fourier component;
+//!    without the profile 0.05–0.06 and 0.24–0.41, lag 5 and 34–40 ticks), and the force error
+//!    falls to 0.087–0.096 and 0.091–0.098 pN std at 10 and 100 Hz (was 0.095–0.097 and
+//!    0.097–0.124 over seeds 1–4), means 0.002–0.004 pN at 100 Hz. A wrong exponent degrades
+//!    gracefully: m = 0.2 or 0.5 gives a swing of 0.47–0.65 or 1.1–1.7 and 0.09–0.10 pN std.
+//!    Learning m as a state from the a_z samples was tried (prior 1/3 ± 0.15,
+//!    [`IndentConfig::gain_exponent_sd`]): it wandered to 0.0–0.6 (with 0.5 nm noise to
+//!    0.0–0.07 at 100 Hz, where the samples carry the predictor's deterministic errors) and
+//!    made the swing worse, so by default m is fixed. At 1 Hz the level itself still moves:
+//!    the contact phase teaches the gain at 0.5 pN, where the probe's thermal excursions leave
+//!    the surface and the true gain (3500–4500 m/N) lies above the power law, and the level's
+//!    walk corrects it over the first half-cycle (a lag of 15–130 ticks of 1600).
 //!
 //! **Free medium and contact.** Out of contact f_E = 0, β = 0 and a_z = Δt/γ are known; the
 //! filter keeps them pinned (a loose f_E model in water reads the thermal force as elastic
@@ -87,7 +115,7 @@
 //! `d[k] = δq_m[k] − δq_m[k−1]`, is the negated increment `q[k−2] − q[k−3]` less the
 //! predictor's own (deterministic) increment, plus the differenced measurement noise of
 //! variance `2σ_n²`. Each tick therefore gives the sample `(d² − 2σ_n²)/(2 k_B T)` of
-//! `a_z[k−2]`, of variance `2 (2k_BT â + 2σ_n²)² / (2k_BT)²` (d Gaussian); the Kalman filter
+//! `a_z[k−2]` (the paper's index; in (24)'s it is the gain of the step from k−3 to k−2), of variance `2 (2k_BT â + 2σ_n²)² / (2k_BT)²` (d Gaussian); the Kalman filter
 //! does the averaging, weighted by that variance, with the second-order model of a_z.
 //! Samples beyond 4σ of *free-medium* motion are motion the model did not predict and are
 //! dropped; gating on â's own spread instead rejects the large samples of an underestimated
@@ -138,7 +166,8 @@ pub struct IndentConfig {
     pub elastic_rate_walk_n: f64,
     /// Relaxation model: random walk of the relaxation fraction β per tick.
     pub relaxation_walk: f64,
-    /// Random walk of a_z per tick, as a fraction of the free gain Δt/γ.
+    /// Random walk per tick of the gain's level a_ref (module doc, item 5; a_z itself when the
+    /// exponent is 0), as a fraction of the free gain Δt/γ.
     pub gain_walk: f64,
     /// Random walk of δa_z per tick, as a fraction of the free gain Δt/γ (0 by default, and
     /// then δa_z stays 0: module doc, item 4).
@@ -146,6 +175,14 @@ pub struct IndentConfig {
     /// Relaxation model: random walk per tick of the force offset u, the elastic-force increment
     /// per tick that the linear relaxation misses (module doc), N.
     pub offset_walk_n: f64,
+    /// Prior of the gain's force exponent m in `â_z = a_ref (f̂_E / f_ref)^(−m)` (module doc,
+    /// item 5): 1/3 for a sphere on an elastic half-space (Hertz), 0 for a linear spring (and
+    /// then, with [`IndentConfig::gain_exponent_sd`] 0, â is one random walk as in 000:(30)).
+    pub gain_exponent: f64,
+    /// Standard deviation of the exponent's prior at contact.
+    pub gain_exponent_sd: f64,
+    /// Random walk of the exponent per tick.
+    pub gain_exponent_walk: f64,
     /// Sign of the elastic-force error in row 3 of 000:(34): +1 as derived (module doc); −1
     /// reproduces the printed 000:(28), kept so that a test can show its divergence.
     pub elastic_error_sign: f64,
@@ -174,6 +211,9 @@ impl IndentConfig {
             gain_walk: 2e-3,
             gain_rate_walk: 0.0,
             offset_walk_n: 0.02e-12,
+            gain_exponent: 1.0 / 3.0,
+            gain_exponent_sd: 0.0,
+            gain_exponent_walk: 0.0,
             elastic_error_sign: 1.0,
         }
     }
@@ -202,10 +242,18 @@ impl IndentConfig {
             ("gain_walk", self.gain_walk),
             ("gain_rate_walk", self.gain_rate_walk),
             ("offset_walk_n", self.offset_walk_n),
+            ("gain_exponent_sd", self.gain_exponent_sd),
+            ("gain_exponent_walk", self.gain_exponent_walk),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(IndentError::BadParameter { name, value: v });
             }
+        }
+        if !(0.0..=MAX_GAIN_EXPONENT).contains(&self.gain_exponent) {
+            return Err(IndentError::BadParameter {
+                name: "gain_exponent",
+                value: self.gain_exponent,
+            });
         }
         // In free medium the loop is 001:(17); keep the motion stabiliser inside the Jury bound.
         let loop_gain = self.kp_n_per_m * self.free_gain_m_per_n();
@@ -243,8 +291,14 @@ pub enum IndentError {
     },
 }
 
-/// The estimator's states: the seven of 000:(30) and the relaxation's force offset u.
-const N: usize = 8;
+/// The estimator's states: the seven of 000:(30), the relaxation's force offset u and the
+/// gain's force exponent m (module doc, items 3 and 5). `x[5]` is the gain's level a_ref, the
+/// gain at the contact force f_ref.
+const N: usize = 9;
+/// Largest force exponent of the gain (module doc, item 5).
+pub const MAX_GAIN_EXPONENT: f64 = 1.0;
+/// The gain profile's force is floored at this fraction of the contact force f_ref.
+const PROFILE_FORCE_FLOOR: f64 = 0.5;
 type M7 = SMatrix<f64, 7, 7>;
 type M = SMatrix<f64, N, N>;
 type V = SVector<f64, N>;
@@ -279,7 +333,36 @@ fn transition_full(a_hat: f64, kp: f64, f_d_hat: f64, sign: f64) -> M {
     f[(5, 6)] = 1.0;
     f[(6, 6)] = 1.0;
     f[(7, 7)] = 1.0;
+    f[(8, 8)] = 1.0;
     f
+}
+
+/// How `est` follows `truth` over indentation cycles: from the Fourier component of both at
+/// the cycle's phases `theta` (rad; `ω t` of each sample), the lag of `est` behind `truth` in
+/// ticks (`cycles_per_tick` = f Δt; negative: ahead) and the ratio of their amplitudes. A
+/// fractional lag, defined at every frequency; the true gain's thermal jitter is not at the
+/// cycle's frequency and averages out.
+pub fn follow_at_cycle(
+    est: &[f64],
+    truth: &[f64],
+    theta: &[f64],
+    cycles_per_tick: f64,
+) -> (f64, f64) {
+    let component = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        v.iter().zip(theta).fold((0.0, 0.0), |(re, im), (x, t)| {
+            (re + (x - m) * t.cos(), im - (x - m) * t.sin())
+        })
+    };
+    let (ce, ct) = (component(est), component(truth));
+    let tau = 2.0 * std::f64::consts::PI;
+    // Phase of truth minus phase of est, wrapped to (−π, π].
+    let d = (ct.1.atan2(ct.0) - ce.1.atan2(ce.0)).rem_euclid(tau);
+    let d = if d > std::f64::consts::PI { d - tau } else { d };
+    (
+        d / (tau * cycles_per_tick),
+        ce.0.hypot(ce.1) / ct.0.hypot(ct.1),
+    )
 }
 
 /// What the controller did in one tick.
@@ -301,6 +384,8 @@ pub struct IndentTick {
     pub a_sample_m_per_n: f64,
     /// Second state: δf̂_E (paper model, N) or β̂ (relaxation model).
     pub s_hat: f64,
+    /// The gain's estimated force exponent m (module doc, item 5; 0 in free medium).
+    pub gain_exponent: f64,
 }
 
 /// The interaction-force controller: predictor 000:(26), motion stabiliser and the Kalman
@@ -322,6 +407,11 @@ pub struct IndentController {
     history: std::collections::VecDeque<(f64, f64)>,
     /// Tick at which contact was detected.
     contact_tick: Option<u64>,
+    /// The contact force f_ref at which the gain's level a_ref = x[5] is defined, N.
+    f_ref: f64,
+    /// The gain profile `(g, ln(f̂_E/f_ref))` of the motion steps of ticks k−3, k−2, k−1
+    /// (`â = a_ref g`): the a_z sample of tick k measures the first of them.
+    profile: [(f64, f64); 3],
 }
 
 impl IndentController {
@@ -345,6 +435,7 @@ impl IndentController {
             (0.1 * a0).powi(2),
             (0.01 * a0).powi(2),
             0.0,
+            0.0,
         ]));
         Ok(Self {
             cfg,
@@ -357,6 +448,8 @@ impl IndentController {
             contact: false,
             history: std::collections::VecDeque::new(),
             contact_tick: None,
+            f_ref: 1e-12,
+            profile: [(1.0, 0.0); 3],
         })
     }
 
@@ -370,15 +463,30 @@ impl IndentController {
         self.x[3]
     }
 
-    /// Estimated indentation gain â_z, m/N.
+    /// Estimated indentation gain â_z = a_ref (f̂_E/f_ref)^(−m), m/N (module doc, item 5).
     pub fn gain_m_per_n(&self) -> f64 {
-        self.x[5]
+        self.x[5] * self.profile_at(self.x[3]).0
+    }
+
+    /// The estimated force exponent m of the gain (module doc, item 5; 0 in free medium).
+    pub fn gain_exponent(&self) -> f64 {
+        self.x[8]
     }
 
     /// Relaxation model: the estimated contact stiffness k̂_s = β̂/â_z, N/m (None for the paper
     /// model).
     pub fn stiffness_n_per_m(&self) -> Option<f64> {
-        (self.cfg.model == ElasticModel::Relaxation).then(|| self.x[4] / self.x[5])
+        (self.cfg.model == ElasticModel::Relaxation).then(|| self.x[4] / self.gain_m_per_n())
+    }
+
+    /// The gain's force factor `g = (f/f_ref)^(−m)` at elastic force `f_e` and `ln(f/f_ref)`
+    /// (the force floored at half the contact force); 1 and 0 in free medium.
+    fn profile_at(&self, f_e: f64) -> (f64, f64) {
+        if !self.contact {
+            return (1.0, 0.0);
+        }
+        let l = (f_e.max(PROFILE_FORCE_FLOOR * self.f_ref) / self.f_ref).ln();
+        ((-self.x[8] * l).exp(), l)
     }
 
     /// One tick: `q_m` is the measured position q_m[k] (two ticks old), `f_id_n` the desired
@@ -409,7 +517,10 @@ impl IndentController {
         let dq_m = self.q_i[0] - q_m;
 
         // ---- update with y = [δq_m, a_z sample] (000:(31)) ----
-        let a_prior = self.x[5].max(1e-3 * a_free);
+        // The sample measures the gain of the motion step three ticks back (the increment
+        // q[k−2] − q[k−3] of (24)), a_ref g there.
+        let (g_s, l_s) = self.profile[0];
+        let a_prior = (self.x[5] * g_s).max(1e-3 * a_free);
         let mut a_sample = f64::NAN;
         if let Some(prev) = self.last_dq_m {
             // The random component: the tick's increment of the measured motion error. (Its
@@ -427,13 +538,23 @@ impl IndentController {
             if d * d < 16.0 * var_free && settled {
                 a_sample = (d * d - 2.0 * s2) / (2.0 * kt);
                 let r_a = 2.0 * var_d * var_d / (2.0 * kt).powi(2);
-                self.update_scalar(5, a_sample, r_a, 5..7);
+                // h = ∂(a_ref g)/∂x: g on a_ref, −a_ref g ln(f/f_ref) on m.
+                let mut h = V::zeros();
+                h[5] = g_s;
+                h[8] = -self.x[5] * g_s * l_s;
+                let innov = a_sample - self.x[5] * g_s;
+                self.update(&h, innov, |j| matches!(j, 5 | 6 | 8), r_a);
             }
         }
-        self.update_scalar(0, dq_m, s2, 0..N);
+        let mut h = V::zeros();
+        h[0] = 1.0;
+        self.update(&h, dq_m - self.x[0], |_| true, s2);
         self.last_dq_m = Some(dq_m);
-        // Physical ranges: the gain is positive and at most the free one; 0 ≤ β < 1.
-        self.x[5] = self.x[5].clamp(1e-3 * a_free, 1.5 * a_free);
+        // Physical ranges: the gain is positive and at most the free one; 0 ≤ β < 1; the
+        // exponent in [0, MAX_GAIN_EXPONENT].
+        self.x[8] = self.x[8].clamp(0.0, MAX_GAIN_EXPONENT);
+        let g = self.profile_at(self.x[3]).0;
+        self.x[5] = self.x[5].clamp(1e-3 * a_free / g, 1.5 * a_free / g);
         if c.model == ElasticModel::Relaxation {
             // 0 ≤ β = k_s a_z = 1 − exp(−k_z Δt/γ_z) < 1 (000:(25)).
             self.x[4] = self.x[4].clamp(0.0, 0.999);
@@ -449,7 +570,7 @@ impl IndentController {
         }
 
         // ---- control ----
-        let a_hat = self.x[5];
+        let a_hat = self.gain_m_per_n();
         let f_e_hat = self.x[3];
         let f_d = f_id_n + c.kp_n_per_m * dq_m;
         let out = IndentTick {
@@ -461,9 +582,12 @@ impl IndentController {
             a_hat_m_per_n: a_hat,
             a_sample_m_per_n: a_sample,
             s_hat: self.x[4],
+            gain_exponent: self.x[8],
         };
         self.detect_contact(q_m, f_d);
-        let (a_hat, f_e_hat) = (self.x[5], self.x[3]);
+        let (g, l) = self.profile_at(self.x[3]);
+        let (a_hat, f_e_hat) = (self.x[5] * g, self.x[3]);
+        self.profile = [self.profile[1], self.profile[2], (g, l)];
         // The predictor's elastic force is the deterministic one, at the expected deformation:
         // relaxation model, f̂_E is the force at the probe, which the contact stiffness
         // k̂_s = β̂/â carries over the estimated motion error δq̂₃ = q_I − q (module doc).
@@ -478,6 +602,9 @@ impl IndentController {
         // ---- predict (000:(32)–(34)) ----
         let f_d_hat = c.kp_n_per_m * self.x[0] + f_id_n - f_e_hat;
         let mut f = transition_full(a_hat, c.kp_n_per_m, f_d_hat, c.elastic_error_sign);
+        // The motion's sensitivity to the level a_ref is g times that to â (the profile g
+        // is taken as known here: the exponent learns from the a_z samples only).
+        f[(2, 5)] *= g;
         let mut x = f * self.x;
         // The linear rows of (34) evaluated at the estimate: the known-input terms cancel
         // (δq₃' = δq₃ − â k_p δq₁), so `f * x` is the mean except rows 3–5 below.
@@ -496,8 +623,8 @@ impl IndentController {
         let mut q = M::zeros();
         // The tick's thermal kick a f_T on δq₃ and β f_T on f_E, with the variance that gives
         // the contact's stationary k_BT/k_s (module doc); 2 k_BT a free.
-        let g = V::from_column_slice(&[0.0, 0.0, -a_hat, beta, 0.0, 0.0, 0.0, 0.0]);
-        q += g * g.transpose() * (kt * (2.0 - beta) / a_hat);
+        let kick = V::from_column_slice(&[0.0, 0.0, -a_hat, beta, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        q += kick * kick.transpose() * (kt * (2.0 - beta) / a_hat);
         q[(2, 2)] += (a_hat * c.kp_n_per_m).powi(2) * s2;
         q[(3, 3)] += c.elastic_walk_n.powi(2);
         q[(4, 4)] += match c.model {
@@ -508,6 +635,9 @@ impl IndentController {
         q[(6, 6)] += (c.gain_rate_walk * a_free).powi(2);
         if c.model == ElasticModel::Relaxation {
             q[(7, 7)] += c.offset_walk_n.powi(2);
+        }
+        if self.contact {
+            q[(8, 8)] += c.gain_exponent_walk.powi(2);
         }
         self.p = f * self.p * f.transpose() + q;
         self.p = (self.p + self.p.transpose()) * 0.5;
@@ -529,6 +659,7 @@ impl IndentController {
         self.x[5] = self.cfg.free_gain_m_per_n();
         self.x[6] = 0.0;
         self.x[7] = 0.0;
+        self.x[8] = 0.0;
         for i in 3..N {
             for j in 0..N {
                 self.p[(i, j)] = 0.0;
@@ -588,6 +719,9 @@ impl IndentController {
             };
             self.x[5] = 0.2 * a_free;
             self.x[6] = 0.0;
+            self.x[8] = self.cfg.gain_exponent;
+            self.f_ref = recent.max(0.1e-12);
+            self.profile = [(1.0, 0.0); 3];
             let s2 = self.cfg.noise_m.powi(2);
             self.p = M::from_diagonal(&V::from_column_slice(&[
                 s2,
@@ -609,31 +743,29 @@ impl IndentController {
                     ElasticModel::Paper => 0.0,
                     ElasticModel::Relaxation => (0.05e-12f64).powi(2),
                 },
+                self.cfg.gain_exponent_sd.powi(2),
             ]));
         }
     }
 
-    /// Kalman update with one scalar measurement `y` of state `i`, variance `r`, changing
-    /// only the states in `range` (a Schmidt "consider" update: the other states' uncertainty
-    /// is kept in P but they are not corrected by this measurement); Joseph form, as the gain
-    /// is then not the optimal one.
-    fn update_scalar(&mut self, i: usize, y: f64, r: f64, range: std::ops::Range<usize>) {
-        let s = self.p[(i, i)] + r;
+    /// Kalman update with one scalar measurement of sensitivity `h` (`y ≈ hᵀx`), innovation
+    /// `innov` and variance `r`, correcting only the states that `corrects` names (a Schmidt
+    /// "consider" update: the other states' uncertainty is kept in P but they are not
+    /// corrected by this measurement); Joseph form, as the gain is then not the optimal one.
+    fn update(&mut self, h: &V, innov: f64, corrects: impl Fn(usize) -> bool, r: f64) {
+        let ph: V = self.p * h;
+        let s = h.dot(&ph) + r;
         if !(s.is_finite() && s > 0.0) {
             return;
         }
-        let mut k: V = self.p.column(i) / s;
+        let mut k: V = ph / s;
         for (j, kj) in k.iter_mut().enumerate() {
-            if !range.contains(&j) {
+            if !corrects(j) {
                 *kj = 0.0;
             }
         }
-        let innov = y - self.x[i];
         self.x += k * innov;
-        let mut a = M::identity();
-        for j in 0..N {
-            a[(j, i)] -= k[j];
-        }
+        let a = M::identity() - k * h.transpose();
         self.p = a * self.p * a.transpose() + k * k.transpose() * r;
         self.p = (self.p + self.p.transpose()) * 0.5;
     }
@@ -700,6 +832,8 @@ mod tests {
         a_hat: Vec<f64>,
         a_true: Vec<f64>,
         deformation: Vec<f64>,
+        /// ω t of each sample, rad.
+        theta: Vec<f64>,
     }
 
     /// Approach and contact at 0.5 pN for 0.3 s, then `cycles` of
@@ -726,6 +860,7 @@ mod tests {
             a_hat: Vec::new(),
             a_true: Vec::new(),
             deformation: Vec::new(),
+            theta: Vec::new(),
         };
         for k in 0..approach + cycles * cycle {
             let f_id = if k < approach {
@@ -747,6 +882,8 @@ mod tests {
                 out.a_hat.push(step.a_hat_m_per_n);
                 out.a_true.push(plant.gain());
                 out.deformation.push((plant.q - QC).max(0.0));
+                let t = (k - approach) as f64 * DT;
+                out.theta.push(2.0 * std::f64::consts::PI * freq_hz * t);
             }
             plant.tick(step.f_d_n);
         }
@@ -790,35 +927,40 @@ mod tests {
             s_good < 0.05e-12,
             "derived sign: force error std {s_good:e}"
         );
-        // The paper's seven states (no force offset u): the printed sign diverges without noise.
-        let mut printed = cfg(ElasticModel::Relaxation);
-        printed.offset_walk_n = 0.0;
-        printed.elastic_error_sign = -1.0;
+        // The printed sign diverges without noise, with the force offset u (measured: the
+        // force error overflows to infinity) and without it (the paper's seven states, 3e151 pN).
         // An error is a divergence to non-finite values.
-        if let Ok(r) = run(printed, 1.0, 1, 1, false) {
-            let (_, s) = mean_std(&r.force_error);
-            assert!(s > 20.0 * s_good && s > 1e-12, "printed sign: std {s:e}");
-        }
-        // With u the noiseless run survives the printed sign (u absorbs the wrong-signed
-        // correction: 0.008 pN std), but thermal and measurement noise make it diverge (measured
-        // 3e4 pN std), while the derived sign holds 0.09 pN.
         let mut printed = cfg(ElasticModel::Relaxation);
         printed.elastic_error_sign = -1.0;
+        for u in [true, false] {
+            let mut c = printed;
+            if !u {
+                c.offset_walk_n = 0.0;
+            }
+            if let Ok(r) = run(c, 1.0, 1, 1, false) {
+                let (_, s) = mean_std(&r.force_error);
+                assert!(
+                    s.is_nan() || (s > 20.0 * s_good && s > 1e-12),
+                    "printed sign (u: {u}): std {s:e}"
+                );
+            }
+        }
+        // With noise too (measured 46 pN std), while the derived sign holds 0.09 pN.
         let good = run(cfg(ElasticModel::Relaxation), 1.0, 1, 1, true).unwrap();
         let (_, s_good) = mean_std(&good.force_error);
         assert!(s_good < 0.1e-12, "derived sign, noisy: std {s_good:e}");
         if let Ok(r) = run(printed, 1.0, 1, 1, true) {
             let (_, s) = mean_std(&r.force_error);
-            assert!(s > 1e-12, "printed sign with u, noisy: std {s:e}");
+            assert!(s.is_nan() || s > 1e-12, "printed sign, noisy: std {s:e}");
         }
     }
 
     #[test]
     fn relaxation_model_keeps_the_100_hz_cycle_the_papers_model_loses() {
-        // 20 cycles at 100 Hz (16 ticks each). The relaxation model stays bounded (0.13, 0.26,
-        // 0.14 and 0.15 pN over seeds 1–4 on this plant, the first cycles' adaptation to the
-        // fast drive included; a predictor fed the true elastic force at the expected
-        // deformation reaches 0.15 pN here, so 0.2 pN bounds seed 3); the paper's
+        // 20 cycles at 100 Hz (16 ticks each). The relaxation model stays bounded (0.10, 0.13,
+        // 0.11 and 0.11 pN over seeds 1–4 on this plant, the first cycles' adaptation to the
+        // fast drive included; 0.13, 0.26, 0.14 and 0.15 without the gain profile of item 5,
+        // where 0.2 pN was set to bound seed 3); the paper's
         // double-integrator f_E extrapolates three-tick-old information over a cycle of 16.
         let r = run(cfg(ElasticModel::Relaxation), 100.0, 20, 3, true).unwrap();
         let (m, s) = mean_std(&r.force_error);
@@ -854,6 +996,55 @@ mod tests {
         );
     }
 
+    #[test]
+    fn gain_profile_follows_the_cycle_at_10_and_100_hz() {
+        // 000 Fig.13: the gain estimate follows the cycle, "with a delay of two steps" at
+        // 100 Hz. With the profile (module doc, item 5), seeds 1–4 on this plant: lag 0.5–1.1
+        // ticks at 10 Hz and −0.03–0.19 at 100 Hz, swing 0.86–1.27 of the true gain's. The
+        // bounds: within the paper's two ticks (−1 allows the phase estimate's noise, which
+        // is ±0.6 ticks over the seeds) and the swing within 30–40 % (the level a_ref is a
+        // noisy average of the a_z samples). Without it (m = 0, â one random walk as in
+        // 000:(30)) the estimate cannot follow: swing 0.39–0.51 at 10 Hz (lag 34–40 ticks) and
+        // 0.06–0.08 at 100 Hz.
+        let with = cfg(ElasticModel::Relaxation);
+        let mut without = with;
+        without.gain_exponent = 0.0;
+        for (freq, cycles, flat) in [(10.0, 4, 0.6), (100.0, 40, 0.15)] {
+            for seed in 1..=4 {
+                let r = run(with, freq, cycles, seed, true).unwrap();
+                let (lag, swing) = follow_at_cycle(&r.a_hat, &r.a_true, &r.theta, freq * DT);
+                assert!(
+                    (-1.0..=2.0).contains(&lag) && (0.7..1.4).contains(&swing),
+                    "{freq} Hz seed {seed}: lag {lag} ticks, swing {swing}"
+                );
+                let r = run(without, freq, cycles, seed, true).unwrap();
+                let (_, swing) = follow_at_cycle(&r.a_hat, &r.a_true, &r.theta, freq * DT);
+                assert!(swing < flat, "m = 0, {freq} Hz seed {seed}: swing {swing}");
+            }
+        }
+    }
+
+    #[test]
+    fn follow_at_cycle_reads_a_known_lag_and_swing() {
+        // A cosine and a copy delayed by 3 ticks at half the amplitude, 16 ticks per cycle.
+        let theta: Vec<f64> = (0..160)
+            .map(|k| k as f64 * std::f64::consts::TAU / 16.0)
+            .collect();
+        let truth: Vec<f64> = theta.iter().map(|t| 5.0 + t.cos()).collect();
+        let est: Vec<f64> = theta
+            .iter()
+            .map(|t| 1.0 + 0.5 * (t - 3.0 * std::f64::consts::TAU / 16.0).cos())
+            .collect();
+        let (lag, swing) = follow_at_cycle(&est, &truth, &theta, 1.0 / 16.0);
+        assert!(
+            (lag - 3.0).abs() < 1e-9 && (swing - 0.5).abs() < 1e-9,
+            "{lag} {swing}"
+        );
+        // Ahead reads negative.
+        let (lag, _) = follow_at_cycle(&truth, &est, &theta, 1.0 / 16.0);
+        assert!((lag + 3.0).abs() < 1e-9, "{lag}");
+    }
+
     /// Largest |mean| and largest std of the force error over seeds 1–4 at `freq_hz`.
     fn sweep(c: IndentConfig, freq_hz: f64, cycles: usize) -> (f64, f64) {
         (1..=4).fold((0.0, 0.0), |(m, s), seed| {
@@ -866,21 +1057,29 @@ mod tests {
     #[test]
     fn the_force_offset_state_removes_the_mean_force_error_at_10_and_100_hz() {
         // The goal: the deterministic component follows f_Id, mean error below 0.02 pN,
-        // at every frequency (measured over seeds 1-4 on this plant: 0.000-0.001, 0.003-0.004
-        // and 0.006-0.014 pN at 1, 10 and 100 Hz). Without the offset state u the linear
-        // relaxation's misses stay in the innovations (module doc, item 3): 0.026-0.036 pN at
-        // 10 Hz (100 Hz: 0.004-0.014 on this plant, 0.021-0.032 on the twin).
+        // at every frequency (measured over seeds 1-4 on this plant: 0.000-0.001, 0.000-0.002
+        // and 0.002-0.006 pN at 1, 10 and 100 Hz). Without the offset state u the linear
+        // relaxation's misses stay in the innovations (module doc, item 3): with the gain
+        // profile 0.10-0.12 pN at 100 Hz (the Hertz curvature; 10 Hz 0.003-0.008, where the
+        // profile takes β̂'s lag away); with neither, 0.026-0.036 pN at 10 Hz.
         let with = cfg(ElasticModel::Relaxation);
         let mut without = with;
         without.offset_walk_n = 0.0;
         for (freq, cycles) in [(1.0, 1), (10.0, 4), (100.0, 40)] {
             let (m, s) = sweep(with, freq, cycles);
             assert!(m < 0.02e-12, "{freq} Hz: |mean| up to {m:e} N");
-            // Measured 0.091-0.103, 0.096-0.110 and 0.113-0.199 pN (seed 2 at 100 Hz: 0.184
-            // before u too): bounded; the paper's model loses 100 Hz by pN.
-            assert!(s < 0.25e-12, "{freq} Hz: std up to {s:e} N");
+            // Measured 0.091-0.103, 0.091-0.103 and 0.096-0.117 pN (0.113-0.199 at 100 Hz
+            // without the gain profile): bounded; the paper's model loses 100 Hz by pN.
+            assert!(s < 0.15e-12, "{freq} Hz: std up to {s:e} N");
         }
-        let (m10, _) = sweep(without, 10.0, 4);
-        assert!(m10 > 0.02e-12, "without u: 10 Hz |mean| up to {m10:e} N");
+        let (m100, _) = sweep(without, 100.0, 40);
+        assert!(m100 > 0.05e-12, "without u: 100 Hz |mean| up to {m100:e} N");
+        let mut neither = without;
+        neither.gain_exponent = 0.0;
+        let (m10, _) = sweep(neither, 10.0, 4);
+        assert!(
+            m10 > 0.02e-12,
+            "without u and profile: 10 Hz |mean| up to {m10:e} N"
+        );
     }
 }
