@@ -18,8 +18,8 @@
 //!   a ninth, the gain's force exponent `m`: the sixth state is then the gain's level
 //!   (item 5).
 //!
-//! **The sign of 000:(28).** From (26) and (27), `δq[k+1] = δq[k] − â k_p δq[k−2] − f̂_D e_a
-//! + â e_fE − a r` with `e_fE = f_E − f̂_E`: the elastic-force error enters with `+â`, not the
+//! **The sign of 000:(28).** From (26) and (27),
+//! `δq[k+1] = δq[k] − â k_p δq[k−2] − f̂_D e_a + â e_fE − a r` with `e_fE = f_E − f̂_E`: the elastic-force error enters with `+â`, not the
 //! printed `−â` (a larger true force than estimated holds the probe back, so the predicted
 //! deformation runs ahead and δq grows). Row 3 of 000:(34) is therefore
 //! `[−â k_p, 0, 1, +â, 0, −f̂_D, 0]` ([`transition_matrix`]); with the printed sign the filter
@@ -368,17 +368,17 @@ pub fn follow_at_cycle(
 /// What the controller did in one tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub struct IndentTick {
-    /// Desired interaction force f_Id[k], N.
+    /// Desired interaction force `f_Id[k]`, N.
     pub f_id_n: f64,
-    /// Commanded force f_d[k] = f_Id + k_p δq_m, N.
+    /// Commanded force `f_d[k] = f_Id + k_p δq_m`, N.
     pub f_d_n: f64,
-    /// Measured motion error δq_m[k] = q_I[k−2] − q_m[k], m.
+    /// Measured motion error `δq_m[k] = q_I[k−2] − q_m[k]`, m.
     pub dq_m: f64,
-    /// Expected deformation q_I[k], m.
+    /// Expected deformation `q_I[k]`, m.
     pub q_i_m: f64,
-    /// Estimated elastic force f̂_E[k], N.
+    /// Estimated elastic force `f̂_E[k]`, N.
     pub f_e_hat_n: f64,
-    /// Estimated indentation gain â_z[k], m/N.
+    /// Estimated indentation gain `â_z[k]`, m/N.
     pub a_hat_m_per_n: f64,
     /// The a_z sample of this tick from the random component, m/N.
     pub a_sample_m_per_n: f64,
@@ -489,8 +489,8 @@ impl IndentController {
         ((-self.x[8] * l).exp(), l)
     }
 
-    /// One tick: `q_m` is the measured position q_m[k] (two ticks old), `f_id_n` the desired
-    /// interaction force f_Id[k]. Returns the force to command, f_d[k].
+    /// One tick: `q_m` is the measured position `q_m[k]` (two ticks old), `f_id_n` the desired
+    /// interaction force `f_Id[k]`. Returns the force to command, `f_d[k]`.
     pub fn step(&mut self, q_m: f64, f_id_n: f64) -> Result<IndentTick, IndentError> {
         let tick = self.tick;
         if !q_m.is_finite() {
