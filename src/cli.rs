@@ -180,11 +180,22 @@ pub struct ServoArgs {
     /// indent: the force exponent m of the estimator's gain profile a_z = a_ref (f_E/f_ref)^-m
     /// (0 to 1): 1/3 for a sphere on an elastic surface (Hertz: k_s grows as f_E^1/3), 1/2
     /// for a cone, 0 for a linear spring (the gain is then one random walk, as in 000:(30)).
-    #[arg(long, value_name = "M", default_value_t = 1.0 / 3.0)]
+    #[arg(long, value_name = "M", default_value_t = 1.0 / 3.0, value_parser = parse_gain_exponent)]
     pub gain_exponent: f64,
     /// Cut the frame source after N frames (fault injection: shows the safe stop).
     #[arg(long, value_name = "N", hide = true)]
     pub cut_after: Option<u64>,
+}
+
+/// Parse the indentation gain's force exponent (a number in 0..=1).
+pub fn parse_gain_exponent(s: &str) -> Result<f64, String> {
+    let m: f64 = s.trim().parse().map_err(|e| format!("{s:?}: {e}"))?;
+    let max = magservo_servo::indent::MAX_GAIN_EXPONENT;
+    if (0.0..=max).contains(&m) {
+        Ok(m)
+    } else {
+        Err(format!("expected a force exponent in 0..={max}, got {s:?}"))
+    }
 }
 
 /// Parse `x,y,z` (three finite numbers).

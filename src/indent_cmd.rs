@@ -132,7 +132,7 @@ fn run_once(
     );
     ctl_cfg.gain_exponent = args.gain_exponent;
     control.indent = Some(IndentStage::new(
-        IndentController::new(ctl_cfg, -start_z).context("indentation controller")?,
+        IndentController::new(ctl_cfg, -start_z).context("starting the indentation controller")?,
         schedule,
     ));
     let (camera, coils, handle) = twin.into_handles();

@@ -406,3 +406,14 @@ fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
         s.report
     );
 }
+
+#[test]
+fn gain_exponent_option_takes_0_to_1_and_names_the_bad_value() {
+    use magservo::cli::parse_gain_exponent;
+    assert_eq!(parse_gain_exponent("0.5"), Ok(0.5));
+    assert_eq!(parse_gain_exponent("0"), Ok(0.0));
+    for bad in ["1.5", "-0.1", "NaN", "x"] {
+        let e = parse_gain_exponent(bad).unwrap_err();
+        assert!(e.contains(bad), "{bad}: {e}");
+    }
+}
