@@ -91,6 +91,10 @@
 //!    falls to 0.087–0.096 and 0.091–0.098 pN std at 10 and 100 Hz (was 0.095–0.097 and
 //!    0.097–0.124 over seeds 1–4), means 0.002–0.004 pN at 100 Hz. A wrong exponent degrades
 //!    gracefully: m = 0.2 or 0.5 gives a swing of 0.47–0.65 or 1.1–1.7 and 0.09–0.10 pN std.
+//!    On four other cells (E = 200 or 2000 Pa, τ = 1 or 0.3 ms; seeds 1–2) the profile
+//!    raises the 100 Hz swing from 0.02–0.06 to 0.41–1.20 and lowers the 100 Hz std from
+//!    0.07–0.22 to 0.07–0.15 pN; the stiff cell with τ = 0.3 ms, whose β still grows over
+//!    the cycle, is the one where the gain falls faster than the power law (swing 0.41–0.51).
 //!    Learning m as a state from the a_z samples was tried (prior 1/3 ± 0.15,
 //!    [`IndentConfig::gain_exponent_sd`]): it wandered to 0.0–0.6 (with 0.5 nm noise to
 //!    0.0–0.07 at 100 Hz, where the samples carry the predictor's deterministic errors) and
