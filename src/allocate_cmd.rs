@@ -110,12 +110,8 @@ fn allocator_for(rig: &Rig, kind: ModelKind, method: AllocationMethod) -> Result
         ModelKind::Flux => {
             let a = voltage_allocator(rig, method)?;
             let m = rig.flux_force_model().quadratic()?;
-            let b_inv = rig
-                .coupling()?
-                .try_inverse()
-                .context("flux.coupling must be invertible")?;
-            let ka = rig.flux_twin.amplifier_gain_a_per_v;
-            Ok((m, a, Box::new(move |v: &Vec6| b_inv * v * ka)))
+            let amps_per_volt = rig.static_amps_per_volt()?;
+            Ok((m, a, Box::new(move |v: &Vec6| amps_per_volt * v)))
         }
     }
 }

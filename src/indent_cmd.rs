@@ -20,7 +20,7 @@ use magservo_sim::HexapoleTwin;
 
 use crate::cli::ServoArgs;
 use crate::pipeline::{
-    build_stages, IdealMeasurement, IndentPhase, IndentRecord, IndentSchedule, IndentStage,
+    build_stages, twin_estimator, IndentPhase, IndentRecord, IndentSchedule, IndentStage,
     TickRecord,
 };
 use crate::rig::{Measurement, Rig};
@@ -122,7 +122,7 @@ fn run_once(
     let start_z = cfg.start_pos_m.z;
     let mut twin = HexapoleTwin::new(cfg)?;
     let gamma = twin.drag_n_s_per_m();
-    let (mut track, mut control, _) = build_stages(rig, &mut twin)?;
+    let (track, mut control, _) = build_stages(rig, &mut twin)?;
     let mut ctl_cfg = IndentConfig::new(
         rig.gain_n_per_m(),
         dt,
@@ -131,14 +131,12 @@ fn run_once(
         z_noise_nm(rig) * 1e-9,
     );
     ctl_cfg.gain_exponent = args.gain_exponent;
-    control.indent = Some(IndentStage::new(
+    control.controller.indent = Some(IndentStage::new(
         IndentController::new(ctl_cfg, -start_z).context("starting the indentation controller")?,
         schedule,
     ));
     let (camera, coils, handle) = twin.into_handles();
-    if rig.twin.measurement == Measurement::Ideal {
-        track.ideal = Some(IdealMeasurement::for_rig(rig, &handle, args.seed));
-    }
+    let mut estimator = twin_estimator(rig, track, &handle, args.seed)?;
     // The approach over the default 0.2 µm gap at 0.5 pN takes ~30 ticks; the runtime runs
     // the longest schedule and the ticks after `Done` are left out.
     let total = schedule.approach_limit_ticks
@@ -189,7 +187,7 @@ fn run_once(
     let ending = run_lockstep(
         &mut source,
         &mut coils,
-        &mut track,
+        &mut estimator,
         &mut control,
         total,
         &mut sink,
@@ -218,6 +216,7 @@ fn run_once(
         .position(|f| f.cell.is_some_and(|c| c.deformation_m > 0.0))
         .map(|i| i as u64);
     let detected = control
+        .controller
         .indent
         .as_ref()
         .and_then(|i| i.controller.contact_tick());

@@ -8,6 +8,7 @@
 //! threads, files and clocks.
 
 pub mod allocate_cmd;
+pub mod chain;
 pub mod cli;
 pub mod flux_cmd;
 pub mod indent_cmd;

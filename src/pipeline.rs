@@ -1,42 +1,80 @@
-//! The hexapole pipeline's stages, wired for one tick. No threads or files here: the runtime
-//! (`runtime.rs`) drives these same objects in lock-step or in threads.
+//! The hexapole pipeline's stages, wired for one tick. No threads or files here: the generic
+//! runtime (`runtime.rs`) drives these same objects in lock-step or in threads through its
+//! [`Estimator`] and [`Controller`] traits.
+//!
+//! * Estimators (frame → [`BeadEstimate`]): [`TrackStage`], the dual-bead tracker on rendered
+//!   or recorded frames, and [`IdealMeasurement`], the twin's true position plus noise, swapped
+//!   in its place (no branch in the tracker, no NaN pixels: its estimate has no observations).
+//! * The control chain [`ControlStage`]: reference (ramp, [`TargetPath`], [`FeedForward`]) →
+//!   controller (P/PI 001:(15), the interaction-force controller 000 IV.A–B on z) → allocator
+//!   ([`HexapoleAllocation`]) → guard ([`CoilGuard`]).
 
 use anyhow::Result;
-use magservo_actuation::guard::GuardOutput;
 use magservo_actuation::{
-    optimal_allocator, saturate_keeping_direction, AllocationMethod, Allocator, CoilGuard,
-    ConstantConstraintAllocator, Fault,
+    optimal_allocator, AllocationMethod, Allocator, ConstantConstraintAllocator, Fault,
+    HexapoleAllocation, StaticCurrentLimit,
 };
 use magservo_calibration::{zlut_from_zstack, ZLutReport};
-use magservo_core::frames::ActuationFromMeasurement;
-use magservo_core::{CoilCommand, Frame, PositionEstimate};
+use magservo_core::{ActuatorUnit, BeadObservation, ForceRequest, Frame, PositionEstimate};
 use magservo_servo::{PositionServo, SetpointRamp};
-use magservo_sim::HexapoleTwin;
+use magservo_sim::{HexapoleTwin, TwinHandle};
 use magservo_vision::drift::DriftCompensator;
-use magservo_vision::tracker::{DualBeadTracker, TrackOutput};
+use magservo_vision::tracker::DualBeadTracker;
 use nalgebra::Vector3;
 
-use crate::rig::{Drive, Rig};
+use crate::chain::{ControlChain, ForceControl};
+use crate::rig::{Drive, Measurement, Rig};
+use crate::runtime::Estimator;
+
+/// What the hexapole's estimators report per frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BeadEstimate {
+    /// Drift-compensated control-bead position, frame M (body 0).
+    pub position: PositionEstimate,
+    /// Control bead (id 0) and reference bead (id 1) in image coordinates, when the position
+    /// came from images; `None` from the ideal measurement, which sees no image.
+    pub observations: Option<[BeadObservation; 2]>,
+}
+
+/// The hexapole's estimator, whichever is swapped in.
+pub type HexEstimator = Box<dyn Estimator<Frame, Estimate = BeadEstimate> + Send>;
 
 /// The vision stage: frame → drift-compensated position.
 #[derive(Debug)]
 pub struct TrackStage {
-    /// The dual-bead tracker (None in the twin's ideal-measurement mode, which renders no
-    /// frames and so calibrates no look-up table).
-    pub tracker: Option<DualBeadTracker>,
-    /// Twin only: skip the images and report the true position at capture time plus noise.
-    pub ideal: Option<IdealMeasurement>,
+    /// The dual-bead tracker.
+    pub tracker: DualBeadTracker,
 }
 
-/// The "ideal measurement plus noise" mode for long twin runs: the position the tracker would
-/// report is the twin's true position at the frame's capture tick (so the measurement delay
-/// stays) plus white Gaussian noise of `noise_m` per axis. It skips rendering, bead finding,
-/// registration, the z look-up table and drift compensation (stage drift is taken as perfectly
-/// removed), so it says nothing about the tracker; use it for the servo's behaviour.
+impl Estimator<Frame> for TrackStage {
+    type Estimate = BeadEstimate;
+
+    /// Track one frame; a failure is lost tracking.
+    fn estimate(&mut self, frame: &Frame) -> Result<BeadEstimate, Fault> {
+        let out = self
+            .tracker
+            .process(frame)
+            .map_err(|e| Fault::LostTracking {
+                tick: frame.index,
+                reason: e.to_string(),
+            })?;
+        Ok(BeadEstimate {
+            position: out.position,
+            observations: Some(out.observations),
+        })
+    }
+}
+
+/// The "ideal measurement plus noise" estimator for long twin runs: the position the tracker
+/// would report is the twin's true position at the frame's capture tick (so the measurement
+/// delay stays) plus white Gaussian noise of `noise_m` per axis. It replaces the tracker: no
+/// rendering, bead finding, registration, z look-up table or drift compensation (stage drift is
+/// taken as perfectly removed), so it says nothing about the tracker; use it for the servo's
+/// behaviour.
 #[derive(Debug)]
 pub struct IdealMeasurement {
     /// The twin.
-    pub handle: magservo_sim::TwinHandle,
+    pub handle: TwinHandle,
     /// Noise std per axis, m (000 IV.C: 0.7, 0.7, 2.3 nm at 60x).
     pub noise_m: Vector3<f64>,
     /// Servo tick, s.
@@ -48,7 +86,7 @@ pub struct IdealMeasurement {
 impl IdealMeasurement {
     /// The rig's ideal measurement (`twin.ideal_noise_nm`) of the twin behind `handle`; the
     /// noise stream is derived from the run's seed.
-    pub fn for_rig(rig: &Rig, handle: &magservo_sim::TwinHandle, seed: u64) -> Self {
+    pub fn for_rig(rig: &Rig, handle: &TwinHandle, seed: u64) -> Self {
         Self {
             handle: handle.clone(),
             noise_m: Vector3::from_column_slice(&rig.twin.ideal_noise_nm) * 1e-9,
@@ -58,51 +96,52 @@ impl IdealMeasurement {
     }
 }
 
-impl TrackStage {
-    /// Track one frame; a failure is lost tracking.
-    pub fn process(&mut self, frame: &Frame) -> Result<TrackOutput, Fault> {
-        if let Some(m) = &mut self.ideal {
-            use rand::Rng;
-            let capture = (frame.timestamp_s / m.dt_s).round() as usize;
-            let truth = m.handle.lock().truth().get(capture).copied();
-            let Some(t) = truth else {
-                return Err(Fault::LostTracking {
-                    tick: frame.index,
-                    reason: format!("no twin truth for capture tick {capture}"),
-                });
-            };
-            let noise = Vector3::from_fn(|k, _| {
-                m.noise_m[k] * m.rng.sample::<f64, _>(rand_distr::StandardNormal)
-            });
-            let obs = |bead| magservo_core::BeadObservation {
-                bead,
-                x_px: f64::NAN,
-                y_px: f64::NAN,
-                z_m: None,
-                quality: 1.0,
-            };
-            return Ok(TrackOutput {
-                observations: [obs(0), obs(1)],
-                position: PositionEstimate {
-                    tick: frame.index,
-                    timestamp_s: frame.timestamp_s,
-                    pos_m: t.pos_m + noise,
-                },
-            });
-        }
-        let Some(tracker) = &mut self.tracker else {
+impl Estimator<Frame> for IdealMeasurement {
+    type Estimate = BeadEstimate;
+
+    /// The true position at the frame's capture tick plus noise; no truth there is lost
+    /// tracking.
+    fn estimate(&mut self, frame: &Frame) -> Result<BeadEstimate, Fault> {
+        use rand::Rng;
+        let capture = (frame.timestamp_s / self.dt_s).round() as usize;
+        let truth = self.handle.lock().truth().get(capture).copied();
+        let Some(t) = truth else {
             return Err(Fault::LostTracking {
                 tick: frame.index,
-                reason: "no tracker: the twin renders no frames (ideal mode) but no ideal \
-                         measurement is set"
-                    .into(),
+                reason: format!("no twin truth for capture tick {capture}"),
             });
         };
-        tracker.process(frame).map_err(|e| Fault::LostTracking {
-            tick: frame.index,
-            reason: e.to_string(),
+        let noise = Vector3::from_fn(|k, _| {
+            self.noise_m[k] * self.rng.sample::<f64, _>(rand_distr::StandardNormal)
+        });
+        Ok(BeadEstimate {
+            position: PositionEstimate {
+                body: 0,
+                tick: frame.index,
+                timestamp_s: frame.timestamp_s,
+                pos_m: t.pos_m + noise,
+            },
+            observations: None,
         })
     }
+}
+
+/// The estimator of a twin run by the rig's `twin.measurement`: the tracker on the rendered
+/// frames (`image`; `tracker` from [`build_stages`]), or the ideal measurement of the twin
+/// behind `handle` in its place (`ideal`).
+pub fn twin_estimator(
+    rig: &Rig,
+    tracker: Option<TrackStage>,
+    handle: &TwinHandle,
+    seed: u64,
+) -> Result<HexEstimator> {
+    Ok(match (rig.twin.measurement, tracker) {
+        (Measurement::Ideal, _) => Box::new(IdealMeasurement::for_rig(rig, handle, seed)),
+        (Measurement::Image, Some(t)) => Box::new(t),
+        (Measurement::Image, None) => {
+            anyhow::bail!("image measurement without a tracker: the twin renders no frames")
+        }
+    })
 }
 
 /// The allocator the servo uses: currents (001:(1)) in current drive, desired Hall voltages
@@ -144,25 +183,24 @@ pub fn current_allocator(rig: &Rig, method: AllocationMethod) -> Result<Box<dyn 
     })
 }
 
-/// The control stage: position → force (001:(15)) → currents (the rig's allocation method,
-/// 001 III) → limits/safe stop.
+/// The hexapole's control chain (see [`HexapoleController`]).
+pub type ControlStage = ControlChain<HexapoleController, HexapoleAllocation>;
+
+/// Everything that happened in one hexapole tick.
+pub type TickRecord = crate::chain::TickRecord<BeadEstimate, ControlOutput>;
+
+/// The hexapole's reference and controller: the set-point ramps towards `target_m` (or follows
+/// a [`TargetPath`]), the position servo 001:(15) gives the force on the probe (body 0), plus
+/// any [`FeedForward`] forces; in task `indent` the interaction-force controller replaces the z
+/// force. The chain allocates it with the rig's method (001 III, in frame A) and guards it.
 #[derive(Debug)]
-pub struct ControlStage {
+pub struct HexapoleController {
     /// Position servo.
     pub servo: PositionServo,
-    /// Current allocation.
-    pub allocator: Box<dyn Allocator + Send>,
-    /// Limits and safe stop.
-    pub guard: CoilGuard,
     /// Feed-forward forces added to the servo's (tasks such as `force-verify`).
     pub feedforward: Vec<FeedForward>,
     /// A scheduled target (tasks `grid`, `circles`); overrides `target_m` every tick.
-    pub path: Option<Path>,
-    /// Flux drive: the map from desired Hall voltages to the static coil currents (k_A B⁻¹)
-    /// and the coil limit, A; the request is scaled (direction kept) to stay within it.
-    pub static_currents: Option<(nalgebra::Matrix6<f64>, f64)>,
-    /// A-to-M rotation.
-    pub frames: ActuationFromMeasurement,
+    pub path: Option<TargetPath>,
     /// Target, m (frame M).
     pub target_m: Vector3<f64>,
     /// Slew-limited set-point towards the target.
@@ -386,14 +424,14 @@ impl PathSegment {
     }
 }
 
-/// Segments in order of their start ticks.
+/// A scheduled target: segments in order of their start ticks.
 #[derive(Debug, Clone, PartialEq, Default)]
-pub struct Path {
+pub struct TargetPath {
     /// The segments.
     pub segments: Vec<PathSegment>,
 }
 
-impl Path {
+impl TargetPath {
     /// The segment index active at tick `k`, if any.
     pub fn segment_at(&self, k: u64) -> Option<usize> {
         self.segments.iter().rposition(|s| s.start_tick() <= k)
@@ -411,26 +449,25 @@ impl Path {
     }
 }
 
-/// What the control stage decided in one tick.
+/// What the hexapole's controller decided in one tick.
 #[derive(Debug, Clone)]
 pub struct ControlOutput {
     /// Desired force, N (frame M); `None` when no position was available.
     pub force_m: Option<Vector3<f64>>,
     /// The set-point of this tick, m (frame M).
     pub setpoint_m: Vector3<f64>,
-    /// The guarded command for the coils.
-    pub guard: GuardOutput,
     /// Task `indent`: the interaction-force controller's tick.
     pub indent: Option<IndentRecord>,
 }
 
-impl ControlStage {
-    /// One control step for tick `tick` from the tracker's result.
-    pub fn process(
+impl ForceControl<BeadEstimate> for HexapoleController {
+    type Output = ControlOutput;
+
+    fn step(
         &mut self,
         tick: u64,
-        position: Result<&PositionEstimate, Fault>,
-    ) -> ControlOutput {
+        estimate: Result<&BeadEstimate, Fault>,
+    ) -> (ControlOutput, Result<Vec<ForceRequest>, Fault>) {
         let mut force_m = None;
         if let Some(ind) = &mut self.indent {
             ind.last = None;
@@ -440,79 +477,25 @@ impl ControlStage {
         }
         let setpoint_m = self.ramp.step(&self.target_m);
         let ff: Vector3<f64> = self.feedforward.iter().map(|s| s.at(tick)).sum();
-        let request = position.and_then(|p| {
-            let mut f = self.servo.step(p, &setpoint_m).force_m + ff;
+        let request = estimate.and_then(|e| {
+            let p = &e.position;
+            let mut req = self.servo.step(p, &setpoint_m);
+            req.force_m += ff;
             if let Some(ind) = &mut self.indent {
-                f.z = ind
+                req.force_m.z = ind
                     .force_z(tick, p.pos_m.z)
-                    .map_err(|reason| Fault::Allocation { tick, reason })?;
+                    .map_err(|reason| Fault::Controller { tick, reason })?;
             }
-            force_m = Some(f);
-            let force_a = self.frames.a_from_m(&f);
-            let pos_a = self.frames.a_from_m(&p.pos_m);
-            let u = self
-                .allocator
-                .allocate(&force_a, &pos_a)
-                .map_err(|e| Fault::Allocation {
-                    tick,
-                    reason: e.to_string(),
-                })?;
-            Ok(match &self.static_currents {
-                Some((map, limit)) => u * saturate_keeping_direction(&(map * u), *limit).1,
-                None => u,
-            })
+            force_m = Some(req.force_m);
+            Ok(vec![req])
         });
-        ControlOutput {
+        let out = ControlOutput {
             force_m,
             setpoint_m,
-            guard: self.guard.command(tick, request),
             indent: self.indent.as_ref().and_then(|i| i.last),
-        }
+        };
+        (out, request)
     }
-}
-
-impl ControlStage {
-    /// One control step on the tracker's result for `frame`, with everything recorded.
-    pub fn record(&mut self, frame: &Frame, track: Result<TrackOutput, Fault>) -> TickRecord {
-        let control = self.process(
-            frame.index,
-            track.as_ref().map(|o| &o.position).map_err(Clone::clone),
-        );
-        TickRecord {
-            tick: frame.index,
-            timestamp_s: frame.timestamp_s,
-            track: track.ok(),
-            fault: self.guard.fault().map(|f| f.to_string()),
-            control,
-        }
-    }
-}
-
-/// Everything that happened in one tick, for recording and statistics.
-#[derive(Debug, Clone)]
-pub struct TickRecord {
-    /// Tick.
-    pub tick: u64,
-    /// Frame time stamp, s.
-    pub timestamp_s: f64,
-    /// The tracker's output, if it succeeded.
-    pub track: Option<TrackOutput>,
-    /// The control stage's output.
-    pub control: ControlOutput,
-    /// The fault that stopped the coils, if any.
-    pub fault: Option<String>,
-}
-
-impl TickRecord {
-    /// The coil command of this tick.
-    pub fn command(&self) -> &CoilCommand {
-        &self.control.guard.command
-    }
-}
-
-/// Run both stages on one frame (lock-step).
-pub fn tick(track: &mut TrackStage, control: &mut ControlStage, frame: &Frame) -> TickRecord {
-    control.record(frame, track.process(frame))
 }
 
 /// The dual-bead tracker with a z look-up table calibrated from a z-stack that the twin renders
@@ -547,38 +530,43 @@ fn calibrated_tracker(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(DualBeadTra
     Ok((tracker, report))
 }
 
+/// The rig's allocation (method, frames, unit, flux drive's static-current saturation).
+pub fn hexapole_allocation(rig: &Rig) -> Result<HexapoleAllocation> {
+    Ok(HexapoleAllocation {
+        allocator: drive_allocator(rig)?,
+        frames: rig.frames()?,
+        unit: rig.command_unit(),
+        static_limit: match rig.actuator.drive {
+            Drive::Current => None,
+            Drive::Flux => Some(StaticCurrentLimit {
+                amps_per_volt: rig.static_amps_per_volt()?,
+                max_current_a: rig.actuator.max_current_a,
+            }),
+        },
+    })
+}
+
 /// Build the stages for a rig. When the twin renders frames, the tracker's z look-up table is
-/// calibrated from a twin z-stack; in ideal-measurement mode there is neither.
+/// calibrated from a twin z-stack; in ideal-measurement mode there is neither (see
+/// [`twin_estimator`]).
 pub fn build_stages(
     rig: &Rig,
     twin: &mut HexapoleTwin,
-) -> Result<(TrackStage, ControlStage, Option<ZLutReport>)> {
+) -> Result<(Option<TrackStage>, ControlStage, Option<ZLutReport>)> {
     let (tracker, report) = if twin.config().render_frames {
         let (t, r) = calibrated_tracker(rig, twin)?;
-        (Some(t), Some(r))
+        (Some(TrackStage { tracker: t }), Some(r))
     } else {
         (None, None)
     };
-    let control = ControlStage {
+    let limit = match rig.command_unit() {
+        ActuatorUnit::Amps => rig.actuator.max_current_a,
+        ActuatorUnit::HallVolts => rig.actuator.hall_limit_v,
+    };
+    let controller = HexapoleController {
         servo: rig.position_servo()?,
         feedforward: Vec::new(),
         path: None,
-        allocator: drive_allocator(rig)?,
-        guard: match rig.actuator.drive {
-            Drive::Current => CoilGuard::new(rig.actuator.max_current_a),
-            Drive::Flux => CoilGuard::new(rig.actuator.hall_limit_v),
-        },
-        static_currents: match rig.actuator.drive {
-            Drive::Current => None,
-            Drive::Flux => Some((
-                rig.coupling()?
-                    .try_inverse()
-                    .ok_or_else(|| anyhow::anyhow!("flux.coupling is singular"))?
-                    * rig.flux_twin.amplifier_gain_a_per_v,
-                rig.actuator.max_current_a,
-            )),
-        },
-        frames: rig.frames()?,
         target_m: rig.target_m(),
         ramp: SetpointRamp::new(
             twin.config().start_pos_m,
@@ -587,12 +575,6 @@ pub fn build_stages(
         ),
         indent: None,
     };
-    Ok((
-        TrackStage {
-            tracker,
-            ideal: None,
-        },
-        control,
-        report,
-    ))
+    let control = ControlChain::new(controller, hexapole_allocation(rig)?, limit);
+    Ok((tracker, control, report))
 }

@@ -7,18 +7,36 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use magservo_core::Frame;
+use magservo_core::{ActuatorUnit, Frame};
 use magservo_datasets::tiff_stack::TiffStackWriter;
 use magservo_sim::hexapole::TwinTruth;
 
 use crate::pipeline::TickRecord;
 
-/// Column names of `ticks.csv`, in order.
+/// Column names of `ticks.csv` for the hexapole in current drive, in order (see
+/// [`csv_header`]).
 pub const CSV_HEADER: &str = "tick,t_s,\
 ctrl_x_px,ctrl_y_px,ctrl_z_um,ctrl_quality,ref_x_px,ref_y_px,ref_z_um,ref_quality,\
 pos_x_um,pos_y_um,pos_z_um,setpoint_x_um,setpoint_y_um,setpoint_z_um,\
 force_x_pn,force_y_pn,force_z_pn,i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_scale,\
 true_x_um,true_y_um,true_z_um,drift_x_um,drift_y_um,drift_z_um,fault";
+
+/// Column names of `ticks.csv` for a command of `n_coils` values in `unit`: the coil columns
+/// are `i1_a..` (currents, A) or `v1_v..` (desired Hall voltages, V, flux drive), the scale
+/// column `current_scale` or `command_scale`. For 6 coils in A this is [`CSV_HEADER`].
+pub fn csv_header(n_coils: usize, unit: ActuatorUnit) -> String {
+    let (head, tail) = CSV_HEADER
+        .split_once(",i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_scale,")
+        .expect("CSV_HEADER has the coil columns");
+    let (prefix, suffix, scale) = match unit {
+        ActuatorUnit::Amps => ("i", "a", "current_scale"),
+        ActuatorUnit::HallVolts => ("v", "v", "command_scale"),
+    };
+    let coils: String = (1..=n_coils)
+        .map(|k| format!(",{prefix}{k}_{suffix}"))
+        .collect();
+    format!("{head}{coils},{scale},{tail}")
+}
 
 /// Writes a recording directory.
 #[derive(Debug)]
@@ -36,8 +54,15 @@ fn opt(v: Option<f64>, scale: f64) -> String {
 }
 
 impl Recorder {
-    /// Create `dir` and its files; `rig_toml` is written as `rig.toml`.
-    pub fn create(dir: &Path, rig_toml: &str, frame_every: u64) -> Result<Self> {
+    /// Create `dir` and its files; `rig_toml` is written as `rig.toml`; the coil columns are
+    /// for `n_coils` values in `unit` ([`csv_header`]).
+    pub fn create(
+        dir: &Path,
+        rig_toml: &str,
+        frame_every: u64,
+        n_coils: usize,
+        unit: ActuatorUnit,
+    ) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         std::fs::write(dir.join("rig.toml"), rig_toml)
             .with_context(|| format!("writing {}/rig.toml", dir.display()))?;
@@ -45,7 +70,7 @@ impl Recorder {
         let mut csv = BufWriter::new(
             File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?,
         );
-        writeln!(csv, "{CSV_HEADER}")?;
+        writeln!(csv, "{}", csv_header(n_coils, unit))?;
         let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
         Ok(Self {
             csv_path,
@@ -70,16 +95,23 @@ impl Recorder {
             return Ok(None);
         };
         let toml = format!("# seed = {seed}\n# run: {what}\n{}", rig.to_toml()?);
-        Self::create(&root.join(name), &toml, frame_every).map(Some)
+        Self::create(
+            &root.join(name),
+            &toml,
+            frame_every,
+            magservo_actuation::N_POLES,
+            rig.command_unit(),
+        )
+        .map(Some)
     }
 
     /// The per-tick CSV alone, at `path` (`servo --out` for hold and force-verify); the same
     /// columns as a recording's ticks.csv.
-    pub fn csv_only(path: &Path) -> Result<Self> {
+    pub fn csv_only(path: &Path, n_coils: usize, unit: ActuatorUnit) -> Result<Self> {
         let mut csv = BufWriter::new(
             File::create(path).with_context(|| format!("creating {}", path.display()))?,
         );
-        writeln!(csv, "{CSV_HEADER}")?;
+        writeln!(csv, "{}", csv_header(n_coils, unit))?;
         Ok(Self {
             csv_path: path.to_path_buf(),
             csv,
@@ -104,8 +136,20 @@ impl Recorder {
         let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
         match &rec.track {
             Some(t) => {
-                for o in &t.observations {
-                    row += &format!(",{},{},{},{}", o.x_px, o.y_px, opt(o.z_m, 1e6), o.quality);
+                match &t.observations {
+                    Some(obs) => {
+                        for o in obs {
+                            row += &format!(
+                                ",{},{},{},{}",
+                                o.x_px,
+                                o.y_px,
+                                opt(o.z_m, 1e6),
+                                o.quality
+                            );
+                        }
+                    }
+                    // The ideal measurement sees no image: no pixel columns.
+                    None => row += &",".repeat(8),
                 }
                 let p = t.position.pos_m * 1e6;
                 row += &format!(",{},{},{}", p.x, p.y, p.z);
@@ -118,10 +162,10 @@ impl Recorder {
             Some(f) => row += &format!(",{},{},{}", f.x * 1e12, f.y * 1e12, f.z * 1e12),
             None => row += ",,,",
         }
-        for c in &rec.command().currents_a {
+        for c in &rec.command().values {
             row += &format!(",{c}");
         }
-        row += &format!(",{}", rec.control.guard.scale);
+        row += &format!(",{}", rec.guard.scale);
         match truth {
             Some(t) => {
                 let (p, d) = (t.pos_m * 1e6, t.drift_m * 1e6);

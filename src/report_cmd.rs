@@ -346,29 +346,47 @@ fn ticks(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
     }
     let positions = dir.join("positions.png");
     draw(&positions, (1200, 1000), 3, 1, &panels)?;
+    // Current drive records coil currents (i1_a..), flux drive desired Hall voltages (v1_v..).
+    let (column, labels, title, y_label, file) = if t.has(&["i1_a"]) {
+        (
+            "i{}_a",
+            ["I1", "I2", "I3", "I4", "I5", "I6"],
+            "coil currents",
+            "current [A]",
+            "currents.png",
+        )
+    } else {
+        (
+            "v{}_v",
+            ["V1", "V2", "V3", "V4", "V5", "V6"],
+            "desired Hall voltages (flux drive)",
+            "Hall voltage [V]",
+            "hall_voltages.png",
+        )
+    };
     let series = (1..=6)
         .map(|i| Series {
-            label: ["I1", "I2", "I3", "I4", "I5", "I6"][i - 1],
+            label: labels[i - 1],
             x: time.clone(),
-            y: t.col(&format!("i{i}_a")).to_vec(),
+            y: t.col(&column.replace("{}", &i.to_string())).to_vec(),
             color: AXES[i - 1],
             points: false,
         })
         .collect();
-    let currents = dir.join("currents.png");
+    let commands = dir.join(file);
     draw(
-        &currents,
+        &commands,
         (1200, 500),
         1,
         1,
         &[Panel {
-            title: "coil currents".into(),
+            title: title.into(),
             x_label: "t [s]",
-            y_label: "current [A]",
+            y_label,
             series,
         }],
     )?;
-    Ok(vec![positions, currents])
+    Ok(vec![positions, commands])
 }
 
 fn windows(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
@@ -440,7 +458,9 @@ pub fn run(args: &ReportArgs) -> Result<String> {
     let (kind, files) = if t.has(&["freq_hz", "theta_rad", "f_id_pn", "f_m_pn", "a_hat_m_per_n"]) {
         register_font()?;
         ("indentation (servo --task indent --out)", indent(&t, &dir)?)
-    } else if t.has(&["t_s", "pos_x_um", "setpoint_x_um", "i1_a"]) {
+    } else if t.has(&["t_s", "pos_x_um", "setpoint_x_um", "i1_a"])
+        || t.has(&["t_s", "pos_x_um", "setpoint_x_um", "v1_v"])
+    {
         register_font()?;
         ("recording ticks.csv", ticks(&t, &dir)?)
     } else if t.has(&["method", "window", "std_x_nm", "current_norm_a"]) {

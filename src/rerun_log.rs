@@ -73,8 +73,16 @@ impl RerunLogger {
                 &rerun::Points3D::new([pt(&t.pos_m)]).with_radii([0.01]),
             )?;
         }
-        for (i, c) in rec.command().currents_a.iter().enumerate() {
-            r.log(format!("currents_a/I{}", i + 1), &rerun::Scalars::new([*c]))?;
+        let cmd = rec.command();
+        let (entity, symbol) = match cmd.unit {
+            magservo_core::ActuatorUnit::Amps => ("currents_a", "I"),
+            magservo_core::ActuatorUnit::HallVolts => ("hall_v", "V"),
+        };
+        for (i, c) in cmd.values.iter().enumerate() {
+            r.log(
+                format!("{entity}/{symbol}{}", i + 1),
+                &rerun::Scalars::new([*c]),
+            )?;
         }
         if let Some(ind) = &rec.control.indent {
             let st = &ind.step;

@@ -12,7 +12,7 @@ use magservo_actuation::flux_control::{
     b_paper_000, pole_from_bandwidth, FluxLoopDesign, SecondOrderPlant, ZohModel,
 };
 use magservo_actuation::{AllocationMethod, CurrentForceModel, FluxForceModel, TableConfig};
-use magservo_core::frames::ActuationFromMeasurement;
+use magservo_core::frames::MeasurementFromActuation;
 use magservo_datasets::beads::{BeadOptics, Sensor};
 use magservo_sim::actuator::ActuatorTwinConfig;
 use magservo_sim::hexapole::FluxDrive;
@@ -707,6 +707,24 @@ impl Rig {
         Ok(m)
     }
 
+    /// The unit of the coil commands: A in current drive, desired Hall V in flux drive.
+    pub fn command_unit(&self) -> magservo_core::ActuatorUnit {
+        match self.actuator.drive {
+            Drive::Current => magservo_core::ActuatorUnit::Amps,
+            Drive::Flux => magservo_core::ActuatorUnit::HallVolts,
+        }
+    }
+
+    /// The static coil currents per desired Hall voltage, `k_A B⁻¹` (A/V): in steady state the
+    /// flux loop holds the Hall voltages v with the currents `k_A B⁻¹ v` (000:(7) at rest).
+    pub fn static_amps_per_volt(&self) -> Result<Matrix6<f64>> {
+        let b_inv = self
+            .coupling()?
+            .try_inverse()
+            .ok_or_else(|| anyhow::anyhow!("flux.coupling must be invertible"))?;
+        Ok(b_inv * self.flux_twin.amplifier_gain_a_per_v)
+    }
+
     /// The flux force model 000:(5).
     pub fn flux_force_model(&self) -> FluxForceModel {
         FluxForceModel {
@@ -772,10 +790,10 @@ impl Rig {
     }
 
     /// The A-to-M rotation.
-    pub fn frames(&self) -> Result<ActuationFromMeasurement> {
+    pub fn frames(&self) -> Result<MeasurementFromActuation> {
         let m = &self.actuator.m_from_a;
         if m.is_empty() {
-            return Ok(ActuationFromMeasurement::hexapole_default());
+            return Ok(MeasurementFromActuation::hexapole_default());
         }
         check(
             m.len() == 3 && m.iter().all(|r| r.len() == 3),
@@ -783,7 +801,7 @@ impl Rig {
             format!("{} rows", m.len()),
             "must be 3 rows of 3 numbers",
         )?;
-        ActuationFromMeasurement::from_matrix(Matrix3::from_fn(|r, c| m[r][c])).with_context(|| {
+        MeasurementFromActuation::from_matrix(Matrix3::from_fn(|r, c| m[r][c])).with_context(|| {
             "actuator.m_from_a is not a proper rotation (orthonormal, det +1)".to_string()
         })
     }

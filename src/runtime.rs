@@ -1,6 +1,11 @@
-//! The pipeline runtime: lock-step (twin and replay: deterministic, as fast as the CPU allows)
-//! and threaded live mode (one named thread per stage, bounded channels). Both run the same
-//! stage objects from `pipeline.rs`.
+//! The pipeline runtime, written once for every rig: lock-step (twin and replay: deterministic,
+//! as fast as the CPU allows) and threaded live mode (one named thread per stage, bounded
+//! channels) run `source → estimator → control chain → driver`, where the control chain is
+//! reference → controller → allocator → guard (see [`Controller`]). The runtime knows no rig:
+//! it sees a tick's input through [`Capture`], the estimator and the chain through the traits
+//! below and the coils through [`CoilDriver`]. The hexapole's stages are in `pipeline.rs`; a
+//! test builds a 9-coil, two-body stereo rig and runs it through these same functions
+//! (`tests/runtime_generic.rs`).
 //!
 //! **Overflow policy per edge (threaded mode).**
 //! * `frames` (camera → tracker), `positions` (tracker → control) and `commands`
@@ -10,18 +15,75 @@
 //!   if the recorder falls behind, the control thread waits (and its latency shows it).
 //!
 //! **Safe stop.** The source failing, any channel closing, a stage fault, or the coil thread's
-//! watchdog (no command for `watchdog`) puts the coils at zero at once.
+//! watchdog (no command for `watchdog`) puts the coils at zero at once. A fault, a failed
+//! driver or a failed recorder also raises the run's stop flag, so that the camera and tracker
+//! threads end at their next tick instead of running to the requested end.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use crossbeam_channel::{bounded, Receiver, RecvTimeoutError, Sender, TrySendError};
 use magservo_actuation::Fault;
-use magservo_core::{CoilDriver, Frame, FrameSource};
+use magservo_core::{ActuatorCommand, Capture, CoilDriver, Frame, FrameSource, SourceError};
 
-use crate::pipeline::{tick, ControlStage, TickRecord, TrackStage};
+/// Where a tick's input comes from: a camera, a set of cameras, a recording or a twin.
+pub trait Acquire {
+    /// One tick's input (a [`Frame`], a `FrameSet`, ...).
+    type Item: Capture;
+    /// The next input, `Ok(None)` at the end of a finite sequence.
+    fn acquire(&mut self) -> Result<Option<Self::Item>, SourceError>;
+}
+
+impl<F: FrameSource + ?Sized> Acquire for F {
+    type Item = Frame;
+    fn acquire(&mut self) -> Result<Option<Frame>, SourceError> {
+        self.next_frame()
+    }
+}
+
+/// The estimator stage: a tick's input → what the control chain needs (the bodies' positions).
+/// The hexapole's dual-bead tracker is one; the twin's ideal measurement is another, swapped in
+/// its place.
+pub trait Estimator<In> {
+    /// What it estimates.
+    type Estimate;
+    /// Estimate from one input; a failure is lost tracking (the guard stops the coils).
+    fn estimate(&mut self, input: &In) -> Result<Self::Estimate, Fault>;
+}
+
+impl<In, T: Estimator<In> + ?Sized> Estimator<In> for Box<T> {
+    type Estimate = T::Estimate;
+    fn estimate(&mut self, input: &In) -> Result<T::Estimate, Fault> {
+        (**self).estimate(input)
+    }
+}
+
+/// The control chain: estimate → reference → controller → allocator → guard, one record per
+/// tick. Its command has passed the guard (limits, latched faults).
+pub trait Controller<In, Est> {
+    /// Everything the tick produced, for recording and statistics.
+    type Record: TickOutcome;
+    /// One control step on the estimator's result for `input`.
+    fn control(&mut self, input: &In, estimate: Result<Est, Fault>) -> Self::Record;
+    /// Latch a fault from outside the chain (the source or the driver failed): every later
+    /// command is zero.
+    fn trip(&mut self, fault: Fault);
+    /// The latched fault, if any.
+    fn fault(&self) -> Option<&Fault>;
+}
+
+/// What the runtime reads of a tick's record.
+pub trait TickOutcome {
+    /// The guarded command for the coils.
+    fn command(&self) -> &ActuatorCommand;
+    /// The fault that stopped the coils this tick or earlier, if any.
+    fn fault(&self) -> Option<&str>;
+}
+
+/// What sees every tick's input and record (recording, statistics); an error stops the run.
+pub type Sink<'a, In, Rec> = dyn FnMut(&In, &Rec) -> Result<()> + 'a;
 
 /// What one edge does when its consumer is busy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,8 +99,9 @@ pub enum Overflow {
 pub struct Edge<T> {
     name: &'static str,
     tx: Sender<T>,
-    drain: Receiver<T>,
-    policy: Overflow,
+    /// LatestValue only: the end that drops the oldest message. (A blocking edge holds none,
+    /// so that its send sees the consumer go.)
+    drain: Option<Receiver<T>>,
     drops: Arc<AtomicU64>,
 }
 
@@ -50,12 +113,12 @@ impl<T> Edge<T> {
     /// A new edge and its receiving end.
     pub fn new(name: &'static str, capacity: usize, policy: Overflow) -> (Self, Receiver<T>) {
         let (tx, rx) = bounded(capacity);
+        let drain = (policy == Overflow::LatestValue).then(|| rx.clone());
         (
             Self {
                 name,
                 tx,
-                drain: rx.clone(),
-                policy,
+                drain,
                 drops: Arc::new(AtomicU64::new(0)),
             },
             rx,
@@ -64,20 +127,20 @@ impl<T> Edge<T> {
 
     /// Send by this edge's policy.
     pub fn send(&self, mut v: T) -> Result<(), Closed> {
-        match self.policy {
-            Overflow::Block => self.tx.send(v).map_err(|_| Closed),
-            Overflow::LatestValue => loop {
-                match self.tx.try_send(v) {
-                    Ok(()) => return Ok(()),
-                    Err(TrySendError::Disconnected(_)) => return Err(Closed),
-                    Err(TrySendError::Full(back)) => {
-                        v = back;
-                        if self.drain.try_recv().is_ok() {
-                            self.drops.fetch_add(1, Ordering::Relaxed);
-                        }
+        let Some(drain) = &self.drain else {
+            return self.tx.send(v).map_err(|_| Closed);
+        };
+        loop {
+            match self.tx.try_send(v) {
+                Ok(()) => return Ok(()),
+                Err(TrySendError::Disconnected(_)) => return Err(Closed),
+                Err(TrySendError::Full(back)) => {
+                    v = back;
+                    if drain.try_recv().is_ok() {
+                        self.drops.fetch_add(1, Ordering::Relaxed);
                     }
                 }
-            },
+            }
         }
     }
 
@@ -151,21 +214,26 @@ impl LiveReport {
     }
 }
 
-/// Run lock-step for at most `ticks` ticks. `sink` sees every frame and tick record
+/// Run lock-step for at most `ticks` ticks. `sink` sees every input and tick record
 /// (recording, statistics); an error from it stops the run safely.
-pub fn run_lockstep(
-    source: &mut dyn FrameSource,
+pub fn run_lockstep<S, E, C>(
+    source: &mut S,
     driver: &mut dyn CoilDriver,
-    track: &mut TrackStage,
-    control: &mut ControlStage,
+    estimator: &mut E,
+    control: &mut C,
     ticks: u64,
-    sink: &mut dyn FnMut(&Frame, &TickRecord) -> Result<()>,
-) -> Result<Ending> {
+    sink: &mut Sink<'_, S::Item, C::Record>,
+) -> Result<Ending>
+where
+    S: Acquire + ?Sized,
+    E: Estimator<S::Item> + ?Sized,
+    C: Controller<S::Item, E::Estimate> + ?Sized,
+{
     let mut ending = Ending::Completed;
     // The tick a failing source was asked for: one past the last frame it delivered.
     let mut next_tick = 0;
     for _ in 0..ticks {
-        let frame = match source.next_frame() {
+        let input = match source.acquire() {
             Ok(Some(f)) => f,
             Ok(None) => {
                 ending = Ending::EndOfStream;
@@ -173,7 +241,7 @@ pub fn run_lockstep(
             }
             Err(e) => {
                 driver.safe_stop();
-                control.guard.trip(Fault::Upstream {
+                control.trip(Fault::Upstream {
                     tick: next_tick,
                     reason: e.to_string(),
                 });
@@ -181,17 +249,18 @@ pub fn run_lockstep(
                 break;
             }
         };
-        next_tick = frame.index + 1;
-        let rec = tick(track, control, &frame);
+        let tick = input.index();
+        next_tick = tick + 1;
+        let rec = control.control(&input, estimator.estimate(&input));
         if let Err(e) = driver.apply(rec.command()) {
             driver.safe_stop();
-            control.guard.trip(Fault::Upstream {
-                tick: rec.tick,
+            control.trip(Fault::Upstream {
+                tick,
                 reason: e.to_string(),
             });
         }
-        let fault = control.guard.fault().map(|f| f.to_string());
-        if let Err(e) = sink(&frame, &rec) {
+        let fault = control.fault().map(|f| f.to_string());
+        if let Err(e) = sink(&input, &rec) {
             driver.safe_stop();
             return Err(e);
         }
@@ -207,37 +276,47 @@ pub fn run_lockstep(
 
 /// Run threaded: threads `camera`, `tracker`, `control` and `coils`; the calling thread is the
 /// recorder and runs `sink`. Stops after `ticks` ticks, at the end of the stream, or on a fault.
-#[allow(clippy::too_many_arguments)]
-pub fn run_threaded<S, D>(
+pub fn run_threaded<S, D, E, C>(
     mut source: S,
     mut driver: D,
-    mut track: TrackStage,
-    mut control: ControlStage,
+    mut estimator: E,
+    mut control: C,
     ticks: u64,
     watchdog: Duration,
-    sink: &mut dyn FnMut(&Frame, &TickRecord) -> Result<()>,
+    sink: &mut Sink<'_, S::Item, C::Record>,
 ) -> Result<(Ending, LiveReport)>
 where
-    S: FrameSource + Send + 'static,
+    S: Acquire + Send + 'static,
+    S::Item: Send + 'static,
     D: CoilDriver + Send + 'static,
+    E: Estimator<S::Item> + Send + 'static,
+    E::Estimate: Send + 'static,
+    C: Controller<S::Item, E::Estimate> + Send + 'static,
+    C::Record: Send + 'static,
 {
-    let (frames_tx, frames_rx) = Edge::<Frame>::new("frames", 1, Overflow::LatestValue);
+    let (frames_tx, frames_rx) = Edge::<S::Item>::new("frames", 1, Overflow::LatestValue);
     let (pos_tx, pos_rx) = Edge::new("positions", 1, Overflow::LatestValue);
-    let (cmd_tx, cmd_rx) = Edge::new("commands", 1, Overflow::LatestValue);
-    let (rec_tx, rec_rx) = Edge::<(Frame, TickRecord)>::new("records", 256, Overflow::Block);
+    let (cmd_tx, cmd_rx) = Edge::<ActuatorCommand>::new("commands", 1, Overflow::LatestValue);
+    let (rec_tx, rec_rx) = Edge::<(S::Item, C::Record)>::new("records", 256, Overflow::Block);
     let drop_counters = [
         frames_tx.drop_counter(),
         pos_tx.drop_counter(),
         cmd_tx.drop_counter(),
         rec_tx.drop_counter(),
     ];
+    // Raised on a fault, a failed driver or recorder: the producers end at their next tick.
+    let stop = Arc::new(AtomicBool::new(false));
     let spawn = |name: &str| std::thread::Builder::new().name(name.to_string());
 
+    let cam_stop = stop.clone();
     let camera = spawn("camera").spawn(move || -> (LatencyStats, Ending) {
         let mut lat = LatencyStats::default();
         for _ in 0..ticks {
+            if cam_stop.load(Ordering::Relaxed) {
+                return (lat, Ending::Completed);
+            }
             let t0 = Instant::now();
-            match source.next_frame() {
+            match source.acquire() {
                 Ok(Some(f)) => {
                     lat.push(t0.elapsed());
                     if frames_tx.send(f).is_err() {
@@ -252,13 +331,17 @@ where
         (lat, Ending::Completed)
     })?;
 
+    let trk_stop = stop.clone();
     let tracker = spawn("tracker").spawn(move || -> LatencyStats {
         let mut lat = LatencyStats::default();
-        while let Ok(frame) = frames_rx.recv() {
+        while let Ok(input) = frames_rx.recv() {
+            if trk_stop.load(Ordering::Relaxed) {
+                break;
+            }
             let t0 = Instant::now();
-            let out = track.process(&frame);
+            let out = estimator.estimate(&input);
             lat.push(t0.elapsed());
-            if pos_tx.send((frame, out)).is_err() {
+            if pos_tx.send((input, out)).is_err() {
                 break;
             }
         }
@@ -266,23 +349,27 @@ where
     })?;
 
     let n_coils = driver.n_coils();
+    let ctl_stop = stop.clone();
     let controller = spawn("control").spawn(move || -> LatencyStats {
         let mut lat = LatencyStats::default();
-        while let Ok((frame, out)) = pos_rx.recv() {
+        while let Ok((input, out)) = pos_rx.recv() {
             let t0 = Instant::now();
-            let rec = control.record(&frame, out);
+            let rec = control.control(&input, out);
             lat.push(t0.elapsed());
-            let faulted = rec.fault.is_some();
+            let faulted = rec.fault().is_some();
             if cmd_tx.send(rec.command().clone()).is_err()
-                || rec_tx.send((frame, rec)).is_err()
+                || rec_tx.send((input, rec)).is_err()
                 || faulted
             {
                 break;
             }
         }
+        // However the chain ended (fault, recorder gone, end of stream), the producers stop.
+        ctl_stop.store(true, Ordering::Relaxed);
         lat
     })?;
 
+    let coil_stop = stop.clone();
     let coils = spawn("coils").spawn(move || -> (LatencyStats, Option<String>) {
         let mut lat = LatencyStats::default();
         let mut why = None;
@@ -290,8 +377,8 @@ where
             match cmd_rx.recv_timeout(watchdog) {
                 Ok(cmd) => {
                     let t0 = Instant::now();
-                    if cmd.currents_a.len() != n_coils {
-                        why = Some(format!("command for {} coils", cmd.currents_a.len()));
+                    if cmd.len() != n_coils {
+                        why = Some(format!("command for {} coils", cmd.len()));
                         break;
                     }
                     if let Err(e) = driver.apply(&cmd) {
@@ -308,22 +395,24 @@ where
             }
         }
         driver.safe_stop();
+        coil_stop.store(true, Ordering::Relaxed);
         (lat, why)
     })?;
 
     let mut sink_err = None;
     let mut last_fault = None;
-    for (frame, rec) in rec_rx.iter() {
-        if rec.fault.is_some() {
-            last_fault = rec.fault.clone();
+    for (input, rec) in rec_rx.iter() {
+        if let Some(f) = rec.fault() {
+            last_fault = Some(f.to_string());
         }
-        if sink_err.is_none() {
-            if let Err(e) = sink(&frame, &rec) {
-                sink_err = Some(e);
-                break;
-            }
+        if let Err(e) = sink(&input, &rec) {
+            sink_err = Some(e);
+            stop.store(true, Ordering::Relaxed);
+            break;
         }
     }
+    // Dropping the receiver closes the blocking records edge: a control thread waiting on it
+    // sees `Closed` and ends.
     drop(rec_rx);
     let join_err = |name: &str| anyhow::anyhow!("thread {name} panicked");
     let (cam_lat, cam_end) = camera.join().map_err(|_| join_err("camera"))?;

@@ -262,7 +262,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
     let (track, mut control, lut) = build_stages(&rig, &mut twin)?;
     if force_verify {
-        control.feedforward = phases_of
+        control.controller.feedforward = phases_of
             .iter()
             .enumerate()
             .map(|(i, &(_, amp_pn, f_hz))| FeedForward {
@@ -290,12 +290,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     };
     let target = rig.target_m();
     let (camera, coils, handle) = twin.into_handles();
-    let mut track = track;
-    if rig.twin.measurement == crate::rig::Measurement::Ideal {
-        track.ideal = Some(crate::pipeline::IdealMeasurement::for_rig(
-            &rig, &handle, args.seed,
-        ));
-    }
+    let estimator = crate::pipeline::twin_estimator(&rig, track, &handle, args.seed)?;
 
     let mut head = String::new();
     writeln!(
@@ -353,12 +348,18 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
             dir,
             &format!("# seed = {}\n{}", args.seed, rig.to_toml()?),
             args.record_frame_every,
+            control.guard.n_coils(),
+            control.guard.unit(),
         )?),
         None => None,
     };
     // hold / force-verify: `--out` is the per-tick CSV (a recording's ticks.csv columns).
     let mut out_csv = match &args.out {
-        Some(p) => Some(Recorder::csv_only(p)?),
+        Some(p) => Some(Recorder::csv_only(
+            p,
+            control.guard.n_coils(),
+            control.guard.unit(),
+        )?),
         None => None,
     };
     #[cfg(feature = "rerun")]
@@ -433,17 +434,19 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         // thread for a tenth of a second, so the twin's watchdog is 2 s (a real rig would use
         // a few ticks). A failing source still stops the coils at once: its channel closes.
         let watchdog = Duration::from_secs(2);
-        let (e, r) = run_threaded(source, coils, track, control, ticks, watchdog, &mut sink)?;
+        let (e, r) = run_threaded(
+            source, coils, estimator, control, ticks, watchdog, &mut sink,
+        )?;
         (e, Some(r))
     } else {
-        let (mut track, mut control) = (track, control);
+        let (mut estimator, mut control) = (estimator, control);
         let mut source = source;
         let mut coils = coils;
         (
             run_lockstep(
                 source.as_mut(),
                 &mut coils,
-                &mut track,
+                &mut estimator,
                 &mut control,
                 ticks,
                 &mut sink,

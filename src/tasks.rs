@@ -13,7 +13,7 @@ use nalgebra::Vector3;
 
 use crate::cli::{ServoArgs, Task};
 use crate::pipeline::{
-    build_stages, current_allocator, IdealMeasurement, Path, PathSegment, TickRecord,
+    build_stages, current_allocator, twin_estimator, PathSegment, TargetPath, TickRecord,
 };
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
@@ -80,7 +80,7 @@ fn um(v: [f64; 3]) -> Vector3<f64> {
 }
 
 /// Schedule of a task: the path and the analysis windows.
-fn schedule(rig: &Rig, task: Task, seconds: Option<f64>) -> Result<(Path, Vec<Window>, u64)> {
+fn schedule(rig: &Rig, task: Task, seconds: Option<f64>) -> Result<(TargetPath, Vec<Window>, u64)> {
     let dt = rig.dt_s();
     let speed = rig.servo.max_speed_um_per_s * 1e-6;
     let ticks = |s: f64| (s / dt).round() as u64;
@@ -162,7 +162,7 @@ fn schedule(rig: &Rig, task: Task, seconds: Option<f64>) -> Result<(Path, Vec<Wi
         }
         _ => anyhow::bail!("not a path task"),
     }
-    Ok((Path { segments }, windows, t))
+    Ok((TargetPath { segments }, windows, t))
 }
 
 fn run_once(
@@ -173,13 +173,11 @@ fn run_once(
     let dt = rig.dt_s();
     let (path, windows, ticks) = schedule(rig, args.task, args.seconds)?;
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
-    let (mut track, mut control, _) = build_stages(rig, &mut twin)?;
-    control.allocator = current_allocator(rig, method)?;
-    control.path = Some(path.clone());
+    let (track, mut control, _) = build_stages(rig, &mut twin)?;
+    control.allocator.allocator = current_allocator(rig, method)?;
+    control.controller.path = Some(path.clone());
     let (camera, coils, handle) = twin.into_handles();
-    if rig.twin.measurement == Measurement::Ideal {
-        track.ideal = Some(IdealMeasurement::for_rig(rig, &handle, args.seed));
-    }
+    let mut estimator = twin_estimator(rig, track, &handle, args.seed)?;
     let mut acc: Vec<Acc> = windows.iter().map(|_| Acc::default()).collect();
     let mut wi = 0usize;
     #[cfg(feature = "rerun")]
@@ -215,7 +213,7 @@ fn run_once(
                 // Compare with the target at the capture time (the set-point the bead was
                 // asked to be at when the frame was taken).
                 acc[wi].err.push(t.position.pos_m - path.target_at(capture));
-                let i = &rec.command().currents_a;
+                let i = &rec.command().values;
                 for (a, c) in acc[wi].abs_current.iter_mut().zip(i) {
                     *a += c.abs();
                 }
@@ -230,7 +228,7 @@ fn run_once(
     let ending = run_lockstep(
         &mut source,
         &mut coils,
-        &mut track,
+        &mut estimator,
         &mut control,
         ticks,
         &mut sink,

@@ -132,3 +132,25 @@ fn hold_out_is_the_per_tick_csv() {
     report(&ReportArgs { csv, out_dir: None }).unwrap();
     assert_eq!(png_size(&dir.path().join("positions.png")), (1200, 1000));
 }
+
+#[test]
+fn flux_drive_records_hall_volts_under_their_own_columns() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("flux.csv");
+    let mut a = args(Task::Hold, 0.02);
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
+    a.drive = Some(magservo::rig::Drive::Flux);
+    a.out = Some(csv.clone());
+    let s = servo(&a).unwrap();
+    assert!(s.exit_ok, "{}", s.report);
+    let body = std::fs::read_to_string(&csv).unwrap();
+    let header = body.lines().next().unwrap();
+    assert_eq!(
+        header,
+        magservo::record::csv_header(6, magservo_core::ActuatorUnit::HallVolts)
+    );
+    assert!(header.contains(",v1_v,") && header.contains(",command_scale,"));
+    assert!(!header.contains("i1_a"), "{header}");
+    let r = report(&ReportArgs { csv, out_dir: None }).unwrap();
+    assert!(r.contains("hall_voltages.png"), "{r}");
+}

@@ -1,26 +1,27 @@
-//! The coil safety stage: current limits and the safe stop.
+//! The coil safety stage: per-coil limits and the safe stop, for any number of coils and
+//! either command unit (A in current drive, desired Hall V in flux drive).
 //!
-//! Every current on its way to a coil passes [`CoilGuard::command`]. It
+//! Every value on its way to a coil passes [`CoilGuard::command`]. It
 //! * turns any fault (lost tracking, a failed allocation, a NaN anywhere, an upstream error) into
 //!   all-zero currents and **latches** the fault: the coils stay at zero until [`CoilGuard::reset`]
 //!   (002 Table I: no force when off; never the last command repeated forever);
-//! * enforces the per-coil limit (001 II.A: 3 A) by scaling the whole current vector by
+//! * enforces the per-coil limit (001 II.A: 3 A) by scaling the whole command vector by
 //!   `I_max / max|I_i|` when any coil is over it. Scaling by s scales the quadratic force by
 //!   about s² and keeps the pair-difference pattern; it does not keep the force direction
 //!   exactly when bias constraints are large (direction-keeping saturation is 001/issue 3's).
 
-use magservo_core::CoilCommand;
-
-use crate::Currents;
+use magservo_core::{ActuatorCommand, ActuatorUnit};
 
 /// Why the guard holds the coils at zero.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Fault {
     /// The tracker lost the control or reference bead (or its z left the look-up table).
     LostTracking { tick: u64, reason: String },
-    /// An allocation or control step failed.
+    /// An allocation step failed.
     Allocation { tick: u64, reason: String },
-    /// A current came out NaN or infinite.
+    /// The controller failed (e.g. the interaction-force controller found no contact).
+    Controller { tick: u64, reason: String },
+    /// A command value came out NaN or infinite.
     NonFinite { tick: u64 },
     /// The frame source, a channel or a driver failed.
     Upstream { tick: u64, reason: String },
@@ -35,7 +36,10 @@ impl std::fmt::Display for Fault {
             Fault::Allocation { tick, reason } => {
                 write!(f, "tick {tick}: allocation failed: {reason}")
             }
-            Fault::NonFinite { tick } => write!(f, "tick {tick}: non-finite current"),
+            Fault::Controller { tick, reason } => {
+                write!(f, "tick {tick}: controller failed: {reason}")
+            }
+            Fault::NonFinite { tick } => write!(f, "tick {tick}: non-finite coil command"),
             Fault::Upstream { tick, reason } => write!(f, "tick {tick}: {reason}"),
         }
     }
@@ -44,34 +48,50 @@ impl std::fmt::Display for Fault {
 /// The guard's verdict for one tick.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GuardOutput {
-    /// What goes to the driver: limited currents, or zeros.
-    pub command: CoilCommand,
-    /// Factor the requested currents were scaled by (1 when within limits, 0 when stopped).
+    /// What goes to the driver: limited values, or zeros.
+    pub command: ActuatorCommand,
+    /// Factor the requested values were scaled by (1 when within limits, 0 when stopped).
     pub scale: f64,
 }
 
-/// Limits currents and latches faults into the safe state.
+/// Limits coil commands and latches faults into the safe state.
 #[derive(Debug, Clone)]
 pub struct CoilGuard {
-    max_current_a: f64,
+    limit: f64,
+    n_coils: usize,
+    unit: ActuatorUnit,
     fault: Option<Fault>,
     n_saturated: u64,
 }
 
 impl CoilGuard {
-    /// A guard with the per-coil limit `max_current_a` (A).
-    pub fn new(max_current_a: f64) -> Self {
+    /// A guard for `n_coils` coils commanded in `unit`, with the per-coil limit `limit` (in
+    /// `unit`: A, or V of desired Hall voltage).
+    pub fn new(limit: f64, n_coils: usize, unit: ActuatorUnit) -> Self {
         Self {
-            max_current_a,
+            limit,
+            n_coils,
+            unit,
             fault: None,
             n_saturated: 0,
         }
     }
 
-    /// Pass one tick's requested currents, or the fault that prevented computing them.
-    pub fn command(&mut self, tick: u64, request: Result<Currents, Fault>) -> GuardOutput {
+    /// Number of coils.
+    pub fn n_coils(&self) -> usize {
+        self.n_coils
+    }
+
+    /// The unit of its commands.
+    pub fn unit(&self) -> ActuatorUnit {
+        self.unit
+    }
+
+    /// Pass one tick's requested values (one per coil, in the guard's unit), or the fault that
+    /// prevented computing them. A request of the wrong length is a fault.
+    pub fn command(&mut self, tick: u64, request: Result<&[f64], Fault>) -> GuardOutput {
         let stopped = |fault_scale| GuardOutput {
-            command: CoilCommand::zero(tick, crate::N_POLES),
+            command: ActuatorCommand::zero(tick, self.n_coils, self.unit),
             scale: fault_scale,
         };
         if self.fault.is_some() {
@@ -84,22 +104,33 @@ impl CoilGuard {
                 return stopped(0.0);
             }
         };
+        if currents.len() != self.n_coils {
+            self.fault = Some(Fault::Allocation {
+                tick,
+                reason: format!(
+                    "{} values for a rig of {} coils",
+                    currents.len(),
+                    self.n_coils
+                ),
+            });
+            return stopped(0.0);
+        }
         if !currents.iter().all(|c| c.is_finite()) {
             self.fault = Some(Fault::NonFinite { tick });
             return stopped(0.0);
         }
-        let peak = currents.amax();
-        let scale = if peak > self.max_current_a {
+        let peak = currents.iter().fold(0.0_f64, |m, c| m.max(c.abs()));
+        let scale = if peak > self.limit {
             self.n_saturated += 1;
-            self.max_current_a / peak
+            self.limit / peak
         } else {
             1.0
         };
         let limited: Vec<f64> = currents
             .iter()
-            .map(|c| (c * scale).clamp(-self.max_current_a, self.max_current_a))
+            .map(|c| (c * scale).clamp(-self.limit, self.limit))
             .collect();
-        match CoilCommand::new(tick, limited, self.max_current_a) {
+        match ActuatorCommand::new(tick, limited, self.unit, self.limit) {
             Ok(command) => GuardOutput { command, scale },
             Err(e) => {
                 self.fault = Some(Fault::Allocation {
@@ -137,42 +168,47 @@ impl CoilGuard {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Currents;
+
+    fn amps(limit: f64) -> CoilGuard {
+        CoilGuard::new(limit, 6, ActuatorUnit::Amps)
+    }
 
     #[test]
     fn scales_over_limit_currents_into_the_limit() {
-        let mut g = CoilGuard::new(3.0);
+        let mut g = amps(3.0);
         let out = g.command(
             0,
-            Ok(Currents::from_row_slice(&[6.0, -1.0, 0.5, 0.0, 0.0, -3.0])),
+            Ok(Currents::from_row_slice(&[6.0, -1.0, 0.5, 0.0, 0.0, -3.0]).as_slice()),
         );
         assert_eq!(out.scale, 0.5);
-        assert_eq!(out.command.currents_a[0], 3.0);
-        assert_eq!(out.command.currents_a[5], -1.5);
+        assert_eq!(out.command.values[0], 3.0);
+        assert_eq!(out.command.values[5], -1.5);
         assert_eq!(g.saturated_ticks(), 1);
     }
 
     #[test]
     fn nan_trips_and_latches() {
-        let mut g = CoilGuard::new(3.0);
+        let mut g = amps(3.0);
         let mut c = Currents::zeros();
         c[2] = f64::NAN;
-        assert!(g.command(4, Ok(c)).command.is_zero());
+        assert!(g.command(4, Ok(c.as_slice())).command.is_zero());
         assert_eq!(g.fault(), Some(&Fault::NonFinite { tick: 4 }));
         // A good request afterwards still gives zero: the fault is latched.
         assert!(g
-            .command(5, Ok(Currents::from_element(0.1)))
+            .command(5, Ok(Currents::from_element(0.1).as_slice()))
             .command
             .is_zero());
         g.reset();
         assert!(!g
-            .command(6, Ok(Currents::from_element(0.1)))
+            .command(6, Ok(Currents::from_element(0.1).as_slice()))
             .command
             .is_zero());
     }
 
     #[test]
     fn lost_tracking_gives_zero() {
-        let mut g = CoilGuard::new(3.0);
+        let mut g = amps(3.0);
         let out = g.command(
             9,
             Err(Fault::LostTracking {

@@ -3,15 +3,17 @@
 //! Magnetic models of the hexapole actuator and their inverses: the monopole pole-tip field
 //! model behind 000:(2) ([`pole_model`]), the current-based quadratic force model 001:(1)
 //! ([`CurrentForceModel`]), current allocation behind the [`Allocator`] trait (the
-//! constant-constraint inverse 001:(2)–(5) in [`ConstantConstraintAllocator`]), and the coil
-//! safety stage [`CoilGuard`] that enforces current limits and the safe stop.
+//! constant-constraint inverse 001:(2)–(5) in [`ConstantConstraintAllocator`]), the
+//! rig-generic [`ForceAllocator`] (any number of bodies and coils; the hexapole's methods
+//! through [`HexapoleAllocation`]), and the coil safety stage [`CoilGuard`] that enforces
+//! per-coil limits and the safe stop.
 //!
 //! # Conventions
 //!
 //! * All models work in the **actuation frame A** (`_a`): poles 1/2 on ±x_a, 3/4 on ±y_a,
 //!   5/6 on ±z_a, tips at distance ℓ from the workspace centre (001 II.A, 000 II.A).
 //!   Callers rotate from the measurement frame with
-//!   [`magservo_core::frames::ActuationFromMeasurement`].
+//!   [`magservo_core::frames::MeasurementFromActuation`].
 //! * Normalised quantities carry a `hat` in their name: `p_hat = p / ℓ`,
 //!   `i_hat = I / I_max`, `f_hat = F / (g_I I_max²)` as in 001:(1).
 //! * Currents in A, forces in N, positions in m, fluxes in Wb.
@@ -32,6 +34,7 @@ pub mod current_model;
 pub mod evaluation;
 pub mod exact;
 pub mod flux_control;
+pub mod force_allocator;
 pub mod force_model;
 pub mod guard;
 pub mod inverse_table;
@@ -42,6 +45,7 @@ pub use allocation::{
     ExactAllocator, TableAllocator, TableConfig,
 };
 pub use current_model::CurrentForceModel;
+pub use force_allocator::{ForceAllocator, HexapoleAllocation, StaticCurrentLimit};
 pub use force_model::{saturate_keeping_direction, FluxForceModel, QuadraticForceModel};
 pub use guard::{CoilGuard, Fault};
 
@@ -65,6 +69,12 @@ pub enum ActuationError {
     Unsolved {
         what: &'static str,
         direction: [f64; 3],
+    },
+    /// The allocator serves fewer bodies than were requested (or other body ids).
+    #[error("force requests for bodies {bodies:?}: this allocator serves {supported} body (id 0)")]
+    BodyCount {
+        bodies: Vec<usize>,
+        supported: usize,
     },
     /// A parameter is out of its physical range.
     #[error("parameter {name} = {value} is invalid: {why}")]

@@ -12,11 +12,11 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 /// The rotation that maps actuation-frame coordinates to measurement-frame coordinates,
 /// `p_m = m_from_a * p_a` (000 II.A: ${}^M p = {}^A R\, {}^A p$).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ActuationFromMeasurement {
+pub struct MeasurementFromActuation {
     m_from_a: Rotation3<f64>,
 }
 
-impl ActuationFromMeasurement {
+impl MeasurementFromActuation {
     /// The default hexapole orientation described in the module docs.
     pub fn hexapole_default() -> Self {
         let z_m = Vector3::new(-1.0, -1.0, 1.0).normalize();
@@ -71,7 +71,7 @@ mod tests {
 
     #[test]
     fn upper_and_lower_poles_lie_on_two_horizontal_planes() {
-        let r = ActuationFromMeasurement::hexapole_default();
+        let r = MeasurementFromActuation::hexapole_default();
         let tips = [
             Vector3::x(),
             -Vector3::x(),
@@ -89,14 +89,14 @@ mod tests {
         for i in [0, 2, 5] {
             assert!((z[i] + h).abs() < 1e-12, "pole {} z {}", i + 1, z[i]);
         }
-        assert!(ActuationFromMeasurement::from_matrix(r.matrix()).is_some());
+        assert!(MeasurementFromActuation::from_matrix(r.matrix()).is_some());
         let v = Vector3::new(1.0, 2.0, 3.0);
         assert!((r.a_from_m(&r.m_from_a(&v)) - v).norm() < 1e-12);
     }
 
     #[test]
     fn rejects_non_rotations() {
-        assert!(ActuationFromMeasurement::from_matrix(Matrix3::identity() * 2.0).is_none());
-        assert!(ActuationFromMeasurement::from_matrix(-Matrix3::identity()).is_none());
+        assert!(MeasurementFromActuation::from_matrix(Matrix3::identity() * 2.0).is_none());
+        assert!(MeasurementFromActuation::from_matrix(-Matrix3::identity()).is_none());
     }
 }

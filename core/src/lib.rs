@@ -1,33 +1,41 @@
 //! # magservo-core
 //!
-//! The vocabulary every magservo crate shares: the messages that cross crate boundaries
-//! ([`Frame`], [`BeadObservation`], [`PositionEstimate`], [`ForceCommand`], [`CoilCommand`],
-//! [`FieldSample`]), the injected [`Clock`], and the hardware traits [`FrameSource`],
+//! The vocabulary every magservo crate shares, for any number of bodies, coils and cameras: the
+//! messages that cross crate boundaries ([`Frame`] and [`FrameSet`] with mono-16 or RGB-8
+//! [`Pixels`], [`BeadObservation`], per-body [`PositionEstimate`] and [`ForceRequest`],
+//! [`ActuatorCommand`] with its [`ActuatorUnit`], [`FieldSample`]), the [`Capture`] stamp of a
+//! tick's input, the injected [`Clock`], and the hardware traits [`FrameSource`],
 //! [`CoilDriver`] and [`FieldProbe`] behind which cameras, recordings, coil amplifiers and the
 //! digital twins (`magservo-sim`) live.
 //!
 //! # Conventions
 //!
 //! * **Units.** SI everywhere (m, s, N, A, T). Field names carry the unit when it is not obvious
-//!   from the type (`timestamp_s`, `currents_a`, `force_n`).
+//!   from the type (`timestamp_s`, `force_n`); an [`ActuatorCommand`] carries its unit (A, or
+//!   Hall-sensor V in flux drive) as a value.
 //! * **Frames of reference.** `_m` is the measurement frame M (z along the optical axis, x along
 //!   image columns, y along image rows); `_a` is the actuation frame A (pole axes). See
-//!   [`frames::ActuationFromMeasurement`].
+//!   [`frames::MeasurementFromActuation`].
 //! * **Pixels.** The centre of pixel (row 0, col 0) is at (x, y) = (0, 0); x is the column
 //!   coordinate, y the row coordinate.
 //!
 //! ```
-//! use magservo_core::{Frame, CoilCommand};
+//! use magservo_core::{ActuatorCommand, ActuatorUnit, Frame};
 //! let f = Frame::new(0, 0.0, 4, 2, 12, vec![0; 8]).unwrap();
 //! assert_eq!(f.get(1, 3), 0);
-//! let c = CoilCommand::new(0, vec![0.5, -0.5, 0.0, 0.0, 0.0, 0.0], 3.0).unwrap();
-//! assert_eq!(c.currents_a.len(), 6);
+//! let c = ActuatorCommand::new(0, vec![0.5, -0.5, 0.0, 0.0, 0.0, 0.0], ActuatorUnit::Amps, 3.0)
+//!     .unwrap();
+//! assert_eq!(c.len(), 6);
 //! ```
 
 pub mod clock;
+pub mod command;
 pub mod frames;
+pub mod frameset;
 
 pub use clock::{Clock, ManualClock};
+pub use command::{ActuatorCommand, ActuatorUnit, BodyId, ForceRequest};
+pub use frameset::{CameraImage, Capture, FrameSet, PixelFormat, Pixels};
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -47,16 +55,22 @@ pub enum CoreError {
     /// Bit depth outside 1..=16.
     #[error("frame {index}: bit depth {bit_depth} is outside 1..=16")]
     BitDepth { index: u64, bit_depth: u8 },
-    /// A coil current is NaN or infinite.
-    #[error("tick {tick}: coil {coil} current is not finite ({value})")]
-    NonFiniteCurrent { tick: u64, coil: usize, value: f64 },
-    /// A coil current exceeds the rig's limit.
-    #[error("tick {tick}: coil {coil} current {value} A exceeds the limit {limit_a} A")]
-    CurrentOverLimit {
+    /// A coil's command value is NaN or infinite.
+    #[error("tick {tick}: coil {coil} {} is not finite ({value})", unit.quantity())]
+    NonFinite {
         tick: u64,
         coil: usize,
         value: f64,
-        limit_a: f64,
+        unit: ActuatorUnit,
+    },
+    /// A coil's command value exceeds the rig's limit.
+    #[error("tick {tick}: coil {coil} {} {value} {unit} exceeds the limit {limit} {unit}", unit.quantity())]
+    OverLimit {
+        tick: u64,
+        coil: usize,
+        value: f64,
+        limit: f64,
+        unit: ActuatorUnit,
     },
 }
 
@@ -143,66 +157,17 @@ pub struct BeadObservation {
     pub quality: f64,
 }
 
-/// A 3-D position estimate in the measurement frame M, after drift compensation.
+/// A 3-D position estimate of one body in the measurement frame M, after drift compensation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PositionEstimate {
+    /// Which body.
+    pub body: BodyId,
     /// Tick (frame index) the position was measured at.
     pub tick: u64,
     /// Time stamp of the frame it came from, s.
     pub timestamp_s: f64,
     /// Position in the measurement frame, m.
     pub pos_m: Vector3<f64>,
-}
-
-/// A desired force on the control bead.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ForceCommand {
-    /// Tick the command was computed for.
-    pub tick: u64,
-    /// Desired force in the measurement frame, N.
-    pub force_m: Vector3<f64>,
-}
-
-/// Currents for every coil of a rig, already checked against the rig's limit.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CoilCommand {
-    /// Tick the command was computed for.
-    pub tick: u64,
-    /// One current per coil, A.
-    pub currents_a: Vec<f64>,
-}
-
-impl CoilCommand {
-    /// A command whose every current is finite and within `±limit_a`.
-    pub fn new(tick: u64, currents_a: Vec<f64>, limit_a: f64) -> Result<Self, CoreError> {
-        for (coil, &value) in currents_a.iter().enumerate() {
-            if !value.is_finite() {
-                return Err(CoreError::NonFiniteCurrent { tick, coil, value });
-            }
-            if value.abs() > limit_a {
-                return Err(CoreError::CurrentOverLimit {
-                    tick,
-                    coil,
-                    value,
-                    limit_a,
-                });
-            }
-        }
-        Ok(Self { tick, currents_a })
-    }
-
-    /// All coils at zero current: the safe state.
-    pub fn zero(tick: u64, n_coils: usize) -> Self {
-        Self {
-            tick,
-            currents_a: vec![0.0; n_coils],
-        }
-    }
-
-    /// True when every current is exactly zero.
-    pub fn is_zero(&self) -> bool {
-        self.currents_a.iter().all(|&c| c == 0.0)
-    }
 }
 
 /// One teslameter reading.
@@ -240,9 +205,15 @@ impl<T: FrameSource + ?Sized> FrameSource for Box<T> {
 /// Why a coil driver refused a command.
 #[derive(Debug, thiserror::Error)]
 pub enum DriverError {
-    /// The command has the wrong number of currents for this rig.
+    /// The command has the wrong number of values for this rig.
     #[error("command for {got} coils sent to a driver of {expected} coils")]
     CoilCount { expected: usize, got: usize },
+    /// The command's unit is not the one this driver takes.
+    #[error("command in {got} sent to a driver that takes {expected}")]
+    Unit {
+        expected: ActuatorUnit,
+        got: ActuatorUnit,
+    },
     /// The command is invalid (NaN, over limit).
     #[error(transparent)]
     Invalid(#[from] CoreError),
@@ -251,13 +222,16 @@ pub enum DriverError {
     Failed(String),
 }
 
-/// Anything that drives coil currents: an amplifier bank or a digital twin.
+/// Anything that drives coils: an amplifier bank, a flux controller or a digital twin.
 pub trait CoilDriver {
     /// Number of coils.
     fn n_coils(&self) -> usize;
-    /// Apply a command from now until the next one. An invalid command must leave the coils
-    /// at zero, never at the invalid value.
-    fn apply(&mut self, command: &CoilCommand) -> Result<(), DriverError>;
+    /// The unit of the commands it takes (A for current amplifiers, V of desired Hall voltage
+    /// for a flux controller).
+    fn unit(&self) -> ActuatorUnit;
+    /// Apply a command from now until the next one. An invalid command (wrong length, wrong
+    /// unit, NaN, over limit) must leave the coils at zero, never at the invalid value.
+    fn apply(&mut self, command: &ActuatorCommand) -> Result<(), DriverError>;
     /// Put every coil at zero current. Must not fail.
     fn safe_stop(&mut self);
 }
@@ -298,20 +272,24 @@ mod tests {
     }
 
     #[test]
-    fn coil_command_rejects_nan_and_over_limit() {
+    fn actuator_command_rejects_nan_and_over_limit_and_names_its_unit() {
+        let amps = ActuatorUnit::Amps;
         assert!(matches!(
-            CoilCommand::new(7, vec![0.0, f64::NAN], 3.0),
-            Err(CoreError::NonFiniteCurrent {
+            ActuatorCommand::new(7, vec![0.0, f64::NAN], amps, 3.0),
+            Err(CoreError::NonFinite {
                 tick: 7,
                 coil: 1,
                 ..
             })
         ));
-        assert!(matches!(
-            CoilCommand::new(7, vec![3.5], 3.0),
-            Err(CoreError::CurrentOverLimit { coil: 0, .. })
-        ));
-        assert!(CoilCommand::new(7, vec![3.0, -3.0], 3.0).is_ok());
-        assert!(CoilCommand::zero(1, 6).is_zero());
+        let over = ActuatorCommand::new(7, vec![3.5], ActuatorUnit::HallVolts, 3.0).unwrap_err();
+        assert!(matches!(over, CoreError::OverLimit { coil: 0, .. }));
+        assert_eq!(
+            over.to_string(),
+            "tick 7: coil 0 Hall voltage 3.5 V exceeds the limit 3 V"
+        );
+        assert!(ActuatorCommand::new(7, vec![3.0, -3.0], amps, 3.0).is_ok());
+        let zero = ActuatorCommand::zero(1, 9, amps);
+        assert!(zero.is_zero() && zero.len() == 9);
     }
 }

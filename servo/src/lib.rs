@@ -15,7 +15,7 @@
 //! let gamma = theory::stokes_drag_n_s_per_m(2.25e-6, 1.0e-3);
 //! let kp = 0.5 * theory::jury_max_gain_n_per_m(gamma, 1.0 / 1600.0);
 //! let mut servo = PositionServo::new(Vector3::repeat(kp)).unwrap();
-//! let est = PositionEstimate { tick: 0, timestamp_s: 0.0, pos_m: Vector3::new(1e-6, 0.0, 0.0) };
+//! let est = PositionEstimate { body: 0, tick: 0, timestamp_s: 0.0, pos_m: Vector3::new(1e-6, 0.0, 0.0) };
 //! let f = servo.step(&est, &Vector3::zeros());
 //! assert!(f.force_m.x < 0.0); // pulls back towards the target
 //! ```
@@ -23,7 +23,7 @@
 pub mod indent;
 pub mod theory;
 
-use magservo_core::{ForceCommand, PositionEstimate};
+use magservo_core::{ForceRequest, PositionEstimate};
 use nalgebra::Vector3;
 
 /// Errors of the servo crate.
@@ -105,15 +105,17 @@ impl PositionServo {
         self.kp_n_per_m
     }
 
-    /// Desired force (N, frame M) from the measured position and the target (m, frame M).
-    pub fn step(&mut self, measured: &PositionEstimate, target_m: &Vector3<f64>) -> ForceCommand {
+    /// Desired force (N, frame M) on the measured body at its measured position, from the target
+    /// (m, frame M).
+    pub fn step(&mut self, measured: &PositionEstimate, target_m: &Vector3<f64>) -> ForceRequest {
         let e = target_m - measured.pos_m;
         let lim = self.integral_limit_n;
         self.integral_n = (self.integral_n + e.component_mul(&self.ki_n_per_m_s) * self.dt_s)
             .map(|v| v.clamp(-lim, lim));
-        ForceCommand {
-            tick: measured.tick,
+        ForceRequest {
+            body: measured.body,
             force_m: e.component_mul(&self.kp_n_per_m) + self.integral_n,
+            pos_m: measured.pos_m,
         }
     }
 }
@@ -176,13 +178,14 @@ mod tests {
     fn proportional_law_per_axis() {
         let mut s = PositionServo::new(Vector3::new(1.0, 2.0, 3.0)).unwrap();
         let est = PositionEstimate {
+            body: 3,
             tick: 5,
             timestamp_s: 0.0,
             pos_m: Vector3::new(1.0, 1.0, 1.0),
         };
         let f = s.step(&est, &Vector3::new(2.0, 0.0, 1.0));
         assert_eq!(f.force_m, Vector3::new(1.0, -2.0, 0.0));
-        assert_eq!(f.tick, 5);
+        assert_eq!((f.body, f.pos_m), (3, est.pos_m));
     }
 
     #[test]

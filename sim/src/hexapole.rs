@@ -26,8 +26,10 @@ use crate::actuator::ActuatorTwinConfig;
 use crate::cell::CellSurface;
 use crate::flux_rig::FluxRig;
 use magservo_core::constants::BOLTZMANN_J_PER_K;
-use magservo_core::frames::ActuationFromMeasurement;
-use magservo_core::{CoilCommand, CoilDriver, DriverError, Frame, FrameSource, SourceError};
+use magservo_core::frames::MeasurementFromActuation;
+use magservo_core::{
+    ActuatorCommand, ActuatorUnit, CoilDriver, DriverError, Frame, FrameSource, SourceError,
+};
 use magservo_datasets::beads::{
     render, seeded_rng, BeadModel, BeadOptics, BeadScene, ImageRng, Sensor,
 };
@@ -55,7 +57,7 @@ pub struct HexapoleTwinConfig {
     /// The actuator's force model.
     pub model: CurrentForceModel,
     /// Orientation of the actuation frame.
-    pub frames: ActuationFromMeasurement,
+    pub frames: MeasurementFromActuation,
     /// Initial control-bead position, m (frame M).
     pub start_pos_m: Vector3<f64>,
     /// Reference bead position, m (frame M).
@@ -526,12 +528,28 @@ impl HexapoleTwin {
         out
     }
 
-    fn apply(&mut self, cmd: &CoilCommand) -> Result<(), DriverError> {
-        if cmd.currents_a.len() != N_POLES {
+    /// The unit its amplifiers take: desired Hall voltages with a flux loop, currents without.
+    pub fn command_unit(&self) -> ActuatorUnit {
+        match &self.flux {
+            Some(_) => ActuatorUnit::HallVolts,
+            None => ActuatorUnit::Amps,
+        }
+    }
+
+    fn apply(&mut self, cmd: &ActuatorCommand) -> Result<(), DriverError> {
+        if cmd.len() != N_POLES {
             self.safe_stop();
             return Err(DriverError::CoilCount {
                 expected: N_POLES,
-                got: cmd.currents_a.len(),
+                got: cmd.len(),
+            });
+        }
+        let unit = self.command_unit();
+        if cmd.unit != unit {
+            self.safe_stop();
+            return Err(DriverError::Unit {
+                expected: unit,
+                got: cmd.unit,
             });
         }
         let max = match &self.flux {
@@ -539,16 +557,16 @@ impl HexapoleTwin {
             None => self.cfg.model.max_current_a,
         };
         // Defence in depth: re-validate; an invalid command leaves the coils at zero.
-        if let Err(e) = CoilCommand::new(cmd.tick, cmd.currents_a.clone(), max) {
+        if let Err(e) = ActuatorCommand::new(cmd.tick, cmd.values.clone(), unit, max) {
             self.safe_stop();
             return Err(e.into());
         }
         match &mut self.flux {
             Some(f) => {
-                f.v_d = Currents::from_column_slice(&cmd.currents_a);
+                f.v_d = Currents::from_column_slice(&cmd.values);
                 f.off = cmd.is_zero();
             }
-            None => self.currents_a = Currents::from_column_slice(&cmd.currents_a),
+            None => self.currents_a = Currents::from_column_slice(&cmd.values),
         }
         self.last_command_tick = Some(self.tick);
         if cmd.is_zero() {
@@ -634,7 +652,10 @@ impl CoilDriver for TwinCoils {
     fn n_coils(&self) -> usize {
         N_POLES
     }
-    fn apply(&mut self, command: &CoilCommand) -> Result<(), DriverError> {
+    fn unit(&self) -> ActuatorUnit {
+        self.0.lock().command_unit()
+    }
+    fn apply(&mut self, command: &ActuatorCommand) -> Result<(), DriverError> {
         self.0.lock().apply(command)
     }
     fn safe_stop(&mut self) {
@@ -655,7 +676,7 @@ mod tests {
             substeps: 4,
             delay_ticks: 2,
             model: CurrentForceModel::hexapole_default(),
-            frames: ActuationFromMeasurement::hexapole_default(),
+            frames: MeasurementFromActuation::hexapole_default(),
             start_pos_m: Vector3::zeros(),
             reference_pos_m: Vector3::new(-20e-6, 0.0, -3e-6),
             focus_z_m: 6e-6,
@@ -733,9 +754,10 @@ mod tests {
         for k in 0..40 {
             cam.next_frame().unwrap();
             coils
-                .apply(&CoilCommand {
+                .apply(&ActuatorCommand {
                     tick: k,
-                    currents_a: v.to_vec(),
+                    values: v.to_vec(),
+                    unit: ActuatorUnit::HallVolts,
                 })
                 .unwrap();
         }
@@ -757,31 +779,52 @@ mod tests {
     fn invalid_commands_leave_the_coils_at_zero() {
         let (_cam, mut coils, h) = HexapoleTwin::new(config()).unwrap().into_handles();
         coils
-            .apply(&CoilCommand {
+            .apply(&ActuatorCommand {
                 tick: 0,
-                currents_a: vec![1.0; 6],
+                values: vec![1.0; 6],
+                unit: ActuatorUnit::Amps,
             })
             .unwrap();
         assert_eq!(h.lock().currents_a()[0], 1.0);
         assert!(coils
-            .apply(&CoilCommand {
+            .apply(&ActuatorCommand {
                 tick: 1,
-                currents_a: vec![f64::NAN; 6]
+                values: vec![f64::NAN; 6],
+                unit: ActuatorUnit::Amps,
             })
             .is_err());
         assert_eq!(h.lock().currents_a(), Currents::zeros());
         assert!(coils
-            .apply(&CoilCommand {
+            .apply(&ActuatorCommand {
                 tick: 1,
-                currents_a: vec![4.0; 6]
+                values: vec![4.0; 6],
+                unit: ActuatorUnit::Amps,
             })
             .is_err());
         assert_eq!(h.lock().currents_a(), Currents::zeros());
         assert!(coils
-            .apply(&CoilCommand {
+            .apply(&ActuatorCommand {
                 tick: 1,
-                currents_a: vec![0.0; 5]
+                values: vec![0.0; 5],
+                unit: ActuatorUnit::Amps,
             })
             .is_err());
+        // Hall volts sent to current amplifiers: refused, coils at zero.
+        coils
+            .apply(&ActuatorCommand {
+                tick: 2,
+                values: vec![1.0; 6],
+                unit: ActuatorUnit::Amps,
+            })
+            .unwrap();
+        assert!(matches!(
+            coils.apply(&ActuatorCommand {
+                tick: 3,
+                values: vec![1.0; 6],
+                unit: ActuatorUnit::HallVolts,
+            }),
+            Err(DriverError::Unit { .. })
+        ));
+        assert_eq!(h.lock().currents_a(), Currents::zeros());
     }
 }

@@ -160,6 +160,7 @@ impl DualBeadTracker {
         Ok(TrackOutput {
             observations: [control, reference],
             position: PositionEstimate {
+                body: 0,
                 tick: frame.index,
                 timestamp_s: frame.timestamp_s,
                 pos_m,
