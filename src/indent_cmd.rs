@@ -15,14 +15,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use magservo_core::Frame;
+use magservo_servo::contact::{IndentPhase, IndentRecord, IndentSchedule, IndentStage};
 use magservo_servo::indent::{follow_at_cycle, IndentConfig, IndentController};
 use magservo_sim::HexapoleTwin;
 
 use crate::cli::ServoArgs;
-use crate::pipeline::{
-    build_stages, twin_estimator, IndentPhase, IndentRecord, IndentSchedule, IndentStage,
-    TickRecord,
-};
+use crate::pipeline::{build_stages, twin_estimator, TickRecord};
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
 use crate::servo_cmd::ServoSummary;

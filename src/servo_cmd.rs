@@ -12,10 +12,11 @@ use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
 
 use crate::cli::ServoArgs;
-use crate::pipeline::{build_stages, FeedForward, TickRecord};
+use crate::pipeline::{build_stages, TickRecord};
 use crate::record::Recorder;
 use crate::rig::Rig;
 use crate::runtime::{run_lockstep, run_threaded, Ending};
+use magservo_servo::reference::FeedForward;
 
 /// Running mean and variance per axis (Welford).
 #[derive(Debug, Clone, Default)]

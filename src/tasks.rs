@@ -8,13 +8,12 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use magservo_actuation::AllocationMethod;
 use magservo_core::Frame;
+use magservo_servo::reference::{PathSegment, TargetPath};
 use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
 
 use crate::cli::{ServoArgs, Task};
-use crate::pipeline::{
-    build_stages, current_allocator, twin_estimator, PathSegment, TargetPath, TickRecord,
-};
+use crate::pipeline::{build_stages, current_allocator, twin_estimator, TickRecord};
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
 use crate::servo_cmd::{AxisStats, ServoSummary};

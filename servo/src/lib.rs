@@ -1,8 +1,10 @@
 //! # magservo-servo
 //!
 //! Control laws and their theory for the magnetic bead servo, free of images and coils:
-//! the proportional position servo of 001:(15) ([`PositionServo`]) and the stability and
-//! Brownian-motion theory of the delayed loop 001:(16)–(18) ([`theory`]).
+//! the proportional position servo of 001:(15) ([`PositionServo`]), the stability and
+//! Brownian-motion theory of the delayed loop 001:(16)–(18) ([`theory`]), reference generators
+//! (scheduled targets and feed-forward forces, [`reference`]), the interaction-force controller
+//! of 000 IV.A–B ([`indent`]) and its contact sequence of 000 IV.D ([`contact`]).
 //!
 //! Entry points: build a [`PositionServo`] with a gain, call [`PositionServo::step`] once per
 //! tick with the (delayed) measured position; it returns the desired force in the measurement
@@ -20,7 +22,9 @@
 //! assert!(f.force_m.x < 0.0); // pulls back towards the target
 //! ```
 
+pub mod contact;
 pub mod indent;
+pub mod reference;
 pub mod theory;
 
 use magservo_core::{ForceRequest, PositionEstimate};
