@@ -9,6 +9,9 @@
 //!   controller (P/PI 001:(15), the interaction-force controller 000 IV.A–B on z) → allocator
 //!   ([`HexapoleAllocation`]) → guard ([`CoilGuard`]).
 
+use std::collections::HashMap;
+use std::sync::{Mutex, OnceLock};
+
 use anyhow::Result;
 use magservo_actuation::{
     optimal_allocator, AllocationMethod, Allocator, ConstantConstraintAllocator, Fault,
@@ -22,6 +25,7 @@ use magservo_servo::{PositionServo, SetpointRamp};
 use magservo_sim::{HexapoleTwin, TwinHandle};
 use magservo_vision::drift::DriftCompensator;
 use magservo_vision::tracker::DualBeadTracker;
+use magservo_vision::zlut::ZLut;
 use nalgebra::Vector3;
 
 use crate::chain::{ControlChain, ForceControl};
@@ -260,21 +264,43 @@ impl ForceControl<BeadEstimate> for HexapoleController {
     }
 }
 
-/// The dual-bead tracker with a z look-up table calibrated from a z-stack that the twin renders
-/// (as a piezo z-stack of a bead would be recorded on the real rig).
-fn calibrated_tracker(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(DualBeadTracker, ZLutReport)> {
+/// The z look-up table calibrated from the z-stack that the twin renders (as a piezo z-stack of
+/// a bead would be recorded on the real rig). The stack is the rig's calibration, the same for
+/// every run (`HexapoleTwin::render_zstack`), so the table is built once per process for each
+/// twin image model, sensor, frame size and table setting, and copied to later runs.
+fn twin_zlut(rig: &Rig, twin: &HexapoleTwin) -> Result<(ZLut, ZLutReport)> {
+    type Cache = Mutex<HashMap<String, (ZLut, ZLutReport)>>;
+    static CACHE: OnceLock<Cache> = OnceLock::new();
     let z = rig.lut_z_m();
-    let per_step = rig.tracker.lut_frames_per_step;
+    let t = &rig.tracker;
+    let per_step = t.lut_frames_per_step;
+    let centre = (
+        rig.camera.width_px as f64 / 2.0,
+        rig.camera.height_px as f64 / 2.0,
+    );
+    let key = format!(
+        "{}|{z:?}|{per_step}|{centre:?}|{}|{:?}",
+        twin.zstack_id(),
+        t.lut_bins,
+        t.lut_bin_px
+    );
+    // Locked while building: runs started at once in several threads build the table once.
+    let mut cache = CACHE
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    if let Some(hit) = cache.get(&key) {
+        return Ok(hit.clone());
+    }
     let stack = twin.render_zstack(&z, per_step);
-    let (w, h) = (rig.camera.width_px as f64, rig.camera.height_px as f64);
-    let (lut, report) = zlut_from_zstack(
-        &stack,
-        &z,
-        per_step,
-        (w / 2.0, h / 2.0),
-        rig.tracker.lut_bins,
-        rig.tracker.lut_bin_px,
-    )?;
+    let built = zlut_from_zstack(&stack, &z, per_step, centre, t.lut_bins, t.lut_bin_px)?;
+    cache.insert(key, built.clone());
+    Ok(built)
+}
+
+/// The dual-bead tracker with the twin's z look-up table ([`twin_zlut`]).
+fn calibrated_tracker(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(DualBeadTracker, ZLutReport)> {
+    let (lut, report) = twin_zlut(rig, twin)?;
     let cfg = twin.config().clone();
     let start = twin.project(&cfg.start_pos_m, &twin.drift_at(0.0));
     let reference = twin.project(&cfg.reference_pos_m, &twin.drift_at(0.0));

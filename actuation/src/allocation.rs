@@ -154,7 +154,9 @@ type CacheEntry = (
 
 /// Build (or fetch from a process-wide memo) the table of `kind` for `model` and `cfg`. The
 /// least-squares table takes a few seconds to build (hundreds of thousands of Newton
-/// solves); the memo makes a second pipeline in the same process free.
+/// solves); the memo makes a second pipeline in the same process free. The memo stays locked
+/// while a table is built, so that pipelines started at once in several threads (tests) build
+/// it once rather than each.
 pub fn table_for(
     model: &QuadraticForceModel,
     cfg: &TableConfig,
@@ -162,12 +164,12 @@ pub fn table_for(
 ) -> Result<Arc<InverseTable>, ActuationError> {
     use crate::inverse_table::{DirectionGrid, TableKind};
     static CACHE: std::sync::Mutex<Vec<CacheEntry>> = std::sync::Mutex::new(Vec::new());
-    let hit = |c: &Vec<CacheEntry>| {
-        c.iter()
-            .find(|(m, k, t, _)| m == model && k == cfg && *t == kind)
-            .map(|e| e.3.clone())
-    };
-    if let Some(t) = hit(&CACHE.lock().unwrap_or_else(|e| e.into_inner())) {
+    let mut c = CACHE.lock().unwrap_or_else(|e| e.into_inner());
+    let hit = c
+        .iter()
+        .find(|(m, k, t, _)| m == model && k == cfg && *t == kind)
+        .map(|e| e.3.clone());
+    if let Some(t) = hit {
         return Ok(t);
     }
     let grid = DirectionGrid::with_step_deg(cfg.direction_step_deg)?;
@@ -177,7 +179,6 @@ pub fn table_for(
         }
         TableKind::Taylor => InverseTable::taylor(model, grid, cfg.taylor_step_m)?,
     });
-    let mut c = CACHE.lock().unwrap_or_else(|e| e.into_inner());
     if c.len() > 8 {
         c.remove(0);
     }

@@ -39,6 +39,10 @@ use rand_distr::StandardNormal;
 
 use crate::SimError;
 
+/// Seed of the camera noise of the twin's z-stack (the rig's calibration, the same for every
+/// run; see [`HexapoleTwin::render_zstack`]).
+pub const ZSTACK_SEED: u64 = 0x25AC_CA11_B0A7_E001;
+
 /// Everything the twin needs, in SI units.
 #[derive(Debug, Clone)]
 pub struct HexapoleTwinConfig {
@@ -501,7 +505,13 @@ impl HexapoleTwin {
 
     /// A z-stack of the reference-free control bead at the image centre: one frame per defocus,
     /// `frames_per_step` frames each (as a piezo z-stack with averaging would record).
-    pub fn render_zstack(&mut self, defocus_m: &[f64], frames_per_step: usize) -> Vec<Frame> {
+    ///
+    /// The z-stack is the rig's calibration, recorded once per rig rather than per run: its
+    /// camera noise comes from its own fixed stream ([`ZSTACK_SEED`]), not from the run's seed,
+    /// so runs of every seed share one table (the caller may cache it by [`Self::zstack_id`])
+    /// and rendering it leaves the run's image noise untouched.
+    pub fn render_zstack(&self, defocus_m: &[f64], frames_per_step: usize) -> Vec<Frame> {
+        let mut rng = seeded_rng(ZSTACK_SEED);
         let (w, h) = self.cfg.frame_size;
         let (x, y) = (w as f64 / 2.0, h as f64 / 2.0);
         let mut out = Vec::new();
@@ -521,7 +531,7 @@ impl HexapoleTwin {
                     &scene,
                     i as u64,
                     0.0,
-                    &mut self.image_rng,
+                    &mut rng,
                 ));
             }
         }
@@ -534,6 +544,12 @@ impl HexapoleTwin {
             Some(_) => ActuatorUnit::HallVolts,
             None => ActuatorUnit::Amps,
         }
+    }
+
+    /// What determines [`Self::render_zstack`]'s frames besides its arguments: the bead image
+    /// model, the sensor and the frame size (exact `Debug` text, a cache key).
+    pub fn zstack_id(&self) -> String {
+        format!("{:?}", (&self.model, &self.cfg.sensor, self.cfg.frame_size))
     }
 
     fn apply(&mut self, cmd: &ActuatorCommand) -> Result<(), DriverError> {
