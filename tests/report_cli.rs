@@ -140,6 +140,8 @@ fn flux_drive_records_hall_volts_under_their_own_columns() {
     let mut a = args(Task::Hold, 0.02);
     a.measurement = Some(magservo::rig::Measurement::Ideal);
     a.drive = Some(magservo::rig::Drive::Flux);
+    // The exact allocator builds no table (the columns are under test, not the method).
+    a.allocation = Some(magservo_actuation::AllocationMethod::Exact);
     a.out = Some(csv.clone());
     let s = servo(&a).unwrap();
     assert!(s.exit_ok, "{}", s.report);

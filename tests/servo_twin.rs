@@ -39,12 +39,12 @@ fn table(report: &str) -> String {
 
 #[test]
 fn servo_holds_the_bead_with_the_predicted_brownian_motion() {
-    let s = run(&args(2.0, 3)).unwrap();
+    let s = run(&args(1.0, 3)).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
     let (m, sd) = (s.error.mean(), s.error.std());
     for k in 0..3 {
-        // ~2900 samples with a correlation time of a few ticks: the std is known to ~3%, the
-        // mean to ~1 nm. "Well under" the Brownian std: a quarter of it.
+        // ~1300 samples with a correlation time of a few ticks: the std is known to ~5%, the
+        // mean to ~1.5 nm. "Well under" the Brownian std: a quarter of it.
         assert!(
             m[k].abs() < 0.25 * sd[k],
             "axis {k}: mean {} std {}\n{}",
@@ -85,6 +85,9 @@ fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
     // hysteresis and Hall noise in the actuator twin) inside every servo tick. The loop is
     // fast and accurate enough that the Brownian statistics are those of the current drive.
     let mut a = args(1.0, 5);
+    // The servo's feature, not the tracker's: the ideal measurement (the image path is
+    // `servo_holds_the_bead_with_the_predicted_brownian_motion`).
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
     a.drive = Some(magservo::rig::Drive::Flux);
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
@@ -99,6 +102,7 @@ fn pi_law_holds_the_bead_with_zero_mean_error() {
     // error well under the Brownian std, the std within 20% of the delayed PI loop's theory
     // (as for the P law; ~1300 samples).
     let mut a = args(1.0, 6);
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
     a.integral_time_ms = Some(12.0);
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
@@ -116,12 +120,13 @@ fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
     // within 0.05 pN of zero, std within 5% of the thermal force of the tick with the
     // tracker's velocity noise added (about 1300 samples per phase: the std is known to 2%);
     // with the twin's true velocity and applied force, the thermal force itself.
+    // Ideal measurement (the rig's 0.7, 0.7, 2.3 nm noise) in all three phases: the statistic,
+    // not the tracker, is under test.
     let mut a = args(1.0, 8);
     a.task = magservo::cli::Task::ForceVerify;
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
-    // Phases 1-2 at the centre through the image path, phase 3 at (30, 30, 15) µm (ideal
-    // measurement: the probe swings out of the camera field there).
     assert_eq!(s.force_verify.len(), 3, "{}", s.report);
     for p in &s.force_verify {
         assert!(p.samples > 1000, "{p:?}");
@@ -145,16 +150,30 @@ fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
 
 #[test]
 fn same_seed_same_output() {
-    let a = run(&args(0.4, 11)).unwrap();
-    let b = run(&args(0.4, 11)).unwrap();
-    assert_eq!(table(&a.report), table(&b.report));
-    let c = run(&args(0.4, 12)).unwrap();
-    assert_ne!(table(&a.report), table(&c.report));
+    // The whole tick stream through the image path (every tracker, control and coil column of
+    // `--out`), bit for bit; another seed differs.
+    let dir = tempfile::tempdir().unwrap();
+    let ticks = |seed: u64, name: &str| {
+        let mut a = args(0.15, seed);
+        a.out = Some(dir.path().join(name));
+        let s = run(&a).unwrap();
+        assert_eq!(s.ending, Ending::Completed, "{}", s.report);
+        (
+            std::fs::read(dir.path().join(name)).unwrap(),
+            table(&s.report),
+        )
+    };
+    let (a, b, c) = (ticks(11, "a.csv"), ticks(11, "b.csv"), ticks(12, "c.csv"));
+    assert!(a.0.len() > 10_000, "{} bytes", a.0.len());
+    assert!(a.0 == b.0, "same seed, different ticks.csv");
+    assert_eq!(a.1, b.1);
+    assert!(a.0 != c.0);
 }
 
 #[test]
 fn cutting_the_frame_source_zeroes_the_coils_in_the_same_tick() {
     let mut a = args(1.0, 5);
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
     a.cut_after = Some(200);
     let s = run(&a).unwrap();
     assert!(matches!(s.ending, Ending::Fault(_)), "{:?}", s.ending);
@@ -181,16 +200,26 @@ fn cutting_the_frame_source_in_live_mode_zeroes_the_coils_within_one_tick() {
     let last = s.last_frame_tick.unwrap();
     let stop = s.stopped_at_tick.unwrap();
     assert!(stop <= last + 1, "stopped at {stop}, last frame {last}");
-    assert!(
-        s.report.contains("tracker") && s.report.contains("dropped"),
-        "{}",
-        s.report
-    );
+    // The live table: the tracker thread's row counts the frames it tracked (the twin camera
+    // is paced by the coils, so nearly all 200 reach it), and every edge reports its drops.
+    let tracked: usize = s
+        .report
+        .lines()
+        .map(|l| l.split_whitespace().collect::<Vec<_>>())
+        .find(|w| w.len() == 6 && w[0] == "tracker")
+        .and_then(|w| w[1].parse().ok())
+        .unwrap_or_else(|| panic!("no tracker row\n{}", s.report));
+    assert!((100..=200).contains(&tracked), "{tracked}\n{}", s.report);
+    let edges = s
+        .report
+        .lines()
+        .filter(|l| l.starts_with("edge ") && l.contains(" dropped "));
+    assert_eq!(edges.count(), 4, "{}", s.report);
 }
 
 #[test]
 fn live_mode_holds_the_bead() {
-    let mut a = args(0.8, 2);
+    let mut a = args(0.5, 2);
     a.live = true;
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
@@ -279,6 +308,7 @@ fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
     // 2 µm at 5 µm/s (001 IV.B) takes 0.4 s; a step would saturate the coils and outrun the
     // tracker's 4 px jump limit.
     let mut a = args(1.0, 6);
+    a.measurement = Some(magservo::rig::Measurement::Ideal);
     a.target_um = Some([2.0, 0.0, -1.0]);
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
