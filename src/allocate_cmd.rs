@@ -81,12 +81,7 @@ pub struct AllocateArgs {
 }
 
 fn load_rig(path: &Option<PathBuf>) -> Result<Rig> {
-    let rig = match path {
-        Some(p) => Rig::load(p)?,
-        None => Rig::default(),
-    };
-    rig.validate()?;
-    Ok(rig)
+    crate::rig::load_hexapole(path.as_deref())
 }
 
 type Vec6 = nalgebra::SVector<f64, 6>;

@@ -135,10 +135,7 @@ pub struct FluxHysteresisArgs {
 }
 
 fn load(common: &FluxCommon) -> Result<Rig> {
-    let mut rig = match &common.rig {
-        Some(p) => Rig::load(p)?,
-        None => Rig::default(),
-    };
+    let mut rig = crate::rig::load_hexapole(common.rig.as_deref())?;
     if let Some(d) = common.preview {
         rig.flux.preview = d;
     }

@@ -21,10 +21,89 @@ use magservo_vision::tracker::TrackerConfig;
 use nalgebra::{Matrix3, Matrix6, Vector3};
 use serde::{Deserialize, Serialize};
 
-/// A whole rig.
+/// Which rig a rig file describes: its top-level key `rig` (optional; a file without it is a
+/// hexapole file, as every file before the key was). Each kind has its own typed sections.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RigKind {
+    /// The hexapole of papers 000 and 001 ([`Rig`]).
+    #[default]
+    Hexapole,
+}
+
+impl RigKind {
+    /// The key's value.
+    pub fn name(self) -> &'static str {
+        match self {
+            RigKind::Hexapole => "hexapole",
+        }
+    }
+}
+
+/// A loaded rig file of any kind.
+#[derive(Debug, Clone)]
+pub enum RigFile {
+    /// `rig = "hexapole"` (or no `rig` key).
+    Hexapole(Rig),
+}
+
+impl RigFile {
+    /// Read `path`, dispatch on its `rig` key and parse and validate the kind's sections;
+    /// errors name the file and the key (an unknown kind names the kinds there are).
+    pub fn load(path: &Path) -> Result<Self> {
+        #[derive(Deserialize)]
+        struct Tag {
+            #[serde(default)]
+            rig: Option<toml::Value>,
+        }
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading rig file {}", path.display()))?;
+        let ctx = || format!("rig file {}", path.display());
+        let tag: Tag = toml::from_str(&text).with_context(ctx)?;
+        let kind = match tag.rig {
+            None => RigKind::Hexapole,
+            Some(v) => RigKind::deserialize(v.clone()).map_err(|_| {
+                anyhow::anyhow!(
+                    "{}: rig = {v} is not a rig kind (known: \"hexapole\")",
+                    ctx()
+                )
+            })?,
+        };
+        match kind {
+            RigKind::Hexapole => {
+                let rig: Rig = toml::from_str(&text).with_context(ctx)?;
+                rig.validate().with_context(ctx)?;
+                Ok(RigFile::Hexapole(rig))
+            }
+        }
+    }
+
+    /// The kind.
+    pub fn kind(&self) -> RigKind {
+        match self {
+            RigFile::Hexapole(_) => RigKind::Hexapole,
+        }
+    }
+}
+
+/// The rig a command runs on: the file at `path` (any kind's loader, [`RigFile::load`]) or
+/// the built-in hexapole rig (identical to `rigs/hexapole.toml`). Every hexapole command loads
+/// its rig here; a file of another kind is an error naming it.
+pub fn load_hexapole(path: Option<&Path>) -> Result<Rig> {
+    let Some(path) = path else {
+        return Ok(Rig::default());
+    };
+    match RigFile::load(path)? {
+        RigFile::Hexapole(rig) => Ok(rig),
+    }
+}
+
+/// The hexapole rig file (`rig = "hexapole"`): its sections.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Rig {
+    /// The rig kind, `"hexapole"`.
+    pub rig: RigKind,
     /// The magnetic probe (control bead).
     pub probe: Probe,
     /// The liquid.
@@ -510,15 +589,10 @@ fn pos(key: &str, v: f64) -> Result<()> {
 }
 
 impl Rig {
-    /// Load and validate a rig file; errors name the file and the key.
+    /// Load and validate a hexapole rig file ([`load_hexapole`]); errors name the file and the
+    /// key.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading rig file {}", path.display()))?;
-        let rig: Rig =
-            toml::from_str(&text).with_context(|| format!("rig file {}", path.display()))?;
-        rig.validate()
-            .with_context(|| format!("rig file {}", path.display()))?;
-        Ok(rig)
+        load_hexapole(Some(path))
     }
 
     /// Check every value's range.
@@ -997,6 +1071,31 @@ mod tests {
         std::fs::write(&p, "[probe]\nradius_nm = 1.0\n").unwrap();
         let e = format!("{:#}", Rig::load(&p).unwrap_err());
         assert!(e.contains("bad.toml") && e.contains("radius_nm"), "{e}");
+        std::fs::write(&p, "rig = \"octupole\"\n[probe]\nradius_um = 1.0\n").unwrap();
+        let e = format!("{:#}", Rig::load(&p).unwrap_err());
+        assert!(
+            e.contains("bad.toml") && e.contains("octupole") && e.contains("hexapole"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_rig_key_names_the_kind_and_may_be_left_out() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.toml");
+        std::fs::write(&p, "rig = \"hexapole\"\n[probe]\nradius_um = 1.5\n").unwrap();
+        let f = RigFile::load(&p).unwrap();
+        assert_eq!(f.kind(), RigKind::Hexapole);
+        let RigFile::Hexapole(r) = f;
+        assert_eq!(r.probe.radius_um, 1.5);
+        // Without the key: a hexapole file, as before the key existed.
+        std::fs::write(&p, "[probe]\nradius_um = 1.5\n").unwrap();
+        assert_eq!(Rig::load(&p).unwrap().probe.radius_um, 1.5);
+        // Round trip: the resolved file names its kind and loads back equal.
+        let toml = Rig::default().to_toml().unwrap();
+        assert!(toml.starts_with("rig = \"hexapole\""), "{toml}");
+        std::fs::write(&p, &toml).unwrap();
+        assert_eq!(Rig::load(&p).unwrap().to_toml().unwrap(), toml);
     }
 
     #[test]

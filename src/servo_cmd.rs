@@ -141,10 +141,7 @@ const FORCE_VERIFY_FAR_PHASE: [(&str, f64, f64); 1] = [("5 pN at 1 Hz at (30,30,
 
 /// Run `magservo servo`.
 pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
-    let mut rig = match &args.rig {
-        Some(p) => Rig::load(p)?,
-        None => Rig::default(),
-    };
+    let mut rig = crate::rig::load_hexapole(args.rig.as_deref())?;
     if let Some(g) = args.gain {
         rig.servo.gain_pn_per_um = Some(g);
     }
