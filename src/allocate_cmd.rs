@@ -41,10 +41,10 @@ pub struct AllocateArgs {
     #[arg(long, value_name = "FILE")]
     pub rig: Option<PathBuf>,
     /// Probe position, µm.
-    #[arg(long, value_name = "X,Y,Z", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true, default_value = "0,0,0")]
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, default_value = "0,0,0")]
     pub pos_um: [f64; 3],
     /// Desired force, pN.
-    #[arg(long, value_name = "FX,FY,FZ", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true)]
+    #[arg(long, value_name = "FX,FY,FZ", value_parser = crate::args::parse_xyz, allow_hyphen_values = true)]
     pub force_pn: Option<[f64; 3]>,
     /// constant, exact, taylor, ls or ls-newton. Default: the rig's (ls-newton).
     #[arg(long, value_name = "METHOD")]

@@ -92,7 +92,7 @@ pub struct ForceResponseArgs {
     #[arg(long, default_value_t = 5.0)]
     pub amplitude_pn: f64,
     /// Probe position, µm, measurement frame.
-    #[arg(long, value_name = "X,Y,Z", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true, default_value = "0,0,0")]
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, default_value = "0,0,0")]
     pub pos_um: [f64; 3],
     /// Lowest frequency, Hz.
     #[arg(long, default_value_t = 1.0)]

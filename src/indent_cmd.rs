@@ -19,11 +19,10 @@ use magservo_servo::contact::{IndentPhase, IndentRecord, IndentSchedule, IndentS
 use magservo_servo::indent::{follow_at_cycle, IndentConfig, IndentController};
 use magservo_sim::HexapoleTwin;
 
-use crate::cli::ServoArgs;
 use crate::pipeline::{build_stages, twin_estimator, TickRecord};
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
-use crate::servo_cmd::ServoSummary;
+use crate::servo_cmd::{ServoArgs, ServoSummary};
 
 /// 000 IV.D: the three indentation frequencies, Hz.
 pub const INDENT_FREQUENCIES_HZ: [f64; 3] = [1.0, 10.0, 100.0];

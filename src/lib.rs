@@ -1,13 +1,16 @@
 //! # magservo
 //!
-//! The command-line program and the pipeline runtime of magservo: rig files ([`rig`]), the
-//! stages wired per tick ([`pipeline`]), lock-step and threaded runtimes ([`runtime`]),
-//! recordings ([`record`]), rerun logging (feature `rerun`), the `servo` verb
-//! ([`servo_cmd`]) and the image-file verbs `generate beads`, `calibrate zlut`, `track`
-//! ([`vision_cmd`]). Algorithms live in the library crates; this crate holds only glue,
-//! threads, files and clocks.
+//! The command-line program and the pipeline runtime of magservo: rig files of any kind
+//! ([`rig`]), the generic lock-step and threaded runtime ([`runtime`]) and control chain
+//! ([`chain`]) that know no rig, the hexapole's stages ([`pipeline`]), recordings
+//! ([`record`]), rerun logging (feature `rerun`), and one module per subcommand owning its
+//! options and `run` (`servo` in [`servo_cmd`] with its tasks in [`tasks`] and
+//! [`indent_cmd`], [`allocate_cmd`], [`flux_cmd`], the image-file verbs in [`vision_cmd`],
+//! [`report_cmd`]); [`cli`] only dispatches. Algorithms live in the library crates; this crate
+//! holds only glue, threads, files and clocks.
 
 pub mod allocate_cmd;
+pub mod args;
 pub mod chain;
 pub mod cli;
 pub mod flux_cmd;

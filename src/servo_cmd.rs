@@ -4,19 +4,146 @@
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
+use std::path::PathBuf;
+
 use anyhow::{bail, Result};
+use clap::{Args, Parser};
+use magservo_actuation::AllocationMethod;
 use magservo_core::{Frame, FrameSource};
 use magservo_servo::theory;
 use magservo_sim::testing::CutAfter;
 use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
 
-use crate::cli::ServoArgs;
 use crate::pipeline::{build_stages, TickRecord};
 use crate::record::Recorder;
 use crate::rig::Rig;
 use crate::runtime::{run_lockstep, run_threaded, Ending};
 use magservo_servo::reference::FeedForward;
+
+/// What `magservo servo` does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// Hold the bead at the target; Brownian statistics against theory (001 IV.A).
+    Hold,
+    /// 000 IV.C: flux drive, k_p = 0.1 pN/µm, 0.5 pN at 1 Hz on each axis then 5 pN at 10 Hz;
+    /// drag force from the measured velocity minus the magnetic force from the Hall sensors,
+    /// against the thermal force. `--seconds` is per phase.
+    ForceVerify,
+    /// 001:Fig.9–12: 75 positions in three planes, zig-zag at 5 µm/s in 10 µm steps, a hold at
+    /// each (`--seconds`, default 10; statistics over its last 70%); steady-state error,
+    /// Brownian std and currents per position for the optimal and the constant-constraint
+    /// allocation. Default measurement: ideal (fast); `--measurement image` for the full path.
+    Grid,
+    /// 001:Fig.13–15: circles of 40 µm diameter in three xy planes and of 10 µm in xz and yz
+    /// planes at 5 µm/s with the PI law; tracking error mean and std per axis, both allocations.
+    Circles,
+    /// 000 IV.D: interaction-force control on the twin's cell surface (`[cell]`): approach at
+    /// 0.5 pN, contact, f_Id = 0.5 + 10 (1 - cos wt) pN at 1, 10 and 100 Hz (`--seconds` of
+    /// cycles each, default 1), release; force error, indentation-gain estimate. Default
+    /// measurement: ideal.
+    Indent,
+}
+
+/// Options of `magservo servo`. [`Default`] is the command line without options (as a test
+/// or a library caller starts from).
+#[derive(Debug, Clone, PartialEq, Args)]
+pub struct ServoArgs {
+    /// The task.
+    #[arg(long, value_enum, default_value_t = Task::Hold)]
+    pub task: Task,
+    /// Print the summary as one JSON object (field names carry their units).
+    #[arg(long)]
+    pub json: bool,
+    /// Write a CSV: hold and force-verify, every tick (the columns of a recording's ticks.csv);
+    /// indent, every tick of the three runs; grid/circles, the per-position (per-circle) table
+    /// (their per-tick rows: --record).
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: Option<PathBuf>,
+    /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.
+    #[arg(long, value_name = "FILE")]
+    pub rig: Option<PathBuf>,
+    /// Seconds of servo time: the run (hold; default 3), each phase (force-verify; default 3),
+    /// each hold (grid; default 10, as 001 IV.B), a cap on the whole schedule (circles;
+    /// default: all thirteen circles), or the indentation cycles per frequency (indent;
+    /// default 1, rounded to whole cycles).
+    #[arg(long, value_name = "S")]
+    pub seconds: Option<f64>,
+    /// Seed of the thermal force and the camera noise (printed with every run).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Proportional gain K_p, pN/µm. Default: half the Jury bound 001:(18) for the rig.
+    #[arg(long, value_name = "PN_PER_UM")]
+    pub gain: Option<f64>,
+    /// How the position reaches the servo: image (rendered frames, tracker, drift
+    /// compensation) or ideal (the twin's true position at capture time plus the rig's
+    /// `twin.ideal_noise_nm`; fast, skips the image path). Default: the rig's (image).
+    #[arg(long, value_enum, value_name = "MODE")]
+    pub measurement: Option<crate::rig::Measurement>,
+    /// Integral time T_i of a PI law (K_i = K_p/T_i, 001 IV.C), ms. Default: the rig's (P law).
+    #[arg(long, value_name = "MS")]
+    pub integral_time_ms: Option<f64>,
+    /// Target position, µm, in the measurement frame (z along the optical axis).
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true)]
+    pub target_um: Option<[f64; 3]>,
+    /// Record into DIR: frames.tif (TIFF stack), ticks.csv (every stage per tick), rig.toml.
+    /// Grid and circles record each allocation into DIR/ls-newton (or the rig's method) and
+    /// DIR/constant, indent each frequency into DIR/1hz, DIR/10hz, DIR/100hz.
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
+    /// Keep every N-th frame in frames.tif (a 512x512 frame is 0.5 MB; 1606 of them a second).
+    #[arg(long, value_name = "N", default_value_t = 16)]
+    pub record_frame_every: u64,
+    /// Log positions, target, currents and frames to a rerun recording FILE.rrd (feature `rerun`).
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rerun: Option<PathBuf>,
+    /// Threaded live mode (one thread per stage) instead of deterministic lock-step.
+    #[arg(long)]
+    pub live: bool,
+    /// Allocation method: constant (001:(2)-(5)), exact (001:(7)), taylor (001:(10)-(11)),
+    /// ls (001:(12)) or ls-newton. Default: the rig's `[allocation] method` (ls-newton).
+    #[arg(long, value_name = "METHOD")]
+    pub allocation: Option<AllocationMethod>,
+    /// Coil drive: current (coil currents, 001) or flux (desired Hall voltages through voltage
+    /// allocation 000:(6) and the 100 kHz flux loop, 000). Default: the rig's (current).
+    #[arg(long, value_enum, value_name = "DRIVE")]
+    pub drive: Option<crate::rig::Drive>,
+    /// indent: the force exponent m of the estimator's gain profile a_z = a_ref (f_E/f_ref)^-m
+    /// (0 to 1): 1/3 for a sphere on an elastic surface (Hertz: k_s grows as f_E^1/3), 1/2
+    /// for a cone, 0 for a linear spring (the gain is then one random walk, as in 000:(30)).
+    #[arg(long, value_name = "M", default_value_t = 1.0 / 3.0, value_parser = parse_gain_exponent)]
+    pub gain_exponent: f64,
+    /// Cut the frame source after N frames (fault injection: shows the safe stop).
+    #[arg(long, value_name = "N", hide = true)]
+    pub cut_after: Option<u64>,
+}
+
+/// Parse the indentation gain's force exponent (a number in 0..=1).
+pub fn parse_gain_exponent(s: &str) -> Result<f64, String> {
+    let m: f64 = s.trim().parse().map_err(|e| format!("{s:?}: {e}"))?;
+    let max = magservo_servo::indent::MAX_GAIN_EXPONENT;
+    if (0.0..=max).contains(&m) {
+        Ok(m)
+    } else {
+        Err(format!("expected a force exponent in 0..={max}, got {s:?}"))
+    }
+}
+
+impl Default for ServoArgs {
+    fn default() -> Self {
+        #[derive(Parser)]
+        struct Wrap {
+            #[command(flatten)]
+            args: ServoArgs,
+        }
+        match Wrap::try_parse_from(["servo"]) {
+            Ok(w) => w.args,
+            // Every option has a default: an empty command line always parses.
+            Err(e) => unreachable!("servo's defaults do not parse: {e}"),
+        }
+    }
+}
 
 /// Running mean and variance per axis (Welford).
 #[derive(Debug, Clone, Default)]
@@ -166,18 +293,13 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
         );
     }
-    if args.live
-        && matches!(
-            args.task,
-            crate::cli::Task::Grid | crate::cli::Task::Circles | crate::cli::Task::Indent
-        )
-    {
+    if args.live && matches!(args.task, Task::Grid | Task::Circles | Task::Indent) {
         bail!(
             "--live runs the hold and force-verify tasks; {:?} runs lock-step",
             args.task
         );
     }
-    let force_verify = args.task == crate::cli::Task::ForceVerify;
+    let force_verify = args.task == Task::ForceVerify;
     if force_verify {
         // 000 IV.C: flux control (the magnetic force is computed from the Hall sensors) and a
         // weak trap, k_p = 0.1 pN/µm, so that the desired force moves the probe.
@@ -186,17 +308,14 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             rig.servo.gain_pn_per_um = Some(0.1);
         }
     }
-    if args.task == crate::cli::Task::Indent {
+    if args.task == Task::Indent {
         if args.measurement.is_none() {
             rig.twin.measurement = crate::rig::Measurement::Ideal;
         }
         rig.validate()?;
         return crate::indent_cmd::run(args, rig);
     }
-    if matches!(
-        args.task,
-        crate::cli::Task::Grid | crate::cli::Task::Circles
-    ) {
+    if matches!(args.task, Task::Grid | Task::Circles) {
         if args.measurement.is_none() {
             rig.twin.measurement = crate::rig::Measurement::Ideal;
         }

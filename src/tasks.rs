@@ -12,11 +12,10 @@ use magservo_servo::reference::{PathSegment, TargetPath};
 use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
 
-use crate::cli::{ServoArgs, Task};
 use crate::pipeline::{build_stages, current_allocator, twin_estimator, TickRecord};
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
-use crate::servo_cmd::{AxisStats, ServoSummary};
+use crate::servo_cmd::{AxisStats, ServoArgs, ServoSummary, Task};
 
 /// Statistics of one analysed window (a grid position or a circle).
 #[derive(Debug, Clone, Default, serde::Serialize)]

@@ -81,7 +81,7 @@ pub struct GenerateBeadsArgs {
     #[arg(long, value_name = "PX", default_value_t = 0.2)]
     pub step_px: f64,
     /// dual: stage drift per frame, nm (x, y, z).
-    #[arg(long, value_name = "X,Y,Z", value_parser = crate::cli::parse_xyz, allow_hyphen_values = true, default_value = "2,-1,0.5")]
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, default_value = "2,-1,0.5")]
     pub drift_nm_per_frame: [f64; 3],
     /// Seed of the positions and the noise.
     #[arg(long, default_value_t = 1)]

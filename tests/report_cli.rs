@@ -3,30 +3,17 @@
 
 use std::path::Path;
 
-use magservo::cli::{ServoArgs, Task};
 use magservo::report_cmd::{run as report, ReportArgs};
 use magservo::servo_cmd::run as servo;
+use magservo::servo_cmd::{ServoArgs, Task};
 
 fn args(task: Task, seconds: f64) -> ServoArgs {
     ServoArgs {
         task,
-        json: false,
-        out: None,
-        rig: None,
         seconds: Some(seconds),
         seed: 2,
-        gain: None,
-        integral_time_ms: None,
-        measurement: None,
-        target_um: None,
-        record: None,
         record_frame_every: 64,
-        rerun: None,
-        live: false,
-        allocation: None,
-        drive: None,
-        gain_exponent: 1.0 / 3.0,
-        cut_after: None,
+        ..ServoArgs::default()
     }
 }
 

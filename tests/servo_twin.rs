@@ -1,31 +1,16 @@
 //! End-to-end scenarios on the hexapole twin (001 IV.A): the servo holds the bead with the
 //! Brownian statistics theory predicts, runs repeat bit for bit, faults end in zero current.
 
-use magservo::cli::ServoArgs;
 use magservo::rig::Rig;
 use magservo::runtime::Ending;
 use magservo::servo_cmd::run;
+use magservo::servo_cmd::ServoArgs;
 
 fn args(seconds: f64, seed: u64) -> ServoArgs {
     ServoArgs {
-        task: magservo::cli::Task::Hold,
-        json: false,
-        out: None,
-        rig: None,
         seconds: Some(seconds),
         seed,
-        gain: None,
-        integral_time_ms: None,
-        measurement: None,
-        target_um: None,
-        record: None,
-        record_frame_every: 16,
-        rerun: None,
-        live: false,
-        allocation: None,
-        drive: None,
-        gain_exponent: 1.0 / 3.0,
-        cut_after: None,
+        ..ServoArgs::default()
     }
 }
 
@@ -123,7 +108,7 @@ fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
     // Ideal measurement (the rig's 0.7, 0.7, 2.3 nm noise) in all three phases: the statistic,
     // not the tracker, is under test.
     let mut a = args(1.0, 8);
-    a.task = magservo::cli::Task::ForceVerify;
+    a.task = magservo::servo_cmd::Task::ForceVerify;
     a.measurement = Some(magservo::rig::Measurement::Ideal);
     let s = run(&a).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
@@ -275,12 +260,12 @@ fn multi_run_tasks_record_one_directory_per_run() {
     // the twin's true position filled in, the run named in rig.toml.
     let dir = tempfile::tempdir().unwrap();
     let mut a = args(0.3, 1);
-    a.task = magservo::cli::Task::Circles;
+    a.task = magservo::servo_cmd::Task::Circles;
     a.record = Some(dir.path().join("c"));
     let s = run(&a).unwrap();
     assert!(s.exit_ok, "{}", s.report);
     let mut b = args(0.02, 1);
-    b.task = magservo::cli::Task::Indent;
+    b.task = magservo::servo_cmd::Task::Indent;
     b.record = Some(dir.path().join("i"));
     assert!(run(&b).unwrap().exit_ok);
     for run_dir in ["c/ls-newton", "c/constant", "i/1hz", "i/10hz", "i/100hz"] {
@@ -329,7 +314,7 @@ fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
 fn grid_task_visits_75_positions_with_smaller_currents_for_the_optimal_allocation() {
     // 001 IV.B, shortened holds (0.5 s) in the ideal-measurement mode.
     let mut a = args(0.5, 9);
-    a.task = magservo::cli::Task::Grid;
+    a.task = magservo::servo_cmd::Task::Grid;
     let s = run(&a).unwrap();
     assert!(s.exit_ok, "{}", s.report);
     let methods = s.json["methods"].as_array().unwrap();
@@ -353,7 +338,7 @@ fn grid_task_visits_75_positions_with_smaller_currents_for_the_optimal_allocatio
 fn circles_task_tracks_with_the_pi_law() {
     // 001 IV.C: the first 40 µm circle (the schedule capped at 40 s), PI law.
     let mut a = args(40.0, 10);
-    a.task = magservo::cli::Task::Circles;
+    a.task = magservo::servo_cmd::Task::Circles;
     let s = run(&a).unwrap();
     assert!(s.exit_ok, "{}", s.report);
     assert!(s.report.contains("PI with T_i"), "{}", s.report);
@@ -381,7 +366,7 @@ fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
     // 000 IV.D on the twin's cell (ideal measurement, 2.3 nm z noise): one second of cycles at
     // each frequency, 1606 samples each.
     let mut a = args(1.0, 1);
-    a.task = magservo::cli::Task::Indent;
+    a.task = magservo::servo_cmd::Task::Indent;
     let s = run(&a).unwrap();
     assert!(s.exit_ok, "{}", s.report);
     let runs = s.json["runs"].as_array().unwrap().clone();
@@ -438,8 +423,17 @@ fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
 }
 
 #[test]
+fn servo_args_default_is_the_empty_command_line() {
+    let d = ServoArgs::default();
+    assert_eq!(d.task, magservo::servo_cmd::Task::Hold);
+    assert_eq!((d.seed, d.record_frame_every), (1, 16));
+    assert_eq!(d.gain_exponent, 1.0 / 3.0);
+    assert!(d.seconds.is_none() && d.rig.is_none() && !d.live);
+}
+
+#[test]
 fn gain_exponent_option_takes_0_to_1_and_names_the_bad_value() {
-    use magservo::cli::parse_gain_exponent;
+    use magservo::servo_cmd::parse_gain_exponent;
     assert_eq!(parse_gain_exponent("0.5"), Ok(0.5));
     assert_eq!(parse_gain_exponent("0"), Ok(0.0));
     for bad in ["1.5", "-0.1", "NaN", "x"] {
