@@ -220,3 +220,54 @@ mod tests {
         assert!(matches!(g.fault(), Some(Fault::LostTracking { .. })));
     }
 }
+
+#[cfg(test)]
+mod randomized {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// For random coil counts, units, limits and requests (seeded): the command has the guard's
+    /// length and unit, is finite and within the limit, keeps the request's direction when it
+    /// scales, and any non-finite value trips the guard.
+    #[test]
+    fn any_request_leaves_a_finite_command_within_the_limit() {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(14);
+        for case in 0..2000 {
+            let n = rng.random_range(1..=12);
+            let unit = if rng.random_bool(0.5) {
+                ActuatorUnit::Amps
+            } else {
+                ActuatorUnit::HallVolts
+            };
+            let limit = rng.random_range(0.1..10.0);
+            let mut g = CoilGuard::new(limit, n, unit);
+            let scale = 10f64.powf(rng.random_range(-3.0..3.0));
+            let mut req: Vec<f64> = (0..n)
+                .map(|_| scale * rng.random_range(-1.0..1.0))
+                .collect();
+            let poisoned = rng.random_bool(0.1);
+            if poisoned {
+                let k = rng.random_range(0..n);
+                req[k] = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY][case % 3];
+            }
+            let out = g.command(case as u64, Ok(&req));
+            let c = &out.command;
+            assert_eq!((c.len(), c.unit), (n, unit), "case {case}");
+            assert!(c.values.iter().all(|v| v.is_finite() && v.abs() <= limit));
+            if poisoned {
+                assert!(c.is_zero() && g.fault().is_some(), "case {case}");
+                continue;
+            }
+            assert!(g.fault().is_none(), "case {case}");
+            let peak = req.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+            assert_eq!(out.scale, if peak > limit { limit / peak } else { 1.0 });
+            for (v, r) in c.values.iter().zip(&req) {
+                assert!((v - r * out.scale).abs() <= 1e-12 * limit, "case {case}");
+            }
+            // A request of another length is a fault, not a truncated command.
+            let mut h = CoilGuard::new(limit, n, unit);
+            assert!(h.command(0, Ok(&req[..n - 1])).command.is_zero());
+            assert!(matches!(h.fault(), Some(Fault::Allocation { .. })));
+        }
+    }
+}
