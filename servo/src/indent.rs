@@ -296,9 +296,30 @@ pub enum IndentError {
 }
 
 /// The estimator's states: the seven of 000:(30), the relaxation's force offset u and the
-/// gain's force exponent m (module doc, items 3 and 5). `x[5]` is the gain's level a_ref, the
-/// gain at the contact force f_ref.
+/// gain's force exponent m (module doc, items 3 and 5), indexed by the names in [`st`].
 const N: usize = 9;
+
+/// Indices of the estimator's state vector, in 000:(30)'s order.
+mod st {
+    /// δq[k−2] = q_I − q two ticks back, m.
+    pub const DQ1: usize = 0;
+    /// δq[k−1], m.
+    pub const DQ2: usize = 1;
+    /// δq[k], m.
+    pub const DQ3: usize = 2;
+    /// The elastic force f_E, N.
+    pub const F_E: usize = 3;
+    /// s: δf_E (paper model, N per tick) or the relaxation β (relaxation model).
+    pub const S: usize = 4;
+    /// The gain a_z, m/N; with the gain profile its level a_ref at the contact force f_ref.
+    pub const A_REF: usize = 5;
+    /// The gain's rate δa_z, m/N per tick.
+    pub const DA: usize = 6;
+    /// The relaxation's force offset u, N per tick.
+    pub const U: usize = 7;
+    /// The gain's force exponent m.
+    pub const M: usize = 8;
+}
 /// Largest force exponent of the gain (module doc, item 5).
 pub const MAX_GAIN_EXPONENT: f64 = 1.0;
 /// The gain profile's force is floored at this fraction of the contact force f_ref.
@@ -324,20 +345,20 @@ fn transition_matrix_signed(a_hat: f64, kp: f64, f_d_hat: f64, sign: f64) -> M7 
 /// relaxation model couples it into f_E in `step`).
 fn transition_full(a_hat: f64, kp: f64, f_d_hat: f64, sign: f64) -> M {
     let mut f = M::zeros();
-    f[(0, 1)] = 1.0;
-    f[(1, 2)] = 1.0;
-    f[(2, 0)] = -a_hat * kp;
-    f[(2, 2)] = 1.0;
-    f[(2, 3)] = sign * a_hat;
-    f[(2, 5)] = -f_d_hat;
-    f[(3, 3)] = 1.0;
-    f[(3, 4)] = 1.0;
-    f[(4, 4)] = 1.0;
-    f[(5, 5)] = 1.0;
-    f[(5, 6)] = 1.0;
-    f[(6, 6)] = 1.0;
-    f[(7, 7)] = 1.0;
-    f[(8, 8)] = 1.0;
+    f[(st::DQ1, st::DQ2)] = 1.0;
+    f[(st::DQ2, st::DQ3)] = 1.0;
+    f[(st::DQ3, st::DQ1)] = -a_hat * kp;
+    f[(st::DQ3, st::DQ3)] = 1.0;
+    f[(st::DQ3, st::F_E)] = sign * a_hat;
+    f[(st::DQ3, st::A_REF)] = -f_d_hat;
+    f[(st::F_E, st::F_E)] = 1.0;
+    f[(st::F_E, st::S)] = 1.0;
+    f[(st::S, st::S)] = 1.0;
+    f[(st::A_REF, st::A_REF)] = 1.0;
+    f[(st::A_REF, st::DA)] = 1.0;
+    f[(st::DA, st::DA)] = 1.0;
+    f[(st::U, st::U)] = 1.0;
+    f[(st::M, st::M)] = 1.0;
     f
 }
 
@@ -411,7 +432,7 @@ pub struct IndentController {
     history: std::collections::VecDeque<(f64, f64)>,
     /// Tick at which contact was detected.
     contact_tick: Option<u64>,
-    /// The contact force f_ref at which the gain's level a_ref = x[5] is defined, N.
+    /// The contact force f_ref at which the gain's level a_ref = `x[st::A_REF]` is defined, N.
     f_ref: f64,
     /// The gain profile `(g, ln(f̂_E/f_ref))` of the motion steps of ticks k−3, k−2, k−1
     /// (`â = a_ref g`): the a_z sample of tick k measures the first of them.
@@ -425,7 +446,7 @@ impl IndentController {
         cfg.validate()?;
         let a0 = cfg.free_gain_m_per_n();
         let mut x = V::zeros();
-        x[5] = a0;
+        x[st::A_REF] = a0;
         let s2 = cfg.noise_m.powi(2);
         let p = M::from_diagonal(&V::from_column_slice(&[
             s2,
@@ -464,23 +485,23 @@ impl IndentController {
 
     /// Estimated elastic force f̂_E, N.
     pub fn elastic_force_n(&self) -> f64 {
-        self.x[3]
+        self.x[st::F_E]
     }
 
     /// Estimated indentation gain â_z = a_ref (f̂_E/f_ref)^(−m), m/N (module doc, item 5).
     pub fn gain_m_per_n(&self) -> f64 {
-        self.x[5] * self.profile_at(self.x[3]).0
+        self.x[st::A_REF] * self.profile_at(self.x[st::F_E]).0
     }
 
     /// The estimated force exponent m of the gain (module doc, item 5; 0 in free medium).
     pub fn gain_exponent(&self) -> f64 {
-        self.x[8]
+        self.x[st::M]
     }
 
     /// Relaxation model: the estimated contact stiffness k̂_s = β̂/â_z, N/m (None for the paper
     /// model).
     pub fn stiffness_n_per_m(&self) -> Option<f64> {
-        (self.cfg.model == ElasticModel::Relaxation).then(|| self.x[4] / self.gain_m_per_n())
+        (self.cfg.model == ElasticModel::Relaxation).then(|| self.x[st::S] / self.gain_m_per_n())
     }
 
     /// The gain's force factor `g = (f/f_ref)^(−m)` at elastic force `f_e` and `ln(f/f_ref)`
@@ -490,7 +511,7 @@ impl IndentController {
             return (1.0, 0.0);
         }
         let l = (f_e.max(PROFILE_FORCE_FLOOR * self.f_ref) / self.f_ref).ln();
-        ((-self.x[8] * l).exp(), l)
+        ((-self.x[st::M] * l).exp(), l)
     }
 
     /// One tick: `q_m` is the measured position `q_m[k]` (two ticks old), `f_id_n` the desired
@@ -524,7 +545,7 @@ impl IndentController {
         // The sample measures the gain of the motion step three ticks back (the increment
         // q[k−2] − q[k−3] of (24)), a_ref g there.
         let (g_s, l_s) = self.profile[0];
-        let a_prior = (self.x[5] * g_s).max(1e-3 * a_free);
+        let a_prior = (self.x[st::A_REF] * g_s).max(1e-3 * a_free);
         let mut a_sample = f64::NAN;
         if let Some(prev) = self.last_dq_m {
             // The random component: the tick's increment of the measured motion error. (Its
@@ -544,24 +565,24 @@ impl IndentController {
                 let r_a = 2.0 * var_d * var_d / (2.0 * kt).powi(2);
                 // h = ∂(a_ref g)/∂x: g on a_ref, −a_ref g ln(f/f_ref) on m.
                 let mut h = V::zeros();
-                h[5] = g_s;
-                h[8] = -self.x[5] * g_s * l_s;
-                let innov = a_sample - self.x[5] * g_s;
+                h[st::A_REF] = g_s;
+                h[st::M] = -self.x[st::A_REF] * g_s * l_s;
+                let innov = a_sample - self.x[st::A_REF] * g_s;
                 self.update(&h, innov, |j| matches!(j, 5 | 6 | 8), r_a);
             }
         }
         let mut h = V::zeros();
-        h[0] = 1.0;
-        self.update(&h, dq_m - self.x[0], |_| true, s2);
+        h[st::DQ1] = 1.0;
+        self.update(&h, dq_m - self.x[st::DQ1], |_| true, s2);
         self.last_dq_m = Some(dq_m);
         // Physical ranges: the gain is positive and at most the free one; 0 ≤ β < 1; the
         // exponent in [0, MAX_GAIN_EXPONENT].
-        self.x[8] = self.x[8].clamp(0.0, MAX_GAIN_EXPONENT);
-        let g = self.profile_at(self.x[3]).0;
-        self.x[5] = self.x[5].clamp(1e-3 * a_free / g, 1.5 * a_free / g);
+        self.x[st::M] = self.x[st::M].clamp(0.0, MAX_GAIN_EXPONENT);
+        let g = self.profile_at(self.x[st::F_E]).0;
+        self.x[st::A_REF] = self.x[st::A_REF].clamp(1e-3 * a_free / g, 1.5 * a_free / g);
         if c.model == ElasticModel::Relaxation {
             // 0 ≤ β = k_s a_z = 1 − exp(−k_z Δt/γ_z) < 1 (000:(25)).
-            self.x[4] = self.x[4].clamp(0.0, 0.999);
+            self.x[st::S] = self.x[st::S].clamp(0.0, 0.999);
         }
         if !self.contact {
             self.pin_free();
@@ -575,7 +596,7 @@ impl IndentController {
 
         // ---- control ----
         let a_hat = self.gain_m_per_n();
-        let f_e_hat = self.x[3];
+        let f_e_hat = self.x[st::F_E];
         let f_d = f_id_n + c.kp_n_per_m * dq_m;
         let out = IndentTick {
             f_id_n,
@@ -585,43 +606,44 @@ impl IndentController {
             f_e_hat_n: f_e_hat,
             a_hat_m_per_n: a_hat,
             a_sample_m_per_n: a_sample,
-            s_hat: self.x[4],
-            gain_exponent: self.x[8],
+            s_hat: self.x[st::S],
+            gain_exponent: self.x[st::M],
         };
         self.detect_contact(q_m, f_d);
-        let (g, l) = self.profile_at(self.x[3]);
-        let (a_hat, f_e_hat) = (self.x[5] * g, self.x[3]);
+        let (g, l) = self.profile_at(self.x[st::F_E]);
+        let (a_hat, f_e_hat) = (self.x[st::A_REF] * g, self.x[st::F_E]);
         self.profile = [self.profile[1], self.profile[2], (g, l)];
         // The predictor's elastic force is the deterministic one, at the expected deformation:
         // relaxation model, f̂_E is the force at the probe, which the contact stiffness
         // k̂_s = β̂/â carries over the estimated motion error δq̂₃ = q_I − q (module doc).
         let f_e_pred = match c.model {
             ElasticModel::Paper => f_e_hat,
-            ElasticModel::Relaxation => f_e_hat + self.x[4] / a_hat * self.x[2],
+            ElasticModel::Relaxation => f_e_hat + self.x[st::S] / a_hat * self.x[st::DQ3],
         };
         // Predictor 000:(26).
         let q_next = self.q_i[2] + a_hat * (f_id_n - f_e_pred);
         self.q_i = [self.q_i[1], self.q_i[2], q_next];
 
         // ---- predict (000:(32)–(34)) ----
-        let f_d_hat = c.kp_n_per_m * self.x[0] + f_id_n - f_e_hat;
+        let f_d_hat = c.kp_n_per_m * self.x[st::DQ1] + f_id_n - f_e_hat;
         let mut f = transition_full(a_hat, c.kp_n_per_m, f_d_hat, c.elastic_error_sign);
         // The motion's sensitivity to the level a_ref is g times that to â (the profile g
         // is taken as known here: the exponent learns from the a_z samples only).
-        f[(2, 5)] *= g;
+        f[(st::DQ3, st::A_REF)] *= g;
         let mut x = f * self.x;
         // The linear rows of (34) evaluated at the estimate: the known-input terms cancel
         // (δq₃' = δq₃ − â k_p δq₁), so `f * x` is the mean except rows 3–5 below.
-        x[2] = self.x[2] - a_hat * c.kp_n_per_m * self.x[0] + a_hat * (f_e_hat - f_e_pred);
+        x[st::DQ3] =
+            self.x[st::DQ3] - a_hat * c.kp_n_per_m * self.x[st::DQ1] + a_hat * (f_e_hat - f_e_pred);
         let mut beta = 0.0;
         if c.model == ElasticModel::Relaxation {
             // f_E relaxes towards the applied force by β per tick (module doc).
-            beta = self.x[4];
-            f[(3, 3)] = 1.0 - beta;
-            f[(3, 4)] = f_d - f_e_hat;
+            beta = self.x[st::S];
+            f[(st::F_E, st::F_E)] = 1.0 - beta;
+            f[(st::F_E, st::S)] = f_d - f_e_hat;
             // ... plus the offset u the linear relaxation misses (module doc).
-            f[(3, 7)] = 1.0;
-            x[3] = f_e_hat + beta * (f_d - f_e_hat) + self.x[7];
+            f[(st::F_E, st::U)] = 1.0;
+            x[st::F_E] = f_e_hat + beta * (f_d - f_e_hat) + self.x[st::U];
             // Row 5 (β' = β) is the identity row of (34) already, for mean and Jacobian.
         }
         let mut q = M::zeros();
@@ -629,19 +651,19 @@ impl IndentController {
         // the contact's stationary k_BT/k_s (module doc); 2 k_BT a free.
         let kick = V::from_column_slice(&[0.0, 0.0, -a_hat, beta, 0.0, 0.0, 0.0, 0.0, 0.0]);
         q += kick * kick.transpose() * (kt * (2.0 - beta) / a_hat);
-        q[(2, 2)] += (a_hat * c.kp_n_per_m).powi(2) * s2;
-        q[(3, 3)] += c.elastic_walk_n.powi(2);
-        q[(4, 4)] += match c.model {
+        q[(st::DQ3, st::DQ3)] += (a_hat * c.kp_n_per_m).powi(2) * s2;
+        q[(st::F_E, st::F_E)] += c.elastic_walk_n.powi(2);
+        q[(st::S, st::S)] += match c.model {
             ElasticModel::Paper => c.elastic_rate_walk_n.powi(2),
             ElasticModel::Relaxation => c.relaxation_walk.powi(2),
         };
-        q[(5, 5)] += (c.gain_walk * a_free).powi(2);
-        q[(6, 6)] += (c.gain_rate_walk * a_free).powi(2);
+        q[(st::A_REF, st::A_REF)] += (c.gain_walk * a_free).powi(2);
+        q[(st::DA, st::DA)] += (c.gain_rate_walk * a_free).powi(2);
         if c.model == ElasticModel::Relaxation {
-            q[(7, 7)] += c.offset_walk_n.powi(2);
+            q[(st::U, st::U)] += c.offset_walk_n.powi(2);
         }
         if self.contact {
-            q[(8, 8)] += c.gain_exponent_walk.powi(2);
+            q[(st::M, st::M)] += c.gain_exponent_walk.powi(2);
         }
         self.p = f * self.p * f.transpose() + q;
         self.p = (self.p + self.p.transpose()) * 0.5;
@@ -658,12 +680,12 @@ impl IndentController {
 
     /// Free medium: no elastic force, no stiffness, the free gain, all known exactly.
     fn pin_free(&mut self) {
-        self.x[3] = 0.0;
-        self.x[4] = 0.0;
-        self.x[5] = self.cfg.free_gain_m_per_n();
-        self.x[6] = 0.0;
-        self.x[7] = 0.0;
-        self.x[8] = 0.0;
+        self.x[st::F_E] = 0.0;
+        self.x[st::S] = 0.0;
+        self.x[st::A_REF] = self.cfg.free_gain_m_per_n();
+        self.x[st::DA] = 0.0;
+        self.x[st::U] = 0.0;
+        self.x[st::M] = 0.0;
         for i in 3..N {
             for j in 0..N {
                 self.p[(i, j)] = 0.0;
@@ -716,14 +738,14 @@ impl IndentController {
             for j in 0..3 {
                 self.x[j] = 0.0;
             }
-            self.x[3] = recent;
-            self.x[4] = match self.cfg.model {
+            self.x[st::F_E] = recent;
+            self.x[st::S] = match self.cfg.model {
                 ElasticModel::Paper => 0.0,
                 ElasticModel::Relaxation => 0.3,
             };
-            self.x[5] = 0.2 * a_free;
-            self.x[6] = 0.0;
-            self.x[8] = self.cfg.gain_exponent;
+            self.x[st::A_REF] = 0.2 * a_free;
+            self.x[st::DA] = 0.0;
+            self.x[st::M] = self.cfg.gain_exponent;
             self.f_ref = recent.max(0.1e-12);
             self.profile = [(1.0, 0.0); 3];
             let s2 = self.cfg.noise_m.powi(2);
