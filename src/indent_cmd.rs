@@ -14,7 +14,7 @@ use std::fmt::Write as _;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use magservo_core::Frame;
+use magservo_core::{Frame, TruthSource};
 use magservo_servo::contact::{IndentPhase, IndentRecord, IndentSchedule, IndentStage};
 use magservo_servo::indent::{follow_at_cycle, IndentConfig, IndentController};
 use magservo_sim::HexapoleTwin;
@@ -165,7 +165,7 @@ fn run_once(
     )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         if let Some(r) = recorder.as_mut() {
-            r.push(frame, rec, handle.truth_at_capture(frame).as_ref())?;
+            r.push(frame, rec, handle.ground_truth(frame).as_ref())?;
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {

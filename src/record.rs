@@ -7,9 +7,8 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use magservo_core::{ActuatorUnit, Frame};
+use magservo_core::{ActuatorUnit, Frame, GroundTruth};
 use magservo_datasets::tiff_stack::TiffStackWriter;
-use magservo_sim::hexapole::TwinTruth;
 
 use crate::pipeline::TickRecord;
 
@@ -125,7 +124,7 @@ impl Recorder {
         &mut self,
         frame: &Frame,
         rec: &TickRecord,
-        truth: Option<&TwinTruth>,
+        truth: Option<&GroundTruth>,
     ) -> Result<()> {
         // Ideal-measurement frames carry no pixels: nothing to store.
         if let Some(frames) = &mut self.frames {
@@ -167,11 +166,11 @@ impl Recorder {
         }
         row += &format!(",{}", rec.guard.scale);
         match truth {
-            Some(t) => {
-                let (p, d) = (t.pos_m * 1e6, t.drift_m * 1e6);
+            Some(t) if !t.pos_m.is_empty() => {
+                let (p, d) = (t.pos_m[0] * 1e6, t.drift_m * 1e6);
                 row += &format!(",{},{},{},{},{},{}", p.x, p.y, p.z, d.x, d.y, d.z);
             }
-            None => row += ",,,,,,",
+            _ => row += ",,,,,,",
         }
         let fault = rec
             .fault

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use magservo_core::Frame;
-use magservo_sim::hexapole::TwinTruth;
+use magservo_core::{GroundTruth, TruthSource};
 use magservo_sim::TwinHandle;
 use nalgebra::Vector3;
 use rerun::{ColorModel, RecordingStream, RecordingStreamBuilder};
@@ -40,7 +40,7 @@ impl RerunLogger {
         &mut self,
         frame: &Frame,
         rec: &TickRecord,
-        truth: Option<&TwinTruth>,
+        truth: Option<&GroundTruth>,
     ) -> Result<()> {
         let r = &self.rec;
         let target_m = &rec.control.setpoint_m;
@@ -70,7 +70,7 @@ impl RerunLogger {
         if let Some(t) = truth {
             r.log(
                 "workspace/true_bead_um",
-                &rerun::Points3D::new([pt(&t.pos_m)]).with_radii([0.01]),
+                &rerun::Points3D::new(t.pos_m.iter().map(pt)).with_radii([0.01]),
             )?;
         }
         let cmd = rec.command();
@@ -147,7 +147,7 @@ impl TwinRunLog {
 
     /// Log one tick.
     pub fn log(&mut self, frame: &Frame, rec: &TickRecord) -> Result<()> {
-        let truth = self.handle.truth_at_capture(frame);
+        let truth = self.handle.ground_truth(frame);
         self.log.log(frame, rec, truth.as_ref())
     }
 

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use clap::{Args, Parser};
 use magservo_actuation::AllocationMethod;
-use magservo_core::{Frame, FrameSource};
+use magservo_core::{Frame, FrameSource, TruthSource};
 use magservo_servo::theory;
 use magservo_sim::testing::CutAfter;
 use magservo_sim::HexapoleTwin;
@@ -512,15 +512,15 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
             }
             desired[k] = rec.control.force_m;
         }
-        let truth = sink_handle.truth_at_capture(frame);
+        let truth = sink_handle.ground_truth(frame);
         if reached_tick.is_none() && rec.control.setpoint_m == target {
             reached_tick = Some(rec.tick);
         }
         let settled = reached_tick.is_some_and(|r| rec.tick >= r + settle);
         if let (Some(t), true) = (&rec.track, settled) {
             error.push(t.position.pos_m - target);
-            if let Some(tr) = truth {
-                tracker_error.push(t.position.pos_m - tr.pos_m);
+            if let Some(tr) = &truth {
+                tracker_error.push(t.position.pos_m - tr.pos_m[0]);
             }
         }
         if let Some(r) = recorder.as_mut() {

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use magservo_actuation::AllocationMethod;
-use magservo_core::Frame;
+use magservo_core::{Frame, TruthSource};
 use magservo_servo::reference::{PathSegment, TargetPath};
 use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
@@ -201,7 +201,7 @@ fn run_once(
         }
         let capture = (frame.timestamp_s / dt).round() as u64;
         if let Some(r) = recorder.as_mut() {
-            r.push(frame, rec, handle.truth_at_capture(frame).as_ref())?;
+            r.push(frame, rec, handle.ground_truth(frame).as_ref())?;
         }
         while wi < windows.len() && capture >= windows[wi].to {
             wi += 1;

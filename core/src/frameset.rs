@@ -1,6 +1,6 @@
 //! Frames of one or more cameras captured for the same tick (the multi-coil rig's two
-//! orthogonal colour cameras, 002 III.A), and the [`Capture`] stamp that every tick's input
-//! carries, whether one [`Frame`] or a [`FrameSet`].
+//! orthogonal colour cameras, 002 III.A), the [`Capture`] stamp that every tick's input
+//! carries, whether one [`Frame`] or a [`FrameSet`], and a twin's [`GroundTruth`] about it.
 
 use crate::{CoreError, Frame};
 
@@ -132,6 +132,25 @@ impl Capture for FrameSet {
     fn timestamp_s(&self) -> f64 {
         self.timestamp_s
     }
+}
+
+/// What a digital twin knows of the tick an input was captured at and the pipeline only
+/// estimates: every body's true position and the stage drift. Recordings and error statistics
+/// read it through [`TruthSource`]; a real rig has none.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundTruth {
+    /// The capture tick.
+    pub tick: u64,
+    /// True position of each body (by [`crate::BodyId`]), m (frame M).
+    pub pos_m: Vec<nalgebra::Vector3<f64>>,
+    /// Stage drift, m (frame M).
+    pub drift_m: nalgebra::Vector3<f64>,
+}
+
+/// A source of [`GroundTruth`]: the digital twins.
+pub trait TruthSource {
+    /// The truth at the tick `input` was captured at, `None` when it is not (yet) known.
+    fn ground_truth(&self, input: &dyn Capture) -> Option<GroundTruth>;
 }
 
 #[cfg(test)]

@@ -35,7 +35,7 @@ pub mod frameset;
 
 pub use clock::{Clock, ManualClock};
 pub use command::{ActuatorCommand, ActuatorUnit, BodyId, ForceRequest};
-pub use frameset::{CameraImage, Capture, FrameSet, PixelFormat, Pixels};
+pub use frameset::{CameraImage, Capture, FrameSet, GroundTruth, PixelFormat, Pixels, TruthSource};
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};

@@ -28,7 +28,8 @@ use crate::flux_rig::FluxRig;
 use magservo_core::constants::BOLTZMANN_J_PER_K;
 use magservo_core::frames::MeasurementFromActuation;
 use magservo_core::{
-    ActuatorCommand, ActuatorUnit, CoilDriver, DriverError, Frame, FrameSource, SourceError,
+    ActuatorCommand, ActuatorUnit, Capture as CaptureStamp, CoilDriver, DriverError, Frame,
+    FrameSource, GroundTruth, SourceError, TruthSource,
 };
 use magservo_datasets::beads::{
     render, seeded_rng, BeadModel, BeadOptics, BeadScene, ImageRng, Sensor,
@@ -298,7 +299,12 @@ impl HexapoleTwin {
     }
     /// True state at the tick `frame` was captured (its timestamp over the tick), if simulated.
     pub fn truth_at_capture(&self, frame: &Frame) -> Option<TwinTruth> {
-        let capture = (frame.timestamp_s / self.cfg.dt_s).round() as usize;
+        self.truth_at_time(frame.timestamp_s)
+    }
+
+    /// The truth at the tick nearest `timestamp_s` (a capture time).
+    fn truth_at_time(&self, timestamp_s: f64) -> Option<TwinTruth> {
+        let capture = (timestamp_s / self.cfg.dt_s).round() as usize;
         self.truth.get(capture).copied()
     }
     /// Currents now in the coils, A (in flux drive, the actuator twin's coil currents).
@@ -619,6 +625,24 @@ impl TwinHandle {
     /// [`HexapoleTwin::truth_at_capture`] under the lock.
     pub fn truth_at_capture(&self, frame: &Frame) -> Option<TwinTruth> {
         self.lock().truth_at_capture(frame)
+    }
+}
+
+impl TruthSource for HexapoleTwin {
+    /// The probe (body 0) and the drift at the input's capture time.
+    fn ground_truth(&self, input: &dyn CaptureStamp) -> Option<GroundTruth> {
+        self.truth_at_time(input.timestamp_s())
+            .map(|t| GroundTruth {
+                tick: t.tick,
+                pos_m: vec![t.pos_m],
+                drift_m: t.drift_m,
+            })
+    }
+}
+
+impl TruthSource for TwinHandle {
+    fn ground_truth(&self, input: &dyn CaptureStamp) -> Option<GroundTruth> {
+        self.lock().ground_truth(input)
     }
 }
 
