@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use magservo_actuation::AllocationMethod;
 use magservo_core::{Frame, TruthSource};
-use magservo_servo::reference::{PathSegment, TargetPath};
+use magservo_servo::schedule;
 use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
 
@@ -36,13 +36,6 @@ pub struct WindowStats {
     pub mean_current_norm_a: f64,
 }
 
-struct Window {
-    label: String,
-    target_um: [f64; 3],
-    from: u64,
-    to: u64,
-}
-
 #[derive(Default)]
 struct Acc {
     err: AxisStats,
@@ -51,125 +44,28 @@ struct Acc {
     n: u64,
 }
 
-/// The grid of 001 IV.B: 5×5 points 10 µm apart in three planes, zig-zag within each plane.
-fn grid_points() -> Vec<[f64; 3]> {
-    let mut pts = Vec::new();
-    for z in [-10.0, 0.0, 10.0] {
-        for (row, y) in [-20.0, -10.0, 0.0, 10.0, 20.0].iter().enumerate() {
-            let xs = [-20.0, -10.0, 0.0, 10.0, 20.0];
-            let order: Vec<f64> = if row % 2 == 0 {
-                xs.to_vec()
-            } else {
-                xs.iter().rev().copied().collect()
-            };
-            for x in order {
-                pts.push([x, *y, z]);
-            }
-        }
-    }
-    pts
-}
-
-/// A circle of the schedule: label, centre (µm), radius (µm), plane axes.
-type Circle = (String, [f64; 3], f64, (usize, usize));
-
-fn um(v: [f64; 3]) -> Vector3<f64> {
-    Vector3::new(v[0], v[1], v[2]) * 1e-6
-}
-
-/// Schedule of a task: the path and the analysis windows.
-fn schedule(rig: &Rig, task: Task, seconds: Option<f64>) -> Result<(TargetPath, Vec<Window>, u64)> {
-    let dt = rig.dt_s();
-    let speed = rig.servo.max_speed_um_per_s * 1e-6;
-    let ticks = |s: f64| (s / dt).round() as u64;
-    let mut segments = Vec::new();
-    let mut windows = Vec::new();
-    let mut t = 0u64;
-    let mut here = um(rig.twin.start_um);
-    match task {
-        Task::Grid => {
-            let hold = seconds.unwrap_or(10.0);
-            anyhow::ensure!(
-                hold > 0.0 && hold.is_finite(),
-                "--seconds {hold} must be > 0"
-            );
-            for (i, p) in grid_points().into_iter().enumerate() {
-                let target = um(p);
-                let travel = ticks((target - here).norm() / speed) + 2;
-                segments.push(PathSegment::Hold {
-                    start_tick: t,
-                    target_m: target,
-                });
-                // 001 IV.B analyses the last 7 s of each 10 s hold.
-                let settled = t + travel + ticks(0.3 * hold);
-                let end = t + travel + ticks(hold);
-                windows.push(Window {
-                    label: format!("P{:02}", i + 1),
-                    target_um: p,
-                    from: settled,
-                    to: end,
-                });
-                t = end;
-                here = target;
-            }
-        }
-        Task::Circles => {
-            // 001 IV.C: D = 40 µm in three xy planes 5 µm apart, then D = 10 µm circles
-            // alternating between the xz and the yz planes, labels 0..4 at distinct positions.
-            let mut circles: Vec<Circle> = Vec::new();
-            for z in [-5.0, 0.0, 5.0] {
-                circles.push((format!("xy z={z:+.0}"), [0.0, 0.0, z], 20.0, (0, 1)));
-            }
-            for (k, c) in [-20.0, -10.0, 0.0, 10.0, 20.0].iter().enumerate() {
-                circles.push((format!("xz{k} y={c:+.0}"), [0.0, *c, 0.0], 5.0, (0, 2)));
-                circles.push((format!("yz{k} x={c:+.0}"), [*c, 0.0, 0.0], 5.0, (1, 2)));
-            }
-            for (label, centre, r_um, axes) in circles {
-                let centre_m = um(centre);
-                let mut start = centre_m;
-                start[axes.0] += r_um * 1e-6;
-                let travel = ticks((start - here).norm() / speed) + 2;
-                segments.push(PathSegment::Hold {
-                    start_tick: t,
-                    target_m: start,
-                });
-                let begin = t + travel + ticks(1.0);
-                let dur = ticks(2.0 * std::f64::consts::PI * r_um * 1e-6 / speed);
-                segments.push(PathSegment::Circle {
-                    start_tick: begin,
-                    centre_m,
-                    radius_m: r_um * 1e-6,
-                    axes,
-                    speed_m_per_s: speed,
-                    dt_s: dt,
-                });
-                windows.push(Window {
-                    label,
-                    target_um: centre,
-                    from: begin + ticks(0.5),
-                    to: begin + dur,
-                });
-                t = begin + dur;
-                here = start;
-            }
-            if let Some(cap) = seconds {
-                let cap_t = ticks(cap);
-                windows.retain(|w| w.to <= cap_t);
-                t = t.min(cap_t);
-            }
-        }
-        _ => anyhow::bail!("not a path task"),
-    }
-    Ok((TargetPath { segments }, windows, t))
-}
-
 fn run_once(
     args: &ServoArgs,
     rig: &Rig,
     method: AllocationMethod,
 ) -> Result<(Vec<WindowStats>, Ending, u64, f64)> {
     let dt = rig.dt_s();
-    let (path, windows, ticks) = schedule(rig, args.task, args.seconds)?;
+    let start = Vector3::new(
+        rig.twin.start_um[0],
+        rig.twin.start_um[1],
+        rig.twin.start_um[2],
+    ) * 1e-6;
+    let speed = rig.servo.max_speed_um_per_s * 1e-6;
+    let built = match args.task {
+        Task::Grid => schedule::grid(start, speed, dt, args.seconds.unwrap_or(10.0)),
+        Task::Circles => schedule::circles(start, speed, dt, args.seconds),
+        _ => anyhow::bail!("not a path task"),
+    };
+    let schedule::Schedule {
+        path,
+        windows,
+        ticks,
+    } = built.map_err(|e| anyhow::anyhow!("--seconds: {e}"))?;
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
     let (track, mut control, _) = build_stages(rig, &mut twin)?;
     control.allocator.allocator = current_allocator(rig, method)?;

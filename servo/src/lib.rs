@@ -3,7 +3,8 @@
 //! Control laws and their theory for the magnetic bead servo, free of images and coils:
 //! the proportional position servo of 001:(15) ([`PositionServo`]), the stability and
 //! Brownian-motion theory of the delayed loop 001:(16)–(18) ([`theory`]), reference generators
-//! (scheduled targets and feed-forward forces, [`reference`]), the interaction-force controller
+//! (scheduled targets and feed-forward forces, [`reference`]; 001's grid and circle
+//! schedules, [`schedule`]), the interaction-force controller
 //! of 000 IV.A–B ([`indent`]) and its contact sequence of 000 IV.D ([`contact`]).
 //!
 //! Entry points: build a [`PositionServo`] with a gain, call [`PositionServo::step`] once per
@@ -25,6 +26,7 @@
 pub mod contact;
 pub mod indent;
 pub mod reference;
+pub mod schedule;
 pub mod theory;
 
 use magservo_core::{ForceRequest, PositionEstimate};
