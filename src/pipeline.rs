@@ -1,13 +1,13 @@
 //! The hexapole pipeline's stages, wired for one tick. No threads or files here: the generic
 //! runtime (`runtime.rs`) drives these same objects in lock-step or in threads through its
-//! [`Estimator`] and [`Controller`] traits.
+//! [`Estimator`] and [`Controller`](crate::runtime::Controller) traits.
 //!
 //! * Estimators (frame → [`BeadEstimate`]): [`TrackStage`], the dual-bead tracker on rendered
 //!   or recorded frames, and [`IdealMeasurement`], the twin's true position plus noise, swapped
 //!   in its place (no branch in the tracker, no NaN pixels: its estimate has no observations).
 //! * The control chain [`ControlStage`]: reference (ramp, [`TargetPath`], [`FeedForward`]) →
 //!   controller (P/PI 001:(15), the interaction-force controller 000 IV.A–B on z) → allocator
-//!   ([`HexapoleAllocation`]) → guard ([`CoilGuard`]).
+//!   ([`HexapoleAllocation`]) → guard ([`CoilGuard`](magservo_actuation::CoilGuard)).
 
 use std::collections::HashMap;
 use std::sync::{Mutex, OnceLock};

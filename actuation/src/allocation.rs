@@ -45,7 +45,7 @@ pub trait Allocator: std::fmt::Debug {
     ) -> Result<Currents, ActuationError>;
 }
 
-/// The constant-constraint inverse 001:(2)–(5) (from 001's ref. [23]).
+/// The constant-constraint inverse 001:(2)–(5) (from 001's ref. \[23\]).
 ///
 /// The redundancy is removed by fixing the pair sums `c = [Î1+Î2, Î3+Î4, Î5+Î6]`; the pair
 /// differences `δÎ` then follow from the first-order model 001:(4),
@@ -383,7 +383,7 @@ const REFINE_TOL: f64 = 1e-5;
 
 /// Minimum-norm Newton steps on the exact force equations `F̂(x) = r` from `x`; None when a
 /// step is implausibly large (a seed on the wrong side of a branch switch) or the residual is
-/// still above [`REFINE_TOL`] after `max_steps`.
+/// still above `REFINE_TOL` after `max_steps`.
 #[inline]
 pub fn refine(
     model: &QuadraticForceModel,

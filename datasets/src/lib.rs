@@ -2,7 +2,7 @@
 //!
 //! Frame sources and sinks: multi-page TIFF stacks ([`tiff_stack`]: writer, reader and the
 //! replay [`tiff_stack::TiffStackSource`]), video files and live cameras through OpenCV
-//! (feature `opencv`, [`video`]), and the synthetic off-focus bead image generator with ground
+//! (feature `opencv`, `video`), and the synthetic off-focus bead image generator with ground
 //! truth ([`beads`], on the Lorenz–Mie scattering of [`mie`]).
 //!
 //! # Conventions

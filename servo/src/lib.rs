@@ -3,7 +3,7 @@
 //! Control laws and their theory for the magnetic bead servo, free of images and coils:
 //! the proportional position servo of 001:(15) ([`PositionServo`]), the stability and
 //! Brownian-motion theory of the delayed loop 001:(16)–(18) ([`theory`]), reference generators
-//! (scheduled targets and feed-forward forces, [`reference`]; 001's grid and circle
+//! (scheduled targets and feed-forward forces, [`reference`](mod@reference); 001's grid and circle
 //! schedules, [`schedule`]), the interaction-force controller
 //! of 000 IV.A–B ([`indent`]) and its contact sequence of 000 IV.D ([`contact`]).
 //!

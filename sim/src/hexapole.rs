@@ -141,7 +141,7 @@ pub struct TickForce {
 pub struct CellTick {
     /// Deformation at the tick's start, m.
     pub deformation_m: f64,
-    /// Elastic force on the probe (+z) at the tick's start, N: 000:(22)'s f_E[k].
+    /// Elastic force on the probe (+z) at the tick's start, N: 000:(22)'s `f_E[k]`.
     pub elastic_force_n: f64,
     /// Mean over the substeps of the surface's whole force on the probe (elastic plus
     /// damping), N: the interaction force.
