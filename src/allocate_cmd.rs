@@ -27,7 +27,7 @@ pub enum ModelKind {
 
 /// Coordinates of `--pos-um` and `--force-pn`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Frame {
+pub enum CoordFrame {
     /// The actuation frame A (pole axes; the papers' allocation frame).
     Actuation,
     /// The measurement frame M (z along the optical axis).
@@ -53,8 +53,8 @@ pub struct AllocateArgs {
     #[arg(long, value_enum, default_value_t = ModelKind::Current)]
     pub model: ModelKind,
     /// Frame of --pos-um and --force-pn.
-    #[arg(long, value_enum, default_value_t = Frame::Actuation)]
-    pub frame: Frame,
+    #[arg(long, value_enum, default_value_t = CoordFrame::Actuation)]
+    pub frame: CoordFrame,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -151,8 +151,8 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
     let to_a = |v: [f64; 3]| {
         let v = Vector3::new(v[0], v[1], v[2]);
         match args.frame {
-            Frame::Actuation => v,
-            Frame::Measurement => frames.a_from_m(&v),
+            CoordFrame::Actuation => v,
+            CoordFrame::Measurement => frames.a_from_m(&v),
         }
     };
     let pos_a = to_a(args.pos_um) * 1e-6;
@@ -172,8 +172,8 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
         achieved_a.norm() * 1e12 * 100.0
     };
     let from_a = |v: Vector3<f64>| match args.frame {
-        Frame::Actuation => v,
-        Frame::Measurement => frames.m_from_a(&v),
+        CoordFrame::Actuation => v,
+        CoordFrame::Measurement => frames.m_from_a(&v),
     };
     let achieved = from_a(achieved_a) * 1e12;
     let (key, unit) = match args.model {

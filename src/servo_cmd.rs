@@ -10,6 +10,8 @@ use anyhow::{bail, Result};
 use clap::{Args, Parser};
 use magservo_actuation::AllocationMethod;
 use magservo_core::{Frame, FrameSource, TruthSource};
+use magservo_servo::force_verify::{self, PhaseStats};
+use magservo_servo::stats::AxisStats;
 use magservo_servo::theory;
 use magservo_sim::testing::CutAfter;
 use magservo_sim::HexapoleTwin;
@@ -145,39 +147,6 @@ impl Default for ServoArgs {
     }
 }
 
-/// Running mean and variance per axis (Welford).
-#[derive(Debug, Clone, Default)]
-pub struct AxisStats {
-    n: u64,
-    mean: Vector3<f64>,
-    m2: Vector3<f64>,
-}
-
-impl AxisStats {
-    /// Add a sample.
-    pub fn push(&mut self, v: Vector3<f64>) {
-        self.n += 1;
-        let d = v - self.mean;
-        self.mean += d / self.n as f64;
-        self.m2 += d.component_mul(&(v - self.mean));
-    }
-    /// Samples.
-    pub fn count(&self) -> u64 {
-        self.n
-    }
-    /// Mean per axis.
-    pub fn mean(&self) -> Vector3<f64> {
-        self.mean
-    }
-    /// Standard deviation per axis.
-    pub fn std(&self) -> Vector3<f64> {
-        if self.n < 2 {
-            return Vector3::repeat(f64::NAN);
-        }
-        (self.m2 / (self.n - 1) as f64).map(f64::sqrt)
-    }
-}
-
 /// The outcome of a servo run.
 #[derive(Debug, Clone)]
 pub struct ServoSummary {
@@ -233,29 +202,6 @@ impl ServoSummary {
             json,
         }
     }
-}
-
-/// `force-verify` statistics of one phase (000 IV.C), per axis x, y, z (frame M).
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct PhaseStats {
-    /// Phase name.
-    pub phase: String,
-    /// Ticks analysed.
-    pub samples: u64,
-    /// Mean of drag (measured velocity) minus magnetic force (Hall sensors), pN.
-    pub mean_pn: [f64; 3],
-    /// Standard deviation of the same, pN.
-    pub std_pn: [f64; 3],
-    /// Thermal force for the tick, `sqrt(2 k_B T γ / Δt)`, pN.
-    pub thermal_pn: f64,
-    /// Thermal force with the position measurement noise added, `sqrt(σ_T² + 2 γ² σ_m²/Δt²)`, pN.
-    pub thermal_with_noise_pn: [f64; 3],
-    /// Tracker noise σ_m against the twin's truth, nm.
-    pub tracker_noise_nm: [f64; 3],
-    /// The same difference with the twin's true velocity and applied force (checks the twin), pN.
-    pub true_std_pn: [f64; 3],
-    /// RMS of the magnetic force (Hall) minus the desired force, pN.
-    pub force_following_rms_pn: [f64; 3],
 }
 
 /// 000 IV.C's phases: (name, amplitude per axis in pN, frequency in Hz).
@@ -347,7 +293,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     s.json["force_verify"] = serde_json::to_value(&s.force_verify)?;
     s.json["completed"] = serde_json::Value::Bool(s.exit_ok);
     let dt = rig.dt_s();
-    s.report += &force_verify_table(&s.force_verify, dt, rig.gain_n_per_m())?;
+    s.report += &force_verify::table(&s.force_verify, dt, rig.gain_n_per_m());
     s.report += &format!(
         "phase 3 ran in a second twin (seed {}) started at (30, 30, 15) um with the ideal \
          measurement ({} ticks; the probe swings to 51 um, out of the camera field and the z \
@@ -588,22 +534,32 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let ran = twin.tick() + 1;
     let phases = if force_verify {
         let true_pos: Vec<Vector3<f64>> = twin.truth().iter().map(|t| t.pos_m).collect();
+        let forces: Vec<force_verify::TickForce> = twin
+            .tick_forces()
+            .iter()
+            .map(|f| force_verify::TickForce {
+                hall_m: f.hall_m,
+                applied_m: f.applied_m,
+            })
+            .collect();
         phases_of
             .iter()
             .enumerate()
             .map(|(i, &(name, _, _))| {
                 let from = i as u64 * phase_ticks + rig.servo.settle_ticks as u64;
                 let to = (i as u64 + 1) * phase_ticks;
-                phase_stats(
+                force_verify::phase_stats(
                     name,
                     from..to,
-                    &measured,
-                    &desired,
-                    &true_pos,
-                    twin.tick_forces(),
-                    gamma,
-                    dt,
-                    rig.medium.temperature_k,
+                    &force_verify::PhaseInput {
+                        measured: &measured,
+                        desired: &desired,
+                        true_pos: &true_pos,
+                        forces: &forces,
+                        gamma_n_s_per_m: gamma,
+                        dt_s: dt,
+                        temperature_k: rig.medium.temperature_k,
+                    },
                 )
             })
             .collect()
@@ -723,102 +679,4 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         force_verify: phases,
         json,
     })
-}
-
-/// The force-verify table of `phases`.
-fn force_verify_table(phases: &[PhaseStats], dt: f64, kp: f64) -> Result<String> {
-    let mut out = String::new();
-    writeln!(out, "\nforce-verify (000 IV.C): drag from the measured velocity minus the magnetic force from the Hall sensors")?;
-    writeln!(
-        out,
-        "{:<30} {:<4} {:>9} {:>9} {:>10} {:>12} {:>7} {:>10} {:>10} {:>11}",
-        "phase",
-        "axis",
-        "mean pN",
-        "std pN",
-        "thermal",
-        "thermal+meas",
-        "ratio",
-        "trk nm",
-        "true std",
-        "follow rms"
-    )?;
-    for p in phases {
-        for (k, name) in ["x", "y", "z"].iter().enumerate() {
-            writeln!(
-                out,
-                "{:<30} {:<4} {:>9.4} {:>9.4} {:>10.4} {:>12.4} {:>7.3} {:>10.2} {:>10.4} {:>11.4}",
-                p.phase,
-                name,
-                p.mean_pn[k],
-                p.std_pn[k],
-                p.thermal_pn,
-                p.thermal_with_noise_pn[k],
-                p.std_pn[k] / p.thermal_with_noise_pn[k],
-                p.tracker_noise_nm[k],
-                p.true_std_pn[k],
-                p.force_following_rms_pn[k]
-            )?;
-        }
-    }
-    writeln!(out, "thermal = sqrt(2 k_B T gamma / dt) for the {:.0} Hz tick; thermal+meas adds the velocity noise of the tracker, sqrt(2) gamma sigma_m / dt; \"true std\" uses the twin's true velocity and applied force (= thermal up to sampling); k_p = {:.3} pN/um", 1.0 / dt, kp * 1e6)?;
-    Ok(out)
-}
-
-/// 000 IV.C's statistics over capture ticks `range`: drag `γ (p[j+1] − p[j])/Δt` from the
-/// measured positions minus the tick's magnetic force from the Hall sensors.
-#[allow(clippy::too_many_arguments)]
-fn phase_stats(
-    name: &str,
-    range: std::ops::Range<u64>,
-    measured: &[Option<Vector3<f64>>],
-    desired: &[Option<Vector3<f64>>],
-    true_pos: &[Vector3<f64>],
-    forces: &[magservo_sim::hexapole::TickForce],
-    gamma: f64,
-    dt: f64,
-    temperature_k: f64,
-) -> PhaseStats {
-    let (mut d, mut dt_true, mut trk, mut follow) = (
-        AxisStats::default(),
-        AxisStats::default(),
-        AxisStats::default(),
-        AxisStats::default(),
-    );
-    for j in range.start as usize..range.end as usize {
-        let (Some(Some(p0)), Some(Some(p1)), Some(f)) =
-            (measured.get(j), measured.get(j + 1), forces.get(j))
-        else {
-            continue;
-        };
-        let Some(hall) = f.hall_m else { continue };
-        d.push((p1 - p0) * (gamma / dt) - hall);
-        if let (Some(t0), Some(t1)) = (true_pos.get(j), true_pos.get(j + 1)) {
-            dt_true.push((t1 - t0) * (gamma / dt) - f.applied_m);
-            trk.push(p0 - t0);
-        }
-        // The command of tick k acts over tick k: compare it with that tick's Hall force.
-        if let Some(Some(want)) = desired.get(j) {
-            follow.push(hall - want);
-        }
-    }
-    let pn = |v: Vector3<f64>| [v[0] * 1e12, v[1] * 1e12, v[2] * 1e12];
-    let thermal = theory::thermal_force_std_n(gamma, temperature_k, dt);
-    let s_m = trk.std();
-    let with_noise = s_m.map(|s| (thermal * thermal + 2.0 * (gamma * s / dt).powi(2)).sqrt());
-    let rms = |a: &AxisStats| {
-        let (m, s) = (a.mean(), a.std());
-        Vector3::from_fn(|k, _| (m[k] * m[k] + s[k] * s[k]).sqrt())
-    };
-    PhaseStats {
-        phase: name.to_string(),
-        samples: d.count(),
-        mean_pn: pn(d.mean()),
-        std_pn: pn(d.std()),
-        thermal_pn: thermal * 1e12,
-        thermal_with_noise_pn: pn(with_noise),
-        tracker_noise_nm: [s_m[0] * 1e9, s_m[1] * 1e9, s_m[2] * 1e9],
-        true_std_pn: pn(dt_true.std()),
-        force_following_rms_pn: pn(rms(&follow)),
-    }
 }

@@ -15,7 +15,8 @@ use nalgebra::Vector3;
 use crate::pipeline::{build_stages, current_allocator, twin_estimator, TickRecord};
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
-use crate::servo_cmd::{AxisStats, ServoArgs, ServoSummary, Task};
+use crate::servo_cmd::{ServoArgs, ServoSummary, Task};
+use magservo_servo::stats::AxisStats;
 
 /// Statistics of one analysed window (a grid position or a circle).
 #[derive(Debug, Clone, Default, serde::Serialize)]

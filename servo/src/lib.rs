@@ -24,9 +24,11 @@
 //! ```
 
 pub mod contact;
+pub mod force_verify;
 pub mod indent;
 pub mod reference;
 pub mod schedule;
+pub mod stats;
 pub mod theory;
 
 use magservo_core::{ForceRequest, PositionEstimate};
