@@ -18,7 +18,9 @@ use magservo_actuation::{
     HexapoleAllocation, StaticCurrentLimit,
 };
 use magservo_calibration::{zlut_from_zstack, ZLutReport};
-use magservo_core::{ActuatorUnit, BeadObservation, ForceRequest, Frame, PositionEstimate};
+use magservo_core::{
+    ActuatorUnit, BeadObservation, Capture, ForceRequest, Frame, PositionEstimate,
+};
 use magservo_servo::contact::{IndentRecord, IndentStage};
 use magservo_servo::reference::{FeedForward, TargetPath};
 use magservo_servo::{PositionServo, SetpointRamp};
@@ -109,9 +111,8 @@ impl Estimator<Frame> for IdealMeasurement {
     /// tracking.
     fn estimate(&mut self, frame: &Frame) -> Result<BeadEstimate, Fault> {
         use rand::Rng;
-        let capture = (frame.timestamp_s / self.dt_s).round() as usize;
-        let truth = self.handle.lock().truth().get(capture).copied();
-        let Some(t) = truth else {
+        let Some(t) = self.handle.truth_at_capture(frame) else {
+            let capture = frame.capture_tick(self.dt_s);
             return Err(Fault::LostTracking {
                 tick: frame.index,
                 reason: format!("no twin truth for capture tick {capture}"),

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use clap::{Args, Parser};
 use magservo_actuation::AllocationMethod;
-use magservo_core::{Frame, FrameSource, TruthSource};
+use magservo_core::{Capture, Frame, FrameSource, TruthSource};
 use magservo_servo::force_verify::{self, PhaseStats};
 use magservo_servo::stats::AxisStats;
 use magservo_servo::theory;
@@ -446,7 +446,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         last_frame_tick = Some(rec.tick);
         // The frame shows the bead at its capture time.
-        let capture_tick = (frame.timestamp_s / dt).round() as usize;
+        let capture_tick = frame.capture_tick(dt) as usize;
         if force_verify {
             if measured.len() <= capture_tick {
                 measured.resize(capture_tick + 1, None);

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use magservo_actuation::AllocationMethod;
-use magservo_core::{Frame, TruthSource};
+use magservo_core::{Capture, Frame, TruthSource};
 use magservo_servo::schedule;
 use magservo_sim::HexapoleTwin;
 use nalgebra::Vector3;
@@ -96,7 +96,7 @@ fn run_once(
         if let Some(r) = rr.as_mut() {
             r.log(frame, rec)?;
         }
-        let capture = (frame.timestamp_s / dt).round() as u64;
+        let capture = frame.capture_tick(dt);
         if let Some(r) = recorder.as_mut() {
             r.push(frame, rec, handle.ground_truth(frame).as_ref())?;
         }

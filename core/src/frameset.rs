@@ -10,6 +10,12 @@ pub trait Capture {
     fn index(&self) -> u64;
     /// Exposure mid-point on the source's clock, s.
     fn timestamp_s(&self) -> f64;
+    /// The servo tick the input was exposed at, `round(timestamp_s / dt_s)` for the tick
+    /// `dt_s` (s). Not [`Self::index`] where frames arrive late (the hexapole twin delivers a
+    /// frame two ticks after its exposure).
+    fn capture_tick(&self, dt_s: f64) -> u64 {
+        (self.timestamp_s() / dt_s).round() as u64
+    }
 }
 
 impl Capture for Frame {

@@ -299,13 +299,13 @@ impl HexapoleTwin {
     }
     /// True state at the tick `frame` was captured (its timestamp over the tick), if simulated.
     pub fn truth_at_capture(&self, frame: &Frame) -> Option<TwinTruth> {
-        self.truth_at_time(frame.timestamp_s)
+        self.truth_of(frame)
     }
 
-    /// The truth at the tick nearest `timestamp_s` (a capture time).
-    fn truth_at_time(&self, timestamp_s: f64) -> Option<TwinTruth> {
-        let capture = (timestamp_s / self.cfg.dt_s).round() as usize;
-        self.truth.get(capture).copied()
+    /// The truth at the capture tick of `input`.
+    fn truth_of(&self, input: &dyn CaptureStamp) -> Option<TwinTruth> {
+        let capture = input.capture_tick(self.cfg.dt_s);
+        self.truth.get(usize::try_from(capture).ok()?).copied()
     }
     /// Currents now in the coils, A (in flux drive, the actuator twin's coil currents).
     pub fn currents_a(&self) -> Currents {
@@ -631,12 +631,11 @@ impl TwinHandle {
 impl TruthSource for HexapoleTwin {
     /// The probe (body 0) and the drift at the input's capture time.
     fn ground_truth(&self, input: &dyn CaptureStamp) -> Option<GroundTruth> {
-        self.truth_at_time(input.timestamp_s())
-            .map(|t| GroundTruth {
-                tick: t.tick,
-                pos_m: vec![t.pos_m],
-                drift_m: t.drift_m,
-            })
+        self.truth_of(input).map(|t| GroundTruth {
+            tick: t.tick,
+            pos_m: vec![t.pos_m],
+            drift_m: t.drift_m,
+        })
     }
 }
 
