@@ -32,6 +32,9 @@ pub enum RigKind {
 }
 
 impl RigKind {
+    /// Every kind, for messages that list them.
+    pub const ALL: [RigKind; 1] = [RigKind::Hexapole];
+
     /// The key's value.
     pub fn name(self) -> &'static str {
         match self {
@@ -63,9 +66,14 @@ impl RigFile {
         let kind = match tag.rig {
             None => RigKind::Hexapole,
             Some(v) => RigKind::deserialize(v.clone()).map_err(|_| {
+                let known: Vec<String> = RigKind::ALL
+                    .iter()
+                    .map(|k| format!("{:?}", k.name()))
+                    .collect();
                 anyhow::anyhow!(
-                    "{}: rig = {v} is not a rig kind (known: \"hexapole\")",
-                    ctx()
+                    "{}: rig = {v} is not a rig kind (known: {})",
+                    ctx(),
+                    known.join(", ")
                 )
             })?,
         };
