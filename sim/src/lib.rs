@@ -12,6 +12,7 @@ pub mod actuator;
 pub mod cell;
 pub mod flux_rig;
 pub mod hexapole;
+pub mod multicoil;
 pub mod testing;
 
 pub use hexapole::{HexapoleTwin, HexapoleTwinConfig, TwinCamera, TwinCoils, TwinHandle};

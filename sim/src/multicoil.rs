@@ -1,0 +1,657 @@
+//! The magnetic twin of the 9-coil multi-coil rig of paper 002 (BatMag, II): iron-core
+//! electromagnets whose field is computed from their physical sources, not from the polynomial
+//! the calibration fits, and a simulated three-axis teslameter behind [`FieldProbe`].
+//!
+//! # The coil model
+//! Each coil is a winding and an iron core on one axis `u` (unit vector from the workspace
+//! centre towards the coil):
+//! * the **winding** (002 Table II: 1274 turns, inner/outer diameter 20/41 mm, 50 mm long) is a
+//!   thick solenoid: coaxial circular current loops at Gauss–Legendre nodes over its radius and
+//!   length, each carrying its share of the `turns · I` ampere-turns;
+//! * the **core** (Ø 20 mm, 100 mm long) is a uniformly magnetised cylinder, whose field is that
+//!   of its surface current `K = M` (A/m) on the mantle: loops along the core's length. The
+//!   magnetisation is `μ₀M = κ I` (κ in T/A, [`CoilGeometry::core_polarisation_t_per_a`]),
+//!   optionally saturating as `μ₀M = J_s tanh(κ I / J_s)`.
+//!
+//! The field of one loop is the closed form in complete elliptic integrals (Simpson, Lane,
+//! Immer & Youngquist, NASA/TM-2001-210130), the integrals by the arithmetic–geometric mean. The
+//! sources lie outside the workspace, so the twin's field there is exactly divergence- and
+//! curl-free, as the harmonic calibration model assumes, but it is not a polynomial.
+//!
+//! Positive current magnetises the core along `+u`: at the workspace centre the coil's field
+//! points away from the coil.
+//!
+//! # Arrangement ([`nine_coil_arrangement`])
+//! 002 Fig. 2 shows nine coils on a sphere around a 35 mm workspace but gives no coordinates.
+//! The twin's choice leaves the +x and +y sides (the two cameras, 002 III.A) and the top (+z)
+//! open: every coil axis is at least 50° from +x, +y and +z. One coil below (−z), one on −x, a
+//! lower ring of four at elevation −35° (azimuths 45°, 135°, 225°, 315°) and an upper ring of
+//! three at elevation +25° (azimuths 135°, 225°, 315°). The core tips are 40 mm from the centre,
+//! outside the cube's 30.3 mm half-diagonal.
+
+use magservo_core::constants::MU0_H_PER_M;
+use magservo_core::{DriverError, FieldProbe, FieldSample};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use crate::SimError;
+
+/// Complete elliptic integrals of the first and second kind, K(m) and E(m), parameter m = k²
+/// in [0, 1), by the arithmetic–geometric mean (quadratic convergence; machine precision in at
+/// most ~6 iterations for m ≤ 1 − 1e-12).
+pub fn elliptic_ke(m: f64) -> (f64, f64) {
+    let mut a = 1.0;
+    let mut b = (1.0 - m).sqrt();
+    let mut c2 = m; // c_0² = m
+    let mut sum = 0.5 * c2; // Σ 2^{n−1} c_n²
+    let mut pow = 0.5;
+    for _ in 0..40 {
+        if (a - b).abs() <= 1e-16 * a {
+            break;
+        }
+        let an = 0.5 * (a + b);
+        let bn = (a * b).sqrt();
+        let cn = 0.5 * (a - b);
+        a = an;
+        b = bn;
+        pow *= 2.0;
+        c2 = cn * cn;
+        sum += pow * c2;
+    }
+    let k = std::f64::consts::PI / (2.0 * a);
+    (k, k * (1.0 - sum))
+}
+
+/// Flux density (T) of a circular loop of radius `a_m` (m) carrying `current_a` (A), centred at
+/// the origin in the plane z = 0 with its moment along +z, at the point (ρ, z) of its own
+/// cylinder coordinates. Returns (B_ρ, B_z). Simpson et al. (2001), eqs. for B_ρ and B_z.
+pub fn loop_field(a_m: f64, current_a: f64, rho_m: f64, z_m: f64) -> (f64, f64) {
+    let r2 = rho_m * rho_m + z_m * z_m;
+    let alpha2 = a_m * a_m + r2 - 2.0 * a_m * rho_m;
+    let beta2 = a_m * a_m + r2 + 2.0 * a_m * rho_m;
+    let beta = beta2.sqrt();
+    let m = 1.0 - alpha2 / beta2;
+    let (k, e) = elliptic_ke(m);
+    let c = MU0_H_PER_M * current_a / std::f64::consts::PI;
+    let bz = c / (2.0 * alpha2 * beta) * ((a_m * a_m - r2) * e + alpha2 * k);
+    // B_ρ → 0 on the axis; the bracket cancels like ρ² there.
+    let brho = if rho_m < 1e-9 * a_m {
+        0.0
+    } else {
+        c * z_m / (2.0 * alpha2 * beta * rho_m) * ((a_m * a_m + r2) * e - alpha2 * k)
+    };
+    (brho, bz)
+}
+
+/// Nodes and weights of n-point Gauss–Legendre quadrature on [−1, 1] (Newton on P_n).
+pub fn gauss_legendre(n: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n {
+        let mut x = (std::f64::consts::PI * (i as f64 + 0.75) / (n as f64 + 0.5)).cos();
+        let mut dp = 1.0;
+        for _ in 0..100 {
+            let (mut p0, mut p1) = (1.0, x);
+            for k in 2..=n {
+                let p2 = ((2 * k - 1) as f64 * x * p1 - (k - 1) as f64 * p0) / k as f64;
+                p0 = p1;
+                p1 = p2;
+            }
+            dp = n as f64 * (x * p1 - p0) / (x * x - 1.0);
+            let dx = p1 / dp;
+            x -= dx;
+            if dx.abs() < 1e-15 {
+                break;
+            }
+        }
+        out.push((x, 2.0 / ((1.0 - x * x) * dp * dp)));
+    }
+    out
+}
+
+/// One iron-core electromagnet (002 Table II) on its axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoilGeometry {
+    /// Unit vector from the workspace centre to the coil.
+    pub axis: Vector3<f64>,
+    /// Distance from the workspace centre to the core's tip, m.
+    pub tip_distance_m: f64,
+    /// Turns of the winding (1274).
+    pub turns: f64,
+    /// Inner and outer radius of the winding, m (10, 20.5 mm).
+    pub winding_radii_m: (f64, f64),
+    /// Length of the winding, m (50 mm).
+    pub winding_length_m: f64,
+    /// Axial distance from the core's tip to the winding's near end, m.
+    pub winding_setback_m: f64,
+    /// Core radius, m (10 mm).
+    pub core_radius_m: f64,
+    /// Core length, m (100 mm).
+    pub core_length_m: f64,
+    /// Core polarisation per ampere κ = μ₀M/I, T/A.
+    pub core_polarisation_t_per_a: f64,
+    /// Saturation polarisation J_s = μ₀M_s, T; `None`: linear core.
+    pub core_saturation_t: Option<f64>,
+}
+
+impl CoilGeometry {
+    /// A BatMag coil (002 Table II) on `axis` with its tip `tip_distance_m` from the centre:
+    /// winding set back 5 mm from the tip; κ = 0.8 T/A, the order a Ø20×100 mm iron core reaches
+    /// in its own winding (demagnetising factor ≈ 0.04 for aspect ratio 5: μ₀M ≈ μ₀nI/N); linear.
+    pub fn batmag(axis: Vector3<f64>, tip_distance_m: f64) -> Self {
+        Self {
+            axis: axis.normalize(),
+            tip_distance_m,
+            turns: 1274.0,
+            winding_radii_m: (10e-3, 20.5e-3),
+            winding_length_m: 50e-3,
+            winding_setback_m: 5e-3,
+            core_radius_m: 10e-3,
+            core_length_m: 100e-3,
+            core_polarisation_t_per_a: 0.8,
+            core_saturation_t: None,
+        }
+    }
+
+    fn validate(&self, k: usize) -> Result<(), SimError> {
+        let checks: [(&'static str, f64, bool); 7] = [
+            (
+                "tip_distance_m",
+                self.tip_distance_m,
+                self.tip_distance_m > 0.0,
+            ),
+            ("turns", self.turns, self.turns >= 0.0),
+            (
+                "winding_radii_m",
+                self.winding_radii_m.0,
+                self.winding_radii_m.0 > 0.0 && self.winding_radii_m.1 > self.winding_radii_m.0,
+            ),
+            (
+                "winding_length_m",
+                self.winding_length_m,
+                self.winding_length_m > 0.0,
+            ),
+            (
+                "core_radius_m",
+                self.core_radius_m,
+                self.core_radius_m > 0.0,
+            ),
+            (
+                "core_length_m",
+                self.core_length_m,
+                self.core_length_m > 0.0,
+            ),
+            (
+                "core_polarisation_t_per_a",
+                self.core_polarisation_t_per_a,
+                self.core_polarisation_t_per_a >= 0.0,
+            ),
+        ];
+        for (name, value, ok) in checks {
+            if !(ok && value.is_finite()) {
+                return Err(SimError::Failed {
+                    what: "multi-coil twin",
+                    reason: format!("coil {}: {name} = {value} is out of range", k + 1),
+                });
+            }
+        }
+        if !((self.axis.norm() - 1.0).abs() <= 1e-9) {
+            return Err(SimError::Failed {
+                what: "multi-coil twin",
+                reason: format!("coil {}: axis is not a unit vector", k + 1),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The twin's nine coil axes (see the module doc): unit vectors from the centre to each coil,
+/// in the order coil 1..9.
+pub fn nine_coil_arrangement() -> [Vector3<f64>; 9] {
+    let dir = |az_deg: f64, el_deg: f64| {
+        let (az, el) = (az_deg.to_radians(), el_deg.to_radians());
+        Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin())
+    };
+    [
+        dir(0.0, -90.0),
+        dir(180.0, 0.0),
+        dir(45.0, -35.0),
+        dir(135.0, -35.0),
+        dir(225.0, -35.0),
+        dir(315.0, -35.0),
+        dir(135.0, 25.0),
+        dir(225.0, 25.0),
+        dir(315.0, 25.0),
+    ]
+}
+
+/// Quadrature of one source: a loop of radius `radius_m` at axial position `s_m` carrying
+/// `weight` ampere-turns per ampere of coil current (winding) or amperes per tesla of core
+/// polarisation (core).
+#[derive(Debug, Clone, Copy)]
+struct Loop {
+    radius_m: f64,
+    s_m: f64,
+    weight: f64,
+}
+
+/// One coil's sources as quadrature loops.
+#[derive(Debug, Clone)]
+struct CoilSources {
+    axis: Vector3<f64>,
+    winding: Vec<Loop>,
+    core: Vec<Loop>,
+    kappa_t_per_a: f64,
+    saturation_t: Option<f64>,
+}
+
+/// Composite Gauss–Legendre nodes on [lo, hi]: `panels` equal panels of `n` nodes.
+fn composite(lo: f64, hi: f64, panels: usize, gl: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let h = (hi - lo) / panels as f64;
+    let mut out = Vec::with_capacity(panels * gl.len());
+    for p in 0..panels {
+        let a = lo + p as f64 * h;
+        for &(x, w) in gl {
+            out.push((a + 0.5 * h * (x + 1.0), 0.5 * h * w));
+        }
+    }
+    out
+}
+
+/// How finely each coil is discretised: Gauss–Legendre points across the winding's thickness,
+/// panels along winding and core (8 nodes each). The default reaches 1e-7 relative accuracy at
+/// the workspace cube's corner (tested against a 4× finer rule).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Quadrature {
+    /// Nodes across the winding's thickness.
+    pub radial: usize,
+    /// Panels along the winding.
+    pub winding_panels: usize,
+    /// Panels along the core.
+    pub core_panels: usize,
+}
+
+impl Default for Quadrature {
+    fn default() -> Self {
+        Self {
+            radial: 4,
+            winding_panels: 3,
+            core_panels: 6,
+        }
+    }
+}
+
+impl CoilSources {
+    fn new(g: &CoilGeometry, q: Quadrature) -> Self {
+        let gl8 = gauss_legendre(8);
+        let glr = gauss_legendre(q.radial.max(1));
+        let (r0, r1) = g.winding_radii_m;
+        let s0 = g.tip_distance_m + g.winding_setback_m;
+        let area = (r1 - r0) * g.winding_length_m;
+        let mut winding = Vec::new();
+        for (r, wr) in composite(r0, r1, 1, &glr) {
+            for (s, ws) in composite(s0, s0 + g.winding_length_m, q.winding_panels.max(1), &gl8) {
+                winding.push(Loop {
+                    radius_m: r,
+                    s_m: s,
+                    weight: g.turns * wr * ws / area,
+                });
+            }
+        }
+        // Surface current K = M = J/μ₀ per metre of length.
+        let core = composite(
+            g.tip_distance_m,
+            g.tip_distance_m + g.core_length_m,
+            q.core_panels.max(1),
+            &gl8,
+        )
+        .into_iter()
+        .map(|(s, ws)| Loop {
+            radius_m: g.core_radius_m,
+            s_m: s,
+            weight: ws / MU0_H_PER_M,
+        })
+        .collect();
+        Self {
+            axis: g.axis,
+            winding,
+            core,
+            kappa_t_per_a: g.core_polarisation_t_per_a,
+            saturation_t: g.core_saturation_t,
+        }
+    }
+
+    /// Field of a set of loops (each at unit "current" times its weight), T, at `p_m`.
+    fn loops_field(&self, loops: &[Loop], p_m: &Vector3<f64>) -> Vector3<f64> {
+        let mut out = Vector3::zeros();
+        for l in loops {
+            let q = p_m - self.axis * l.s_m;
+            let z = q.dot(&self.axis);
+            let perp = q - self.axis * z;
+            let rho = perp.norm();
+            let (brho, bz) = loop_field(l.radius_m, l.weight, rho, z);
+            out += self.axis * bz;
+            if rho > 0.0 && brho != 0.0 {
+                out += perp * (brho / rho);
+            }
+        }
+        out
+    }
+
+    /// Core polarisation, T, at coil current `i_a`.
+    fn polarisation_t(&self, i_a: f64) -> f64 {
+        let j = self.kappa_t_per_a * i_a;
+        match self.saturation_t {
+            Some(js) if js > 0.0 => js * (j / js).tanh(),
+            _ => j,
+        }
+    }
+
+    /// Field, T, at `p_m` with current `i_a`.
+    fn field(&self, p_m: &Vector3<f64>, i_a: f64) -> Vector3<f64> {
+        if i_a == 0.0 {
+            return Vector3::zeros();
+        }
+        self.loops_field(&self.winding, p_m) * i_a
+            + self.loops_field(&self.core, p_m) * self.polarisation_t(i_a)
+    }
+}
+
+/// The nine coils' physical field (see the module doc).
+#[derive(Debug, Clone)]
+pub struct MulticoilField {
+    coils: Vec<CoilSources>,
+}
+
+impl MulticoilField {
+    /// The field of `coils` with the default [`Quadrature`].
+    pub fn new(coils: &[CoilGeometry]) -> Result<Self, SimError> {
+        Self::with_quadrature(coils, Quadrature::default())
+    }
+
+    /// The field of `coils` discretised by `q`.
+    pub fn with_quadrature(coils: &[CoilGeometry], q: Quadrature) -> Result<Self, SimError> {
+        if coils.is_empty() {
+            return Err(SimError::Failed {
+                what: "multi-coil twin",
+                reason: "no coils".into(),
+            });
+        }
+        for (k, c) in coils.iter().enumerate() {
+            c.validate(k)?;
+        }
+        Ok(Self {
+            coils: coils.iter().map(|g| CoilSources::new(g, q)).collect(),
+        })
+    }
+
+    /// Number of coils.
+    pub fn n_coils(&self) -> usize {
+        self.coils.len()
+    }
+
+    /// Flux density, T, at `p_m` (m, rig frame) for coil currents `currents_a` (A).
+    pub fn field(&self, p_m: &Vector3<f64>, currents_a: &[f64]) -> Vector3<f64> {
+        self.coils
+            .iter()
+            .zip(currents_a)
+            .map(|(c, &i)| c.field(p_m, i))
+            .sum()
+    }
+
+    /// Field of coil `k` alone at 1 A, T (= T/A for a linear core).
+    pub fn unit_field(&self, k: usize, p_m: &Vector3<f64>) -> Vector3<f64> {
+        self.coils[k].field(p_m, 1.0)
+    }
+
+    /// The field gradient G[a][i] = ∂B_a/∂p_i, T/m, at `p_m`, by central differences with step
+    /// 10 µm (truncation error ~(h/ℓ)² ≈ 1e-7 relative for the source distance ℓ ≳ 10 mm).
+    /// Symmetric and traceless to that accuracy, since the field is curl- and divergence-free.
+    pub fn gradient(&self, p_m: &Vector3<f64>, currents_a: &[f64]) -> Matrix3<f64> {
+        let h = 1e-5;
+        let mut g = Matrix3::zeros();
+        for i in 0..3 {
+            let mut d = Vector3::zeros();
+            d[i] = h;
+            let col = (self.field(&(p_m + d), currents_a) - self.field(&(p_m - d), currents_a))
+                / (2.0 * h);
+            g.set_column(i, &col);
+        }
+        g
+    }
+}
+
+/// A simulated three-axis Hall teslameter (002 III.C: Senis AG): reads the true field at the
+/// probe position through a small rotation (axis misalignment), adds an offset and Gaussian
+/// noise per axis. Seeded.
+#[derive(Debug, Clone)]
+pub struct Teslameter {
+    field: MulticoilField,
+    currents_a: Vec<f64>,
+    misalignment: Rotation3<f64>,
+    offset_t: Vector3<f64>,
+    noise: Normal<f64>,
+    rng: Xoshiro256PlusPlus,
+}
+
+/// The teslameter's errors.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeslameterErrors {
+    /// Noise standard deviation per axis, T.
+    pub noise_t: f64,
+    /// Offset per axis, T.
+    pub offset_t: Vector3<f64>,
+    /// Misalignment of the sensor axes: rotation vector, rad.
+    pub misalignment_rad: Vector3<f64>,
+}
+
+impl Default for TeslameterErrors {
+    /// 0.1 mT noise (the σ at 1 A), 20 µT offsets, 0.2° misalignment.
+    fn default() -> Self {
+        Self {
+            noise_t: 1e-4,
+            offset_t: Vector3::new(20e-6, -15e-6, 10e-6),
+            misalignment_rad: Vector3::new(0.002, -0.003, 0.0015),
+        }
+    }
+}
+
+impl Teslameter {
+    /// A teslameter in `field` with errors `e`, noise stream `seed`.
+    pub fn new(field: MulticoilField, e: TeslameterErrors, seed: u64) -> Result<Self, SimError> {
+        let noise = Normal::new(0.0, e.noise_t).map_err(|_| SimError::BadParameter {
+            name: "noise_t",
+            value: e.noise_t,
+            why: "must be finite and >= 0",
+        })?;
+        let n = field.n_coils();
+        Ok(Self {
+            field,
+            currents_a: vec![0.0; n],
+            misalignment: Rotation3::new(e.misalignment_rad),
+            offset_t: e.offset_t,
+            noise,
+            rng: Xoshiro256PlusPlus::seed_from_u64(seed),
+        })
+    }
+
+    /// Set the coil currents, A.
+    pub fn set_currents(&mut self, currents_a: &[f64]) {
+        self.currents_a.clear();
+        self.currents_a.extend_from_slice(currents_a);
+        self.currents_a.resize(self.field.n_coils(), 0.0);
+    }
+}
+
+impl FieldProbe for Teslameter {
+    fn measure(&mut self, pos_m: Vector3<f64>) -> Result<FieldSample, DriverError> {
+        if !pos_m.iter().all(|v| v.is_finite()) {
+            return Err(DriverError::Failed(
+                "teslameter position is not finite".into(),
+            ));
+        }
+        let b = self.field.field(&pos_m, &self.currents_a);
+        let n = Vector3::from_fn(|_, _| self.noise.sample(&mut self.rng));
+        Ok(FieldSample {
+            pos_m,
+            field_t: self.misalignment * b + self.offset_t + n,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn elliptic_integrals_match_known_values() {
+        // K(0) = E(0) = π/2; K(0.5) = 1.854074677301372, E(0.5) = 1.350643881047675
+        // (Abramowitz & Stegun Table 17.1, m = 0.5).
+        let (k0, e0) = elliptic_ke(0.0);
+        assert!((k0 - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+        assert!((e0 - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+        let (k, e) = elliptic_ke(0.5);
+        assert!((k - 1.854_074_677_301_372).abs() < 1e-14, "{k}");
+        assert!((e - 1.350_643_881_047_675).abs() < 1e-14, "{e}");
+    }
+
+    #[test]
+    fn loop_on_axis_is_the_textbook_formula() {
+        // B_z(z) = μ₀ I a² / (2 (a² + z²)^{3/2}) on the axis.
+        let (a, i) = (0.01, 2.0);
+        for z in [-0.03, 0.0, 0.004, 0.05] {
+            let (br, bz) = loop_field(a, i, 0.0, z);
+            let want = MU0_H_PER_M * i * a * a / (2.0 * (a * a + z * z).powf(1.5));
+            assert_eq!(br, 0.0);
+            assert!((bz - want).abs() < 1e-13 * want, "{z}: {bz} vs {want}");
+        }
+    }
+
+    #[test]
+    fn loop_far_field_is_a_dipole() {
+        // At r = 100 a the loop is a dipole m = I π a² to ~(a/r)² = 1e-4.
+        let (a, i) = (0.01, 1.0);
+        let m = i * std::f64::consts::PI * a * a;
+        let (rho, z) = (0.6, 0.8);
+        let r = 1.0f64;
+        let (br, bz) = loop_field(a, i, rho, z);
+        let c = MU0_H_PER_M * m / (4.0 * std::f64::consts::PI * r.powi(3));
+        let (want_r, want_z) = (c * 3.0 * z * rho, c * (3.0 * z * z - 1.0));
+        assert!((br - want_r).abs() < 1e-3 * want_r.abs(), "{br} {want_r}");
+        assert!((bz - want_z).abs() < 1e-3 * want_z.abs(), "{bz} {want_z}");
+    }
+
+    #[test]
+    fn gauss_legendre_integrates_polynomials_exactly() {
+        let gl = gauss_legendre(8);
+        for deg in 0..16 {
+            let got: f64 = gl.iter().map(|(x, w)| w * x.powi(deg)).sum();
+            let want = if deg % 2 == 1 {
+                0.0
+            } else {
+                2.0 / (deg as f64 + 1.0)
+            };
+            assert!((got - want).abs() < 1e-14, "degree {deg}: {got}");
+        }
+    }
+
+    fn batmag() -> Vec<CoilGeometry> {
+        nine_coil_arrangement()
+            .iter()
+            .map(|&u| CoilGeometry::batmag(u, 40e-3))
+            .collect()
+    }
+
+    #[test]
+    fn solenoid_on_axis_matches_its_closed_form() {
+        // A thin core alone (no winding) is a solenoid sheet of surface current J/μ₀: on its
+        // axis B = (J/2)(cos θ₁ − cos θ₂), the classic finite-solenoid formula.
+        let mut g = CoilGeometry::batmag(Vector3::z(), 40e-3);
+        g.turns = 0.0;
+        let f = MulticoilField::new(&[g.clone()]).expect("field");
+        let (r, s0, s1) = (g.core_radius_m, g.tip_distance_m, g.tip_distance_m + 0.1);
+        for z in [0.0, 0.01, -0.015, 0.03] {
+            let d0 = s0 - z;
+            let d1 = s1 - z;
+            let want = 0.5
+                * g.core_polarisation_t_per_a
+                * (d1 / (d1 * d1 + r * r).sqrt() - d0 / (d0 * d0 + r * r).sqrt());
+            let got = f.unit_field(0, &Vector3::new(0.0, 0.0, z));
+            assert!(
+                (got.z - want).abs() < 1e-9 * want.abs(),
+                "{z}: {} {want}",
+                got.z
+            );
+            assert!(got.x.abs() + got.y.abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn default_quadrature_is_converged_at_the_cube_corner() {
+        let coils = batmag();
+        let fine = Quadrature {
+            radial: 16,
+            winding_panels: 12,
+            core_panels: 24,
+        };
+        let f = MulticoilField::new(&coils).expect("field");
+        let g = MulticoilField::with_quadrature(&coils, fine).expect("field");
+        let h = 17.5e-3;
+        for k in 0..9 {
+            // The corner nearest coil k.
+            let u = coils[k].axis;
+            let p = Vector3::new(h * u.x.signum(), h * u.y.signum(), h * u.z.signum());
+            let (a, b) = (f.unit_field(k, &p), g.unit_field(k, &p));
+            assert!((a - b).norm() < 1e-7 * b.norm(), "coil {k}: {a} {b}");
+        }
+    }
+
+    #[test]
+    fn field_is_divergence_and_curl_free_and_tens_of_mt() {
+        let f = MulticoilField::new(&batmag()).expect("field");
+        let currents = [1.0, -0.5, 2.0, 0.3, -1.2, 0.8, 1.5, -2.0, 0.1];
+        for p in [
+            Vector3::zeros(),
+            Vector3::new(0.01, -0.012, 0.015),
+            Vector3::new(-0.017, 0.017, -0.017),
+        ] {
+            let g = f.gradient(&p, &currents);
+            let scale = g.norm();
+            assert!(g.trace().abs() < 1e-6 * scale, "div {}", g.trace());
+            assert!((g - g.transpose()).norm() < 1e-6 * scale, "curl");
+        }
+        // One coil at 2.5 A: tens of mT at the centre (002 II: 160 mT with all coils close).
+        let b = f.unit_field(0, &Vector3::zeros()).norm() * 2.5;
+        assert!(b > 10e-3 && b < 100e-3, "{b} T");
+    }
+
+    #[test]
+    fn saturation_bends_the_core_but_not_the_winding() {
+        let mut g = CoilGeometry::batmag(Vector3::z(), 40e-3);
+        let lin = MulticoilField::new(&[g.clone()]).expect("field");
+        g.core_saturation_t = Some(1.0);
+        let sat = MulticoilField::new(&[g]).expect("field");
+        let p = Vector3::zeros();
+        let small = sat.field(&p, &[0.01]).z / lin.field(&p, &[0.01]).z;
+        let big = sat.field(&p, &[2.5]).z / lin.field(&p, &[2.5]).z;
+        assert!((small - 1.0).abs() < 1e-4, "{small}");
+        assert!(big < 0.6, "{big}");
+    }
+
+    #[test]
+    fn teslameter_reads_truth_plus_errors() {
+        let field = MulticoilField::new(&batmag()).expect("field");
+        let truth = field.unit_field(2, &Vector3::zeros());
+        let e = TeslameterErrors {
+            noise_t: 0.0,
+            ..Default::default()
+        };
+        let mut t = Teslameter::new(field, e, 1).expect("meter");
+        t.set_currents(&[0.0, 0.0, 1.0]);
+        let s = t.measure(Vector3::zeros()).expect("reading");
+        let want = Rotation3::new(e.misalignment_rad) * truth + e.offset_t;
+        assert!((s.field_t - want).norm() < 1e-15);
+        assert!(t.measure(Vector3::new(f64::NAN, 0.0, 0.0)).is_err());
+    }
+}
