@@ -38,6 +38,7 @@ pub mod force_allocator;
 pub mod force_model;
 pub mod guard;
 pub mod inverse_table;
+pub mod multicoil;
 pub mod pole_model;
 
 pub use allocation::{
@@ -83,4 +84,7 @@ pub enum ActuationError {
         value: f64,
         why: &'static str,
     },
+    /// A field model or its file is inconsistent (sizes, kind, non-finite values).
+    #[error("field model: {0}")]
+    FieldModel(String),
 }

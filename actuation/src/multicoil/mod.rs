@@ -1,0 +1,349 @@
+//! The multi-coil rig of paper 002 (BatMag): a field model linear in the coil currents,
+//! B(p) = B̃(p) I (002 III.C), and the force on an induced dipole (002:(10)–(11), (17)).
+//!
+//! * [`harmonic`]: the divergence- and curl-free polynomial basis (gradients of solid
+//!   harmonics).
+//! * [`HarmonicFieldModel`]: B̃(p) and its position derivatives B̂_i(p) = ∂B̃/∂p_i (002:(12))
+//!   from fitted coefficients; [`FieldModelFile`] is its file form.
+//! * [`k_mag`], [`dipole_force`], [`force_quadratic_forms`]: F = (m·∇)B with m = k_mag B.
+//!
+//! # The factor ½ in 002:(11)
+//! For a linear induced moment m = k_mag B the energy is U = −½ m·B, so
+//! F = (k_mag/2) ∇|B|² = k_mag (∇B)ᵀ B = k_mag (B·∇)B (curl-free B). 002:(11) writes
+//! ∇(Bᵀ k_mag B) = 2 k_mag (∇B)ᵀ B, twice that; its own (17) has the right form. This module
+//! uses (17): F_i = k_mag Iᵀ B̂_iᵀ B̃ I, pinned by a test against (k/2)∇|B|².
+
+pub mod harmonic;
+
+use nalgebra::{DMatrix, Matrix3, Matrix3xX, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::ActuationError;
+use harmonic::{sym_index, HarmonicBasis};
+use magservo_core::constants::MU0_H_PER_M;
+
+/// The field per ampere at a point and its position derivatives: B̃ (3 × n, T/A) and
+/// B̂_i = ∂B̃/∂p_i (3 × n each, T/(A·m)), 002:(12).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FieldJet {
+    /// B̃(p): column k is coil k's field per ampere, T/A.
+    pub field: Matrix3xX<f64>,
+    /// ∂B̃/∂p_i for i = x, y, z, T/(A·m).
+    pub gradient: [Matrix3xX<f64>; 3],
+}
+
+impl FieldJet {
+    /// Flux density B = B̃ I, T, for currents `i_a` (A).
+    pub fn field_t(&self, i_a: &[f64]) -> Vector3<f64> {
+        mat_vec(&self.field, i_a)
+    }
+
+    /// Field gradient G[a][i] = ∂B_a/∂p_i, T/m, for currents `i_a`.
+    pub fn gradient_t_per_m(&self, i_a: &[f64]) -> Matrix3<f64> {
+        Matrix3::from_columns(&[
+            mat_vec(&self.gradient[0], i_a),
+            mat_vec(&self.gradient[1], i_a),
+            mat_vec(&self.gradient[2], i_a),
+        ])
+    }
+}
+
+fn mat_vec(m: &Matrix3xX<f64>, v: &[f64]) -> Vector3<f64> {
+    let mut out = Vector3::zeros();
+    for (k, &x) in v.iter().enumerate().take(m.ncols()) {
+        out += m.column(k) * x;
+    }
+    out
+}
+
+/// A field model linear in the coil currents.
+pub trait FieldModel {
+    /// Number of coils.
+    fn n_coils(&self) -> usize;
+    /// B̃ and B̂_i at `p_m` (m, rig frame).
+    fn jet(&self, p_m: &Vector3<f64>) -> FieldJet;
+}
+
+/// B̃(p) = Σ_j ∇S_j(q) c_jᵀ, q = (p − centre)/scale: the harmonic polynomial of
+/// [`harmonic`], one coefficient row per basis function and a column per coil (T/A).
+#[derive(Debug, Clone)]
+pub struct HarmonicFieldModel {
+    basis: HarmonicBasis,
+    centre_m: Vector3<f64>,
+    scale_m: f64,
+    /// nb × n_coils, T/A.
+    coeffs: DMatrix<f64>,
+}
+
+impl HarmonicFieldModel {
+    /// A model of field order `order` about `centre_m` with length scale `scale_m` (m) and
+    /// coefficients `coeffs` ((order+2)²−1 rows, one column per coil, T/A).
+    pub fn new(
+        order: usize,
+        centre_m: Vector3<f64>,
+        scale_m: f64,
+        coeffs: DMatrix<f64>,
+    ) -> Result<Self, ActuationError> {
+        let basis = HarmonicBasis::new(order);
+        let bad = |what: String| ActuationError::FieldModel(what);
+        if coeffs.nrows() != basis.len() || coeffs.ncols() == 0 {
+            return Err(bad(format!(
+                "order {order} needs {} coefficients per coil, got {} for {} coils",
+                basis.len(),
+                coeffs.nrows(),
+                coeffs.ncols()
+            )));
+        }
+        if !(scale_m > 0.0 && scale_m.is_finite() && centre_m.iter().all(|v| v.is_finite())) {
+            return Err(bad(format!(
+                "scale_m = {scale_m} and centre_m must be finite, scale > 0"
+            )));
+        }
+        if !coeffs.iter().all(|v| v.is_finite()) {
+            return Err(bad("a coefficient is not finite".into()));
+        }
+        Ok(Self {
+            basis,
+            centre_m,
+            scale_m,
+            coeffs,
+        })
+    }
+
+    /// The basis.
+    pub fn basis(&self) -> &HarmonicBasis {
+        &self.basis
+    }
+
+    /// Centre, m.
+    pub fn centre_m(&self) -> Vector3<f64> {
+        self.centre_m
+    }
+
+    /// Length scale, m.
+    pub fn scale_m(&self) -> f64 {
+        self.scale_m
+    }
+
+    /// Coefficients, nb × n_coils, T/A.
+    pub fn coeffs(&self) -> &DMatrix<f64> {
+        &self.coeffs
+    }
+
+    /// The dimensionless position.
+    pub fn q(&self, p_m: &Vector3<f64>) -> [f64; 3] {
+        let q = (p_m - self.centre_m) / self.scale_m;
+        [q.x, q.y, q.z]
+    }
+
+    /// The file form.
+    pub fn to_file(&self) -> FieldModelFile {
+        FieldModelFile {
+            model: "harmonic".into(),
+            order: self.basis.order(),
+            centre_m: [self.centre_m.x, self.centre_m.y, self.centre_m.z],
+            scale_m: self.scale_m,
+            coefficients_t_per_a: (0..self.coeffs.ncols())
+                .map(|k| self.coeffs.column(k).iter().copied().collect())
+                .collect(),
+        }
+    }
+
+    /// From the file form (validated).
+    pub fn from_file(f: &FieldModelFile) -> Result<Self, ActuationError> {
+        if f.model != "harmonic" {
+            return Err(ActuationError::FieldModel(format!(
+                "model = {:?} is not a field model kind (known: \"harmonic\")",
+                f.model
+            )));
+        }
+        if f.order > MAX_ORDER {
+            return Err(ActuationError::FieldModel(format!(
+                "order = {} is above the largest supported order {MAX_ORDER}",
+                f.order
+            )));
+        }
+        let n = f.coefficients_t_per_a.len();
+        let nb = f.coefficients_t_per_a.first().map_or(0, Vec::len);
+        if f.coefficients_t_per_a.iter().any(|c| c.len() != nb) {
+            return Err(ActuationError::FieldModel(
+                "coefficients_t_per_a: every coil needs the same number of coefficients".into(),
+            ));
+        }
+        let coeffs = DMatrix::from_fn(nb, n, |j, k| f.coefficients_t_per_a[k][j]);
+        Self::new(f.order, Vector3::from(f.centre_m), f.scale_m, coeffs)
+    }
+}
+
+/// Largest field order a model file may ask for (keeps the basis, 168 terms per coil at 11,
+/// and its evaluation small).
+pub const MAX_ORDER: usize = 11;
+
+impl FieldModel for HarmonicFieldModel {
+    fn n_coils(&self) -> usize {
+        self.coeffs.ncols()
+    }
+
+    fn jet(&self, p_m: &Vector3<f64>) -> FieldJet {
+        let nb = self.basis.len();
+        let n = self.coeffs.ncols();
+        let mono = self.basis.monomials(&self.q(p_m));
+        let mut f = vec![0.0; 3 * nb];
+        let mut h = vec![0.0; 6 * nb];
+        self.basis.field_into(&mono, &mut f);
+        self.basis.hessian_into(&mono, &mut h);
+        let mut field = Matrix3xX::zeros(n);
+        let mut gradient = [
+            Matrix3xX::zeros(n),
+            Matrix3xX::zeros(n),
+            Matrix3xX::zeros(n),
+        ];
+        let inv = 1.0 / self.scale_m;
+        for k in 0..n {
+            let c = self.coeffs.column(k);
+            for j in 0..nb {
+                let cj = c[j];
+                if cj == 0.0 {
+                    continue;
+                }
+                for a in 0..3 {
+                    field[(a, k)] += f[3 * j + a] * cj;
+                    for (i, g) in gradient.iter_mut().enumerate() {
+                        g[(a, k)] += h[6 * j + sym_index(a, i)] * cj * inv;
+                    }
+                }
+            }
+        }
+        FieldJet { field, gradient }
+    }
+}
+
+/// The file form of a field model (TOML): the basis is [`harmonic`]'s ∇S_lm in the order
+/// l = 1..=order+1, m = −l..=l, evaluated at q = (p − centre_m)/scale_m.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldModelFile {
+    /// `"harmonic"`.
+    pub model: String,
+    /// Polynomial order of the field.
+    pub order: usize,
+    /// Expansion centre, m.
+    pub centre_m: [f64; 3],
+    /// Length scale, m.
+    pub scale_m: f64,
+    /// One array per coil, (order+2)²−1 coefficients each, T/A.
+    pub coefficients_t_per_a: Vec<Vec<f64>>,
+}
+
+/// k_mag = 8π r³ χ / (3 μ₀ (3 + χ)), A·m²/T, of a soft-magnetic sphere of radius `radius_m`
+/// and susceptibility `chi` (002:(10); m = k_mag B).
+pub fn k_mag(radius_m: f64, chi: f64) -> f64 {
+    8.0 * std::f64::consts::PI * radius_m.powi(3) * chi / (3.0 * MU0_H_PER_M * (3.0 + chi))
+}
+
+/// Force on an induced dipole m = k_mag B, N: F = k_mag (∇B)ᵀ B (002:(17)), with
+/// G[a][i] = ∂B_a/∂p_i (T/m), B in T, k_mag in A·m²/T.
+pub fn dipole_force(k_mag: f64, field_t: &Vector3<f64>, gradient: &Matrix3<f64>) -> Vector3<f64> {
+    gradient.transpose() * field_t * k_mag
+}
+
+/// The force as quadratic forms in the currents: F_i = Iᵀ Q_i I with the symmetric
+/// Q_i = (k_mag/2)(B̂_iᵀ B̃ + B̃ᵀ B̂_i), N/A²; ∂F_i/∂I = 2 Q_i I (the rows of 002:(16)).
+pub fn force_quadratic_forms(k_mag: f64, jet: &FieldJet) -> [DMatrix<f64>; 3] {
+    let b = DMatrix::from_fn(3, jet.field.ncols(), |r, c| jet.field[(r, c)]);
+    std::array::from_fn(|i| {
+        let g = DMatrix::from_fn(3, jet.gradient[i].ncols(), |r, c| jet.gradient[i][(r, c)]);
+        let m = g.transpose() * &b;
+        (&m + m.transpose()) * (0.5 * k_mag)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model() -> HarmonicFieldModel {
+        let nb = HarmonicBasis::new(3).len();
+        let coeffs = DMatrix::from_fn(nb, 4, |j, k| {
+            1e-3 * (((j * 7 + k * 3) % 11) as f64 - 5.0) / (1.0 + j as f64)
+        });
+        HarmonicFieldModel::new(3, Vector3::new(1e-3, 0.0, -2e-3), 0.0175, coeffs).expect("model")
+    }
+
+    #[test]
+    fn k_mag_is_002_10() {
+        // χ → ∞: k = 8πr³/(3μ₀), the saturating limit of a high-χ sphere.
+        let r: f64 = 350e-6;
+        let lim = 8.0 * std::f64::consts::PI * r.powi(3) / (3.0 * MU0_H_PER_M);
+        assert!((k_mag(r, 1e12) - lim).abs() < 1e-9 * lim);
+        assert!((k_mag(r, 1000.0) - lim * 1000.0 / 1003.0).abs() < 1e-12 * lim);
+    }
+
+    #[test]
+    fn force_is_half_the_gradient_of_k_b_squared_not_002_11_as_printed() {
+        // F = (k/2)∇|B|²: finite differences of the model's |B|². 002:(11) as printed,
+        // ∇(k|B|²), is twice this; the test fails for it.
+        let m = model();
+        let i = [0.7, -1.1, 0.4, 2.0];
+        let k = k_mag(250e-6, 1000.0);
+        let p = Vector3::new(4e-3, -6e-3, 9e-3);
+        let jet = m.jet(&p);
+        let f = dipole_force(k, &jet.field_t(&i), &jet.gradient_t_per_m(&i));
+        let h = 1e-7;
+        let b2 = |p: Vector3<f64>| m.jet(&p).field_t(&i).norm_squared();
+        for a in 0..3 {
+            let mut d = Vector3::zeros();
+            d[a] = h;
+            let fd = 0.5 * k * (b2(p + d) - b2(p - d)) / (2.0 * h);
+            assert!(
+                (f[a] - fd).abs() < 1e-6 * f.norm(),
+                "axis {a}: {} vs {fd}",
+                f[a]
+            );
+        }
+        // And the quadratic forms give the same force.
+        let q = force_quadratic_forms(k, &jet);
+        let iv = nalgebra::DVector::from_column_slice(&i);
+        for a in 0..3 {
+            let fq = iv.dot(&(&q[a] * &iv));
+            assert!((fq - f[a]).abs() < 1e-12 * f.norm());
+        }
+    }
+
+    #[test]
+    fn model_gradient_is_the_derivative_of_its_field_and_traceless() {
+        let m = model();
+        let p = Vector3::new(-5e-3, 3e-3, 12e-3);
+        let jet = m.jet(&p);
+        let h = 1e-7;
+        for i in 0..3 {
+            let mut d = Vector3::zeros();
+            d[i] = h;
+            let fd = (m.jet(&(p + d)).field - m.jet(&(p - d)).field) / (2.0 * h);
+            let err = (&fd - &jet.gradient[i]).norm();
+            assert!(err < 1e-6 * jet.gradient[i].norm(), "{i}: {err}");
+        }
+        let cur = [1.0, 0.2, -0.3, 0.9];
+        let g = jet.gradient_t_per_m(&cur);
+        assert!(g.trace().abs() < 1e-12 * g.norm());
+        assert!((g - g.transpose()).norm() < 1e-12 * g.norm());
+    }
+
+    #[test]
+    fn file_form_round_trips_and_is_checked() {
+        let m = model();
+        let f = m.to_file();
+        let back = HarmonicFieldModel::from_file(&f).expect("back");
+        let p = Vector3::new(1e-3, 2e-3, 3e-3);
+        assert_eq!(m.jet(&p), back.jet(&p));
+        let mut bad = f.clone();
+        bad.coefficients_t_per_a[1].pop();
+        assert!(HarmonicFieldModel::from_file(&bad).is_err());
+        let mut bad = f.clone();
+        bad.coefficients_t_per_a[0][0] = f64::NAN;
+        assert!(HarmonicFieldModel::from_file(&bad).is_err());
+        let mut bad = f;
+        bad.order = 4;
+        assert!(HarmonicFieldModel::from_file(&bad).is_err());
+    }
+}
