@@ -196,7 +196,8 @@ impl CoilGeometry {
                 });
             }
         }
-        if !((self.axis.norm() - 1.0).abs() <= 1e-9) {
+        let unit = (self.axis.norm() - 1.0).abs() < 1e-9;
+        if !unit {
             return Err(SimError::Failed {
                 what: "multi-coil twin",
                 reason: format!("coil {}: axis is not a unit vector", k + 1),
@@ -598,9 +599,9 @@ mod tests {
         let f = MulticoilField::new(&coils).expect("field");
         let g = MulticoilField::with_quadrature(&coils, fine).expect("field");
         let h = 17.5e-3;
-        for k in 0..9 {
+        for (k, coil) in coils.iter().enumerate() {
             // The corner nearest coil k.
-            let u = coils[k].axis;
+            let u = coil.axis;
             let p = Vector3::new(h * u.x.signum(), h * u.y.signum(), h * u.z.signum());
             let (a, b) = (f.unit_field(k, &p), g.unit_field(k, &p));
             assert!((a - b).norm() < 1e-7 * b.norm(), "coil {k}: {a} {b}");
