@@ -59,10 +59,11 @@ enum Command {
     ///
     /// Example: magservo flux-hysteresis --amplitude-pn 5 --freq-hz 50 --out fig5.csv
     FluxHysteresis(crate::flux_cmd::FluxHysteresisArgs),
-    /// Generate synthetic data with ground truth (bead image stacks).
+    /// Generate synthetic data with ground truth (bead image stacks, teslameter grids).
     #[command(subcommand)]
     Generate(crate::vision_cmd::GenerateWhat),
-    /// Calibrate from measurements (z look-up tables from z-stacks).
+    /// Calibrate from measurements (z look-up tables from z-stacks, field models from
+    /// teslameter grids).
     #[command(subcommand)]
     Calibrate(crate::vision_cmd::CalibrateWhat),
     /// Track beads in 3-D in an image file: x-y by continuous registration against the bead's
@@ -77,6 +78,15 @@ enum Command {
     ///
     /// Example: magservo track beads/stack.tif --lut bead.lut.csv --out positions.csv
     Track(crate::vision_cmd::TrackArgs),
+    /// Evaluate a multi-coil field model (`calibrate field --out`) at points (002 III.C).
+    ///
+    /// Reads x_m,y_m,z_m per row and writes them with each coil's field per ampere
+    /// Bx_c1,By_c1,Bz_c1,... (T/A) and its gradient dB{a}_d{i}_c{k} = ∂B_a/∂p_i (T/(A·m)).
+    /// Points outside the cube the model was fitted over are refused (a polynomial
+    /// extrapolates badly).
+    ///
+    /// Example: magservo field field.toml --points pts.csv --out field.csv
+    Field(crate::field_cmd::FieldArgs),
     /// Draw a run's CSV as the papers' figures (PNG).
     ///
     /// Reads `servo --task indent --out` (000 Fig.12: magnetic against desired force over the
@@ -126,6 +136,10 @@ pub fn main() -> ExitCode {
             true
         }),
         Command::Track(args) => crate::vision_cmd::run_track(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::Field(args) => crate::field_cmd::run_field(&args).map(|s| {
             print!("{s}");
             true
         }),

@@ -29,16 +29,19 @@ pub enum RigKind {
     /// The hexapole of papers 000 and 001 ([`Rig`]).
     #[default]
     Hexapole,
+    /// The 9-coil rig of paper 002 ([`crate::multicoil_rig::MulticoilRig`]).
+    Multicoil,
 }
 
 impl RigKind {
     /// Every kind, for messages that list them.
-    pub const ALL: [RigKind; 1] = [RigKind::Hexapole];
+    pub const ALL: [RigKind; 2] = [RigKind::Hexapole, RigKind::Multicoil];
 
     /// The key's value.
     pub fn name(self) -> &'static str {
         match self {
             RigKind::Hexapole => "hexapole",
+            RigKind::Multicoil => "multicoil",
         }
     }
 }
@@ -47,7 +50,9 @@ impl RigKind {
 #[derive(Debug, Clone)]
 pub enum RigFile {
     /// `rig = "hexapole"` (or no `rig` key).
-    Hexapole(Rig),
+    Hexapole(Box<Rig>),
+    /// `rig = "multicoil"`.
+    Multicoil(Box<crate::multicoil_rig::MulticoilRig>),
 }
 
 impl RigFile {
@@ -81,7 +86,14 @@ impl RigFile {
             RigKind::Hexapole => {
                 let rig: Rig = toml::from_str(&text).with_context(ctx)?;
                 rig.validate().with_context(ctx)?;
-                Ok(RigFile::Hexapole(rig))
+                Ok(RigFile::Hexapole(Box::new(rig)))
+            }
+            RigKind::Multicoil => {
+                let mut rig: crate::multicoil_rig::MulticoilRig =
+                    toml::from_str(&text).with_context(ctx)?;
+                rig.validate().with_context(ctx)?;
+                rig.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+                Ok(RigFile::Multicoil(Box::new(rig)))
             }
         }
     }
@@ -90,6 +102,7 @@ impl RigFile {
     pub fn kind(&self) -> RigKind {
         match self {
             RigFile::Hexapole(_) => RigKind::Hexapole,
+            RigFile::Multicoil(_) => RigKind::Multicoil,
         }
     }
 }
@@ -102,7 +115,28 @@ pub fn load_hexapole(path: Option<&Path>) -> Result<Rig> {
         return Ok(Rig::default());
     };
     match RigFile::load(path)? {
-        RigFile::Hexapole(rig) => Ok(rig),
+        RigFile::Hexapole(rig) => Ok(*rig),
+        other => bail!(
+            "rig file {} is a {} rig; this command runs on a hexapole rig",
+            path.display(),
+            other.kind().name()
+        ),
+    }
+}
+
+/// The multi-coil rig at `path`, or the built-in one (identical to `rigs/batmag.toml`); a file
+/// of another kind is an error naming it.
+pub fn load_multicoil(path: Option<&Path>) -> Result<crate::multicoil_rig::MulticoilRig> {
+    let Some(path) = path else {
+        return Ok(crate::multicoil_rig::MulticoilRig::default());
+    };
+    match RigFile::load(path)? {
+        RigFile::Multicoil(rig) => Ok(*rig),
+        other => bail!(
+            "rig file {} is a {} rig; this command runs on a multicoil rig",
+            path.display(),
+            other.kind().name()
+        ),
     }
 }
 
@@ -1094,7 +1128,9 @@ mod tests {
         std::fs::write(&p, "rig = \"hexapole\"\n[probe]\nradius_um = 1.5\n").unwrap();
         let f = RigFile::load(&p).unwrap();
         assert_eq!(f.kind(), RigKind::Hexapole);
-        let RigFile::Hexapole(r) = f;
+        let RigFile::Hexapole(r) = f else {
+            panic!("not a hexapole file")
+        };
         assert_eq!(r.probe.radius_um, 1.5);
         // Without the key: a hexapole file, as before the key existed.
         std::fs::write(&p, "[probe]\nradius_um = 1.5\n").unwrap();
@@ -1104,6 +1140,35 @@ mod tests {
         assert!(toml.starts_with("rig = \"hexapole\""), "{toml}");
         std::fs::write(&p, &toml).unwrap();
         assert_eq!(Rig::load(&p).unwrap().to_toml().unwrap(), toml);
+    }
+
+    #[test]
+    fn batmag_file_is_the_built_in_multicoil_rig_and_kinds_do_not_mix() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/batmag.toml");
+        let f = RigFile::load(&path).unwrap();
+        assert_eq!(f.kind(), RigKind::Multicoil);
+        let m = load_multicoil(Some(&path)).unwrap();
+        let d = crate::multicoil_rig::MulticoilRig::default();
+        let (a, b) = (m.coil_geometry(), d.coil_geometry());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x.axis - y.axis).norm() < 1e-12);
+            assert_eq!(x.tip_distance_m, y.tip_distance_m);
+            assert_eq!(x.core_polarisation_t_per_a, y.core_polarisation_t_per_a);
+        }
+        assert_eq!(a.len(), 9);
+        assert!((m.k_mag(1) - d.k_mag(1)).abs() < 1e-30);
+        // A hexapole command refuses it, naming the kind, and the other way round.
+        let e = format!("{:#}", load_hexapole(Some(&path)).unwrap_err());
+        assert!(e.contains("batmag.toml") && e.contains("multicoil"), "{e}");
+        let hex = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/hexapole.toml");
+        let e = format!("{:#}", load_multicoil(Some(&hex)).unwrap_err());
+        assert!(e.contains("hexapole"), "{e}");
+        // Unknown keys of the multicoil sections are errors naming the file.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.toml");
+        std::fs::write(&p, "rig = \"multicoil\"\n[coils]\nturn = 3\n").unwrap();
+        let e = format!("{:#}", RigFile::load(&p).unwrap_err());
+        assert!(e.contains("m.toml") && e.contains("turn"), "{e}");
     }
 
     #[test]

@@ -34,6 +34,13 @@ pub enum GenerateWhat {
     ///
     /// Example: magservo generate beads --kind zstack --out lutstack --z-start-um -8 --z-step-um 0.1 --frames 61
     Beads(GenerateBeadsArgs),
+    /// A teslameter grid of the multi-coil rig's twin (002 III.C): each coil alone at ±I,
+    /// read by a simulated three-axis teslameter (noise, offset, axis misalignment) on an n³
+    /// grid over the workspace cube. Writes x_m,y_m,z_m,Bx_c1,By_c1,Bz_c1,...,Bz_cN (T/A), the
+    /// input of `calibrate field`.
+    ///
+    /// Example: magservo generate teslameter --rig rigs/batmag.toml --grid 10 --out grid.csv
+    Teslameter(crate::field_cmd::GenerateTeslameterArgs),
 }
 
 /// Kinds of generated stacks.
@@ -140,6 +147,18 @@ pub enum CalibrateWhat {
     ///
     /// Example: magservo calibrate zlut lutstack/stack.tif --z-csv lutstack/z.csv --out bead.lut.csv
     Zlut(CalibrateZlutArgs),
+    /// Fit a multi-coil rig's field model to a teslameter grid (002 III.C).
+    ///
+    /// The field of each coil per ampere is a sum of gradients of solid harmonics (every term
+    /// divergence- and curl-free), fitted by ridge-regularised least squares; the order and the
+    /// ridge weight are chosen by 5-fold cross-validation over the grid's points unless given.
+    /// Prints the residuals, the cross-validated error per order and, with --check-twin, the
+    /// field and gradient errors against the twin's true field. 002's order 5 is limited by
+    /// the model on the 35 mm cube (its cross-validated error is well above the teslameter's
+    /// noise): the default picks the order where the error reaches the noise.
+    ///
+    /// Example: magservo calibrate field grid.csv --out field.toml --check-twin
+    Field(crate::field_cmd::CalibrateFieldArgs),
 }
 
 /// Options of `magservo calibrate zlut`.
@@ -331,7 +350,10 @@ fn optics_of(a: &GenerateBeadsArgs) -> BeadOptics {
 
 /// Run `generate beads`; returns the summary.
 pub fn run_generate(what: &GenerateWhat) -> Result<String> {
-    let GenerateWhat::Beads(a) = what;
+    let a = match what {
+        GenerateWhat::Beads(a) => a,
+        GenerateWhat::Teslameter(t) => return crate::field_cmd::run_generate_teslameter(t),
+    };
     let optics = optics_of(a);
     let model = BeadModel::new(&optics).context("bead model")?;
     let full_scale = ((1u32 << a.bit_depth) - 1) as f64;
@@ -484,7 +506,10 @@ fn read_z_csv(path: &Path) -> Result<Vec<f64>> {
 
 /// Run `calibrate zlut`; returns the report.
 pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
-    let CalibrateWhat::Zlut(a) = what;
+    let a = match what {
+        CalibrateWhat::Zlut(a) => a,
+        CalibrateWhat::Field(f) => return crate::field_cmd::run_calibrate_field(f),
+    };
     let frames = TiffStackSource::read_all(&a.zstack)?;
     if frames.is_empty() {
         bail!("{}: no frames", a.zstack.display());

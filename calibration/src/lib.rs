@@ -1,8 +1,9 @@
 //! # magservo-calibration
 //!
 //! Turning measurements into model parameters. This first version builds z look-up tables from
-//! z-stacks ([`zlut_from_zstack`]) and reports their quality; camera, teslameter and actuator
-//! calibrations follow in later issues.
+//! z-stacks ([`zlut_from_zstack`]) and reports their quality, and fits a multi-coil rig's field
+//! model to a teslameter grid ([`field_fit`]); camera and actuator calibrations follow in later
+//! issues.
 //!
 //! # Conventions
 //!
@@ -19,6 +20,8 @@
 //! assert!(report.step_consistency_nm < 5.0);
 //! ```
 
+pub mod field_fit;
+
 use magservo_core::Frame;
 use magservo_vision::zlut::ZLut;
 use magservo_vision::VisionError;
@@ -32,6 +35,9 @@ pub enum CalibrationError {
     /// Building the table failed.
     #[error(transparent)]
     Vision(#[from] VisionError),
+    /// A teslameter grid or its field fit is unusable.
+    #[error("field calibration: {0}")]
+    Field(String),
 }
 
 /// How good a z look-up table is.

@@ -29,9 +29,10 @@
 //! three at elevation +25° (azimuths 135°, 225°, 315°). The core tips are 40 mm from the centre,
 //! outside the cube's 30.3 mm half-diagonal.
 
+use magservo_actuation::multicoil::{FieldJet, FieldModel};
 use magservo_core::constants::MU0_H_PER_M;
 use magservo_core::{DriverError, FieldProbe, FieldSample};
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use nalgebra::{Matrix3, Matrix3xX, Rotation3, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -420,6 +421,36 @@ impl MulticoilField {
             g.set_column(i, &col);
         }
         g
+    }
+}
+
+impl FieldModel for MulticoilField {
+    fn n_coils(&self) -> usize {
+        self.coils.len()
+    }
+
+    /// Each coil's field at 1 A and its gradient (central differences, as [`Self::gradient`]).
+    /// With a saturating core this is the secant at 1 A, not the field per ampere at any
+    /// current.
+    fn jet(&self, p_m: &Vector3<f64>) -> FieldJet {
+        let n = self.coils.len();
+        let mut field = Matrix3xX::zeros(n);
+        let mut gradient = [
+            Matrix3xX::zeros(n),
+            Matrix3xX::zeros(n),
+            Matrix3xX::zeros(n),
+        ];
+        let h = 1e-5;
+        for (k, c) in self.coils.iter().enumerate() {
+            field.set_column(k, &c.field(p_m, 1.0));
+            for (i, g) in gradient.iter_mut().enumerate() {
+                let mut d = Vector3::zeros();
+                d[i] = h;
+                let col = (c.field(&(p_m + d), 1.0) - c.field(&(p_m - d), 1.0)) / (2.0 * h);
+                g.set_column(k, &col);
+            }
+        }
+        FieldJet { field, gradient }
     }
 }
 

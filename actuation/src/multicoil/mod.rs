@@ -130,6 +130,12 @@ impl HarmonicFieldModel {
         &self.coeffs
     }
 
+    /// Whether `p_m` lies in the cube the model was fitted over (|q|∞ ≤ 1, with a 1e-9
+    /// margin for rounding): outside it the polynomial extrapolates.
+    pub fn contains(&self, p_m: &Vector3<f64>) -> bool {
+        self.q(p_m).iter().all(|v| v.abs() <= 1.0 + 1e-9)
+    }
+
     /// The dimensionless position.
     pub fn q(&self, p_m: &Vector3<f64>) -> [f64; 3] {
         let q = (p_m - self.centre_m) / self.scale_m;

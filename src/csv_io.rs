@@ -1,0 +1,198 @@
+//! Numeric CSV tables through the `csv` crate: headers checked by name, every cell parsed as a
+//! finite number with errors naming file, line and column, and outputs written to a temporary
+//! file that is renamed into place when complete (an interrupted write never leaves a partial
+//! file under the final name, and an output never replaces one of the inputs).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+/// A numeric table: its header names and rows of finite numbers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Table {
+    /// Column names, as in the file (trimmed).
+    pub headers: Vec<String>,
+    /// Rows, each as long as `headers`.
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl Table {
+    /// Index of column `name`.
+    pub fn column(&self, name: &str) -> Option<usize> {
+        self.headers.iter().position(|h| h == name)
+    }
+}
+
+/// Largest table read (rows × columns), to keep memory bounded on hostile input.
+pub const MAX_CELLS: usize = 50_000_000;
+
+/// Read `path`: a header line, then rows of numbers (empty lines and lines starting with `#`
+/// are skipped). `required` columns must appear in this order at the start.
+pub fn read_table(path: &Path, required: &[&str]) -> Result<Table> {
+    let mut rdr = csv::ReaderBuilder::new()
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let headers: Vec<String> = rdr
+        .headers()
+        .with_context(|| format!("{}: header line", path.display()))?
+        .iter()
+        .map(str::to_owned)
+        .collect();
+    for (i, want) in required.iter().enumerate() {
+        if headers.get(i).map(String::as_str) != Some(want) {
+            bail!(
+                "{}: column {} must be {want:?} (header: {})",
+                path.display(),
+                i + 1,
+                headers.join(",")
+            );
+        }
+    }
+    let mut rows = Vec::new();
+    for rec in rdr.records() {
+        let rec = rec.with_context(|| format!("reading {}", path.display()))?;
+        let line = rec.position().map_or(0, csv::Position::line);
+        // Comments by hand: the crate's own comment handling does not count those lines.
+        if rec.get(0).is_some_and(|c| c.starts_with('#')) || rec.iter().all(str::is_empty) {
+            continue;
+        }
+        if rec.len() != headers.len() {
+            bail!(
+                "{} line {line}: {} cells, the header has {}",
+                path.display(),
+                rec.len(),
+                headers.len()
+            );
+        }
+        let row: Vec<f64> = rec
+            .iter()
+            .enumerate()
+            .map(|(c, cell)| {
+                cell.parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .with_context(|| {
+                        format!(
+                            "{} line {line}, column {} ({}): {cell:?} is not a finite number",
+                            path.display(),
+                            c + 1,
+                            headers[c]
+                        )
+                    })
+            })
+            .collect::<Result<_>>()?;
+        rows.push(row);
+        if rows.len().saturating_mul(headers.len()) > MAX_CELLS {
+            bail!("{}: more than {MAX_CELLS} cells", path.display());
+        }
+    }
+    Ok(Table { headers, rows })
+}
+
+/// Refuse an output path that is one of the inputs (same file after resolving links).
+pub fn refuse_overwrite(out: &Path, inputs: &[&Path]) -> Result<()> {
+    let Ok(o) = out.canonicalize() else {
+        return Ok(()); // does not exist yet
+    };
+    for i in inputs {
+        if i.canonicalize().is_ok_and(|i| i == o) {
+            bail!(
+                "output {} is also an input; choose another name",
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Write `path` through `write` into a temporary file beside it, renamed to `path` when
+/// `write` succeeded.
+pub fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> Result<()>,
+) -> Result<()> {
+    let name = path
+        .file_name()
+        .with_context(|| format!("{} is not a file name", path.display()))?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".{}.tmp", std::process::id()));
+    let tmp: PathBuf = path.with_file_name(tmp_name);
+    let result = (|| {
+        let f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let mut w = std::io::BufWriter::new(f);
+        write(&mut w)?;
+        w.flush()
+            .with_context(|| format!("writing {}", path.display()))?;
+        w.get_ref()
+            .sync_all()
+            .with_context(|| format!("writing {}", path.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Write a numeric table (header, then rows; numbers in Rust's shortest round-trip form).
+pub fn write_table(path: &Path, headers: &[String], rows: &[Vec<f64>]) -> Result<()> {
+    write_atomically(path, |w| {
+        let mut c = csv::Writer::from_writer(w);
+        c.write_record(headers)
+            .with_context(|| format!("writing {}", path.display()))?;
+        for r in rows {
+            c.write_record(r.iter().map(|v| v.to_string()))
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        c.flush()
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_cells_name_file_line_and_column() {
+        let dir = tempfile::tempdir().expect("dir");
+        let p = dir.path().join("t.csv");
+        std::fs::write(&p, "a,b\n1,2\n# note\n3,abc\n").expect("write");
+        let e = read_table(&p, &["a", "b"]).expect_err("abc");
+        let msg = format!("{e:#}");
+        assert!(
+            msg.contains("line 4") && msg.contains("column 2 (b)"),
+            "{msg}"
+        );
+        std::fs::write(&p, "a,b\n1,inf\n").expect("write");
+        assert!(read_table(&p, &["a"]).is_err());
+        std::fs::write(&p, "a,c\n1,2\n").expect("write");
+        let e = read_table(&p, &["a", "b"]).expect_err("header");
+        assert!(format!("{e:#}").contains("column 2 must be \"b\""));
+        std::fs::write(&p, "a,b\n1,2\n3\n").expect("write");
+        assert!(read_table(&p, &["a", "b"]).is_err());
+    }
+
+    #[test]
+    fn tables_round_trip_and_outputs_never_replace_inputs() {
+        let dir = tempfile::tempdir().expect("dir");
+        let p = dir.path().join("t.csv");
+        let rows = vec![vec![0.1, -3e-300], vec![1.0 / 3.0, 12345.678]];
+        write_table(&p, &["x".into(), "y".into()], &rows).expect("write");
+        let t = read_table(&p, &["x", "y"]).expect("read");
+        assert_eq!(t.rows, rows);
+        assert!(refuse_overwrite(&p, &[&p]).is_err());
+        assert!(refuse_overwrite(&dir.path().join("new.csv"), &[&p]).is_ok());
+        // A failed write leaves the old file and no temporary.
+        let r = write_atomically(&p, |_| bail!("disk full"));
+        assert!(r.is_err());
+        assert_eq!(read_table(&p, &["x", "y"]).expect("old").rows, rows);
+        assert_eq!(std::fs::read_dir(dir.path()).expect("ls").count(), 1);
+    }
+}

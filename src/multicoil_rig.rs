@@ -1,0 +1,407 @@
+//! The multi-coil rig file (`rig = "multicoil"`, `rigs/batmag.toml`): the nine iron-core
+//! coils of paper 002 (BatMag), their limits, the two robots and the liquid, the twin's
+//! teslameter, and the fitted field model the rig uses.
+//!
+//! Every key is optional and defaults to the value beside it (002's rig, or the twin's choice
+//! where 002 gives none, which the doc says). Unknown keys are errors.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use magservo_actuation::multicoil::{k_mag, FieldModelFile, HarmonicFieldModel};
+use magservo_sim::multicoil::{
+    nine_coil_arrangement, CoilGeometry, MulticoilField, TeslameterErrors,
+};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::rig::RigKind;
+
+/// The multi-coil rig file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MulticoilRig {
+    /// `"multicoil"`.
+    pub rig: RigKind,
+    /// The electromagnets.
+    pub coils: Coils,
+    /// The field model the rig allocates with.
+    pub field: Field,
+    /// The twin's three-axis teslameter.
+    pub teslameter: Teslameter,
+    /// The two spheres, robot 1 then robot 2.
+    pub robots: Robots,
+    /// The liquid.
+    pub medium: Medium,
+    /// The workspace.
+    pub workspace: Workspace,
+    /// Directory of the file (for relative paths); not a key.
+    #[serde(skip)]
+    pub dir: PathBuf,
+}
+
+impl Default for MulticoilRig {
+    fn default() -> Self {
+        Self {
+            rig: RigKind::Multicoil,
+            coils: Coils::default(),
+            field: Field::default(),
+            teslameter: Teslameter::default(),
+            robots: Robots::default(),
+            medium: Medium::default(),
+            workspace: Workspace::default(),
+            dir: PathBuf::new(),
+        }
+    }
+}
+
+/// `[coils]`: nine iron-core electromagnets (002 Table II) on a sphere; see
+/// `magservo_sim::multicoil` for the physical model and the arrangement.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Coils {
+    /// Continuous current limit per coil, A. Default 2.5 (002 II's highest continuous rating).
+    pub current_limit_a: f64,
+    /// Axis of each coil from the workspace centre, [azimuth, elevation] in degrees. Default:
+    /// the twin's nine (−z; −x; elevation −35° at 45°, 135°, 225°, 315°; elevation +25° at
+    /// 135°, 225°, 315°), leaving +x, +y and +z open for the cameras (002 gives no
+    /// coordinates).
+    pub directions_deg: Vec<[f64; 2]>,
+    /// Distance from the centre to each core's tip, mm. Default 40.
+    pub tip_distance_mm: f64,
+    /// Turns per winding. Default 1274.
+    pub turns: f64,
+    /// Winding inner and outer diameter, mm. Default 20, 41.
+    pub winding_diameters_mm: [f64; 2],
+    /// Winding length, mm. Default 50.
+    pub winding_length_mm: f64,
+    /// Axial gap from the core's tip to the winding, mm. Default 5 (twin's choice).
+    pub winding_setback_mm: f64,
+    /// Core diameter, mm. Default 20.
+    pub core_diameter_mm: f64,
+    /// Core length, mm. Default 100.
+    pub core_length_mm: f64,
+    /// Core polarisation μ₀M per ampere, T/A. Default 0.8 (twin's choice: a Ø20×100 mm iron
+    /// core in its own winding).
+    pub core_polarisation_t_per_a: f64,
+    /// Saturation polarisation, T; 0 = a linear core. Default 0.
+    pub core_saturation_t: f64,
+}
+
+impl Default for Coils {
+    fn default() -> Self {
+        let dirs = nine_coil_arrangement()
+            .iter()
+            .map(|u| {
+                [
+                    u.y.atan2(u.x).to_degrees(),
+                    u.z.clamp(-1.0, 1.0).asin().to_degrees(),
+                ]
+            })
+            .collect();
+        Self {
+            current_limit_a: 2.5,
+            directions_deg: dirs,
+            tip_distance_mm: 40.0,
+            turns: 1274.0,
+            winding_diameters_mm: [20.0, 41.0],
+            winding_length_mm: 50.0,
+            winding_setback_mm: 5.0,
+            core_diameter_mm: 20.0,
+            core_length_mm: 100.0,
+            core_polarisation_t_per_a: 0.8,
+            core_saturation_t: 0.0,
+        }
+    }
+}
+
+/// `[field]`
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Field {
+    /// The fitted field model (`magservo calibrate field --out`), relative to the rig file.
+    /// Default empty: commands that need a model say so.
+    pub model: String,
+}
+
+/// `[teslameter]`: the twin's probe errors (`generate teslameter`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Teslameter {
+    /// Noise per axis and reading, mT. Default 0.1.
+    pub noise_mt: f64,
+    /// Offset per axis, mT. Default [0.02, −0.015, 0.01].
+    pub offset_mt: [f64; 3],
+    /// Sensor-axis misalignment, rotation vector, degrees. Default [0.11, −0.17, 0.086].
+    pub misalignment_deg: [f64; 3],
+}
+
+impl Default for Teslameter {
+    fn default() -> Self {
+        let e = TeslameterErrors::default();
+        Self {
+            noise_mt: e.noise_t * 1e3,
+            offset_mt: (e.offset_t * 1e3).into(),
+            misalignment_deg: e.misalignment_rad.map(f64::to_degrees).into(),
+        }
+    }
+}
+
+/// `[robots]`: the two soft-magnetic spheres (002 IV), robot 1 then robot 2.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Robots {
+    /// Radii, µm. Default [350, 250] (002 IV: the non-identical pair).
+    pub radius_um: [f64; 2],
+    /// Magnetic susceptibilities χ. Default [1000, 1000].
+    pub susceptibility: [f64; 2],
+    /// Densities, kg/m³. Default [7870, 7870] (iron).
+    pub density_kg_per_m3: [f64; 2],
+}
+
+impl Default for Robots {
+    fn default() -> Self {
+        Self {
+            radius_um: [350.0, 250.0],
+            susceptibility: [1000.0; 2],
+            density_kg_per_m3: [7870.0; 2],
+        }
+    }
+}
+
+/// `[medium]`: silicone oil (002 III.B).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Medium {
+    /// Density, kg/m³. Default 970.
+    pub density_kg_per_m3: f64,
+    /// Dynamic viscosity, Pa·s. Default 0.97 (002's kinematic 0.001 m²/s × 970 kg/m³).
+    pub viscosity_pa_s: f64,
+}
+
+impl Default for Medium {
+    fn default() -> Self {
+        Self {
+            density_kg_per_m3: 970.0,
+            viscosity_pa_s: 0.97,
+        }
+    }
+}
+
+/// `[workspace]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Workspace {
+    /// Half side of the workspace cube about the centre, mm. Default 17.5 (002: 35 mm cube).
+    pub half_side_mm: f64,
+}
+
+impl Default for Workspace {
+    fn default() -> Self {
+        Self { half_side_mm: 17.5 }
+    }
+}
+
+fn check(ok: bool, key: &str, value: impl std::fmt::Debug, why: &str) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        bail!("{key} = {value:?} {why}")
+    }
+}
+
+fn pos(key: &str, v: f64) -> Result<()> {
+    check(v > 0.0 && v.is_finite(), key, v, "must be finite and > 0")
+}
+
+fn nonneg(key: &str, v: f64) -> Result<()> {
+    check(v >= 0.0 && v.is_finite(), key, v, "must be finite and >= 0")
+}
+
+/// Largest number of coils a rig file may list.
+pub const MAX_COILS: usize = 64;
+
+impl MulticoilRig {
+    /// Check every value; errors name the key.
+    pub fn validate(&self) -> Result<()> {
+        let c = &self.coils;
+        pos("coils.current_limit_a", c.current_limit_a)?;
+        check(
+            (1..=MAX_COILS).contains(&c.directions_deg.len()),
+            "coils.directions_deg",
+            c.directions_deg.len(),
+            &format!("coils: 1 to {MAX_COILS} are supported"),
+        )?;
+        for (k, d) in c.directions_deg.iter().enumerate() {
+            check(
+                d.iter().all(|v| v.is_finite()) && (-90.0..=90.0).contains(&d[1]),
+                &format!("coils.directions_deg[{k}]"),
+                d,
+                "must be finite with the elevation within [-90, 90]",
+            )?;
+        }
+        pos("coils.tip_distance_mm", c.tip_distance_mm)?;
+        nonneg("coils.turns", c.turns)?;
+        pos("coils.winding_diameters_mm[0]", c.winding_diameters_mm[0])?;
+        check(
+            c.winding_diameters_mm[1] > c.winding_diameters_mm[0]
+                && c.winding_diameters_mm[1].is_finite(),
+            "coils.winding_diameters_mm",
+            c.winding_diameters_mm,
+            "must be [inner, outer] with outer > inner",
+        )?;
+        pos("coils.winding_length_mm", c.winding_length_mm)?;
+        nonneg("coils.winding_setback_mm", c.winding_setback_mm)?;
+        pos("coils.core_diameter_mm", c.core_diameter_mm)?;
+        pos("coils.core_length_mm", c.core_length_mm)?;
+        nonneg(
+            "coils.core_polarisation_t_per_a",
+            c.core_polarisation_t_per_a,
+        )?;
+        nonneg("coils.core_saturation_t", c.core_saturation_t)?;
+        let t = &self.teslameter;
+        nonneg("teslameter.noise_mt", t.noise_mt)?;
+        for (key, v) in [
+            ("teslameter.offset_mt", t.offset_mt),
+            ("teslameter.misalignment_deg", t.misalignment_deg),
+        ] {
+            check(v.iter().all(|x| x.is_finite()), key, v, "must be finite")?;
+        }
+        for j in 0..2 {
+            pos(&format!("robots.radius_um[{j}]"), self.robots.radius_um[j])?;
+            pos(
+                &format!("robots.susceptibility[{j}]"),
+                self.robots.susceptibility[j],
+            )?;
+            pos(
+                &format!("robots.density_kg_per_m3[{j}]"),
+                self.robots.density_kg_per_m3[j],
+            )?;
+        }
+        pos("medium.density_kg_per_m3", self.medium.density_kg_per_m3)?;
+        pos("medium.viscosity_pa_s", self.medium.viscosity_pa_s)?;
+        pos("workspace.half_side_mm", self.workspace.half_side_mm)?;
+        check(
+            self.workspace.half_side_mm < c.tip_distance_mm,
+            "workspace.half_side_mm",
+            self.workspace.half_side_mm,
+            "must be below coils.tip_distance_mm (the cores are outside the workspace)",
+        )?;
+        Ok(())
+    }
+
+    /// Number of coils.
+    pub fn n_coils(&self) -> usize {
+        self.coils.directions_deg.len()
+    }
+
+    /// Each coil's geometry for the twin.
+    pub fn coil_geometry(&self) -> Vec<CoilGeometry> {
+        let c = &self.coils;
+        c.directions_deg
+            .iter()
+            .map(|[az, el]| {
+                let (az, el) = (az.to_radians(), el.to_radians());
+                let axis = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+                CoilGeometry {
+                    axis,
+                    tip_distance_m: c.tip_distance_mm * 1e-3,
+                    turns: c.turns,
+                    winding_radii_m: (
+                        0.5e-3 * c.winding_diameters_mm[0],
+                        0.5e-3 * c.winding_diameters_mm[1],
+                    ),
+                    winding_length_m: c.winding_length_mm * 1e-3,
+                    winding_setback_m: c.winding_setback_mm * 1e-3,
+                    core_radius_m: 0.5e-3 * c.core_diameter_mm,
+                    core_length_m: c.core_length_mm * 1e-3,
+                    core_polarisation_t_per_a: c.core_polarisation_t_per_a,
+                    core_saturation_t: (c.core_saturation_t > 0.0).then_some(c.core_saturation_t),
+                }
+            })
+            .collect()
+    }
+
+    /// The twin's physical field.
+    pub fn twin_field(&self) -> Result<MulticoilField> {
+        MulticoilField::new(&self.coil_geometry()).context("multi-coil twin")
+    }
+
+    /// The twin teslameter's errors.
+    pub fn teslameter_errors(&self) -> TeslameterErrors {
+        let t = &self.teslameter;
+        TeslameterErrors {
+            noise_t: t.noise_mt * 1e-3,
+            offset_t: Vector3::from(t.offset_mt) * 1e-3,
+            misalignment_rad: Vector3::from(t.misalignment_deg).map(f64::to_radians),
+        }
+    }
+
+    /// k_mag of robot `j` (0 or 1), A·m²/T (002:(10)).
+    pub fn k_mag(&self, j: usize) -> f64 {
+        k_mag(
+            self.robots.radius_um[j] * 1e-6,
+            self.robots.susceptibility[j],
+        )
+    }
+
+    /// The path of `[field] model`, if set.
+    pub fn field_model_path(&self) -> Option<PathBuf> {
+        (!self.field.model.is_empty()).then(|| self.dir.join(&self.field.model))
+    }
+}
+
+/// Read a field model file (TOML, `calibrate field --out`), checked against `n_coils` when
+/// given; errors name the file.
+pub fn load_field_model(path: &Path, n_coils: Option<usize>) -> Result<HarmonicFieldModel> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading field model {}", path.display()))?;
+    let file: FieldModelFile =
+        toml::from_str(&text).with_context(|| format!("field model {}", path.display()))?;
+    let model = HarmonicFieldModel::from_file(&file)
+        .with_context(|| format!("field model {}", path.display()))?;
+    if let Some(n) = n_coils {
+        use magservo_actuation::multicoil::FieldModel;
+        if model.n_coils() != n {
+            bail!(
+                "field model {} has {} coils, the rig {n}",
+                path.display(),
+                model.n_coils()
+            );
+        }
+    }
+    Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_the_twin_arrangement_and_valid() {
+        let r = MulticoilRig::default();
+        r.validate().expect("valid");
+        let g = r.coil_geometry();
+        for (a, b) in g.iter().zip(nine_coil_arrangement()) {
+            assert!((a.axis - b).norm() < 1e-12);
+        }
+        let mut want = CoilGeometry::batmag(g[0].axis, 40e-3);
+        want.axis = g[0].axis;
+        assert_eq!(g[0], want);
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let mut r = MulticoilRig::default();
+        r.coils.directions_deg[3][1] = f64::NAN;
+        let e = r.validate().expect_err("nan");
+        assert!(e.to_string().contains("coils.directions_deg[3]"), "{e}");
+        let mut r = MulticoilRig::default();
+        r.workspace.half_side_mm = 50.0;
+        assert!(r.validate().is_err());
+        let mut r = MulticoilRig::default();
+        r.robots.radius_um[1] = -1.0;
+        let e = r.validate().expect_err("neg");
+        assert!(e.to_string().contains("robots.radius_um[1]"), "{e}");
+    }
+}
