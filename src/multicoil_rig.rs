@@ -38,6 +38,9 @@ pub struct MulticoilRig {
     /// Directory of the file (for relative paths); not a key.
     #[serde(skip)]
     pub dir: PathBuf,
+    /// The built-in rig (no file): its default field model is the embedded copy.
+    #[serde(skip)]
+    pub built_in: bool,
 }
 
 impl Default for MulticoilRig {
@@ -51,6 +54,7 @@ impl Default for MulticoilRig {
             medium: Medium::default(),
             workspace: Workspace::default(),
             dir: PathBuf::new(),
+            built_in: true,
         }
     }
 }
@@ -116,13 +120,28 @@ impl Default for Coils {
 }
 
 /// `[field]`
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Field {
     /// The fitted field model (`magservo calibrate field --out`), relative to the rig file.
-    /// Default empty: commands that need a model say so.
+    /// Default `batmag.field.toml`: the model shipped in `rigs/`, fitted to the twin's
+    /// 10³ teslameter grid (the built-in rig carries a copy).
     pub model: String,
 }
+
+impl Default for Field {
+    fn default() -> Self {
+        Self {
+            model: SHIPPED_FIELD_MODEL.into(),
+        }
+    }
+}
+
+/// Name of the shipped field model.
+pub const SHIPPED_FIELD_MODEL: &str = "batmag.field.toml";
+
+/// The shipped field model's text (the built-in rig's model).
+pub const SHIPPED_FIELD_MODEL_TEXT: &str = include_str!("../rigs/batmag.field.toml");
 
 /// `[teslameter]`: the twin's probe errors (`generate teslameter`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -349,6 +368,41 @@ impl MulticoilRig {
     pub fn field_model_path(&self) -> Option<PathBuf> {
         (!self.field.model.is_empty()).then(|| self.dir.join(&self.field.model))
     }
+
+    /// The rig's field model: `[field] model` (relative to the rig file), the embedded copy
+    /// of the shipped model for the built-in rig, or `override_path` when given.
+    pub fn field_model(&self, override_path: Option<&Path>) -> Result<HarmonicFieldModel> {
+        let n = Some(self.n_coils());
+        if let Some(p) = override_path {
+            return load_field_model(p, n);
+        }
+        if self.built_in && self.field.model == SHIPPED_FIELD_MODEL {
+            return parse_field_model(SHIPPED_FIELD_MODEL_TEXT, "built-in batmag.field.toml", n);
+        }
+        match self.field_model_path() {
+            Some(p) => load_field_model(&p, n),
+            None => bail!(
+                "the rig has no field model: set [field] model to a `magservo calibrate field` output, or pass --field"
+            ),
+        }
+    }
+}
+
+fn parse_field_model(text: &str, name: &str, n_coils: Option<usize>) -> Result<HarmonicFieldModel> {
+    let file: FieldModelFile =
+        toml::from_str(text).with_context(|| format!("field model {name}"))?;
+    let model =
+        HarmonicFieldModel::from_file(&file).with_context(|| format!("field model {name}"))?;
+    if let Some(n) = n_coils {
+        use magservo_actuation::multicoil::FieldModel;
+        if model.n_coils() != n {
+            bail!(
+                "field model {name} has {} coils, the rig {n}",
+                model.n_coils()
+            );
+        }
+    }
+    Ok(model)
 }
 
 /// Read a field model file (TOML, `calibrate field --out`), checked against `n_coils` when
@@ -356,21 +410,7 @@ impl MulticoilRig {
 pub fn load_field_model(path: &Path, n_coils: Option<usize>) -> Result<HarmonicFieldModel> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("reading field model {}", path.display()))?;
-    let file: FieldModelFile =
-        toml::from_str(&text).with_context(|| format!("field model {}", path.display()))?;
-    let model = HarmonicFieldModel::from_file(&file)
-        .with_context(|| format!("field model {}", path.display()))?;
-    if let Some(n) = n_coils {
-        use magservo_actuation::multicoil::FieldModel;
-        if model.n_coils() != n {
-            bail!(
-                "field model {} has {} coils, the rig {n}",
-                path.display(),
-                model.n_coils()
-            );
-        }
-    }
-    Ok(model)
+    parse_field_model(&text, &path.display().to_string(), n_coils)
 }
 
 #[cfg(test)]

@@ -93,6 +93,7 @@ impl RigFile {
                     toml::from_str(&text).with_context(ctx)?;
                 rig.validate().with_context(ctx)?;
                 rig.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+                rig.built_in = false;
                 Ok(RigFile::Multicoil(Box::new(rig)))
             }
         }

@@ -13,6 +13,7 @@
 //! ∇(Bᵀ k_mag B) = 2 k_mag (∇B)ᵀ B, twice that; its own (17) has the right form. This module
 //! uses (17): F_i = k_mag Iᵀ B̂_iᵀ B̃ I, pinned by a test against (k/2)∇|B|².
 
+pub mod allocation;
 pub mod harmonic;
 
 use nalgebra::{DMatrix, Matrix3, Matrix3xX, Vector3};

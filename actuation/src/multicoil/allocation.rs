@@ -1,0 +1,922 @@
+//! Two-robot force-to-current allocation of the multi-coil rig (002 III.D): the nonconvex
+//! quadratically constrained quadratic program
+//!
+//! min ‖I‖²  subject to  Iᵀ Q_c I = f_c (c = 1..3·bodies),  |I_k| ≤ I_max,
+//!
+//! where F_{j,i} = Iᵀ Q_{j,i} I is the force on body j ([`super::force_quadratic_forms`]).
+//!
+//! * [`Qcqp::solve_local`]: Newton on the KKT conditions (a feasibility phase of minimum-norm
+//!   Gauss–Newton steps, then Newton on ∇L = 2I − Jᵀλ = 0, g = 0 with a merit line search),
+//!   analytic Jacobians J = [2 Q_c I], active-set bounds, and a second-order check: a KKT point
+//!   whose reduced Hessian Zᵀ(E − Σλ_c Q_c)Z is not positive definite is a saddle, left along
+//!   its negative curvature. Warm-started from the previous tick it converges in a few steps.
+//! * [`Qcqp::solve_cold`]: multi-start of the local solver (002 App. C: one start finds the
+//!   global minimum only part of the time), stopping at the first certified optimum.
+//! * **Certificate.** At a KKT point the Lagrangian's matrix S(λ) = E − Σ λ_c Q_c satisfies
+//!   S I = 0 and ‖I‖² = λᵀf. If S(λ) ⪰ 0, λ is feasible for the dual of the semidefinite
+//!   relaxation and its value equals ‖I‖²: the point is the global minimum (zero duality
+//!   gap). [`Solution::certified`] records it.
+//! * [`Qcqp::sdp_bound`]: 002's semidefinite relaxation SDA, min tr 𝐉 s.t. tr(Q_c 𝐉) = f_c,
+//!   𝐉 ⪰ 0, solved through its dual max fᵀλ s.t. S(λ) ⪰ 0 by a log-det barrier (Newton on six
+//!   multipliers; every iterate is dual feasible, so fᵀλ is a valid lower bound on ‖I‖² at any
+//!   stage); the primal 𝐉 = μS⁻¹ of the central path gives 002's rank-1 currents. SDANM adds
+//!   w‖𝐉‖*; for 𝐉 ⪰ 0 the nuclear norm is the trace, so SDANM is SDA with objective (1+w) tr 𝐉:
+//!   the same minimiser (tested). Deviation: not a general conic solver (the issue suggested
+//!   Clarabel behind a BLAS feature); the dual has only 3·bodies variables, so a dedicated
+//!   barrier method needs no system library.
+//! * [`saturate_002_13`]: when no solution is within the limits, I* = I/α with
+//!   α = max_k |I_k|/I_max (002:(13)); every force scales by 1/α², direction kept.
+//! * [`Qcqp::force_jacobian`]: 002:(16), with its condition number as the singularity measure
+//!   of 002 App. B.
+
+use nalgebra::{DMatrix, DVector, Vector3};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use super::{force_quadratic_forms, FieldModel};
+use crate::{ActuationError, ForceAllocator};
+use magservo_core::{ActuatorUnit, ForceRequest};
+
+/// One body's request: its k_mag (A·m²/T), position (m) and the magnetic force it needs (N).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyRequest {
+    /// k_mag of 002:(10), A·m²/T.
+    pub k_mag: f64,
+    /// Position, m (rig frame).
+    pub pos_m: Vector3<f64>,
+    /// Force, N.
+    pub force_n: Vector3<f64>,
+}
+
+/// The allocation problem at one instant, constraints scaled by `scale` (N/A²) to order one.
+#[derive(Debug, Clone)]
+pub struct Qcqp {
+    n: usize,
+    /// Q_c / scale.
+    q: Vec<DMatrix<f64>>,
+    /// f_c / scale, A².
+    f: DVector<f64>,
+    scale: f64,
+    i_max: f64,
+}
+
+/// A local solution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    /// Currents, A.
+    pub currents_a: Vec<f64>,
+    /// ‖I‖², A².
+    pub sq_norm_a2: f64,
+    /// Multipliers of the force constraints, A²/N.
+    pub lambda: Vec<f64>,
+    /// Relative force error ‖F(I) − f‖/‖f‖.
+    pub force_error_rel: f64,
+    /// S(λ) ⪰ 0: the global minimum of the problem without bounds (see the module doc).
+    pub certified: bool,
+    /// The currents were scaled down by 002:(13) (no solution within the limits).
+    pub saturated: bool,
+    /// Newton iterations (all phases, all starts).
+    pub iterations: usize,
+    /// Starts tried (cold solve; 1 for a local solve).
+    pub starts: usize,
+}
+
+/// The SDP relaxation's result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SdpBound {
+    /// Lower bound on ‖I‖² of every feasible current, A² (dual value fᵀλ).
+    pub lower_bound_a2: f64,
+    /// Duality gap of the last iterate, A² (n·μ).
+    pub gap_a2: f64,
+    /// 002's SDA currents: √σ₁ v₁ of the primal 𝐉, A.
+    pub rank1_currents_a: Vec<f64>,
+    /// Their relative force error.
+    pub rank1_force_error_rel: f64,
+    /// Barrier Newton iterations.
+    pub iterations: usize,
+}
+
+/// Limits of the local solver.
+const FEAS_ITERS: usize = 40;
+const KKT_ITERS: usize = 40;
+const ESCAPES: usize = 3;
+/// Default number of starts of a cold solve (with the SDA start first): on the BatMag twin's
+/// model 98.5% of random two-robot problems reach the best norm of 320 starts (BENCHMARKS.md).
+pub const COLD_STARTS: usize = 16;
+/// Relative duality gap of the SDP solve that seeds the cold solve.
+const SDA_START_GAP: f64 = 1e-3;
+
+impl Qcqp {
+    /// The problem for `bodies` in `model`, currents limited to ±`i_max_a`.
+    pub fn new(
+        model: &dyn FieldModel,
+        bodies: &[BodyRequest],
+        i_max_a: f64,
+    ) -> Result<Self, ActuationError> {
+        let n = model.n_coils();
+        if bodies.is_empty() || 3 * bodies.len() > n {
+            return Err(ActuationError::BodyCount {
+                bodies: (0..bodies.len()).collect(),
+                supported: n / 3,
+            });
+        }
+        if !(i_max_a > 0.0 && i_max_a.is_finite()) {
+            return Err(ActuationError::BadParameter {
+                name: "i_max_a",
+                value: i_max_a,
+                why: "must be finite and > 0",
+            });
+        }
+        let mut q = Vec::with_capacity(3 * bodies.len());
+        let mut f = Vec::with_capacity(3 * bodies.len());
+        for b in bodies {
+            for (what, v) in [("position", b.pos_m), ("force", b.force_n)] {
+                if !v.iter().all(|x| x.is_finite()) {
+                    return Err(ActuationError::NonFinite {
+                        what,
+                        value: [v.x, v.y, v.z],
+                    });
+                }
+            }
+            if !(b.k_mag > 0.0 && b.k_mag.is_finite()) {
+                return Err(ActuationError::BadParameter {
+                    name: "k_mag",
+                    value: b.k_mag,
+                    why: "must be finite and > 0",
+                });
+            }
+            let jet = model.jet(&b.pos_m);
+            let qs = force_quadratic_forms(b.k_mag, &jet);
+            for (i, qi) in qs.into_iter().enumerate() {
+                q.push(qi);
+                f.push(b.force_n[i]);
+            }
+        }
+        let scale = q.iter().map(|m| m.norm()).sum::<f64>() / q.len() as f64;
+        if !(scale > 0.0 && scale.is_finite()) {
+            return Err(ActuationError::FieldModel(
+                "the field model gives no force at the requested positions".into(),
+            ));
+        }
+        for m in &mut q {
+            *m /= scale;
+        }
+        Ok(Self {
+            n,
+            q,
+            f: DVector::from_vec(f) / scale,
+            scale,
+            i_max: i_max_a,
+        })
+    }
+
+    /// Number of coils.
+    pub fn n_coils(&self) -> usize {
+        self.n
+    }
+
+    /// Forces F_c(I), N.
+    pub fn forces_n(&self, i: &[f64]) -> Vec<f64> {
+        let v = DVector::from_column_slice(i);
+        self.q
+            .iter()
+            .map(|q| v.dot(&(q * &v)) * self.scale)
+            .collect()
+    }
+
+    fn residual(&self, i: &DVector<f64>) -> DVector<f64> {
+        DVector::from_iterator(
+            self.q.len(),
+            self.q
+                .iter()
+                .zip(self.f.iter())
+                .map(|(q, f)| i.dot(&(q * i)) - f),
+        )
+    }
+
+    /// Scaled Jacobian rows 2 Q_c I.
+    fn jac(&self, i: &DVector<f64>) -> DMatrix<f64> {
+        let mut j = DMatrix::zeros(self.q.len(), self.n);
+        for (c, q) in self.q.iter().enumerate() {
+            let row = q * i * 2.0;
+            j.row_mut(c).copy_from(&row.transpose());
+        }
+        j
+    }
+
+    /// 002:(16): ∂F_c/∂I_k (N/A), one row per force component, and its condition number
+    /// σ_max/σ_min (∞ when rank-deficient: a singular configuration, 002 App. B).
+    pub fn force_jacobian(&self, i: &[f64]) -> (DMatrix<f64>, f64) {
+        let j = self.jac(&DVector::from_column_slice(i)) * self.scale;
+        let sv = j.clone().singular_values();
+        let (mx, mn) = (sv.max(), sv.min());
+        let cond = if mn > 0.0 { mx / mn } else { f64::INFINITY };
+        (j, cond)
+    }
+
+    /// S(λ) = E − Σ λ_c Q_c (scaled λ).
+    fn s_matrix(&self, lambda: &DVector<f64>) -> DMatrix<f64> {
+        let mut s = DMatrix::identity(self.n, self.n);
+        for (q, l) in self.q.iter().zip(lambda.iter()) {
+            s -= q * *l;
+        }
+        s
+    }
+
+    fn f_norm(&self) -> f64 {
+        self.f.norm()
+    }
+
+    fn finish(&self, i: DVector<f64>, lambda: &DVector<f64>, iterations: usize) -> Solution {
+        let s = self.s_matrix(lambda);
+        let min_eig = s.symmetric_eigenvalues().min();
+        let g = self.residual(&i);
+        Solution {
+            sq_norm_a2: i.norm_squared(),
+            currents_a: i.iter().copied().collect(),
+            lambda: lambda.iter().map(|l| l / self.scale).collect(),
+            force_error_rel: g.norm() / self.f_norm().max(f64::MIN_POSITIVE),
+            certified: min_eig >= -1e-9,
+            saturated: false,
+            iterations,
+            starts: 1,
+        }
+    }
+
+    /// Newton on the KKT conditions from `start` (A) with the coils in `fixed` held at their
+    /// value (`Some(I_k)`); `None` when it does not reach a feasible local minimum.
+    fn local_fixed(&self, start: &DVector<f64>, fixed: &[Option<f64>]) -> Option<Solution> {
+        let free: Vec<usize> = (0..self.n).filter(|&k| fixed[k].is_none()).collect();
+        let m = self.q.len();
+        if free.len() < m {
+            return None;
+        }
+        let mut i = start.clone();
+        for (k, v) in fixed.iter().enumerate() {
+            if let Some(v) = v {
+                i[k] = *v;
+            }
+        }
+        let tol = 1e-14 * self.f_norm().max(1e-300);
+        let mut iters = 0;
+        let cols = |j: &DMatrix<f64>| j.select_columns(free.iter());
+        let mut lambda: DVector<f64>;
+        for _escape in 0..=ESCAPES {
+            // Feasibility: minimum-norm Gauss–Newton steps on g(I) = 0.
+            let mut g = self.residual(&i);
+            for _ in 0..FEAS_ITERS {
+                if g.norm() <= tol {
+                    break;
+                }
+                iters += 1;
+                let jf = cols(&self.jac(&i));
+                let jjt = &jf * jf.transpose();
+                let y = jjt.cholesky()?.solve(&g);
+                let step = jf.transpose() * y;
+                let mut t = 1.0;
+                loop {
+                    let mut trial = i.clone();
+                    for (a, &k) in free.iter().enumerate() {
+                        trial[k] -= t * step[a];
+                    }
+                    let gt = self.residual(&trial);
+                    if gt.norm() < (1.0 - 1e-4 * t) * g.norm() {
+                        i = trial;
+                        g = gt;
+                        break;
+                    }
+                    t *= 0.5;
+                    if t < 1e-4 {
+                        return None; // no descent: a singular or far start
+                    }
+                }
+            }
+            let feasible = g.norm() <= 1e3 * tol;
+            if !feasible {
+                return None;
+            }
+            // Multiplier estimate, then Newton on the KKT system.
+            let jf = cols(&self.jac(&i));
+            let i_f = i.select_rows(free.iter());
+            lambda = (&jf * jf.transpose())
+                .cholesky()?
+                .solve(&(&jf * &i_f * 2.0));
+            let nf = free.len();
+            let merit = |i: &DVector<f64>, l: &DVector<f64>| {
+                let jf = cols(&self.jac(i));
+                let i_f = i.select_rows(free.iter());
+                let grad = &i_f * 2.0 - jf.transpose() * l;
+                grad.norm_squared() + self.residual(i).norm_squared()
+            };
+            let mut phi = merit(&i, &lambda);
+            let mut stalled = false;
+            for _ in 0..KKT_ITERS {
+                let gtol = 1e-13 * (1.0 + i.norm());
+                if phi.sqrt() <= gtol.max(tol) {
+                    break;
+                }
+                iters += 1;
+                let jf = cols(&self.jac(&i));
+                let i_f = i.select_rows(free.iter());
+                let h = self
+                    .s_matrix(&lambda)
+                    .select_rows(free.iter())
+                    .select_columns(free.iter())
+                    * 2.0;
+                let mut k = DMatrix::zeros(nf + m, nf + m);
+                k.view_mut((0, 0), (nf, nf)).copy_from(&h);
+                k.view_mut((0, nf), (nf, m)).copy_from(&(-jf.transpose()));
+                k.view_mut((nf, 0), (m, nf)).copy_from(&jf);
+                let mut rhs = DVector::zeros(nf + m);
+                rhs.rows_mut(0, nf)
+                    .copy_from(&(-(&i_f * 2.0 - jf.transpose() * &lambda)));
+                rhs.rows_mut(nf, m).copy_from(&(-self.residual(&i)));
+                let d = k.lu().solve(&rhs)?;
+                let mut t = 1.0;
+                loop {
+                    let mut ti = i.clone();
+                    for (a, &kk) in free.iter().enumerate() {
+                        ti[kk] += t * d[a];
+                    }
+                    let tl = &lambda + d.rows(nf, m) * t;
+                    let tp = merit(&ti, &tl);
+                    if tp < (1.0 - 1e-4 * t) * phi {
+                        i = ti;
+                        lambda = tl;
+                        phi = tp;
+                        break;
+                    }
+                    t *= 0.5;
+                    if t < 1e-6 {
+                        stalled = true;
+                        break;
+                    }
+                }
+                if stalled {
+                    break; // at rounding level, or stuck: the checks below decide
+                }
+            }
+            let g = self.residual(&i);
+            if !(g.norm() <= 1e3 * tol && i.iter().all(|v| v.is_finite())) {
+                return None;
+            }
+            // Second order: the reduced Hessian on the constraints' tangent space (none when
+            // as many coils are free as there are constraints).
+            if nf == m {
+                return Some(self.finish(i, &lambda, iters));
+            }
+            let jf = cols(&self.jac(&i));
+            // Tangent space: eigenvectors of JᵀJ with the nf − m smallest eigenvalues (zero).
+            let jtj = jf.transpose() * &jf;
+            let te = jtj.symmetric_eigen();
+            let mut order: Vec<usize> = (0..nf).collect();
+            order.sort_by(|a, b| te.eigenvalues[*a].total_cmp(&te.eigenvalues[*b]));
+            let z = te.eigenvectors.select_columns(order[..nf - m].iter());
+            let h = self
+                .s_matrix(&lambda)
+                .select_rows(free.iter())
+                .select_columns(free.iter());
+            let red = z.transpose() * &h * &z;
+            let eig = red.clone().symmetric_eigen();
+            let (imin, &emin) = eig
+                .eigenvalues
+                .iter()
+                .enumerate()
+                .min_by(|a, b| a.1.total_cmp(b.1))?;
+            if emin > -1e-10 {
+                return Some(self.finish(i, &lambda, iters));
+            }
+            // A saddle: step along the negative curvature and start again.
+            let dir = &z * eig.eigenvectors.column(imin);
+            let step = 0.3 * i.norm().max(1e-3);
+            for (a, &k) in free.iter().enumerate() {
+                i[k] += step * dir[a];
+            }
+        }
+        None
+    }
+
+    /// The local solver from `start` (A), bounds by active set (see the module doc).
+    pub fn solve_local(&self, start: &[f64]) -> Option<Solution> {
+        let start = DVector::from_column_slice(start);
+        let mut fixed: Vec<Option<f64>> = vec![None; self.n];
+        let mut sol = self.local_fixed(&start, &fixed)?;
+        for _ in 0..self.n {
+            let worst = sol
+                .currents_a
+                .iter()
+                .enumerate()
+                .filter(|(k, v)| fixed[*k].is_none() && v.abs() > self.i_max * (1.0 + 1e-12))
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()));
+            let Some((k, v)) = worst else {
+                break;
+            };
+            fixed[k] = Some(self.i_max * v.signum());
+            let iters = sol.iterations;
+            let from = DVector::from_column_slice(&sol.currents_a);
+            // No solution with this coil on its bound: keep the unbounded one (the caller
+            // scales it, 002:(13)).
+            let Some(mut next) = self.local_fixed(&from, &fixed) else {
+                return Some(sol);
+            };
+            next.iterations += iters;
+            sol = next;
+            // With bounds active the certificate of the unbounded problem does not apply.
+            sol.certified = false;
+        }
+        Some(sol)
+    }
+
+    fn within_limits(&self, s: &Solution) -> bool {
+        s.currents_a
+            .iter()
+            .all(|v| v.abs() <= self.i_max * (1.0 + 1e-12))
+    }
+
+    /// Multi-start cold solve: `starts` starts — the rank-1 currents of a coarse SDP relaxation,
+    /// then seeded random ones, each scaled so that its force has the requested magnitude —
+    /// refined by [`Self::solve_local`]; stops early at a certified optimum within the limits.
+    /// Returns the lowest-norm solution within the limits, else the lowest-norm one scaled by
+    /// 002:(13).
+    pub fn solve_cold(&self, starts: usize, seed: u64) -> Option<Solution> {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut best_in: Option<Solution> = None;
+        let mut best_any: Option<Solution> = None;
+        let mut iters = 0;
+        let mut tried = 0;
+        // The first start is the rank-1 currents of a coarse SDP relaxation (002's SDA), which
+        // lies in the global minimum's basin far more often than a random start.
+        let sda = self.sdp(SDA_START_GAP).map(|b| b.rank1_currents_a);
+        for s in 0..starts.max(1) {
+            tried += 1;
+            let d: Vec<f64> = match (&sda, s) {
+                (Some(v), 0) => v.clone(),
+                _ => (0..self.n)
+                    .map(|_| StandardNormal.sample(&mut rng))
+                    .collect(),
+            };
+            let fd = DVector::from_vec(self.forces_n(&d)) / self.scale;
+            let fd_norm = fd.norm();
+            if fd_norm <= 0.0 {
+                continue;
+            }
+            let t = (self.f_norm() / fd_norm).sqrt();
+            let start: Vec<f64> = d.iter().map(|v| v * t).collect();
+            let Some(s) = self.solve_local(&start) else {
+                continue;
+            };
+            iters += s.iterations;
+            let inside = self.within_limits(&s);
+            let done = inside && s.certified;
+            if inside && best_in.as_ref().is_none_or(|b| s.sq_norm_a2 < b.sq_norm_a2) {
+                best_in = Some(s.clone());
+            }
+            if best_any
+                .as_ref()
+                .is_none_or(|b| s.sq_norm_a2 < b.sq_norm_a2)
+            {
+                best_any = Some(s);
+            }
+            if done {
+                break;
+            }
+        }
+        let mut out = match best_in {
+            Some(s) => s,
+            None => {
+                let mut s = best_any?;
+                s.currents_a = saturate_002_13(&s.currents_a, self.i_max);
+                s.sq_norm_a2 = s.currents_a.iter().map(|v| v * v).sum();
+                let g = self.residual(&DVector::from_column_slice(&s.currents_a));
+                s.force_error_rel = g.norm() / self.f_norm();
+                s.saturated = true;
+                s.certified = false;
+                s
+            }
+        };
+        out.iterations = iters;
+        out.starts = tried;
+        Some(out)
+    }
+
+    /// Warm solve from the previous currents `prev` (A); a failed or saddle-bound local solve
+    /// falls back to [`Self::solve_cold`] with `starts`.
+    pub fn solve_warm(&self, prev: &[f64], starts: usize, seed: u64) -> Option<Solution> {
+        if prev.len() == self.n && prev.iter().any(|v| *v != 0.0) {
+            if let Some(s) = self.solve_local(prev) {
+                if self.within_limits(&s) {
+                    return Some(s);
+                }
+            }
+        }
+        self.solve_cold(starts, seed)
+    }
+
+    /// 002's SDA by its dual (see the module doc). `None` if the barrier cannot start.
+    pub fn sdp_bound(&self) -> Option<SdpBound> {
+        self.sdp(1e-10)
+    }
+
+    /// The barrier method until the relative gap n·μ/fᵀλ is below `gap_rel`.
+    fn sdp(&self, gap_rel: f64) -> Option<SdpBound> {
+        let m = self.q.len();
+        let n = self.n as f64;
+        let mut lambda = DVector::zeros(m);
+        let mut mu = 1.0;
+        let mut iters = 0;
+        let phi = |l: &DVector<f64>, mu: f64| -> Option<f64> {
+            let s = self.s_matrix(l);
+            let ch = s.cholesky()?;
+            let logdet: f64 = ch.l().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
+            Some(self.f.dot(l) + mu * logdet)
+        };
+        loop {
+            for _ in 0..50 {
+                let s = self.s_matrix(&lambda);
+                let sinv = s.cholesky()?.inverse();
+                let a: Vec<DMatrix<f64>> = self.q.iter().map(|q| &sinv * q).collect();
+                let grad = DVector::from_fn(m, |c, _| self.f[c] - mu * a[c].trace());
+                let hess = DMatrix::from_fn(m, m, |c, d| mu * (&a[c] * &a[d]).trace());
+                let Some(ch) = hess.clone().cholesky() else {
+                    break;
+                };
+                let step = ch.solve(&grad);
+                let dec = grad.dot(&step);
+                iters += 1;
+                if dec < 1e-14 * (1.0 + self.f.dot(&lambda).abs()) {
+                    break;
+                }
+                let p0 = phi(&lambda, mu)?;
+                let mut t = 1.0;
+                loop {
+                    let trial = &lambda + &step * t;
+                    if let Some(p) = phi(&trial, mu) {
+                        if p >= p0 + 1e-4 * t * dec {
+                            lambda = trial;
+                            break;
+                        }
+                    }
+                    t *= 0.5;
+                    if t < 1e-12 {
+                        break;
+                    }
+                }
+                if t < 1e-12 {
+                    break;
+                }
+            }
+            let bound = self.f.dot(&lambda);
+            if n * mu <= gap_rel * bound.abs().max(1e-300) || iters > 2000 {
+                break;
+            }
+            mu *= 0.2;
+        }
+        let s = self.s_matrix(&lambda);
+        let j = s.cholesky()?.inverse() * mu;
+        let eig = j.symmetric_eigen();
+        let (imax, &emax) = eig
+            .eigenvalues
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))?;
+        let i1: DVector<f64> = eig.eigenvectors.column(imax) * emax.max(0.0).sqrt();
+        let g = self.residual(&i1);
+        Some(SdpBound {
+            lower_bound_a2: self.f.dot(&lambda),
+            gap_a2: n * mu,
+            rank1_currents_a: i1.iter().copied().collect(),
+            rank1_force_error_rel: g.norm() / self.f_norm(),
+            iterations: iters,
+        })
+    }
+}
+
+/// The multi-coil rig's [`ForceAllocator`]: every request's body (by id) has its k_mag; each
+/// tick builds the [`Qcqp`] in the field model and solves it warm from the previous tick's
+/// currents (cold, multi-start, on the first tick or when the warm solve fails). The frame is
+/// the rig frame (the multi-coil rig has no separate actuation frame).
+#[derive(Debug, Clone)]
+pub struct MulticoilAllocation<M: FieldModel> {
+    /// The field model.
+    pub model: M,
+    /// k_mag of each body, A·m²/T (index = body id).
+    pub k_mag: Vec<f64>,
+    /// Current limit per coil, A.
+    pub i_max_a: f64,
+    /// Starts of a cold solve.
+    pub starts: usize,
+    /// Seed of the cold solve's random starts.
+    pub seed: u64,
+    /// The last tick's solution.
+    pub last: Option<Solution>,
+}
+
+impl<M: FieldModel> MulticoilAllocation<M> {
+    /// An allocator over `model` for bodies with `k_mag` (A·m²/T), currents within ±`i_max_a`.
+    pub fn new(model: M, k_mag: Vec<f64>, i_max_a: f64) -> Self {
+        Self {
+            model,
+            k_mag,
+            i_max_a,
+            starts: COLD_STARTS,
+            seed: 1,
+            last: None,
+        }
+    }
+
+    /// The problem of `requests`.
+    pub fn problem(&self, requests: &[ForceRequest]) -> Result<Qcqp, ActuationError> {
+        let mut bodies = Vec::with_capacity(requests.len());
+        for r in requests {
+            let Some(&k) = self.k_mag.get(r.body) else {
+                return Err(ActuationError::BodyCount {
+                    bodies: requests.iter().map(|r| r.body).collect(),
+                    supported: self.k_mag.len(),
+                });
+            };
+            bodies.push(BodyRequest {
+                k_mag: k,
+                pos_m: r.pos_m,
+                force_n: r.force_m,
+            });
+        }
+        Qcqp::new(&self.model, &bodies, self.i_max_a)
+    }
+}
+
+impl<M: FieldModel + std::fmt::Debug> ForceAllocator for MulticoilAllocation<M> {
+    fn n_coils(&self) -> usize {
+        self.model.n_coils()
+    }
+
+    fn unit(&self) -> ActuatorUnit {
+        ActuatorUnit::Amps
+    }
+
+    fn allocate(&mut self, requests: &[ForceRequest]) -> Result<Vec<f64>, ActuationError> {
+        let p = self.problem(requests)?;
+        let sol = match &self.last {
+            Some(prev) => p.solve_warm(&prev.currents_a, self.starts, self.seed),
+            None => p.solve_cold(self.starts, self.seed),
+        };
+        let Some(sol) = sol.filter(|s| s.currents_a.iter().all(|v| v.is_finite())) else {
+            self.last = None;
+            let f = requests.first().map_or(Vector3::zeros(), |r| r.force_m);
+            return Err(ActuationError::Unsolved {
+                what: "multi-coil allocation",
+                direction: [f.x, f.y, f.z],
+            });
+        };
+        let out = sol.currents_a.clone();
+        self.last = Some(sol);
+        Ok(out)
+    }
+}
+
+/// 002:(13): I* = I/α with α = max_k |I_k|/I_max when α > 1 (else I unchanged). Every force,
+/// quadratic in I, scales by 1/α², its direction kept.
+pub fn saturate_002_13(i_a: &[f64], i_max_a: f64) -> Vec<f64> {
+    let alpha = i_a.iter().map(|v| v.abs() / i_max_a).fold(0.0, f64::max);
+    if alpha > 1.0 {
+        i_a.iter().map(|v| v / alpha).collect()
+    } else {
+        i_a.to_vec()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{k_mag, HarmonicFieldModel};
+    use super::*;
+    use crate::multicoil::harmonic::HarmonicBasis;
+
+    /// A 9-coil harmonic model with coil-like fields: each coil a point dipole 45 mm out,
+    /// fitted exactly enough by order 4 over ±17.5 mm (test fixture, not the twin).
+    fn model() -> HarmonicFieldModel {
+        let nb = HarmonicBasis::new(4).len();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+        let coeffs = DMatrix::from_fn(nb, 9, |j, _| {
+            let l = HarmonicBasis::new(4).lm(j).0 as f64;
+            let x: f64 = StandardNormal.sample(&mut rng);
+            0.01 * x / l.powi(2)
+        });
+        HarmonicFieldModel::new(4, Vector3::zeros(), 0.0175, coeffs).expect("model")
+    }
+
+    fn problem(seed: u64, i_max: f64) -> Qcqp {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let mut v = || -> f64 { StandardNormal.sample(&mut rng) };
+        let k1 = k_mag(350e-6, 1000.0);
+        let k2 = k_mag(250e-6, 1000.0);
+        let b1 = BodyRequest {
+            k_mag: k1,
+            pos_m: Vector3::new(v(), v(), v()) * 4e-3,
+            force_n: Vector3::new(v(), v(), v()) * 2e-6,
+        };
+        let b2 = BodyRequest {
+            k_mag: k2,
+            pos_m: Vector3::new(v(), v(), v()) * 4e-3,
+            force_n: Vector3::new(v(), v(), v()) * 1e-6,
+        };
+        Qcqp::new(&model(), &[b1, b2], i_max).expect("problem")
+    }
+
+    #[test]
+    fn local_solution_satisfies_kkt_and_forces() {
+        let p = problem(1, 100.0);
+        let s = p.solve_cold(64, 1).expect("solution");
+        assert!(s.force_error_rel < 1e-10, "{s:?}");
+        // KKT: I = Σ λ_c Q_c I (stationarity of the Lagrangian), unscaled λ.
+        let i = DVector::from_column_slice(&s.currents_a);
+        let mut r = i.clone();
+        for (q, l) in p.q.iter().zip(&s.lambda) {
+            r -= q * &i * (l * p.scale);
+        }
+        assert!(r.norm() < 1e-9 * i.norm(), "stationarity {}", r.norm());
+        // ‖I‖² = λᵀf.
+        let lf: f64 = s
+            .lambda
+            .iter()
+            .zip(p.f.iter())
+            .map(|(l, f)| l * f * p.scale)
+            .sum();
+        assert!((lf - s.sq_norm_a2).abs() < 1e-9 * s.sq_norm_a2);
+    }
+
+    #[test]
+    fn sdp_bound_is_below_every_feasible_norm_and_tight_when_certified() {
+        // Some seeds have a certified solution (the relaxation is tight: 0 and 5), most not.
+        let mut tight = 0;
+        for seed in 0..10 {
+            let p = problem(seed, 100.0);
+            let b = p.sdp_bound().expect("bound");
+            let mut certified = None;
+            for start_seed in 0..20 {
+                if let Some(s) = p.solve_cold(1, start_seed) {
+                    if s.force_error_rel < 1e-9 {
+                        assert!(
+                            b.lower_bound_a2 <= s.sq_norm_a2 * (1.0 + 1e-9),
+                            "seed {seed}: bound {} > {}",
+                            b.lower_bound_a2,
+                            s.sq_norm_a2
+                        );
+                        if s.certified {
+                            certified = Some(s.sq_norm_a2);
+                        }
+                    }
+                }
+            }
+            if let Some(v) = certified {
+                tight += 1;
+                assert!(
+                    (b.lower_bound_a2 - v).abs() < 1e-6 * v,
+                    "seed {seed}: {} vs {v}",
+                    b.lower_bound_a2
+                );
+            }
+        }
+        assert!(tight >= 1, "no tight case: the tightness check never ran");
+    }
+
+    #[test]
+    fn multistart_matches_exhaustive_search() {
+        // 200 starts are the "exhaustive" reference; the default cold solve must reach the same
+        // minimum norm.
+        for seed in 0..8 {
+            let p = problem(100 + seed, 100.0);
+            let mut best = f64::INFINITY;
+            for s in 0..200 {
+                if let Some(sol) = p.solve_local(&{
+                    let mut rng = Xoshiro256PlusPlus::seed_from_u64(1000 + s);
+                    (0..9)
+                        .map(|_| StandardNormal.sample(&mut rng))
+                        .collect::<Vec<f64>>()
+                }) {
+                    best = best.min(sol.sq_norm_a2);
+                }
+            }
+            let cold = p.solve_cold(32, 7).expect("cold");
+            assert!(
+                cold.sq_norm_a2 <= best * (1.0 + 1e-9),
+                "seed {seed}: {} vs {best}",
+                cold.sq_norm_a2
+            );
+        }
+    }
+
+    #[test]
+    fn sdanm_is_sda_with_a_rescaled_objective() {
+        // min (1+w) tr J: dual max fᵀλ s.t. (1+w)E − ΣλQ ⪰ 0, i.e. λ_w = (1+w) λ and the same J.
+        let p = problem(3, 100.0);
+        let a = p.sdp_bound().expect("sda");
+        let w = 0.7;
+        let mut scaled = p.clone();
+        for q in &mut scaled.q {
+            *q /= 1.0 + w;
+        }
+        let b = scaled.sdp_bound().expect("sdanm");
+        assert!((b.lower_bound_a2 - (1.0 + w) * a.lower_bound_a2).abs() < 1e-6 * b.lower_bound_a2);
+        let ia = DVector::from_column_slice(&a.rank1_currents_a);
+        let ib = DVector::from_column_slice(&b.rank1_currents_a) / (1.0 + w).sqrt();
+        assert!((ia.norm() - ib.norm()).abs() < 1e-4 * ia.norm());
+    }
+
+    #[test]
+    fn saturation_keeps_every_force_direction() {
+        let p = problem(4, 100.0);
+        let s = p.solve_cold(16, 1).expect("solution");
+        let lim = 0.5 * s.currents_a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let sat = saturate_002_13(&s.currents_a, lim);
+        assert!(sat.iter().all(|v| v.abs() <= lim * (1.0 + 1e-15)));
+        let (f0, f1) = (p.forces_n(&s.currents_a), p.forces_n(&sat));
+        for (a, b) in f0.iter().zip(&f1) {
+            assert!((b - a / 4.0).abs() < 1e-12 * a.abs().max(1e-12), "{a} {b}");
+        }
+        // The cold solve with that limit is within it: on the bounds (active set) or scaled.
+        let tight = Qcqp {
+            i_max: lim,
+            ..p.clone()
+        };
+        let t = tight.solve_cold(16, 1).expect("bounded");
+        assert!(
+            t.currents_a.iter().all(|v| v.abs() <= lim * (1.0 + 1e-12)),
+            "{t:?}"
+        );
+        assert!(t.saturated || t.force_error_rel < 1e-9);
+    }
+
+    #[test]
+    fn force_allocator_warm_starts_and_refuses_unknown_bodies() {
+        let m = model();
+        let mut a =
+            MulticoilAllocation::new(m, vec![k_mag(350e-6, 1000.0), k_mag(250e-6, 1000.0)], 100.0);
+        let mut req = [
+            ForceRequest {
+                body: 0,
+                force_m: Vector3::new(1e-6, 0.0, 2e-6),
+                pos_m: Vector3::new(1e-3, 0.0, 0.0),
+            },
+            ForceRequest {
+                body: 1,
+                force_m: Vector3::new(0.0, -1e-6, 1e-6),
+                pos_m: Vector3::new(-3e-3, 2e-3, 1e-3),
+            },
+        ];
+        let i0 = a.allocate(&req).expect("cold");
+        assert_eq!(i0.len(), 9);
+        assert!(a.last.as_ref().expect("kept").starts >= 1);
+        req[0].pos_m.x += 10e-6;
+        let i1 = a.allocate(&req).expect("warm");
+        let last = a.last.as_ref().expect("kept");
+        assert_eq!(last.starts, 1, "a small step is solved warm");
+        assert!(last.force_error_rel < 1e-12);
+        let d: f64 = i0
+            .iter()
+            .zip(&i1)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(
+            d < 0.05 * last.sq_norm_a2.sqrt(),
+            "warm solution moved by {d} A"
+        );
+        req[1].body = 2;
+        assert!(matches!(
+            a.allocate(&req),
+            Err(ActuationError::BodyCount { .. })
+        ));
+        assert_eq!(a.unit(), ActuatorUnit::Amps);
+    }
+
+    #[test]
+    fn jacobian_is_002_16_and_bad_requests_are_errors() {
+        let p = problem(2, 100.0);
+        let s = p.solve_cold(16, 1).expect("solution");
+        let (j, cond) = p.force_jacobian(&s.currents_a);
+        let h = 1e-7;
+        for k in 0..9 {
+            let mut a = s.currents_a.clone();
+            let mut b = s.currents_a.clone();
+            a[k] += h;
+            b[k] -= h;
+            let (fa, fb) = (p.forces_n(&a), p.forces_n(&b));
+            for c in 0..6 {
+                let fd = (fa[c] - fb[c]) / (2.0 * h);
+                assert!((fd - j[(c, k)]).abs() < 1e-6 * j.amax());
+            }
+        }
+        assert!(cond.is_finite() && cond >= 1.0);
+        // At I = 0 every force and the Jacobian vanish: singular (002 App. B).
+        assert!(p.force_jacobian(&[0.0; 9]).1.is_infinite());
+        let m = model();
+        let bad = BodyRequest {
+            k_mag: 1e-4,
+            pos_m: Vector3::new(f64::NAN, 0.0, 0.0),
+            force_n: Vector3::zeros(),
+        };
+        assert!(Qcqp::new(&m, &[bad], 2.5).is_err());
+        let four = [bad; 4];
+        assert!(Qcqp::new(&m, &four, 2.5).is_err());
+    }
+}
