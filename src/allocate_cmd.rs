@@ -75,9 +75,41 @@ pub struct AllocateArgs {
     /// one row per node, octant and input with the ten coefficients of 𝒫ᵀD𝒫.
     #[arg(long, value_name = "FILE.csv", conflicts_with_all = ["sweep", "volume", "force_pn"])]
     pub write_table: Option<PathBuf>,
-    /// Sweep/volume: also write the table as CSV.
+    /// Sweep/volume: also write the table as CSV. Multicoil `--requests`: the currents, one
+    /// row per request: I1_A..IN_A,force_error_rel,sq_norm_a2,lower_bound_a2,saturated,
+    /// jacobian_cond,elapsed_us (and twin_force_error_rel with --check-twin).
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
+    /// Multicoil: the field model (default: the rig's `[field] model`).
+    #[arg(long, value_name = "FIELD.toml", help_heading = "Multicoil rig (002)")]
+    pub field: Option<PathBuf>,
+    /// Multicoil: robot 1's position, mm.
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, help_heading = "Multicoil rig (002)")]
+    pub pos_mm: Option<[f64; 3]>,
+    /// Multicoil: the magnetic force robot 1 needs, mN.
+    #[arg(long, value_name = "FX,FY,FZ", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, help_heading = "Multicoil rig (002)")]
+    pub force_mn: Option<[f64; 3]>,
+    /// Multicoil: robot 2's position, mm.
+    #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, help_heading = "Multicoil rig (002)")]
+    pub pos2_mm: Option<[f64; 3]>,
+    /// Multicoil: the magnetic force robot 2 needs, mN.
+    #[arg(long, value_name = "FX,FY,FZ", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, help_heading = "Multicoil rig (002)")]
+    pub force2_mn: Option<[f64; 3]>,
+    /// Multicoil: a CSV of requests, p1x_m,p1y_m,p1z_m,p2x_m,p2y_m,p2z_m,F1x_N,F1y_N,F1z_N,
+    /// F2x_N,F2y_N,F2z_N per row (with --out CUR.csv); each row is solved warm from the
+    /// previous one (a trajectory) unless --cold.
+    #[arg(long, value_name = "REQ.csv", help_heading = "Multicoil rig (002)")]
+    pub requests: Option<PathBuf>,
+    /// Multicoil: solve every request cold (multi-start), not warm from the previous row.
+    #[arg(long, help_heading = "Multicoil rig (002)")]
+    pub cold: bool,
+    /// Multicoil: starts of a cold solve (the SDP relaxation's currents first).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=10000), help_heading = "Multicoil rig (002)")]
+    pub starts: Option<u32>,
+    /// Multicoil: also evaluate the currents in the twin's true field (the force error a
+    /// model error causes).
+    #[arg(long, help_heading = "Multicoil rig (002)")]
+    pub check_twin: bool,
 }
 
 fn load_rig(path: &Option<PathBuf>) -> Result<Rig> {
@@ -113,6 +145,25 @@ fn allocator_for(rig: &Rig, kind: ModelKind, method: AllocationMethod) -> Result
 
 /// Run `magservo allocate`; returns the text to print.
 pub fn run(args: &AllocateArgs) -> Result<String> {
+    if let Some(path) = &args.rig {
+        if let crate::rig::RigFile::Multicoil(rig) = crate::rig::RigFile::load(path)? {
+            return crate::multicoil_cmd::run(&rig, args);
+        }
+    }
+    let multicoil_only = [
+        ("--field", args.field.is_some()),
+        ("--pos-mm", args.pos_mm.is_some()),
+        ("--force-mn", args.force_mn.is_some()),
+        ("--pos2-mm", args.pos2_mm.is_some()),
+        ("--force2-mn", args.force2_mn.is_some()),
+        ("--requests", args.requests.is_some()),
+        ("--cold", args.cold),
+        ("--starts", args.starts.is_some()),
+        ("--check-twin", args.check_twin),
+    ];
+    if let Some((name, _)) = multicoil_only.iter().find(|(_, set)| *set) {
+        bail!("{name} is a multicoil option: pass --rig rigs/batmag.toml");
+    }
     let rig = load_rig(&args.rig)?;
     let method = args.method.unwrap_or(rig.allocation.method);
     if args.sweep {

@@ -37,7 +37,15 @@ enum Command {
     /// the percent error. `--sweep` prints 001:Fig.6 (max error against distance from the centre
     /// for every method), `--volume` 001:Fig.7 (force production volumes).
     ///
+    /// With a multicoil rig (`--rig rigs/batmag.toml`): the two-robot allocation of 002 III.D,
+    /// min ‖I‖² subject to both robots' forces and the coil limits (nonconvex: Newton on the
+    /// KKT conditions, multi-start from the SDP relaxation's currents, certified globally
+    /// optimal when the relaxation is tight; 002:(13) scaling when no solution is within the
+    /// limits), with the SDP lower bound and the condition of the Jacobian 002:(16).
+    ///
     /// Example: magservo allocate --pos-um 20,0,0 --force-pn 0,0,5 --json
+    ///
+    /// Example: magservo allocate --rig rigs/batmag.toml --pos-mm 2,0,0 --force-mn 0,0,0.012 --pos2-mm -3,1,0 --force2-mn 0.001,0,0.0045
     Allocate(crate::allocate_cmd::AllocateArgs),
     /// Frequency response of the 100 kHz six-channel flux control (000 III.C, Fig.6).
     ///

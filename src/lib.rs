@@ -17,6 +17,7 @@ pub mod csv_io;
 pub mod field_cmd;
 pub mod flux_cmd;
 pub mod indent_cmd;
+pub mod multicoil_cmd;
 pub mod multicoil_rig;
 pub mod pipeline;
 pub mod record;

@@ -8,6 +8,8 @@ struct Wrap {
     cmd: Sub,
 }
 
+// A test-only parse wrapper: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, clap::Subcommand)]
 enum Sub {
     Allocate(magservo::allocate_cmd::AllocateArgs),

@@ -1,0 +1,50 @@
+//! The multi-coil rig's hot paths (002 III.C–D) on the shipped BatMag field model: one field
+//! evaluation (B̃ and its gradients at a point), one two-robot problem set-up, a warm solve
+//! after a 10 µm step, a cold multi-start solve, and the SDP relaxation.
+#![allow(clippy::unwrap_used)]
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use magservo::multicoil_rig::MulticoilRig;
+use magservo_actuation::multicoil::allocation::{BodyRequest, Qcqp, COLD_STARTS};
+use magservo_actuation::multicoil::FieldModel;
+use nalgebra::Vector3;
+
+fn requests(rig: &MulticoilRig, dx: f64) -> [BodyRequest; 2] {
+    [
+        BodyRequest {
+            k_mag: rig.k_mag(0),
+            pos_m: Vector3::new(2e-3 + dx, 0.0, 0.0),
+            force_n: Vector3::new(0.0, 0.0, 12e-6),
+        },
+        BodyRequest {
+            k_mag: rig.k_mag(1),
+            pos_m: Vector3::new(-3e-3, 1e-3, 0.0),
+            force_n: Vector3::new(1e-6, 0.0, 4.5e-6),
+        },
+    ]
+}
+
+fn bench(c: &mut Criterion) {
+    let rig = MulticoilRig::default();
+    let model = rig.field_model(None).unwrap();
+    let lim = rig.coils.current_limit_a;
+    let p = Vector3::new(3e-3, -4e-3, 5e-3);
+    c.bench_function("field_jet_order11", |b| b.iter(|| model.jet(black_box(&p))));
+    let req = requests(&rig, 0.0);
+    c.bench_function("problem_setup", |b| {
+        b.iter(|| Qcqp::new(&model, black_box(&req), lim).unwrap())
+    });
+    let q0 = Qcqp::new(&model, &req, lim).unwrap();
+    let prev = q0.solve_cold(COLD_STARTS, 1).unwrap();
+    let q1 = Qcqp::new(&model, &requests(&rig, 10e-6), lim).unwrap();
+    c.bench_function("warm_solve", |b| {
+        b.iter(|| q1.solve_local(black_box(&prev.currents_a)).unwrap())
+    });
+    c.bench_function("cold_solve_16_starts", |b| {
+        b.iter(|| q0.solve_cold(black_box(COLD_STARTS), 1).unwrap())
+    });
+    c.bench_function("sdp_bound", |b| b.iter(|| q0.sdp_bound().unwrap()));
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
