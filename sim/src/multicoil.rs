@@ -1,6 +1,8 @@
 //! The magnetic twin of the 9-coil multi-coil rig of paper 002 (BatMag, II): iron-core
 //! electromagnets whose field is computed from their physical sources, not from the polynomial
-//! the calibration fits, and a simulated three-axis teslameter behind [`FieldProbe`].
+//! the calibration fits ([`MulticoilField`]), a simulated three-axis teslameter behind
+//! [`FieldProbe`] ([`Teslameter`]), and the coil bank behind [`CoilDriver`], whose coils heat
+//! by 002:(1) ([`TwinCoilBank`]).
 //!
 //! # The coil model
 //! Each coil is a winding and an iron core on one axis `u` (unit vector from the workspace
@@ -29,9 +31,12 @@
 //! three at elevation +25° (azimuths 135°, 225°, 315°). The core tips are 40 mm from the centre,
 //! outside the cube's 30.3 mm half-diagonal.
 
+use magservo_actuation::multicoil::thermal::CoilThermal;
 use magservo_actuation::multicoil::{FieldJet, FieldModel};
 use magservo_core::constants::MU0_H_PER_M;
-use magservo_core::{DriverError, FieldProbe, FieldSample};
+use magservo_core::{
+    ActuatorCommand, ActuatorUnit, CoilDriver, DriverError, FieldProbe, FieldSample,
+};
 use nalgebra::{Matrix3, Matrix3xX, Rotation3, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -532,6 +537,119 @@ impl FieldProbe for Teslameter {
     }
 }
 
+/// The multi-coil twin's coil bank behind [`CoilDriver`]: current amplifiers (commands in A,
+/// re-validated: a command of the wrong length, unit, a NaN or one over the limit leaves every
+/// coil at zero) whose coils heat by 002:(1)'s resistance and the first-order model of
+/// [`magservo_actuation::multicoil::thermal`]; the supply reports each coil's voltage
+/// V = I·R(T) (plus noise), from which 002:(2) recovers the temperature.
+#[derive(Debug, Clone)]
+pub struct TwinCoilBank {
+    currents_a: Vec<f64>,
+    temperature_c: Vec<f64>,
+    thermal: CoilThermal,
+    limit_a: f64,
+    voltage_noise_v: Normal<f64>,
+    rng: Xoshiro256PlusPlus,
+}
+
+impl TwinCoilBank {
+    /// `n` coils at the coolant temperature, limit `limit_a` (A), supply voltage noise
+    /// `voltage_noise_v` (V, standard deviation), seeded.
+    pub fn new(
+        n: usize,
+        limit_a: f64,
+        thermal: CoilThermal,
+        voltage_noise_v: f64,
+        seed: u64,
+    ) -> Result<Self, SimError> {
+        let noise = Normal::new(0.0, voltage_noise_v).map_err(|_| SimError::BadParameter {
+            name: "voltage_noise_v",
+            value: voltage_noise_v,
+            why: "must be finite and >= 0",
+        })?;
+        if !(limit_a > 0.0 && limit_a.is_finite()) {
+            return Err(SimError::BadParameter {
+                name: "limit_a",
+                value: limit_a,
+                why: "must be finite and > 0",
+            });
+        }
+        Ok(Self {
+            currents_a: vec![0.0; n],
+            temperature_c: vec![thermal.coolant_c; n],
+            thermal,
+            limit_a,
+            voltage_noise_v: noise,
+            rng: Xoshiro256PlusPlus::seed_from_u64(seed),
+        })
+    }
+
+    /// The coil currents now, A.
+    pub fn currents_a(&self) -> &[f64] {
+        &self.currents_a
+    }
+
+    /// The coils' true temperatures, °C.
+    pub fn temperature_c(&self) -> &[f64] {
+        &self.temperature_c
+    }
+
+    /// Let `dt_s` pass with the currents held: the coils heat.
+    pub fn advance(&mut self, dt_s: f64) {
+        for (t, &i) in self.temperature_c.iter_mut().zip(&self.currents_a) {
+            *t = self.thermal.step(*t, i, dt_s);
+        }
+    }
+
+    /// The supply's reading of coil `k`: (voltage V, current A).
+    pub fn supply_reading(&mut self, k: usize) -> Option<(f64, f64)> {
+        let i = *self.currents_a.get(k)?;
+        let r = self
+            .thermal
+            .resistance
+            .resistance_ohm(self.temperature_c[k]);
+        Some((i * r + self.voltage_noise_v.sample(&mut self.rng), i))
+    }
+}
+
+impl CoilDriver for TwinCoilBank {
+    fn n_coils(&self) -> usize {
+        self.currents_a.len()
+    }
+
+    fn unit(&self) -> ActuatorUnit {
+        ActuatorUnit::Amps
+    }
+
+    fn apply(&mut self, cmd: &ActuatorCommand) -> Result<(), DriverError> {
+        let n = self.currents_a.len();
+        if cmd.len() != n {
+            self.safe_stop();
+            return Err(DriverError::CoilCount {
+                expected: n,
+                got: cmd.len(),
+            });
+        }
+        if cmd.unit != ActuatorUnit::Amps {
+            self.safe_stop();
+            return Err(DriverError::Unit {
+                expected: ActuatorUnit::Amps,
+                got: cmd.unit,
+            });
+        }
+        if let Err(e) = ActuatorCommand::new(cmd.tick, cmd.values.clone(), cmd.unit, self.limit_a) {
+            self.safe_stop();
+            return Err(e.into());
+        }
+        self.currents_a.copy_from_slice(&cmd.values);
+        Ok(())
+    }
+
+    fn safe_stop(&mut self) {
+        self.currents_a.iter_mut().for_each(|i| *i = 0.0);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -669,6 +787,53 @@ mod tests {
         let big = sat.field(&p, &[2.5]).z / lin.field(&p, &[2.5]).z;
         assert!((small - 1.0).abs() < 1e-4, "{small}");
         assert!(big < 0.6, "{big}");
+    }
+
+    #[test]
+    fn coil_bank_heats_like_the_model_and_refuses_bad_commands() {
+        let th = CoilThermal::batmag_cooled();
+        let mut bank = TwinCoilBank::new(9, 2.5, th, 0.0, 1).expect("bank");
+        let mut i = vec![0.0; 9];
+        i[2] = 2.5;
+        bank.apply(&ActuatorCommand::new(0, i.clone(), ActuatorUnit::Amps, 2.5).expect("cmd"))
+            .expect("applied");
+        for _ in 0..(4 * 3600) {
+            bank.advance(1.0);
+        }
+        // Four hours at 2.5 A: at the steady state of 002 II (82 °C), the others cold.
+        let t = bank.temperature_c()[2];
+        assert!((t - th.steady_c(2.5).expect("steady")).abs() < 0.01, "{t}");
+        assert_eq!(bank.temperature_c()[0], th.coolant_c);
+        // 002:(2) recovers it from the supply's reading.
+        let (v, cur) = bank.supply_reading(2).expect("reading");
+        let est = th.resistance.temperature_c(v, cur).expect("t");
+        assert!((est - t).abs() < 1e-9);
+        // Bad commands zero every coil.
+        let bad = ActuatorCommand {
+            tick: 1,
+            values: vec![f64::NAN; 9],
+            unit: ActuatorUnit::Amps,
+        };
+        assert!(bank.apply(&bad).is_err());
+        assert!(bank.currents_a().iter().all(|&c| c == 0.0));
+        bank.apply(&ActuatorCommand::new(2, i.clone(), ActuatorUnit::Amps, 2.5).expect("cmd"))
+            .expect("applied");
+        let over = ActuatorCommand {
+            tick: 3,
+            values: vec![3.0; 9],
+            unit: ActuatorUnit::Amps,
+        };
+        assert!(bank.apply(&over).is_err());
+        assert!(bank.currents_a().iter().all(|&c| c == 0.0));
+        let volts = ActuatorCommand {
+            tick: 4,
+            values: vec![0.0; 9],
+            unit: ActuatorUnit::HallVolts,
+        };
+        assert!(bank.apply(&volts).is_err());
+        assert!(bank
+            .apply(&ActuatorCommand::zero(5, 6, ActuatorUnit::Amps))
+            .is_err());
     }
 
     #[test]

@@ -15,6 +15,7 @@
 
 pub mod allocation;
 pub mod harmonic;
+pub mod thermal;
 
 use nalgebra::{DMatrix, Matrix3, Matrix3xX, Vector3};
 use serde::{Deserialize, Serialize};
