@@ -8,9 +8,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use magservo_actuation::multicoil::thermal::CoilThermal;
 use magservo_actuation::multicoil::{k_mag, FieldModelFile, HarmonicFieldModel};
 use magservo_sim::multicoil::{
-    nine_coil_arrangement, CoilGeometry, MulticoilField, TeslameterErrors,
+    nine_coil_arrangement, CoilGeometry, MulticoilField, MulticoilTwin, Sphere, TeslameterErrors,
+    TwinCoilBank,
 };
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -344,6 +346,37 @@ impl MulticoilRig {
     /// The twin's physical field.
     pub fn twin_field(&self) -> Result<MulticoilField> {
         MulticoilField::new(&self.coil_geometry()).context("multi-coil twin")
+    }
+
+    /// The twin: the physical field, the coil bank (water-cooled heating of 002 II.B, no
+    /// supply noise, seeded) and the two robots at `positions_m`, in the 22 mm glass cube of
+    /// 002 IV.
+    pub fn twin(&self, positions_m: [Vector3<f64>; 2]) -> Result<MulticoilTwin> {
+        let coils = TwinCoilBank::new(
+            self.n_coils(),
+            self.coils.current_limit_a,
+            CoilThermal::batmag_cooled(),
+            0.0,
+            1,
+        )
+        .context("multi-coil twin")?;
+        let spheres = (0..2)
+            .map(|j| Sphere {
+                radius_m: self.robots.radius_um[j] * 1e-6,
+                density_kg_per_m3: self.robots.density_kg_per_m3[j],
+                chi: self.robots.susceptibility[j],
+                pos_m: positions_m[j],
+            })
+            .collect();
+        Ok(MulticoilTwin {
+            field: self.twin_field()?,
+            coils,
+            spheres,
+            fluid_density_kg_per_m3: self.medium.density_kg_per_m3,
+            viscosity_pa_s: self.medium.viscosity_pa_s,
+            container_half_m: 11e-3,
+            substeps: 4,
+        })
     }
 
     /// The twin teslameter's errors.

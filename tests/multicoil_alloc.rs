@@ -137,6 +137,45 @@ fn warm_solves_follow_a_trajectory_to_rounding() {
     }
 }
 
+#[test]
+fn allocated_currents_levitate_both_robots_in_the_twin() {
+    // Each robot asks for its apparent weight upward: in the twin's physical field (the model
+    // error only) they hover, moving at a small fraction of their free-fall Stokes speed.
+    use magservo_core::{ActuatorCommand, ActuatorUnit, CoilDriver};
+    let rig = MulticoilRig::default();
+    let model = rig.field_model(None).unwrap();
+    let pos = [
+        Vector3::new(3e-3, -2e-3, 1e-3),
+        Vector3::new(-4e-3, 2e-3, -2e-3),
+    ];
+    let mut twin = rig.twin(pos).unwrap();
+    let bodies: Vec<BodyRequest> = (0..2)
+        .map(|j| BodyRequest {
+            k_mag: rig.k_mag(j),
+            pos_m: pos[j],
+            force_n: -twin.apparent_weight_n(j),
+        })
+        .collect();
+    let p = Qcqp::new(&model, &bodies, rig.coils.current_limit_a).unwrap();
+    let s = p.solve_cold(COLD_STARTS, 1).unwrap();
+    assert!(!s.saturated);
+    twin.coils
+        .apply(&ActuatorCommand::new(0, s.currents_a.clone(), ActuatorUnit::Amps, 2.5).unwrap())
+        .unwrap();
+    for j in 0..2 {
+        let sink = twin.apparent_weight_n(j).norm() / twin.drag_n_s_per_m(j);
+        let v = twin.velocity_m_per_s(j).norm();
+        // The force error in the true field is ~0.3% (median, above): well under 2%.
+        assert!(
+            v < 0.02 * sink,
+            "robot {}: {v} m/s against {sink} m/s free fall",
+            j + 1
+        );
+    }
+    twin.step(0.04);
+    assert!((twin.spheres[0].pos_m - pos[0]).norm() < 1e-6);
+}
+
 fn magservo(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
         .args(args)

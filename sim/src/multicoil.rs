@@ -650,6 +650,111 @@ impl CoilDriver for TwinCoilBank {
     }
 }
 
+/// Standard gravity, m/s².
+pub const G_M_PER_S2: f64 = 9.806_65;
+
+/// One soft-magnetic sphere of the twin (002 IV).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sphere {
+    /// Radius, m.
+    pub radius_m: f64,
+    /// Density, kg/m³.
+    pub density_kg_per_m3: f64,
+    /// Magnetic susceptibility χ.
+    pub chi: f64,
+    /// Position, m (rig frame, +z up).
+    pub pos_m: Vector3<f64>,
+}
+
+impl Sphere {
+    /// Volume, m³.
+    pub fn volume_m3(&self) -> f64 {
+        4.0 / 3.0 * std::f64::consts::PI * self.radius_m.powi(3)
+    }
+}
+
+/// Two (or more) spheres in the multi-coil rig's liquid, driven by the coil bank.
+///
+/// Dynamics 002:(3)–(10) at low Reynolds number: 002:(8) as printed, −½ρC_D A v, is the
+/// quadratic-drag law written with a linear v; at the Reynolds numbers of 002 III.B (< 0.01)
+/// the drag is Stokes', −6πηr v. The spheres' inertial time M/(6πηr) is ~0.2 ms against a
+/// 40 ms tick, so the motion is overdamped: v = (F_em + F_g + F_b)/(6πηr) with
+/// F_g + F_b = −(ρ_s − ρ_m) V g ẑ (002:(6)–(7)) and F_em = k_mag (∇B)ᵀB (002:(17)) in the
+/// physical field. The spheres stay inside the glass cube (half side `container_half_m`):
+/// a wall removes the velocity into it. Neglected, and said so: the spheres' fields on each
+/// other, Brownian motion (~nm at these sizes), hydrodynamic interaction and wall drag.
+#[derive(Debug, Clone)]
+pub struct MulticoilTwin {
+    /// The physical field.
+    pub field: MulticoilField,
+    /// The coil bank (amplifiers and heating).
+    pub coils: TwinCoilBank,
+    /// The spheres.
+    pub spheres: Vec<Sphere>,
+    /// Liquid density, kg/m³.
+    pub fluid_density_kg_per_m3: f64,
+    /// Liquid viscosity, Pa·s.
+    pub viscosity_pa_s: f64,
+    /// Half side of the glass cube about the centre, m.
+    pub container_half_m: f64,
+    /// Integration substeps per [`Self::step`].
+    pub substeps: usize,
+}
+
+impl MulticoilTwin {
+    /// The magnetic force on sphere `j`, N, at the present currents.
+    pub fn magnetic_force_n(&self, j: usize) -> Vector3<f64> {
+        let s = &self.spheres[j];
+        let i = self.coils.currents_a();
+        let k = magservo_actuation::multicoil::k_mag(s.radius_m, s.chi);
+        magservo_actuation::multicoil::dipole_force(
+            k,
+            &self.field.field(&s.pos_m, i),
+            &self.field.gradient(&s.pos_m, i),
+        )
+    }
+
+    /// Weight less buoyancy of sphere `j`, N (a negative z).
+    pub fn apparent_weight_n(&self, j: usize) -> Vector3<f64> {
+        let s = &self.spheres[j];
+        Vector3::new(
+            0.0,
+            0.0,
+            -(s.density_kg_per_m3 - self.fluid_density_kg_per_m3) * s.volume_m3() * G_M_PER_S2,
+        )
+    }
+
+    /// Stokes drag coefficient of sphere `j`, N·s/m.
+    pub fn drag_n_s_per_m(&self, j: usize) -> f64 {
+        6.0 * std::f64::consts::PI * self.viscosity_pa_s * self.spheres[j].radius_m
+    }
+
+    /// Velocity of sphere `j` now, m/s (overdamped, before the walls).
+    pub fn velocity_m_per_s(&self, j: usize) -> Vector3<f64> {
+        (self.magnetic_force_n(j) + self.apparent_weight_n(j)) / self.drag_n_s_per_m(j)
+    }
+
+    /// Advance `dt_s`: the spheres move, the coils heat.
+    pub fn step(&mut self, dt_s: f64) {
+        let n = self.substeps.max(1);
+        let h = dt_s / n as f64;
+        for _ in 0..n {
+            let v: Vec<Vector3<f64>> = (0..self.spheres.len())
+                .map(|j| self.velocity_m_per_s(j))
+                .collect();
+            for (s, v) in self.spheres.iter_mut().zip(v) {
+                let lim = self.container_half_m - s.radius_m;
+                let mut p = s.pos_m + v * h;
+                for c in 0..3 {
+                    p[c] = p[c].clamp(-lim, lim);
+                }
+                s.pos_m = p;
+            }
+        }
+        self.coils.advance(dt_s);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -834,6 +939,69 @@ mod tests {
         assert!(bank
             .apply(&ActuatorCommand::zero(5, 6, ActuatorUnit::Amps))
             .is_err());
+    }
+
+    fn twin_with(spheres: Vec<Sphere>) -> MulticoilTwin {
+        MulticoilTwin {
+            field: MulticoilField::new(&batmag()).expect("field"),
+            coils: TwinCoilBank::new(9, 2.5, CoilThermal::batmag_cooled(), 0.0, 1).expect("bank"),
+            spheres,
+            fluid_density_kg_per_m3: 970.0,
+            viscosity_pa_s: 0.97,
+            container_half_m: 11e-3,
+            substeps: 4,
+        }
+    }
+
+    #[test]
+    fn unpowered_sphere_sinks_at_stokes_velocity_and_rests_on_the_floor() {
+        let s = Sphere {
+            radius_m: 350e-6,
+            density_kg_per_m3: 7870.0,
+            chi: 1000.0,
+            pos_m: Vector3::new(1e-3, 0.0, 5e-3),
+        };
+        let mut t = twin_with(vec![s]);
+        // v = 2 (ρ_s − ρ_m) g r² / (9 η), about 1.9 mm/s; Re = ρ v 2r / η ≈ 1.3e-3 < 0.01.
+        let want = 2.0 * (7870.0 - 970.0) * G_M_PER_S2 * 350e-6f64.powi(2) / (9.0 * 0.97);
+        let v = t.velocity_m_per_s(0);
+        assert!((v.z + want).abs() < 1e-12 * want && v.x == 0.0, "{v}");
+        let re = 970.0 * want * 700e-6 / 0.97;
+        assert!(re < 0.01, "Re {re}");
+        for _ in 0..250 {
+            t.step(0.04);
+        }
+        // 10 s: it fell 16 mm, so it rests on the floor of the 22 mm cube.
+        assert!((t.spheres[0].pos_m.z - (-11e-3 + 350e-6)).abs() < 1e-12);
+        assert_eq!(t.spheres[0].pos_m.x, 1e-3);
+    }
+
+    #[test]
+    fn magnetic_force_is_the_dipole_force_in_the_physical_field() {
+        let s = Sphere {
+            radius_m: 250e-6,
+            density_kg_per_m3: 7870.0,
+            chi: 1000.0,
+            pos_m: Vector3::new(-2e-3, 3e-3, 1e-3),
+        };
+        let mut t = twin_with(vec![s]);
+        let mut i = vec![0.0; 9];
+        i[0] = 2.0;
+        i[4] = -1.0;
+        t.coils
+            .apply(&ActuatorCommand::new(0, i.clone(), ActuatorUnit::Amps, 2.5).expect("cmd"))
+            .expect("applied");
+        // (k/2)∇|B|² by finite differences of the physical field.
+        let k = magservo_actuation::multicoil::k_mag(250e-6, 1000.0);
+        let f = t.magnetic_force_n(0);
+        let h = 1e-6;
+        for a in 0..3 {
+            let mut d = Vector3::zeros();
+            d[a] = h;
+            let b2 = |p: Vector3<f64>| t.field.field(&p, &i).norm_squared();
+            let fd = 0.5 * k * (b2(s.pos_m + d) - b2(s.pos_m - d)) / (2.0 * h);
+            assert!((f[a] - fd).abs() < 1e-5 * f.norm(), "{a}: {} {fd}", f[a]);
+        }
     }
 
     #[test]
