@@ -261,3 +261,27 @@ fn allocate_cli_single_and_file() {
         "{err}"
     );
 }
+
+#[test]
+#[ignore = "figures for BENCHMARKS.md"]
+fn sda_rank1_force_errors_and_gaps() {
+    let rig = MulticoilRig::default();
+    let model = rig.field_model(None).unwrap();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
+    let (mut errs, mut gaps, mut tight) = (Vec::new(), Vec::new(), 0);
+    for _ in 0..200 {
+        let req = random_requests(&rig, &mut rng);
+        let p = Qcqp::new(&model, &req, 100.0).unwrap();
+        let b = p.sdp_bound().unwrap();
+        let s = p.solve_cold(COLD_STARTS, 1).unwrap();
+        errs.push(b.rank1_force_error_rel);
+        gaps.push((s.sq_norm_a2 - b.lower_bound_a2) / s.sq_norm_a2);
+        tight += usize::from(s.certified);
+    }
+    errs.sort_by(f64::total_cmp);
+    gaps.sort_by(f64::total_cmp);
+    eprintln!(
+        "SDA rank-1 force error median {:.3} max {:.3}; gap median {:.3} p90 {:.3}; certified {tight}/200",
+        errs[100], errs[199], gaps[100], gaps[180]
+    );
+}
