@@ -38,7 +38,10 @@ fn bench(c: &mut Criterion) {
     let prev = q0.solve_cold(COLD_STARTS, 1).unwrap();
     let q1 = Qcqp::new(&model, &requests(&rig, 10e-6), lim).unwrap();
     c.bench_function("warm_solve", |b| {
-        b.iter(|| q1.solve_local(black_box(&prev.currents_a)).unwrap())
+        b.iter(|| {
+            q1.solve_warm(black_box(&prev.currents_a), COLD_STARTS, 1)
+                .unwrap()
+        })
     });
     c.bench_function("cold_solve_16_starts", |b| {
         b.iter(|| q0.solve_cold(black_box(COLD_STARTS), 1).unwrap())

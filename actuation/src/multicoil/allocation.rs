@@ -229,15 +229,18 @@ impl Qcqp {
     }
 
     fn finish(&self, i: DVector<f64>, lambda: &DVector<f64>, iterations: usize) -> Solution {
-        let s = self.s_matrix(lambda);
-        let min_eig = s.symmetric_eigenvalues().min();
+        // S ⪰ 0 to rounding: S + 1e-9 E has a Cholesky factor.
+        let n = self.n;
+        let certified = (self.s_matrix(lambda) + DMatrix::identity(n, n) * 1e-9)
+            .cholesky()
+            .is_some();
         let g = self.residual(&i);
         Solution {
             sq_norm_a2: i.norm_squared(),
             currents_a: i.iter().copied().collect(),
             lambda: lambda.iter().map(|l| l / self.scale).collect(),
             force_error_rel: g.norm() / self.f_norm().max(f64::MIN_POSITIVE),
-            certified: min_eig >= -1e-9,
+            certified,
             saturated: false,
             iterations,
             starts: 1,
@@ -367,26 +370,24 @@ impl Qcqp {
                 return Some(self.finish(i, &lambda, iters));
             }
             let jf = cols(&self.jac(&i));
-            // Tangent space: eigenvectors of JᵀJ with the nf − m smallest eigenvalues (zero).
-            let jtj = jf.transpose() * &jf;
-            let te = jtj.symmetric_eigen();
-            let mut order: Vec<usize> = (0..nf).collect();
-            order.sort_by(|a, b| te.eigenvalues[*a].total_cmp(&te.eigenvalues[*b]));
-            let z = te.eigenvectors.select_columns(order[..nf - m].iter());
+            // Tangent space by Gram–Schmidt; a Cholesky of the reduced Hessian is the fast
+            // positive-definiteness test, the eigen-decomposition only runs at a saddle.
+            let z = null_space(&jf);
             let h = self
                 .s_matrix(&lambda)
                 .select_rows(free.iter())
                 .select_columns(free.iter());
             let red = z.transpose() * &h * &z;
-            let eig = red.clone().symmetric_eigen();
-            let (imin, &emin) = eig
+            let shifted = &red - DMatrix::identity(red.nrows(), red.nrows()) * (-1e-10);
+            if shifted.cholesky().is_some() {
+                return Some(self.finish(i, &lambda, iters));
+            }
+            let eig = red.symmetric_eigen();
+            let (imin, _) = eig
                 .eigenvalues
                 .iter()
                 .enumerate()
                 .min_by(|a, b| a.1.total_cmp(b.1))?;
-            if emin > -1e-10 {
-                return Some(self.finish(i, &lambda, iters));
-            }
             // A saddle: step along the negative curvature and start again.
             let dir = &z * eig.eigenvectors.column(imin);
             let step = 0.3 * i.norm().max(1e-3);
@@ -399,29 +400,68 @@ impl Qcqp {
 
     /// The local solver from `start` (A), bounds by active set (see the module doc).
     pub fn solve_local(&self, start: &[f64]) -> Option<Solution> {
+        self.solve_active_set(start, vec![None; self.n])
+    }
+
+    /// The local solver with the coils of `fixed` starting on their bounds: a free coil past
+    /// its limit is put on it, a bound coil whose multiplier says the optimum lies inside is
+    /// released (μ_k = −s_k (2I_k − (Jᵀλ)_k) ≥ 0 for a coil at s_k·I_max), one change per
+    /// round.
+    fn solve_active_set(&self, start: &[f64], mut fixed: Vec<Option<f64>>) -> Option<Solution> {
         let start = DVector::from_column_slice(start);
-        let mut fixed: Vec<Option<f64>> = vec![None; self.n];
-        let mut sol = self.local_fixed(&start, &fixed)?;
-        for _ in 0..self.n {
+        let mut sol = match self.local_fixed(&start, &fixed) {
+            Some(s) => s,
+            None if fixed.iter().any(Option::is_some) => {
+                fixed = vec![None; self.n];
+                self.local_fixed(&start, &fixed)?
+            }
+            None => return None,
+        };
+        for _ in 0..2 * self.n {
             let worst = sol
                 .currents_a
                 .iter()
                 .enumerate()
                 .filter(|(k, v)| fixed[*k].is_none() && v.abs() > self.i_max * (1.0 + 1e-12))
-                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()));
-            let Some((k, v)) = worst else {
-                break;
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                .map(|(k, v)| (k, *v));
+            let change = if let Some((k, v)) = worst {
+                fixed[k] = Some(self.i_max * v.signum());
+                true
+            } else {
+                // Multipliers of the bound coils (scaled units).
+                let i = DVector::from_column_slice(&sol.currents_a);
+                let lam = DVector::from_iterator(
+                    sol.lambda.len(),
+                    sol.lambda.iter().map(|l| l * self.scale),
+                );
+                let grad = &i * 2.0 - self.jac(&i).transpose() * lam;
+                let release = (0..self.n)
+                    .filter_map(|k| fixed[k].map(|b| (k, b.signum() * grad[k])))
+                    .filter(|(_, g)| *g > 1e-9)
+                    .max_by(|a, b| a.1.total_cmp(&b.1));
+                match release {
+                    Some((k, _)) => {
+                        fixed[k] = None;
+                        true
+                    }
+                    None => false,
+                }
             };
-            fixed[k] = Some(self.i_max * v.signum());
+            if !change {
+                break;
+            }
             let iters = sol.iterations;
             let from = DVector::from_column_slice(&sol.currents_a);
-            // No solution with this coil on its bound: keep the unbounded one (the caller
-            // scales it, 002:(13)).
+            // No solution with this active set: keep the last one (the caller scales it,
+            // 002:(13), if it is outside the limits).
             let Some(mut next) = self.local_fixed(&from, &fixed) else {
                 return Some(sol);
             };
             next.iterations += iters;
             sol = next;
+        }
+        if fixed.iter().any(Option::is_some) {
             // With bounds active the certificate of the unbounded problem does not apply.
             sol.certified = false;
         }
@@ -504,7 +544,12 @@ impl Qcqp {
     /// falls back to [`Self::solve_cold`] with `starts`.
     pub fn solve_warm(&self, prev: &[f64], starts: usize, seed: u64) -> Option<Solution> {
         if prev.len() == self.n && prev.iter().any(|v| *v != 0.0) {
-            if let Some(s) = self.solve_local(prev) {
+            // The previous tick's active set: coils that were on their bounds start there.
+            let fixed = prev
+                .iter()
+                .map(|v| (v.abs() >= self.i_max * (1.0 - 1e-12)).then(|| self.i_max * v.signum()))
+                .collect();
+            if let Some(s) = self.solve_active_set(prev, fixed) {
                 if self.within_limits(&s) {
                     return Some(s);
                 }
@@ -674,6 +719,44 @@ impl<M: FieldModel + std::fmt::Debug> ForceAllocator for MulticoilAllocation<M> 
     }
 }
 
+/// An orthonormal basis (columns) of the null space of the m × n matrix `j` (full row rank):
+/// Gram–Schmidt on j's rows, then on the unit vectors, keeping the n − m that remain largest.
+fn null_space(j: &DMatrix<f64>) -> DMatrix<f64> {
+    let (m, n) = j.shape();
+    let mut basis: Vec<DVector<f64>> = Vec::with_capacity(n);
+    let orth = |v: DVector<f64>, basis: &mut Vec<DVector<f64>>| {
+        let mut v = v;
+        for _ in 0..2 {
+            for b in basis.iter() {
+                let d = b.dot(&v);
+                v.axpy(-d, b, 1.0);
+            }
+        }
+        v
+    };
+    for r in 0..m {
+        let v = orth(j.row(r).transpose(), &mut basis);
+        let nv = v.norm();
+        basis.push(if nv > 0.0 { v / nv } else { v });
+    }
+    let mut out = Vec::with_capacity(n - m);
+    for _ in m..n {
+        let best = (0..n)
+            .map(|k| {
+                orth(
+                    DVector::from_fn(n, |i, _| f64::from(u8::from(i == k))),
+                    &mut basis,
+                )
+            })
+            .max_by(|a, b| a.norm().total_cmp(&b.norm()));
+        let Some(v) = best else { break };
+        let v = &v / v.norm();
+        basis.push(v.clone());
+        out.push(v);
+    }
+    DMatrix::from_columns(&out)
+}
+
 /// 002:(13): I* = I/α with α = max_k |I_k|/I_max when α > 1 (else I unchanged). Every force,
 /// quadratic in I, scales by 1/α², its direction kept.
 pub fn saturate_002_13(i_a: &[f64], i_max_a: f64) -> Vec<f64> {
@@ -820,6 +903,17 @@ mod tests {
         let ia = DVector::from_column_slice(&a.rank1_currents_a);
         let ib = DVector::from_column_slice(&b.rank1_currents_a) / (1.0 + w).sqrt();
         assert!((ia.norm() - ib.norm()).abs() < 1e-4 * ia.norm());
+    }
+
+    #[test]
+    fn null_space_is_orthonormal_and_annihilated() {
+        let p = problem(6, 100.0);
+        let s = p.solve_cold(8, 1).expect("solution");
+        let j = p.jac(&DVector::from_column_slice(&s.currents_a));
+        let z = null_space(&j);
+        assert_eq!(z.shape(), (9, 3));
+        assert!((&j * &z).amax() < 1e-12 * j.amax());
+        assert!((z.transpose() * &z - DMatrix::identity(3, 3)).amax() < 1e-12);
     }
 
     #[test]
