@@ -1,32 +1,10 @@
 //! `generate teslameter`, `calibrate field` and `field` end to end through the binary on the
 //! multi-coil twin (002 III.C).
 
-use std::path::Path;
-use std::process::Command;
-
 use magservo::csv_io::read_table;
 
-fn magservo(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
-        .args(args)
-        .output()
-        .expect("run magservo");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
-fn magservo_ok(args: &[&str]) -> String {
-    let (ok, out, err) = magservo(args);
-    assert!(ok, "magservo {args:?} failed:\n{out}{err}");
-    out
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("UTF-8 temp path")
-}
+mod common;
+use common::{magservo, magservo_ok, p};
 
 #[test]
 fn grid_fit_and_evaluation_round_trip() {

@@ -2,14 +2,15 @@
 //! the same currents evaluated in the twin's true (physical) field.
 #![allow(clippy::unwrap_used)]
 
-use std::process::Command;
-
 use magservo::multicoil_rig::MulticoilRig;
 use magservo_actuation::multicoil::allocation::{BodyRequest, Qcqp, COLD_STARTS};
 use magservo_actuation::multicoil::{dipole_force, FieldModel};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
+
+mod common;
+use common::magservo;
 
 /// Two robots at independent positions in the 22 mm glass cube (002 IV), at least 3 mm apart,
 /// each asking for its weight less buoyancy upward plus up to ±50% of it per axis.
@@ -174,18 +175,6 @@ fn allocated_currents_levitate_both_robots_in_the_twin() {
     }
     twin.step(0.04);
     assert!((twin.spheres[0].pos_m - pos[0]).norm() < 1e-6);
-}
-
-fn magservo(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
-        .args(args)
-        .output()
-        .expect("run magservo");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
 }
 
 #[test]

@@ -1,30 +1,9 @@
 //! `generate beads`, `calibrate zlut` and `track` end to end through the binary.
 
 use std::path::Path;
-use std::process::Command;
 
-fn magservo(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
-        .args(args)
-        .output()
-        .expect("run magservo");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
-/// Run magservo, require success, and return its standard output.
-fn magservo_ok(args: &[&str]) -> String {
-    let (ok, out, err) = magservo(args);
-    assert!(ok, "magservo {args:?} failed:\n{out}{err}");
-    out
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("UTF-8 temp path")
-}
+mod common;
+use common::{magservo, magservo_ok, p};
 
 /// Rows of a CSV as maps of column → value.
 fn rows(path: &Path) -> Vec<std::collections::HashMap<String, String>> {

@@ -37,6 +37,7 @@ use magservo_core::constants::MU0_H_PER_M;
 use magservo_core::{
     ActuatorCommand, ActuatorUnit, CoilDriver, DriverError, FieldProbe, FieldSample,
 };
+use magservo_datasets::mie::gauss_legendre;
 use nalgebra::{Matrix3, Matrix3xX, Rotation3, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -89,31 +90,6 @@ pub fn loop_field(a_m: f64, current_a: f64, rho_m: f64, z_m: f64) -> (f64, f64) 
         c * z_m / (2.0 * alpha2 * beta * rho_m) * ((a_m * a_m + r2) * e - alpha2 * k)
     };
     (brho, bz)
-}
-
-/// Nodes and weights of n-point Gauss–Legendre quadrature on [−1, 1] (Newton on P_n).
-pub fn gauss_legendre(n: usize) -> Vec<(f64, f64)> {
-    let mut out = Vec::with_capacity(n);
-    for i in 0..n {
-        let mut x = (std::f64::consts::PI * (i as f64 + 0.75) / (n as f64 + 0.5)).cos();
-        let mut dp = 1.0;
-        for _ in 0..100 {
-            let (mut p0, mut p1) = (1.0, x);
-            for k in 2..=n {
-                let p2 = ((2 * k - 1) as f64 * x * p1 - (k - 1) as f64 * p0) / k as f64;
-                p0 = p1;
-                p1 = p2;
-            }
-            dp = n as f64 * (x * p1 - p0) / (x * x - 1.0);
-            let dx = p1 / dp;
-            x -= dx;
-            if dx.abs() < 1e-15 {
-                break;
-            }
-        }
-        out.push((x, 2.0 / ((1.0 - x * x) * dp * dp)));
-    }
-    out
 }
 
 /// One iron-core electromagnet (002 Table II) on its axis.
@@ -291,8 +267,8 @@ impl Default for Quadrature {
 
 impl CoilSources {
     fn new(g: &CoilGeometry, q: Quadrature) -> Self {
-        let gl8 = gauss_legendre(8);
-        let glr = gauss_legendre(q.radial.max(1));
+        let gl8 = gauss_legendre(8, -1.0, 1.0);
+        let glr = gauss_legendre(q.radial.max(1), -1.0, 1.0);
         let (r0, r1) = g.winding_radii_m;
         let s0 = g.tip_distance_m + g.winding_setback_m;
         let area = (r1 - r0) * g.winding_length_m;
@@ -412,7 +388,7 @@ impl MulticoilField {
         self.coils[k].field(p_m, 1.0)
     }
 
-    /// The field gradient G[a][i] = ∂B_a/∂p_i, T/m, at `p_m`, by central differences with step
+    /// The field gradient G\[a\]\[i\] = ∂B_a/∂p_i, T/m, at `p_m`, by central differences with step
     /// 10 µm (truncation error ~(h/ℓ)² ≈ 1e-7 relative for the source distance ℓ ≳ 10 mm).
     /// Symmetric and traceless to that accuracy, since the field is curl- and divergence-free.
     pub fn gradient(&self, p_m: &Vector3<f64>, currents_a: &[f64]) -> Matrix3<f64> {
@@ -795,20 +771,6 @@ mod tests {
         let (want_r, want_z) = (c * 3.0 * z * rho, c * (3.0 * z * z - 1.0));
         assert!((br - want_r).abs() < 1e-3 * want_r.abs(), "{br} {want_r}");
         assert!((bz - want_z).abs() < 1e-3 * want_z.abs(), "{bz} {want_z}");
-    }
-
-    #[test]
-    fn gauss_legendre_integrates_polynomials_exactly() {
-        let gl = gauss_legendre(8);
-        for deg in 0..16 {
-            let got: f64 = gl.iter().map(|(x, w)| w * x.powi(deg)).sum();
-            let want = if deg % 2 == 1 {
-                0.0
-            } else {
-                2.0 / (deg as f64 + 1.0)
-            };
-            assert!((got - want).abs() < 1e-14, "degree {deg}: {got}");
-        }
     }
 
     fn batmag() -> Vec<CoilGeometry> {

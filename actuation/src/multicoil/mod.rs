@@ -40,7 +40,7 @@ impl FieldJet {
         mat_vec(&self.field, i_a)
     }
 
-    /// Field gradient G[a][i] = ∂B_a/∂p_i, T/m, for currents `i_a`.
+    /// Field gradient G\[a\]\[i\] = ∂B_a/∂p_i, T/m, for currents `i_a`.
     pub fn gradient_t_per_m(&self, i_a: &[f64]) -> Matrix3<f64> {
         Matrix3::from_columns(&[
             mat_vec(&self.gradient[0], i_a),
@@ -250,7 +250,7 @@ pub fn k_mag(radius_m: f64, chi: f64) -> f64 {
 }
 
 /// Force on an induced dipole m = k_mag B, N: F = k_mag (∇B)ᵀ B (002:(17)), with
-/// G[a][i] = ∂B_a/∂p_i (T/m), B in T, k_mag in A·m²/T.
+/// G\[a\]\[i\] = ∂B_a/∂p_i (T/m), B in T, k_mag in A·m²/T.
 pub fn dipole_force(k_mag: f64, field_t: &Vector3<f64>, gradient: &Matrix3<f64>) -> Vector3<f64> {
     gradient.transpose() * field_t * k_mag
 }
