@@ -11,7 +11,6 @@ use magservo_actuation::multicoil::{FieldModel, HarmonicFieldModel, MAX_ORDER};
 use magservo_calibration::field_fit::{
     cube_grid, field_errors, fit_harmonic, FieldErrors, FieldFitOptions, FieldGrid,
 };
-use magservo_core::FieldProbe;
 use magservo_sim::multicoil::{Teslameter, TeslameterErrors};
 use nalgebra::Vector3;
 
@@ -137,23 +136,18 @@ pub fn run_generate_teslameter(a: &GenerateTeslameterArgs) -> Result<String> {
     let n = rig.n_coils();
     let mut meter = Teslameter::new(field, errors, a.seed).context("teslameter")?;
     let pts = cube_grid(Vector3::zeros(), half_mm * 1e-3, a.grid as usize);
-    let mut rows: Vec<Vec<f64>> = pts.iter().map(|p| vec![p.x, p.y, p.z]).collect();
-    for r in &mut rows {
-        r.resize(3 + 3 * n, 0.0);
-    }
-    for k in 0..n {
-        for sign in [1.0, -1.0] {
-            let mut i = vec![0.0; n];
-            i[k] = sign * a.current_a;
-            meter.set_currents(&i);
-            for (r, p) in pts.iter().enumerate() {
-                let b = meter.measure(*p).context("teslameter")?.field_t;
-                for c in 0..3 {
-                    rows[r][3 + 3 * k + c] += sign * b[c] / (2.0 * a.current_a);
-                }
-            }
-        }
-    }
+    let grid = meter
+        .measure_grid(&pts, a.current_a)
+        .context("teslameter")?;
+    let rows: Vec<Vec<f64>> = pts
+        .iter()
+        .zip(&grid)
+        .map(|(p, b)| {
+            let mut r = vec![p.x, p.y, p.z];
+            r.extend(b.iter().flat_map(|v| v.iter().copied()));
+            r
+        })
+        .collect();
     write_table(&a.out, &field_headers(n), &rows)?;
     Ok(format!(
         "teslameter grid: {} points ({}³ over ±{half_mm} mm), {n} coils at ±{} A, noise {} mT{}\nwrote {}\n",

@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use magservo_actuation::multicoil::allocation::{BodyRequest, Qcqp, Solution};
+use magservo_actuation::multicoil::allocation::{force_error_rel, BodyRequest, Qcqp, Solution};
 use magservo_actuation::multicoil::{FieldModel, HarmonicFieldModel};
 use magservo_sim::multicoil::MulticoilField;
 use nalgebra::Vector3;
@@ -51,23 +51,6 @@ fn check_options(a: &AllocateArgs) -> Result<()> {
         bail!("{name} is a hexapole option; a multicoil rig takes --pos-mm/--force-mn/--pos2-mm/--force2-mn or --requests");
     }
     Ok(())
-}
-
-/// Relative force error of `currents` in the twin's physical field.
-fn twin_error(twin: &MulticoilField, bodies: &[BodyRequest], currents: &[f64]) -> f64 {
-    let mut e = 0.0;
-    let mut f = 0.0;
-    for b in bodies {
-        let jet = twin.jet(&b.pos_m);
-        let got = magservo_actuation::multicoil::dipole_force(
-            b.k_mag,
-            &jet.field_t(currents),
-            &jet.gradient_t_per_m(currents),
-        );
-        e += (got - b.force_n).norm_squared();
-        f += b.force_n.norm_squared();
-    }
-    (e / f.max(f64::MIN_POSITIVE)).sqrt()
 }
 
 /// Solve one problem (warm from `prev` when given, else cold).
@@ -116,7 +99,7 @@ fn solve(
         .chunks(3)
         .map(|c| Vector3::new(c[0], c[1], c[2]))
         .collect();
-    let twin_force_error_rel = twin.map(|t| twin_error(t, bodies, &sol.currents_a));
+    let twin_force_error_rel = twin.map(|t| force_error_rel(t, bodies, &sol.currents_a));
     Ok(Allocated {
         solution: sol,
         lower_bound_a2,

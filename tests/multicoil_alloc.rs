@@ -3,8 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use magservo::multicoil_rig::MulticoilRig;
-use magservo_actuation::multicoil::allocation::{BodyRequest, Qcqp, COLD_STARTS};
-use magservo_actuation::multicoil::{dipole_force, FieldModel};
+use magservo_actuation::multicoil::allocation::{force_error_rel, BodyRequest, Qcqp, COLD_STARTS};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -45,17 +44,6 @@ fn best_known(p: &Qcqp, rounds: u64) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-fn twin_error(twin: &dyn FieldModel, bodies: &[BodyRequest], i: &[f64]) -> f64 {
-    let (mut e, mut f) = (0.0, 0.0);
-    for b in bodies {
-        let jet = twin.jet(&b.pos_m);
-        let got = dipole_force(b.k_mag, &jet.field_t(i), &jet.gradient_t_per_m(i));
-        e += (got - b.force_n).norm_squared();
-        f += b.force_n.norm_squared();
-    }
-    (e / f).sqrt()
-}
-
 /// Statistics over `n` problems: (reached best known, unsaturated, median and p95 twin error).
 fn cold_statistics(n: usize, rounds: u64) -> (usize, usize, f64, f64) {
     let rig = MulticoilRig::default();
@@ -81,7 +69,7 @@ fn cold_statistics(n: usize, rounds: u64) -> (usize, usize, f64, f64) {
         if s.sq_norm_a2 <= best_known(&p, rounds) * (1.0 + 1e-6) {
             reached += 1;
         }
-        errs.push(twin_error(&twin, &req, &s.currents_a));
+        errs.push(force_error_rel(&twin, &req, &s.currents_a));
     }
     errs.sort_by(f64::total_cmp);
     let q = |f: f64| errs[((errs.len() - 1) as f64 * f).round() as usize];

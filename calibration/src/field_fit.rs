@@ -204,7 +204,7 @@ pub fn fit_harmonic(
     // Orders the points can carry: at least twice as many held-in equations as terms.
     let train_eq = 3 * np * (folds - 1) / folds;
     let max_order = (0..=MAX_ORDER)
-        .take_while(|&o| 2 * HarmonicBasis::new(o).len() <= train_eq)
+        .take_while(|&o| 2 * HarmonicBasis::len_for(o) <= train_eq)
         .last()
         .ok_or_else(|| CalibrationError::Field(format!("grid: {np} points are too few to fit")))?;
     let orders: Vec<usize> = match opts.order {

@@ -6,7 +6,6 @@
 use magservo_calibration::field_fit::{
     cube_grid, field_errors, fit_harmonic, FieldFitOptions, FieldGrid,
 };
-use magservo_core::FieldProbe;
 use magservo_sim::multicoil::{
     nine_coil_arrangement, CoilGeometry, MulticoilField, Teslameter, TeslameterErrors,
 };
@@ -24,18 +23,7 @@ fn twin() -> MulticoilField {
 fn measure_grid(field: &MulticoilField, n: usize, seed: u64) -> FieldGrid {
     let pts = cube_grid(Vector3::zeros(), 17.5e-3, n);
     let mut meter = Teslameter::new(field.clone(), TeslameterErrors::default(), seed).unwrap();
-    let nc = field.n_coils();
-    let mut rows = vec![vec![Vector3::zeros(); nc]; pts.len()];
-    for k in 0..nc {
-        for sign in [1.0, -1.0] {
-            let mut i = vec![0.0; nc];
-            i[k] = sign;
-            meter.set_currents(&i);
-            for (r, p) in pts.iter().enumerate() {
-                rows[r][k] += meter.measure(*p).unwrap().field_t * (0.5 * sign);
-            }
-        }
-    }
+    let rows = meter.measure_grid(&pts, 1.0).unwrap();
     FieldGrid {
         points_m: pts,
         field_t_per_a: rows,

@@ -495,6 +495,30 @@ impl Teslameter {
         self.currents_a.extend_from_slice(currents_a);
         self.currents_a.resize(self.field.n_coils(), 0.0);
     }
+
+    /// A grid measurement: each coil alone at +`current_a` and −`current_a` (A), read at every
+    /// point; returns `[point][coil]` = (B₊ − B₋)/(2I), T/A (the offset cancels, the two
+    /// readings' noise averages).
+    pub fn measure_grid(
+        &mut self,
+        points_m: &[Vector3<f64>],
+        current_a: f64,
+    ) -> Result<Vec<Vec<Vector3<f64>>>, DriverError> {
+        let n = self.field.n_coils();
+        let mut rows = vec![vec![Vector3::zeros(); n]; points_m.len()];
+        for k in 0..n {
+            for sign in [1.0, -1.0] {
+                let mut i = vec![0.0; n];
+                i[k] = sign * current_a;
+                self.set_currents(&i);
+                for (row, p) in rows.iter_mut().zip(points_m) {
+                    row[k] += self.measure(*p)?.field_t * (sign / (2.0 * current_a));
+                }
+            }
+        }
+        self.set_currents(&[]);
+        Ok(rows)
+    }
 }
 
 impl FieldProbe for Teslameter {

@@ -719,6 +719,19 @@ impl<M: FieldModel + std::fmt::Debug> ForceAllocator for MulticoilAllocation<M> 
     }
 }
 
+/// Relative force error ‖F(I) − f‖/‖f‖ over all `bodies` when the currents `i_a` (A) drive
+/// the field `model` (e.g. a twin's true field, to see what a model's error costs).
+pub fn force_error_rel(model: &dyn FieldModel, bodies: &[BodyRequest], i_a: &[f64]) -> f64 {
+    let (mut e, mut f) = (0.0, 0.0);
+    for b in bodies {
+        let jet = model.jet(&b.pos_m);
+        let got = super::dipole_force(b.k_mag, &jet.field_t(i_a), &jet.gradient_t_per_m(i_a));
+        e += (got - b.force_n).norm_squared();
+        f += b.force_n.norm_squared();
+    }
+    (e / f.max(f64::MIN_POSITIVE)).sqrt()
+}
+
 /// An orthonormal basis (columns) of the null space of the m × n matrix `j` (full row rank):
 /// Gram–Schmidt on j's rows, then on the unit vectors, keeping the n − m that remain largest.
 fn null_space(j: &DMatrix<f64>) -> DMatrix<f64> {

@@ -189,6 +189,11 @@ impl HarmonicBasis {
         self.field.len()
     }
 
+    /// Number of basis functions of `order` without building the basis.
+    pub const fn len_for(order: usize) -> usize {
+        (order + 2) * (order + 2) - 1
+    }
+
     /// Never empty (order 0 has the three uniform fields).
     pub fn is_empty(&self) -> bool {
         self.field.is_empty()
@@ -265,6 +270,9 @@ mod tests {
         let b = HarmonicBasis::new(5);
         let n = b.len();
         assert_eq!(n, 48);
+        for o in 0..=9 {
+            assert_eq!(HarmonicBasis::new(o).len(), HarmonicBasis::len_for(o));
+        }
         let mut rows = Vec::new();
         let mut x = 0.123f64;
         for _ in 0..40 {
