@@ -11,3 +11,22 @@ pub fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
         _ => Err(format!("expected three finite numbers x,y,z, got {s:?}")),
     }
 }
+
+/// Check that option `what` is a finite number in `lo..=hi`; the error names the option and
+/// the range.
+pub fn check_range(what: &str, v: f64, lo: f64, hi: f64) -> anyhow::Result<()> {
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        anyhow::bail!("{what} {v}: must be a finite number from {lo} to {hi}")
+    }
+}
+
+/// Check that integer option `what` is in `lo..=hi`.
+pub fn check_count(what: &str, v: u64, lo: u64, hi: u64) -> anyhow::Result<()> {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        anyhow::bail!("{what} {v}: must be {lo} to {hi}")
+    }
+}

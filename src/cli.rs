@@ -107,9 +107,32 @@ enum Command {
     Report(crate::report_cmd::ReportArgs),
 }
 
-/// Entry point of the binary.
+/// Exit status of a run that completed.
+pub const EXIT_OK: u8 = 0;
+/// Exit status of bad input or usage: a malformed option, file, key or value (nothing ran, or
+/// the command stopped before driving anything).
+pub const EXIT_BAD_INPUT: u8 = 1;
+/// Exit status of a fault during a run (lost tracking, a failed source, driver or recorder):
+/// the coils were put at zero and held there.
+pub const EXIT_FAULT: u8 = 2;
+
+/// Entry point of the binary. Exit statuses: [`EXIT_OK`], [`EXIT_BAD_INPUT`] (clap's usage
+/// errors included: clap's own default, 2, would be confused with a fault) and [`EXIT_FAULT`].
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            // `--help` and `--version` are "errors" to clap that print to stdout and succeed.
+            let code = if e.use_stderr() {
+                EXIT_BAD_INPUT
+            } else {
+                EXIT_OK
+            };
+            // A failed print (closed pipe) changes nothing about the status.
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
     let result = match cli.command {
         Command::Servo(args) => crate::servo_cmd::run(&args).map(|s| {
             if args.json {
@@ -157,11 +180,11 @@ pub fn main() -> ExitCode {
         }),
     };
     match result {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::from(2),
+        Ok(true) => ExitCode::from(EXIT_OK),
+        Ok(false) => ExitCode::from(EXIT_FAULT),
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::FAILURE
+            ExitCode::from(EXIT_BAD_INPUT)
         }
     }
 }

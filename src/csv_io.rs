@@ -139,6 +139,66 @@ pub fn write_atomically(
     result
 }
 
+/// An output written as it goes, row by row and flushed by the caller, to `PATH.partial`,
+/// renamed to `PATH` by [`Partial::finish`]: a crash or an error leaves the rows written so
+/// far readable under the `.partial` name, and never a half-written file under the final one.
+#[derive(Debug)]
+pub struct Partial {
+    path: PathBuf,
+    tmp: PathBuf,
+    w: std::io::BufWriter<std::fs::File>,
+}
+
+impl Partial {
+    /// Create `PATH.partial` (truncated if it exists).
+    pub fn create(path: &Path) -> Result<Self> {
+        let mut name = path
+            .file_name()
+            .with_context(|| format!("{} is not a file name", path.display()))?
+            .to_os_string();
+        name.push(".partial");
+        let tmp = path.with_file_name(name);
+        let f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            w: std::io::BufWriter::new(f),
+        })
+    }
+
+    /// The name the rows are written under until [`Partial::finish`].
+    pub fn partial_path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Flush, sync and rename to the final name.
+    pub fn finish(mut self) -> Result<()> {
+        self.w
+            .flush()
+            .and_then(|_| self.w.get_ref().sync_all())
+            .with_context(|| format!("writing {}", self.tmp.display()))?;
+        std::fs::rename(&self.tmp, &self.path)
+            .with_context(|| format!("renaming {} to {}", self.tmp.display(), self.path.display()))
+    }
+}
+
+impl Partial {
+    fn named(&self, e: std::io::Error) -> std::io::Error {
+        std::io::Error::new(e.kind(), format!("writing {}: {e}", self.tmp.display()))
+    }
+}
+
+/// Write errors name the file (a full disk says which output it stopped).
+impl Write for Partial {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.w.write(buf).map_err(|e| self.named(e))
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.w.flush().map_err(|e| self.named(e))
+    }
+}
+
 /// Write a numeric table (header, then rows; numbers in Rust's shortest round-trip form).
 pub fn write_table(path: &Path, headers: &[String], rows: &[Vec<f64>]) -> Result<()> {
     write_atomically(path, |w| {

@@ -227,9 +227,10 @@ pub struct TrackArgs {
     /// Without a table: radius of the registered disc, px.
     #[arg(long, value_name = "PX", default_value_t = 30.0)]
     pub radius_px: f64,
-    /// Most registration passes per frame (a shot-noise-weighted step under 0.05 px ends it).
-    #[arg(long, default_value_t = 3)]
-    pub passes: usize,
+    /// Most registration passes per frame, 1 to 50 (a shot-noise-weighted step under 0.05 px
+    /// ends it).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..=50))]
+    pub passes: u64,
     /// Output CSV: frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um.
     #[arg(long, value_name = "positions.csv")]
     pub out: PathBuf,
@@ -266,19 +267,26 @@ fn parse_roi(s: &str) -> Result<Roi, String> {
         .map(|p| p.trim().parse::<usize>().map_err(|e| format!("{p:?}: {e}")))
         .collect::<Result<_, _>>()?;
     match v.as_slice() {
-        [x, y, w, h] if *w >= 8 && *h >= 8 => Ok(Roi {
-            x: *x,
-            y: *y,
-            w: *w,
-            h: *h,
-        }),
+        [x, y, w, h]
+            if *w >= 8 && *h >= 8 && x.checked_add(*w).is_some() && y.checked_add(*h).is_some() =>
+        {
+            Ok(Roi {
+                x: *x,
+                y: *y,
+                w: *w,
+                h: *h,
+            })
+        }
+        [_, _, w, h] if *w >= 8 && *h >= 8 => Err(format!("{s:?}: x + w or y + h overflows")),
         _ => Err(format!("expected x,y,w,h with w, h >= 8, got {s:?}")),
     }
 }
 
 impl Roi {
     fn check(&self, frame: &Frame, what: &str) -> Result<()> {
-        if self.x + self.w > frame.width || self.y + self.h > frame.height {
+        let inside =
+            |a: usize, len: usize, size: usize| a.checked_add(len).is_some_and(|e| e <= size);
+        if !inside(self.x, self.w, frame.width) || !inside(self.y, self.h, frame.height) {
             bail!(
                 "{what} {},{},{},{} leaves the {}x{} frame",
                 self.x,
@@ -348,12 +356,62 @@ fn optics_of(a: &GenerateBeadsArgs) -> BeadOptics {
     }
 }
 
+/// Largest frame side `generate beads` renders, px.
+const MAX_GENERATED_SIDE: usize = 4096;
+/// Most frames `generate beads` renders.
+const MAX_GENERATED_FRAMES: usize = 100_000;
+/// Largest defocus `generate beads` renders, µm (the angular spectrum is sampled for this).
+const MAX_DEFOCUS_UM: f64 = 200.0;
+
+/// Check every number of `generate beads` where it enters: finite, in a physical range, and
+/// bounded so that memory and time stay sane. The error names the option and the range.
+fn check_generate_beads(a: &GenerateBeadsArgs) -> Result<()> {
+    use crate::args::check_range;
+    if let Some(n) = a.frames {
+        if !(1..=MAX_GENERATED_FRAMES).contains(&n) {
+            bail!("--frames {n}: must be 1 to {MAX_GENERATED_FRAMES}");
+        }
+    }
+    if let Some((w, h)) = a.size {
+        if w > MAX_GENERATED_SIDE || h > MAX_GENERATED_SIDE {
+            bail!("--size {w}x{h}: each side must be 16 to {MAX_GENERATED_SIDE} px");
+        }
+    }
+    check_range(
+        "--z-start-um",
+        a.z_start_um,
+        -MAX_DEFOCUS_UM,
+        MAX_DEFOCUS_UM,
+    )?;
+    check_range("--z-step-um", a.z_step_um, -100.0, 100.0)?;
+    check_range("--z-um", a.z_um, -MAX_DEFOCUS_UM, MAX_DEFOCUS_UM)?;
+    check_range("--step-px", a.step_px, 0.0, 100.0)?;
+    for (axis, v) in ["x", "y", "z"].iter().zip(a.drift_nm_per_frame) {
+        check_range(&format!("--drift-nm-per-frame ({axis})"), v, -1e4, 1e4)?;
+    }
+    check_range("--background-e", a.background_e, 1.0, 1e9)?;
+    if let Some(g) = a.gain_e_per_dn {
+        check_range("--gain-e-per-dn", g, 1e-3, 1e6)?;
+    }
+    check_range("--read-noise-e", a.read_noise_e, 0.0, 1e6)?;
+    check_range("--radius-um", a.radius_um, 0.05, 50.0)?;
+    check_range("--bead-index", a.bead_index, 1.0, 4.0)?;
+    check_range("--medium-index", a.medium_index, 1.0, 2.0)?;
+    check_range("--magnification", a.magnification, 1.0, 1000.0)?;
+    check_range("--na", a.na, 0.05, a.medium_index)?;
+    check_range("--pixel-um", a.pixel_um, 0.1, 100.0)?;
+    check_range("--wavelength-nm", a.wavelength_nm, 200.0, 2000.0)?;
+    check_range("--bandwidth-nm", a.bandwidth_nm, 0.0, 200.0)?;
+    Ok(())
+}
+
 /// Run `generate beads`; returns the summary.
 pub fn run_generate(what: &GenerateWhat) -> Result<String> {
     let a = match what {
         GenerateWhat::Beads(a) => a,
         GenerateWhat::Teslameter(t) => return crate::field_cmd::run_generate_teslameter(t),
     };
+    check_generate_beads(a)?;
     let optics = optics_of(a);
     let model = BeadModel::new(&optics).context("bead model")?;
     let full_scale = ((1u32 << a.bit_depth) - 1) as f64;
@@ -366,8 +424,11 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         bit_depth: a.bit_depth,
         noiseless: a.noiseless,
     };
-    if !(sensor.gain_e_per_dn > 0.0 && sensor.background_e > 0.0) {
-        bail!("--gain-e-per-dn and --background-e must be > 0");
+    if !(sensor.gain_e_per_dn.is_finite() && sensor.gain_e_per_dn > 0.0) {
+        bail!(
+            "--gain-e-per-dn {}: must be a finite number > 0",
+            sensor.gain_e_per_dn
+        );
     }
     let (w, h) = a.size.unwrap_or(match a.kind {
         StackKind::Dual => (512, 256),
@@ -377,6 +438,18 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         StackKind::Zstack => 61,
         _ => 200,
     });
+    if a.kind == StackKind::Zstack {
+        let z_end = a.z_start_um + (n as f64 - 1.0) * a.z_step_um;
+        if z_end.is_nan() || z_end.abs() > MAX_DEFOCUS_UM {
+            bail!(
+                "--z-start-um {} + {} steps of --z-step-um {} ends at {z_end} um: the defocus \
+                 must stay within ±{MAX_DEFOCUS_UM} um",
+                a.z_start_um,
+                n - 1,
+                a.z_step_um
+            );
+        }
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let stack_path = a.out.join("stack.tif");
     let mut writer = TiffStackWriter::create(&stack_path)?;
@@ -510,11 +583,49 @@ pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
         CalibrateWhat::Zlut(a) => a,
         CalibrateWhat::Field(f) => return crate::field_cmd::run_calibrate_field(f),
     };
+    crate::csv_io::refuse_overwrite(
+        &a.out,
+        &[a.zstack.as_path()]
+            .into_iter()
+            .chain(a.z_csv.as_deref())
+            .collect::<Vec<_>>(),
+    )?;
+    if !(1..=1000).contains(&a.frames_per_step) {
+        bail!("--frames-per-step {}: must be 1 to 1000", a.frames_per_step);
+    }
+    crate::args::check_range(
+        "--bin-px",
+        a.bin_px,
+        magservo_vision::register::MIN_BIN_PX,
+        magservo_vision::register::MAX_BIN_PX,
+    )?;
+    if let Some(r) = a.radius_px {
+        crate::args::check_range(
+            "--radius-px",
+            r,
+            (4.0 * a.bin_px).max(4.0),
+            magservo_vision::register::MAX_RADIUS_PX,
+        )?;
+    }
     let frames = TiffStackSource::read_all(&a.zstack)?;
     if frames.is_empty() {
         bail!("{}: no frames", a.zstack.display());
     }
-    let steps = frames.len() / a.frames_per_step.max(1);
+    if let Some(f) = frames
+        .iter()
+        .find(|f| (f.width, f.height) != (frames[0].width, frames[0].height))
+    {
+        bail!(
+            "{}: page {} is {}x{}, page 0 {}x{}: a z-stack has one frame size",
+            a.zstack.display(),
+            f.index,
+            f.width,
+            f.height,
+            frames[0].width,
+            frames[0].height
+        );
+    }
+    let steps = frames.len() / a.frames_per_step;
     let z = match (&a.z_csv, a.z_start_um, a.z_step_um) {
         (Some(p), _, _) => read_z_csv(p)?,
         (None, Some(z0), Some(dz)) => (0..steps).map(|i| (z0 + i as f64 * dz) * 1e-6).collect(),
@@ -569,18 +680,40 @@ pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
     };
     let fit = (bx - x0).min(x1 - bx).min(by - y0).min(y1 - by) - 2.0;
     let radius = a.radius_px.unwrap_or((fit - 4.0).min(100.0));
-    if !(radius >= 4.0 * a.bin_px && radius >= 4.0) {
+    let Ok(bins) = Bins::for_radius(radius, a.bin_px) else {
         bail!(
             "the bead at ({bx:.1}, {by:.1}) px leaves only a {radius:.1} px disc inside the \
              {}; give a larger --roi or move it onto the bead",
             if a.roi.is_some() { "ROI" } else { "frame" }
         );
-    }
-    let n_bins = (radius / a.bin_px).floor() as usize + 1;
+    };
+    let n_bins = bins.n;
     let (lut, report) =
         zlut_from_zstack(&frames, &z, a.frames_per_step, (bx, by), n_bins, a.bin_px)
             .with_context(|| format!("{}", a.zstack.display()))?;
-    std::fs::write(&a.out, lut.to_csv()).with_context(|| format!("{}", a.out.display()))?;
+    // A table whose leave-one-out error exceeds half the z step matches nothing: no bead (or
+    // no usable bead) in the region. Real tables are far below (0.16 nm at 100 nm steps).
+    let mut steps_nm: Vec<f64> = z.windows(2).map(|w| (w[1] - w[0]).abs() * 1e9).collect();
+    steps_nm.sort_by(f64::total_cmp);
+    let median_step_nm = steps_nm[steps_nm.len() / 2];
+    if report.step_consistency_nm.is_nan() || report.step_consistency_nm > 0.5 * median_step_nm {
+        bail!(
+            "{}: the table's leave-one-out error is {:.1} nm at {:.1} nm z steps: no bead \
+             found at ({bx:.1}, {by:.1}) px{}; no table written",
+            a.zstack.display(),
+            report.step_consistency_nm,
+            median_step_nm,
+            if a.roi.is_some() {
+                " in the ROI (move --roi onto the bead)"
+            } else {
+                ""
+            }
+        );
+    }
+    crate::csv_io::write_atomically(&a.out, |w| {
+        w.write_all(lut.to_csv().as_bytes())
+            .with_context(|| format!("writing {}", a.out.display()))
+    })?;
     let (lo, hi) = lut.range_m();
     let (ulo, uhi) = lut.usable_range_m();
     Ok(format!(
@@ -689,6 +822,15 @@ struct Track {
 
 /// Run `track`; returns the summary.
 pub fn run_track(a: &TrackArgs) -> Result<String> {
+    crate::csv_io::refuse_overwrite(
+        &a.out,
+        &[a.input.as_path()]
+            .into_iter()
+            .chain(a.lut.as_deref())
+            .collect::<Vec<_>>(),
+    )?;
+    let own_bins =
+        Bins::for_radius(a.radius_px, 0.5).map_err(|e| anyhow::anyhow!("--radius-px: {e}"))?;
     let lut = match &a.lut {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
@@ -698,13 +840,9 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
     };
     let localizer = lut.map(|l| {
         let mut loc = Localizer::new(l);
-        loc.passes = a.passes.max(1);
+        loc.passes = a.passes as usize;
         loc
     });
-    let own_bins = Bins {
-        n: (a.radius_px / 0.5).floor() as usize + 1,
-        bin_px: 0.5,
-    };
     let mut input = Input::open(&a.input)?;
     let mut tracks: Vec<Track> = if a.roi.is_empty() {
         vec![Track {
@@ -733,9 +871,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             fit: None,
         });
     }
-    let mut out = std::io::BufWriter::new(
-        std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?,
-    );
+    let mut out = crate::csv_io::Partial::create(&a.out)?;
     writeln!(
         out,
         "frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um"
@@ -744,11 +880,18 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
     let progress = std::io::stderr().is_terminal();
     let start = std::time::Instant::now();
     let (mut frames, mut corrupt, mut lost) = (0usize, Vec::new(), 0usize);
-    let mut rois_checked = false;
-    while let Some((i, item)) = input
-        .next()
-        .with_context(|| format!("{}", a.input.display()))?
-    {
+    let mut first_size: Option<(usize, usize)> = None;
+    let mut broken = None;
+    loop {
+        let (i, item) = match input.next() {
+            Ok(Some(v)) => v,
+            Ok(None) => break,
+            Err(e) => {
+                // The page chain is broken: nothing further is readable, the rows so far are.
+                broken = Some(e);
+                break;
+            }
+        };
         let frame = match item {
             Ok(f) => f,
             Err(e) => {
@@ -757,7 +900,17 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                 continue;
             }
         };
-        if !rois_checked {
+        let size = (frame.width, frame.height);
+        if let Some(s0) = first_size {
+            if s0 != size {
+                eprintln!(
+                    "frame {i}: skipped: {}x{} differs from the first frame's {}x{}",
+                    size.0, size.1, s0.0, s0.1
+                );
+                corrupt.push(i);
+                continue;
+            }
+        } else {
             for (k, t) in tracks.iter().enumerate() {
                 if let Some(r) = t.roi {
                     r.check(
@@ -770,7 +923,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                     )?;
                 }
             }
-            rois_checked = true;
+            first_size = Some(size);
         }
         frames += 1;
         let mut results: Vec<Option<Located>> = Vec::with_capacity(tracks.len());
@@ -781,7 +934,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                     t.fit = l.fit;
                     (l.x_px, l.y_px, l.z_m, l.quality)
                 }),
-                None => locate_xy_own(&frame, x0, y0, own_bins, a.passes)
+                None => locate_xy_own(&frame, x0, y0, own_bins, a.passes as usize)
                     .map(|(x, y, q)| (x, y, None, q)),
             };
             match r {
@@ -893,7 +1046,22 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         )?;
     }
     if frames == 0 {
-        bail!("{}: no readable frame", a.input.display());
+        let _ = std::fs::remove_file(out.partial_path());
+        match broken {
+            Some(e) => bail!("{}: no readable frame: {e:#}", a.input.display()),
+            None => bail!("{}: no readable frame", a.input.display()),
+        }
+    }
+    out.finish()?;
+    if let Some(e) = broken {
+        // The rows of every frame before the break are in the output; the run is still bad
+        // input (exit 1), said after the summary.
+        eprint!("{s}");
+        bail!(
+            "{}: reading stopped after {frames} frame(s) ({e:#}); their rows are in {}",
+            a.input.display(),
+            a.out.display()
+        );
     }
     Ok(s)
 }

@@ -90,6 +90,14 @@ fn read_png(path: &Path, index: u64) -> Result<Frame, DatasetError> {
     let mut decoder = png::Decoder::new(BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder.read_info().map_err(|e| bad(path, e))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    let max = crate::tiff_stack::MAX_PAGE_PIXELS;
+    if u64::from(w) * u64::from(h) > max {
+        return Err(bad(
+            path,
+            format!("{w}x{h} pixels: images of at most {max} pixels are read"),
+        ));
+    }
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| bad(path, "image too large"))?;

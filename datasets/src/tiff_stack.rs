@@ -97,6 +97,27 @@ impl TiffStackWriter {
 /// One page of a stack: its index and its frame, or why it could not be decoded.
 pub type Page = (usize, Result<Frame, DatasetError>);
 
+/// Largest page the reader decodes, pixels (2²⁵ = 33.5 Mpx, e.g. 8192×4096): a header
+/// declaring more is refused before anything is allocated. Decoding such a page takes about
+/// 20 bytes per pixel at its peak (the samples, their conversion and the frame).
+pub const MAX_PAGE_PIXELS: u64 = 1 << 25;
+/// Most pixels [`TiffStackSource::read_all`] holds in memory at once, all pages together
+/// (2³⁰ px, 2 GiB of 16-bit frames): a longer stack is refused with its page count.
+pub const MAX_STACK_PIXELS: u64 = 1 << 30;
+/// Most pages the reader follows in one file: a page chain longer than this is refused (the
+/// decoder detects cycles; this bounds a chain of millions of tiny pages).
+pub const MAX_PAGES: usize = 10_000_000;
+
+/// The decoder's own limits: one page's decoded samples (as f64 RGBA at most), the page's
+/// tag values (strip tables of a tall page) and the decoder's intermediate buffers.
+fn decoder_limits() -> Limits {
+    let mut l = Limits::default();
+    l.decoding_buffer_size = (MAX_PAGE_PIXELS * 4 * 8) as usize;
+    l.ifd_value_size = 64 << 20;
+    l.intermediate_buffer_size = 256 << 20;
+    l
+}
+
 /// Reads a multi-page TIFF page by page: grey (8 or 16 bit as they are), RGB/RGBA (to
 /// luminance), 32-bit integer and float pages (scaled per page onto 16 bit).
 pub struct TiffStackSource {
@@ -104,6 +125,9 @@ pub struct TiffStackSource {
     decoder: Option<Decoder<BufReader<File>>>,
     page: usize,
     frame_period_s: f64,
+    /// The reason the page chain ends after the last good page: reported on the next read,
+    /// so that the good page before a broken link is not lost.
+    broken: Option<DatasetError>,
 }
 
 impl std::fmt::Debug for TiffStackSource {
@@ -121,28 +145,49 @@ impl TiffStackSource {
         let file = File::open(path).map_err(|e| io_err(path, e))?;
         let decoder = Decoder::new(BufReader::new(file))
             .map_err(|e| tiff_err(path, 0, e))?
-            .with_limits(Limits::unlimited());
+            .with_limits(decoder_limits());
         Ok(Self {
             path: path.to_path_buf(),
             decoder: Some(decoder),
             page: 0,
             frame_period_s,
+            broken: None,
         })
     }
 
     fn read_page(&mut self) -> Result<Option<Frame>, DatasetError> {
+        if let Some(e) = self.broken.take() {
+            return Err(e);
+        }
         let Some(dec) = self.decoder.as_mut() else {
             return Ok(None);
         };
         let page = self.page;
+        if page >= MAX_PAGES {
+            self.decoder = None;
+            return Err(tiff_err(
+                &self.path,
+                page,
+                format!("more than {MAX_PAGES} pages: refused"),
+            ));
+        }
         let (w, h) = dec
             .dimensions()
             .map_err(|e| tiff_err(&self.path, page, e))?;
-        let channels = match dec.colortype().map_err(|e| tiff_err(&self.path, page, e))? {
-            tiff::ColorType::Gray(_) => 1,
-            tiff::ColorType::GrayA(_) => 2,
-            tiff::ColorType::RGB(_) => 3,
-            tiff::ColorType::RGBA(_) => 4,
+        let pixels = u64::from(w) * u64::from(h);
+        if pixels == 0 || pixels > MAX_PAGE_PIXELS {
+            return Err(tiff_err(
+                &self.path,
+                page,
+                format!("{w}x{h} pixels: pages of 1 to {MAX_PAGE_PIXELS} pixels are read"),
+            ));
+        }
+        let colour = dec.colortype().map_err(|e| tiff_err(&self.path, page, e))?;
+        let (channels, bits) = match colour {
+            tiff::ColorType::Gray(b) => (1, b),
+            tiff::ColorType::GrayA(b) => (2, b),
+            tiff::ColorType::RGB(b) => (3, b),
+            tiff::ColorType::RGBA(b) => (4, b),
             other => {
                 return Err(tiff_err(
                     &self.path,
@@ -151,6 +196,16 @@ impl TiffStackSource {
                 ))
             }
         };
+        if !matches!(bits, 8 | 16 | 32 | 64) {
+            return Err(tiff_err(
+                &self.path,
+                page,
+                format!(
+                    "{bits}-bit samples are not supported (8, 16 or 32-bit integers, 32 or \
+                     64-bit floats)"
+                ),
+            ));
+        }
         let (values, depth, integer): (Vec<f64>, u8, bool) = match dec
             .read_image()
             .map_err(|e| tiff_err(&self.path, page, e))?
@@ -225,8 +280,11 @@ impl TiffStackSource {
         .map_err(|e| tiff_err(&self.path, page, e))?;
         self.page += 1;
         if dec.more_images() {
-            dec.next_image()
-                .map_err(|e| tiff_err(&self.path, page + 1, e))?;
+            // A broken link after a good page: keep the page, report the break next time.
+            if let Err(e) = dec.next_image() {
+                self.broken = Some(tiff_err(&self.path, page + 1, e));
+                self.decoder = None;
+            }
         } else {
             self.decoder = None;
         }
@@ -237,6 +295,9 @@ impl TiffStackSource {
     /// could not be decoded and moves past it when the file's page chain allows;
     /// `Ok(None)` at the end; `Err` when the chain itself is broken (nothing further readable).
     pub fn next_page(&mut self) -> Result<Option<Page>, DatasetError> {
+        if let Some(e) = self.broken.take() {
+            return Err(e);
+        }
         if self.decoder.is_none() {
             return Ok(None);
         }
@@ -263,11 +324,24 @@ impl TiffStackSource {
         }
     }
 
-    /// Read every page of `path`.
+    /// Read every page of `path`; an unreadable page or a broken page chain is an error
+    /// naming the page, and a stack of more than [`MAX_STACK_PIXELS`] is refused.
     pub fn read_all(path: &Path) -> Result<Vec<Frame>, DatasetError> {
         let mut src = Self::open(path, 0.0)?;
         let mut frames = Vec::new();
+        let mut pixels = 0u64;
         while let Some(f) = src.read_page()? {
+            pixels += (f.width * f.height) as u64;
+            if pixels > MAX_STACK_PIXELS {
+                return Err(tiff_err(
+                    path,
+                    frames.len(),
+                    format!(
+                        "the stack holds more than {MAX_STACK_PIXELS} pixels up to this page: \
+                         too large to read at once"
+                    ),
+                ));
+            }
             frames.push(f);
         }
         Ok(frames)
@@ -353,6 +427,139 @@ mod tests {
         let f = &TiffStackSource::read_all(&fl).unwrap()[0];
         assert_eq!(f.bit_depth, 16);
         assert_eq!(f.pixels, vec![0, 16384, 32768, 65535]);
+    }
+
+    /// Offsets of the page directories of a little-endian classic TIFF.
+    fn ifd_offsets(b: &[u8]) -> Vec<usize> {
+        let u32_at = |i: usize| u32::from_le_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]) as usize;
+        let mut out = Vec::new();
+        let mut off = u32_at(4);
+        while off != 0 && off + 2 <= b.len() {
+            out.push(off);
+            let n = u16::from_le_bytes([b[off], b[off + 1]]) as usize;
+            off = u32_at(off + 2 + 12 * n);
+        }
+        out
+    }
+
+    fn three_pages(dir: &Path) -> (PathBuf, Vec<u8>) {
+        let path = dir.join("s.tif");
+        let mut w = TiffStackWriter::create(&path).unwrap();
+        for i in 0..3 {
+            w.push(&frame(i, 16, 16)).unwrap();
+        }
+        drop(w);
+        let bytes = std::fs::read(&path).unwrap();
+        (path, bytes)
+    }
+
+    #[test]
+    fn a_truncated_stack_keeps_every_intact_page_and_names_the_broken_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let (path, bytes) = three_pages(dir.path());
+        let ifds = ifd_offsets(&bytes);
+        assert_eq!(ifds.len(), 3);
+        // Cut inside the third page's directory: pages 0 and 1 are intact.
+        std::fs::write(&path, &bytes[..ifds[2] + 6]).unwrap();
+        let mut src = TiffStackSource::open(&path, 0.0).unwrap();
+        for want in 0..2 {
+            let (i, f) = src.next_page().unwrap().unwrap();
+            assert_eq!(i, want);
+            assert_eq!(f.unwrap().pixels, frame(want as u64, 16, 16).pixels);
+        }
+        let err = src.next_page().unwrap_err().to_string();
+        assert!(err.contains("page 2"), "{err}");
+        assert!(src.next_page().unwrap().is_none());
+        // read_all refuses the file, naming the page, rather than returning part of it.
+        let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
+        assert!(err.contains("page 2"), "{err}");
+    }
+
+    #[test]
+    fn a_directory_cycle_after_two_pages_gives_both_pages_then_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let (path, mut bytes) = three_pages(dir.path());
+        let ifds = ifd_offsets(&bytes);
+        // Point the third page's "next directory" back at the first. The tiff crate checks a
+        // directory's next link when it reads the directory, so the page whose link closes
+        // the cycle (page 2) is refused with it: pages 0 and 1 come through, then the error.
+        let n = u16::from_le_bytes([bytes[ifds[2]], bytes[ifds[2] + 1]]) as usize;
+        let at = ifds[2] + 2 + 12 * n;
+        bytes[at..at + 4].copy_from_slice(&(ifds[0] as u32).to_le_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        let mut src = TiffStackSource::open(&path, 0.0).unwrap();
+        let mut good = 0;
+        let err = loop {
+            match src.next_frame() {
+                Ok(Some(_)) => good += 1,
+                Ok(None) => panic!("a cycle must not end the stack silently"),
+                Err(e) => break e.to_string(),
+            }
+        };
+        assert_eq!(good, 2);
+        assert!(err.contains("page 2") && err.contains("cycle"), "{err}");
+    }
+
+    /// A classic TIFF with one 8-bit grey page whose header declares `w`×`h` pixels (and
+    /// `bits` per sample) but holds 16 bytes of data.
+    fn lying_header(w: u32, h: u32, bits: u16) -> Vec<u8> {
+        let mut b = b"II*\0".to_vec();
+        b.extend_from_slice(&8u32.to_le_bytes());
+        let entries: [(u16, u16, u32); 8] = [
+            (256, 4, w),                  // ImageWidth
+            (257, 4, h),                  // ImageLength
+            (258, 3, bits as u32),        // BitsPerSample
+            (259, 3, 1),                  // no compression
+            (262, 3, 1),                  // black is zero
+            (273, 4, 8 + 2 + 8 * 12 + 4), // StripOffsets
+            (278, 4, h),                  // RowsPerStrip
+            (279, 4, 16),                 // StripByteCounts
+        ];
+        b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+        for (tag, ty, v) in entries {
+            b.extend_from_slice(&tag.to_le_bytes());
+            b.extend_from_slice(&ty.to_le_bytes());
+            b.extend_from_slice(&1u32.to_le_bytes());
+            if ty == 3 {
+                b.extend_from_slice(&(v as u16).to_le_bytes());
+                b.extend_from_slice(&[0, 0]);
+            } else {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        b.extend_from_slice(&0u32.to_le_bytes());
+        b.extend_from_slice(&[7u8; 16]);
+        b
+    }
+
+    #[test]
+    fn huge_declared_pages_are_refused_before_allocating() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.tif");
+        for (w, h) in [(u32::MAX, u32::MAX), (100_000, 100_000), (0, 16)] {
+            std::fs::write(&path, lying_header(w, h, 8)).unwrap();
+            let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
+            // The decoder itself refuses a zero dimension ("invalid dimensions").
+            assert!(
+                err.contains("page 0") && (err.contains("pixels") || err.contains("dimensions")),
+                "{w}x{h}: {err}"
+            );
+        }
+        // The control: a 4x4 header with its 16 bytes reads.
+        std::fs::write(&path, lying_header(4, 4, 8)).unwrap();
+        assert_eq!(
+            TiffStackSource::read_all(&path).unwrap()[0].pixels,
+            vec![7; 16]
+        );
+    }
+
+    #[test]
+    fn one_bit_pages_are_named_as_unsupported_not_truncated() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bits.tif");
+        std::fs::write(&path, lying_header(16, 8, 1)).unwrap();
+        let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
+        assert!(err.contains("1-bit samples are not supported"), "{err}");
     }
 
     #[test]

@@ -132,7 +132,46 @@ pub struct Bins {
     pub bin_px: f64,
 }
 
+/// Narrowest radial bin a table or pass accepts, px.
+pub const MIN_BIN_PX: f64 = 0.05;
+/// Widest radial bin, px.
+pub const MAX_BIN_PX: f64 = 8.0;
+/// Largest radius of a registered disc, px: bounds a pass's work and a template's tables
+/// (one entry per [`TEMPLATE_STEP_PX`]).
+pub const MAX_RADIUS_PX: f64 = 256.0;
+
 impl Bins {
+    /// Bins covering a disc of `radius_px` in steps of `bin_px`, checked: the bin width in
+    /// [`MIN_BIN_PX`]..=[`MAX_BIN_PX`], the radius finite, at least four bins wide and at most
+    /// [`MAX_RADIUS_PX`]. The error says which is out of range.
+    pub fn for_radius(radius_px: f64, bin_px: f64) -> Result<Self, String> {
+        if !(bin_px.is_finite() && (MIN_BIN_PX..=MAX_BIN_PX).contains(&bin_px)) {
+            return Err(format!(
+                "bin width {bin_px} px: must be {MIN_BIN_PX} to {MAX_BIN_PX} px"
+            ));
+        }
+        let min_r = (4.0 * bin_px).max(4.0);
+        if !(radius_px.is_finite() && (min_r..=MAX_RADIUS_PX).contains(&radius_px)) {
+            return Err(format!(
+                "disc radius {radius_px} px: must be {min_r} to {MAX_RADIUS_PX} px \
+                 (at least four bins of {bin_px} px and 4 px)"
+            ));
+        }
+        Ok(Self {
+            n: (radius_px / bin_px).floor() as usize + 1,
+            bin_px,
+        })
+    }
+
+    /// Whether the bins are usable: at least two, widths and radius as [`Bins::for_radius`]
+    /// allows. Passes on bins that are not return `None`.
+    pub fn is_valid(&self) -> bool {
+        self.n >= 2
+            && self.bin_px.is_finite()
+            && (MIN_BIN_PX..=MAX_BIN_PX).contains(&self.bin_px)
+            && self.r_max_px() <= MAX_RADIUS_PX
+    }
+
     /// Outer radius of the binned disc, px.
     pub fn r_max_px(&self) -> f64 {
         (self.n as f64 - 1.0) * self.bin_px
@@ -190,6 +229,9 @@ pub fn pass_weighted(
     template: Option<&Template>,
     model: Option<(f64, f64)>,
 ) -> Option<Pass> {
+    if !bins.is_valid() {
+        return None;
+    }
     let r_max = match template {
         Some(t) => bins.r_max_px().min(t.r_max_px()),
         None => bins.r_max_px(),

@@ -128,9 +128,14 @@ fn lagrange(zs: &[f64], z: f64) -> ([f64; LAGRANGE], [f64; LAGRANGE], [f64; LAGR
     (w, d1, d2)
 }
 
+/// Most entries a table may have (a 20 µm stack in 5 nm steps): bounds its memory, about
+/// 2 × 8 bytes per [`crate::register::TEMPLATE_STEP_PX`] of radius per entry.
+pub const MAX_ENTRIES: usize = 4000;
+
 impl ZLut {
     /// A validated table from x-y templates (mean radial profiles, any gain) at strictly
-    /// increasing z: at least 6 entries, equal lengths, finite, not flat.
+    /// increasing z: 6 to [`MAX_ENTRIES`] entries, equal lengths, finite, not flat, bins and
+    /// radius within [`crate::register::Bins::for_radius`]'s ranges.
     pub fn new(z_m: Vec<f64>, templates: Vec<Vec<f64>>, bin_px: f64) -> Result<Self, VisionError> {
         let bad = |s: String| Err(VisionError::BadLut(s));
         if z_m.len() < LAGRANGE || z_m.len() != templates.len() {
@@ -146,18 +151,36 @@ impl ZLut {
         {
             return bad(format!("z is not strictly increasing at entry {}", i + 1));
         }
-        if !(bin_px.is_finite() && bin_px > 0.0) {
-            return bad(format!("bin size {bin_px} px"));
+        if z_m.len() > MAX_ENTRIES {
+            return bad(format!(
+                "{} entries: at most {MAX_ENTRIES} are read",
+                z_m.len()
+            ));
+        }
+        use crate::register::{MAX_BIN_PX, MAX_RADIUS_PX, MIN_BIN_PX};
+        if !(bin_px.is_finite() && (MIN_BIN_PX..=MAX_BIN_PX).contains(&bin_px)) {
+            return bad(format!(
+                "bin size {bin_px} px: must be {MIN_BIN_PX} to {MAX_BIN_PX} px"
+            ));
         }
         let n = templates[0].len();
         if n < 8 {
             return bad(format!("{n} radial bins (need >= 8)"));
         }
+        if (n as f64 - 1.0) * bin_px > MAX_RADIUS_PX {
+            return bad(format!(
+                "{n} bins of {bin_px} px reach {} px: at most {MAX_RADIUS_PX} px",
+                (n as f64 - 1.0) * bin_px
+            ));
+        }
         let mut t_out: Vec<Vec<f64>> = Vec::with_capacity(templates.len());
         let mut profiles = Vec::with_capacity(templates.len());
         for (i, t) in templates.into_iter().enumerate() {
             let mean = t.iter().sum::<f64>() / n as f64;
-            let p = (t.len() == n && mean.is_finite() && mean != 0.0)
+            let p = (t.len() == n
+                && t.iter().all(|v| v.is_finite())
+                && mean.is_finite()
+                && mean != 0.0)
                 .then(|| match_profile_of(&t, bin_px))
                 .flatten();
             let Some(p) = p else {

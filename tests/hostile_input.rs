@@ -1,0 +1,277 @@
+//! Hostile but honest input through the binary (issue "Hostile input and faults"): every case
+//! ends with exit status 1 and a message naming the option, file, page or frame, never a
+//! panic, an unbounded allocation or an exit 0 with wrong output.
+
+use std::path::Path;
+
+mod common;
+use common::{magservo_bad_input, magservo_ok, magservo_status, p};
+
+/// A classic TIFF whose single 8-bit grey page declares `w`×`h` pixels but holds 16 bytes.
+fn lying_tiff(path: &Path, w: u32, h: u32) {
+    let mut b = b"II*\0".to_vec();
+    b.extend_from_slice(&8u32.to_le_bytes());
+    let entries: [(u16, u16, u32); 8] = [
+        (256, 4, w),
+        (257, 4, h),
+        (258, 3, 8),
+        (259, 3, 1),
+        (262, 3, 1),
+        (273, 4, 8 + 2 + 8 * 12 + 4),
+        (278, 4, h),
+        (279, 4, 16),
+    ];
+    b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    for (tag, ty, v) in entries {
+        b.extend_from_slice(&tag.to_le_bytes());
+        b.extend_from_slice(&ty.to_le_bytes());
+        b.extend_from_slice(&1u32.to_le_bytes());
+        if ty == 3 {
+            b.extend_from_slice(&(v as u16).to_le_bytes());
+            b.extend_from_slice(&[0, 0]);
+        } else {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    b.extend_from_slice(&0u32.to_le_bytes());
+    b.extend_from_slice(&[7u8; 16]);
+    std::fs::write(path, b).expect("write the test TIFF");
+}
+
+/// A 21-frame z-stack with its z.csv and table, in `dir`.
+fn zstack(dir: &Path) {
+    magservo_ok(&[
+        "generate",
+        "beads",
+        "--out",
+        p(&dir.join("zs")),
+        "--frames",
+        "21",
+        "--z-start-um",
+        "-6",
+        "--z-step-um",
+        "0.2",
+    ]);
+    magservo_ok(&[
+        "calibrate",
+        "zlut",
+        p(&dir.join("zs/stack.tif")),
+        "--z-csv",
+        p(&dir.join("zs/z.csv")),
+        "--out",
+        p(&dir.join("lut.csv")),
+    ]);
+}
+
+#[test]
+fn usage_errors_are_bad_input_and_help_succeeds() {
+    let err = magservo_bad_input(&["no-such-command"]);
+    assert!(err.contains("no-such-command"), "{err}");
+    magservo_bad_input(&["servo", "--seconds"]);
+    let (code, out, _) = magservo_status(&["--help"]);
+    assert_eq!(code, 0);
+    assert!(out.contains("Usage"));
+}
+
+#[test]
+fn huge_tiff_headers_are_refused_by_track_and_calibrate() {
+    let d = tempfile::tempdir().unwrap();
+    let huge = d.path().join("huge.tif");
+    let out = d.path().join("x.csv");
+    for (w, h) in [(u32::MAX, u32::MAX), (100_000, 100_000)] {
+        lying_tiff(&huge, w, h);
+        let err = magservo_bad_input(&["track", p(&huge), "--out", p(&out)]);
+        assert!(err.contains("page 0") && err.contains("pixels"), "{err}");
+        let err = magservo_bad_input(&[
+            "calibrate",
+            "zlut",
+            p(&huge),
+            "--z-start-um",
+            "0",
+            "--z-step-um",
+            "0.1",
+            "--out",
+            p(&out),
+        ]);
+        assert!(err.contains("page 0") && err.contains("pixels"), "{err}");
+    }
+    assert!(!out.exists(), "no output for an unreadable input");
+}
+
+#[test]
+fn rois_that_overflow_or_leave_a_later_smaller_frame_are_errors_not_panics() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("t.csv");
+    // A folder of a 128x128 frame then a 64x64 one: the ROI fits the first only.
+    let mixed = d.path().join("mixed");
+    std::fs::create_dir(&mixed).unwrap();
+    for (name, size) in [("a1", "128x128"), ("a2", "64x64")] {
+        let g = d.path().join(name);
+        magservo_ok(&[
+            "generate",
+            "beads",
+            "--kind",
+            "track",
+            "--frames",
+            "1",
+            "--size",
+            size,
+            "--out",
+            p(&g),
+        ]);
+        std::fs::rename(g.join("stack.tif"), mixed.join(format!("{name}.tif"))).unwrap();
+    }
+    let (code, stdout, err) = magservo_status(&[
+        "track",
+        p(&mixed),
+        "--roi",
+        "20,20,100,100",
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(code, 0, "{stdout}{err}");
+    assert!(err.contains("frame 1: skipped: 64x64 differs"), "{err}");
+    assert!(
+        stdout.contains("skipped 1 unreadable frame(s): [1]"),
+        "{stdout}"
+    );
+    for roi in ["18446744073709551615,0,8,8", "10,10,18446744073709551615,8"] {
+        let err = magservo_bad_input(&["track", p(&mixed), "--roi", roi, "--out", p(&out)]);
+        assert!(err.contains("overflows"), "{err}");
+    }
+}
+
+#[test]
+fn bin_width_and_radius_out_of_range_name_the_option() {
+    let d = tempfile::tempdir().unwrap();
+    zstack(d.path());
+    let (stack, z) = (d.path().join("zs/stack.tif"), d.path().join("zs/z.csv"));
+    let out = d.path().join("l.csv");
+    for (opt, v) in [
+        ("--bin-px", "0"),
+        ("--bin-px", "1e-12"),
+        ("--radius-px", "inf"),
+        ("--radius-px", "1e30"),
+    ] {
+        let err = magservo_bad_input(&[
+            "calibrate",
+            "zlut",
+            p(&stack),
+            "--z-csv",
+            p(&z),
+            "--out",
+            p(&out),
+            opt,
+            v,
+        ]);
+        assert!(err.contains(opt), "{opt} {v}: {err}");
+    }
+    let err = magservo_bad_input(&["track", p(&stack), "--out", p(&out), "--radius-px", "1e30"]);
+    assert!(err.contains("--radius-px"), "{err}");
+    let err = magservo_bad_input(&["track", p(&stack), "--out", p(&out), "--passes", "0"]);
+    assert!(err.contains("--passes"), "{err}");
+    // A table claiming 1e12 px bins is refused where it is read.
+    let lut = std::fs::read_to_string(d.path().join("lut.csv")).unwrap();
+    let bad = d.path().join("bad.lut.csv");
+    let bin_line = lut.lines().find(|l| l.starts_with("# bin_px")).unwrap();
+    std::fs::write(&bad, lut.replace(bin_line, "# bin_px = 1e12")).unwrap();
+    let err = magservo_bad_input(&["track", p(&stack), "--lut", p(&bad), "--out", p(&out)]);
+    assert!(
+        err.contains("bad.lut.csv") && err.contains("bin size"),
+        "{err}"
+    );
+}
+
+#[test]
+fn outputs_never_overwrite_their_inputs() {
+    let d = tempfile::tempdir().unwrap();
+    zstack(d.path());
+    let stack = d.path().join("zs/stack.tif");
+    let before = std::fs::read(&stack).unwrap();
+    let err = magservo_bad_input(&["track", p(&stack), "--out", p(&stack)]);
+    assert!(err.contains("also an input"), "{err}");
+    let lut = d.path().join("lut.csv");
+    let err = magservo_bad_input(&["track", p(&stack), "--lut", p(&lut), "--out", p(&lut)]);
+    assert!(err.contains("also an input"), "{err}");
+    let err = magservo_bad_input(&[
+        "calibrate",
+        "zlut",
+        p(&stack),
+        "--z-csv",
+        p(&d.path().join("zs/z.csv")),
+        "--out",
+        p(&stack),
+    ]);
+    assert!(err.contains("also an input"), "{err}");
+    assert_eq!(
+        std::fs::read(&stack).unwrap(),
+        before,
+        "the z-stack is untouched"
+    );
+}
+
+#[test]
+fn a_truncated_stack_tracks_every_intact_page_then_says_where_it_stopped() {
+    let d = tempfile::tempdir().unwrap();
+    zstack(d.path());
+    let bytes = std::fs::read(d.path().join("zs/stack.tif")).unwrap();
+    let cut = d.path().join("cut.tif");
+    // 21 pages of equal size: cutting at 60% leaves pages 0..=11 intact and page 12 torn.
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let out = d.path().join("t.csv");
+    let lut = d.path().join("lut.csv");
+    let err = magservo_bad_input(&["track", p(&cut), "--lut", p(&lut), "--out", p(&out)]);
+    assert!(err.contains("page 12"), "{err}");
+    assert!(err.contains("reading stopped after 12 frame(s)"), "{err}");
+    let text = std::fs::read_to_string(&out).expect("the rows before the break are kept");
+    let frames: Vec<&str> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(frames, (0..12).map(|i| i.to_string()).collect::<Vec<_>>());
+}
+
+#[test]
+fn a_table_from_a_region_without_a_bead_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    zstack(d.path());
+    let out = d.path().join("empty.lut.csv");
+    let err = magservo_bad_input(&[
+        "calibrate",
+        "zlut",
+        p(&d.path().join("zs/stack.tif")),
+        "--z-csv",
+        p(&d.path().join("zs/z.csv")),
+        "--roi",
+        "0,0,60,60",
+        "--radius-px",
+        "20",
+        "--out",
+        p(&out),
+    ]);
+    assert!(err.contains("no bead found"), "{err}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn generate_beads_refuses_absurd_numbers() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("g");
+    for (opt, v) in [
+        ("--frames", "0"),
+        ("--size", "100000x100000"),
+        ("--radius-um", "1e7"),
+        ("--read-noise-e", "nan"),
+        ("--step-px", "nan"),
+        ("--z-step-um", "nan"),
+        ("--background-e", "0"),
+    ] {
+        let err = magservo_bad_input(&["generate", "beads", "--out", p(&out), opt, v]);
+        assert!(err.contains(opt), "{opt} {v}: {err}");
+    }
+    assert!(
+        !out.join("stack.tif").exists(),
+        "nothing written for bad options"
+    );
+}
