@@ -9,7 +9,8 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use magservo_actuation::evaluation::{error_sweep, force_volume};
 use magservo_actuation::{
-    saturate_keeping_direction, AllocationMethod, Allocator, QuadraticForceModel,
+    check_output, check_request, saturate_keeping_direction, valid_region_radius_m,
+    AllocationMethod, Allocator, QuadraticForceModel,
 };
 use nalgebra::Vector3;
 
@@ -143,6 +144,10 @@ fn allocator_for(rig: &Rig, kind: ModelKind, method: AllocationMethod) -> Result
     }
 }
 
+/// Largest force `allocate` accepts, pN (1 µN: orders of magnitude beyond any rig's reach; a
+/// request beyond the coil limit is scaled, so this only refuses absurd numbers).
+pub const MAX_FORCE_PN: f64 = 1e6;
+
 /// Run `magservo allocate`; returns the text to print.
 pub fn run(args: &AllocateArgs) -> Result<String> {
     if let Some(path) = &args.rig {
@@ -166,6 +171,11 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
     }
     let rig = load_rig(&args.rig)?;
     let method = args.method.unwrap_or(rig.allocation.method);
+    if let Some(n) = args.points {
+        let (lo, hi) = if args.volume { (6, 100_000) } else { (2, 41) };
+        crate::args::check_count("--points", n as u64, lo, hi)?;
+    }
+    crate::args::check_range("--sweep-force-pn", args.sweep_force_pn, 1e-6, MAX_FORCE_PN)?;
     if args.sweep {
         return sweep(&rig, args);
     }
@@ -198,6 +208,13 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
     let Some(force_pn) = args.force_pn else {
         bail!("give --force-pn fx,fy,fz (or --sweep / --volume)");
     };
+    let force_norm_pn = force_pn.iter().fold(0.0_f64, |a, f| a.hypot(*f));
+    if force_norm_pn > MAX_FORCE_PN {
+        bail!(
+            "--force-pn {force_pn:?}: |F| = {force_norm_pn:.3e} pN; at most {MAX_FORCE_PN:e} pN \
+             is accepted (requests beyond the coil limit are scaled, direction kept)"
+        );
+    }
     let frames = rig.frames()?;
     let to_a = |v: [f64; 3]| {
         let v = Vector3::new(v[0], v[1], v[2]);
@@ -209,8 +226,11 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
     let pos_a = to_a(args.pos_um) * 1e-6;
     let force_a = to_a(force_pn) * 1e-12;
     let (model, alloc, to_currents) = allocator_for(&rig, args.model, method)?;
+    let region = valid_region_radius_m(rig.actuator.pole_distance_um * 1e-6);
+    check_request(&force_a, &pos_a, region).context("--pos-um")?;
     let t0 = Instant::now();
     let raw = alloc.allocate(&force_a, &pos_a).context("allocation")?;
+    check_output(&raw).context("allocation")?;
     let took = t0.elapsed();
     // Direction-keeping saturation at the coil limit: inputs and currents scale together.
     let (_, scale) = saturate_keeping_direction(&to_currents(&raw), rig.actuator.max_current_a);

@@ -12,13 +12,28 @@ pub fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
     }
 }
 
+/// A number for a message: plain when moderate, in exponent form when very large or small
+/// (1e300 is not printed as 301 digits).
+pub fn num(v: f64) -> String {
+    if v != 0.0 && v.is_finite() && !(1e-4..1e7).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}
+
 /// Check that option `what` is a finite number in `lo..=hi`; the error names the option and
 /// the range.
 pub fn check_range(what: &str, v: f64, lo: f64, hi: f64) -> anyhow::Result<()> {
     if v.is_finite() && (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        anyhow::bail!("{what} {v}: must be a finite number from {lo} to {hi}")
+        anyhow::bail!(
+            "{what} {}: must be a finite number from {} to {}",
+            num(v),
+            num(lo),
+            num(hi)
+        )
     }
 }
 

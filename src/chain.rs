@@ -6,7 +6,7 @@
 //! two-body rig slots in with its own controller and allocator (`tests/runtime_generic.rs`).
 
 use magservo_actuation::guard::GuardOutput;
-use magservo_actuation::{CoilGuard, Fault, ForceAllocator};
+use magservo_actuation::{ActuationError, CoilGuard, Fault, ForceAllocator};
 use magservo_core::{ActuatorCommand, Capture, ForceRequest};
 
 use crate::runtime::{Controller, TickOutcome};
@@ -97,9 +97,15 @@ where
             .controller
             .step(tick, estimate.as_ref().map_err(Clone::clone));
         let values = requests.and_then(|r| {
-            self.allocator.allocate(&r).map_err(|e| Fault::Allocation {
-                tick,
-                reason: e.to_string(),
+            self.allocator.allocate(&r).map_err(|e| match e {
+                ActuationError::OutsideRegion { .. } => Fault::Workspace {
+                    tick,
+                    reason: e.to_string(),
+                },
+                _ => Fault::Allocation {
+                    tick,
+                    reason: e.to_string(),
+                },
             })
         });
         let guard = self

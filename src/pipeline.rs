@@ -14,8 +14,8 @@ use std::sync::{Mutex, OnceLock};
 
 use anyhow::Result;
 use magservo_actuation::{
-    optimal_allocator, AllocationMethod, Allocator, ConstantConstraintAllocator, Fault,
-    HexapoleAllocation, StaticCurrentLimit,
+    optimal_allocator, valid_region_radius_m, AllocationMethod, Allocator,
+    ConstantConstraintAllocator, Fault, HexapoleAllocation, StaticCurrentLimit,
 };
 use magservo_calibration::{zlut_from_zstack, ZLutReport};
 use magservo_core::{
@@ -332,6 +332,7 @@ pub fn hexapole_allocation(rig: &Rig) -> Result<HexapoleAllocation> {
                 max_current_a: rig.actuator.max_current_a,
             }),
         },
+        region_radius_m: valid_region_radius_m(rig.actuator.pole_distance_um * 1e-6),
     })
 }
 

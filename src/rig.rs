@@ -622,6 +622,35 @@ fn check(ok: bool, key: &str, value: impl std::fmt::Display, why: &str) -> Resul
     Ok(())
 }
 
+/// `key`'s value must be a finite number in `lo..=hi`.
+fn range(key: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    use crate::args::num;
+    check(
+        v.is_finite() && (lo..=hi).contains(&v),
+        key,
+        num(v),
+        &format!("must be a finite number from {} to {}", num(lo), num(hi)),
+    )
+}
+
+/// Every component of `key` must be a finite number in `lo..=hi`.
+fn ranges(key: &str, v: &[f64], lo: f64, hi: f64) -> Result<()> {
+    for (i, &c) in v.iter().enumerate() {
+        range(&format!("{key}[{i}]"), c, lo, hi)?;
+    }
+    Ok(())
+}
+
+/// An integer `key` must be in `lo..=hi`.
+fn count(key: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
+    check(
+        (lo..=hi).contains(&v),
+        key,
+        v,
+        &format!("must be {lo} to {hi}"),
+    )
+}
+
 fn pos(key: &str, v: f64) -> Result<()> {
     check(
         v.is_finite() && v > 0.0,
@@ -638,8 +667,10 @@ impl Rig {
         load_hexapole(Some(path))
     }
 
-    /// Check every value's range.
+    /// Check every value's range: finite, physical, and bounded so that memory and time stay
+    /// sane (the bounds are in [`Rig::validate_bounds`]). Errors name the key and the range.
     pub fn validate(&self) -> Result<()> {
+        self.validate_bounds()?;
         pos("probe.radius_um", self.probe.radius_um)?;
         pos("probe.susceptibility", self.probe.susceptibility)?;
         pos("medium.viscosity_pa_s", self.medium.viscosity_pa_s)?;
@@ -767,6 +798,240 @@ impl Rig {
             t.hysteresis_weights.len(),
             "need one weight per threshold",
         )?;
+        Ok(())
+    }
+
+    /// The upper and lower bounds of every number (the structural checks are in
+    /// [`Rig::validate`]). Positions must lie in the force model's valid region, a ball of
+    /// ℓ/5 about the centre ([`magservo_actuation::valid_region_radius_m`]).
+    fn validate_bounds(&self) -> Result<()> {
+        range("probe.radius_um", self.probe.radius_um, 0.01, 100.0)?;
+        range("probe.susceptibility", self.probe.susceptibility, 1e-6, 1e4)?;
+        range(
+            "medium.viscosity_pa_s",
+            self.medium.viscosity_pa_s,
+            1e-5,
+            1e3,
+        )?;
+        range(
+            "medium.temperature_k",
+            self.medium.temperature_k,
+            1.0,
+            1000.0,
+        )?;
+        let a = &self.actuator;
+        range("actuator.pole_distance_um", a.pole_distance_um, 1.0, 1e5)?;
+        range("actuator.max_current_a", a.max_current_a, 1e-6, 100.0)?;
+        range("actuator.hall_limit_v", a.hall_limit_v, 1e-6, 100.0)?;
+        range(
+            "actuator.centre_field_per_amp_t",
+            a.centre_field_per_amp_t,
+            1e-9,
+            10.0,
+        )?;
+        for (i, r) in a.k_i.iter().enumerate() {
+            ranges(&format!("actuator.k_i[{i}]"), r, -1e3, 1e3)?;
+        }
+        for (i, r) in a.m_from_a.iter().enumerate() {
+            ranges(
+                &format!("actuator.m_from_a[{i}]"),
+                r,
+                -1.0 - 1e-9,
+                1.0 + 1e-9,
+            )?;
+        }
+        ranges("actuator.constraints", &a.constraints, -10.0, 10.0)?;
+        {
+            // 001:(3): J = 3 diag(c) − (Σc) I must be invertible (the constant method).
+            let c = a.constraints;
+            let sum: f64 = c.iter().sum();
+            let det: f64 = c.iter().map(|ck| 3.0 * ck - sum).product();
+            check(
+                det.abs() > 1e-12,
+                "actuator.constraints",
+                format!("{c:?}"),
+                "make J = 3 diag(c) - (sum c) I singular (001:(3)); use unequal values",
+            )?;
+        }
+        let region_um = magservo_actuation::valid_region_radius_m(a.pole_distance_um * 1e-6) * 1e6;
+        let in_region = |key: &str, p: [f64; 3]| -> Result<()> {
+            ranges(key, &p, -region_um, region_um)?;
+            let r = p.iter().map(|c| c * c).sum::<f64>().sqrt();
+            check(
+                r <= region_um,
+                key,
+                format!("{p:?}"),
+                &format!(
+                    "must lie within {region_um} um of the centre (the force model's valid \
+                     region, pole_distance_um / 5)"
+                ),
+            )
+        };
+        range("loop.rate_hz", self.loop_.rate_hz, 1.0, 1e5)?;
+        count("loop.delay_ticks", self.loop_.delay_ticks, 0, 1000)?;
+        let sv = &self.servo;
+        range(
+            "servo.gain_fraction_of_bound",
+            sv.gain_fraction_of_bound,
+            1e-6,
+            100.0,
+        )?;
+        if let Some(g) = sv.gain_pn_per_um {
+            range("servo.gain_pn_per_um", g, 1e-9, 1e6)?;
+        }
+        if let Some(t) = sv.integral_time_ms {
+            range("servo.integral_time_ms", t, 1e-3, 1e7)?;
+        }
+        range("servo.integral_limit_pn", sv.integral_limit_pn, 1e-6, 1e6)?;
+        in_region("servo.target_um", sv.target_um)?;
+        count("servo.settle_ticks", sv.settle_ticks, 0, 10_000_000)?;
+        range("servo.max_speed_um_per_s", sv.max_speed_um_per_s, 1e-6, 1e6)?;
+        let c = &self.camera;
+        count("camera.width_px", c.width_px, 64, 4096)?;
+        count("camera.height_px", c.height_px, 64, 4096)?;
+        range("camera.pixel_pitch_um", c.pixel_pitch_um, 0.1, 100.0)?;
+        range("camera.magnification", c.magnification, 1.0, 1000.0)?;
+        range("camera.wavelength_nm", c.wavelength_nm, 200.0, 2000.0)?;
+        range("camera.medium_index", c.medium_index, 1.0, 2.0)?;
+        range("camera.bandwidth_nm", c.bandwidth_nm, 0.0, 200.0)?;
+        range("camera.particle_index", c.particle_index, 1.0, 4.0)?;
+        range(
+            "camera.particle_absorption",
+            c.particle_absorption,
+            0.0,
+            10.0,
+        )?;
+        range("camera.render_radius_px", c.render_radius_px, 1.0, 1024.0)?;
+        range("camera.background_e", c.background_e, 1.0, 1e9)?;
+        range("camera.gain_e_per_dn", c.gain_e_per_dn, 1e-3, 1e6)?;
+        range("camera.read_noise_e", c.read_noise_e, 0.0, 1e6)?;
+        let t = &self.tracker;
+        count("tracker.passes", t.passes, 1, 50)?;
+        range("tracker.min_quality", t.min_quality, 0.0, 1.0)?;
+        range("tracker.max_jump_px", t.max_jump_px, 0.01, 1000.0)?;
+        range("tracker.lut_z_start_um", t.lut_z_start_um, -200.0, 200.0)?;
+        range("tracker.lut_z_stop_um", t.lut_z_stop_um, -200.0, 200.0)?;
+        range("tracker.lut_z_step_um", t.lut_z_step_um, 1e-3, 10.0)?;
+        let entries = (t.lut_z_stop_um - t.lut_z_start_um) / t.lut_z_step_um;
+        let max_entries = magservo_vision::zlut::MAX_ENTRIES as f64;
+        check(
+            entries < max_entries,
+            "tracker.lut_z_step_um",
+            t.lut_z_step_um,
+            &format!(
+                "gives {entries:.0} table entries from lut_z_start_um to lut_z_stop_um; at \
+                 most {max_entries}"
+            ),
+        )?;
+        count(
+            "tracker.lut_frames_per_step",
+            t.lut_frames_per_step,
+            1,
+            1000,
+        )?;
+        range(
+            "tracker.lut_bin_px",
+            t.lut_bin_px,
+            magservo_vision::register::MIN_BIN_PX,
+            magservo_vision::register::MAX_BIN_PX,
+        )?;
+        count("tracker.lut_bins", t.lut_bins, 8, 100_000)?;
+        let r_max = (t.lut_bins as f64 - 1.0) * t.lut_bin_px;
+        check(
+            r_max <= magservo_vision::register::MAX_RADIUS_PX,
+            "tracker.lut_bins",
+            t.lut_bins,
+            &format!(
+                "(lut_bins - 1) x lut_bin_px = {r_max} px: the disc may be at most {} px",
+                magservo_vision::register::MAX_RADIUS_PX
+            ),
+        )?;
+        range("tracker.z_noise_nm", t.z_noise_nm, 1e-6, 1e6)?;
+        let w = &self.twin;
+        count("twin.substeps", w.substeps, 1, 1000)?;
+        in_region("twin.start_um", w.start_um)?;
+        ranges("twin.reference_um", &w.reference_um, -1e4, 1e4)?;
+        range("twin.focus_z_um", w.focus_z_um, -200.0, 200.0)?;
+        ranges("twin.origin_px", &w.origin_px, -1e5, 1e5)?;
+        ranges("twin.drift_nm_per_s", &w.drift_nm_per_s, -1e6, 1e6)?;
+        ranges("twin.vibration_nm", &w.vibration_nm, 0.0, 1e6)?;
+        range(
+            "twin.vibration_hz",
+            w.vibration_hz,
+            0.0,
+            0.5 * self.loop_.rate_hz,
+        )?;
+        ranges("twin.ideal_noise_nm", &w.ideal_noise_nm, 0.0, 1e6)?;
+        let al = &self.allocation;
+        range(
+            "allocation.direction_step_deg",
+            al.direction_step_deg,
+            0.5,
+            45.0,
+        )?;
+        range(
+            "allocation.ls_half_range_um",
+            al.ls_half_range_um,
+            1e-3,
+            region_um,
+        )?;
+        count(
+            "allocation.ls_points_per_axis",
+            al.ls_points_per_axis,
+            3,
+            41,
+        )?;
+        range("allocation.taylor_step_um", al.taylor_step_um, 1e-3, 100.0)?;
+        let f = &self.flux;
+        range("flux.rate_hz", f.rate_hz, 1e3, 1e7)?;
+        range("flux.lambda_c_hz", f.lambda_c_hz, 1e-3, 0.5 * f.rate_hz)?;
+        range("flux.lambda_e_hz", f.lambda_e_hz, 1e-3, 0.5 * f.rate_hz)?;
+        count("flux.preview", f.preview, 0, 100)?;
+        range("flux.damping_per_s", f.damping_per_s, 0.0, 1e9)?;
+        range("flux.omega_sq_per_s2", f.omega_sq_per_s2, 1e-3, 1e15)?;
+        range("flux.g_h_pn_per_v2", f.g_h_pn_per_v2, 1e-9, 1e9)?;
+        for (i, r) in f.coupling.iter().enumerate() {
+            ranges(&format!("flux.coupling[{i}]"), r, -1e3, 1e3)?;
+        }
+        ranges("flux.d_bar_h", &f.d_bar_h, 1e-12, 1e6)?;
+        let ft = &self.flux_twin;
+        range(
+            "flux_twin.amplifier_gain_a_per_v",
+            ft.amplifier_gain_a_per_v,
+            1e-6,
+            100.0,
+        )?;
+        range(
+            "flux_twin.coupling_error_percent",
+            ft.coupling_error_percent,
+            0.0,
+            100.0,
+        )?;
+        ranges("flux_twin.remanence_mv", &ft.remanence_mv, -1e4, 1e4)?;
+        ranges(
+            "flux_twin.hysteresis_thresholds_mv",
+            &ft.hysteresis_thresholds_mv,
+            0.0,
+            1e4,
+        )?;
+        ranges(
+            "flux_twin.hysteresis_weights",
+            &ft.hysteresis_weights,
+            0.0,
+            1e3,
+        )?;
+        check(
+            ft.hysteresis_thresholds_mv.len() <= 1000,
+            "flux_twin.hysteresis_thresholds_mv",
+            ft.hysteresis_thresholds_mv.len(),
+            "at most 1000 thresholds",
+        )?;
+        range("flux_twin.hall_noise_mv", ft.hall_noise_mv, 0.0, 1e4)?;
+        range("flux_twin.sensor_to_tip", ft.sensor_to_tip, 1e-3, 1.0)?;
+        let ce = &self.cell;
+        range("cell.youngs_modulus_pa", ce.youngs_modulus_pa, 1e-3, 1e12)?;
+        range("cell.retardation_time_ms", ce.retardation_time_ms, 0.0, 1e7)?;
+        range("cell.gap_um", ce.gap_um, 1e-3, 1e4)?;
         Ok(())
     }
 

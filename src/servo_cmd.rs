@@ -69,7 +69,7 @@ pub struct ServoArgs {
     /// Seconds of servo time: the run (hold; default 3), each phase (force-verify; default 3),
     /// each hold (grid; default 10, as 001 IV.B), a cap on the whole schedule (circles;
     /// default: all thirteen circles), or the indentation cycles per frequency (indent;
-    /// default 1, rounded to whole cycles).
+    /// default 1, rounded to whole cycles). At most 3600.
     #[arg(long, value_name = "S")]
     pub seconds: Option<f64>,
     /// Seed of the thermal force and the camera noise (printed with every run).
@@ -212,8 +212,25 @@ const FORCE_VERIFY_PHASES: [(&str, f64, f64); 2] =
 const FORCE_VERIFY_FAR_UM: [f64; 3] = [30.0, 30.0, 15.0];
 const FORCE_VERIFY_FAR_PHASE: [(&str, f64, f64); 1] = [("5 pN at 1 Hz at (30,30,15) um", 5.0, 1.0)];
 
+/// Longest `--seconds`, s. The twin keeps each tick's truth for the statistics (about
+/// 160 bytes a tick, 0.26 MB per second at 1606 Hz), so an hour stays under 1 GB.
+pub const MAX_SECONDS: f64 = 3600.0;
+
 /// Run `magservo servo`.
 pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
+    use crate::args::check_range;
+    if let Some(s) = args.seconds {
+        check_range("--seconds", s, 1e-3, MAX_SECONDS)?;
+    }
+    if let Some(g) = args.gain {
+        check_range("--gain", g, 1e-9, 1e6)?;
+    }
+    if let Some(t) = args.integral_time_ms {
+        check_range("--integral-time-ms", t, 1e-3, 1e7)?;
+    }
+    if args.record_frame_every == 0 {
+        bail!("--record-frame-every 0: must be 1 or more");
+    }
     let mut rig = crate::rig::load_hexapole(args.rig.as_deref())?;
     if let Some(g) = args.gain {
         rig.servo.gain_pn_per_um = Some(g);
@@ -531,6 +548,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     }
     let final_currents_a: [f64; 6] = twin.currents_a().into();
     let stopped_at_tick = twin.stopped_at_tick();
+    let currents_off_tick = twin.currents_off_tick();
     let ran = twin.tick() + 1;
     let phases = if force_verify {
         let true_pos: Vec<Vector3<f64>> = twin.truth().iter().map(|t| t.pos_m).collect();
@@ -635,14 +653,30 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         writeln!(out, "\n{}", r.table())?;
     }
     let exit_ok = matches!(ending, Ending::Completed);
+    let peak_a = final_currents_a.iter().fold(0.0_f64, |m, i| m.max(i.abs()));
+    let tick_or_dash = |t: Option<u64>| t.map(|t| t.to_string()).unwrap_or("-".into());
+    // What is true of the coils: in current drive the currents are zero from the stop; in
+    // flux drive the amplifiers are at 0 V and the currents decay with L/R.
+    let coils = match rig.actuator.drive {
+        crate::rig::Drive::Current => {
+            format!("coils at zero since tick {}", tick_or_dash(stopped_at_tick))
+        }
+        crate::rig::Drive::Flux => format!(
+            "coil voltages at zero since tick {}; the currents decay with the coils' L/R: {}",
+            tick_or_dash(stopped_at_tick),
+            match currents_off_tick {
+                Some(t) => format!(
+                    "all below {} mA since tick {t}",
+                    magservo_sim::hexapole::COIL_OFF_THRESHOLD_A * 1e3
+                ),
+                None => format!("up to {peak_a:.4} A at the end of the run"),
+            }
+        ),
+    };
     match &ending {
-        Ending::Completed => writeln!(out, "run completed; coils at zero")?,
-        Ending::EndOfStream => writeln!(out, "frame source ended; coils at zero")?,
-        Ending::Fault(f) => writeln!(
-            out,
-            "SAFE STOP: {f}; coils at zero since tick {}",
-            stopped_at_tick.map(|t| t.to_string()).unwrap_or("-".into())
-        )?,
+        Ending::Completed => writeln!(out, "run completed; {coils}")?,
+        Ending::EndOfStream => writeln!(out, "frame source ended; {coils}")?,
+        Ending::Fault(f) => writeln!(out, "SAFE STOP: {f}; {coils}")?,
     }
     let nm = |v: Vector3<f64>| [v[0] * 1e9, v[1] * 1e9, v[2] * 1e9];
     let json = serde_json::json!({
@@ -662,6 +696,9 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         "std_true_nm": nm(truth.std()),
         "tracker_error_std_nm": nm(tracker_error.std()),
         "final_currents_a": final_currents_a,
+        "stopped_at_tick": stopped_at_tick,
+        "currents_off_tick": currents_off_tick,
+        "coils": coils,
         "force_verify": phases,
     });
     Ok(ServoSummary {

@@ -275,3 +275,129 @@ fn generate_beads_refuses_absurd_numbers() {
         "nothing written for bad options"
     );
 }
+
+#[test]
+fn allocate_refuses_non_finite_huge_and_out_of_region_requests() {
+    let err = magservo_bad_input(&["allocate", "--force-pn", "1e300,0,0", "--json"]);
+    assert!(err.contains("--force-pn") && err.contains("1e300"), "{err}");
+    for pos in ["500,0,0", "1e9,0,0"] {
+        let err = magservo_bad_input(&["allocate", "--pos-um", pos, "--force-pn", "0,0,1"]);
+        assert!(
+            err.contains("outside the force model's valid region"),
+            "{pos}: {err}"
+        );
+    }
+    let err = magservo_bad_input(&["allocate", "--volume", "--points", "0"]);
+    assert!(err.contains("--points"), "{err}");
+    // At the edge of the region a saturated request is still finite and within the limit.
+    let out = magservo_ok(&[
+        "allocate",
+        "--pos-um",
+        "99,0,0",
+        "--force-pn",
+        "1e6,0,0",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).expect("JSON");
+    assert_eq!(v["saturated"], true);
+    for c in v["currents_a"].as_array().expect("currents") {
+        let c = c.as_f64().expect("a finite number, not null");
+        assert!(c.abs() <= 3.0 + 1e-12, "{c}");
+    }
+}
+
+#[test]
+fn servo_refuses_absurd_options_and_rig_values_naming_file_and_key() {
+    let err = magservo_bad_input(&["servo", "--measurement", "ideal", "--gain", "1e300"]);
+    assert!(err.contains("--gain 1e300"), "{err}");
+    let err = magservo_bad_input(&["servo", "--seconds", "1e12"]);
+    assert!(err.contains("--seconds"), "{err}");
+    let d = tempfile::tempdir().unwrap();
+    let rig = d.path().join("bad.toml");
+    for (section, key, value) in [
+        ("medium", "temperature_k", "1e300"),
+        ("servo", "target_um", "[nan, 0, 0]"),
+        ("twin", "start_um", "[0, 0, 1e9]"),
+        ("twin", "reference_um", "[nan, 0, 0]"),
+        ("twin", "origin_px", "[nan, 0]"),
+        ("twin", "drift_nm_per_s", "[nan, 0, 0]"),
+        ("twin", "vibration_hz", "nan"),
+        ("twin", "focus_z_um", "nan"),
+        ("twin", "ideal_noise_nm", "[nan, 0, 0]"),
+        ("twin", "substeps", "1000000000"),
+        ("camera", "background_e", "-1"),
+        ("camera", "width_px", "100000"),
+        ("tracker", "max_jump_px", "-1"),
+        ("tracker", "min_quality", "nan"),
+        ("tracker", "lut_bin_px", "0"),
+        ("tracker", "lut_z_start_um", "nan"),
+        ("tracker", "lut_z_step_um", "1e-9"),
+        ("tracker", "lut_frames_per_step", "1000000"),
+        ("loop", "rate_hz", "1e12"),
+        ("loop", "delay_ticks", "100000000"),
+        ("actuator", "k_i", "[[nan, 0, 0, 0, 0, 0]]"),
+        (
+            "actuator",
+            "m_from_a",
+            "[[nan, 0, 0], [0, 1, 0], [0, 0, 1]]",
+        ),
+        ("actuator", "constraints", "[0.1, 0.1, 0.1]"),
+        ("allocation", "direction_step_deg", "0"),
+        ("flux", "rate_hz", "10"),
+    ] {
+        std::fs::write(&rig, format!("[{section}]\n{key} = {value}\n")).unwrap();
+        let err = magservo_bad_input(&["servo", "--rig", p(&rig), "--seconds", "0.01"]);
+        assert!(
+            err.contains("bad.toml") && err.contains(&format!("{section}.{key}")),
+            "[{section}] {key} = {value}: {err}"
+        );
+    }
+}
+
+#[test]
+fn flux_drive_stop_says_the_voltages_are_zero_and_the_currents_decay() {
+    let out = magservo_status(&[
+        "servo",
+        "--drive",
+        "flux",
+        "--measurement",
+        "ideal",
+        "--cut-after",
+        "100",
+        "--json",
+    ]);
+    assert_eq!(out.0, 2, "a fault: {}{}", out.1, out.2);
+    let v: serde_json::Value = serde_json::from_str(&out.1).expect("JSON");
+    let coils = v["coils"].as_str().expect("coils text");
+    assert!(
+        coils.contains("coil voltages at zero since tick 99"),
+        "{coils}"
+    );
+    assert!(coils.contains("decay"), "{coils}");
+    let peak = v["final_currents_a"]
+        .as_array()
+        .expect("currents")
+        .iter()
+        .map(|c| c.as_f64().expect("finite").abs())
+        .fold(0.0, f64::max);
+    // Either the currents are below the threshold from a stated tick, or the text gives them.
+    match v["currents_off_tick"].as_u64() {
+        Some(_) => assert!(peak < 1e-3, "{peak}"),
+        None => assert!(coils.contains(&format!("{peak:.4} A")), "{coils} vs {peak}"),
+    }
+    // Current drive: the currents are zero at the stop.
+    let out = magservo_status(&[
+        "servo",
+        "--measurement",
+        "ideal",
+        "--cut-after",
+        "100",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out.1).expect("JSON");
+    assert_eq!(v["currents_off_tick"], 99);
+    assert!(v["coils"]
+        .as_str()
+        .unwrap()
+        .contains("coils at zero since tick 99"));
+}

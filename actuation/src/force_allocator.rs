@@ -60,14 +60,64 @@ pub struct HexapoleAllocation {
     pub unit: ActuatorUnit,
     /// Flux drive: the static-current saturation.
     pub static_limit: Option<StaticCurrentLimit>,
+    /// Radius of the models' valid region around the workspace centre, m
+    /// ([`valid_region_radius_m`]): a request farther out is refused.
+    pub region_radius_m: f64,
+}
+
+/// Radius of the hexapole force models' valid region, as a fraction of the centre-to-tip
+/// distance ℓ. The point-pole model 001:(1) and its inverses are derived for a probe near the
+/// centre (001 evaluates ±45 µm of ℓ = 500 µm, 001:Fig.6); at the tips the field is singular.
+/// ℓ/5 (100 µm) keeps every request well inside and refuses the absurd ones.
+pub const REGION_FRACTION_OF_POLE_DISTANCE: f64 = 0.2;
+
+/// The valid region's radius for centre-to-tip distance `pole_distance_m`, m.
+pub fn valid_region_radius_m(pole_distance_m: f64) -> f64 {
+    REGION_FRACTION_OF_POLE_DISTANCE * pole_distance_m
+}
+
+/// Refuse a non-finite request or a position farther than `radius_m` from the centre.
+pub fn check_request(
+    force: &nalgebra::Vector3<f64>,
+    pos: &nalgebra::Vector3<f64>,
+    radius_m: f64,
+) -> Result<(), ActuationError> {
+    for (what, v) in [("force", force), ("position", pos)] {
+        if !v.iter().all(|c| c.is_finite()) {
+            return Err(ActuationError::NonFinite {
+                what,
+                value: [v.x, v.y, v.z],
+            });
+        }
+    }
+    if pos.norm() > radius_m {
+        return Err(ActuationError::OutsideRegion {
+            pos_m: [pos.x, pos.y, pos.z],
+            radius_m,
+        });
+    }
+    Ok(())
+}
+
+/// Refuse allocated values that are not all finite (an overflowing request, a singular
+/// solve): no NaN or infinity reaches the guard as if it were a command.
+pub fn check_output(u: &Vec6) -> Result<(), ActuationError> {
+    if u.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(ActuationError::NonFiniteOutput(u.as_slice().to_vec()))
+    }
 }
 
 impl HexapoleAllocation {
-    /// The six values for one force on the probe (frame M), not yet limited.
+    /// The six values for one force on the probe (frame M), not yet limited. A non-finite
+    /// request, a position outside the valid region or a non-finite result is an error.
     pub fn allocate_one(&self, request: &ForceRequest) -> Result<Vec6, ActuationError> {
+        check_request(&request.force_m, &request.pos_m, self.region_radius_m)?;
         let force_a = self.frames.a_from_m(&request.force_m);
         let pos_a = self.frames.a_from_m(&request.pos_m);
         let u = self.allocator.allocate(&force_a, &pos_a)?;
+        check_output(&u)?;
         Ok(match &self.static_limit {
             Some(l) => u * saturate_keeping_direction(&(l.amps_per_volt * u), l.max_current_a).1,
             None => u,
@@ -108,6 +158,7 @@ mod tests {
             frames: MeasurementFromActuation::hexapole_default(),
             unit: ActuatorUnit::Amps,
             static_limit: None,
+            region_radius_m: valid_region_radius_m(500e-6),
         }
     }
 
@@ -133,5 +184,43 @@ mod tests {
             Err(ActuationError::BodyCount { supported: 1, .. })
         ));
         assert!(a.allocate(&[ForceRequest { body: 1, ..req }]).is_err());
+    }
+
+    #[test]
+    fn requests_outside_the_region_or_non_finite_are_refused() {
+        let mut a = allocation();
+        let ok = ForceRequest {
+            body: 0,
+            force_m: Vector3::new(0.0, 0.0, 1e-12),
+            pos_m: Vector3::new(99e-6, 0.0, 0.0),
+        };
+        assert!(a.allocate(&[ok]).is_ok());
+        let far = ForceRequest {
+            pos_m: Vector3::new(101e-6, 0.0, 0.0),
+            ..ok
+        };
+        assert!(matches!(
+            a.allocate(&[far]),
+            Err(ActuationError::OutsideRegion { .. })
+        ));
+        for bad in [f64::NAN, f64::INFINITY] {
+            let r = ForceRequest {
+                force_m: Vector3::new(bad, 0.0, 0.0),
+                ..ok
+            };
+            assert!(matches!(
+                a.allocate(&[r]),
+                Err(ActuationError::NonFinite { what: "force", .. })
+            ));
+        }
+        // A force so large that the constant-constraint inverse overflows to infinity.
+        let huge = ForceRequest {
+            force_m: Vector3::new(1e300, 1e300, 0.0),
+            ..ok
+        };
+        match a.allocate(&[huge]) {
+            Ok(u) => assert!(u.iter().all(|v| v.is_finite())),
+            Err(e) => assert!(matches!(e, ActuationError::NonFiniteOutput(_)), "{e}"),
+        }
     }
 }

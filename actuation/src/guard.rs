@@ -23,6 +23,8 @@ pub enum Fault {
     Controller { tick: u64, reason: String },
     /// A command value came out NaN or infinite.
     NonFinite { tick: u64 },
+    /// A body left the workspace (the force model's valid region) or the estimator's range.
+    Workspace { tick: u64, reason: String },
     /// The frame source, a channel or a driver failed.
     Upstream { tick: u64, reason: String },
 }
@@ -40,6 +42,9 @@ impl std::fmt::Display for Fault {
                 write!(f, "tick {tick}: controller failed: {reason}")
             }
             Fault::NonFinite { tick } => write!(f, "tick {tick}: non-finite coil command"),
+            Fault::Workspace { tick, reason } => {
+                write!(f, "tick {tick}: left the workspace: {reason}")
+            }
             Fault::Upstream { tick, reason } => write!(f, "tick {tick}: {reason}"),
         }
     }

@@ -46,7 +46,10 @@ pub use allocation::{
     ExactAllocator, TableAllocator, TableConfig,
 };
 pub use current_model::CurrentForceModel;
-pub use force_allocator::{ForceAllocator, HexapoleAllocation, StaticCurrentLimit};
+pub use force_allocator::{
+    check_output, check_request, valid_region_radius_m, ForceAllocator, HexapoleAllocation,
+    StaticCurrentLimit,
+};
 pub use force_model::{saturate_keeping_direction, FluxForceModel, QuadraticForceModel};
 pub use guard::{CoilGuard, Fault};
 
@@ -84,6 +87,17 @@ pub enum ActuationError {
         value: f64,
         why: &'static str,
     },
+    /// A position is outside the force model's valid region.
+    #[error(
+        "position {pos_m:?} m is {:.1} µm from the centre, outside the force model's valid \
+         region (radius {:.1} µm)",
+        (pos_m[0] * pos_m[0] + pos_m[1] * pos_m[1] + pos_m[2] * pos_m[2]).sqrt() * 1e6,
+        radius_m * 1e6
+    )]
+    OutsideRegion { pos_m: [f64; 3], radius_m: f64 },
+    /// An allocation produced NaN or infinite values (e.g. an overflowing request).
+    #[error("the allocation came out non-finite: {0:?}")]
+    NonFiniteOutput(Vec<f64>),
     /// A field model or its file is inconsistent (sizes, kind, non-finite values).
     #[error("field model: {0}")]
     FieldModel(String),

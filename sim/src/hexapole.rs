@@ -172,6 +172,9 @@ pub struct HexapoleTwin {
     image_rng: ImageRng,
     truth: Vec<TwinTruth>,
     stopped_at_tick: Option<u64>,
+    /// First tick after the stop at which every coil current was below
+    /// [`COIL_OFF_THRESHOLD_A`].
+    currents_off_tick: Option<u64>,
     commands_applied: u64,
     last_command_tick: Option<u64>,
     flux: Option<FluxState>,
@@ -271,6 +274,7 @@ impl HexapoleTwin {
             image_rng,
             truth: Vec::new(),
             stopped_at_tick: None,
+            currents_off_tick: None,
             commands_applied: 0,
             last_command_tick: None,
             flux,
@@ -319,9 +323,26 @@ impl HexapoleTwin {
     pub fn hall_voltages(&self) -> Option<Currents> {
         self.flux.as_ref().map(|f| f.rig.twin.true_voltages())
     }
-    /// Tick at which the coils were last put to the safe state, if they were.
+    /// Tick at which the coils were last put to the safe state (zero current, or in flux
+    /// drive zero volts), if they were.
     pub fn stopped_at_tick(&self) -> Option<u64> {
         self.stopped_at_tick
+    }
+    /// Tick from which, after the stop, every coil current was below
+    /// [`COIL_OFF_THRESHOLD_A`]: the stop tick in current drive; in flux drive later, as the
+    /// currents decay with the coils' L/R once the amplifiers are at 0 V. `None` while they
+    /// are still above it.
+    pub fn currents_off_tick(&self) -> Option<u64> {
+        self.currents_off_tick
+    }
+
+    fn note_currents_off(&mut self) {
+        if self.stopped_at_tick.is_some()
+            && self.currents_off_tick.is_none()
+            && self.currents_a().amax() < COIL_OFF_THRESHOLD_A
+        {
+            self.currents_off_tick = Some(self.tick);
+        }
     }
     /// Number of non-zero coil commands applied so far.
     pub fn commands_applied(&self) -> u64 {
@@ -434,6 +455,7 @@ impl HexapoleTwin {
             }),
         });
         self.tick += 1;
+        self.note_currents_off();
     }
 
     /// Column, row and defocus of a point of frame M seen through drift `drift_m`.
@@ -593,6 +615,7 @@ impl HexapoleTwin {
         self.last_command_tick = Some(self.tick);
         if cmd.is_zero() {
             self.stopped_at_tick.get_or_insert(self.tick);
+            self.note_currents_off();
         } else {
             self.commands_applied += 1;
         }
@@ -609,8 +632,13 @@ impl HexapoleTwin {
             f.off = true;
         }
         self.stopped_at_tick.get_or_insert(self.tick);
+        self.note_currents_off();
     }
 }
+
+/// A coil current below this counts as off, A (1 mA: 0.03% of the 3 A limit, a force four
+/// orders of magnitude below a pN-level request's).
+pub const COIL_OFF_THRESHOLD_A: f64 = 1e-3;
 
 /// Shared access to a twin.
 #[derive(Debug, Clone)]
