@@ -143,10 +143,18 @@ fn load(common: &FluxCommon) -> Result<Rig> {
     Ok(rig)
 }
 
+/// Lowest frequency of a response sweep, Hz: each point runs several periods of its
+/// frequency on the 100 kHz twin, so this bounds a sweep's time (10 s of twin time a period).
+const MIN_SWEEP_HZ: f64 = 0.1;
+/// Most frequencies of a sweep.
+const MAX_SWEEP_POINTS: usize = 200;
+/// Longest twin time of a hysteresis run, s (10⁶ flux samples at 100 kHz per second).
+const MAX_HYSTERESIS_S: f64 = 60.0;
+
 fn log_space(lo: f64, hi: f64, n: usize) -> Result<Vec<f64>> {
-    if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo && n >= 1) {
-        bail!("need 0 < f-min-hz <= f-max-hz and points >= 1 (got {lo}, {hi}, {n})");
-    }
+    crate::args::check_range("--f-min-hz", lo, MIN_SWEEP_HZ, 1e7)?;
+    crate::args::check_range("--f-max-hz", hi, lo, 1e7)?;
+    crate::args::check_count("--points", n as u64, 1, MAX_SWEEP_POINTS as u64)?;
     Ok(if n == 1 {
         vec![lo]
     } else {
@@ -215,6 +223,12 @@ pub fn run_flux_response(args: &FluxResponseArgs) -> Result<String> {
     if !(1..=6).contains(&args.pole) {
         bail!("--pole {} must be 1..6", args.pole);
     }
+    crate::args::check_range(
+        "--amplitude-v",
+        args.amplitude_v,
+        1e-6,
+        rig.actuator.hall_limit_v,
+    )?;
     let design = rig.flux_design()?;
     nyquist_check(&design, args.f_max_hz)?;
     let freqs = log_space(args.f_min_hz, args.f_max_hz, args.points)?;
@@ -299,6 +313,8 @@ fn flux_force(rig: &Rig, pos_um: [f64; 3], method: AllocationMethod) -> Result<F
 /// `magservo force-response` (000:Fig.7).
 pub fn run_force_response(args: &ForceResponseArgs) -> Result<String> {
     let rig = load(&args.common)?;
+    crate::args::check_range("--amplitude-pn", args.amplitude_pn, 1e-6, 1e6)?;
+    crate::args::check_count("--allocate-every", args.allocate_every as u64, 1, 100_000)?;
     let design = rig.flux_design()?;
     nyquist_check(&design, args.f_max_hz)?;
     let freqs = log_space(args.f_min_hz, args.f_max_hz, args.points)?;
@@ -373,8 +389,31 @@ pub fn run_force_response(args: &ForceResponseArgs) -> Result<String> {
 /// `magservo flux-hysteresis` (000:Fig.5, Fig.8).
 pub fn run_flux_hysteresis(args: &FluxHysteresisArgs) -> Result<String> {
     let rig = load(&args.common)?;
-    if !(args.freq_hz.is_finite() && args.freq_hz > 0.0 && args.cycles >= 1) {
-        bail!("need --freq-hz > 0 and --cycles >= 1");
+    use crate::args::{check_count, check_range, num};
+    check_range("--amplitude-pn", args.amplitude_pn, 1e-6, 1e6)?;
+    check_count("--allocate-every", args.allocate_every as u64, 1, 100_000)?;
+    // The force request changes every `allocate_every` flux samples: a sine above half that
+    // rate is aliased, not measured.
+    let request_nyquist_hz = 0.5 * rig.flux.rate_hz / args.allocate_every as f64;
+    if !(args.freq_hz.is_finite() && args.freq_hz > 0.0 && args.freq_hz < request_nyquist_hz) {
+        bail!(
+            "--freq-hz {}: must be above 0 and below {} Hz, the Nyquist frequency of a force \
+             request every {} flux samples at {} Hz",
+            num(args.freq_hz),
+            num(request_nyquist_hz),
+            args.allocate_every,
+            num(rig.flux.rate_hz)
+        );
+    }
+    check_count("--cycles", args.cycles as u64, 1, 100_000)?;
+    let twin_s = (args.cycles as f64 + 1.0) / args.freq_hz;
+    if twin_s > MAX_HYSTERESIS_S {
+        bail!(
+            "--cycles {} at --freq-hz {}: {} s of twin time; at most {MAX_HYSTERESIS_S} s",
+            args.cycles,
+            num(args.freq_hz),
+            num(twin_s)
+        );
     }
     let ff = flux_force(&rig, [0.0; 3], rig.allocation.method)?;
     let axis = args.axis.index();

@@ -32,50 +32,92 @@ pub struct ReportArgs {
     pub out_dir: Option<PathBuf>,
 }
 
-/// A CSV read into named columns (empty cells are NaN; text columns kept as text).
+/// Columns that hold text (a phase name, an allocation method, a fault message); every other
+/// column is numeric.
+const TEXT_COLUMNS: [&str; 3] = ["phase", "method", "fault"];
+
+/// A CSV read into named columns through the `csv` crate: numeric cells must be finite numbers
+/// or empty (a value the run did not have: NaN, drawn as a gap); anything else is an error
+/// naming the file, line and column. Text columns ([`TEXT_COLUMNS`]) are kept as text.
 struct Table {
     names: Vec<String>,
+    rows: usize,
     cols: HashMap<String, Vec<f64>>,
     text: HashMap<String, Vec<String>>,
 }
 
 impl Table {
     fn read(path: &Path) -> Result<Self> {
-        let body =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut lines = body.lines();
-        let header = lines
-            .next()
-            .with_context(|| format!("{}: empty file", path.display()))?;
-        let names: Vec<String> = header.split(',').map(|s| s.trim().to_string()).collect();
+        let mut rdr = csv::ReaderBuilder::new()
+            .flexible(true)
+            .trim(csv::Trim::All)
+            .from_path(path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let names: Vec<String> = rdr
+            .headers()
+            .with_context(|| format!("{}: header line", path.display()))?
+            .iter()
+            .map(str::to_owned)
+            .collect();
+        if names.iter().all(String::is_empty) {
+            bail!("{}: empty file", path.display());
+        }
         let mut cols: HashMap<String, Vec<f64>> = HashMap::new();
         let mut text: HashMap<String, Vec<String>> = HashMap::new();
-        for (i, line) in lines.enumerate() {
-            if line.trim().is_empty() {
+        let mut cells_read = 0usize;
+        let mut rows = 0usize;
+        for rec in rdr.records() {
+            let rec = rec.with_context(|| format!("reading {}", path.display()))?;
+            let line = rec.position().map_or(0, csv::Position::line);
+            if rec.iter().all(str::is_empty) {
                 continue;
             }
-            let cells: Vec<&str> = line.split(',').collect();
-            if cells.len() != names.len() {
+            if rec.len() != names.len() {
                 bail!(
-                    "{} line {}: {} fields, the header has {}",
+                    "{} line {line}: {} fields, the header has {}",
                     path.display(),
-                    i + 2,
-                    cells.len(),
+                    rec.len(),
                     names.len()
                 );
             }
-            for (name, cell) in names.iter().zip(&cells) {
-                let cell = cell.trim();
+            cells_read += rec.len();
+            rows += 1;
+            if cells_read > crate::csv_io::MAX_CELLS {
+                bail!(
+                    "{}: more than {} cells",
+                    path.display(),
+                    crate::csv_io::MAX_CELLS
+                );
+            }
+            for (c, (name, cell)) in names.iter().zip(rec.iter()).enumerate() {
+                if TEXT_COLUMNS.contains(&name.as_str()) {
+                    text.entry(name.clone()).or_default().push(cell.to_string());
+                    continue;
+                }
                 let v = if cell.is_empty() {
                     f64::NAN
                 } else {
-                    cell.parse::<f64>().unwrap_or(f64::NAN)
+                    cell.parse::<f64>()
+                        .ok()
+                        .filter(|v| v.is_finite())
+                        .with_context(|| {
+                            format!(
+                                "{} line {line}, column {} ({name}): {cell:?} is not a finite \
+                                 number",
+                                path.display(),
+                                c + 1
+                            )
+                        })?
                 };
                 cols.entry(name.clone()).or_default().push(v);
-                text.entry(name.clone()).or_default().push(cell.to_string());
             }
         }
-        Ok(Self { names, cols, text })
+        Ok(Self {
+            names,
+            rows,
+            cols,
+            text,
+        })
     }
 
     fn has(&self, names: &[&str]) -> bool {
@@ -474,11 +516,7 @@ pub fn run(args: &ReportArgs) -> Result<String> {
             t.names.join(",")
         );
     };
-    let mut s = format!(
-        "{}: {kind}, {} rows\n",
-        args.csv.display(),
-        t.col(&t.names[0]).len()
-    );
+    let mut s = format!("{}: {kind}, {} rows\n", args.csv.display(), t.rows);
     for f in files {
         s.push_str(&format!("wrote {}\n", f.display()));
     }

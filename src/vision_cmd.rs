@@ -543,38 +543,21 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
     Ok(s)
 }
 
-/// z values from a CSV with a `z_um` column, m; errors name the file and line.
+/// z values from a CSV with a `z_um` column (any other numeric columns beside it), m; read
+/// through [`crate::csv_io::read_table`], so errors name the file, line and column.
 fn read_z_csv(path: &Path) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let (_, header) = lines
-        .next()
-        .ok_or_else(|| anyhow::anyhow!("{}: empty file", path.display()))?;
-    let col = header
-        .split(',')
-        .position(|c| c.trim() == "z_um")
-        .ok_or_else(|| {
-            anyhow::anyhow!("{}: line 1: no column `z_um` in {header:?}", path.display())
-        })?;
-    lines
-        .map(|(i, l)| {
-            l.split(',')
-                .nth(col)
-                .and_then(|v| v.trim().parse::<f64>().ok())
-                .filter(|v| v.is_finite())
-                .map(|v| v * 1e-6)
-                .ok_or_else(|| {
-                    anyhow::anyhow!(
-                        "{}: line {}: no number in column z_um",
-                        path.display(),
-                        i + 1
-                    )
-                })
-        })
-        .collect()
+    let t = crate::csv_io::read_table(path, &[])?;
+    let col = t.column("z_um").ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: line 1: no column `z_um` in {:?}",
+            path.display(),
+            t.headers.join(",")
+        )
+    })?;
+    if t.rows.is_empty() {
+        bail!("{}: no rows", path.display());
+    }
+    Ok(t.rows.iter().map(|r| r[col] * 1e-6).collect())
 }
 
 /// Run `calibrate zlut`; returns the report.

@@ -401,3 +401,73 @@ fn flux_drive_stop_says_the_voltages_are_zero_and_the_currents_decay() {
         .unwrap()
         .contains("coils at zero since tick 99"));
 }
+
+#[test]
+fn flux_experiments_refuse_wrapping_aliased_and_degenerate_options() {
+    for (args, opt) in [
+        (
+            &["flux-hysteresis", "--cycles", "18446744073709551615"][..],
+            "--cycles",
+        ),
+        (&["flux-hysteresis", "--freq-hz", "40000"][..], "Nyquist"),
+        (&["flux-hysteresis", "--freq-hz", "1e-6"][..], "twin time"),
+        (
+            &["flux-response", "--amplitude-v", "0"][..],
+            "--amplitude-v",
+        ),
+        (
+            &["flux-response", "--amplitude-v", "nan"][..],
+            "--amplitude-v",
+        ),
+        (&["flux-response", "--f-min-hz", "1e-9"][..], "--f-min-hz"),
+        (&["flux-response", "--points", "100000000"][..], "--points"),
+        (
+            &["force-response", "--amplitude-pn", "0"][..],
+            "--amplitude-pn",
+        ),
+    ] {
+        let err = magservo_bad_input(args);
+        assert!(err.contains(opt), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn report_names_file_line_and_column_of_a_bad_cell() {
+    let d = tempfile::tempdir().unwrap();
+    let ticks = d.path().join("ticks.csv");
+    magservo_ok(&[
+        "servo",
+        "--measurement",
+        "ideal",
+        "--seconds",
+        "0.02",
+        "--out",
+        p(&ticks),
+    ]);
+    let text = std::fs::read_to_string(&ticks).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "pos_x_um").unwrap();
+    for bad in ["abc", "inf"] {
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        let mut cells: Vec<String> = lines[3].split(',').map(String::from).collect();
+        cells[col] = bad.into();
+        lines[3] = cells.join(",");
+        let f = d.path().join(format!("{bad}.csv"));
+        std::fs::write(&f, lines.join("\n")).unwrap();
+        let err = magservo_bad_input(&["report", p(&f)]);
+        assert!(
+            err.contains(&format!("{bad}.csv line 4, column {} (pos_x_um)", col + 1)),
+            "{err}"
+        );
+    }
+}
+
+#[test]
+fn a_missing_input_is_named_once_with_the_os_error_once() {
+    let d = tempfile::tempdir().unwrap();
+    let missing = d.path().join("missing.tif");
+    let out = d.path().join("x.csv");
+    let err = magservo_bad_input(&["track", p(&missing), "--out", p(&out)]);
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
+    assert!(err.contains("missing.tif"), "{err}");
+}

@@ -12,7 +12,7 @@ use crate::DatasetError;
 fn io_err(path: &Path, source: std::io::Error) -> DatasetError {
     DatasetError::Io {
         path: path.display().to_string(),
-        source,
+        error: source,
     }
 }
 

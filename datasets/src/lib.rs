@@ -30,13 +30,10 @@ pub mod video;
 /// Errors of frame I/O and generation.
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
-    /// A file could not be opened, read or written.
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
+    /// A file could not be opened, read or written. (Not a `#[source]`: the message already
+    /// holds the OS error, and a chained source would print it twice.)
+    #[error("{path}: {error}")]
+    Io { path: String, error: std::io::Error },
     /// A TIFF file is malformed or unsupported.
     #[error("{path}: page {page}: {reason}")]
     Tiff {
