@@ -54,6 +54,10 @@ fn check_options(a: &AllocateArgs) -> Result<()> {
 }
 
 /// Solve one problem (warm from `prev` when given, else cold).
+/// Largest force per robot accepted, N (1 N: five orders of magnitude above the twin's
+/// robots' weights; only absurd numbers are refused).
+const MAX_FORCE_N: f64 = 1.0;
+
 fn solve(
     model: &HarmonicFieldModel,
     bodies: &[BodyRequest],
@@ -69,6 +73,16 @@ fn solve(
                 j + 1,
                 (b.pos_m * 1e3).as_slice(),
                 model.scale_m() * 1e3
+            );
+        }
+        let f = b.force_n.norm();
+        if f.is_nan() || f > MAX_FORCE_N {
+            bail!(
+                "robot {}: |F| = {} mN; at most {} mN is accepted (a request beyond the coil \
+                 limits is scaled by 002:(13))",
+                j + 1,
+                crate::args::num(f * 1e3),
+                MAX_FORCE_N * 1e3
             );
         }
     }

@@ -93,7 +93,11 @@ pub fn check_request(
     if pos.norm() > radius_m {
         return Err(ActuationError::OutsideRegion {
             pos_m: [pos.x, pos.y, pos.z],
-            radius_m,
+            region: format!(
+                "{:.1} µm from the centre, the region is the ball of {:.1} µm (pole distance / 5)",
+                pos.norm() * 1e6,
+                radius_m * 1e6
+            ),
         });
     }
     Ok(())

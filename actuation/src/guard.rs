@@ -154,6 +154,11 @@ impl CoilGuard {
         }
     }
 
+    /// The per-coil limit, in the command's unit.
+    pub fn limit(&self) -> f64 {
+        self.limit
+    }
+
     /// The latched fault, if any.
     pub fn fault(&self) -> Option<&Fault> {
         self.fault.as_ref()

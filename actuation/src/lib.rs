@@ -88,13 +88,8 @@ pub enum ActuationError {
         why: &'static str,
     },
     /// A position is outside the force model's valid region.
-    #[error(
-        "position {pos_m:?} m is {:.1} µm from the centre, outside the force model's valid \
-         region (radius {:.1} µm)",
-        (pos_m[0] * pos_m[0] + pos_m[1] * pos_m[1] + pos_m[2] * pos_m[2]).sqrt() * 1e6,
-        radius_m * 1e6
-    )]
-    OutsideRegion { pos_m: [f64; 3], radius_m: f64 },
+    #[error("position {pos_m:?} m is outside the force model's valid region: {region}")]
+    OutsideRegion { pos_m: [f64; 3], region: String },
     /// An allocation produced NaN or infinite values (e.g. an overflowing request).
     #[error("the allocation came out non-finite: {0:?}")]
     NonFiniteOutput(Vec<f64>),

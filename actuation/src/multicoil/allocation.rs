@@ -680,6 +680,18 @@ impl<M: FieldModel> MulticoilAllocation<M> {
                     supported: self.k_mag.len(),
                 });
             };
+            if !(r.pos_m.iter().all(|v| v.is_finite())) {
+                return Err(ActuationError::NonFinite {
+                    what: "position",
+                    value: [r.pos_m.x, r.pos_m.y, r.pos_m.z],
+                });
+            }
+            if let Some(region) = self.model.outside_region(&r.pos_m) {
+                return Err(ActuationError::OutsideRegion {
+                    pos_m: [r.pos_m.x, r.pos_m.y, r.pos_m.z],
+                    region,
+                });
+            }
             bodies.push(BodyRequest {
                 k_mag: k,
                 pos_m: r.pos_m,

@@ -64,6 +64,12 @@ pub trait FieldModel {
     fn n_coils(&self) -> usize;
     /// B̃ and B̂_i at `p_m` (m, rig frame).
     fn jet(&self, p_m: &Vector3<f64>) -> FieldJet;
+    /// `None` when `p_m` is inside the region the model is valid in, else that region in
+    /// words (for the error). Default: valid everywhere (a physical model).
+    fn outside_region(&self, p_m: &Vector3<f64>) -> Option<String> {
+        let _ = p_m;
+        None
+    }
 }
 
 /// B̃(p) = Σ_j ∇S_j(q) c_jᵀ, q = (p − centre)/scale: the harmonic polynomial of
@@ -188,6 +194,16 @@ impl HarmonicFieldModel {
 pub const MAX_ORDER: usize = 11;
 
 impl FieldModel for HarmonicFieldModel {
+    fn outside_region(&self, p_m: &Vector3<f64>) -> Option<String> {
+        (!self.contains(p_m)).then(|| {
+            format!(
+                "the cube of half side {} mm about {:?} mm the model was fitted over",
+                self.scale_m * 1e3,
+                (self.centre_m * 1e3).as_slice()
+            )
+        })
+    }
+
     fn n_coils(&self) -> usize {
         self.coeffs.ncols()
     }
