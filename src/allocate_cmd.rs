@@ -197,7 +197,7 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
             ModelKind::Flux => rig.flux_force_model().quadratic()?,
         };
         let table = magservo_actuation::table_for(&model, &rig.table_config(), kind)?;
-        std::fs::write(p, table.to_csv()).with_context(|| format!("writing {}", p.display()))?;
+        crate::csv_io::write_text(p, &table.to_csv())?;
         return Ok(format!(
             "wrote {} ({} directions x 8 octants x 6 inputs, {} seam cells)\n",
             p.display(),
@@ -371,7 +371,7 @@ fn sweep(rig: &Rig, args: &AllocateArgs) -> Result<String> {
         csv.push('\n');
     }
     if let Some(p) = &args.out {
-        std::fs::write(p, csv).with_context(|| format!("writing {}", p.display()))?;
+        crate::csv_io::write_text(p, &csv)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     Ok(s)
@@ -423,7 +423,7 @@ fn volume(rig: &Rig, args: &AllocateArgs, method: AllocationMethod) -> Result<St
         }
     }
     if let Some(p) = &args.out {
-        std::fs::write(p, csv).with_context(|| format!("writing {}", p.display()))?;
+        crate::csv_io::write_text(p, &csv)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     Ok(s)

@@ -139,6 +139,14 @@ pub fn write_atomically(
     result
 }
 
+/// Write `text` to `path` atomically ([`write_atomically`]); errors name the file.
+pub fn write_text(path: &Path, text: &str) -> Result<()> {
+    write_atomically(path, |w| {
+        w.write_all(text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))
+    })
+}
+
 /// An output written as it goes, row by row and flushed by the caller, to `PATH.partial`,
 /// renamed to `PATH` by [`Partial::finish`]: a crash or an error leaves the rows written so
 /// far readable under the `.partial` name, and never a half-written file under the final one.

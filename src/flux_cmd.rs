@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use magservo_actuation::flux_control::FluxLoopDesign;
 use magservo_actuation::AllocationMethod;
@@ -213,7 +213,7 @@ fn write_csv(
             q.theory_magnitude
         )?;
     }
-    std::fs::write(p, s).with_context(|| format!("writing {}", p.display()))?;
+    crate::csv_io::write_text(p, &s)?;
     Ok(Some(format!("wrote {}\n", p.display())))
 }
 
@@ -497,7 +497,7 @@ pub fn run_flux_hysteresis(args: &FluxHysteresisArgs) -> Result<String> {
                 csv.push('\n');
             }
         }
-        std::fs::write(p, csv).with_context(|| format!("writing {}", p.display()))?;
+        crate::csv_io::write_text(p, &csv)?;
         writeln!(
             s,
             "wrote {} (every {decimate}th sample, forces in frame M)",

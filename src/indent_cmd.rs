@@ -416,7 +416,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         rig.dt_s() / magservo_servo::theory::stokes_drag_n_s_per_m(rig.probe.radius_um * 1e-6, rig.medium.viscosity_pa_s)
     )?;
     if let Some(p) = &args.out {
-        std::fs::write(p, &csv).with_context(|| format!("writing {}", p.display()))?;
+        crate::csv_io::write_text(p, &csv)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     let json = serde_json::json!({

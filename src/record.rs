@@ -69,7 +69,9 @@ impl Recorder {
         let mut csv = BufWriter::new(
             File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?,
         );
-        writeln!(csv, "{}", csv_header(n_coils, unit))?;
+        writeln!(csv, "{}", csv_header(n_coils, unit))
+            .and_then(|_| csv.flush())
+            .with_context(|| format!("writing {}", csv_path.display()))?;
         let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
         Ok(Self {
             csv_path,
@@ -110,7 +112,9 @@ impl Recorder {
         let mut csv = BufWriter::new(
             File::create(path).with_context(|| format!("creating {}", path.display()))?,
         );
-        writeln!(csv, "{}", csv_header(n_coils, unit))?;
+        writeln!(csv, "{}", csv_header(n_coils, unit))
+            .and_then(|_| csv.flush())
+            .with_context(|| format!("writing {}", path.display()))?;
         Ok(Self {
             csv_path: path.to_path_buf(),
             csv,
@@ -180,7 +184,9 @@ impl Recorder {
         row += &format!(",{fault}");
         writeln!(self.csv, "{row}")
             .with_context(|| format!("writing {}", self.csv_path.display()))?;
-        self.csv.flush()?;
+        self.csv
+            .flush()
+            .with_context(|| format!("writing {}", self.csv_path.display()))?;
         Ok(())
     }
 

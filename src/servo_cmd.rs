@@ -231,6 +231,9 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if args.record_frame_every == 0 {
         bail!("--record-frame-every 0: must be 1 or more");
     }
+    if let (Some(out), Some(rig)) = (&args.out, &args.rig) {
+        crate::csv_io::refuse_overwrite(out, &[rig.as_path()])?;
+    }
     let mut rig = crate::rig::load_hexapole(args.rig.as_deref())?;
     if let Some(g) = args.gain {
         rig.servo.gain_pn_per_um = Some(g);

@@ -306,7 +306,7 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
                 writeln!(csv, ",{}", r.mean_current_norm_a)?;
             }
         }
-        std::fs::write(p, csv).with_context(|| format!("writing {}", p.display()))?;
+        crate::csv_io::write_text(p, &csv)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     let json = serde_json::json!({

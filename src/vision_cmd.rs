@@ -504,9 +504,9 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         let f = render(&model, &sensor, w, h, &scene, i as u64, 0.0, &mut img_rng);
         writer.push(&f)?;
     }
-    std::fs::write(a.out.join("truth.csv"), truth)?;
+    crate::csv_io::write_text(&a.out.join("truth.csv"), &truth)?;
     if a.kind == StackKind::Zstack {
-        std::fs::write(a.out.join("z.csv"), zcsv)?;
+        crate::csv_io::write_text(&a.out.join("z.csv"), &zcsv)?;
     }
     let mut s = format!(
         "wrote {} ({n} frames {w}x{h}, {}-bit, {} e-/DN, background {:.0} e-{}) and {}\n",

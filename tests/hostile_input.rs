@@ -471,3 +471,31 @@ fn a_missing_input_is_named_once_with_the_os_error_once() {
     assert_eq!(err.matches("No such file").count(), 1, "{err}");
     assert!(err.contains("missing.tif"), "{err}");
 }
+
+#[test]
+fn a_full_disk_names_the_recording_file_and_stops() {
+    if !Path::new("/dev/full").exists() {
+        return; // Linux only
+    }
+    let d = tempfile::tempdir().unwrap();
+    let rec = d.path().join("rec");
+    std::fs::create_dir(&rec).unwrap();
+    std::os::unix::fs::symlink("/dev/full", rec.join("ticks.csv")).unwrap();
+    for mode in [&[][..], &["--live"][..]] {
+        let mut args = vec![
+            "servo",
+            "--measurement",
+            "ideal",
+            "--seconds",
+            "0.2",
+            "--record",
+            p(&rec),
+        ];
+        args.extend_from_slice(mode);
+        let err = magservo_bad_input(&args);
+        assert!(
+            err.contains("ticks.csv") && err.contains("No space left"),
+            "{mode:?}: {err}"
+        );
+    }
+}
