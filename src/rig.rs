@@ -59,15 +59,21 @@ impl RigFile {
     /// Read `path`, dispatch on its `rig` key and parse and validate the kind's sections;
     /// errors name the file and the key (an unknown kind names the kinds there are).
     pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading rig file {}", path.display()))?;
+        Self::parse(&text, path)
+    }
+
+    /// Parse and validate the text of rig file `path` (named in errors; a multicoil rig's
+    /// relative paths resolve against its folder).
+    pub fn parse(text: &str, path: &Path) -> Result<Self> {
         #[derive(Deserialize)]
         struct Tag {
             #[serde(default)]
             rig: Option<toml::Value>,
         }
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading rig file {}", path.display()))?;
         let ctx = || format!("rig file {}", path.display());
-        let tag: Tag = toml::from_str(&text).with_context(ctx)?;
+        let tag: Tag = toml::from_str(text).with_context(ctx)?;
         let kind = match tag.rig {
             None => RigKind::Hexapole,
             Some(v) => RigKind::deserialize(v.clone()).map_err(|_| {
@@ -84,13 +90,13 @@ impl RigFile {
         };
         match kind {
             RigKind::Hexapole => {
-                let rig: Rig = toml::from_str(&text).with_context(ctx)?;
+                let rig: Rig = toml::from_str(text).with_context(ctx)?;
                 rig.validate().with_context(ctx)?;
                 Ok(RigFile::Hexapole(Box::new(rig)))
             }
             RigKind::Multicoil => {
                 let mut rig: crate::multicoil_rig::MulticoilRig =
-                    toml::from_str(&text).with_context(ctx)?;
+                    toml::from_str(text).with_context(ctx)?;
                 rig.validate().with_context(ctx)?;
                 rig.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
                 rig.built_in = false;
@@ -984,6 +990,17 @@ impl Rig {
         range("allocation.taylor_step_um", al.taylor_step_um, 1e-3, 100.0)?;
         let f = &self.flux;
         range("flux.rate_hz", f.rate_hz, 1e3, 1e7)?;
+        let min_flux_hz = self.twin.substeps as f64 * self.loop_.rate_hz;
+        check(
+            f.rate_hz >= min_flux_hz,
+            "flux.rate_hz",
+            crate::args::num(f.rate_hz),
+            &format!(
+                "must be at least twin.substeps x loop.rate_hz = {} Hz (one flux sample per \
+                 physics substep)",
+                crate::args::num(min_flux_hz)
+            ),
+        )?;
         range("flux.lambda_c_hz", f.lambda_c_hz, 1e-3, 0.5 * f.rate_hz)?;
         range("flux.lambda_e_hz", f.lambda_e_hz, 1e-3, 0.5 * f.rate_hz)?;
         count("flux.preview", f.preview, 0, 100)?;

@@ -344,6 +344,7 @@ fn servo_refuses_absurd_options_and_rig_values_naming_file_and_key() {
         ("actuator", "constraints", "[0.1, 0.1, 0.1]"),
         ("allocation", "direction_step_deg", "0"),
         ("flux", "rate_hz", "10"),
+        ("flux", "rate_hz", "2000"),
     ] {
         std::fs::write(&rig, format!("[{section}]\n{key} = {value}\n")).unwrap();
         let err = magservo_bad_input(&["servo", "--rig", p(&rig), "--seconds", "0.01"]);
