@@ -52,6 +52,10 @@ pub enum StackKind {
     Track,
     /// A diffusing control bead and a reference bead, with stage drift and vibration.
     Dual,
+    /// One bead at an independent random position in every frame: uniform within
+    /// ±`--jitter-px` of the centre laterally and over `--z-start-um` .. `--z-start-um` +
+    /// `--z-span-um` in z (a tracker's worst case: every frame a jump).
+    Scatter,
 }
 
 /// Options of `magservo generate beads`.
@@ -80,6 +84,12 @@ pub struct GenerateBeadsArgs {
         allow_hyphen_values = true
     )]
     pub z_step_um: f64,
+    /// scatter: lateral range, px (uniform within ± this of the centre).
+    #[arg(long, value_name = "PX", default_value_t = 4.0)]
+    pub jitter_px: f64,
+    /// scatter: z range above --z-start-um, µm.
+    #[arg(long, value_name = "UM", default_value_t = 6.0)]
+    pub z_span_um: f64,
     /// track/dual: mean defocus of the (control) bead, µm.
     #[arg(long, value_name = "UM", default_value_t = -5.5, allow_hyphen_values = true)]
     pub z_um: f64,
@@ -227,6 +237,15 @@ pub struct TrackArgs {
     /// Without a table: radius of the registered disc, px.
     #[arg(long, value_name = "PX", default_value_t = 30.0)]
     pub radius_px: f64,
+    /// Lowest fit quality (R², 0 to 1) written as a position: a fit below it is redone from
+    /// scratch in the same frame (bead search, z over the whole table), and if still below,
+    /// its row has an empty position with the quality kept. Default: the rig's 0.9.
+    #[arg(long, value_name = "Q", default_value_t = 0.9)]
+    pub min_quality: f64,
+    /// A tracked fit that ends farther than this from where it started (the previous frame's
+    /// position), px, is redone from scratch in the same frame.
+    #[arg(long, value_name = "PX", default_value_t = 4.0)]
+    pub max_jump_px: f64,
     /// Most registration passes per frame, 1 to 50 (a shot-noise-weighted step under 0.05 px
     /// ends it).
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..=50))]
@@ -386,6 +405,16 @@ fn check_generate_beads(a: &GenerateBeadsArgs) -> Result<()> {
     check_range("--z-step-um", a.z_step_um, -100.0, 100.0)?;
     check_range("--z-um", a.z_um, -MAX_DEFOCUS_UM, MAX_DEFOCUS_UM)?;
     check_range("--step-px", a.step_px, 0.0, 100.0)?;
+    check_range("--jitter-px", a.jitter_px, 0.0, 1000.0)?;
+    check_range("--z-span-um", a.z_span_um, 0.0, 2.0 * MAX_DEFOCUS_UM)?;
+    if a.kind == StackKind::Scatter {
+        check_range(
+            "--z-start-um + --z-span-um",
+            a.z_start_um + a.z_span_um,
+            -MAX_DEFOCUS_UM,
+            MAX_DEFOCUS_UM,
+        )?;
+    }
     for (axis, v) in ["x", "y", "z"].iter().zip(a.drift_nm_per_frame) {
         check_range(&format!("--drift-nm-per-frame ({axis})"), v, -1e4, 1e4)?;
     }
@@ -474,6 +503,13 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
                 let z = (a.z_start_um + i as f64 * a.z_step_um) * 1e-6;
                 writeln!(zcsv, "{i},{}", z * 1e6)?;
                 vec![(cx, cy, z)]
+            }
+            StackKind::Scatter => {
+                let mut u = || pos_rng.random::<f64>();
+                let x = cx + a.jitter_px * (2.0 * u() - 1.0);
+                let y = cy + a.jitter_px * (2.0 * u() - 1.0);
+                let z = (a.z_start_um + a.z_span_um * u()) * 1e-6;
+                vec![(x, y, z)]
             }
             StackKind::Track | StackKind::Dual => {
                 if i > 0 {
@@ -795,6 +831,13 @@ impl Input {
 /// (x px, y px, z m, quality) of one bead in one frame.
 type Located = (f64, f64, Option<f64>, f64);
 
+/// One bead's row of a frame: a position, or none (lost, or a fit below `--min-quality`,
+/// whose quality is kept).
+enum Row {
+    At(Located),
+    Empty(f64),
+}
+
 /// One bead being tracked.
 struct Track {
     roi: Option<Roi>,
@@ -821,10 +864,19 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         }
         None => None,
     };
+    // The table's z step, m (a tracked z that moves more than two of them is rechecked).
+    let lut_step_m = lut.as_ref().map_or(f64::INFINITY, |l| {
+        let z = l.z_values_m();
+        (z[z.len() - 1] - z[0]) / (z.len() - 1) as f64
+    });
     let localizer = lut.map(|l| {
         let mut loc = Localizer::new(l);
         loc.passes = a.passes as usize;
         loc
+    });
+    let scratch = localizer.clone().map(|mut l| {
+        l.passes = 3 * a.passes as usize;
+        l
     });
     let mut input = Input::open(&a.input)?;
     let mut tracks: Vec<Track> = if a.roi.is_empty() {
@@ -909,25 +961,85 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             first_size = Some(size);
         }
         frames += 1;
-        let mut results: Vec<Option<Located>> = Vec::with_capacity(tracks.len());
+        let mut results: Vec<Row> = Vec::with_capacity(tracks.len());
         for (k, t) in tracks.iter_mut().enumerate() {
-            let (x0, y0) = t.pos.unwrap_or_else(|| find_in(&frame, t.roi));
-            let r = match &localizer {
-                Some(loc) => loc.locate_tracked(&frame, x0, y0, t.z, t.fit).map(|l| {
-                    t.fit = l.fit;
-                    (l.x_px, l.y_px, l.z_m, l.quality)
-                }),
-                None => locate_xy_own(&frame, x0, y0, own_bins, a.passes as usize)
-                    .map(|(x, y, q)| (x, y, None, q)),
+            let attempt = |x0: f64, y0: f64, z: Option<f64>, fit: Option<(f64, f64)>| {
+                let r = match &localizer {
+                    Some(loc) => loc
+                        .locate_tracked(&frame, x0, y0, z, fit)
+                        .map(|l| ((l.x_px, l.y_px, l.z_m, l.quality), l.fit)),
+                    None => locate_xy_own(&frame, x0, y0, own_bins, a.passes as usize)
+                        .map(|(x, y, q)| ((x, y, None, q), None)),
+                };
+                (x0, y0, r)
             };
+            // A tracked start (the previous frame's x-y-z and fit) is tried first. One that
+            // fails, fits below min_quality, ends far from where it started (more than
+            // --max-jump-px, or more than a pixel: a big step may have converged to a wrong
+            // minimum) or moved z by more than two table steps is redone from scratch in the
+            // same frame (bead search, z seeded over the whole table), and the better fit of
+            // the two (by quality) is kept.
+            type Attempt = (
+                f64,
+                f64,
+                Result<(Located, Option<(f64, f64)>), LocateFailure>,
+            );
+            let settled = |a_: &Attempt| {
+                let (x0, y0, Ok((v, _))) = a_ else {
+                    return false;
+                };
+                let jump = (v.0 - x0).hypot(v.1 - y0);
+                let z_ok = match (t.z, v.2) {
+                    (Some(h), Some(z)) => (z - h).abs() <= 2.0 * lut_step_m,
+                    (None, _) => true,
+                    (Some(_), None) => false,
+                };
+                v.3 >= a.min_quality && jump <= a.max_jump_px.min(1.0) && z_ok
+            };
+            let quality = |a_: &Attempt| match &a_.2 {
+                Ok((v, _)) => v.3,
+                Err(_) => f64::NEG_INFINITY,
+            };
+            let mut tried: Option<Attempt> = t.pos.map(|(x0, y0)| attempt(x0, y0, t.z, t.fit));
+            if !tried.as_ref().is_some_and(settled) {
+                let (sx, sy) = find_in(&frame, t.roi);
+                // From scratch: the search's centre refined against the bead's own profile
+                // (a z seed needs the centre to a fraction of a pixel), then the full fit
+                // with up to three times the passes.
+                let (sx, sy) = match &localizer {
+                    Some(loc) => locate_xy_own(&frame, sx, sy, loc.lut().bins(), 3)
+                        .map_or((sx, sy), |(x, y, _)| (x, y)),
+                    None => (sx, sy),
+                };
+                let fresh = match &scratch {
+                    Some(loc) => (
+                        sx,
+                        sy,
+                        loc.locate_tracked(&frame, sx, sy, None, None)
+                            .map(|l| ((l.x_px, l.y_px, l.z_m, l.quality), l.fit)),
+                    ),
+                    None => attempt(sx, sy, None, None),
+                };
+                let better = match &tried {
+                    None => true,
+                    Some(old) => {
+                        fresh.2.is_ok() && quality(&fresh) >= quality(old) || old.2.is_err()
+                    }
+                };
+                if better {
+                    tried = Some(fresh);
+                }
+            }
+            let (x0, y0, r) = tried.expect("an attempt was made");
             match r {
-                Ok(v) if (v.0 - x0).hypot(v.1 - y0) < 10.0 => {
+                Ok((v, fit)) if v.3 >= a.min_quality => {
                     t.pos = Some((v.0, v.1));
                     t.z = v.2;
-                    results.push(Some(v));
+                    t.fit = fit;
+                    results.push(Row::At(v));
                 }
                 other => {
-                    let why = match other {
+                    let why = match &other {
                         Err(LocateFailure::Outside) => format!(
                             "its {:.0} px disc around ({x0:.1}, {y0:.1}) leaves the {}x{} frame; \
                              a table built with a smaller `calibrate zlut --radius-px` (or \
@@ -940,21 +1052,26 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                             frame.height
                         ),
                         Err(LocateFailure::NoFit) => "no registration fit".to_string(),
-                        Ok(v) => format!("jumped {:.1} px", (v.0 - x0).hypot(v.1 - y0)),
+                        Ok((v, _)) => format!(
+                            "fit quality {:.3} below --min-quality {}",
+                            v.3, a.min_quality
+                        ),
                     };
                     eprintln!("frame {i}: bead {k} lost ({why}); searching again next frame");
                     t.pos = None;
                     t.z = None;
                     t.fit = None;
                     lost += 1;
-                    results.push(None);
+                    results.push(Row::Empty(match other {
+                        Ok((v, _)) => v.3,
+                        Err(_) => 0.0,
+                    }));
                 }
             }
         }
-        let reference = if a.reference_roi.is_some() {
-            results.last().copied().flatten()
-        } else {
-            None
+        let reference = match (a.reference_roi.is_some(), results.last()) {
+            (true, Some(Row::At(v))) => Some(*v),
+            _ => None,
         };
         for (k, r) in results.iter().enumerate() {
             let id = if k < n_beads {
@@ -963,7 +1080,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                 "ref".into()
             };
             match r {
-                Some((x, y, z, q)) => {
+                Row::At((x, y, z, q)) => {
                     let zs = z.map(|z| format!("{:.6}", z * 1e6)).unwrap_or_default();
                     let rel = match (reference, k < n_beads) {
                         (Some((rx, ry, rz, _)), true) => format!(
@@ -979,7 +1096,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
                     };
                     writeln!(out, "{i},{id},{x:.6},{y:.6},{zs},{q:.6},{rel}")?;
                 }
-                None => writeln!(out, "{i},{id},,,,0,,,")?,
+                Row::Empty(q) => writeln!(out, "{i},{id},,,,{q:.6},,,")?,
             }
         }
         // Flushed per frame: a crash mid-run leaves every finished frame on disk.

@@ -269,3 +269,123 @@ fn unreadable_frame_is_reported_and_skipped_and_bad_input_is_named() {
     ]);
     assert!(!ok && err.contains("no column `z_um`"), "{err}");
 }
+
+/// rms of `g - w` in column `k` over paired rows.
+fn rms_of(
+    got: &[std::collections::HashMap<String, String>],
+    truth: &[std::collections::HashMap<String, String>],
+    k: &str,
+) -> f64 {
+    let s: f64 = got
+        .iter()
+        .zip(truth)
+        .map(|(g, w)| (num(g, k) - num(w, k)).powi(2))
+        .sum();
+    (s / got.len() as f64).sqrt()
+}
+
+#[test]
+fn a_bead_jumping_every_frame_is_re_acquired_as_well_as_frame_by_frame() {
+    // Issue 15: a tracked start after a big jump used to converge to a wrong minimum and be
+    // written as valid. Every frame here is a jump: up to ±4 px and anywhere in 4 µm of z.
+    let d = tempfile::tempdir().unwrap();
+    let (z, s) = (d.path().join("z"), d.path().join("s"));
+    let lut = d.path().join("lut.csv");
+    magservo_ok(&[
+        "generate",
+        "beads",
+        "--out",
+        p(&z),
+        "--z-start-um",
+        "-8",
+        "--frames",
+        "61",
+        "--seed",
+        "8",
+    ]);
+    magservo_ok(&[
+        "calibrate",
+        "zlut",
+        p(&z.join("stack.tif")),
+        "--z-csv",
+        p(&z.join("z.csv")),
+        "--out",
+        p(&lut),
+    ]);
+    magservo_ok(&[
+        "generate",
+        "beads",
+        "--kind",
+        "scatter",
+        "--out",
+        p(&s),
+        "--frames",
+        "60",
+        "--z-start-um",
+        "-7.2",
+        "--z-span-um",
+        "4.4",
+        "--seed",
+        "9",
+    ]);
+    let truth = rows(&s.join("truth.csv"));
+    let track = |max_jump: &str, out: &str| {
+        let pos = d.path().join(out);
+        magservo_ok(&[
+            "track",
+            p(&s.join("stack.tif")),
+            "--lut",
+            p(&lut),
+            "--max-jump-px",
+            max_jump,
+            "--out",
+            p(&pos),
+        ]);
+        rows(&pos)
+    };
+    let seq = track("4", "seq.csv");
+    // --max-jump-px 0.01 redoes every frame from scratch: frame-by-frame tracking.
+    let single = track("0.01", "single.csv");
+    assert_eq!(seq.len(), 60);
+    for rows in [&seq, &single] {
+        for (g, w) in rows.iter().zip(&truth) {
+            // No wrong row: shot noise at 10⁴ e⁻ is ~0.0006 px and ~0.3 nm rms; a wrong
+            // minimum is off by tenths of a pixel and tens of nm. The bounds are > 15σ.
+            assert!(!g["z_um"].is_empty(), "frame {} has no z", g["frame"]);
+            assert!(
+                (num(g, "x_px") - num(w, "x_px")).abs() < 0.01,
+                "{g:?} {w:?}"
+            );
+            assert!(
+                (num(g, "y_px") - num(w, "y_px")).abs() < 0.01,
+                "{g:?} {w:?}"
+            );
+            assert!(
+                (num(g, "z_um") - num(w, "z_um")).abs() < 0.005,
+                "{g:?} {w:?}"
+            );
+        }
+    }
+    // The sequence is as accurate as frame-by-frame tracking (issue 15: within 10%).
+    for k in ["x_px", "y_px", "z_um"] {
+        let (a, b) = (rms_of(&seq, &truth, k), rms_of(&single, &truth, k));
+        assert!(a <= 1.1 * b, "{k}: sequence {a} against frame by frame {b}");
+    }
+    // A fit below --min-quality is never written as a position; its quality is kept.
+    let pos = d.path().join("strict.csv");
+    magservo_ok(&[
+        "track",
+        p(&s.join("stack.tif")),
+        "--lut",
+        p(&lut),
+        "--min-quality",
+        "0.99999",
+        "--out",
+        p(&pos),
+    ]);
+    for g in rows(&pos) {
+        let q = num(&g, "quality");
+        assert!(q > 0.99 && q < 0.99999, "{g:?}");
+        assert!(g["x_px"].is_empty() && g["z_um"].is_empty(), "{g:?}");
+    }
+}
