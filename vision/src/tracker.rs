@@ -44,6 +44,8 @@ pub struct TrackOutput {
 #[derive(Debug, Clone)]
 pub struct DualBeadTracker {
     localizer: Localizer,
+    /// The same table with three times the passes, for a fit redone from scratch.
+    scratch: Localizer,
     config: TrackerConfig,
     compensator: DriftCompensator,
     last_px: [(f64, f64); 2],
@@ -62,8 +64,11 @@ impl DualBeadTracker {
     ) -> Self {
         let mut localizer = Localizer::new(lut);
         localizer.passes = config.passes;
+        let mut scratch = localizer.clone();
+        scratch.passes = 3 * config.passes.max(1);
         Self {
             localizer,
+            scratch,
             config,
             compensator,
             last_px: [control_px, reference_px],
@@ -78,24 +83,55 @@ impl DualBeadTracker {
         bead: usize,
     ) -> Result<(BeadObservation, Option<(f64, f64)>), VisionError> {
         let (x0, y0) = self.last_px[bead];
-        let l = self
-            .localizer
-            .locate_tracked(frame, x0, y0, self.last_z[bead], self.last_fit[bead])
-            .map_err(|e| match e {
-                LocateFailure::Outside => VisionError::RoiOutside {
-                    frame: frame.index,
-                    bead,
-                    x: x0,
-                    y: y0,
-                    width: frame.width,
-                    height: frame.height,
-                },
-                LocateFailure::NoFit => VisionError::Lost {
-                    frame: frame.index,
-                    bead,
-                    reason: "no registration fit (flat or saturated ROI)".into(),
-                },
-            })?;
+        let tracked =
+            self.localizer
+                .locate_tracked(frame, x0, y0, self.last_z[bead], self.last_fit[bead]);
+        // A doubtful tracked fit (failed, below min_quality, more than a pixel from its start
+        // or z more than two table steps from the last frame's) is redone from scratch in the
+        // same frame: the centre refined on the bead's own profile, z seeded over the whole
+        // table, three times the passes. The better fit by quality is kept, then judged.
+        let z_step = {
+            let z = self.localizer.lut().z_values_m();
+            (z[z.len() - 1] - z[0]) / (z.len() - 1) as f64
+        };
+        let settled = |l: &crate::locate::Localization| {
+            let jump = (l.x_px - x0).hypot(l.y_px - y0);
+            let z_ok = match (self.last_z[bead], l.z_m) {
+                (Some(h), Some(z)) => (z - h).abs() <= 2.0 * z_step,
+                (None, _) => true,
+                (Some(_), None) => false,
+            };
+            l.quality >= self.config.min_quality && jump <= 1.0 && z_ok
+        };
+        let l = match tracked {
+            Ok(l) if settled(&l) => Ok(l),
+            tracked => {
+                let bins = self.localizer.lut().bins();
+                let (sx, sy) = crate::locate::locate_xy_own(frame, x0, y0, bins, 3)
+                    .map_or((x0, y0), |(x, y, _)| (x, y));
+                let fresh = self.scratch.locate_tracked(frame, sx, sy, None, None);
+                match (tracked, fresh) {
+                    (Ok(t), Ok(f)) => Ok(if f.quality >= t.quality { f } else { t }),
+                    (Ok(t), Err(_)) => Ok(t),
+                    (Err(_), f) => f,
+                }
+            }
+        };
+        let l = l.map_err(|e| match e {
+            LocateFailure::Outside => VisionError::RoiOutside {
+                frame: frame.index,
+                bead,
+                x: x0,
+                y: y0,
+                width: frame.width,
+                height: frame.height,
+            },
+            LocateFailure::NoFit => VisionError::Lost {
+                frame: frame.index,
+                bead,
+                reason: "no registration fit (flat or saturated ROI)".into(),
+            },
+        })?;
         let jump = ((l.x_px - x0).powi(2) + (l.y_px - y0).powi(2)).sqrt();
         if jump.is_nan() || jump > self.config.max_jump_px {
             return Err(VisionError::Lost {

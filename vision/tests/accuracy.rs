@@ -268,3 +268,78 @@ fn a_far_z_hint_is_recovered() {
         assert!((l.x_px - x).abs() < 1e-4 && (l.y_px - y).abs() < 1e-4);
     }
 }
+
+#[test]
+fn the_dual_bead_tracker_reacquires_a_bead_after_a_jump_in_the_same_frame() {
+    // Issue 15: the control bead steps by up to 3.6 px and 1.8 µm in z between frames (within
+    // the 4 px jump limit). The tracked start converges to a wrong minimum; the tracker must redo
+    // the fit from scratch in that frame and report the true position, not a wrong one.
+    let (w, h) = (400, 160);
+    let zs: Vec<f64> = (0..31).map(|i| -7e-6 + i as f64 * 100e-9).collect();
+    let stack = zstack(model(), &exact(), SIZE, C, C, &zs, &mut seeded_rng(0));
+    // A 55 px disc, as `calibrate zlut` picks for a 128x128 z-stack (a wider disc makes a wrong
+    // minimum after a jump likelier: with it the tracked start alone is 11 nm off in frame 5).
+    let lut = ZLut::from_stack(&stack, &zs, C, C, 111, 0.5).unwrap();
+    let px = BeadOptics::default().sample_pixel_m();
+    let reference = (110.0, 80.0, -6.1e-6);
+    let before = (270.0, 80.0, -6.4e-6);
+    // A seeded random walk of jumps: 2.5-3.9 px in a random direction and z anywhere in the
+    // table's usable range, every frame.
+    let mut state = 0x9E37_79B9_7F4A_7C15_u64;
+    let mut u = || {
+        // xorshift64*: a uniform number in [0, 1), deterministic.
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        (state.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut path = vec![before];
+    for _ in 0..40 {
+        let (x, y, _) = *path.last().unwrap();
+        let (r, phi) = (2.5 + 1.4 * u(), std::f64::consts::TAU * u());
+        let (nx, ny) = (x + r * phi.cos(), y + r * phi.sin());
+        // Stay near the start so the reference's and the frame's edges are not in the way.
+        let (nx, ny) = if (nx - 270.0).hypot(ny - 80.0) > 12.0 {
+            (x - r * phi.cos(), y - r * phi.sin())
+        } else {
+            (nx, ny)
+        };
+        path.push((nx, ny, -6.7e-6 + 2.4e-6 * u()));
+    }
+    let mut tracker = DualBeadTracker::new(
+        lut,
+        TrackerConfig::default(),
+        DriftCompensator {
+            sample_pixel_m: px,
+            reference_pos_m: Vector3::zeros(),
+        },
+        (before.0, before.1),
+        (reference.0, reference.1),
+    );
+    let sensor = Sensor::default();
+    let mut rng = seeded_rng(11);
+    for (k, bead) in path.into_iter().enumerate() {
+        let scene = BeadScene {
+            beads: vec![bead, reference],
+        };
+        let f = render(model(), &sensor, w, h, &scene, k as u64, 0.0, &mut rng);
+        let out = tracker.process(&f).expect("tracked");
+        let c = out.observations[0];
+        // Shot noise at 10⁴ e⁻: ~0.001 px and ~0.3 nm rms; a wrong minimum is off by tenths
+        // of a pixel and tens of nm.
+        assert!(
+            (c.x_px - bead.0).abs() < 0.01,
+            "frame {k}: x {} vs {}",
+            c.x_px,
+            bead.0
+        );
+        assert!(
+            (c.y_px - bead.1).abs() < 0.01,
+            "frame {k}: y {} vs {}",
+            c.y_px,
+            bead.1
+        );
+        let z = c.z_m.expect("z in the table");
+        assert!((z - bead.2).abs() < 5e-9, "frame {k}: z {z} vs {}", bead.2);
+    }
+}
