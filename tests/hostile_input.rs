@@ -7,35 +7,10 @@ use std::path::Path;
 mod common;
 use common::{magservo_bad_input, magservo_ok, magservo_status, p};
 
-/// A classic TIFF whose single 8-bit grey page declares `w`×`h` pixels but holds 16 bytes.
+/// A TIFF whose one page declares `w`×`h` pixels but holds 16 bytes.
 fn lying_tiff(path: &Path, w: u32, h: u32) {
-    let mut b = b"II*\0".to_vec();
-    b.extend_from_slice(&8u32.to_le_bytes());
-    let entries: [(u16, u16, u32); 8] = [
-        (256, 4, w),
-        (257, 4, h),
-        (258, 3, 8),
-        (259, 3, 1),
-        (262, 3, 1),
-        (273, 4, 8 + 2 + 8 * 12 + 4),
-        (278, 4, h),
-        (279, 4, 16),
-    ];
-    b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    for (tag, ty, v) in entries {
-        b.extend_from_slice(&tag.to_le_bytes());
-        b.extend_from_slice(&ty.to_le_bytes());
-        b.extend_from_slice(&1u32.to_le_bytes());
-        if ty == 3 {
-            b.extend_from_slice(&(v as u16).to_le_bytes());
-            b.extend_from_slice(&[0, 0]);
-        } else {
-            b.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    b.extend_from_slice(&0u32.to_le_bytes());
-    b.extend_from_slice(&[7u8; 16]);
-    std::fs::write(path, b).expect("write the test TIFF");
+    std::fs::write(path, magservo_datasets::tiff_stack::lying_tiff(w, h, 8))
+        .expect("write the test TIFF");
 }
 
 /// A 21-frame z-stack with its z.csv and table, in `dir`.

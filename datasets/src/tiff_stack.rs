@@ -358,6 +358,40 @@ impl FrameSource for TiffStackSource {
     }
 }
 
+/// A classic little-endian TIFF with one grey page whose header declares `w`×`h` pixels of
+/// `bits` bits but holds 16 bytes of data: hostile input for the reader's tests (a huge or
+/// empty page, an unsupported depth), here and in the binary's.
+#[doc(hidden)]
+pub fn lying_tiff(w: u32, h: u32, bits: u16) -> Vec<u8> {
+    let mut b = b"II*\0".to_vec();
+    b.extend_from_slice(&8u32.to_le_bytes());
+    let entries: [(u16, u16, u32); 8] = [
+        (256, 4, w),                  // ImageWidth
+        (257, 4, h),                  // ImageLength
+        (258, 3, u32::from(bits)),    // BitsPerSample
+        (259, 3, 1),                  // no compression
+        (262, 3, 1),                  // black is zero
+        (273, 4, 8 + 2 + 8 * 12 + 4), // StripOffsets
+        (278, 4, h),                  // RowsPerStrip
+        (279, 4, 16),                 // StripByteCounts
+    ];
+    b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    for (tag, ty, v) in entries {
+        b.extend_from_slice(&tag.to_le_bytes());
+        b.extend_from_slice(&ty.to_le_bytes());
+        b.extend_from_slice(&1u32.to_le_bytes());
+        if ty == 3 {
+            b.extend_from_slice(&(v as u16).to_le_bytes());
+            b.extend_from_slice(&[0, 0]);
+        } else {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    b.extend_from_slice(&0u32.to_le_bytes());
+    b.extend_from_slice(&[7u8; 16]);
+    b
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -500,44 +534,12 @@ mod tests {
         assert!(err.contains("page 2") && err.contains("cycle"), "{err}");
     }
 
-    /// A classic TIFF with one 8-bit grey page whose header declares `w`×`h` pixels (and
-    /// `bits` per sample) but holds 16 bytes of data.
-    fn lying_header(w: u32, h: u32, bits: u16) -> Vec<u8> {
-        let mut b = b"II*\0".to_vec();
-        b.extend_from_slice(&8u32.to_le_bytes());
-        let entries: [(u16, u16, u32); 8] = [
-            (256, 4, w),                  // ImageWidth
-            (257, 4, h),                  // ImageLength
-            (258, 3, bits as u32),        // BitsPerSample
-            (259, 3, 1),                  // no compression
-            (262, 3, 1),                  // black is zero
-            (273, 4, 8 + 2 + 8 * 12 + 4), // StripOffsets
-            (278, 4, h),                  // RowsPerStrip
-            (279, 4, 16),                 // StripByteCounts
-        ];
-        b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-        for (tag, ty, v) in entries {
-            b.extend_from_slice(&tag.to_le_bytes());
-            b.extend_from_slice(&ty.to_le_bytes());
-            b.extend_from_slice(&1u32.to_le_bytes());
-            if ty == 3 {
-                b.extend_from_slice(&(v as u16).to_le_bytes());
-                b.extend_from_slice(&[0, 0]);
-            } else {
-                b.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        b.extend_from_slice(&0u32.to_le_bytes());
-        b.extend_from_slice(&[7u8; 16]);
-        b
-    }
-
     #[test]
     fn huge_declared_pages_are_refused_before_allocating() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("huge.tif");
         for (w, h) in [(u32::MAX, u32::MAX), (100_000, 100_000), (0, 16)] {
-            std::fs::write(&path, lying_header(w, h, 8)).unwrap();
+            std::fs::write(&path, lying_tiff(w, h, 8)).unwrap();
             let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
             // The decoder itself refuses a zero dimension ("invalid dimensions").
             assert!(
@@ -546,7 +548,7 @@ mod tests {
             );
         }
         // The control: a 4x4 header with its 16 bytes reads.
-        std::fs::write(&path, lying_header(4, 4, 8)).unwrap();
+        std::fs::write(&path, lying_tiff(4, 4, 8)).unwrap();
         assert_eq!(
             TiffStackSource::read_all(&path).unwrap()[0].pixels,
             vec![7; 16]
@@ -557,7 +559,7 @@ mod tests {
     fn one_bit_pages_are_named_as_unsupported_not_truncated() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("bits.tif");
-        std::fs::write(&path, lying_header(16, 8, 1)).unwrap();
+        std::fs::write(&path, lying_tiff(16, 8, 1)).unwrap();
         let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
         assert!(err.contains("1-bit samples are not supported"), "{err}");
     }
