@@ -16,6 +16,8 @@ pub mod cli;
 pub mod csv_io;
 pub mod field_cmd;
 pub mod flux_cmd;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod indent_cmd;
 pub mod multicoil_cmd;
 pub mod multicoil_rig;

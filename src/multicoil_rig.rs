@@ -421,7 +421,11 @@ impl MulticoilRig {
     }
 }
 
-fn parse_field_model(text: &str, name: &str, n_coils: Option<usize>) -> Result<HarmonicFieldModel> {
+pub(crate) fn parse_field_model(
+    text: &str,
+    name: &str,
+    n_coils: Option<usize>,
+) -> Result<HarmonicFieldModel> {
     let file: FieldModelFile =
         toml::from_str(text).with_context(|| format!("field model {name}"))?;
     let model =

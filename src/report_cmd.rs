@@ -133,6 +133,12 @@ impl Table {
     }
 }
 
+/// Read `path` as `report` does (the fuzz harness's entry): the number of rows, or the error.
+#[doc(hidden)]
+pub fn read_for_fuzzing(path: &Path) -> Result<usize> {
+    Table::read(path).map(|t| t.rows)
+}
+
 /// DejaVu Sans Mono, shipped in `assets/fonts` (Bitstream Vera licence, beside it): the
 /// figures need no system font and render the same on every machine.
 static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSansMono.ttf");

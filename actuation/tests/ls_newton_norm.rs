@@ -50,5 +50,8 @@ fn ls_newton_reaches_the_exact_minimum_norm_over_the_whole_cube() {
     }
     eprintln!("ls-newton above exact: >0.1% {above_01}/{n}, >1% {above_1}/{n}, worst {worst:.4}");
     // Goal: within 0.1% of exact's norm for at least 99.9% of requests.
-    assert!(above_01 * 1000 <= n, ">0.1% in {above_01} of {n}; worst {worst}");
+    assert!(
+        above_01 * 1000 <= n,
+        ">0.1% in {above_01} of {n}; worst {worst}"
+    );
 }
