@@ -134,7 +134,7 @@ pub const MAX_ENTRIES: usize = 4000;
 
 impl ZLut {
     /// A validated table from x-y templates (mean radial profiles, any gain) at strictly
-    /// increasing z: 6 to [`MAX_ENTRIES`] entries, equal lengths, finite, not flat, bins and
+    /// increasing z (|z| ≤ 1 m): 6 to [`MAX_ENTRIES`] entries, equal lengths, finite, not flat, bins and
     /// radius within [`crate::register::Bins::for_radius`]'s ranges.
     pub fn new(z_m: Vec<f64>, templates: Vec<Vec<f64>>, bin_px: f64) -> Result<Self, VisionError> {
         let bad = |s: String| Err(VisionError::BadLut(s));
@@ -143,6 +143,13 @@ impl ZLut {
                 "{} z values for {} profiles (need >= {LAGRANGE})",
                 z_m.len(),
                 templates.len()
+            ));
+        }
+        // A microscope's focus travel is millimetres: |z| ≤ 1 m keeps every step finite.
+        if let Some(i) = z_m.iter().position(|z| !z.is_finite() || z.abs() > 1.0) {
+            return bad(format!(
+                "z of entry {i} is {} m: must be finite, |z| <= 1 m",
+                z_m[i]
             ));
         }
         if let Some(i) = z_m
@@ -600,6 +607,11 @@ mod tests {
         let e = ZLut::new(z.clone(), nan, 0.5).unwrap_err();
         assert!(e.to_string().contains("profile 4"), "{e}");
         assert!(ZLut::new(z[..5].to_vec(), good[..5].to_vec(), 0.5).is_err());
+        // "-3.4E9999" µm parses to -inf (found by `cargo fuzz run lut_csv`).
+        let mut inf = z.clone();
+        inf[0] = f64::NEG_INFINITY;
+        let e = ZLut::new(inf, good.clone(), 0.5).unwrap_err();
+        assert!(e.to_string().contains("entry 0"), "{e}");
     }
 
     #[test]
