@@ -133,6 +133,7 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    crate::table_cache::install_from_env();
     let result = match cli.command {
         Command::Servo(args) => crate::servo_cmd::run(&args).map(|s| {
             if args.json {

@@ -1,6 +1,7 @@
 //! Speed of the real-time paths: one six-channel flux-control step (000 III.A; the FPGA's
 //! budget is 10 µs per 100 kHz sample), one allocation per method (001 III; the servo tick is
-//! 625 µs), one exact allocation. `cargo bench -p magservo-actuation`.
+//! 625 µs), one exact allocation, and decoding a cached allocation table (start-up).
+//! `cargo bench -p magservo-actuation`.
 
 use std::hint::black_box;
 
@@ -69,5 +70,34 @@ fn allocation(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, flux_step, allocation);
+/// The disk cache's read path: decoding the default least-squares table (11 MB) from its
+/// bytes, against one allocation's ~1 µs and the table's seconds-long build.
+fn table_decode(c: &mut Criterion) {
+    use magservo_actuation::inverse_table::TableKind;
+    use magservo_actuation::table_codec::{decode, encode};
+    let m = CurrentForceModel::hexapole_default().quadratic();
+    let cfg = TableConfig::default();
+    let table = magservo_actuation::table_for(&m, &cfg, TableKind::LeastSquares).expect("builds");
+    let bytes = encode(&table);
+    let mut g = c.benchmark_group("table_cache");
+    g.sample_size(20);
+    g.bench_function("decode_ls_default", |b| {
+        b.iter(|| {
+            black_box(
+                decode(
+                    black_box(&bytes),
+                    &m,
+                    TableKind::LeastSquares,
+                    table.grid,
+                    cfg.ls_half_range_m,
+                    cfg.ls_points_per_axis,
+                )
+                .expect("decodes"),
+            )
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, flux_step, allocation, table_decode);
 criterion_main!(benches);

@@ -152,7 +152,29 @@ type CacheEntry = (
     Arc<InverseTable>,
 );
 
-/// Build (or fetch from a process-wide memo) the table of `kind` for `model` and `cfg`. The
+/// Where built tables are kept between runs. The library keeps them in a process-wide memo
+/// only; the binary installs a disk cache ([`set_table_store`]). Whatever a store returns is
+/// decoded and checked against the recipe ([`crate::table_codec::decode`]) before use, so a
+/// damaged or stale entry is rebuilt, never trusted.
+pub trait TableStore: Send + Sync {
+    /// The bytes kept under `key` (`ls-<hash>` / `taylor-<hash>` of the recipe), if any.
+    fn load(&self, key: &str) -> Option<Vec<u8>>;
+    /// Keep `bytes` under `key` (best effort: a store that cannot write says so and goes on).
+    fn store(&self, key: &str, bytes: &[u8]);
+    /// The entry under `key` was unusable (`why`); it is being rebuilt.
+    fn rejected(&self, key: &str, why: &str);
+    /// The table `key` is being built (seconds): a chance to tell the user.
+    fn building(&self, key: &str);
+}
+
+static TABLE_STORE: std::sync::OnceLock<Box<dyn TableStore>> = std::sync::OnceLock::new();
+
+/// Install the process's table store (once; a second call is refused and returns false).
+pub fn set_table_store(store: Box<dyn TableStore>) -> bool {
+    TABLE_STORE.set(store).is_ok()
+}
+
+/// Build (or fetch from a process-wide memo, then from the [`TableStore`]) the table of `kind` for `model` and `cfg`. The
 /// least-squares table takes a few seconds to build (hundreds of thousands of Newton
 /// solves); the memo makes a second pipeline in the same process free. The memo stays locked
 /// while a table is built, so that pipelines started at once in several threads (tests) build
@@ -173,11 +195,40 @@ pub fn table_for(
         return Ok(t);
     }
     let grid = DirectionGrid::with_step_deg(cfg.direction_step_deg)?;
-    let table = Arc::new(match kind {
-        TableKind::LeastSquares => {
-            InverseTable::least_squares(model, grid, cfg.ls_half_range_m, cfg.ls_points_per_axis)?
+    let (range_m, points) = match kind {
+        TableKind::LeastSquares => (cfg.ls_half_range_m, cfg.ls_points_per_axis),
+        TableKind::Taylor => (cfg.taylor_step_m, 1),
+    };
+    let store = TABLE_STORE.get();
+    let recipe = crate::table_codec::recipe_bytes(model, kind, grid, range_m, points);
+    let key = crate::table_codec::recipe_key(&recipe, kind);
+    let stored = store.and_then(|s| {
+        let bytes = s.load(&key)?;
+        match crate::table_codec::decode(&bytes, model, kind, grid, range_m, points) {
+            Ok(t) => Some(t),
+            Err(why) => {
+                s.rejected(&key, &why);
+                None
+            }
         }
-        TableKind::Taylor => InverseTable::taylor(model, grid, cfg.taylor_step_m)?,
+    });
+    let table = Arc::new(match stored {
+        Some(t) => t,
+        None => {
+            if let Some(s) = store {
+                s.building(&key);
+            }
+            let t = match kind {
+                TableKind::LeastSquares => {
+                    InverseTable::least_squares(model, grid, range_m, points)?
+                }
+                TableKind::Taylor => InverseTable::taylor(model, grid, range_m)?,
+            };
+            if let Some(s) = store {
+                s.store(&key, &crate::table_codec::encode(&t));
+            }
+            t
+        }
     });
     if c.len() > 8 {
         c.remove(0);

@@ -195,13 +195,55 @@ pub struct InverseTable {
     /// Per node: ten coefficients for each of the six inputs.
     coeffs: Vec<NodeCoeffs>,
     /// Seam cells (index `t·n_phi + q` of the cell's first corner): one complete set of corner
-    /// coefficients per branch present in the cell.
-    seams: std::collections::HashMap<usize, Vec<[NodeCoeffs; 4]>>,
+    /// coefficients per branch present in the cell, as indices into `seam_pool`.
+    seams: std::collections::HashMap<usize, Vec<[u32; 4]>>,
+    /// The distinct corner coefficient sets of the seam branches (most repeat across the
+    /// cells sharing a node: 23 MB as copies, 8 MB pooled, at the default grid).
+    seam_pool: Vec<NodeCoeffs>,
     /// Per cell: the signs aligning its 4×4 stencil to the cell's first corner when the whole
     /// stencil is on one branch (bicubic interpolation), None otherwise (bilinear).
     stencil_signs: Vec<Option<[f64; 16]>>,
     /// The model the table inverts (seam cells check each branch's force with it).
     model: QuadraticForceModel,
+}
+
+/// Borrowed parts of an [`InverseTable`] (the codec's view).
+pub(crate) struct TableParts<'a> {
+    pub coeffs: &'a [NodeCoeffs],
+    pub seams: &'a std::collections::HashMap<usize, Vec<[u32; 4]>>,
+    pub seam_pool: &'a [NodeCoeffs],
+    pub stencil_signs: &'a [Option<[f64; 16]>],
+    pub model: &'a QuadraticForceModel,
+}
+
+/// The seam branches' corner sets as indices into a pool of the distinct ones (bitwise).
+fn pool_seams(
+    seams: std::collections::HashMap<usize, Vec<[NodeCoeffs; 4]>>,
+) -> (
+    std::collections::HashMap<usize, Vec<[u32; 4]>>,
+    Vec<NodeCoeffs>,
+) {
+    let mut pool: Vec<NodeCoeffs> = Vec::new();
+    let mut index: std::collections::HashMap<Vec<u64>, u32> = std::collections::HashMap::new();
+    let mut id = |c: &NodeCoeffs| -> u32 {
+        let bits: Vec<u64> = c.iter().flatten().flatten().map(|v| v.to_bits()).collect();
+        *index.entry(bits).or_insert_with(|| {
+            pool.push(*c);
+            (pool.len() - 1) as u32
+        })
+    };
+    let mut cells: Vec<_> = seams.into_iter().collect();
+    cells.sort_by_key(|(cell, _)| *cell);
+    let pooled = cells
+        .into_iter()
+        .map(|(cell, sets)| {
+            (
+                cell,
+                sets.iter().map(|set| set.each_ref().map(&mut id)).collect(),
+            )
+        })
+        .collect();
+    (pooled, pool)
 }
 
 /// Catmull–Rom weights for the four samples around fraction `f` ∈ [0, 1].
@@ -521,6 +563,7 @@ impl InverseTable {
                 stencil_signs.push(signs.map(|v| std::array::from_fn(|k| v[k])));
             }
         }
+        let (seams, seam_pool) = pool_seams(seams);
         Ok(Self {
             kind,
             grid,
@@ -528,6 +571,7 @@ impl InverseTable {
             points_per_axis,
             coeffs,
             seams,
+            seam_pool,
             stencil_signs,
             model: model.clone(),
         })
@@ -803,6 +847,43 @@ impl InverseTable {
         })
     }
 
+    /// The table's parts, for [`crate::table_codec::encode`].
+    pub(crate) fn parts(&self) -> TableParts<'_> {
+        TableParts {
+            coeffs: &self.coeffs,
+            seams: &self.seams,
+            seam_pool: &self.seam_pool,
+            stencil_signs: &self.stencil_signs,
+            model: &self.model,
+        }
+    }
+
+    /// A table from decoded parts ([`crate::table_codec::decode`] checks them first).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn from_parts(
+        kind: TableKind,
+        grid: DirectionGrid,
+        range_m: f64,
+        points_per_axis: usize,
+        coeffs: Vec<NodeCoeffs>,
+        seams: std::collections::HashMap<usize, Vec<[u32; 4]>>,
+        seam_pool: Vec<NodeCoeffs>,
+        stencil_signs: Vec<Option<[f64; 16]>>,
+        model: QuadraticForceModel,
+    ) -> Self {
+        Self {
+            kind,
+            grid,
+            range_m,
+            points_per_axis,
+            coeffs,
+            seams,
+            seam_pool,
+            stencil_signs,
+            model,
+        }
+    }
+
     /// Number of seam cells (cells whose corners are on different branches).
     pub fn seam_cells(&self) -> usize {
         self.seams.len()
@@ -859,8 +940,9 @@ impl InverseTable {
                 let cands: Vec<(Vec6, f64)> = sets
                     .iter()
                     .map(|set| {
-                        let x =
-                            (0..4).fold(Vec6::zeros(), |acc, k| acc + eval(&set[k]) * nodes[k].1);
+                        let x = (0..4).fold(Vec6::zeros(), |acc, k| {
+                            acc + eval(&self.seam_pool[set[k] as usize]) * nodes[k].1
+                        });
                         (x, (self.model.force_hat(p_hat, &x) - r).norm())
                     })
                     .collect();

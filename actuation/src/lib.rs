@@ -40,10 +40,11 @@ pub mod guard;
 pub mod inverse_table;
 pub mod multicoil;
 pub mod pole_model;
+pub mod table_codec;
 
 pub use allocation::{
-    optimal_allocator, table_for, AllocationMethod, Allocator, ConstantConstraintAllocator,
-    ExactAllocator, TableAllocator, TableConfig,
+    optimal_allocator, set_table_store, table_for, AllocationMethod, Allocator,
+    ConstantConstraintAllocator, ExactAllocator, TableAllocator, TableConfig, TableStore,
 };
 pub use current_model::CurrentForceModel;
 pub use force_allocator::{
