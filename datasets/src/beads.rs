@@ -179,7 +179,6 @@ struct Spectral {
 /// The precomputed image model of one bead type in one microscope: the intensity profile
 /// `I(ρ; z)` relative to the background (see the module docs). Optionally caches profiles
 /// on a z grid and interpolates between them (for the twin, which needs a new z every tick).
-#[derive(Debug)]
 pub struct BeadModel {
     optics: BeadOptics,
     spectral: Vec<Spectral>,
@@ -188,6 +187,20 @@ pub struct BeadModel {
     n_profile: usize,
     z_cache_step_m: Option<f64>,
     cache: Mutex<HashMap<i64, Arc<Vec<f64>>>>,
+}
+
+/// The model's inputs only: its tables are functions of them, and its profile cache is state
+/// (so the text is short and stable: the twin's z-stack recipe is built from it).
+impl std::fmt::Debug for BeadModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BeadModel")
+            .field("optics", &self.optics)
+            .field("n_field", &self.n_field)
+            .field("n_theta", &self.n_theta)
+            .field("n_profile", &self.n_profile)
+            .field("z_cache_step_m", &self.z_cache_step_m)
+            .finish_non_exhaustive()
+    }
 }
 
 const CACHE_LIMIT: usize = 8192;
