@@ -268,7 +268,8 @@ impl ForceControl<BeadEstimate> for HexapoleController {
 /// The z look-up table calibrated from the z-stack that the twin renders (as a piezo z-stack of
 /// a bead would be recorded on the real rig). The stack is the rig's calibration, the same for
 /// every run (`HexapoleTwin::render_zstack`), so the table is built once per process for each
-/// twin image model, sensor, frame size and table setting, and copied to later runs.
+/// twin image model, sensor, frame size and table setting, and copied to later runs; the
+/// binary also keeps it in its disk cache ([`crate::table_cache`]).
 fn twin_zlut(rig: &Rig, twin: &HexapoleTwin) -> Result<(ZLut, ZLutReport)> {
     type Cache = Mutex<HashMap<String, (ZLut, ZLutReport)>>;
     static CACHE: OnceLock<Cache> = OnceLock::new();
@@ -293,8 +294,30 @@ fn twin_zlut(rig: &Rig, twin: &HexapoleTwin) -> Result<(ZLut, ZLutReport)> {
     if let Some(hit) = cache.get(&key) {
         return Ok(hit.clone());
     }
-    let stack = twin.render_zstack(&z, per_step);
-    let built = zlut_from_zstack(&stack, &z, per_step, centre, t.lut_bins, t.lut_bin_px)?;
+    // Then the binary's disk cache (none in library use), checked before use.
+    let disk = crate::table_cache::installed();
+    let disk_key = crate::table_cache::zlut_key(&key);
+    let stored = disk.and_then(|d| {
+        let bytes = d.load(&disk_key)?;
+        crate::table_cache::decode_zlut(&bytes, &key)
+            .inspect_err(|why| d.say_rejected(&disk_key, why))
+            .ok()
+    });
+    let built = match stored {
+        Some(b) => b,
+        None => {
+            if let Some(d) = disk {
+                d.say_building("twin's z look-up table from a rendered z-stack, about 10 s");
+            }
+            let stack = twin.render_zstack(&z, per_step);
+            let b = zlut_from_zstack(&stack, &z, per_step, centre, t.lut_bins, t.lut_bin_px)?;
+            if let Some(d) = disk {
+                let bytes = crate::table_cache::encode_zlut(&key, &b.0, &b.1);
+                d.save(&disk_key, &bytes, "z look-up table");
+            }
+            b
+        }
+    };
     cache.insert(key, built.clone());
     Ok(built)
 }

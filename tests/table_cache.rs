@@ -96,3 +96,60 @@ fn a_table_is_built_once_read_back_exactly_and_rebuilt_when_damaged() {
     assert_eq!(err, "");
     assert!(!Path::new("off").exists());
 }
+
+/// `magservo servo` with the cache in `cache`: (JSON summary, stderr).
+fn servo(cache: &Path, rig: &Path) -> (String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
+        .env("MAGSERVO_CACHE_DIR", cache)
+        .args(["servo", "--seconds", "0.02", "--json", "--rig"])
+        .arg(rig)
+        .output()
+        .expect("run magservo");
+    assert!(out.status.success(), "{out:?}");
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn the_twins_z_table_is_rendered_once_and_tracks_the_same_from_the_cache() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A coarse table (19 entries, one frame each) and the exact allocator: quick to build.
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/hexapole.toml"))
+        .expect("shipped rig");
+    let mut cheap = text.clone();
+    for (from, to) in [
+        ("lut_z_step_um = 0.1", "lut_z_step_um = 0.5"),
+        ("lut_frames_per_step = 4", "lut_frames_per_step = 1"),
+        ("method = \"ls-newton\"", "method = \"exact\""),
+    ] {
+        assert!(cheap.contains(from), "the shipped rig has {from}");
+        cheap = cheap.replacen(from, to, 1);
+    }
+    let rig = dir.path().join("rig.toml");
+    std::fs::write(&rig, cheap).expect("write rig");
+    let cache = dir.path().join("cache");
+
+    let (built, err) = servo(&cache, &rig);
+    assert!(err.contains("z look-up table"), "{err}");
+    let (cached, err) = servo(&cache, &rig);
+    assert_eq!(err, "");
+    assert_eq!(
+        cached, built,
+        "tracking from the cached table is bit for bit the same"
+    );
+
+    let files = tables(&cache);
+    assert_eq!(files.len(), 1, "{files:?}");
+    let mut bytes = std::fs::read(&files[0]).expect("entry");
+    let last = bytes.len() - 9;
+    bytes[last] ^= 1;
+    std::fs::write(&files[0], &bytes).expect("damage");
+    let (again, err) = servo(&cache, &rig);
+    assert!(
+        err.contains("unusable") && err.contains("rebuilding"),
+        "{err}"
+    );
+    assert_eq!(again, built);
+}

@@ -61,6 +61,8 @@ pub struct ZLut {
     profiles: Vec<Vec<f64>>,
     /// x-y templates (mean profile / its mean).
     templates: Vec<Vec<f64>>,
+    /// The mean profiles as given to [`ZLut::new`] (any gain), to rebuild the table exactly.
+    raw: Vec<Vec<f64>>,
     /// The templates as continuous splines in r, for [`ZLut::frame_table`].
     fine: FineTables,
     bin_px: f64,
@@ -182,6 +184,7 @@ impl ZLut {
         }
         let mut t_out: Vec<Vec<f64>> = Vec::with_capacity(templates.len());
         let mut profiles = Vec::with_capacity(templates.len());
+        let mut raw = Vec::with_capacity(templates.len());
         for (i, t) in templates.into_iter().enumerate() {
             let mean = t.iter().sum::<f64>() / n as f64;
             let p = (t.len() == n
@@ -198,12 +201,14 @@ impl ZLut {
             };
             profiles.push(p);
             t_out.push(t.iter().map(|v| v / mean).collect());
+            raw.push(t);
         }
         let fine = FineTables::new(&t_out, bin_px);
         Ok(Self {
             z_m,
             profiles,
             templates: t_out,
+            raw,
             fine,
             bin_px,
         })
@@ -253,6 +258,11 @@ impl ZLut {
     /// x-y template bins of entry `i` (mean profile / its mean).
     pub fn template_bins(&self, i: usize) -> &[f64] {
         &self.templates[i]
+    }
+    /// Mean profile of entry `i` as given to [`ZLut::new`]: `ZLut::new` of every entry's z,
+    /// raw profile and [`ZLut::bin_px`] rebuilds this very table, bit for bit.
+    pub fn raw_profile(&self, i: usize) -> &[f64] {
+        &self.raw[i]
     }
     /// The z of every entry, m.
     pub fn z_values_m(&self) -> &[f64] {
