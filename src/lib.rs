@@ -22,6 +22,7 @@ pub mod indent_cmd;
 pub mod multicoil_cmd;
 pub mod multicoil_rig;
 pub mod pipeline;
+pub mod progress;
 pub mod record;
 pub mod report_cmd;
 #[cfg(feature = "rerun")]

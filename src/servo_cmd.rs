@@ -463,7 +463,9 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     // Measured position and desired force by capture tick (force-verify).
     let mut measured: Vec<Option<Vector3<f64>>> = Vec::new();
     let mut desired: Vec<Option<Vector3<f64>>> = Vec::new();
+    let mut progress = crate::progress::Progress::new("servo", ticks, "ticks");
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
+        progress.set(rec.tick + 1);
         last_frame_tick = Some(rec.tick);
         // The frame shows the bead at its capture time.
         let capture_tick = frame.capture_tick(dt) as usize;
@@ -538,6 +540,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         )
     };
     let wall = started.elapsed();
+    drop(progress);
     #[cfg(feature = "rerun")]
     if let Some(r) = rr.take() {
         r.finish()?;

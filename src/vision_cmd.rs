@@ -2,7 +2,7 @@
 //! the rig on image files (001 II.B–C).
 
 use std::fmt::Write as _;
-use std::io::{IsTerminal, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -497,7 +497,9 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         control.0 = w as f64 * 0.65 + sub();
     }
     let d = a.drift_nm_per_frame;
+    let mut progress = crate::progress::Progress::new("generate beads", n as u64, "frames");
     for i in 0..n {
+        progress.set(i as u64);
         let beads: Vec<(f64, f64, f64)> = match a.kind {
             StackKind::Zstack => {
                 let z = (a.z_start_um + i as f64 * a.z_step_um) * 1e-6;
@@ -540,6 +542,7 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         let f = render(&model, &sensor, w, h, &scene, i as u64, 0.0, &mut img_rng);
         writer.push(&f)?;
     }
+    drop(progress);
     crate::csv_io::write_text(&a.out.join("truth.csv"), &truth)?;
     if a.kind == StackKind::Zstack {
         crate::csv_io::write_text(&a.out.join("z.csv"), &zcsv)?;
@@ -912,7 +915,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         "frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um"
     )?;
     let total = input.len();
-    let progress = std::io::stderr().is_terminal();
+    let mut progress = crate::progress::Progress::new("track", total.unwrap_or(0) as u64, "frames");
     let start = std::time::Instant::now();
     let (mut frames, mut corrupt, mut lost) = (0usize, Vec::new(), 0usize);
     let mut first_size: Option<(usize, usize)> = None;
@@ -1101,17 +1104,9 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         }
         // Flushed per frame: a crash mid-run leaves every finished frame on disk.
         out.flush()?;
-        if progress && frames % 50 == 0 {
-            let rate = frames as f64 / start.elapsed().as_secs_f64().max(1e-9);
-            match total {
-                Some(n) => eprint!("\rtrack: frame {}/{n} ({rate:.0} frames/s)", i + 1),
-                None => eprint!("\rtrack: frame {} ({rate:.0} frames/s)", i + 1),
-            }
-        }
+        progress.set(i as u64 + 1);
     }
-    if progress && frames >= 50 {
-        eprintln!();
-    }
+    drop(progress);
     let secs = start.elapsed().as_secs_f64();
     let mut s = format!(
         "tracked {} bead(s){} in {frames} frames of {} -> {} ({:.0} frames/s)\n",
