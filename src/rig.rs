@@ -674,7 +674,7 @@ impl Rig {
     }
 
     /// Check every value's range: finite, physical, and bounded so that memory and time stay
-    /// sane (the bounds are in [`Rig::validate_bounds`]). Errors name the key and the range.
+    /// sane (the bounds are in `Rig::validate_bounds`). Errors name the key and the range.
     pub fn validate(&self) -> Result<()> {
         self.validate_bounds()?;
         pos("probe.radius_um", self.probe.radius_um)?;
