@@ -29,6 +29,17 @@ fn num(r: &std::collections::HashMap<String, String>, k: &str) -> f64 {
     r[k].parse().unwrap_or_else(|_| panic!("{k} = {:?}", r[k]))
 }
 
+type Row = std::collections::HashMap<String, String>;
+
+/// A tracked row `g` against its truth `w`: within 0.01 px laterally and 5 nm in z (shot noise
+/// at 10⁴ e⁻ is ~0.0006 px and ~0.3 nm rms; a wrong minimum is off by tenths of a pixel and
+/// tens of nm).
+fn assert_near_truth(g: &Row, w: &Row) {
+    for (k, tol) in [("x_px", 0.01), ("y_px", 0.01), ("z_um", 0.005)] {
+        assert!((num(g, k) - num(w, k)).abs() < tol, "{k}: {g:?} {w:?}");
+    }
+}
+
 #[test]
 fn zstack_table_and_3d_track_against_the_truth() {
     let d = tempfile::tempdir().unwrap();
@@ -100,18 +111,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
     for (g, w) in got.iter().zip(&truth) {
         assert_eq!(g["frame"], w["frame"]);
         // Shot noise at 10⁴ e⁻: ~0.0006 px and ~0.2 nm rms; the bounds are > 10σ.
-        assert!(
-            (num(g, "x_px") - num(w, "x_px")).abs() < 0.01,
-            "{g:?} {w:?}"
-        );
-        assert!(
-            (num(g, "y_px") - num(w, "y_px")).abs() < 0.01,
-            "{g:?} {w:?}"
-        );
-        assert!(
-            (num(g, "z_um") - num(w, "z_um")).abs() < 0.005,
-            "{g:?} {w:?}"
-        );
+        assert_near_truth(g, w);
         assert!(num(g, "quality") > 0.99);
     }
     // Without a table: x-y only, z empty.
@@ -352,18 +352,7 @@ fn a_bead_jumping_every_frame_is_re_acquired_as_well_as_frame_by_frame() {
             // No wrong row: shot noise at 10⁴ e⁻ is ~0.0006 px and ~0.3 nm rms; a wrong
             // minimum is off by tenths of a pixel and tens of nm. The bounds are > 15σ.
             assert!(!g["z_um"].is_empty(), "frame {} has no z", g["frame"]);
-            assert!(
-                (num(g, "x_px") - num(w, "x_px")).abs() < 0.01,
-                "{g:?} {w:?}"
-            );
-            assert!(
-                (num(g, "y_px") - num(w, "y_px")).abs() < 0.01,
-                "{g:?} {w:?}"
-            );
-            assert!(
-                (num(g, "z_um") - num(w, "z_um")).abs() < 0.005,
-                "{g:?} {w:?}"
-            );
+            assert_near_truth(g, w);
         }
     }
     // The sequence is as accurate as frame-by-frame tracking (issue 15: within 10%).

@@ -564,7 +564,7 @@ impl InverseTable {
             }
         }
         let (seams, seam_pool) = pool_seams(seams);
-        Ok(Self {
+        Ok(Self::from_parts(
             kind,
             grid,
             range_m,
@@ -573,8 +573,8 @@ impl InverseTable {
             seams,
             seam_pool,
             stencil_signs,
-            model: model.clone(),
-        })
+            model.clone(),
+        ))
     }
 
     /// The least-squares model 001:(12), fitted over `[−half_range_m, half_range_m]³` with
@@ -858,7 +858,7 @@ impl InverseTable {
         }
     }
 
-    /// A table from decoded parts ([`crate::table_codec::decode`] checks them first).
+    /// A table from its parts (built, or decoded and checked by [`crate::table_codec::decode`]).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn from_parts(
         kind: TableKind,
