@@ -94,7 +94,8 @@ pub struct ServoArgs {
     /// DIR/constant, indent each frequency into DIR/1hz, DIR/10hz, DIR/100hz.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
-    /// Keep every N-th frame in frames.tif (a 512x512 frame is 0.5 MB; 1606 of them a second).
+    /// Keep every N-th frame in frames.tif. Disk per second of servo time at 512x512 and
+    /// 1606 Hz: 842 MB at N = 1, 53 MB at 16, 8.4 MB at 100, plus 0.9 MB of ticks.csv.
     #[arg(long, value_name = "N", default_value_t = 16)]
     pub record_frame_every: u64,
     /// Log positions, target, currents and frames to a rerun recording FILE.rrd (feature `rerun`).
