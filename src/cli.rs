@@ -95,6 +95,19 @@ enum Command {
     ///
     /// Example: magservo field field.toml --points pts.csv --out field.csv
     Field(crate::field_cmd::FieldArgs),
+    /// Replay a `servo --record` directory (or an image sequence) through the pipeline that
+    /// runs live: tracker, drift compensation, controller, allocator and guard, lock-step and
+    /// open loop (the frames are what happened; no plant).
+    ///
+    /// Writes the ticks.csv columns (--out) and, for a recording, prints the largest
+    /// difference per column against it: with every frame recorded (`servo --record-frame-every
+    /// 1`) and the recorded rig, the replay is the recording bit for bit. With --rig (other
+    /// gains, allocation or limits) it shows what the controller would have commanded; with
+    /// --lut, what another z table measures. An image sequence (TIFF stack, folder, video) is
+    /// tracked at the rig's rate: frame k is tick k.
+    ///
+    /// Example: magservo servo --seconds 0.2 --record-frame-every 1 --record run && magservo replay run
+    Replay(crate::replay_cmd::ReplayArgs),
     /// Draw a run's CSV as the papers' figures (PNG).
     ///
     /// Reads `servo --task indent --out` (000 Fig.12: magnetic against desired force over the
@@ -174,6 +187,14 @@ pub fn main() -> ExitCode {
         Command::Field(args) => crate::field_cmd::run_field(&args).map(|s| {
             print!("{s}");
             true
+        }),
+        Command::Replay(args) => crate::replay_cmd::run(&args).map(|s| {
+            if args.json {
+                println!("{}", s.json);
+            } else {
+                print!("{}", s.report);
+            }
+            s.exit_ok
         }),
         Command::Report(args) => crate::report_cmd::run(&args).map(|s| {
             print!("{s}");

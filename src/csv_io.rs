@@ -92,6 +92,71 @@ pub fn read_table(path: &Path, required: &[&str]) -> Result<Table> {
     Ok(Table { headers, rows })
 }
 
+/// A table of text cells (a recording's `ticks.csv`: numbers, empty cells and a text column).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TextTable {
+    /// Column names, as in the file (trimmed).
+    pub headers: Vec<String>,
+    /// (line number in the file, cells), each row as long as `headers`.
+    pub rows: Vec<(u64, Vec<String>)>,
+}
+
+impl TextTable {
+    /// Index of column `name`.
+    pub fn column(&self, name: &str) -> Option<usize> {
+        self.headers.iter().position(|h| h == name)
+    }
+}
+
+/// Read `path` as text cells: a header line, then rows as long as it (empty lines skipped).
+/// A row of another length is an error naming the file and line, except a last row cut short
+/// (a crash mid-write), which is dropped with a warning on stderr.
+pub fn read_text_table(path: &Path) -> Result<TextTable> {
+    let mut rdr = csv::ReaderBuilder::new()
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let headers: Vec<String> = rdr
+        .headers()
+        .with_context(|| format!("{}: header line", path.display()))?
+        .iter()
+        .map(str::to_owned)
+        .collect();
+    let mut rows = Vec::new();
+    let mut short: Option<(u64, usize)> = None;
+    for rec in rdr.records() {
+        let rec = rec.with_context(|| format!("reading {}", path.display()))?;
+        let line = rec.position().map_or(0, csv::Position::line);
+        if rec.iter().all(str::is_empty) {
+            continue;
+        }
+        if let Some((l, n)) = short {
+            bail!(
+                "{} line {l}: {n} cells, the header has {}",
+                path.display(),
+                headers.len()
+            );
+        }
+        if rec.len() != headers.len() {
+            short = Some((line, rec.len()));
+            continue;
+        }
+        rows.push((line, rec.iter().map(str::to_owned).collect()));
+        if rows.len().saturating_mul(headers.len()) > MAX_CELLS {
+            bail!("{}: more than {MAX_CELLS} cells", path.display());
+        }
+    }
+    if let Some((l, n)) = short {
+        eprintln!(
+            "{} line {l}: the last row has {n} of {} cells (cut short); ignored",
+            path.display(),
+            headers.len()
+        );
+    }
+    Ok(TextTable { headers, rows })
+}
+
 /// Refuse an output path that is one of the inputs (same file after resolving links).
 pub fn refuse_overwrite(out: &Path, inputs: &[&Path]) -> Result<()> {
     let Ok(o) = out.canonicalize() else {

@@ -24,6 +24,7 @@ pub mod multicoil_rig;
 pub mod pipeline;
 pub mod progress;
 pub mod record;
+pub mod replay_cmd;
 pub mod report_cmd;
 #[cfg(feature = "rerun")]
 pub mod rerun_log;

@@ -325,21 +325,47 @@ fn twin_zlut(rig: &Rig, twin: &HexapoleTwin) -> Result<(ZLut, ZLutReport)> {
 /// The dual-bead tracker with the twin's z look-up table ([`twin_zlut`]).
 fn calibrated_tracker(rig: &Rig, twin: &mut HexapoleTwin) -> Result<(DualBeadTracker, ZLutReport)> {
     let (lut, report) = twin_zlut(rig, twin)?;
-    let cfg = twin.config().clone();
-    let start = twin.project(&cfg.start_pos_m, &twin.drift_at(0.0));
-    let reference = twin.project(&cfg.reference_pos_m, &twin.drift_at(0.0));
+    Ok((tracker_with(rig, lut), report))
+}
+
+/// The rig's dual-bead tracker on `lut`, first looking for the control and the reference bead
+/// where the rig puts them at the start ([`Rig::bead_px`]).
+pub fn tracker_with(rig: &Rig, lut: ZLut) -> DualBeadTracker {
+    tracker_at(
+        rig,
+        lut,
+        rig.bead_px(&rig.start_m()),
+        rig.bead_px(&rig.reference_m()),
+    )
+}
+
+/// The rig's dual-bead tracker on `lut`, first looking at `control_px` and `reference_px`
+/// (column, row).
+pub fn tracker_at(
+    rig: &Rig,
+    lut: ZLut,
+    control_px: (f64, f64),
+    reference_px: (f64, f64),
+) -> DualBeadTracker {
     let compensator = DriftCompensator {
         sample_pixel_m: rig.optics().sample_pixel_m(),
         reference_pos_m: rig.reference_m(),
     };
-    let tracker = DualBeadTracker::new(
+    DualBeadTracker::new(
         lut,
         rig.tracker_config(),
         compensator,
-        (start.0, start.1),
-        (reference.0, reference.1),
-    );
-    Ok((tracker, report))
+        control_px,
+        reference_px,
+    )
+}
+
+/// The twin's z look-up table for `rig` ([`twin_zlut`]: rendered once per process and kept in
+/// the binary's disk cache) and its calibration report.
+pub fn twin_lut(rig: &Rig, seed: u64) -> Result<(ZLut, ZLutReport)> {
+    let mut cfg = rig.twin_config(seed)?;
+    cfg.render_frames = true;
+    twin_zlut(rig, &HexapoleTwin::new(cfg)?)
 }
 
 /// The rig's allocation (method, frames, unit, flux drive's static-current saturation).
@@ -372,6 +398,12 @@ pub fn build_stages(
     } else {
         (None, None)
     };
+    Ok((tracker, control_stage(rig)?, report))
+}
+
+/// The rig's control chain: the position servo from the rig's start position towards its
+/// target, the rig's allocation and a guard at the rig's limit (A, or V in flux drive).
+pub fn control_stage(rig: &Rig) -> Result<ControlStage> {
     let limit = match rig.command_unit() {
         ActuatorUnit::Amps => rig.actuator.max_current_a,
         ActuatorUnit::HallVolts => rig.actuator.hall_limit_v,
@@ -382,12 +414,15 @@ pub fn build_stages(
         path: None,
         target_m: rig.target_m(),
         ramp: SetpointRamp::new(
-            twin.config().start_pos_m,
+            rig.start_m(),
             rig.servo.max_speed_um_per_s * 1e-6,
             rig.dt_s(),
         ),
         indent: None,
     };
-    let control = ControlChain::new(controller, hexapole_allocation(rig)?, limit);
-    Ok((tracker, control, report))
+    Ok(ControlChain::new(
+        controller,
+        hexapole_allocation(rig)?,
+        limit,
+    ))
 }

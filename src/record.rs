@@ -37,6 +37,58 @@ pub fn csv_header(n_coils: usize, unit: ActuatorUnit) -> String {
     format!("{head}{coils},{scale},{tail}")
 }
 
+/// One tick's row of `ticks.csv` ([`csv_header`]'s columns, no newline). Numbers are written
+/// in Rust's shortest round-trip form, so a reader gets back the very `f64` (of the value in
+/// the column's unit); empty cells: no estimate, no image (ideal measurement), no force or no
+/// truth.
+pub fn tick_row(rec: &TickRecord, truth: Option<&GroundTruth>) -> String {
+    let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
+    match &rec.track {
+        Some(t) => {
+            match &t.observations {
+                Some(obs) => {
+                    for o in obs {
+                        row += &format!(",{},{},{},{}", o.x_px, o.y_px, opt(o.z_m, 1e6), o.quality);
+                    }
+                }
+                // The ideal measurement sees no image: no pixel columns.
+                None => row += &",".repeat(8),
+            }
+            let p = t.position.pos_m * 1e6;
+            row += &format!(",{},{},{}", p.x, p.y, p.z);
+        }
+        None => row += &",".repeat(11),
+    }
+    let tg = rec.control.setpoint_m * 1e6;
+    row += &format!(",{},{},{}", tg.x, tg.y, tg.z);
+    match rec.control.force_m {
+        Some(f) => row += &format!(",{},{},{}", f.x * 1e12, f.y * 1e12, f.z * 1e12),
+        None => row += ",,,",
+    }
+    for c in &rec.command().values {
+        row += &format!(",{c}");
+    }
+    row += &format!(",{}", rec.guard.scale);
+    match truth {
+        Some(t) if !t.pos_m.is_empty() => {
+            let (p, d) = (t.pos_m[0] * 1e6, t.drift_m * 1e6);
+            row += &format!(",{},{},{},{},{},{}", p.x, p.y, p.z, d.x, d.y, d.z);
+        }
+        _ => row += ",,,,,,",
+    }
+    let fault = rec
+        .fault
+        .as_deref()
+        .unwrap_or("")
+        .replace([',', '"', '\n'], ";");
+    row + "," + &fault
+}
+
+/// The comment line of a recording's `rig.toml` that says which frames frames.tif holds:
+/// `# record_frame_every = N` (every N-th tick's frame, ticks 0, N, 2N, ...). The recording's
+/// other comment lines: `# seed = S`, `# task = hold`, `# seconds = T` (see `replay`).
+pub const FRAME_EVERY_KEY: &str = "record_frame_every";
+
 /// Writes a recording directory.
 #[derive(Debug)]
 pub struct Recorder {
@@ -53,7 +105,8 @@ fn opt(v: Option<f64>, scale: f64) -> String {
 }
 
 impl Recorder {
-    /// Create `dir` and its files; `rig_toml` is written as `rig.toml`; the coil columns are
+    /// Create `dir` and its files; `rig_toml` is written as `rig.toml` after the
+    /// [`FRAME_EVERY_KEY`] comment; the coil columns are
     /// for `n_coils` values in `unit` ([`csv_header`]).
     pub fn create(
         dir: &Path,
@@ -63,6 +116,8 @@ impl Recorder {
         unit: ActuatorUnit,
     ) -> Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let frame_every = frame_every.max(1);
+        let rig_toml = format!("# {FRAME_EVERY_KEY} = {frame_every}\n{rig_toml}");
         std::fs::write(dir.join("rig.toml"), rig_toml)
             .with_context(|| format!("writing {}/rig.toml", dir.display()))?;
         let csv_path = dir.join("ticks.csv");
@@ -77,7 +132,7 @@ impl Recorder {
             csv_path,
             csv,
             frames: Some(frames),
-            frame_every: frame_every.max(1),
+            frame_every,
         })
     }
 
@@ -123,7 +178,8 @@ impl Recorder {
         })
     }
 
-    /// Record one tick.
+    /// Record one tick: the frame into frames.tif (every `frame_every`-th), its row
+    /// ([`tick_row`]) into the CSV, flushed.
     pub fn push(
         &mut self,
         frame: &Frame,
@@ -136,52 +192,11 @@ impl Recorder {
                 frames.push(frame)?;
             }
         }
-        let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
-        match &rec.track {
-            Some(t) => {
-                match &t.observations {
-                    Some(obs) => {
-                        for o in obs {
-                            row += &format!(
-                                ",{},{},{},{}",
-                                o.x_px,
-                                o.y_px,
-                                opt(o.z_m, 1e6),
-                                o.quality
-                            );
-                        }
-                    }
-                    // The ideal measurement sees no image: no pixel columns.
-                    None => row += &",".repeat(8),
-                }
-                let p = t.position.pos_m * 1e6;
-                row += &format!(",{},{},{}", p.x, p.y, p.z);
-            }
-            None => row += &",".repeat(11),
-        }
-        let tg = rec.control.setpoint_m * 1e6;
-        row += &format!(",{},{},{}", tg.x, tg.y, tg.z);
-        match rec.control.force_m {
-            Some(f) => row += &format!(",{},{},{}", f.x * 1e12, f.y * 1e12, f.z * 1e12),
-            None => row += ",,,",
-        }
-        for c in &rec.command().values {
-            row += &format!(",{c}");
-        }
-        row += &format!(",{}", rec.guard.scale);
-        match truth {
-            Some(t) if !t.pos_m.is_empty() => {
-                let (p, d) = (t.pos_m[0] * 1e6, t.drift_m * 1e6);
-                row += &format!(",{},{},{},{},{},{}", p.x, p.y, p.z, d.x, d.y, d.z);
-            }
-            _ => row += ",,,,,,",
-        }
-        let fault = rec
-            .fault
-            .as_deref()
-            .unwrap_or("")
-            .replace([',', '"', '\n'], ";");
-        row += &format!(",{fault}");
+        self.push_row(&tick_row(rec, truth))
+    }
+
+    /// Append one CSV row (without its newline), flushed.
+    pub fn push_row(&mut self, row: &str) -> Result<()> {
         writeln!(self.csv, "{row}")
             .with_context(|| format!("writing {}", self.csv_path.display()))?;
         self.csv

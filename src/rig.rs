@@ -1308,6 +1308,20 @@ impl Rig {
         um(self.twin.reference_um)
     }
 
+    /// The control bead's position at the start of a run, m (frame M).
+    pub fn start_m(&self) -> Vector3<f64> {
+        um(self.twin.start_um)
+    }
+
+    /// Where a bead at `pos_m` (frame M, no stage drift) appears in the image: (column, row),
+    /// px, from the camera's sample pixel and `twin.origin_px`, the pixel of the origin. The
+    /// tracker's first look for the beads.
+    pub fn bead_px(&self, pos_m: &Vector3<f64>) -> (f64, f64) {
+        let a = self.optics().sample_pixel_m();
+        let o = self.twin.origin_px;
+        (o[0] + pos_m.x / a, o[1] + pos_m.y / a)
+    }
+
     /// z values of the look-up table, m.
     pub fn lut_z_m(&self) -> Vec<f64> {
         let t = &self.tracker;
@@ -1340,8 +1354,8 @@ impl Rig {
             delay_ticks: self.loop_.delay_ticks,
             model: self.force_model()?,
             frames: self.frames()?,
-            start_pos_m: um(t.start_um),
-            reference_pos_m: um(t.reference_um),
+            start_pos_m: self.start_m(),
+            reference_pos_m: self.reference_m(),
             focus_z_m: t.focus_z_um * 1e-6,
             origin_px: (t.origin_px[0], t.origin_px[1]),
             frame_size: (self.camera.width_px, self.camera.height_px),

@@ -122,6 +122,19 @@ pub struct ServoArgs {
     pub cut_after: Option<u64>,
 }
 
+impl Task {
+    /// The task's name on the command line (`hold`, `force-verify`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Hold => "hold",
+            Task::ForceVerify => "force-verify",
+            Task::Grid => "grid",
+            Task::Circles => "circles",
+            Task::Indent => "indent",
+        }
+    }
+}
+
 /// Parse the indentation gain's force exponent (a number in 0..=1).
 pub fn parse_gain_exponent(s: &str) -> Result<f64, String> {
     let m: f64 = s.trim().parse().map_err(|e| format!("{s:?}: {e}"))?;
@@ -206,7 +219,7 @@ impl ServoSummary {
 }
 
 /// 000 IV.C's phases: (name, amplitude per axis in pN, frequency in Hz).
-const FORCE_VERIFY_PHASES: [(&str, f64, f64); 2] =
+pub const FORCE_VERIFY_PHASES: [(&str, f64, f64); 2] =
     [("0.5 pN at 1 Hz", 0.5, 1.0), ("5 pN at 10 Hz", 5.0, 10.0)];
 
 /// 000 IV.C's third experiment: the probe stabilised at (30, 30, 15) µm, 5 pN at 1 Hz.
@@ -327,6 +340,26 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     Ok(s)
 }
 
+/// The feed-forward forces of force-verify's `phases` (name, amplitude per axis in pN,
+/// frequency in Hz), one after the other, `phase_ticks` ticks of `dt_s` each.
+pub fn phase_feedforward(
+    phases: &[(&str, f64, f64)],
+    phase_ticks: u64,
+    dt_s: f64,
+) -> Vec<FeedForward> {
+    phases
+        .iter()
+        .enumerate()
+        .map(|(i, &(_, amp_pn, f_hz))| FeedForward {
+            start_tick: i as u64 * phase_ticks,
+            end_tick: (i as u64 + 1) * phase_ticks,
+            amplitude_n: Vector3::repeat(amp_pn * 1e-12),
+            freq_hz: f_hz,
+            dt_s,
+        })
+        .collect()
+}
+
 /// One servo run of `rig`; `phases` non-empty: force-verify's feed-forward phases.
 fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Result<ServoSummary> {
     let rig = rig.clone();
@@ -346,17 +379,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
     let (track, mut control, lut) = build_stages(&rig, &mut twin)?;
     if force_verify {
-        control.controller.feedforward = phases_of
-            .iter()
-            .enumerate()
-            .map(|(i, &(_, amp_pn, f_hz))| FeedForward {
-                start_tick: i as u64 * phase_ticks,
-                end_tick: (i as u64 + 1) * phase_ticks,
-                amplitude_n: Vector3::repeat(amp_pn * 1e-12),
-                freq_hz: f_hz,
-                dt_s: dt,
-            })
-            .collect();
+        control.controller.feedforward = phase_feedforward(phases_of, phase_ticks, dt);
     }
     let gamma = twin.drag_n_s_per_m();
     let kp = rig.gain_n_per_m();
@@ -430,7 +453,12 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let mut recorder = match &args.record {
         Some(dir) => Some(Recorder::create(
             dir,
-            &format!("# seed = {}\n{}", args.seed, rig.to_toml()?),
+            &format!(
+                "# seed = {}\n# task = {}\n# seconds = {seconds}\n{}",
+                args.seed,
+                args.task.name(),
+                rig.to_toml()?
+            ),
             args.record_frame_every,
             control.guard.n_coils(),
             control.guard.unit(),

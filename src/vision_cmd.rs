@@ -755,8 +755,9 @@ pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
     ))
 }
 
-/// Frames of a `track` input, one at a time; a corrupt frame is an `Err` item with its index.
-enum Input {
+/// Frames of a `track` or `replay` input, one at a time; a corrupt frame is an `Err` item
+/// with its index.
+pub(crate) enum Input {
     Tiff(Box<TiffStackSource>),
     Folder(Vec<PathBuf>, usize),
     #[cfg(feature = "opencv")]
@@ -764,7 +765,7 @@ enum Input {
 }
 
 impl Input {
-    fn open(path: &Path) -> Result<Self> {
+    pub(crate) fn open(path: &Path) -> Result<Self> {
         if path.is_dir() {
             let files = magservo_datasets::folder::image_files(path)?;
             if files.is_empty() {
@@ -795,7 +796,7 @@ impl Input {
     }
 
     /// Next item: (frame index, frame or the reason it is unreadable); None at the end.
-    fn next(&mut self) -> Result<Option<(usize, Result<Frame, String>)>> {
+    pub(crate) fn next(&mut self) -> Result<Option<(usize, Result<Frame, String>)>> {
         match self {
             Input::Tiff(t) => Ok(t
                 .next_page()?
