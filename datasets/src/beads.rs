@@ -43,7 +43,7 @@ use std::sync::{Arc, Mutex};
 
 use magservo_core::Frame;
 use nalgebra::Complex;
-use rand::Rng;
+use rand::{Rng, RngCore};
 use rand_distr::{Distribution, Poisson, StandardNormal};
 use rand_xoshiro::rand_core::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -489,6 +489,237 @@ impl Sensor {
     }
 }
 
+impl Sensor {
+    /// [`Self::sample`] with one normal deviate instead of two above 1000 e⁻: shot noise
+    /// N(e, e) plus read noise N(0, σ_r²) is N(e, e + σ_r²), the same distribution.
+    fn sample_one(&self, e: f64, rng: &mut ImageRng) -> u16 {
+        if self.noiseless || e < 1000.0 {
+            return self.sample(e, rng);
+        }
+        let max = ((1u32 << self.bit_depth.clamp(1, 16)) - 1) as f64;
+        let xi: f64 = rng.sample(StandardNormal);
+        let electrons = e + (e + self.read_noise_e * self.read_noise_e).sqrt() * xi;
+        // Rounded by adding ½ and truncating (no libm call; ties, of probability zero, go up).
+        ((electrons / self.gain_e_per_dn).clamp(0.0, max) + 0.5) as u16
+    }
+}
+
+/// Exact sampler of a sensor's digital number at one constant expected exposure `e` ≥ 1000 e⁻
+/// (the background): the distribution of `round((e + √(e + σ_r²) ξ)/g)` clipped to the bit
+/// depth, which is what [`Sensor::sample`] draws, by inverse CDF with a guide table. The CDF
+/// is held in 64-bit fixed point (`Φ` from `erfc`, tails from the complement, so
+/// probabilities are exact to 2⁻⁶⁴ in both tails); a 16-bit uniform picks a guide entry,
+/// which names the DN outright when its whole quantile interval lies in one DN (all but
+/// about one entry in 500) and otherwise starts a search with 48 more random bits. So a
+/// background pixel costs 16 random bits and one table read.
+#[derive(Debug, Clone)]
+pub struct LevelSampler {
+    kmin: u16,
+    /// `cdf[i]` = P(DN ≤ kmin + i) · 2⁶⁴ (the last is `u64::MAX`).
+    cdf: Vec<u64>,
+    /// Per 16-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`].
+    guide: Vec<u16>,
+    /// Per interval: the first candidate index of the search.
+    start: Vec<u16>,
+}
+
+impl LevelSampler {
+    const SPLIT: u16 = u16::MAX;
+
+    /// The sampler of `sensor` at `e` electrons, or None where it does not apply (a noiseless
+    /// sensor, or `e` < 1000 e⁻, where shot noise is Poisson).
+    pub fn new(sensor: &Sensor, e: f64) -> Option<Self> {
+        if sensor.noiseless || !(e.is_finite() && e >= 1000.0) {
+            return None;
+        }
+        let max = (1u32 << sensor.bit_depth.clamp(1, 16)) - 1;
+        let g = sensor.gain_e_per_dn;
+        let s = (e + sensor.read_noise_e * sensor.read_noise_e).sqrt();
+        const TWO64: f64 = 18_446_744_073_709_551_616.0;
+        // P(DN ≤ k) in fixed point: the lower tail directly, the upper as 1 − its complement.
+        let cdf_at = |k: u32| -> u64 {
+            if k >= max {
+                return u64::MAX;
+            }
+            let x = ((k as f64 + 0.5) * g - e) / s;
+            if x < 0.0 {
+                let p = 0.5 * libm::erfc(-x / std::f64::consts::SQRT_2);
+                (p * TWO64) as u64
+            } else {
+                let q = 0.5 * libm::erfc(x / std::f64::consts::SQRT_2);
+                u64::MAX - (q * TWO64) as u64
+            }
+        };
+        // Beyond ±10σ the probabilities are below 2⁻⁶⁴.
+        let lo = ((e - 10.0 * s) / g).floor().clamp(0.0, max as f64) as u32;
+        let hi = ((e + 10.0 * s) / g).ceil().clamp(0.0, max as f64) as u32;
+        let mut kmin = lo;
+        while kmin < hi && cdf_at(kmin) == 0 {
+            kmin += 1;
+        }
+        let mut cdf = Vec::new();
+        for k in kmin..=max {
+            let c = cdf_at(k);
+            cdf.push(c);
+            if c == u64::MAX {
+                break;
+            }
+        }
+        if let Some(last) = cdf.last_mut() {
+            *last = u64::MAX;
+        }
+        if cdf.len() >= Self::SPLIT as usize {
+            return None;
+        }
+        // The index a uniform u maps to: the first i with u < cdf[i].
+        let mut guide = vec![0u16; 1 << 16];
+        let mut start = vec![0u16; 1 << 16];
+        let mut i = 0usize;
+        for j in 0..(1u64 << 16) {
+            let (u_lo, u_hi) = (j << 48, (j << 48) | ((1 << 48) - 1));
+            while i + 1 < cdf.len() && u_lo >= cdf[i] {
+                i += 1;
+            }
+            let mut k = i;
+            while k + 1 < cdf.len() && u_hi >= cdf[k] {
+                k += 1;
+            }
+            start[j as usize] = i as u16;
+            guide[j as usize] = if k == i { i as u16 } else { Self::SPLIT };
+        }
+        Some(Self {
+            kmin: kmin as u16,
+            cdf,
+            guide,
+            start,
+        })
+    }
+
+    /// The DN for the 16 random bits `j` (drawing 48 more from `rng` when `j`'s quantile
+    /// interval spans two DN).
+    #[inline]
+    pub fn sample(&self, j: u16, rng: &mut ImageRng) -> u16 {
+        let g = self.guide[j as usize];
+        if g != Self::SPLIT {
+            return self.kmin + g;
+        }
+        let u = ((j as u64) << 48) | (rng.next_u64() >> 16);
+        let mut i = self.start[j as usize] as usize;
+        while i + 1 < self.cdf.len() && u >= self.cdf[i] {
+            i += 1;
+        }
+        self.kmin + i as u16
+    }
+
+    /// P(DN = k) of the distribution it samples.
+    pub fn probability(&self, k: u16) -> f64 {
+        let Some(i) = k.checked_sub(self.kmin).map(usize::from) else {
+            return 0.0;
+        };
+        let Some(&c) = self.cdf.get(i) else {
+            return 0.0;
+        };
+        let below = if i == 0 { 0 } else { self.cdf[i - 1] };
+        (c - below) as f64 / 18_446_744_073_709_551_616.0
+    }
+}
+
+/// The twin camera's renderer: the same expected image as [`render`] (the same per-bead rows,
+/// added in the same order, so the same `f64` per pixel), drawn faster. Background pixels
+/// (every pixel no bead reaches) come from a [`LevelSampler`] built once for the sensor; a
+/// pixel a bead reaches draws one normal deviate ([`Sensor::sample_one`]). Every pixel's
+/// distribution is [`render`]'s; the random streams differ.
+#[derive(Debug, Clone)]
+pub struct FastCamera {
+    sensor: Sensor,
+    background: Option<LevelSampler>,
+}
+
+impl FastCamera {
+    /// The renderer of `sensor` (about 1 ms: the background's table).
+    pub fn new(sensor: &Sensor) -> Self {
+        Self {
+            sensor: *sensor,
+            background: LevelSampler::new(sensor, sensor.background_e),
+        }
+    }
+
+    /// Render one frame of `width`×`height` px showing `scene`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn render(
+        &self,
+        model: &BeadModel,
+        width: usize,
+        height: usize,
+        scene: &BeadScene,
+        index: u64,
+        timestamp_s: f64,
+        rng: &mut ImageRng,
+    ) -> Frame {
+        let sensor = &self.sensor;
+        let bg = sensor.background_e;
+        let mut pixels = vec![0u16; width * height];
+        match &self.background {
+            Some(ls) => {
+                for chunk in pixels.chunks_mut(4) {
+                    let bits = rng.next_u64();
+                    for (k, p) in chunk.iter_mut().enumerate() {
+                        *p = ls.sample((bits >> (16 * k)) as u16, rng);
+                    }
+                }
+            }
+            None => {
+                for p in &mut pixels {
+                    *p = sensor.sample_one(bg, rng);
+                }
+            }
+        }
+        let radius = model.optics.render_radius_px;
+        let beads: Vec<_> = scene
+            .beads
+            .iter()
+            .filter_map(|&(x, y, z)| {
+                let b = bead_bounds(radius, (x, y), width, height)?;
+                Some((model.profile(z), (x, y), b))
+            })
+            .collect();
+        let mut row_e = vec![0.0; width];
+        for row in 0..height {
+            let mut span: Option<(usize, usize)> = None;
+            for (_, _, (c, r)) in &beads {
+                if (r.0..=r.1).contains(&row) {
+                    span = Some(span.map_or(*c, |s| (s.0.min(c.0), s.1.max(c.1))));
+                }
+            }
+            let Some((lo, hi)) = span else {
+                continue;
+            };
+            row_e[lo..=hi].fill(bg);
+            for (profile, centre, (c, r)) in &beads {
+                if (r.0..=r.1).contains(&row) {
+                    bead_row(profile, radius, bg, *centre, row, *c, &mut row_e);
+                }
+            }
+            let out = &mut pixels[row * width..(row + 1) * width];
+            for col in lo..=hi {
+                let e = row_e[col];
+                // A pixel no bead changed keeps its background draw.
+                if e != bg {
+                    out[col] = sensor.sample_one(e, rng);
+                }
+            }
+        }
+        Frame {
+            index,
+            timestamp_s,
+            width,
+            height,
+            bit_depth: sensor.bit_depth,
+            pixels,
+        }
+    }
+}
+
 /// What to draw: beads at (x px, y px, defocus m), ground truth of the frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BeadScene {
@@ -561,16 +792,36 @@ fn add_bead(
     expected: &mut [f64],
 ) {
     let r = radius_px;
-    if !(x.is_finite() && y.is_finite()) || x + r < 0.0 || y + r < 0.0 {
+    let Some(((c0, c1), (r0, r1))) = bead_bounds(r, (x, y), width, height) else {
         return;
+    };
+    for row in r0..=r1 {
+        bead_row(
+            profile,
+            r,
+            background_e,
+            (x, y),
+            row,
+            (c0, c1),
+            &mut expected[row * width..(row + 1) * width],
+        );
     }
-    let c0 = (x - r).floor().max(0.0) as usize;
-    let c1 = ((x + r).ceil().max(0.0) as usize).min(width.saturating_sub(1));
-    let r0 = (y - r).floor().max(0.0) as usize;
-    let r1 = ((y + r).ceil().max(0.0) as usize).min(height.saturating_sub(1));
-    if c0 > c1 || r0 > r1 || width == 0 || height == 0 {
-        return;
-    }
+}
+
+/// Add one bead's expected electrons to one row `out` (indexed by column) over the columns
+/// `cols` (inclusive): background × (I − 1), I averaged over the pixel at 2×2 Gauss–Legendre
+/// points, for pixels within `radius_px + 1` of the centre `(x, y)`.
+#[inline]
+fn bead_row(
+    profile: &[f64],
+    radius_px: f64,
+    background_e: f64,
+    (x, y): (f64, f64),
+    row: usize,
+    cols: (usize, usize),
+    out: &mut [f64],
+) {
+    let r = radius_px;
     let inv = 1.0 / PROFILE_STEP_PX;
     let last = profile.len() - 2;
     let lookup = |rho: f64| -> f64 {
@@ -582,26 +833,54 @@ fn add_bead(
         let w = t - i as f64;
         profile[i] + w * (profile[i + 1] - profile[i])
     };
-    for row in r0..=r1 {
-        let dy = row as f64 - y;
-        if dy.abs() > r + 1.0 {
+    let dy = row as f64 - y;
+    if dy.abs() > r + 1.0 {
+        return;
+    }
+    // The columns within r + 1 of the centre on this row (one more each side for rounding;
+    // the test below is the exact one).
+    let half = ((r + 1.0) * (r + 1.0) - dy * dy).max(0.0).sqrt();
+    let c_lo = ((x - half) as i64 - 1).max(cols.0 as i64) as usize;
+    let c_hi = ((x + half) as i64 + 1).min(cols.1 as i64);
+    if c_hi < c_lo as i64 {
+        return;
+    }
+    for (o, col) in out[c_lo..=c_hi as usize].iter_mut().zip(c_lo..) {
+        let dx = col as f64 - x;
+        if dx * dx + dy * dy > (r + 1.0) * (r + 1.0) {
             continue;
         }
-        for col in c0..=c1 {
-            let dx = col as f64 - x;
-            if dx * dx + dy * dy > (r + 1.0) * (r + 1.0) {
-                continue;
+        let mut m = 0.0;
+        for oy in GL2 {
+            for ox in GL2 {
+                let (a, b) = (dx + ox, dy + oy);
+                m += lookup((a * a + b * b).sqrt());
             }
-            let mut m = 0.0;
-            for oy in GL2 {
-                for ox in GL2 {
-                    let (a, b) = (dx + ox, dy + oy);
-                    m += lookup((a * a + b * b).sqrt());
-                }
-            }
-            expected[row * width + col] += background_e * 0.25 * m;
         }
+        *o += background_e * 0.25 * m;
     }
+}
+
+/// The columns and rows (inclusive) a bead of `radius_px` at `(x, y)` can touch in a
+/// `width`×`height` frame, or None when it is outside.
+fn bead_bounds(
+    radius_px: f64,
+    (x, y): (f64, f64),
+    width: usize,
+    height: usize,
+) -> Option<((usize, usize), (usize, usize))> {
+    let r = radius_px;
+    if !(x.is_finite() && y.is_finite()) || x + r < 0.0 || y + r < 0.0 {
+        return None;
+    }
+    let c0 = (x - r).floor().max(0.0) as usize;
+    let c1 = ((x + r).ceil().max(0.0) as usize).min(width.saturating_sub(1));
+    let r0 = (y - r).floor().max(0.0) as usize;
+    let r1 = ((y + r).ceil().max(0.0) as usize).min(height.saturating_sub(1));
+    if c0 > c1 || r0 > r1 || width == 0 || height == 0 {
+        return None;
+    }
+    Some(((c0, c1), (r0, r1)))
 }
 
 /// A z-stack of one bead at (x, y) px in a `size`×`size` frame, one frame per defocus.
@@ -665,6 +944,118 @@ mod tests {
             e0[0],
             far
         );
+    }
+
+    #[test]
+    fn fast_camera_draws_the_same_expected_image() {
+        // Noiseless: each pixel is round(expected / gain), so the two renderers' frames are
+        // equal exactly when their expected images are, pixel for pixel (two overlapping
+        // beads, one cut by the frame edge).
+        let s = Sensor {
+            noiseless: true,
+            bit_depth: 16,
+            gain_e_per_dn: 0.01,
+            ..Sensor::default()
+        };
+        let scene = BeadScene {
+            beads: vec![
+                (60.3, 50.7, 4.2e-6),
+                (140.9, 61.2, -2.5e-6),
+                (-40.0, 10.0, 1e-6),
+            ],
+        };
+        let exact = render(model(), &s, 200, 120, &scene, 3, 0.5, &mut seeded_rng(0));
+        let fast =
+            FastCamera::new(&s).render(model(), 200, 120, &scene, 3, 0.5, &mut seeded_rng(0));
+        assert_eq!(exact, fast);
+    }
+
+    /// Pearson's χ² of `counts` against `p` (cells with an expected count of 5 or more; the
+    /// rest pooled), and its degrees of freedom.
+    fn chi2(counts: &HashMap<u16, u64>, p: impl Fn(u16) -> f64, n: u64) -> (f64, usize) {
+        let (mut x2, mut dof, mut pooled_o, mut pooled_e) = (0.0, 0usize, 0.0, 0.0);
+        for k in 0..=u16::MAX {
+            let e = p(k) * n as f64;
+            let o = *counts.get(&k).unwrap_or(&0) as f64;
+            if e >= 5.0 {
+                x2 += (o - e).powi(2) / e;
+                dof += 1;
+            } else {
+                pooled_o += o;
+                pooled_e += e;
+            }
+        }
+        if pooled_e > 0.0 {
+            x2 += (pooled_o - pooled_e).powi(2) / pooled_e;
+            dof += 1;
+        }
+        (x2, dof - 1)
+    }
+
+    #[test]
+    fn level_sampler_draws_the_sensors_distribution() {
+        // The default sensor's background: 10⁴ e⁻, σ = √(10⁴ + 10²) e⁻ = 10.05 DN.
+        let sensor = Sensor::default();
+        let e = sensor.background_e;
+        let ls = LevelSampler::new(&sensor, e).unwrap();
+        let (g, s) = (sensor.gain_e_per_dn, (e + 100.0f64).sqrt());
+        // Its probabilities are the discretised normal's, Φ differences to ~1e-15.
+        let phi = |x: f64| 0.5 * libm::erfc(-x / std::f64::consts::SQRT_2);
+        for k in [960u16, 990, 1000, 1001, 1030] {
+            let want = phi(((k as f64 + 0.5) * g - e) / s) - phi(((k as f64 - 0.5) * g - e) / s);
+            assert!((ls.probability(k) - want).abs() < 1e-14, "{k}");
+        }
+        let total: f64 = (0..=u16::MAX).map(|k| ls.probability(k)).sum();
+        assert!((total - 1.0).abs() < 1e-12);
+        // 2·10⁶ draws against those probabilities, and the slow path's own draws (the
+        // sensor's two normal deviates) against them too.
+        let n = 2_000_000u64;
+        let mut rng = seeded_rng(7);
+        let mut fast: HashMap<u16, u64> = HashMap::new();
+        for _ in 0..n / 4 {
+            let bits = rng.next_u64();
+            for k in 0..4 {
+                *fast
+                    .entry(ls.sample((bits >> (16 * k)) as u16, &mut rng))
+                    .or_default() += 1;
+            }
+        }
+        let mut slow: HashMap<u16, u64> = HashMap::new();
+        for _ in 0..n {
+            *slow.entry(sensor.sample(e, &mut rng)).or_default() += 1;
+        }
+        for (name, counts) in [("level sampler", &fast), ("Sensor::sample", &slow)] {
+            let (x2, dof) = chi2(counts, |k| ls.probability(k), n);
+            // χ² with ~80 degrees of freedom: mean dof, sd √(2 dof); 5 sd is a 1-in-10⁶ miss.
+            assert!(
+                x2 < dof as f64 + 5.0 * (2.0 * dof as f64).sqrt(),
+                "{name}: χ² {x2} on {dof}"
+            );
+        }
+    }
+
+    #[test]
+    fn one_normal_deviate_draws_the_same_distribution_as_two() {
+        let sensor = Sensor::default();
+        let e = 5_432.1;
+        let ls = LevelSampler::new(&sensor, e).unwrap();
+        let n = 1_000_000u64;
+        let mut rng = seeded_rng(11);
+        let mut one: HashMap<u16, u64> = HashMap::new();
+        for _ in 0..n {
+            *one.entry(sensor.sample_one(e, &mut rng)).or_default() += 1;
+        }
+        let (x2, dof) = chi2(&one, |k| ls.probability(k), n);
+        assert!(
+            x2 < dof as f64 + 5.0 * (2.0 * dof as f64).sqrt(),
+            "χ² {x2} on {dof}"
+        );
+        // Below 1000 e⁻ it is the Poisson path itself, the same stream as `sample`.
+        let (mut a, mut b) = (seeded_rng(3), seeded_rng(3));
+        for e in [0.5, 20.0, 999.0] {
+            assert_eq!(sensor.sample_one(e, &mut a), sensor.sample(e, &mut b));
+        }
+        assert!(LevelSampler::new(&sensor, 999.0).is_none());
     }
 
     #[test]

@@ -32,7 +32,7 @@ use magservo_core::{
     FrameSource, GroundTruth, SourceError, TruthSource,
 };
 use magservo_datasets::beads::{
-    render, seeded_rng, BeadModel, BeadOptics, BeadScene, ImageRng, Sensor,
+    render, seeded_rng, BeadModel, BeadOptics, BeadScene, FastCamera, ImageRng, Sensor,
 };
 use nalgebra::Vector3;
 use rand::Rng;
@@ -170,6 +170,8 @@ pub struct HexapoleTwin {
     delay_line: VecDeque<Capture>,
     physics_rng: ImageRng,
     image_rng: ImageRng,
+    /// The per-tick camera (the z-stack, a calibration, keeps the exact renderer).
+    camera: FastCamera,
     truth: Vec<TwinTruth>,
     stopped_at_tick: Option<u64>,
     /// First tick after the stop at which every coil current was below
@@ -230,6 +232,7 @@ impl HexapoleTwin {
         // configuration changes.
         let physics_rng = seeded_rng(cfg.seed);
         let image_rng = seeded_rng(cfg.seed ^ 0x9E37_79B9_7F4A_7C15);
+        let camera = FastCamera::new(&cfg.sensor);
         let model = if cfg.render_frames {
             Some(
                 BeadModel::shared(&cfg.optics).map_err(|e| SimError::Failed {
@@ -272,6 +275,7 @@ impl HexapoleTwin {
             delay_line: VecDeque::new(),
             physics_rng,
             image_rng,
+            camera,
             truth: Vec::new(),
             stopped_at_tick: None,
             currents_off_tick: None,
@@ -487,16 +491,8 @@ impl HexapoleTwin {
         };
         let (w, h) = self.cfg.frame_size;
         let t = c.tick as f64 * self.cfg.dt_s;
-        render(
-            &model,
-            &self.cfg.sensor,
-            w,
-            h,
-            &scene,
-            c.tick,
-            t,
-            &mut self.image_rng,
-        )
+        self.camera
+            .render(&model, w, h, &scene, c.tick, t, &mut self.image_rng)
     }
 
     /// Advance one tick (after the first call) and deliver the frame captured `delay_ticks` ago.
