@@ -104,6 +104,12 @@ pub struct ServoArgs {
     /// Threaded live mode (one thread per stage) instead of deterministic lock-step.
     #[arg(long)]
     pub live: bool,
+    /// With --live: the twin's camera runs on the wall clock at the rig's rate (frame k at k
+    /// ticks after the start) instead of waiting for the pipeline; the report counts the ticks
+    /// whose command missed its deadline (not at the coils when the next frame came) and the
+    /// frames the camera delivered a tick or more late.
+    #[arg(long, requires = "live")]
+    pub realtime: bool,
     /// Allocation method: constant (001:(2)-(5)), exact (001:(7)), taylor (001:(10)-(11)),
     /// ls (001:(12)) or ls-newton. Default: the rig's `[allocation] method` (ls-newton).
     #[arg(long, value_name = "METHOD")]
@@ -533,11 +539,12 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         Ok(())
     };
 
-    let camera = if args.live {
-        camera.paced(Duration::from_millis(100))
-    } else {
-        camera
+    let camera = match (args.live, args.realtime) {
+        (true, true) => camera.wall_clock(),
+        (true, false) => camera.paced(Duration::from_millis(100)),
+        _ => camera,
     };
+    let pacing = camera.report();
     let source: Box<dyn FrameSource + Send> = match args.cut_after {
         Some(n) => Box::new(CutAfter::new(camera, n)),
         None => Box::new(camera),
@@ -687,6 +694,18 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     if let Some(r) = &live_report {
         writeln!(out, "\n{}", r.table())?;
     }
+    let paced = *pacing.lock().unwrap_or_else(|e| e.into_inner());
+    if args.realtime {
+        writeln!(
+            out,
+            "realtime at {} Hz: {} frames, {} ticks missed their deadline (command not at the coils when the next frame came), {} frames a tick or more late (latest {:.2} ms after its tick)",
+            rig.loop_.rate_hz,
+            paced.frames,
+            paced.missed_deadlines,
+            paced.late_frames,
+            paced.max_lateness_s * 1e3
+        )?;
+    }
     let exit_ok = matches!(ending, Ending::Completed);
     let peak_a = final_currents_a.iter().fold(0.0_f64, |m, i| m.max(i.abs()));
     let tick_or_dash = |t: Option<u64>| t.map(|t| t.to_string()).unwrap_or("-".into());
@@ -735,6 +754,12 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         "currents_off_tick": currents_off_tick,
         "coils": coils,
         "force_verify": phases,
+        "realtime": args.realtime.then(|| serde_json::json!({
+            "frames": paced.frames,
+            "missed_deadlines": paced.missed_deadlines,
+            "late_frames": paced.late_frames,
+            "max_lateness_ms": paced.max_lateness_s * 1e3,
+        })),
     });
     Ok(ServoSummary {
         report: out,

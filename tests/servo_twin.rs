@@ -1,6 +1,8 @@
 //! End-to-end scenarios on the hexapole twin (001 IV.A): the servo holds the bead with the
 //! Brownian statistics theory predicts, runs repeat bit for bit, faults end in zero current.
 
+mod common;
+
 use magservo::rig::Rig;
 use magservo::runtime::Ending;
 use magservo::servo_cmd::run;
@@ -440,4 +442,26 @@ fn gain_exponent_option_takes_0_to_1_and_names_the_bad_value() {
         let e = parse_gain_exponent(bad).unwrap_err();
         assert!(e.contains(bad), "{bad}: {e}");
     }
+}
+
+#[test]
+fn realtime_live_run_reports_its_deadlines() {
+    let mut a = args(0.01, 1);
+    (a.live, a.realtime, a.json) = (true, true, true);
+    let s = run(&a).unwrap();
+    assert!(s.exit_ok, "{}", s.report);
+    assert!(s.report.contains("realtime at 1606 Hz"), "{}", s.report);
+    let r = &s.json["realtime"];
+    let frames = r["frames"].as_u64().unwrap();
+    // The camera delivers every tick's frame (one more may be in flight at the end).
+    assert!(
+        frames >= s.ticks && frames <= s.ticks + 2,
+        "{r} vs {} ticks",
+        s.ticks
+    );
+    assert!(r["missed_deadlines"].as_u64().unwrap() < frames);
+    assert!(r["max_lateness_ms"].as_f64().unwrap() >= 0.0);
+    // Without --live the flag is a usage error (clap: `requires`).
+    let (code, _, err) = common::magservo_status(&["servo", "--realtime"]);
+    assert_eq!(code, 1, "{err}");
 }

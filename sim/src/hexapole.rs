@@ -290,7 +290,7 @@ impl HexapoleTwin {
     /// Share the twin between a camera handle and a coil handle.
     pub fn into_handles(self) -> (TwinCamera, TwinCoils, TwinHandle) {
         let h = TwinHandle(Arc::new(Mutex::new(self)));
-        (TwinCamera(h.clone(), None), TwinCoils(h.clone()), h)
+        (TwinCamera::new(h.clone()), TwinCoils(h.clone()), h)
     }
 
     /// The configuration.
@@ -669,41 +669,127 @@ impl TruthSource for TwinHandle {
     }
 }
 
-/// The twin's camera.
-///
-/// In threaded mode the twin's clock is paced by the pipeline: before advancing to the next tick
-/// the camera waits (up to `pace_timeout`) until the coils received a command for the current
-/// tick, as if the pipeline always met its deadline. Without this a loaded machine would drop
-/// frames and lengthen the loop delay, which the simulated physics would faithfully turn into
-/// instability. Lock-step mode needs no pacing.
+/// How the twin's camera clock runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pacing {
+    /// A frame whenever asked (lock-step: the runtime asks once per tick).
+    Free,
+    /// Threaded mode paced by the pipeline: before advancing to the next tick the camera waits
+    /// (up to the timeout) until the coils received a command for the current tick, as if the
+    /// pipeline always met its deadline. Without this a loaded machine would drop frames and
+    /// lengthen the loop delay, which the simulated physics would faithfully turn into
+    /// instability.
+    Pipeline(std::time::Duration),
+    /// The rig's own clock: frame k is delivered at the start plus k ticks of wall time (or as
+    /// soon as it is rendered, when the camera is behind); a tick whose command has not
+    /// reached the coils when the next frame is delivered missed its deadline (the coils keep
+    /// the previous command, as a rig's amplifiers do).
+    WallClock,
+}
+
+/// What the wall-clock camera measured ([`Pacing::WallClock`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PacingReport {
+    /// Frames delivered.
+    pub frames: u64,
+    /// Ticks whose command was not at the coils when the next frame was delivered.
+    pub missed_deadlines: u64,
+    /// Frames delivered later than their tick's start by a whole tick or more (the camera,
+    /// rendering, could not keep the rate).
+    pub late_frames: u64,
+    /// The latest a frame was delivered after its tick's start, s.
+    pub max_lateness_s: f64,
+}
+
+/// The twin's camera: renders the frame captured `delay_ticks` ago each tick, paced by its
+/// [`Pacing`].
 #[derive(Debug, Clone)]
-pub struct TwinCamera(pub TwinHandle, pub Option<std::time::Duration>);
+pub struct TwinCamera {
+    /// The twin.
+    pub handle: TwinHandle,
+    /// Its clock.
+    pub pacing: Pacing,
+    start: Option<std::time::Instant>,
+    report: std::sync::Arc<Mutex<PacingReport>>,
+}
 
 impl TwinCamera {
+    /// The camera of the twin behind `handle`, unpaced.
+    pub fn new(handle: TwinHandle) -> Self {
+        Self {
+            handle,
+            pacing: Pacing::Free,
+            start: None,
+            report: Default::default(),
+        }
+    }
+
     /// Pace the twin by the pipeline (threaded mode), waiting at most `timeout` per tick.
     pub fn paced(self, timeout: std::time::Duration) -> Self {
-        Self(self.0, Some(timeout))
+        Self {
+            pacing: Pacing::Pipeline(timeout),
+            ..self
+        }
+    }
+
+    /// Run the camera on the wall clock at the twin's tick ([`Pacing::WallClock`]).
+    pub fn wall_clock(self) -> Self {
+        Self {
+            pacing: Pacing::WallClock,
+            ..self
+        }
+    }
+
+    /// A handle on the wall-clock camera's counts (they keep counting while it runs).
+    pub fn report(&self) -> std::sync::Arc<Mutex<PacingReport>> {
+        self.report.clone()
     }
 }
 
 impl FrameSource for TwinCamera {
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
-        if let Some(timeout) = self.1 {
-            let start = std::time::Instant::now();
-            loop {
-                {
-                    let t = self.0.lock();
-                    if !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick) {
+        match self.pacing {
+            Pacing::Free => {}
+            Pacing::Pipeline(timeout) => {
+                let start = std::time::Instant::now();
+                loop {
+                    {
+                        let t = self.handle.lock();
+                        if !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick) {
+                            break;
+                        }
+                    }
+                    if start.elapsed() > timeout {
                         break;
                     }
+                    std::thread::sleep(std::time::Duration::from_micros(20));
                 }
-                if start.elapsed() > timeout {
-                    break;
+            }
+            Pacing::WallClock => {
+                let (tick, dt) = {
+                    let t = self.handle.lock();
+                    (t.tick + u64::from(t.started), t.cfg.dt_s)
+                };
+                let start = *self.start.get_or_insert_with(std::time::Instant::now);
+                let due = std::time::Duration::from_secs_f64(tick as f64 * dt);
+                let now = start.elapsed();
+                if now < due {
+                    std::thread::sleep(due - now);
                 }
-                std::thread::sleep(std::time::Duration::from_micros(20));
+                let late = start.elapsed().saturating_sub(due).as_secs_f64();
+                // Now, as this frame is delivered: is the last tick's command at the coils?
+                let met = {
+                    let t = self.handle.lock();
+                    !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick)
+                };
+                let mut r = self.report.lock().unwrap_or_else(|e| e.into_inner());
+                r.frames += 1;
+                r.missed_deadlines += u64::from(!met);
+                r.late_frames += u64::from(late >= dt);
+                r.max_lateness_s = r.max_lateness_s.max(late);
             }
         }
-        Ok(Some(self.0.lock().next_frame()))
+        Ok(Some(self.handle.lock().next_frame()))
     }
 }
 
@@ -773,6 +859,35 @@ mod tests {
         let expect = 2.0 * d * twin.cfg.dt_s;
         // 60k independent squared normals: relative standard error √(2/60000) = 0.6%.
         assert!((var / expect - 1.0).abs() < 0.03, "{var} vs {expect}");
+    }
+
+    #[test]
+    fn the_wall_clock_camera_keeps_the_rate_and_counts_missed_deadlines() {
+        // No rendering: frames cost nothing, so the camera waits for each tick's start.
+        let mut c = config();
+        c.render_frames = false;
+        let (camera, mut coils, _h) = HexapoleTwin::new(c).unwrap().into_handles();
+        let mut camera = camera.wall_clock();
+        let report = camera.report();
+        let dt = 1.0 / 1600.0;
+        let t0 = std::time::Instant::now();
+        // 40 frames with no command at all: every tick after the first misses.
+        for _ in 0..40 {
+            camera.next_frame().unwrap();
+        }
+        // 39 tick periods at least between the first frame and the last.
+        assert!(t0.elapsed().as_secs_f64() >= 39.0 * dt);
+        assert_eq!(report.lock().unwrap().missed_deadlines, 39);
+        // Then a command for each frame as soon as it arrives: none more missed.
+        for _ in 0..40 {
+            let f = camera.next_frame().unwrap().unwrap();
+            let cmd = ActuatorCommand::zero(f.index, N_POLES, ActuatorUnit::Amps);
+            coils.apply(&cmd).unwrap();
+        }
+        // The first of these frames still found the last command-less tick.
+        let r = *report.lock().unwrap();
+        assert_eq!((r.frames, r.missed_deadlines), (80, 40));
+        assert!(t0.elapsed().as_secs_f64() >= 79.0 * dt);
     }
 
     #[test]

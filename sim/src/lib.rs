@@ -15,7 +15,9 @@ pub mod hexapole;
 pub mod multicoil;
 pub mod testing;
 
-pub use hexapole::{HexapoleTwin, HexapoleTwinConfig, TwinCamera, TwinCoils, TwinHandle};
+pub use hexapole::{
+    HexapoleTwin, HexapoleTwinConfig, Pacing, PacingReport, TwinCamera, TwinCoils, TwinHandle,
+};
 
 /// Errors of the twins.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
