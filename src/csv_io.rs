@@ -27,9 +27,8 @@ impl Table {
 /// Largest table read (rows × columns), to keep memory bounded on hostile input.
 pub const MAX_CELLS: usize = 50_000_000;
 
-/// Read `path`: a header line, then rows of numbers (empty lines and lines starting with `#`
-/// are skipped). `required` columns must appear in this order at the start.
-pub fn read_table(path: &Path, required: &[&str]) -> Result<Table> {
+/// A CSV reader of `path` (rows of any length, cells trimmed) and its header names.
+fn open_csv(path: &Path) -> Result<(csv::Reader<std::fs::File>, Vec<String>)> {
     let mut rdr = csv::ReaderBuilder::new()
         .flexible(true)
         .trim(csv::Trim::All)
@@ -41,6 +40,13 @@ pub fn read_table(path: &Path, required: &[&str]) -> Result<Table> {
         .iter()
         .map(str::to_owned)
         .collect();
+    Ok((rdr, headers))
+}
+
+/// Read `path`: a header line, then rows of numbers (empty lines and lines starting with `#`
+/// are skipped). `required` columns must appear in this order at the start.
+pub fn read_table(path: &Path, required: &[&str]) -> Result<Table> {
+    let (mut rdr, headers) = open_csv(path)?;
     for (i, want) in required.iter().enumerate() {
         if headers.get(i).map(String::as_str) != Some(want) {
             bail!(
@@ -112,17 +118,7 @@ impl TextTable {
 /// A row of another length is an error naming the file and line, except a last row cut short
 /// (a crash mid-write), which is dropped with a warning on stderr.
 pub fn read_text_table(path: &Path) -> Result<TextTable> {
-    let mut rdr = csv::ReaderBuilder::new()
-        .flexible(true)
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .with_context(|| format!("reading {}", path.display()))?;
-    let headers: Vec<String> = rdr
-        .headers()
-        .with_context(|| format!("{}: header line", path.display()))?
-        .iter()
-        .map(str::to_owned)
-        .collect();
+    let (mut rdr, headers) = open_csv(path)?;
     let mut rows = Vec::new();
     let mut short: Option<(u64, usize)> = None;
     for rec in rdr.records() {

@@ -508,16 +508,17 @@ impl Sensor {
 /// (the background): the distribution of `round((e + √(e + σ_r²) ξ)/g)` clipped to the bit
 /// depth, which is what [`Sensor::sample`] draws, by inverse CDF with a guide table. The CDF
 /// is held in 64-bit fixed point (`Φ` from `erfc`, tails from the complement, so
-/// probabilities are exact to 2⁻⁶⁴ in both tails); a 16-bit uniform picks a guide entry,
-/// which names the DN outright when its whole quantile interval lies in one DN (all but
-/// about one entry in 500) and otherwise starts a search with 48 more random bits. So a
-/// background pixel costs 16 random bits and one table read.
+/// probabilities are exact to 2⁻⁶⁴ in both tails); a 12-bit uniform picks one of 4096 guide
+/// entries (8 KB, in L1), which names the DN outright when its whole quantile interval lies
+/// in one DN (all but about one entry in 40 at the default sensor) and otherwise starts a
+/// search with 52 more random bits. So a background pixel costs 12 random bits and one table
+/// read.
 #[derive(Debug, Clone)]
 pub struct LevelSampler {
     kmin: u16,
     /// `cdf[i]` = P(DN ≤ kmin + i) · 2⁶⁴ (the last is `u64::MAX`).
     cdf: Vec<u64>,
-    /// Per 16-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`].
+    /// Per 12-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`].
     guide: Vec<u16>,
     /// Per interval: the first candidate index of the search.
     start: Vec<u16>,
@@ -525,6 +526,8 @@ pub struct LevelSampler {
 
 impl LevelSampler {
     const SPLIT: u16 = u16::MAX;
+    /// Random bits that pick a guide entry.
+    pub const GUIDE_BITS: u32 = 12;
 
     /// The sampler of `sensor` at `e` electrons, or None where it does not apply (a noiseless
     /// sensor, or `e` < 1000 e⁻, where shot noise is Poisson).
@@ -572,11 +575,12 @@ impl LevelSampler {
             return None;
         }
         // The index a uniform u maps to: the first i with u < cdf[i].
-        let mut guide = vec![0u16; 1 << 16];
-        let mut start = vec![0u16; 1 << 16];
+        let b = Self::GUIDE_BITS;
+        let mut guide = vec![0u16; 1 << b];
+        let mut start = vec![0u16; 1 << b];
         let mut i = 0usize;
-        for j in 0..(1u64 << 16) {
-            let (u_lo, u_hi) = (j << 48, (j << 48) | ((1 << 48) - 1));
+        for j in 0..(1u64 << b) {
+            let (u_lo, u_hi) = (j << (64 - b), (j << (64 - b)) | ((1 << (64 - b)) - 1));
             while i + 1 < cdf.len() && u_lo >= cdf[i] {
                 i += 1;
             }
@@ -595,16 +599,18 @@ impl LevelSampler {
         })
     }
 
-    /// The DN for the 16 random bits `j` (drawing 48 more from `rng` when `j`'s quantile
-    /// interval spans two DN).
+    /// The DN for the [`Self::GUIDE_BITS`] random bits `j` (the low bits of `j`; 52 more are
+    /// drawn from `rng` when `j`'s quantile interval spans two DN).
     #[inline]
-    pub fn sample(&self, j: u16, rng: &mut ImageRng) -> u16 {
-        let g = self.guide[j as usize];
+    pub fn sample(&self, j: u64, rng: &mut ImageRng) -> u16 {
+        let b = Self::GUIDE_BITS;
+        let j = (j & ((1 << b) - 1)) as usize;
+        let g = self.guide[j];
         if g != Self::SPLIT {
             return self.kmin + g;
         }
-        let u = ((j as u64) << 48) | (rng.next_u64() >> 16);
-        let mut i = self.start[j as usize] as usize;
+        let u = ((j as u64) << (64 - b)) | (rng.next_u64() >> b);
+        let mut i = self.start[j] as usize;
         while i + 1 < self.cdf.len() && u >= self.cdf[i] {
             i += 1;
         }
@@ -661,10 +667,11 @@ impl FastCamera {
         let mut pixels = vec![0u16; width * height];
         match &self.background {
             Some(ls) => {
-                for chunk in pixels.chunks_mut(4) {
+                // Five pixels from each 64-bit draw (5 × 12 bits).
+                for chunk in pixels.chunks_mut(5) {
                     let bits = rng.next_u64();
                     for (k, p) in chunk.iter_mut().enumerate() {
-                        *p = ls.sample((bits >> (16 * k)) as u16, rng);
+                        *p = ls.sample(bits >> (LevelSampler::GUIDE_BITS * k as u32), rng);
                     }
                 }
             }
@@ -824,14 +831,18 @@ fn bead_row(
     let r = radius_px;
     let inv = 1.0 / PROFILE_STEP_PX;
     let last = profile.len() - 2;
-    let lookup = |rho: f64| -> f64 {
-        let t = rho * inv;
+    // Without a branch on the radius (a select instead): the four look-ups of a pixel
+    // pipeline.
+    let lookup = |t: f64| -> f64 {
         let i = t as usize;
+        let ic = i.min(last);
+        let w = t - ic as f64;
+        let v = profile[ic] + w * (profile[ic + 1] - profile[ic]);
         if i >= last {
-            return 0.0;
+            0.0
+        } else {
+            v
         }
-        let w = t - i as f64;
-        profile[i] + w * (profile[i + 1] - profile[i])
     };
     let dy = row as f64 - y;
     if dy.abs() > r + 1.0 {
@@ -854,7 +865,7 @@ fn bead_row(
         for oy in GL2 {
             for ox in GL2 {
                 let (a, b) = (dx + ox, dy + oy);
-                m += lookup((a * a + b * b).sqrt());
+                m += lookup((a * a + b * b).sqrt() * inv);
             }
         }
         *o += background_e * 0.25 * m;
@@ -1012,12 +1023,11 @@ mod tests {
         let n = 2_000_000u64;
         let mut rng = seeded_rng(7);
         let mut fast: HashMap<u16, u64> = HashMap::new();
-        for _ in 0..n / 4 {
+        for _ in 0..n / 5 {
             let bits = rng.next_u64();
-            for k in 0..4 {
-                *fast
-                    .entry(ls.sample((bits >> (16 * k)) as u16, &mut rng))
-                    .or_default() += 1;
+            for k in 0..5 {
+                let dn = ls.sample(bits >> (LevelSampler::GUIDE_BITS * k), &mut rng);
+                *fast.entry(dn).or_default() += 1;
             }
         }
         let mut slow: HashMap<u16, u64> = HashMap::new();
