@@ -24,12 +24,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use magservo_core::{
-    ActuatorCommand, ActuatorUnit, CoilDriver, DriverError, Frame, FrameSource, GroundTruth,
-    SourceError,
+    ActuatorCommand, ActuatorUnit, CoilDriver, DriverError, Frame, FrameSource, SourceError,
 };
 use magservo_datasets::tiff_stack::TiffStackSource;
 use magservo_vision::zlut::ZLut;
-use nalgebra::Vector3;
 
 use crate::csv_io::TextTable;
 use crate::pipeline::{control_stage, tracker_at, tracker_with, TickRecord, TrackStage};
@@ -344,7 +342,8 @@ fn plan_recording(a: &ReplayArgs) -> Result<Plan> {
     let pages = if no_pages {
         0
     } else {
-        count_pages(&frames_path)?
+        TiffStackSource::count_pages(&frames_path)
+            .with_context(|| format!("opening {}", frames_path.display()))?
     };
     if pages == 0 {
         bail!(
@@ -405,17 +404,6 @@ fn plan_recording(a: &ReplayArgs) -> Result<Plan> {
         seconds,
         notes,
     })
-}
-
-/// Pages of a TIFF stack (a full pass of its page chain).
-fn count_pages(path: &Path) -> Result<usize> {
-    let mut s =
-        TiffStackSource::open(path, 0.0).with_context(|| format!("opening {}", path.display()))?;
-    let mut n = 0;
-    while let Ok(Some(_)) = s.next_page() {
-        n += 1;
-    }
-    Ok(n)
 }
 
 fn plan_sequence(a: &ReplayArgs) -> Result<Plan> {
@@ -493,13 +481,15 @@ fn splice_truth(row: &str, cells: &[String]) -> String {
     v.join(",")
 }
 
-/// The recorded truth columns of a row, as the twin's [`GroundTruth`].
-fn recorded_truth(table: &TextTable, row: &[String], tick: u64) -> Option<GroundTruth> {
-    let v: Vec<f64> = TRUTH_COLUMNS
+/// A row's recorded truth cells ([`TRUTH_COLUMNS`], µm) as the twin's [`GroundTruth`].
+#[cfg(feature = "rerun")]
+fn truth_of(cells: &[String], tick: u64) -> Option<magservo_core::GroundTruth> {
+    use nalgebra::Vector3;
+    let v: Vec<f64> = cells
         .iter()
-        .map(|c| table.column(c).and_then(|k| row[k].parse::<f64>().ok()))
+        .map(|c| c.parse::<f64>().ok())
         .collect::<Option<_>>()?;
-    Some(GroundTruth {
+    Some(magservo_core::GroundTruth {
         tick,
         pos_m: vec![Vector3::new(v[0], v[1], v[2]) * 1e-6],
         drift_m: Vector3::new(v[3], v[4], v[5]) * 1e-6,
@@ -631,19 +621,6 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
         Some(p) => Some(crate::rerun_log::RerunLogger::create(p, 1)?),
         None => None,
     };
-    let truth_of: HashMap<u64, GroundTruth> = match &recorded {
-        Some((t, _)) => {
-            let c = t.column("tick");
-            t.rows
-                .iter()
-                .filter_map(|(_, r)| {
-                    let tick: u64 = r[c?].parse().ok()?;
-                    Some((tick, recorded_truth(t, r, tick)?))
-                })
-                .collect()
-        }
-        None => HashMap::new(),
-    };
     let truth_cells: HashMap<u64, Vec<String>> = match &recorded {
         Some((t, _)) => {
             let c = t.column("tick");
@@ -678,10 +655,13 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
-            r.log(frame, rec, truth_of.get(&rec.tick))?;
+            let truth = truth_cells
+                .get(&rec.tick)
+                .and_then(|c| truth_of(c, rec.tick));
+            r.log(frame, rec, truth.as_ref())?;
         }
         #[cfg(not(feature = "rerun"))]
-        let _ = (frame, &truth_of);
+        let _ = frame;
         rows.push((rec.tick, row));
         Ok(())
     };

@@ -63,6 +63,63 @@ fn replay_of_a_full_recording_is_the_recording_bit_for_bit() {
     assert_eq!(std::fs::read(&out).unwrap(), recorded);
 }
 
+/// A full recording of `a` (every frame) replayed with its own rig: the recording bit for bit.
+fn assert_replays_bit_for_bit(dir: &Path, a: ServoArgs, ticks: u64) {
+    let rec = dir.join("rec");
+    let s = magservo::servo_cmd::run(&ServoArgs {
+        record: Some(rec.clone()),
+        record_frame_every: 1,
+        measurement: Some(magservo::rig::Measurement::Image),
+        ..a
+    })
+    .expect("servo run");
+    assert!(s.exit_ok, "{}", s.report);
+    let out = dir.join("replayed.csv");
+    let r = run(&ReplayArgs {
+        out: Some(out.clone()),
+        ..replay(&rec)
+    })
+    .expect("replay");
+    assert!(r.exit_ok, "{}", r.report);
+    assert_eq!(r.ticks, ticks, "{}", r.report);
+    assert_eq!(r.cells_differing, 0, "{}", r.report);
+    assert_eq!(
+        std::fs::read(&out).expect("replayed.csv"),
+        std::fs::read(rec.join("ticks.csv")).expect("ticks.csv")
+    );
+}
+
+#[test]
+fn a_flux_drive_recording_replays_its_hall_volts_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = ServoArgs {
+        seconds: Some(0.02),
+        drive: Some(magservo::rig::Drive::Flux),
+        ..ServoArgs::default()
+    };
+    assert_replays_bit_for_bit(dir.path(), a, 32);
+    let header = std::fs::read_to_string(dir.path().join("replayed.csv")).unwrap();
+    assert!(
+        header.contains("v1_v"),
+        "{}",
+        &header[..200.min(header.len())]
+    );
+}
+
+#[test]
+fn a_force_verify_recording_replays_with_its_feedforward_phases() {
+    let dir = tempfile::tempdir().unwrap();
+    // Two phases of 0.01 s (16 ticks each): the replay has to rebuild the same sinusoidal
+    // feed-forward from `# task` and `# seconds` to match the recorded commands.
+    let a = ServoArgs {
+        task: magservo::servo_cmd::Task::ForceVerify,
+        seconds: Some(0.01),
+        ..ServoArgs::default()
+    };
+    let phases = magservo::servo_cmd::FORCE_VERIFY_PHASES.len() as u64;
+    assert_replays_bit_for_bit(dir.path(), a, 16 * phases);
+}
+
 #[test]
 fn another_rig_shows_what_the_controller_would_have_commanded() {
     let dir = tempfile::tempdir().unwrap();

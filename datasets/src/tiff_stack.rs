@@ -324,6 +324,21 @@ impl TiffStackSource {
         }
     }
 
+    /// Pages in `path`, counted by following its page chain without decoding a pixel; the
+    /// count stops at the chain's end or its first broken link (the pages [`Self::next_page`]
+    /// yields, good or corrupt, before it reports the break).
+    pub fn count_pages(path: &Path) -> Result<usize, DatasetError> {
+        let file = File::open(path).map_err(|e| io_err(path, e))?;
+        let mut dec = Decoder::new(BufReader::new(file))
+            .map_err(|e| tiff_err(path, 0, e))?
+            .with_limits(decoder_limits());
+        let mut n = 1;
+        while n < MAX_PAGES && dec.more_images() && dec.next_image().is_ok() {
+            n += 1;
+        }
+        Ok(n)
+    }
+
     /// Read every page of `path`; an unreadable page or a broken page chain is an error
     /// naming the page, and a stack of more than [`MAX_STACK_PIXELS`] is refused.
     pub fn read_all(path: &Path) -> Result<Vec<Frame>, DatasetError> {
@@ -504,6 +519,11 @@ mod tests {
         let err = src.next_page().unwrap_err().to_string();
         assert!(err.contains("page 2"), "{err}");
         assert!(src.next_page().unwrap().is_none());
+        // The count without decoding agrees with what the reader yields.
+        assert_eq!(TiffStackSource::count_pages(&path).unwrap(), 2);
+        std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(TiffStackSource::count_pages(&path).unwrap(), 3);
+        std::fs::write(&path, &bytes[..ifds[2] + 6]).unwrap();
         // read_all refuses the file, naming the page, rather than returning part of it.
         let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
         assert!(err.contains("page 2"), "{err}");
@@ -521,6 +541,7 @@ mod tests {
         let at = ifds[2] + 2 + 12 * n;
         bytes[at..at + 4].copy_from_slice(&(ifds[0] as u32).to_le_bytes());
         std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(TiffStackSource::count_pages(&path).unwrap(), 2);
         let mut src = TiffStackSource::open(&path, 0.0).unwrap();
         let mut good = 0;
         let err = loop {
