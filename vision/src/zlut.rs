@@ -498,44 +498,62 @@ impl ZLut {
         s
     }
 
-    /// Read a table written by [`ZLut::to_csv`]; errors name the line.
+    /// Read a table written by [`ZLut::to_csv`] (CSV by the `csv` crate, `#` lines are
+    /// comments, cells trimmed); errors name the line and, for a cell, its column. Every row
+    /// has the header's length; the values' ranges are checked by [`ZLut::new`].
     pub fn from_csv(text: &str) -> Result<Self, VisionError> {
-        let bad = |line: usize, why: String| VisionError::BadLut(format!("line {line}: {why}"));
+        let bad = |line: u64, why: String| VisionError::BadLut(format!("line {line}: {why}"));
+        let csv_bad = |e: csv::Error| {
+            let line = e.position().map_or(0, csv::Position::line);
+            match e.kind() {
+                csv::ErrorKind::UnequalLengths {
+                    expected_len, len, ..
+                } => bad(
+                    line,
+                    format!("{len} cells where the header has {expected_len}"),
+                ),
+                _ => bad(line, e.to_string()),
+            }
+        };
         let mut bin_px = None;
+        let mut header_line = 0;
+        for (i, line) in (1u64..).zip(text.lines()) {
+            let line = line.trim();
+            if let Some(c) = line.strip_prefix('#') {
+                let key = c.trim().strip_prefix("bin_px");
+                if let Some(v) = key.and_then(|r| r.trim_start().strip_prefix('=')) {
+                    let v = v.trim();
+                    let parsed = v.parse::<f64>();
+                    bin_px = Some(parsed.map_err(|e| bad(i, format!("bin_px {v:?}: {e}")))?);
+                }
+            } else if header_line == 0 && !line.is_empty() {
+                header_line = i;
+            }
+        }
+        let mut rdr = csv::ReaderBuilder::new()
+            .comment(Some(b'#'))
+            .trim(csv::Trim::All)
+            .from_reader(text.as_bytes());
+        let header = rdr.headers().map_err(csv_bad)?.clone();
+        if header.get(0) != Some("z_um") {
+            return Err(bad(header_line, "expected the header z_um,r_...".into()));
+        }
+        if header.len() < 2 {
+            return Err(bad(header_line, "no profile columns (r_...)".into()));
+        }
         let mut z = Vec::new();
         let mut t = Vec::new();
-        let mut header = false;
-        for (i, line) in text.lines().enumerate() {
-            let n = i + 1;
-            let line = line.trim();
-            if line.is_empty() {
-                continue;
-            }
-            if let Some(c) = line.strip_prefix('#') {
-                if let Some(v) = c.trim().strip_prefix("bin_px =") {
-                    bin_px = Some(
-                        v.trim()
-                            .parse::<f64>()
-                            .map_err(|e| bad(n, format!("bin_px: {e}")))?,
-                    );
-                }
-                continue;
-            }
-            if !header {
-                if !line.starts_with("z_um") {
-                    return Err(bad(n, "expected the header z_um,r_...".into()));
-                }
-                header = true;
-                continue;
-            }
-            let vals: Vec<f64> = line
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .map_err(|e| bad(n, format!("{e}")))?;
-            if vals.len() < 2 {
-                return Err(bad(n, "no profile values".into()));
-            }
+        for record in rdr.records() {
+            let record = record.map_err(csv_bad)?;
+            let line = record.position().map_or(0, csv::Position::line);
+            let vals: Vec<f64> = record
+                .iter()
+                .zip(header.iter())
+                .map(|(v, name)| {
+                    v.parse::<f64>()
+                        .map_err(|e| bad(line, format!("column {name}: {v:?}: {e}")))
+                })
+                .collect::<Result<_, _>>()?;
             z.push(vals[0] * 1e-6);
             t.push(vals[1..].to_vec());
         }
@@ -642,9 +660,22 @@ mod tests {
         for (a, b) in back.z_values_m().iter().zip(lut.z_values_m()) {
             assert!((a - b).abs() < 1e-15);
         }
-        let mut text = lut.to_csv();
-        text = text.replacen("1.1,", "1.1,oops,", 1);
-        let e = ZLut::from_csv(&text).unwrap_err();
-        assert!(e.to_string().contains("line 5"), "{e}");
+        let text = lut.to_csv();
+        let row = text.replacen("1.1,", "1.1,oops,", 1);
+        let e = ZLut::from_csv(&row).unwrap_err().to_string();
+        assert!(
+            e.contains("line 5") && e.contains("22 cells where the header has 21"),
+            "{e}"
+        );
+        let cell = text.replacen("1.1,", "1.1,oops", 1);
+        let e = ZLut::from_csv(&cell).unwrap_err().to_string();
+        assert!(
+            e.contains("line 5") && e.contains("column r_0.00") && e.contains("oops"),
+            "{e}"
+        );
+        let e = ZLut::from_csv(&text.replacen("z_um", "x_um", 1)).unwrap_err();
+        assert!(e.to_string().contains("line 3"), "{e}");
+        let e = ZLut::from_csv(&text.replacen("# bin_px = 0.5", "# bin_px = abc", 1));
+        assert!(e.unwrap_err().to_string().contains("line 2"));
     }
 }
