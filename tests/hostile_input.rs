@@ -475,3 +475,72 @@ fn a_full_disk_names_the_recording_file_and_stops() {
         );
     }
 }
+
+/// `magservo args` under bash with a file-size limit of `kib` KiB (RLIMIT_FSIZE, SIGXFSZ
+/// ignored: a write past it fails with EFBIG, as on a full disk); killed after `wait_s`.
+/// Returns (exit status, stderr), None when it had to be killed.
+fn magservo_with_file_limit(kib: u64, wait_s: u64, args: &[&str]) -> Option<(i32, String)> {
+    use std::io::Read;
+    let mut child = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!("trap '' XFSZ; ulimit -f {kib}; exec \"$0\" \"$@\""))
+        .arg(env!("CARGO_BIN_EXE_magservo"))
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("bash");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(wait_s);
+    loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            let mut err = String::new();
+            child
+                .stderr
+                .take()
+                .expect("stderr")
+                .read_to_string(&mut err)
+                .expect("stderr text");
+            return Some((status.code().unwrap_or(-1), err));
+        }
+        if std::time::Instant::now() > deadline {
+            child.kill().expect("kill");
+            child.wait().expect("reap");
+            return None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_disk_that_fills_mid_run_stops_the_run_and_keeps_what_was_written() {
+    if !Path::new("/bin/bash").exists() {
+        return;
+    }
+    // 2 MiB: frames.tif takes four 512x512 16-bit frames (512 KiB each) and fails on the
+    // fifth, mid-run, in both runtimes; the live one must not hang on its records edge.
+    for mode in [&[][..], &["--live"][..]] {
+        let d = tempfile::tempdir().unwrap();
+        let rec = d.path().join("rec");
+        let mut args = vec!["servo", "--seconds", "0.5", "--record", p(&rec)];
+        args.extend_from_slice(mode);
+        let Some((code, err)) = magservo_with_file_limit(2048, 120, &args) else {
+            panic!("{mode:?}: still running after 120 s on a full disk");
+        };
+        assert_eq!(code, 1, "{mode:?}: {err}");
+        assert!(!err.contains("panicked"), "{mode:?}: {err}");
+        assert!(
+            err.contains("frames.tif") && err.contains("too large"),
+            "{mode:?}: {err}"
+        );
+        // What was written is readable: whole rows, and the pages before the failed one.
+        let table = magservo::csv_io::read_text_table(&rec.join("ticks.csv")).unwrap();
+        assert!(!table.rows.is_empty(), "{mode:?}: no rows kept");
+        let pages =
+            magservo_datasets::tiff_stack::TiffStackSource::read_all(&rec.join("frames.tif"));
+        assert!(
+            pages.as_ref().is_ok_and(|p| (1..=4).contains(&p.len())),
+            "{mode:?}: {:?}",
+            pages.map(|p| p.len())
+        );
+    }
+}
