@@ -3,13 +3,15 @@
 //! Colour frames are converted to grey (`COLOR_BGR2GRAY`); 8-bit and 16-bit grey frames are
 //! passed through. Frames are stamped `index / fps` (the container's frame rate; a camera that
 //! reports none is stamped at 1 frame per second of index: use the runtime's clock for live
-//! time).
+//! time). Frames of more than [`MAX_PAGE_PIXELS`] pixels (the TIFF reader's limit) are
+//! refused: on opening, from the container's declared size, and per frame.
 
 use magservo_core::{Frame, FrameSource, SourceError};
 use opencv::core::{Mat, CV_16U, CV_8U};
 use opencv::prelude::*;
 use opencv::{imgproc, videoio};
 
+use crate::tiff_stack::MAX_PAGE_PIXELS;
 use crate::DatasetError;
 
 /// Frames from a video file or a camera.
@@ -20,6 +22,8 @@ pub struct VideoSource {
     fps: f64,
     mat: Mat,
     grey: Mat,
+    /// Largest frame read, pixels.
+    max_pixels: u64,
 }
 
 impl std::fmt::Debug for VideoSource {
@@ -38,22 +42,49 @@ fn verr(what: &str, e: impl std::fmt::Display) -> DatasetError {
     }
 }
 
+/// `Err` naming the size when a `w`×`h` frame is empty or has more than `max` pixels.
+fn check_size(what: &str, frame: &str, w: f64, h: f64, max: u64) -> Result<(), DatasetError> {
+    let px = w * h;
+    if px.is_finite() && px >= 1.0 && px <= max as f64 {
+        return Ok(());
+    }
+    Err(verr(
+        what,
+        format!("{frame}: {w}x{h} pixels: frames of 1 to {max} pixels are read"),
+    ))
+}
+
 impl VideoSource {
-    fn from_capture(what: String, cap: videoio::VideoCapture) -> Result<Self, DatasetError> {
+    fn from_capture(
+        what: String,
+        cap: videoio::VideoCapture,
+        max_pixels: u64,
+    ) -> Result<Self, DatasetError> {
         if !cap.is_opened().map_err(|e| verr(&what, e))? {
             return Err(verr(
                 &what,
                 "OpenCV could not open it (missing file, codec or device)",
             ));
         }
+        // The declared size, before a frame is decoded (0 when the backend does not say).
+        let w = cap.get(videoio::CAP_PROP_FRAME_WIDTH).unwrap_or(0.0);
+        let h = cap.get(videoio::CAP_PROP_FRAME_HEIGHT).unwrap_or(0.0);
+        if w > 0.0 && h > 0.0 {
+            check_size(&what, "declared frame size", w, h, max_pixels)?;
+        }
         let fps = cap.get(videoio::CAP_PROP_FPS).unwrap_or(0.0);
         Ok(Self {
             what,
             cap,
             index: 0,
-            fps: if fps > 0.0 { fps } else { 1.0 },
+            fps: if fps.is_finite() && fps > 0.0 {
+                fps
+            } else {
+                1.0
+            },
             mat: Mat::default(),
             grey: Mat::default(),
+            max_pixels,
         })
     }
 
@@ -62,14 +93,14 @@ impl VideoSource {
         let what = path.display().to_string();
         let cap =
             videoio::VideoCapture::from_file_def(path.as_os_str()).map_err(|e| verr(&what, e))?;
-        Self::from_capture(what, cap)
+        Self::from_capture(what, cap, MAX_PAGE_PIXELS)
     }
 
     /// Open camera number `index`.
     pub fn open_camera(index: i32) -> Result<Self, DatasetError> {
         let what = format!("camera {index}");
         let cap = videoio::VideoCapture::new_def(index).map_err(|e| verr(&what, e))?;
-        Self::from_capture(what, cap)
+        Self::from_capture(what, cap, MAX_PAGE_PIXELS)
     }
 
     fn read(&mut self) -> Result<Option<Frame>, DatasetError> {
@@ -88,11 +119,16 @@ impl VideoSource {
             &self.grey
         };
         let (w, h) = (src.cols() as usize, src.rows() as usize);
+        let frame = format!("frame {}", self.index);
+        check_size(&self.what, &frame, w as f64, h as f64, self.max_pixels)?;
         let depth = src.depth();
+        // A view's rows are not contiguous: copy it into a fresh (continuous) Mat.
+        let copy;
         let continuous = if src.is_continuous() {
-            src.clone()
+            src
         } else {
-            src.try_clone().map_err(|e| verr(&self.what, e))?
+            copy = src.try_clone().map_err(|e| verr(&self.what, e))?;
+            &copy
         };
         let bytes = continuous.data_bytes().map_err(|e| verr(&self.what, e))?;
         let (pixels, bits) = match depth {
@@ -158,6 +194,29 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 5);
+    }
+
+    #[test]
+    fn frames_larger_than_the_limit_are_refused_before_decoding() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("big.avi");
+        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
+        let mut w =
+            videoio::VideoWriter::new_def(path.as_os_str(), fourcc, 25.0, Size::new(64, 48))
+                .unwrap();
+        let m = Mat::new_rows_cols_with_default(48, 64, CV_8UC3, Scalar::all(100.0)).unwrap();
+        w.write(&m).unwrap();
+        drop(w);
+        // The same check as MAX_PAGE_PIXELS, with a limit below this video's 3072 pixels.
+        let cap = videoio::VideoCapture::from_file_def(path.as_os_str()).unwrap();
+        let err = VideoSource::from_capture("big.avi".into(), cap, 3000)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("big.avi") && err.contains("64x48") && err.contains("3000"),
+            "{err}"
+        );
+        assert!(VideoSource::open_file(&path).is_ok());
     }
 
     #[test]
