@@ -118,6 +118,14 @@ fn decoder_limits() -> Limits {
     l
 }
 
+/// A decoder of `path` at its first page, with [`decoder_limits`].
+fn open_decoder(path: &Path) -> Result<Decoder<BufReader<File>>, DatasetError> {
+    let file = File::open(path).map_err(|e| io_err(path, e))?;
+    Ok(Decoder::new(BufReader::new(file))
+        .map_err(|e| tiff_err(path, 0, e))?
+        .with_limits(decoder_limits()))
+}
+
 /// Reads a multi-page TIFF page by page: grey (8 or 16 bit as they are), RGB/RGBA (to
 /// luminance), 32-bit integer and float pages (scaled per page onto 16 bit).
 pub struct TiffStackSource {
@@ -142,10 +150,7 @@ impl std::fmt::Debug for TiffStackSource {
 impl TiffStackSource {
     /// Open `path`; frames are stamped `page * frame_period_s`.
     pub fn open(path: &Path, frame_period_s: f64) -> Result<Self, DatasetError> {
-        let file = File::open(path).map_err(|e| io_err(path, e))?;
-        let decoder = Decoder::new(BufReader::new(file))
-            .map_err(|e| tiff_err(path, 0, e))?
-            .with_limits(decoder_limits());
+        let decoder = open_decoder(path)?;
         Ok(Self {
             path: path.to_path_buf(),
             decoder: Some(decoder),
@@ -328,10 +333,7 @@ impl TiffStackSource {
     /// count stops at the chain's end or its first broken link (the pages [`Self::next_page`]
     /// yields, good or corrupt, before it reports the break).
     pub fn count_pages(path: &Path) -> Result<usize, DatasetError> {
-        let file = File::open(path).map_err(|e| io_err(path, e))?;
-        let mut dec = Decoder::new(BufReader::new(file))
-            .map_err(|e| tiff_err(path, 0, e))?
-            .with_limits(decoder_limits());
+        let mut dec = open_decoder(path)?;
         let mut n = 1;
         while n < MAX_PAGES && dec.more_images() && dec.next_image().is_ok() {
             n += 1;
