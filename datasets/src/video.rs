@@ -169,21 +169,25 @@ mod tests {
     use super::*;
     use opencv::core::{Scalar, Size, CV_8UC3};
 
+    /// A 64x48 MJPEG video at `path` of flat colour frames, one per grey level.
+    fn write_mjpeg(path: &std::path::Path, levels: &[f64]) {
+        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').expect("fourcc");
+        let mut w =
+            videoio::VideoWriter::new_def(path.as_os_str(), fourcc, 25.0, Size::new(64, 48))
+                .expect("writer");
+        assert!(w.is_opened().expect("is_opened"));
+        for &level in levels {
+            let m = Mat::new_rows_cols_with_default(48, 64, CV_8UC3, Scalar::all(level))
+                .expect("frame");
+            w.write(&m).expect("write");
+        }
+    }
+
     #[test]
     fn reads_back_a_written_mjpeg_video() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("beads.avi");
-        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
-        let mut w =
-            videoio::VideoWriter::new_def(path.as_os_str(), fourcc, 25.0, Size::new(64, 48))
-                .unwrap();
-        assert!(w.is_opened().unwrap());
-        for i in 0..5 {
-            let m = Mat::new_rows_cols_with_default(48, 64, CV_8UC3, Scalar::all(40.0 * i as f64))
-                .unwrap();
-            w.write(&m).unwrap();
-        }
-        drop(w);
+        write_mjpeg(&path, &[0.0, 40.0, 80.0, 120.0, 160.0]);
         let mut src = VideoSource::open_file(&path).unwrap();
         let mut n = 0;
         while let Some(f) = src.next_frame().unwrap() {
@@ -200,13 +204,7 @@ mod tests {
     fn frames_larger_than_the_limit_are_refused_before_decoding() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("big.avi");
-        let fourcc = videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').unwrap();
-        let mut w =
-            videoio::VideoWriter::new_def(path.as_os_str(), fourcc, 25.0, Size::new(64, 48))
-                .unwrap();
-        let m = Mat::new_rows_cols_with_default(48, 64, CV_8UC3, Scalar::all(100.0)).unwrap();
-        w.write(&m).unwrap();
-        drop(w);
+        write_mjpeg(&path, &[100.0]);
         // The same check as MAX_PAGE_PIXELS, with a limit below this video's 3072 pixels.
         let cap = videoio::VideoCapture::from_file_def(path.as_os_str()).unwrap();
         let err = VideoSource::from_capture("big.avi".into(), cap, 3000)
