@@ -51,6 +51,10 @@ fn benches(c: &mut Criterion) {
     c.bench_function("fast_512x512", |b| {
         b.iter(|| cam.render(&model, 512, 512, black_box(&scene), 0, 0.0, &mut rng))
     });
+    let empty = BeadScene { beads: vec![] };
+    c.bench_function("fast_512x512_background", |b| {
+        b.iter(|| cam.render(&model, 512, 512, black_box(&empty), 0, 0.0, &mut rng))
+    });
 }
 
 criterion_group! {

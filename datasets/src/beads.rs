@@ -37,6 +37,9 @@
 //! two beads' scattered fields is left out). The fields are computed on a 0.25 px radial grid
 //! and interpolated (cubic) to 0.05 px; each bead is drawn out to [`BeadOptics::render_radius_px`]
 //! with a raised-cosine taper over the last 10% (the outermost, high-angle rings are weak).
+//! The twin's camera, [`FastCamera`], replaces the four points per pixel by a table of the
+//! pixel mean against the distance from the bead centre, which moves its expected image by
+//! up to 10⁻³ of the background.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -186,7 +189,7 @@ pub struct BeadModel {
     n_theta: usize,
     n_profile: usize,
     z_cache_step_m: Option<f64>,
-    cache: Mutex<HashMap<i64, Arc<Vec<f64>>>>,
+    cache: Mutex<ProfileCache>,
 }
 
 /// The model's inputs only: its tables are functions of them, and its profile cache is state
@@ -204,6 +207,9 @@ impl std::fmt::Debug for BeadModel {
 }
 
 const CACHE_LIMIT: usize = 8192;
+
+/// Radial tables by kind and z node.
+type ProfileCache = HashMap<(Table, i64), Arc<Vec<f64>>>;
 
 impl BeadModel {
     /// Build the model (about 0.1 s: Mie amplitudes and the Bessel tables of every wavelength).
@@ -371,41 +377,133 @@ impl BeadModel {
         out
     }
 
-    fn cached(&self, k: i64, step: f64) -> Arc<Vec<f64>> {
+    /// The table of `kind` at defocus `z_m`, computed directly.
+    fn table(&self, kind: Table, z_m: f64) -> Vec<f64> {
+        let p = self.exact_profile(z_m);
+        match kind {
+            Table::Point => p,
+            Table::Pixel => pixel_average(&p),
+        }
+    }
+
+    fn cached(&self, kind: Table, k: i64, step: f64) -> Arc<Vec<f64>> {
         let mut cache = self.cache.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(p) = cache.get(&k) {
+        if let Some(p) = cache.get(&(kind, k)) {
             return p.clone();
         }
         if cache.len() >= CACHE_LIMIT {
             cache.clear();
         }
-        let p = Arc::new(self.exact_profile(k as f64 * step));
-        cache.insert(k, p.clone());
+        let p = Arc::new(self.table(kind, k as f64 * step));
+        cache.insert((kind, k), p.clone());
         p
     }
 
-    /// The relative intensity profile at `z_m` (from the z cache where one is set).
-    pub fn profile(&self, z_m: f64) -> Arc<Vec<f64>> {
+    /// The table of `kind` at `z_m` (from the z cache where one is set).
+    fn interpolated(&self, kind: Table, z_m: f64) -> Arc<Vec<f64>> {
         let Some(step) = self.z_cache_step_m else {
-            return Arc::new(self.exact_profile(z_m));
+            return Arc::new(self.table(kind, z_m));
         };
         let t = z_m / step;
         let k = t.round();
         if (t - k).abs() < 1e-9 {
             // On a grid node (z-stacks at multiples of the step): that table alone.
-            return self.cached(k as i64, step);
+            return self.cached(kind, k as i64, step);
         }
         let k = t.floor();
         let u = t - k;
         let k = k as i64;
-        let p: Vec<Arc<Vec<f64>>> = (-1..=2).map(|d| self.cached(k + d, step)).collect();
+        let p: Vec<Arc<Vec<f64>>> = (-1..=2).map(|d| self.cached(kind, k + d, step)).collect();
         let w = catmull_rom_weights(u);
         Arc::new(
-            (0..self.n_profile)
+            (0..p[0].len())
                 .map(|i| w[0] * p[0][i] + w[1] * p[1][i] + w[2] * p[2][i] + w[3] * p[3][i])
                 .collect(),
         )
     }
+
+    /// The relative intensity profile at `z_m` (from the z cache where one is set).
+    pub fn profile(&self, z_m: f64) -> Arc<Vec<f64>> {
+        self.interpolated(Table::Point, z_m)
+    }
+
+    /// The pixel-averaged profile at `z_m`: entry i is [`pixel_average`] of the profile at
+    /// ρ = i·[`PROFILE_STEP_PX`] (from the z cache where one is set; a linear map, so it
+    /// commutes with the z interpolation).
+    pub fn pixel_profile(&self, z_m: f64) -> Arc<Vec<f64>> {
+        self.interpolated(Table::Pixel, z_m)
+    }
+}
+
+/// Which radial table a cache entry holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Table {
+    /// The intensity at a point, [`BeadModel::exact_profile`].
+    Point,
+    /// Its pixel average at each radius, [`pixel_average`].
+    Pixel,
+}
+
+/// Orientations of the pixel over which [`pixel_average`] takes its harmonics (midpoints
+/// over a quarter turn: a square pixel's mean is a function of the direction φ with period
+/// π/2, and 8 midpoints integrate its harmonics cos 4nφ exactly for n < 8).
+const PIXEL_ORIENTATIONS: usize = 8;
+
+/// Harmonics of the direction kept per radius: the mean and cos 4φ, cos 8φ.
+pub const PIXEL_HARMONICS: usize = 3;
+
+/// The pixel mean of the relative intensity `profile` (sampled every [`PROFILE_STEP_PX`])
+/// as a function of the pixel centre's polar position (ρ, φ) about the bead centre: the
+/// 2×2 Gauss–Legendre mean [`render`] takes of each pixel, expanded in the harmonics of
+/// the direction that a square pixel allows, M(ρ, φ) = M₀(ρ) + M₄(ρ) cos 4φ + M₈(ρ) cos 8φ
+/// and smaller terms. Entry `i·PIXEL_HARMONICS + h` is M₄ₕ at ρ = i·PROFILE_STEP_PX. The
+/// mean alone misses the rings below focus by up to 9·10⁻⁴ of the background and the bright
+/// focus of a bead above the focal plane by 2%; the two harmonics, and the exact mean within
+/// [`EXACT_CORE_PX`] of the centre, bring the image within 10⁻³ of [`render`]'s
+/// (`fast_camera_is_within_a_thousandth_of_the_background_of_the_exact_image`). The table
+/// runs 1.5 px beyond the profile's end, where the pixels that still reach the drawn disc
+/// lie.
+pub fn pixel_average(profile: &[f64]) -> Vec<f64> {
+    let inv = 1.0 / PROFILE_STEP_PX;
+    let last = profile.len() - 2;
+    let lookup = |t: f64| -> f64 {
+        let i = t as usize;
+        if i >= last {
+            return 0.0;
+        }
+        let w = t - i as f64;
+        profile[i] + w * (profile[i + 1] - profile[i])
+    };
+    let n = profile.len() + (1.5 * inv).ceil() as usize;
+    let dirs: Vec<f64> = (0..PIXEL_ORIENTATIONS)
+        .map(|m| (m as f64 + 0.5) * std::f64::consts::FRAC_PI_2 / PIXEL_ORIENTATIONS as f64)
+        .collect();
+    let mut out = Vec::with_capacity(n * PIXEL_HARMONICS);
+    for i in 0..n {
+        let rho = i as f64 * PROFILE_STEP_PX;
+        let mut h = [0.0; PIXEL_HARMONICS];
+        for &phi in &dirs {
+            let (dx, dy) = (rho * phi.cos(), rho * phi.sin());
+            let mut m = 0.0;
+            for oy in GL2 {
+                for ox in GL2 {
+                    let (a, b) = (dx + ox, dy + oy);
+                    m += lookup((a * a + b * b).sqrt() * inv);
+                }
+            }
+            for (k, hk) in h.iter_mut().enumerate() {
+                // The mean, then 2⟨M cos 4kφ⟩.
+                let w = if k == 0 {
+                    1.0
+                } else {
+                    2.0 * (4.0 * k as f64 * phi).cos()
+                };
+                *hk += w * m;
+            }
+        }
+        out.extend(h.iter().map(|v| v / (4 * PIXEL_ORIENTATIONS) as f64));
+    }
+    out
 }
 
 /// Catmull–Rom weights of the four samples around a fractional position `u` ∈ [0, 1).
@@ -519,7 +617,7 @@ pub struct LevelSampler {
     /// `cdf[i]` = P(DN ≤ kmin + i) · 2⁶⁴ (the last is `u64::MAX`).
     cdf: Vec<u64>,
     /// Per 12-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`].
-    guide: Vec<u16>,
+    guide: Box<[u16; 1 << LevelSampler::GUIDE_BITS]>,
     /// Per interval: the first candidate index of the search.
     start: Vec<u16>,
 }
@@ -576,7 +674,7 @@ impl LevelSampler {
         }
         // The index a uniform u maps to: the first i with u < cdf[i].
         let b = Self::GUIDE_BITS;
-        let mut guide = vec![0u16; 1 << b];
+        let mut guide = Box::new([0u16; 1 << Self::GUIDE_BITS]);
         let mut start = vec![0u16; 1 << b];
         let mut i = 0usize;
         for j in 0..(1u64 << b) {
@@ -617,6 +715,43 @@ impl LevelSampler {
         self.kmin + i as u16
     }
 
+    /// Fill `out` with independent draws, four pixels from each 64-bit draw: each pixel's
+    /// low [`Self::GUIDE_BITS`] of its 16 bits pick its guide entry ([`Self::sample`]'s
+    /// draw from the same bits; a split entry draws its 52 further bits from `rng` after the
+    /// loop). About 2.4× faster than calling [`Self::sample`] per pixel (BENCHMARKS.md).
+    pub fn fill(&self, out: &mut [u16], rng: &mut ImageRng) {
+        let guide: &[u16; 1 << Self::GUIDE_BITS] = &self.guide;
+        let mask = (1u64 << Self::GUIDE_BITS) - 1;
+        // A chunk with a split entry is noted with its bits, and its split pixels are drawn
+        // after the loop, in order (about one chunk in ten at the default sensor), so the
+        // loop itself never calls the generator's slow path.
+        let mut split_chunks: Vec<(usize, u64)> = Vec::new();
+        let mut chunks = out.chunks_exact_mut(4);
+        for (n, c) in (&mut chunks).enumerate() {
+            let bits = rng.next_u64();
+            let mut split = false;
+            for (k, p) in c.iter_mut().enumerate() {
+                let g = guide[((bits >> (16 * k)) & mask) as usize];
+                *p = self.kmin.wrapping_add(g);
+                split |= g == Self::SPLIT;
+            }
+            if split {
+                split_chunks.push((n, bits));
+            }
+        }
+        for p in chunks.into_remainder() {
+            *p = self.sample(rng.next_u64(), rng);
+        }
+        for (n, bits) in split_chunks {
+            for k in 0..4 {
+                let j = (bits >> (16 * k)) & mask;
+                if guide[j as usize] == Self::SPLIT {
+                    out[4 * n + k] = self.sample(j, rng);
+                }
+            }
+        }
+    }
+
     /// P(DN = k) of the distribution it samples.
     pub fn probability(&self, k: u16) -> f64 {
         let Some(i) = k.checked_sub(self.kmin).map(usize::from) else {
@@ -630,11 +765,15 @@ impl LevelSampler {
     }
 }
 
-/// The twin camera's renderer: the same expected image as [`render`] (the same per-bead rows,
-/// added in the same order, so the same `f64` per pixel), drawn faster. Background pixels
-/// (every pixel no bead reaches) come from a [`LevelSampler`] built once for the sensor; a
-/// pixel a bead reaches draws one normal deviate ([`Sensor::sample_one`]). Every pixel's
-/// distribution is [`render`]'s; the random streams differ.
+/// The twin camera's renderer: [`render`]'s image model, drawn faster. A bead's pixels come
+/// from its pixel-averaged table ([`BeadModel::pixel_profile`]: one look-up per pixel
+/// instead of four, with the direction harmonics of the pixel mean; the 2×2 Gauss–Legendre
+/// mean itself within [`EXACT_CORE_PX`] of the centre), which keeps the expected image
+/// within 10⁻³ of the background of [`render`]'s (6.4·10⁻⁴ at worst over −10.5…+8.5 µm,
+/// tested). Background pixels (every pixel no bead reaches) come from a [`LevelSampler`]
+/// built once for the sensor; a pixel a bead reaches draws one normal deviate
+/// ([`Sensor::sample_one`]). Given the expected image, every pixel's distribution is
+/// [`render`]'s; the random streams differ.
 #[derive(Debug, Clone)]
 pub struct FastCamera {
     sensor: Sensor,
@@ -666,56 +805,22 @@ impl FastCamera {
         let bg = sensor.background_e;
         let mut pixels = vec![0u16; width * height];
         match &self.background {
-            Some(ls) => {
-                // Five pixels from each 64-bit draw (5 × 12 bits).
-                for chunk in pixels.chunks_mut(5) {
-                    let bits = rng.next_u64();
-                    for (k, p) in chunk.iter_mut().enumerate() {
-                        *p = ls.sample(bits >> (LevelSampler::GUIDE_BITS * k as u32), rng);
-                    }
-                }
-            }
+            Some(ls) => ls.fill(&mut pixels, rng),
             None => {
                 for p in &mut pixels {
                     *p = sensor.sample_one(bg, rng);
                 }
             }
         }
-        let radius = model.optics.render_radius_px;
-        let beads: Vec<_> = scene
-            .beads
-            .iter()
-            .filter_map(|&(x, y, z)| {
-                let b = bead_bounds(radius, (x, y), width, height)?;
-                Some((model.profile(z), (x, y), b))
-            })
-            .collect();
-        let mut row_e = vec![0.0; width];
-        for row in 0..height {
-            let mut span: Option<(usize, usize)> = None;
-            for (_, _, (c, r)) in &beads {
-                if (r.0..=r.1).contains(&row) {
-                    span = Some(span.map_or(*c, |s| (s.0.min(c.0), s.1.max(c.1))));
-                }
-            }
-            let Some((lo, hi)) = span else {
-                continue;
-            };
-            row_e[lo..=hi].fill(bg);
-            for (profile, centre, (c, r)) in &beads {
-                if (r.0..=r.1).contains(&row) {
-                    bead_row(profile, radius, bg, *centre, row, *c, &mut row_e);
-                }
-            }
-            let out = &mut pixels[row * width..(row + 1) * width];
-            for col in lo..=hi {
-                let e = row_e[col];
+        fast_rows(model, bg, width, height, scene, |row, lo, row_e| {
+            let out = &mut pixels[row * width + lo..row * width + lo + row_e.len()];
+            for (p, &e) in out.iter_mut().zip(row_e) {
                 // A pixel no bead changed keeps its background draw.
                 if e != bg {
-                    out[col] = sensor.sample_one(e, rng);
+                    *p = sensor.sample_one(e, rng);
                 }
             }
-        }
+        });
         Frame {
             index,
             timestamp_s,
@@ -723,6 +828,185 @@ impl FastCamera {
             height,
             bit_depth: sensor.bit_depth,
             pixels,
+        }
+    }
+}
+
+impl FastCamera {
+    /// The expected electrons of every pixel of the frames [`Self::render`] draws: the
+    /// beads from their pixel-averaged tables ([`BeadModel::pixel_profile`]).
+    pub fn expected_electrons(
+        &self,
+        model: &BeadModel,
+        width: usize,
+        height: usize,
+        scene: &BeadScene,
+    ) -> Vec<f64> {
+        let bg = self.sensor.background_e;
+        let mut expected = vec![bg; width * height];
+        fast_rows(model, bg, width, height, scene, |row, lo, row_e| {
+            expected[row * width + lo..row * width + lo + row_e.len()].copy_from_slice(row_e);
+        });
+        expected
+    }
+}
+
+/// The rows of [`FastCamera`]'s expected image that beads reach: `f(row, first column,
+/// expected electrons from that column on)`, over the span of columns any bead may touch.
+fn fast_rows(
+    model: &BeadModel,
+    bg: f64,
+    width: usize,
+    height: usize,
+    scene: &BeadScene,
+    mut f: impl FnMut(usize, usize, &[f64]),
+) {
+    let radius = model.optics.render_radius_px;
+    let beads: Vec<_> = scene
+        .beads
+        .iter()
+        .filter_map(|&(x, y, z)| {
+            let b = bead_bounds(radius, (x, y), width, height)?;
+            Some(((model.profile(z), model.pixel_profile(z)), (x, y), b))
+        })
+        .collect();
+    let mut row_e = vec![0.0; width];
+    for row in 0..height {
+        let mut span: Option<(usize, usize)> = None;
+        for (_, _, (c, r)) in &beads {
+            if (r.0..=r.1).contains(&row) {
+                span = Some(span.map_or(*c, |s| (s.0.min(c.0), s.1.max(c.1))));
+            }
+        }
+        let Some((lo, hi)) = span else {
+            continue;
+        };
+        row_e[lo..=hi].fill(bg);
+        for ((profile, table), centre, (c, r)) in &beads {
+            if (r.0..=r.1).contains(&row) {
+                bead_row_radial(profile, table, radius, bg, *centre, row, *c, &mut row_e);
+            }
+        }
+        f(row, lo, &row_e[lo..=hi]);
+    }
+}
+
+/// Pixels whose centre lies within this distance of a bead's centre are drawn by the 2×2
+/// Gauss–Legendre mean itself, px (a bead above focus brings light to a focus a few pixels
+/// wide there, finer than the direction harmonics of [`pixel_average`] resolve).
+const EXACT_CORE_PX: f64 = 6.0;
+
+/// [`bead_row`] from a pixel-averaged table ([`pixel_average`]): one look-up of the table's
+/// three harmonics per pixel at its centre's polar position about the bead's, and
+/// [`bead_row`]'s mean from the point `profile` within [`EXACT_CORE_PX`] of the centre.
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn bead_row_radial(
+    profile: &[f64],
+    table: &[f64],
+    radius_px: f64,
+    background_e: f64,
+    (x, y): (f64, f64),
+    row: usize,
+    cols: (usize, usize),
+    out: &mut [f64],
+) {
+    let r = radius_px;
+    let dy = row as f64 - y;
+    if dy.abs() > r + 1.0 {
+        return;
+    }
+    let half = ((r + 1.0) * (r + 1.0) - dy * dy).max(0.0).sqrt();
+    let c_lo = ((x - half) as i64 - 1).max(cols.0 as i64) as usize;
+    let c_hi = ((x + half) as i64 + 1).min(cols.1 as i64);
+    if c_hi < c_lo as i64 {
+        return;
+    }
+    if dy.abs() < EXACT_CORE_PX {
+        // The core's columns exactly, then the rest of the row from the table.
+        let core = (EXACT_CORE_PX * EXACT_CORE_PX - dy * dy).sqrt();
+        let (k_lo, k_hi) = ((x - core).ceil() as i64, (x + core).floor() as i64);
+        let (k_lo, k_hi) = (k_lo.max(c_lo as i64), k_hi.min(c_hi));
+        if k_lo <= k_hi {
+            let (k_lo, k_hi) = (k_lo as usize, k_hi as usize);
+            bead_row(profile, r, background_e, (x, y), row, (k_lo, k_hi), out);
+            if k_lo > c_lo {
+                bead_row_table(table, r, background_e, (x, y), row, (c_lo, k_lo - 1), out);
+            }
+            if (k_hi as i64) < c_hi {
+                bead_row_table(
+                    table,
+                    r,
+                    background_e,
+                    (x, y),
+                    row,
+                    (k_hi + 1, c_hi as usize),
+                    out,
+                );
+            }
+            return;
+        }
+    }
+    bead_row_table(
+        table,
+        r,
+        background_e,
+        (x, y),
+        row,
+        (c_lo, c_hi as usize),
+        out,
+    );
+}
+
+/// The table part of [`bead_row_radial`] over the columns `(c_lo, c_hi)` (inclusive).
+#[inline]
+fn bead_row_table(
+    table: &[f64],
+    r: f64,
+    background_e: f64,
+    (x, y): (f64, f64),
+    row: usize,
+    (c_lo, c_hi): (usize, usize),
+    out: &mut [f64],
+) {
+    let dy = row as f64 - y;
+    let inv = 1.0 / PROFILE_STEP_PX;
+    let n = table.len() / PIXEL_HARMONICS;
+    let last = n - 2;
+    let reach = (r + 1.0) * (r + 1.0);
+    let y2 = dy * dy;
+    // In blocks of columns: the square roots and divisions first, in a loop without
+    // look-ups (so that it vectorises), then the look-ups.
+    const BLOCK: usize = 64;
+    let (mut t, mut c4) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
+    for (b, block) in out[c_lo..=c_hi].chunks_mut(BLOCK).enumerate() {
+        let c0 = (c_lo + b * BLOCK) as f64 - x;
+        let n = block.len();
+        for j in 0..n {
+            let dx = c0 + j as f64;
+            let x2 = dx * dx;
+            let d2 = x2 + y2;
+            t[j] = if d2 <= reach { d2.sqrt() * inv } else { -1.0 };
+            // cos 4φ = 1 − 8 cos²φ sin²φ (1 at the centre, where M₄ = M₈ = 0).
+            c4[j] = if d2 > 0.0 {
+                1.0 - 8.0 * x2 * y2 / (d2 * d2)
+            } else {
+                1.0
+            };
+        }
+        for ((o, &t), &c4) in block.iter_mut().zip(&t[..n]).zip(&c4[..n]) {
+            if t < 0.0 {
+                continue;
+            }
+            let i = (t as usize).min(last);
+            let w = t - i as f64;
+            let a = &table[i * PIXEL_HARMONICS..(i + 2) * PIXEL_HARMONICS];
+            // cos 8φ = 2 cos² 4φ − 1.
+            let c8 = 2.0 * c4 * c4 - 1.0;
+            let m0 = a[0] + w * (a[3] - a[0]);
+            let m4 = a[1] + w * (a[4] - a[1]);
+            let m8 = a[2] + w * (a[5] - a[2]);
+            *o += background_e * (m0 + m4 * c4 + m8 * c8);
         }
     }
 }
@@ -958,27 +1242,42 @@ mod tests {
     }
 
     #[test]
-    fn fast_camera_draws_the_same_expected_image() {
-        // Noiseless: each pixel is round(expected / gain), so the two renderers' frames are
-        // equal exactly when their expected images are, pixel for pixel (two overlapping
-        // beads, one cut by the frame edge).
-        let s = Sensor {
-            noiseless: true,
-            bit_depth: 16,
-            gain_e_per_dn: 0.01,
-            ..Sensor::default()
-        };
-        let scene = BeadScene {
-            beads: vec![
-                (60.3, 50.7, 4.2e-6),
-                (140.9, 61.2, -2.5e-6),
-                (-40.0, 10.0, 1e-6),
-            ],
-        };
-        let exact = render(model(), &s, 200, 120, &scene, 3, 0.5, &mut seeded_rng(0));
-        let fast =
-            FastCamera::new(&s).render(model(), 200, 120, &scene, 3, 0.5, &mut seeded_rng(0));
-        assert_eq!(exact, fast);
+    fn fast_camera_is_within_a_thousandth_of_the_background_of_the_exact_image() {
+        // Issue 15's bound on the twin camera's expected image against `render`'s (2×2
+        // Gauss–Legendre per pixel): 10⁻³ of the background, over the defocus range of the
+        // twin's tables and beyond (−10.5…−1.5 µm; the bright rings are below focus), a bead
+        // near focus and one above, at sub-pixel positions, two overlapping beads and one cut
+        // by the frame edge. The worst case is the bright rings a few µm below focus.
+        let s = Sensor::default();
+        let cam = FastCamera::new(&s);
+        let mut worst = (0.0f64, 0.0);
+        for (k, z) in [
+            -10.5e-6, -8.0e-6, -6.0e-6, -4.0e-6, -3.0e-6, -2.0e-6, -1.5e-6, -1.0e-6, 0.0, 1.0e-6,
+            3.0e-6, 5.0e-6, 8.0e-6,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let scene = BeadScene {
+                beads: vec![
+                    (60.3 + 0.13 * k as f64, 50.7, z),
+                    (140.9, 61.27 - 0.07 * k as f64, z + 0.5e-6),
+                    (-40.0, 10.0, z),
+                ],
+            };
+            let exact = expected_electrons(model(), s.background_e, 200, 120, &scene);
+            let fast = cam.expected_electrons(model(), 200, 120, &scene);
+            let err = exact
+                .iter()
+                .zip(&fast)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+                / s.background_e;
+            if err > worst.0 {
+                worst = (err, z);
+            }
+        }
+        assert!(worst.0 <= 1e-3, "{:?}", worst);
     }
 
     /// Pearson's χ² of `counts` against `p` (cells with an expected count of 5 or more; the
@@ -1034,7 +1333,18 @@ mod tests {
         for _ in 0..n {
             *slow.entry(sensor.sample(e, &mut rng)).or_default() += 1;
         }
-        for (name, counts) in [("level sampler", &fast), ("Sensor::sample", &slow)] {
+        // `fill`, the twin camera's background, over an odd length (a remainder chunk).
+        let mut frame = vec![0u16; n as usize - 3];
+        ls.fill(&mut frame, &mut rng);
+        let mut filled: HashMap<u16, u64> = HashMap::new();
+        for &dn in &frame {
+            *filled.entry(dn).or_default() += 1;
+        }
+        for (name, counts, n) in [
+            ("level sampler", &fast, n),
+            ("Sensor::sample", &slow, n),
+            ("fill", &filled, frame.len() as u64),
+        ] {
             let (x2, dof) = chi2(counts, |k| ls.probability(k), n);
             // χ² with ~80 degrees of freedom: mean dof, sd √(2 dof); 5 sd is a 1-in-10⁶ miss.
             assert!(
