@@ -360,7 +360,7 @@ pub fn tracker_at(
     )
 }
 
-/// The twin's z look-up table for `rig` ([`twin_zlut`]: rendered once per process and kept in
+/// The twin's z look-up table for `rig` (rendered by `twin_zlut` once per process and kept in
 /// the binary's disk cache) and its calibration report.
 pub fn twin_lut(rig: &Rig, seed: u64) -> Result<(ZLut, ZLutReport)> {
     let mut cfg = rig.twin_config(seed)?;

@@ -604,7 +604,7 @@ impl Sensor {
 
 /// Exact sampler of a sensor's digital number at one constant expected exposure `e` ≥ 1000 e⁻
 /// (the background): the distribution of `round((e + √(e + σ_r²) ξ)/g)` clipped to the bit
-/// depth, which is what [`Sensor::sample`] draws, by inverse CDF with a guide table. The CDF
+/// depth, which is what `Sensor::sample` draws, by inverse CDF with a guide table. The CDF
 /// is held in 64-bit fixed point (`Φ` from `erfc`, tails from the complement, so
 /// probabilities are exact to 2⁻⁶⁴ in both tails); a 12-bit uniform picks one of 4096 guide
 /// entries (8 KB, in L1), which names the DN outright when its whole quantile interval lies
@@ -772,7 +772,7 @@ impl LevelSampler {
 /// within 10⁻³ of the background of [`render`]'s (6.4·10⁻⁴ at worst over −10.5…+8.5 µm,
 /// tested). Background pixels (every pixel no bead reaches) come from a [`LevelSampler`]
 /// built once for the sensor; a pixel a bead reaches draws one normal deviate
-/// ([`Sensor::sample_one`]). Given the expected image, every pixel's distribution is
+/// (`Sensor::sample_one`). Given the expected image, every pixel's distribution is
 /// [`render`]'s; the random streams differ.
 #[derive(Debug, Clone)]
 pub struct FastCamera {
@@ -894,7 +894,7 @@ fn fast_rows(
 /// Pixels whose centre lies within this distance of a bead's centre are drawn by the 2×2
 /// Gauss–Legendre mean itself, px (a bead above focus brings light to a focus a few pixels
 /// wide there, finer than the direction harmonics of [`pixel_average`] resolve).
-const EXACT_CORE_PX: f64 = 6.0;
+pub const EXACT_CORE_PX: f64 = 6.0;
 
 /// [`bead_row`] from a pixel-averaged table ([`pixel_average`]): one look-up of the table's
 /// three harmonics per pixel at its centre's polar position about the bead's, and
