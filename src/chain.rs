@@ -3,7 +3,7 @@
 //! per coil in the rig's unit) → guard ([`CoilGuard`]: per-coil limits, latched safe stop). The
 //! runtime drives it through [`Controller`]; the hexapole's chain is
 //! `ControlChain<HexapoleController, HexapoleAllocation>` (`pipeline.rs`), and a 9-coil,
-//! two-body rig slots in with its own controller and allocator (`tests/runtime_generic.rs`).
+//! two-body rig slots in with its own controller and allocator (`tests/suite/runtime_generic.rs`).
 
 use magservo_actuation::guard::GuardOutput;
 use magservo_actuation::{ActuationError, CoilGuard, Fault, ForceAllocator};

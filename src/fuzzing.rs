@@ -2,7 +2,7 @@
 //! user hands to magservo: TIFF stacks, PNG frames, z look-up tables, rig files, field models
 //! and numeric CSV tables. Each takes arbitrary bytes and runs the real reader; a panic, an
 //! abort or a hang is the finding, an `Err` is the right answer to a bad file. The same
-//! functions replay the kept corpus and every crash on stable in `tests/fuzz_regressions.rs`.
+//! functions replay the kept corpus and every crash on stable in `tests/suite/fuzz_regressions.rs`.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};

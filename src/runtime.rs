@@ -5,7 +5,7 @@
 //! it sees a tick's input through [`Capture`], the estimator and the chain through the traits
 //! below and the coils through [`CoilDriver`]. The hexapole's stages are in `pipeline.rs`; a
 //! test builds a 9-coil, two-body stereo rig and runs it through these same functions
-//! (`tests/runtime_generic.rs`).
+//! (`tests/suite/runtime_generic.rs`).
 //!
 //! **Overflow policy per edge (threaded mode).**
 //! * `frames` (camera → tracker), `positions` (tracker → control) and `commands`

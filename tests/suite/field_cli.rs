@@ -3,7 +3,7 @@
 
 use magservo::csv_io::read_table;
 
-mod common;
+use crate::common;
 use common::{magservo, magservo_ok, p};
 
 #[test]

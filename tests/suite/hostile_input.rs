@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-mod common;
+use crate::common;
 use common::{magservo_bad_input, magservo_ok, magservo_status, p};
 
 /// A TIFF whose one page declares `w`×`h` pixels but holds 16 bytes.

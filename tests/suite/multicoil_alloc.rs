@@ -8,7 +8,7 @@ use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-mod common;
+use crate::common;
 use common::magservo;
 
 /// Two robots at independent positions in the 22 mm glass cube (002 IV), at least 3 mm apart,

@@ -1,6 +1,6 @@
 //! `magservo replay`: a twin recording through the pipeline again, lock-step and open loop.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

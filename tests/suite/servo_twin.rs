@@ -1,7 +1,7 @@
 //! End-to-end scenarios on the hexapole twin (001 IV.A): the servo holds the bead with the
 //! Brownian statistics theory predicts, runs repeat bit for bit, faults end in zero current.
 
-mod common;
+use crate::common;
 
 use magservo::rig::Rig;
 use magservo::runtime::Ending;

@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-mod common;
+use crate::common;
 use common::{magservo, magservo_ok, p};
 
 /// Rows of a CSV as maps of column → value.

@@ -1,5 +1,4 @@
 //! Helpers shared by the tests that run the `magservo` binary.
-#![allow(dead_code)] // each test crate uses a subset
 
 use std::path::Path;
 use std::process::Command;
