@@ -912,50 +912,31 @@ fn bead_row_radial(
     out: &mut [f64],
 ) {
     let r = radius_px;
+    let Some((c_lo, c_hi)) = row_reach(r, (x, y), row, cols) else {
+        return;
+    };
     let dy = row as f64 - y;
-    if dy.abs() > r + 1.0 {
-        return;
-    }
-    let half = ((r + 1.0) * (r + 1.0) - dy * dy).max(0.0).sqrt();
-    let c_lo = ((x - half) as i64 - 1).max(cols.0 as i64) as usize;
-    let c_hi = ((x + half) as i64 + 1).min(cols.1 as i64);
-    if c_hi < c_lo as i64 {
-        return;
-    }
+    let table_row = |cols: (usize, usize), out: &mut [f64]| {
+        bead_row_table(table, r, background_e, (x, y), row, cols, out)
+    };
     if dy.abs() < EXACT_CORE_PX {
         // The core's columns exactly, then the rest of the row from the table.
         let core = (EXACT_CORE_PX * EXACT_CORE_PX - dy * dy).sqrt();
-        let (k_lo, k_hi) = ((x - core).ceil() as i64, (x + core).floor() as i64);
-        let (k_lo, k_hi) = (k_lo.max(c_lo as i64), k_hi.min(c_hi));
+        let k_lo = ((x - core).ceil() as i64).max(c_lo as i64);
+        let k_hi = ((x + core).floor() as i64).min(c_hi as i64);
         if k_lo <= k_hi {
             let (k_lo, k_hi) = (k_lo as usize, k_hi as usize);
             bead_row(profile, r, background_e, (x, y), row, (k_lo, k_hi), out);
             if k_lo > c_lo {
-                bead_row_table(table, r, background_e, (x, y), row, (c_lo, k_lo - 1), out);
+                table_row((c_lo, k_lo - 1), out);
             }
-            if (k_hi as i64) < c_hi {
-                bead_row_table(
-                    table,
-                    r,
-                    background_e,
-                    (x, y),
-                    row,
-                    (k_hi + 1, c_hi as usize),
-                    out,
-                );
+            if k_hi < c_hi {
+                table_row((k_hi + 1, c_hi), out);
             }
             return;
         }
     }
-    bead_row_table(
-        table,
-        r,
-        background_e,
-        (x, y),
-        row,
-        (c_lo, c_hi as usize),
-        out,
-    );
+    table_row((c_lo, c_hi), out);
 }
 
 /// The table part of [`bead_row_radial`] over the columns `(c_lo, c_hi)` (inclusive).
@@ -1099,6 +1080,27 @@ fn add_bead(
     }
 }
 
+/// The columns of `cols` (inclusive) on `row` within `radius_px + 1` of the centre `(x, y)`,
+/// with one more each side for rounding (the callers test each pixel's distance exactly), or
+/// None when the row is out of reach.
+#[inline]
+fn row_reach(
+    radius_px: f64,
+    (x, y): (f64, f64),
+    row: usize,
+    cols: (usize, usize),
+) -> Option<(usize, usize)> {
+    let reach = radius_px + 1.0;
+    let dy = row as f64 - y;
+    if dy.abs() > reach {
+        return None;
+    }
+    let half = (reach * reach - dy * dy).max(0.0).sqrt();
+    let c_lo = ((x - half) as i64 - 1).max(cols.0 as i64);
+    let c_hi = ((x + half) as i64 + 1).min(cols.1 as i64);
+    (c_hi >= c_lo).then_some((c_lo as usize, c_hi as usize))
+}
+
 /// Add one bead's expected electrons to one row `out` (indexed by column) over the columns
 /// `cols` (inclusive): background × (I − 1), I averaged over the pixel at 2×2 Gauss–Legendre
 /// points, for pixels within `radius_px + 1` of the centre `(x, y)`.
@@ -1128,19 +1130,11 @@ fn bead_row(
             v
         }
     };
+    let Some((c_lo, c_hi)) = row_reach(r, (x, y), row, cols) else {
+        return;
+    };
     let dy = row as f64 - y;
-    if dy.abs() > r + 1.0 {
-        return;
-    }
-    // The columns within r + 1 of the centre on this row (one more each side for rounding;
-    // the test below is the exact one).
-    let half = ((r + 1.0) * (r + 1.0) - dy * dy).max(0.0).sqrt();
-    let c_lo = ((x - half) as i64 - 1).max(cols.0 as i64) as usize;
-    let c_hi = ((x + half) as i64 + 1).min(cols.1 as i64);
-    if c_hi < c_lo as i64 {
-        return;
-    }
-    for (o, col) in out[c_lo..=c_hi as usize].iter_mut().zip(c_lo..) {
+    for (o, col) in out[c_lo..=c_hi].iter_mut().zip(c_lo..) {
         let dx = col as f64 - x;
         if dx * dx + dy * dy > (r + 1.0) * (r + 1.0) {
             continue;
