@@ -427,9 +427,8 @@ impl BeadModel {
         self.interpolated(Table::Point, z_m)
     }
 
-    /// The pixel-averaged profile at `z_m`: entry i is [`pixel_average`] of the profile at
-    /// ρ = i·[`PROFILE_STEP_PX`] (from the z cache where one is set; a linear map, so it
-    /// commutes with the z interpolation).
+    /// The [`pixel_average`] table of the profile at `z_m` (from the z cache where one is
+    /// set; the table is linear in the profile, so it commutes with the z interpolation).
     pub fn pixel_profile(&self, z_m: f64) -> Arc<Vec<f64>> {
         self.interpolated(Table::Pixel, z_m)
     }
@@ -718,7 +717,7 @@ impl LevelSampler {
     /// Fill `out` with independent draws, four pixels from each 64-bit draw: each pixel's
     /// low [`Self::GUIDE_BITS`] of its 16 bits pick its guide entry ([`Self::sample`]'s
     /// draw from the same bits; a split entry draws its 52 further bits from `rng` after the
-    /// loop). About 2.4× faster than calling [`Self::sample`] per pixel (BENCHMARKS.md).
+    /// loop, so that the loop itself is a table read per pixel).
     pub fn fill(&self, out: &mut [u16], rng: &mut ImageRng) {
         let guide: &[u16; 1 << Self::GUIDE_BITS] = &self.guide;
         let mask = (1u64 << Self::GUIDE_BITS) - 1;
