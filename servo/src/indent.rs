@@ -25,83 +25,35 @@
 //! `[−â k_p, 0, 1, +â, 0, −f̂_D, 0]` ([`transition_matrix`]); with the printed sign the filter
 //! diverges even without noise (test `printed_sign_of_28_diverges_even_without_noise`).
 //!
-//! **What makes 10 and 100 Hz work** ([`ElasticModel`]). Two things, both about what the
-//! elastic force in (26) is:
+//! **The estimator's model, where it departs from 000** ([`ElasticModel`]; why each part is
+//! there, the figures and what was tried instead: `docs/indentation.md`).
 //!
-//! 1. *Drive f_E by the known applied force.* 000:(30) models `f_E` as a double integrator,
-//!    `f_E[k+1] = f_E[k] + δf_E[k]`, `δf_E` a random walk (`s = δf_E`, [`ElasticModel::Paper`]).
-//!    Its information about `f_E` is three ticks old (the delay plus one tick of motion), and a
-//!    constant-rate extrapolation over three ticks of `10 (1 + cos ωt)` pN errs by
-//!    `(3ωΔt)²/2 · 10 pN`: 0.01 pN at 1 Hz, 1 pN at 10 Hz, 7 pN at 100 Hz; a walk loose
-//!    enough to follow 100 Hz lets the filter read the thermal force as elastic force. But
-//!    from (22)–(24) the elastic force follows the *commanded* force through the sample's own
-//!    mechanics: `f_E[k+1] − f_E[k] = k_s (q[k+1] − q[k]) = β (f_m[k] − f_E[k] + f_T[k])` with
-//!    the relaxation fraction `β = k_s a_z = 1 − exp(−k_z Δt/γ_z)` per tick.
-//!    [`ElasticModel::Relaxation`] uses this with `s = β`, a slowly varying parameter
-//!    (0.38–0.44 over 0.5–20 pN on the twin's cell, where k_s and γ_s both grow with δ).
-//! 2. *Predict with the deterministic elastic force.* f_E is the force at the probe, thermal
-//!    excursions included (k_s × 3 nm ≈ 1.4 pN at 20 pN on the twin's cell); fed to (26) it
-//!    makes the expected deformation chase the noise (0.3 pN force error even with the true
-//!    f_E). The predictor uses the force at the *expected* deformation,
-//!    `f̂_E + k̂_s δq̂₃` with `k̂_s = β̂/â_z` (the probe is δq₃ short of q_I). With the true
-//!    force–deformation curve evaluated at q_I the 1-D test plant reaches 0.09, 0.09 and 0.15 pN
-//!    at 1, 10 and 100 Hz: the floor set by k_p, the noise and the thermal force.
-//! 3. *Give the filter a state for what the relaxation misses.* The linear relaxation
-//!    `f_E' = f_E + β (f_d − f_E)` is exact only for a linear spring with a known β. On a Hertz
-//!    contact the force grows by `k_s Δq + ½ k_s' Δq²` per tick (the curvature term is positive
-//!    in loading and unloading alike: about 0.35 pN per tick at the 11 nm per tick of the 100 Hz
-//!    cycle), and β̂ lags the β that changes with the deformation, which again leaves f̂_E low in
-//!    both halves. In the relaxation model an f_E error decays by β per tick, so no state could
-//!    carry a persistent one: the innovations stayed biased, the filter's δq̂₃ sat near zero while
-//!    the true q_I − q was 1–3 nm, and the mean force error `k_p δq` was 0.015–0.036 pN at 10
-//!    and 100 Hz on the test plant, 0.015–0.032 on the twin (0.02 is the goal). The offset
-//!    `u`, a random walk ([`IndentConfig::offset_walk_n`], 0.02 pN per tick) added to each
-//!    tick's relaxation, `f_E' = f_E + β (f_d − f_E) + u`, carries it. Fitting the curvature
-//!    term itself was tried: it removes the 100 Hz bias at half weight but overshoots at full,
-//!    and leaves 10 Hz unchanged, where the β lag dominates. With u the means on the twin are
-//!    −0.001..0.001, 0.002–0.003 and 0.007–0.011 pN at 1, 10 and 100 Hz (seeds 1–4), std
-//!    0.088–0.093, 0.095–0.097 and 0.097–0.124 pN.
-//! 4. *No rate for the gain.* (30)'s δa_z lets â ramp. With a random walk on it (3·10⁻⁴ of
-//!    Δt/γ per tick was the default) the filter explains the fast phases' motion error by a
-//!    ramping gain as well as by u, and 100 Hz went back to 0.014–0.023 pN mean and up to
-//!    0.2 pN std; with no walk but the rate's prior left open, the rate read off the contact
-//!    transient ramps â to its upper limit (seen with 0.5 nm measurement noise: 0.7–1.3 pN std
-//!    at 100 Hz). So the rate has no walk and no prior ([`IndentConfig::gain_rate_walk`] 0):
-//!    â is a random walk corrected by the a_z samples and the deterministic motion. Its 1 Hz
-//!    level is then right (2390–2990 m/N shallow, 760–1200 deep; true 2270–2540 and 920–930).
-//!    At 10 and 100 Hz a random walk cannot follow the cycle: one a_z sample has a standard
-//!    deviation of `√2 (a + σ_n²/k_BT)` (3000–5000 m/N here), so a 20 % estimate needs 100–300
-//!    ticks of samples, more than a 10 Hz half-cycle (80 ticks). Item 5 gives it the shape.
-//! 5. *Give the gain its shape over the cycle.* In contact `a_z = β/k_s` (000:(25) with
-//!    `β = 1 − exp(−k_z Δt/γ_z)`), and of the two it is the stiffness that changes with the
-//!    deformation (β stays 0.38–0.44 on the twin's cell, k_s grows 3.5-fold over the cycle). For a
-//!    sphere pressed into an elastic surface (Hertz, `f = k_H δ^{3/2}`) the stiffness is a
-//!    power of the force, `k_s = 3/2 k_H^{2/3} f^{1/3}`, so the estimator's gain is
-//!    `â_z = a_ref (f̂_E/f_ref)^(−m)`: the level a_ref (the sixth state, the random walk of item
-//!    4, at the contact force f_ref) times a profile in the elastic force the filter already
-//!    tracks, with m = 1/3 ([`IndentConfig::gain_exponent`]; 1/2 for a cone, 0 a linear
-//!    spring). The a_z sample of tick k measures `a_ref g` with the profile g of the motion step
-//!    it saw (three ticks back), the motion row of (34) gets `∂/∂a_ref = g ∂/∂â`, and the
-//!    predictor (26) and the stabiliser's model use â at the present f̂_E, which the relaxation
-//!    has propagated from the commanded force: the estimate has no structural delay (000
-//!    reports two ticks, from learning â from a_z[k−2] alone). On the twin (seeds 1–8) the
-//!    estimate's swing over the cycle is 0.92–1.12 of the true gain's at 100 Hz and 0.75–1.05
-//!    at 10 Hz, its lag −0.0..0.1 and −0.5..2.5 ticks (by the cycle's Fourier component;
-//!    without the profile 0.05–0.06 and 0.24–0.41, lag 5 and 34–40 ticks), and the force error
-//!    falls to 0.087–0.096 and 0.091–0.098 pN std at 10 and 100 Hz (was 0.095–0.097 and
-//!    0.097–0.124 over seeds 1–4), means 0.002–0.004 pN at 100 Hz. A wrong exponent degrades
-//!    gracefully: m = 0.2 or 0.5 gives a swing of 0.47–0.65 or 1.1–1.7 and 0.09–0.10 pN std.
-//!    On four other cells (E = 200 or 2000 Pa, τ = 1 or 0.3 ms; seeds 1–2) the profile
-//!    raises the 100 Hz swing from 0.02–0.06 to 0.41–1.20 and lowers the 100 Hz std from
-//!    0.07–0.22 to 0.07–0.15 pN; the stiff cell with τ = 0.3 ms, whose β still grows over
-//!    the cycle, is the one where the gain falls faster than the power law (swing 0.41–0.51).
-//!    Learning m as a state from the a_z samples was tried (prior 1/3 ± 0.15,
-//!    [`IndentConfig::gain_exponent_sd`]): it wandered to 0.0–0.6 (with 0.5 nm noise to
-//!    0.0–0.07 at 100 Hz, where the samples carry the predictor's deterministic errors) and
-//!    made the swing worse, so by default m is fixed. At 1 Hz the level itself still moves:
-//!    the contact phase teaches the gain at 0.5 pN, where the probe's thermal excursions leave
-//!    the surface and the true gain (3500–4500 m/N) lies above the power law, and the level's
-//!    walk corrects it over the first half-cycle (a lag of 15–130 ticks of 1600).
+//! 1. *f_E driven by the commanded force.* Instead of 000:(30)'s double integrator
+//!    ([`ElasticModel::Paper`]), [`ElasticModel::Relaxation`] propagates the elastic force
+//!    through the sample's own mechanics (000:(22)–(24)):
+//!    `f_E[k+1] − f_E[k] = β (f_m[k] − f_E[k] + f_T[k])`, with the relaxation fraction
+//!    `β = k_s a_z = 1 − exp(−k_z Δt/γ_z)` per tick as the state `s`, a slow random walk.
+//! 2. *Prediction with the deterministic elastic force.* The predictor (26) uses the force at
+//!    the *expected* deformation, `f̂_E + k̂_s δq̂₃` with `k̂_s = β̂/â_z`, not f̂_E, which
+//!    carries the probe's thermal excursions.
+//! 3. *A force offset u.* An eighth state, a random walk ([`IndentConfig::offset_walk_n`])
+//!    added to each tick's relaxation, `f_E' = f_E + β (f_d − f_E) + u`, carries what the
+//!    linear relaxation misses on a curved (Hertz) contact and the lag of β̂.
+//! 4. *No rate for the gain.* 000:(30)'s δa_z has no walk and no prior
+//!    ([`IndentConfig::gain_rate_walk`] 0): â is a random walk corrected by the a_z samples
+//!    and the deterministic motion.
+//! 5. *The gain's shape over the cycle.* In contact `a_z = β/k_s` (000:(25)); for a sphere
+//!    pressed into an elastic surface (Hertz, `f = k_H δ^{3/2}`) the stiffness is a power of
+//!    the force, `k_s = 3/2 k_H^{2/3} f^{1/3}`, so the estimator's gain is
+//!    `â_z = a_ref (f̂_E/f_ref)^(−m)`: the level a_ref (the sixth state, the random walk of
+//!    item 4, at the contact force f_ref) times a profile in the elastic force the filter
+//!    already tracks, with m = 1/3 ([`IndentConfig::gain_exponent`]; 1/2 for a cone, 0 a
+//!    linear spring). The a_z sample of tick k measures `a_ref g` with the profile g of the
+//!    motion step it saw (three ticks back), the motion row of (34) gets `∂/∂a_ref = g ∂/∂â`,
+//!    and the predictor (26) and the stabiliser's model use â at the present f̂_E, which the
+//!    relaxation has propagated from the commanded force: the estimate has no structural
+//!    delay (000 reports two ticks, from learning â from a_z[k−2] alone). A ninth state holds
+//!    m, fixed by default ([`IndentConfig::gain_exponent_sd`] 0).
 //!
 //! **Free medium and contact.** Out of contact f_E = 0, β = 0 and a_z = Δt/γ are known; the
 //! filter keeps them pinned (a loose f_E model in water reads the thermal force as elastic
@@ -122,10 +74,8 @@
 //! `a_z[k−2]` (the paper's index; in (24)'s it is the gain of the step from k−3 to k−2), of variance `2 (2k_BT â + 2σ_n²)² / (2k_BT)²` (d Gaussian); the Kalman filter
 //! does the averaging, weighted by that variance, with the second-order model of a_z.
 //! Samples beyond 4σ of *free-medium* motion are motion the model did not predict and are
-//! dropped; gating on â's own spread instead rejects the large samples of an underestimated
-//! gain and drives it to zero, and a running variance over a window (the naive version) adds
-//! the window's delay and, fed as independent measurements, correlated samples — the filter
-//! becomes overconfident and unstable. The filter also learns a_z from the deterministic motion
+//! dropped (gating on â's own spread, or a running variance over a window, fails:
+//! `docs/indentation.md`). The filter also learns a_z from the deterministic motion
 //! (the `−f̂_D` entry of (34)) exactly when the net force is large, which is when â matters.
 //!
 //! **Noise covariances.** `R = diag(σ_n², var of the a_z sample)`. The process noise is the
