@@ -34,8 +34,8 @@
 //! corners (R up to 78 µm); 4.4% at the centre, where only the direction interpolation near
 //! seams is left. In the paper's own cube, the first octant [0, 45 µm]³ (001:Fig.5), the worst
 //! over 20,000 random requests is 4.95%: 001:Fig.6's "under 5%" holds there, narrowly; over the
-//! whole ±45 µm cube it does not in the corners of the other octants. Without the branch handling (fitting the centre-optimal branch through its folds) the
-//! worst errors were 9–19%. A 5° direction grid (4× the build time) does not improve this.
+//! whole ±45 µm cube it does not in the corners of the other octants (BENCHMARKS.md keeps what
+//! the branch handling and a finer direction grid changed).
 
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
 
