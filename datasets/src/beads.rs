@@ -463,17 +463,7 @@ pub const PIXEL_HARMONICS: usize = 3;
 /// runs 1.5 px beyond the profile's end, where the pixels that still reach the drawn disc
 /// lie.
 pub fn pixel_average(profile: &[f64]) -> Vec<f64> {
-    let inv = 1.0 / PROFILE_STEP_PX;
-    let last = profile.len() - 2;
-    let lookup = |t: f64| -> f64 {
-        let i = t as usize;
-        if i >= last {
-            return 0.0;
-        }
-        let w = t - i as f64;
-        profile[i] + w * (profile[i + 1] - profile[i])
-    };
-    let n = profile.len() + (1.5 * inv).ceil() as usize;
+    let n = profile.len() + (1.5 / PROFILE_STEP_PX).ceil() as usize;
     let dirs: Vec<f64> = (0..PIXEL_ORIENTATIONS)
         .map(|m| (m as f64 + 0.5) * std::f64::consts::FRAC_PI_2 / PIXEL_ORIENTATIONS as f64)
         .collect();
@@ -482,14 +472,7 @@ pub fn pixel_average(profile: &[f64]) -> Vec<f64> {
         let rho = i as f64 * PROFILE_STEP_PX;
         let mut h = [0.0; PIXEL_HARMONICS];
         for &phi in &dirs {
-            let (dx, dy) = (rho * phi.cos(), rho * phi.sin());
-            let mut m = 0.0;
-            for oy in GL2 {
-                for ox in GL2 {
-                    let (a, b) = (dx + ox, dy + oy);
-                    m += lookup((a * a + b * b).sqrt() * inv);
-                }
-            }
+            let m = gl_pixel_sum(profile, rho * phi.cos(), rho * phi.sin());
             for (k, hk) in h.iter_mut().enumerate() {
                 // The mean, then 2⟨M cos 4kφ⟩.
                 let w = if k == 0 {
@@ -951,8 +934,7 @@ fn bead_row_table(
 ) {
     let dy = row as f64 - y;
     let inv = 1.0 / PROFILE_STEP_PX;
-    let n = table.len() / PIXEL_HARMONICS;
-    let last = n - 2;
+    let last = table.len() / PIXEL_HARMONICS - 2;
     let reach = (r + 1.0) * (r + 1.0);
     let y2 = dy * dy;
     // In blocks of columns: the square roots and divisions first, in a loop without
@@ -1114,6 +1096,24 @@ fn bead_row(
     out: &mut [f64],
 ) {
     let r = radius_px;
+    let Some((c_lo, c_hi)) = row_reach(r, (x, y), row, cols) else {
+        return;
+    };
+    let dy = row as f64 - y;
+    for (o, col) in out[c_lo..=c_hi].iter_mut().zip(c_lo..) {
+        let dx = col as f64 - x;
+        if dx * dx + dy * dy > (r + 1.0) * (r + 1.0) {
+            continue;
+        }
+        *o += background_e * 0.25 * gl_pixel_sum(profile, dx, dy);
+    }
+}
+
+/// The sum of the relative intensity `profile` (sampled every [`PROFILE_STEP_PX`], linear
+/// between samples, zero from its second-to-last sample on) at the 2×2 Gauss–Legendre points
+/// of the pixel whose centre is `(dx, dy)` from the bead centre: four times the pixel mean.
+#[inline]
+fn gl_pixel_sum(profile: &[f64], dx: f64, dy: f64) -> f64 {
     let inv = 1.0 / PROFILE_STEP_PX;
     let last = profile.len() - 2;
     // Without a branch on the radius (a select instead): the four look-ups of a pixel
@@ -1129,24 +1129,14 @@ fn bead_row(
             v
         }
     };
-    let Some((c_lo, c_hi)) = row_reach(r, (x, y), row, cols) else {
-        return;
-    };
-    let dy = row as f64 - y;
-    for (o, col) in out[c_lo..=c_hi].iter_mut().zip(c_lo..) {
-        let dx = col as f64 - x;
-        if dx * dx + dy * dy > (r + 1.0) * (r + 1.0) {
-            continue;
+    let mut m = 0.0;
+    for oy in GL2 {
+        for ox in GL2 {
+            let (a, b) = (dx + ox, dy + oy);
+            m += lookup((a * a + b * b).sqrt() * inv);
         }
-        let mut m = 0.0;
-        for oy in GL2 {
-            for ox in GL2 {
-                let (a, b) = (dx + ox, dy + oy);
-                m += lookup((a * a + b * b).sqrt() * inv);
-            }
-        }
-        *o += background_e * 0.25 * m;
     }
+    m
 }
 
 /// The columns and rows (inclusive) a bead of `radius_px` at `(x, y)` can touch in a
