@@ -355,23 +355,25 @@ fn sweep(rig: &Rig, args: &AllocateArgs) -> Result<String> {
         write!(s, " {:>12}", m.name())?;
     }
     writeln!(s)?;
-    let mut csv = String::from("r_min_um,r_max_um,samples");
-    for m in methods {
-        write!(csv, ",{}_max_error_percent", m.name())?;
-    }
-    csv.push('\n');
+    let mut header = Vec::from(crate::cells!["r_min_um", "r_max_um", "samples"]);
+    header.extend(
+        methods
+            .iter()
+            .map(|m| format!("{}_max_error_percent", m.name())),
+    );
+    let mut csv = crate::csv_io::CsvText::new(&header)?;
     for r in &rows {
         write!(s, "{:>5.0} - {:<4.0} {:>8}", r.r_um.0, r.r_um.1, r.samples)?;
-        write!(csv, "{},{},{}", r.r_um.0, r.r_um.1, r.samples)?;
+        let mut row = Vec::from(crate::cells![r.r_um.0, r.r_um.1, r.samples]);
         for e in &r.max_error_percent {
             write!(s, " {e:>12.4}")?;
-            write!(csv, ",{e}")?;
+            row.push(e.to_string());
         }
         writeln!(s)?;
-        csv.push('\n');
+        csv.push(&row)?;
     }
     if let Some(p) = &args.out {
-        crate::csv_io::write_text(p, &csv)?;
+        csv.write(p)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     Ok(s)
@@ -395,7 +397,16 @@ fn volume(rig: &Rig, args: &AllocateArgs, method: AllocationMethod) -> Result<St
         "{:>16} {:>10} {:>14} {:>9} {:>9} {:>9} {:>8}",
         "position [um]", "method", "volume [pN^3]", "min [pN]", "mean [pN]", "max [pN]", "ratio"
     )?;
-    let mut csv = String::from("x_um,y_um,z_um,method,volume_pn3,min_pn,mean_pn,max_pn\n");
+    let mut csv = crate::csv_io::CsvText::new(&[
+        "x_um",
+        "y_um",
+        "z_um",
+        "method",
+        "volume_pn3",
+        "min_pn",
+        "mean_pn",
+        "max_pn",
+    ])?;
     for x in [0.0, 20.0, 40.0] {
         let p = Vector3::new(x * 1e-6, 0.0, 0.0);
         let vo = force_volume(opt.as_ref(), &p, limit, n, 1e-9)?;
@@ -415,15 +426,20 @@ fn volume(rig: &Rig, args: &AllocateArgs, method: AllocationMethod) -> Result<St
                 v.max_pn,
                 ratio
             )?;
-            writeln!(
-                csv,
-                "{x},0,0,{name},{},{},{},{}",
-                v.volume_pn3, v.min_pn, v.mean_pn, v.max_pn
-            )?;
+            csv.push(&crate::cells![
+                x,
+                0,
+                0,
+                name,
+                v.volume_pn3,
+                v.min_pn,
+                v.mean_pn,
+                v.max_pn
+            ])?;
         }
     }
     if let Some(p) = &args.out {
-        crate::csv_io::write_text(p, &csv)?;
+        csv.write(p)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     Ok(s)

@@ -268,6 +268,110 @@ impl Write for Partial {
     }
 }
 
+/// The cells of one CSV record, each formatted with `Display`, as an array of `String`s:
+/// `cells![tick, x, name]`.
+#[macro_export]
+macro_rules! cells {
+    ($($e:expr),* $(,)?) => { [$($e.to_string()),*] };
+}
+
+/// A `csv` writer that writes only the records it is given (no automatic serde header) and
+/// refuses a record whose length differs from the first's.
+fn writer<W: Write>(w: W) -> csv::Writer<W> {
+    csv::WriterBuilder::new()
+        .has_headers(false)
+        .flexible(false)
+        .from_writer(w)
+}
+
+/// Rows written through the `csv` crate to `w`, each flushed as it is written (a crash leaves
+/// whole rows): cells holding a comma, a quote or a line break are quoted, and a write error
+/// names `path`.
+pub struct CsvRows<W: Write> {
+    path: PathBuf,
+    w: csv::Writer<W>,
+}
+
+impl<W: Write> std::fmt::Debug for CsvRows<W> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CsvRows").field("path", &self.path).finish()
+    }
+}
+
+impl<W: Write> CsvRows<W> {
+    /// Write `header` to `w` (the file `path`) and flush.
+    pub fn new<T: AsRef<[u8]>>(path: &Path, w: W, header: &[T]) -> Result<Self> {
+        let mut rows = Self {
+            path: path.to_path_buf(),
+            w: writer(w),
+        };
+        rows.push(header)?;
+        Ok(rows)
+    }
+
+    /// Append one record of `cells` and flush it to the file.
+    pub fn push<T: AsRef<[u8]>>(&mut self, cells: &[T]) -> Result<()> {
+        self.w
+            .write_record(cells)
+            .and_then(|()| self.w.flush().map_err(csv::Error::from))
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+
+    /// Append one serde record (a struct's fields in order; `None` an empty cell) and flush.
+    pub fn serialize(&mut self, record: impl serde::Serialize) -> Result<()> {
+        self.w
+            .serialize(record)
+            .and_then(|()| self.w.flush().map_err(csv::Error::from))
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+
+    /// The writer, flushed.
+    pub fn into_inner(self) -> Result<W> {
+        let path = self.path;
+        self.w
+            .into_inner()
+            .map_err(|e| anyhow::anyhow!("writing {}: {}", path.display(), e.error()))
+    }
+}
+
+/// A CSV document built in memory through the `csv` crate (cells quoted where needed, every
+/// record as long as the header), for an output written whole with [`write_text`].
+#[derive(Debug)]
+pub struct CsvText(csv::Writer<Vec<u8>>);
+
+impl CsvText {
+    /// A document whose first record is `header`.
+    pub fn new<T: AsRef<[u8]>>(header: &[T]) -> Result<Self> {
+        let mut t = Self(writer(Vec::new()));
+        t.push(header)?;
+        Ok(t)
+    }
+
+    /// Append one record of `cells` (an error if its length is not the header's).
+    pub fn push<T: AsRef<[u8]>>(&mut self, cells: &[T]) -> Result<()> {
+        self.0.write_record(cells).context("CSV record")
+    }
+
+    /// Append one serde record (a struct's fields in order; `None` an empty cell).
+    pub fn serialize(&mut self, record: impl serde::Serialize) -> Result<()> {
+        self.0.serialize(record).context("CSV record")
+    }
+
+    /// The document's text.
+    pub fn into_string(self) -> Result<String> {
+        let bytes = self
+            .0
+            .into_inner()
+            .map_err(|e| anyhow::anyhow!("CSV: {}", e.error()))?;
+        String::from_utf8(bytes).context("CSV cells are UTF-8")
+    }
+
+    /// Write the document to `path` ([`write_text`]).
+    pub fn write(self, path: &Path) -> Result<()> {
+        write_text(path, &self.into_string()?)
+    }
+}
+
 /// Write a numeric table (header, then rows; numbers in Rust's shortest round-trip form).
 pub fn write_table(path: &Path, headers: &[String], rows: &[Vec<f64>]) -> Result<()> {
     write_atomically(path, |w| {

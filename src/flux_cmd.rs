@@ -189,31 +189,29 @@ fn nyquist_check(design: &FluxLoopDesign, f_max: f64) -> Result<()> {
 
 fn write_csv(
     path: &Option<PathBuf>,
-    header: &str,
+    header: &[&str],
     pts: &[ResponsePoint],
     label: &dyn Fn(usize) -> String,
 ) -> Result<Option<String>> {
     let Some(p) = path else { return Ok(None) };
-    let mut s = String::from(header);
-    s.push('\n');
+    let mut csv = crate::csv_io::CsvText::new(header)?;
     for q in pts {
         let tp = if q.theory_phase_deg.is_finite() {
             format!("{:.6}", q.theory_phase_deg)
         } else {
             String::new()
         };
-        writeln!(
-            s,
-            "{},{},{},{:.9},{:.6},{:.9},{tp}",
-            q.freq_hz,
+        csv.push(&[
+            q.freq_hz.to_string(),
             label(q.input),
             label(q.output),
-            q.magnitude,
-            q.phase_deg,
-            q.theory_magnitude
-        )?;
+            format!("{:.9}", q.magnitude),
+            format!("{:.6}", q.phase_deg),
+            format!("{:.9}", q.theory_magnitude),
+            tp,
+        ])?;
     }
-    crate::csv_io::write_text(p, &s)?;
+    csv.write(p)?;
     Ok(Some(format!("wrote {}\n", p.display())))
 }
 
@@ -266,7 +264,15 @@ pub fn run_flux_response(args: &FluxResponseArgs) -> Result<String> {
     let label = |i: usize| (i + 1).to_string();
     if let Some(w) = write_csv(
         &args.common.out,
-        "freq_hz,input_pole,output_pole,magnitude,phase_deg,theory_magnitude,theory_phase_deg",
+        &[
+            "freq_hz",
+            "input_pole",
+            "output_pole",
+            "magnitude",
+            "phase_deg",
+            "theory_magnitude",
+            "theory_phase_deg",
+        ],
         &pts,
         &label,
     )? {
@@ -377,7 +383,15 @@ pub fn run_force_response(args: &ForceResponseArgs) -> Result<String> {
     let label = |i: usize| names[i].to_string();
     if let Some(w) = write_csv(
         &args.common.out,
-        "freq_hz,input_axis,output_axis,magnitude,phase_deg,theory_magnitude,theory_phase_deg",
+        &[
+            "freq_hz",
+            "input_axis",
+            "output_axis",
+            "magnitude",
+            "phase_deg",
+            "theory_magnitude",
+            "theory_phase_deg",
+        ],
         &pts,
         &label,
     )? {
@@ -470,34 +484,30 @@ pub fn run_flux_hysteresis(args: &FluxHysteresisArgs) -> Result<String> {
         )?;
     }
     if let Some(p) = &args.common.out {
-        let mut csv = String::from("mode,t_s,f_d_pn,f_x_pn,f_y_pn,f_z_pn");
+        let mut header = Vec::from(crate::cells![
+            "mode", "t_s", "f_d_pn", "f_x_pn", "f_y_pn", "f_z_pn"
+        ]);
         for k in 1..=6 {
-            write!(csv, ",v_d{k}_v,v_m{k}_v,i{k}_a")?;
+            header.extend(crate::cells![
+                format!("v_d{k}_v"),
+                format!("v_m{k}_v"),
+                format!("i{k}_a")
+            ]);
         }
-        csv.push('\n');
+        let mut csv = crate::csv_io::CsvText::new(&header)?;
         for (name, r) in &runs {
             for k in 0..r.t_s.len() {
                 let f = ff.a_from_m.transpose() * r.f_m[k] * 1e12;
-                write!(
-                    csv,
-                    "{name},{:.6},{:.6},{:.6},{:.6},{:.6}",
-                    r.t_s[k],
-                    r.f_d[k] * 1e12,
-                    f[0],
-                    f[1],
-                    f[2]
-                )?;
+                let six = |v: f64| format!("{v:.6}");
+                let mut row = vec![name.to_string(), six(r.t_s[k]), six(r.f_d[k] * 1e12)];
+                row.extend([f[0], f[1], f[2]].map(six));
                 for i in 0..6 {
-                    write!(
-                        csv,
-                        ",{:.6},{:.6},{:.6}",
-                        r.v_d[k][i], r.v_m[k][i], r.currents[k][i]
-                    )?;
+                    row.extend([r.v_d[k][i], r.v_m[k][i], r.currents[k][i]].map(six));
                 }
-                csv.push('\n');
+                csv.push(&row)?;
             }
         }
-        crate::csv_io::write_text(p, &csv)?;
+        csv.write(p)?;
         writeln!(
             s,
             "wrote {} (every {decimate}th sample, forces in frame M)",

@@ -324,7 +324,23 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         "sequence: approach at 0.5 pN, contact detected, 0.3 s at 0.5 pN, f_Id = 0.5 + 10 (1 - cos wt) pN for {seconds} s, release 0.2 s"
     )?;
     let mut all = Vec::new();
-    let mut csv = String::from("freq_hz,tick,phase,theta_rad,f_id_pn,f_m_pn,f_d_pn,f_e_hat_pn,f_e_true_pn,interaction_pn,a_hat_m_per_n,a_true_m_per_n,deformation_nm,q_i_nm,dq_m_nm\n");
+    let mut csv = crate::csv_io::CsvText::new(&[
+        "freq_hz",
+        "tick",
+        "phase",
+        "theta_rad",
+        "f_id_pn",
+        "f_m_pn",
+        "f_d_pn",
+        "f_e_hat_pn",
+        "f_e_true_pn",
+        "interaction_pn",
+        "a_hat_m_per_n",
+        "a_true_m_per_n",
+        "deformation_nm",
+        "q_i_nm",
+        "dq_m_nm",
+    ])?;
     let mut ok = true;
     for f in INDENT_FREQUENCIES_HZ {
         let (st, rows, ending, wall) =
@@ -338,33 +354,32 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         if args.out.is_some() {
             for r in &rows {
                 let c = r.cell;
-                writeln!(
-                    csv,
-                    "{f},{},{},{:.5},{:.5},{:.5},{:.5},{:.5},{},{},{:.2},{},{},{:.4},{:.4}",
-                    r.tick,
-                    serde_json::to_value(r.rec.phase)?.as_str().unwrap_or(""),
-                    r.rec.theta_rad,
-                    r.rec.step.f_id_n * 1e12,
-                    r.f_m_n * 1e12,
-                    r.rec.step.f_d_n * 1e12,
-                    r.rec.step.f_e_hat_n * 1e12,
-                    c.map_or(String::new(), |c| format!(
-                        "{:.5}",
-                        c.elastic_force_n * 1e12
-                    )),
-                    c.map_or(String::new(), |c| format!(
-                        "{:.5}",
-                        c.interaction_force_n * 1e12
-                    )),
-                    r.rec.step.a_hat_m_per_n,
-                    c.map_or(String::new(), |c| format!(
-                        "{:.2}",
-                        c.indentation_gain_m_per_n
-                    )),
+                csv.push(&[
+                    f.to_string(),
+                    r.tick.to_string(),
+                    serde_json::to_value(r.rec.phase)?
+                        .as_str()
+                        .unwrap_or("")
+                        .to_owned(),
+                    format!("{:.5}", r.rec.theta_rad),
+                    format!("{:.5}", r.rec.step.f_id_n * 1e12),
+                    format!("{:.5}", r.f_m_n * 1e12),
+                    format!("{:.5}", r.rec.step.f_d_n * 1e12),
+                    format!("{:.5}", r.rec.step.f_e_hat_n * 1e12),
+                    c.map_or(String::new(), |c| {
+                        format!("{:.5}", c.elastic_force_n * 1e12)
+                    }),
+                    c.map_or(String::new(), |c| {
+                        format!("{:.5}", c.interaction_force_n * 1e12)
+                    }),
+                    format!("{:.2}", r.rec.step.a_hat_m_per_n),
+                    c.map_or(String::new(), |c| {
+                        format!("{:.2}", c.indentation_gain_m_per_n)
+                    }),
                     c.map_or(String::new(), |c| format!("{:.4}", c.deformation_m * 1e9)),
-                    r.rec.step.q_i_m * 1e9,
-                    r.rec.step.dq_m * 1e9,
-                )?;
+                    format!("{:.4}", r.rec.step.q_i_m * 1e9),
+                    format!("{:.4}", r.rec.step.dq_m * 1e9),
+                ])?;
             }
         }
         all.push(st);
@@ -416,7 +431,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         rig.dt_s() / magservo_servo::theory::stokes_drag_n_s_per_m(rig.probe.radius_um * 1e-6, rig.medium.viscosity_pa_s)
     )?;
     if let Some(p) = &args.out {
-        crate::csv_io::write_text(p, &csv)?;
+        csv.write(p)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     let json = serde_json::json!({

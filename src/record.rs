@@ -3,13 +3,14 @@
 //! readable file) and `rig.toml` (the resolved configuration, seed included).
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result};
 use magservo_core::{ActuatorUnit, Frame, GroundTruth};
 use magservo_datasets::tiff_stack::TiffStackWriter;
 
+use crate::cells;
+use crate::csv_io::CsvRows;
 use crate::pipeline::TickRecord;
 
 /// Column names of `ticks.csv` for the hexapole in current drive, in order (see
@@ -22,66 +23,69 @@ true_x_um,true_y_um,true_z_um,drift_x_um,drift_y_um,drift_z_um,fault";
 
 /// Column names of `ticks.csv` for a command of `n_coils` values in `unit`: the coil columns
 /// are `i1_a..` (currents, A) or `v1_v..` (desired Hall voltages, V, flux drive), the scale
-/// column `current_scale` or `command_scale`. For 6 coils in A this is [`CSV_HEADER`].
-pub fn csv_header(n_coils: usize, unit: ActuatorUnit) -> String {
-    let (head, tail) = CSV_HEADER
-        .split_once(",i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_scale,")
-        .expect("CSV_HEADER has the coil columns");
+/// column `current_scale` or `command_scale`. For 6 coils in A this is [`CSV_HEADER`]'s.
+pub fn csv_columns(n_coils: usize, unit: ActuatorUnit) -> Vec<String> {
     let (prefix, suffix, scale) = match unit {
         ActuatorUnit::Amps => ("i", "a", "current_scale"),
         ActuatorUnit::HallVolts => ("v", "v", "command_scale"),
     };
-    let coils: String = (1..=n_coils)
-        .map(|k| format!(",{prefix}{k}_{suffix}"))
-        .collect();
-    format!("{head}{coils},{scale},{tail}")
+    let mut cols = Vec::new();
+    for c in CSV_HEADER.split(',') {
+        match c {
+            "i1_a" => cols.extend((1..=n_coils).map(|k| format!("{prefix}{k}_{suffix}"))),
+            "i2_a" | "i3_a" | "i4_a" | "i5_a" | "i6_a" => {}
+            "current_scale" => cols.push(scale.to_owned()),
+            c => cols.push(c.to_owned()),
+        }
+    }
+    cols
 }
 
-/// One tick's row of `ticks.csv` ([`csv_header`]'s columns, no newline). Numbers are written
-/// in Rust's shortest round-trip form, so a reader gets back the very `f64` (of the value in
-/// the column's unit); empty cells: no estimate, no image (ideal measurement), no force or no
-/// truth.
-pub fn tick_row(rec: &TickRecord, truth: Option<&GroundTruth>) -> String {
-    let mut row = format!("{},{}", rec.tick, rec.timestamp_s);
+/// [`csv_columns`] as one header line (no newline).
+pub fn csv_header(n_coils: usize, unit: ActuatorUnit) -> String {
+    csv_columns(n_coils, unit).join(",")
+}
+
+/// One tick's cells of `ticks.csv` ([`csv_columns`]). Numbers are written in Rust's shortest
+/// round-trip form, so a reader gets back the very `f64` (of the value in the column's unit);
+/// empty cells: no estimate, no image (ideal measurement), no force or no truth. The fault is
+/// its message, quoted by the CSV writer where it holds a comma, a quote or a line break.
+pub fn tick_cells(rec: &TickRecord, truth: Option<&GroundTruth>) -> Vec<String> {
+    let mut row = Vec::from(cells![rec.tick, rec.timestamp_s]);
+    let empty = |row: &mut Vec<String>, n: usize| row.extend(std::iter::repeat_n(String::new(), n));
     match &rec.track {
         Some(t) => {
             match &t.observations {
                 Some(obs) => {
                     for o in obs {
-                        row += &format!(",{},{},{},{}", o.x_px, o.y_px, opt(o.z_m, 1e6), o.quality);
+                        row.extend(cells![o.x_px, o.y_px, opt(o.z_m, 1e6), o.quality]);
                     }
                 }
                 // The ideal measurement sees no image: no pixel columns.
-                None => row += &",".repeat(8),
+                None => empty(&mut row, 8),
             }
             let p = t.position.pos_m * 1e6;
-            row += &format!(",{},{},{}", p.x, p.y, p.z);
+            row.extend(cells![p.x, p.y, p.z]);
         }
-        None => row += &",".repeat(11),
+        None => empty(&mut row, 11),
     }
     let tg = rec.control.setpoint_m * 1e6;
-    row += &format!(",{},{},{}", tg.x, tg.y, tg.z);
+    row.extend(cells![tg.x, tg.y, tg.z]);
     match rec.control.force_m {
-        Some(f) => row += &format!(",{},{},{}", f.x * 1e12, f.y * 1e12, f.z * 1e12),
-        None => row += ",,,",
+        Some(f) => row.extend(cells![f.x * 1e12, f.y * 1e12, f.z * 1e12]),
+        None => empty(&mut row, 3),
     }
-    for c in &rec.command().values {
-        row += &format!(",{c}");
-    }
-    row += &format!(",{}", rec.guard.scale);
+    row.extend(rec.command().values.iter().map(f64::to_string));
+    row.push(rec.guard.scale.to_string());
     match truth {
         Some(t) if !t.pos_m.is_empty() => {
             let (p, d) = (t.pos_m[0] * 1e6, t.drift_m * 1e6);
-            row += &format!(",{},{},{},{},{},{}", p.x, p.y, p.z, d.x, d.y, d.z);
+            row.extend(cells![p.x, p.y, p.z, d.x, d.y, d.z]);
         }
-        _ => row += ",,,,,,",
+        _ => empty(&mut row, 6),
     }
-    let fault = rec
-        .fault
-        .as_deref()
-        .unwrap_or("")
-        .replace([',', '"', '\n'], ";");
-    row + "," + &fault
+    row.push(rec.fault.clone().unwrap_or_default());
+    row
 }
 
 /// The comment line of a recording's `rig.toml` that says which frames frames.tif holds:
@@ -92,9 +96,8 @@ pub const FRAME_EVERY_KEY: &str = "record_frame_every";
 /// Writes a recording directory.
 #[derive(Debug)]
 pub struct Recorder {
-    /// Where ticks.csv goes (for error messages).
-    csv_path: PathBuf,
-    csv: BufWriter<File>,
+    /// ticks.csv, a row per tick.
+    csv: CsvRows<File>,
     /// None: the per-tick CSV alone (`servo --out`).
     frames: Option<TiffStackWriter>,
     frame_every: u64,
@@ -120,16 +123,9 @@ impl Recorder {
         let rig_toml = format!("# {FRAME_EVERY_KEY} = {frame_every}\n{rig_toml}");
         std::fs::write(dir.join("rig.toml"), rig_toml)
             .with_context(|| format!("writing {}/rig.toml", dir.display()))?;
-        let csv_path = dir.join("ticks.csv");
-        let mut csv = BufWriter::new(
-            File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?,
-        );
-        writeln!(csv, "{}", csv_header(n_coils, unit))
-            .and_then(|_| csv.flush())
-            .with_context(|| format!("writing {}", csv_path.display()))?;
+        let csv = Self::ticks_csv(&dir.join("ticks.csv"), n_coils, unit)?;
         let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
         Ok(Self {
-            csv_path,
             csv,
             frames: Some(frames),
             frame_every,
@@ -164,22 +160,21 @@ impl Recorder {
     /// The per-tick CSV alone, at `path` (`servo --out` for hold and force-verify); the same
     /// columns as a recording's ticks.csv.
     pub fn csv_only(path: &Path, n_coils: usize, unit: ActuatorUnit) -> Result<Self> {
-        let mut csv = BufWriter::new(
-            File::create(path).with_context(|| format!("creating {}", path.display()))?,
-        );
-        writeln!(csv, "{}", csv_header(n_coils, unit))
-            .and_then(|_| csv.flush())
-            .with_context(|| format!("writing {}", path.display()))?;
         Ok(Self {
-            csv_path: path.to_path_buf(),
-            csv,
+            csv: Self::ticks_csv(path, n_coils, unit)?,
             frames: None,
             frame_every: 1,
         })
     }
 
+    /// `path` created with [`csv_columns`]'s header.
+    fn ticks_csv(path: &Path, n_coils: usize, unit: ActuatorUnit) -> Result<CsvRows<File>> {
+        let f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        CsvRows::new(path, f, &csv_columns(n_coils, unit))
+    }
+
     /// Record one tick: the frame into frames.tif (every `frame_every`-th), its row
-    /// ([`tick_row`]) into the CSV, flushed.
+    /// ([`tick_cells`]) into the CSV, flushed.
     pub fn push(
         &mut self,
         frame: &Frame,
@@ -192,21 +187,57 @@ impl Recorder {
                 frames.push(frame)?;
             }
         }
-        self.push_row(&tick_row(rec, truth))
-    }
-
-    /// Append one CSV row (without its newline), flushed.
-    pub fn push_row(&mut self, row: &str) -> Result<()> {
-        writeln!(self.csv, "{row}")
-            .with_context(|| format!("writing {}", self.csv_path.display()))?;
-        self.csv
-            .flush()
-            .with_context(|| format!("writing {}", self.csv_path.display()))?;
-        Ok(())
+        self.csv.push(&tick_cells(rec, truth))
     }
 
     /// Frames written to the TIFF stack.
     pub fn frames_written(&self) -> usize {
         self.frames.as_ref().map_or(0, |f| f.pages())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::ControlOutput;
+    use magservo_actuation::guard::GuardOutput;
+    use magservo_core::ActuatorCommand;
+    use nalgebra::Vector3;
+
+    #[test]
+    fn a_fault_message_with_commas_quotes_and_lines_round_trips_through_ticks_csv() {
+        let dir = tempfile::tempdir().expect("dir");
+        let path = dir.path().join("ticks.csv");
+        let mut rec = Recorder::csv_only(&path, 6, ActuatorUnit::Amps).expect("create");
+        let fault = "tick 3: left the workspace: at (1, 2, 3) um, \"outside\"\nsecond line";
+        let mut tick = TickRecord {
+            tick: 3,
+            timestamp_s: 0.5,
+            track: None,
+            control: ControlOutput {
+                force_m: Some(Vector3::new(1e-12, -2e-12, 0.0)),
+                setpoint_m: Vector3::new(0.0, 1e-6, 0.0),
+                indent: None,
+            },
+            guard: GuardOutput {
+                command: ActuatorCommand::zero(3, 6, ActuatorUnit::Amps),
+                scale: 0.0,
+            },
+            fault: Some(fault.to_owned()),
+        };
+        let frame = Frame::new(3, 0.5, 1, 1, 16, vec![0]).expect("frame");
+        rec.push(&frame, &tick, None).expect("row");
+        tick.tick = 4;
+        tick.fault = None;
+        rec.push(&frame, &tick, None).expect("row");
+        drop(rec);
+        let t = crate::csv_io::read_text_table(&path).expect("read");
+        assert_eq!(t.headers.join(","), CSV_HEADER);
+        assert_eq!(t.rows.len(), 2);
+        let c = t.column("fault").expect("fault column");
+        assert_eq!(t.rows[0].1[c], fault);
+        assert_eq!(t.rows[1].1[c], "");
+        let f = t.column("force_y_pn").expect("force column");
+        assert_eq!(t.rows[0].1[f].parse::<f64>().expect("number"), -2.0);
     }
 }

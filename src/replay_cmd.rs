@@ -1,7 +1,7 @@
 //! `magservo replay`: recorded frames through the very pipeline that runs live (DESIGN's second
 //! use), lock-step and open loop: frames → dual-bead tracker → drift compensation → controller
 //! → allocator → guard → a driver that only keeps the command (no plant: the frames are what
-//! happened). The rows are `ticks.csv`'s ([`crate::record::tick_row`]).
+//! happened). The rows are `ticks.csv`'s ([`crate::record::tick_cells`]).
 //!
 //! * A `servo --record` directory: its frames.tif with its ticks.csv's tick numbers and time
 //!   stamps, its rig.toml (or `--rig`). The replayed rows are compared with the recorded ones
@@ -31,7 +31,7 @@ use magservo_vision::zlut::ZLut;
 
 use crate::csv_io::TextTable;
 use crate::pipeline::{control_stage, tracker_at, tracker_with, TickRecord, TrackStage};
-use crate::record::{csv_header, tick_row, FRAME_EVERY_KEY};
+use crate::record::{csv_columns, tick_cells, FRAME_EVERY_KEY};
 use crate::rig::Rig;
 use crate::runtime::{run_lockstep, Ending};
 
@@ -469,16 +469,14 @@ const TRUTH_COLUMNS: [&str; 6] = [
     "drift_z_um",
 ];
 
-/// `row` (a [`tick_row`] written without truth) with its truth cells set to `cells`.
-fn splice_truth(row: &str, cells: &[String]) -> String {
-    let mut v: Vec<&str> = row.split(',').collect();
-    let n = v.len();
+/// `row` (a [`tick_cells`] row without truth) with its truth cells set to `cells`.
+fn splice_truth(mut row: Vec<String>, cells: &[String]) -> Vec<String> {
+    let n = row.len();
     if n > TRUTH_COLUMNS.len() {
-        for (k, c) in cells.iter().enumerate() {
-            v[n - 1 - TRUTH_COLUMNS.len() + k] = c;
-        }
+        let at = n - 1 - TRUTH_COLUMNS.len();
+        row[at..at + cells.len()].clone_from_slice(cells);
     }
-    v.join(",")
+    row
 }
 
 /// A row's recorded truth cells ([`TRUTH_COLUMNS`], µm) as the twin's [`GroundTruth`].
@@ -498,8 +496,8 @@ fn truth_of(cells: &[String], tick: u64) -> Option<magservo_core::GroundTruth> {
 
 /// Compare replayed rows (`header`, rows by tick) with the recorded table, column by column.
 pub fn compare(
-    header: &[&str],
-    replayed: &[(u64, String)],
+    header: &[String],
+    replayed: &[(u64, Vec<String>)],
     recorded: &TextTable,
 ) -> (BTreeMap<String, ColumnDiff>, u64) {
     let c_tick = recorded.column("tick");
@@ -514,13 +512,12 @@ pub fn compare(
         let Some(rec) = by_tick.get(tick) else {
             continue;
         };
-        let cells: Vec<&str> = row.split(',').collect();
         for (k, name) in header.iter().enumerate() {
             let Some(j) = recorded.column(name) else {
                 continue;
             };
-            let (a, b) = (cells.get(k).copied().unwrap_or(""), rec[j].as_str());
-            let d = diffs.entry((*name).to_owned()).or_default();
+            let (a, b) = (row.get(k).map_or("", String::as_str), rec[j].as_str());
+            let d = diffs.entry(name.clone()).or_default();
             d.compared += 1;
             if a == b {
                 continue;
@@ -607,15 +604,14 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
         );
     }
     let (n, unit) = (control.guard.n_coils(), control.guard.unit());
-    let header = csv_header(n, unit);
+    let header = csv_columns(n, unit);
     let mut out_csv = match &a.out {
-        Some(p) => Some(crate::csv_io::Partial::create(p)?),
+        Some(p) => {
+            let w = crate::csv_io::Partial::create(p)?;
+            Some(crate::csv_io::CsvRows::new(p, w, &header)?)
+        }
         None => None,
     };
-    if let Some(o) = out_csv.as_mut() {
-        use std::io::Write;
-        writeln!(o, "{header}")?;
-    }
     #[cfg(feature = "rerun")]
     let mut rr = match &a.rerun {
         Some(p) => Some(crate::rerun_log::RerunLogger::create(p, 1)?),
@@ -637,7 +633,7 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
     };
     let total = recorded.as_ref().map_or(0, |(_, pages)| *pages as u64);
     let mut progress = crate::progress::Progress::new("replay", total, "frames");
-    let mut rows: Vec<(u64, String)> = Vec::new();
+    let mut rows: Vec<(u64, Vec<String>)> = Vec::new();
     let mut done = 0;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         done += 1;
@@ -645,13 +641,12 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
         // The recorded truth cells as they were written (a µm → m → µm round trip would
         // change their last digit).
         let row = match truth_cells.get(&rec.tick) {
-            Some(cells) => splice_truth(&tick_row(rec, None), cells),
-            None => tick_row(rec, None),
+            Some(cells) => splice_truth(tick_cells(rec, None), cells),
+            None => tick_cells(rec, None),
         };
         if let Some(o) = out_csv.as_mut() {
-            use std::io::Write;
             // Flushed per row: a crash leaves every replayed row in FILE.partial.
-            writeln!(o, "{row}").and_then(|()| o.flush())?;
+            o.push(&row)?;
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
@@ -682,7 +677,7 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
     let wall = started.elapsed();
     drop(progress);
     if let Some(o) = out_csv.take() {
-        o.finish()?;
+        o.into_inner()?.finish()?;
     }
     #[cfg(feature = "rerun")]
     if let Some(r) = rr.take() {
@@ -714,10 +709,7 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
         ticks as f64 / wall.as_secs_f64().max(1e-9)
     )?;
     let (diffs, differing) = match &recorded {
-        Some((table, _)) => {
-            let h: Vec<&str> = header.split(',').collect();
-            compare(&h, &rows, table)
-        }
+        Some((table, _)) => compare(&header, &rows, table),
         None => (BTreeMap::new(), 0),
     };
     if let Some((table, _)) = &recorded {
@@ -807,6 +799,7 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cells;
 
     #[test]
     fn recording_comments_are_read_until_the_first_key() {
@@ -828,8 +821,11 @@ mod tests {
                 (3, vec!["1".into(), "2".into(), "x".into()]),
             ],
         };
-        let replayed = vec![(0, "0,1.5,".to_owned()), (1, "1,2.25,y".to_owned())];
-        let (d, n) = compare(&["tick", "a", "b"], &replayed, &recorded);
+        let replayed = vec![
+            (0, Vec::from(cells!["0", "1.5", ""])),
+            (1, Vec::from(cells!["1", "2.25", "y"])),
+        ];
+        let (d, n) = compare(&cells!["tick", "a", "b"], &replayed, &recorded);
         assert_eq!(n, 2);
         assert!(d["tick"].identical());
         assert_eq!((d["a"].max_abs_diff, d["a"].at_tick), (0.25, Some(1)));

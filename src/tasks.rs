@@ -282,31 +282,48 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
     )?;
     writeln!(s, "optimal allocation: smaller currents at {smaller_i}/{n}, smaller Brownian std at {smaller_std}/{n}", n = opt.len())?;
     if let Some(p) = &args.out {
-        let mut csv = String::from("method,window,target_x_um,target_y_um,target_z_um,samples,error_x_nm,error_y_nm,error_z_nm,std_x_nm,std_y_nm,std_z_nm,i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_norm_a\n");
+        let mut csv = crate::csv_io::CsvText::new(&[
+            "method",
+            "window",
+            "target_x_um",
+            "target_y_um",
+            "target_z_um",
+            "samples",
+            "error_x_nm",
+            "error_y_nm",
+            "error_z_nm",
+            "std_x_nm",
+            "std_y_nm",
+            "std_z_nm",
+            "i1_a",
+            "i2_a",
+            "i3_a",
+            "i4_a",
+            "i5_a",
+            "i6_a",
+            "current_norm_a",
+        ])?;
         for (m, rows) in &results {
             for r in rows {
-                write!(
-                    csv,
-                    "{},{},{},{},{},{}",
+                let mut row = Vec::from(crate::cells![
                     m.name(),
                     r.label,
                     r.target_um[0],
                     r.target_um[1],
                     r.target_um[2],
                     r.samples
-                )?;
-                for v in r
+                ]);
+                let values = r
                     .mean_error_nm
                     .iter()
                     .chain(&r.std_nm)
-                    .chain(&r.mean_abs_current_a)
-                {
-                    write!(csv, ",{v}")?;
-                }
-                writeln!(csv, ",{}", r.mean_current_norm_a)?;
+                    .chain(&r.mean_abs_current_a);
+                row.extend(values.map(f64::to_string));
+                row.push(r.mean_current_norm_a.to_string());
+                csv.push(&row)?;
             }
         }
-        crate::csv_io::write_text(p, &csv)?;
+        csv.write(p)?;
         writeln!(s, "wrote {}", p.display())?;
     }
     let json = serde_json::json!({

@@ -2,7 +2,6 @@
 //! the rig on image files (001 II.B–C).
 
 use std::fmt::Write as _;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -482,8 +481,8 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let stack_path = a.out.join("stack.tif");
     let mut writer = TiffStackWriter::create(&stack_path)?;
-    let mut truth = String::from("frame,bead,x_px,y_px,z_um\n");
-    let mut zcsv = String::from("frame,z_um\n");
+    let mut truth = crate::csv_io::CsvText::new(&["frame", "bead", "x_px", "y_px", "z_um"])?;
+    let mut zcsv = crate::csv_io::CsvText::new(&["frame", "z_um"])?;
     let mut pos_rng = seeded_rng(a.seed);
     let mut img_rng = seeded_rng(a.seed ^ 0x5EED_1A6E);
     // A random sub-pixel start so that no table or test sits on the pixel grid by accident.
@@ -503,7 +502,7 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         let beads: Vec<(f64, f64, f64)> = match a.kind {
             StackKind::Zstack => {
                 let z = (a.z_start_um + i as f64 * a.z_step_um) * 1e-6;
-                writeln!(zcsv, "{i},{}", z * 1e6)?;
+                zcsv.serialize((i, z * 1e6))?;
                 vec![(cx, cy, z)]
             }
             StackKind::Scatter => {
@@ -536,16 +535,16 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
             }
         };
         for (b, &(x, y, z)) in beads.iter().enumerate() {
-            writeln!(truth, "{i},{b},{x:.6},{y:.6},{:.6}", z * 1e6)?;
+            truth.serialize((i, b, x, y, z * 1e6))?;
         }
         let scene = BeadScene { beads };
         let f = render(&model, &sensor, w, h, &scene, i as u64, 0.0, &mut img_rng);
         writer.push(&f)?;
     }
     drop(progress);
-    crate::csv_io::write_text(&a.out.join("truth.csv"), &truth)?;
+    truth.write(&a.out.join("truth.csv"))?;
     if a.kind == StackKind::Zstack {
-        crate::csv_io::write_text(&a.out.join("z.csv"), &zcsv)?;
+        zcsv.write(&a.out.join("z.csv"))?;
     }
     let mut s = format!(
         "wrote {} ({n} frames {w}x{h}, {}-bit, {} e-/DN, background {:.0} e-{}) and {}\n",
@@ -842,6 +841,26 @@ enum Row {
     Empty(f64),
 }
 
+/// The columns of `track --out`, a [`TrackRow`] per bead and frame.
+const TRACK_COLUMNS: [&str; 9] = [
+    "frame", "bead", "x_px", "y_px", "z_um", "quality", "x_rel_px", "y_rel_px", "z_rel_um",
+];
+
+/// One row of `track --out` ([`TRACK_COLUMNS`]; `None`: an empty cell). The bead is its index
+/// or `ref` (the reference bead); the `_rel` columns are the bead minus the reference.
+#[derive(serde::Serialize)]
+struct TrackRow {
+    frame: usize,
+    bead: String,
+    x_px: Option<f64>,
+    y_px: Option<f64>,
+    z_um: Option<f64>,
+    quality: f64,
+    x_rel_px: Option<f64>,
+    y_rel_px: Option<f64>,
+    z_rel_um: Option<f64>,
+}
+
 /// One bead being tracked.
 struct Track {
     roi: Option<Roi>,
@@ -910,11 +929,8 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             fit: None,
         });
     }
-    let mut out = crate::csv_io::Partial::create(&a.out)?;
-    writeln!(
-        out,
-        "frame,bead,x_px,y_px,z_um,quality,x_rel_px,y_rel_px,z_rel_um"
-    )?;
+    let partial = crate::csv_io::Partial::create(&a.out)?;
+    let mut out = crate::csv_io::CsvRows::new(&a.out, partial, &TRACK_COLUMNS)?;
     let total = input.len();
     let mut progress = crate::progress::Progress::new("track", total.unwrap_or(0) as u64, "frames");
     let start = std::time::Instant::now();
@@ -1083,28 +1099,43 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             } else {
                 "ref".into()
             };
-            match r {
+            let row = match *r {
                 Row::At((x, y, z, q)) => {
-                    let zs = z.map(|z| format!("{:.6}", z * 1e6)).unwrap_or_default();
                     let rel = match (reference, k < n_beads) {
-                        (Some((rx, ry, rz, _)), true) => format!(
-                            "{:.6},{:.6},{}",
-                            x - rx,
-                            y - ry,
-                            match (z, rz) {
-                                (Some(z), Some(rz)) => format!("{:.6}", (z - rz) * 1e6),
-                                _ => String::new(),
-                            }
+                        (Some((rx, ry, rz, _)), true) => (
+                            Some(x - rx),
+                            Some(y - ry),
+                            z.zip(rz).map(|(z, rz)| (z - rz) * 1e6),
                         ),
-                        _ => ",,".into(),
+                        _ => (None, None, None),
                     };
-                    writeln!(out, "{i},{id},{x:.6},{y:.6},{zs},{q:.6},{rel}")?;
+                    TrackRow {
+                        frame: i,
+                        bead: id,
+                        x_px: Some(x),
+                        y_px: Some(y),
+                        z_um: z.map(|z| z * 1e6),
+                        quality: q,
+                        x_rel_px: rel.0,
+                        y_rel_px: rel.1,
+                        z_rel_um: rel.2,
+                    }
                 }
-                Row::Empty(q) => writeln!(out, "{i},{id},,,,{q:.6},,,")?,
-            }
+                Row::Empty(q) => TrackRow {
+                    frame: i,
+                    bead: id,
+                    x_px: None,
+                    y_px: None,
+                    z_um: None,
+                    quality: q,
+                    x_rel_px: None,
+                    y_rel_px: None,
+                    z_rel_um: None,
+                },
+            };
+            out.serialize(row)?;
         }
-        // Flushed per frame: a crash mid-run leaves every finished frame on disk.
-        out.flush()?;
+        // Each row is flushed: a crash mid-run leaves every finished row on disk.
         progress.set(i as u64 + 1);
     }
     drop(progress);
@@ -1141,6 +1172,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             "no --lut: z_um is empty; quality is the R² of the symmetric fit"
         )?;
     }
+    let out = out.into_inner()?;
     if frames == 0 {
         let _ = std::fs::remove_file(out.partial_path());
         match broken {

@@ -972,28 +972,44 @@ impl InverseTable {
 
     /// The table as CSV: `theta_deg,phi_deg,octant,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1`.
     pub fn to_csv(&self) -> String {
-        let mut s = String::from(
-            "theta_deg,phi_deg,octant,input,c_xx,c_yy,c_zz,c_xy,c_xz,c_yz,c_x,c_y,c_z,c_1\n",
-        );
+        let mut w = csv::Writer::from_writer(Vec::new());
+        let header = [
+            "theta_deg",
+            "phi_deg",
+            "octant",
+            "input",
+            "c_xx",
+            "c_yy",
+            "c_zz",
+            "c_xy",
+            "c_xz",
+            "c_yz",
+            "c_x",
+            "c_y",
+            "c_z",
+            "c_1",
+        ];
+        // Writing to memory cannot fail; every record is as long as the header.
+        w.write_record(header).expect("CSV into memory");
         for t in 0..self.grid.n_theta {
             for p in 0..self.grid.n_phi {
                 let (th, ph) = self.grid.angles(t, p);
                 for o in 0..N_OCT {
                     for i in 0..N_POLES {
-                        s.push_str(&format!(
-                            "{:.3},{:.3},{o},{}",
-                            th.to_degrees(),
-                            ph.to_degrees(),
-                            i + 1
-                        ));
-                        for c in &self.coeffs[t * self.grid.n_phi + p][o][i] {
-                            s.push_str(&format!(",{c:.17e}"));
-                        }
-                        s.push('\n');
+                        let c = &self.coeffs[t * self.grid.n_phi + p][o][i];
+                        let row = [
+                            format!("{:.3}", th.to_degrees()),
+                            format!("{:.3}", ph.to_degrees()),
+                            o.to_string(),
+                            (i + 1).to_string(),
+                        ]
+                        .into_iter()
+                        .chain(c.iter().map(|c| format!("{c:.17e}")));
+                        w.write_record(row).expect("CSV into memory");
                     }
                 }
             }
         }
-        s
+        String::from_utf8(w.into_inner().expect("CSV into memory")).expect("UTF-8")
     }
 }

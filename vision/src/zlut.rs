@@ -481,21 +481,18 @@ impl ZLut {
     /// Write the table as CSV: `# magservo z-lut v1` and `# bin_px = ...` comment lines, a
     /// header `z_um,r_0.00,r_0.50,...` (bin radii in px), one row per entry with the template.
     pub fn to_csv(&self) -> String {
-        let mut s = String::from("# magservo z-lut v1\n");
-        s += &format!("# bin_px = {}\n", self.bin_px);
-        s += "z_um";
-        for i in 0..self.n_bins() {
-            s += &format!(",r_{:.2}", i as f64 * self.bin_px);
-        }
-        s += "\n";
+        let mut w = csv::Writer::from_writer(Vec::new());
+        let header = std::iter::once("z_um".to_owned())
+            .chain((0..self.n_bins()).map(|i| format!("r_{:.2}", i as f64 * self.bin_px)));
+        // Writing to memory cannot fail; every record is as long as the header.
+        w.write_record(header).expect("CSV into memory");
         for (z, t) in self.z_m.iter().zip(&self.templates) {
-            s += &format!("{}", z * 1e6);
-            for v in t {
-                s += &format!(",{v:.9}");
-            }
-            s += "\n";
+            let row =
+                std::iter::once((z * 1e6).to_string()).chain(t.iter().map(|v| format!("{v:.9}")));
+            w.write_record(row).expect("CSV into memory");
         }
-        s
+        let body = String::from_utf8(w.into_inner().expect("CSV into memory")).expect("UTF-8");
+        format!("# magservo z-lut v1\n# bin_px = {}\n{body}", self.bin_px)
     }
 
     /// Read a table written by [`ZLut::to_csv`] (CSV by the `csv` crate, `#` lines are
