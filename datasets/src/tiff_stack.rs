@@ -3,7 +3,7 @@
 //! doubles as a replay [`FrameSource`].
 
 use std::fs::File;
-use std::io::BufReader;
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use magservo_core::{Frame, FrameSource, SourceError};
@@ -118,19 +118,152 @@ fn decoder_limits() -> Limits {
     l
 }
 
-/// A decoder of `path` at its first page, with [`decoder_limits`].
-fn open_decoder(path: &Path) -> Result<Decoder<BufReader<File>>, DatasetError> {
-    let file = File::open(path).map_err(|e| io_err(path, e))?;
-    Ok(Decoder::new(BufReader::new(file))
+/// Most directories [`find_cycle`] follows (2²⁰: 16 MiB of offsets at most).
+const CYCLE_SCAN_PAGES: usize = 1 << 20;
+
+/// Where a TIFF's page chain loops back: the "next directory" link of page `page` points at
+/// the directory of the earlier page `to`; the link's 4 (TIFF) or 8 (BigTIFF) bytes start at
+/// file offset `at`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct CycleLink {
+    page: usize,
+    to: usize,
+    at: u64,
+    len: u64,
+}
+
+/// Follow the page chain of the TIFF `r` through the directories' entry counts and links alone
+/// (no tag is read) and find a link back to an earlier directory. `None` when the chain ends,
+/// or when it cannot be followed (the decoder then reports what is wrong). At most
+/// [`CYCLE_SCAN_PAGES`] directories are followed (a longer chain's cycle is left to the
+/// decoder, which refuses the page that closes it).
+fn find_cycle(r: &mut (impl Read + Seek)) -> Option<CycleLink> {
+    let mut head = [0u8; 16];
+    r.seek(SeekFrom::Start(0)).ok()?;
+    r.read_exact(&mut head[..8]).ok()?;
+    let le = match &head[..2] {
+        b"II" => true,
+        b"MM" => false,
+        _ => return None,
+    };
+    let uint = |b: &[u8]| -> u64 {
+        let fold = |a: u64, x: &u8| (a << 8) | u64::from(*x);
+        if le {
+            b.iter().rev().fold(0, fold)
+        } else {
+            b.iter().fold(0, fold)
+        }
+    };
+    let (big, mut off) = match uint(&head[2..4]) {
+        42 => (false, uint(&head[4..8])),
+        43 => {
+            r.read_exact(&mut head[8..16]).ok()?;
+            (true, uint(&head[8..16]))
+        }
+        _ => return None,
+    };
+    // Bytes of a directory's entry count, of one entry and of its link to the next.
+    let (count_len, entry_len, link_len) = if big { (8, 20, 8) } else { (2, 12, 4) };
+    let mut seen: std::collections::HashMap<u64, usize> = std::collections::HashMap::new();
+    let mut buf = [0u8; 8];
+    for page in 0..CYCLE_SCAN_PAGES {
+        if off == 0 {
+            return None;
+        }
+        seen.insert(off, page);
+        r.seek(SeekFrom::Start(off)).ok()?;
+        r.read_exact(&mut buf[..count_len]).ok()?;
+        let n = uint(&buf[..count_len]);
+        let at = off
+            .checked_add(count_len as u64)?
+            .checked_add(n.checked_mul(entry_len)?)?;
+        r.seek(SeekFrom::Start(at)).ok()?;
+        r.read_exact(&mut buf[..link_len]).ok()?;
+        let next = uint(&buf[..link_len]);
+        if let Some(&to) = seen.get(&next) {
+            return Some(CycleLink {
+                page,
+                to,
+                at,
+                len: link_len as u64,
+            });
+        }
+        off = next;
+    }
+    None
+}
+
+/// A reader that reads zeros in place of a [`CycleLink`]'s bytes: the decoder sees the page
+/// chain end at the page that closed the cycle, so that page is read too.
+struct CutCycle<R> {
+    inner: R,
+    pos: u64,
+    cut: Option<CycleLink>,
+}
+
+impl<R: Read> Read for CutCycle<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        if let Some(c) = self.cut {
+            let (lo, hi) = (self.pos, self.pos + n as u64);
+            let (a, b) = (c.at.max(lo), (c.at + c.len).min(hi));
+            if a < b {
+                buf[(a - lo) as usize..(b - lo) as usize].fill(0);
+            }
+        }
+        self.pos += n as u64;
+        Ok(n)
+    }
+}
+
+impl<R: Seek> Seek for CutCycle<R> {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.inner.seek(to)?;
+        Ok(self.pos)
+    }
+}
+
+/// The stack's file reader, with a directory cycle cut after the page that closes it.
+type StackReader = CutCycle<BufReader<File>>;
+
+/// A decoder of `path` at its first page, with [`decoder_limits`], and the cycle of its page
+/// chain if it has one (cut: the decoder ends at the page that closes it).
+fn open_decoder(path: &Path) -> Result<(Decoder<StackReader>, Option<CycleLink>), DatasetError> {
+    let mut file = File::open(path).map_err(|e| io_err(path, e))?;
+    // Unbuffered: a few bytes per page, each after a seek.
+    let cut = find_cycle(&mut file);
+    file.seek(SeekFrom::Start(0)).map_err(|e| io_err(path, e))?;
+    let reader = CutCycle {
+        inner: BufReader::new(file),
+        pos: 0,
+        cut,
+    };
+    let dec = Decoder::new(reader)
         .map_err(|e| tiff_err(path, 0, e))?
-        .with_limits(decoder_limits()))
+        .with_limits(decoder_limits());
+    Ok((dec, cut))
+}
+
+/// The error reported after the last page when the page chain loops back.
+fn cycle_err(path: &Path, c: CycleLink) -> DatasetError {
+    tiff_err(
+        path,
+        c.page + 1,
+        format!(
+            "the page chain loops back from page {} to page {} (a directory cycle): \
+             pages 0 to {} were read, nothing after",
+            c.page, c.to, c.page
+        ),
+    )
 }
 
 /// Reads a multi-page TIFF page by page: grey (8 or 16 bit as they are), RGB/RGBA (to
 /// luminance), 32-bit integer and float pages (scaled per page onto 16 bit).
 pub struct TiffStackSource {
     path: PathBuf,
-    decoder: Option<Decoder<BufReader<File>>>,
+    decoder: Option<Decoder<StackReader>>,
+    /// The page chain's cycle, reported once its last page is read.
+    cycle: Option<CycleLink>,
     page: usize,
     frame_period_s: f64,
     /// The reason the page chain ends after the last good page: reported on the next read,
@@ -150,10 +283,11 @@ impl std::fmt::Debug for TiffStackSource {
 impl TiffStackSource {
     /// Open `path`; frames are stamped `page * frame_period_s`.
     pub fn open(path: &Path, frame_period_s: f64) -> Result<Self, DatasetError> {
-        let decoder = open_decoder(path)?;
+        let (decoder, cycle) = open_decoder(path)?;
         Ok(Self {
             path: path.to_path_buf(),
             decoder: Some(decoder),
+            cycle,
             page: 0,
             frame_period_s,
             broken: None,
@@ -292,6 +426,7 @@ impl TiffStackSource {
             }
         } else {
             self.decoder = None;
+            self.broken = self.cycle.take().map(|c| cycle_err(&self.path, c));
         }
         Ok(Some(frame))
     }
@@ -323,6 +458,7 @@ impl TiffStackSource {
                     }
                 } else {
                     self.decoder = None;
+                    self.broken = self.cycle.take().map(|c| cycle_err(&self.path, c));
                 }
                 Ok(Some((page, Err(e))))
             }
@@ -333,7 +469,7 @@ impl TiffStackSource {
     /// count stops at the chain's end or its first broken link (the pages [`Self::next_page`]
     /// yields, good or corrupt, before it reports the break).
     pub fn count_pages(path: &Path) -> Result<usize, DatasetError> {
-        let mut dec = open_decoder(path)?;
+        let (mut dec, _) = open_decoder(path)?;
         let mut n = 1;
         while n < MAX_PAGES && dec.more_images() && dec.next_image().is_ok() {
             n += 1;
@@ -532,29 +668,41 @@ mod tests {
     }
 
     #[test]
-    fn a_directory_cycle_after_two_pages_gives_both_pages_then_an_error() {
+    fn a_directory_cycle_gives_every_page_then_an_error_naming_the_loop() {
         let dir = tempfile::tempdir().unwrap();
-        let (path, mut bytes) = three_pages(dir.path());
-        let ifds = ifd_offsets(&bytes);
-        // Point the third page's "next directory" back at the first. The tiff crate checks a
-        // directory's next link when it reads the directory, so the page whose link closes
-        // the cycle (page 2) is refused with it: pages 0 and 1 come through, then the error.
-        let n = u16::from_le_bytes([bytes[ifds[2]], bytes[ifds[2] + 1]]) as usize;
-        let at = ifds[2] + 2 + 12 * n;
-        bytes[at..at + 4].copy_from_slice(&(ifds[0] as u32).to_le_bytes());
-        std::fs::write(&path, &bytes).unwrap();
-        assert_eq!(TiffStackSource::count_pages(&path).unwrap(), 2);
-        let mut src = TiffStackSource::open(&path, 0.0).unwrap();
-        let mut good = 0;
-        let err = loop {
-            match src.next_frame() {
-                Ok(Some(_)) => good += 1,
-                Ok(None) => panic!("a cycle must not end the stack silently"),
-                Err(e) => break e.to_string(),
+        let (path, clean) = three_pages(dir.path());
+        let ifds = ifd_offsets(&clean);
+        let n = u16::from_le_bytes([clean[ifds[2]], clean[ifds[2] + 1]]) as usize;
+        let link = ifds[2] + 2 + 12 * n;
+        // The third page's "next directory" back at the first, then at itself.
+        for (to, to_page) in [(ifds[0], 0), (ifds[2], 2)] {
+            let mut bytes = clean.clone();
+            bytes[link..link + 4].copy_from_slice(&(to as u32).to_le_bytes());
+            std::fs::write(&path, &bytes).unwrap();
+            assert_eq!(TiffStackSource::count_pages(&path).unwrap(), 3);
+            let mut src = TiffStackSource::open(&path, 0.0).unwrap();
+            let mut good = Vec::new();
+            let err = loop {
+                match src.next_frame() {
+                    Ok(Some(f)) => good.push(f),
+                    Ok(None) => panic!("a cycle must not end the stack silently"),
+                    Err(e) => break e.to_string(),
+                }
+            };
+            assert_eq!(good.len(), 3, "every page, the one closing the cycle too");
+            for (i, f) in good.iter().enumerate() {
+                assert_eq!(f.pixels, frame(i as u64, 16, 16).pixels);
             }
-        };
-        assert_eq!(good, 2);
-        assert!(err.contains("page 2") && err.contains("cycle"), "{err}");
+            assert!(
+                err.contains("page 3")
+                    && err.contains("cycle")
+                    && err.contains(&format!("page 2 to page {to_page}")),
+                "{err}"
+            );
+            assert!(src.next_frame().unwrap().is_none());
+            // read_all refuses the damaged file rather than returning it as whole.
+            assert!(TiffStackSource::read_all(&path).is_err());
+        }
     }
 
     #[test]
