@@ -33,9 +33,19 @@ pub struct DiskTableStore {
 impl DiskTableStore {
     /// A store in `dir` for this build of the program.
     pub fn new(dir: PathBuf) -> Self {
+        let exe = std::env::current_exe().ok();
         Self {
             dir,
-            build: build_id(),
+            build: build_id(exe.as_deref()),
+        }
+    }
+
+    /// A store in `dir` for the build of the executable `exe` (a test process that shares its
+    /// entries with the `magservo` binary of the same build).
+    pub fn for_build_of(dir: PathBuf, exe: &Path) -> Self {
+        Self {
+            dir,
+            build: build_id(Some(exe)),
         }
     }
 
@@ -91,13 +101,11 @@ fn prune(dir: &Path, keep: &Path) {
     }
 }
 
-/// This build of the program: its version and its executable's size and modification time.
-fn build_id() -> String {
+/// A build of the program: its version and the executable `exe`'s size and modification
+/// time.
+fn build_id(exe: Option<&Path>) -> String {
     let mut id = env!("CARGO_PKG_VERSION").as_bytes().to_vec();
-    if let Some(m) = std::env::current_exe()
-        .ok()
-        .and_then(|e| std::fs::metadata(e).ok())
-    {
+    if let Some(m) = exe.and_then(|e| std::fs::metadata(e).ok()) {
         id.extend_from_slice(&m.len().to_le_bytes());
         if let Some(t) = m
             .modified()
@@ -168,10 +176,13 @@ static INSTALLED: std::sync::OnceLock<DiskTableStore> = std::sync::OnceLock::new
 /// at start-up; the library alone builds tables in memory).
 pub fn install_from_env() {
     if let Some(s) = DiskTableStore::from_env() {
-        if INSTALLED.set(s.clone()).is_ok() {
-            magservo_actuation::set_table_store(Box::new(s));
-        }
+        install(s);
     }
+}
+
+/// Install `store` as the process's table store; false if one was installed before.
+pub fn install(store: DiskTableStore) -> bool {
+    INSTALLED.set(store.clone()).is_ok() && magservo_actuation::set_table_store(Box::new(store))
 }
 
 /// The installed disk cache, if the binary installed one.

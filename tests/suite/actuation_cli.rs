@@ -25,6 +25,7 @@ fn parse(args: &[&str]) -> Sub {
 
 #[test]
 fn allocate_json_reports_currents_force_and_error() {
+    crate::common::init();
     let Sub::Allocate(a) = parse(&[
         "allocate",
         "--pos-um",
@@ -50,6 +51,7 @@ fn allocate_json_reports_currents_force_and_error() {
 
 #[test]
 fn allocate_saturates_keeping_the_direction() {
+    crate::common::init();
     let Sub::Allocate(a) = parse(&["allocate", "--force-pn", "0,300,0", "--json"]) else {
         unreachable!()
     };
@@ -67,6 +69,7 @@ fn allocate_saturates_keeping_the_direction() {
 
 #[test]
 fn bad_allocation_input_is_a_clear_error() {
+    crate::common::init();
     let Sub::Allocate(a) = parse(&[
         "allocate",
         "--model",
@@ -85,6 +88,7 @@ fn bad_allocation_input_is_a_clear_error() {
 
 #[test]
 fn allocate_writes_its_direction_table() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("dls.csv");
     let Sub::Allocate(a) = parse(&["allocate", "--write-table", csv.to_str().unwrap()]) else {
@@ -103,6 +107,7 @@ fn allocate_writes_its_direction_table() {
 
 #[test]
 fn flux_response_csv_matches_theory_on_the_ideal_twin() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("fig6.csv");
     let Sub::FluxResponse(a) = parse(&[
@@ -142,6 +147,7 @@ fn flux_response_csv_matches_theory_on_the_ideal_twin() {
 
 #[test]
 fn flux_control_removes_bias_and_hysteresis() {
+    crate::common::init();
     let Sub::FluxHysteresis(a) = parse(&["flux-hysteresis", "--cycles", "3"]) else {
         unreachable!()
     };

@@ -123,6 +123,7 @@ proptest! {
 /// allocation failure, and stops the coils.
 #[test]
 fn a_request_outside_the_region_is_a_workspace_fault_of_the_chain() {
+    crate::common::init();
     let rig = magservo::rig::Rig::default();
     let alloc = magservo::pipeline::hexapole_allocation(&rig).expect("allocation");
     #[derive(Debug)]

@@ -8,6 +8,7 @@ use common::{magservo, magservo_ok, p};
 
 #[test]
 fn grid_fit_and_evaluation_round_trip() {
+    crate::common::init();
     let dir = tempfile::tempdir().expect("dir");
     let rig = concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/batmag.toml");
     let grid = dir.path().join("grid.csv");
@@ -96,6 +97,7 @@ fn grid_fit_and_evaluation_round_trip() {
 
 #[test]
 fn bad_inputs_are_refused_with_their_name() {
+    crate::common::init();
     let dir = tempfile::tempdir().expect("dir");
     let grid = dir.path().join("grid.csv");
     std::fs::write(&grid, "x_m,y_m,z_m,Bx_c1,By_c1,Bz_c1\n0,0,0,1,2,abc\n").expect("grid");

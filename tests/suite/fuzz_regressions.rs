@@ -35,6 +35,7 @@ fn replay(dir: &Path, harness: Harness) -> usize {
 
 #[test]
 fn every_corpus_input_and_every_past_crash_reads_without_panicking() {
+    crate::common::init();
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
     for (name, harness) in TARGETS {
         let seeds = replay(&root.join("corpus").join(name), harness);

@@ -40,6 +40,7 @@ fn zstack(dir: &Path) {
 
 #[test]
 fn usage_errors_are_bad_input_and_help_succeeds() {
+    crate::common::init();
     let err = magservo_bad_input(&["no-such-command"]);
     assert!(err.contains("no-such-command"), "{err}");
     magservo_bad_input(&["servo", "--seconds"]);
@@ -50,6 +51,7 @@ fn usage_errors_are_bad_input_and_help_succeeds() {
 
 #[test]
 fn huge_tiff_headers_are_refused_by_track_and_calibrate() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let huge = d.path().join("huge.tif");
     let out = d.path().join("x.csv");
@@ -75,6 +77,7 @@ fn huge_tiff_headers_are_refused_by_track_and_calibrate() {
 
 #[test]
 fn rois_that_overflow_or_leave_a_later_smaller_frame_are_errors_not_panics() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("t.csv");
     // A folder of a 128x128 frame then a 64x64 one: the ROI fits the first only.
@@ -118,6 +121,7 @@ fn rois_that_overflow_or_leave_a_later_smaller_frame_are_errors_not_panics() {
 
 #[test]
 fn bin_width_and_radius_out_of_range_name_the_option() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     zstack(d.path());
     let (stack, z) = (d.path().join("zs/stack.tif"), d.path().join("zs/z.csv"));
@@ -159,6 +163,7 @@ fn bin_width_and_radius_out_of_range_name_the_option() {
 
 #[test]
 fn outputs_never_overwrite_their_inputs() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     zstack(d.path());
     let stack = d.path().join("zs/stack.tif");
@@ -187,6 +192,7 @@ fn outputs_never_overwrite_their_inputs() {
 
 #[test]
 fn a_truncated_stack_tracks_every_intact_page_then_says_where_it_stopped() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     zstack(d.path());
     let bytes = std::fs::read(d.path().join("zs/stack.tif")).unwrap();
@@ -209,6 +215,7 @@ fn a_truncated_stack_tracks_every_intact_page_then_says_where_it_stopped() {
 
 #[test]
 fn a_table_from_a_region_without_a_bead_is_refused() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     zstack(d.path());
     let out = d.path().join("empty.lut.csv");
@@ -231,6 +238,7 @@ fn a_table_from_a_region_without_a_bead_is_refused() {
 
 #[test]
 fn generate_beads_refuses_absurd_numbers() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("g");
     for (opt, v) in [
@@ -253,6 +261,7 @@ fn generate_beads_refuses_absurd_numbers() {
 
 #[test]
 fn allocate_refuses_non_finite_huge_and_out_of_region_requests() {
+    crate::common::init();
     let err = magservo_bad_input(&["allocate", "--force-pn", "1e300,0,0", "--json"]);
     assert!(err.contains("--force-pn") && err.contains("1e300"), "{err}");
     for pos in ["500,0,0", "1e9,0,0"] {
@@ -283,6 +292,7 @@ fn allocate_refuses_non_finite_huge_and_out_of_region_requests() {
 
 #[test]
 fn servo_refuses_absurd_options_and_rig_values_naming_file_and_key() {
+    crate::common::init();
     let err = magservo_bad_input(&["servo", "--measurement", "ideal", "--gain", "1e300"]);
     assert!(err.contains("--gain 1e300"), "{err}");
     let err = magservo_bad_input(&["servo", "--seconds", "1e12"]);
@@ -332,6 +342,7 @@ fn servo_refuses_absurd_options_and_rig_values_naming_file_and_key() {
 
 #[test]
 fn flux_drive_stop_says_the_voltages_are_zero_and_the_currents_decay() {
+    crate::common::init();
     let out = magservo_status(&[
         "servo",
         "--drive",
@@ -380,6 +391,7 @@ fn flux_drive_stop_says_the_voltages_are_zero_and_the_currents_decay() {
 
 #[test]
 fn flux_experiments_refuse_wrapping_aliased_and_degenerate_options() {
+    crate::common::init();
     for (args, opt) in [
         (
             &["flux-hysteresis", "--cycles", "18446744073709551615"][..],
@@ -409,6 +421,7 @@ fn flux_experiments_refuse_wrapping_aliased_and_degenerate_options() {
 
 #[test]
 fn report_names_file_line_and_column_of_a_bad_cell() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let ticks = d.path().join("ticks.csv");
     magservo_ok(&[
@@ -440,6 +453,7 @@ fn report_names_file_line_and_column_of_a_bad_cell() {
 
 #[test]
 fn a_missing_input_is_named_once_with_the_os_error_once() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let missing = d.path().join("missing.tif");
     let out = d.path().join("x.csv");
@@ -450,6 +464,7 @@ fn a_missing_input_is_named_once_with_the_os_error_once() {
 
 #[test]
 fn a_full_disk_names_the_recording_file_and_stops() {
+    crate::common::init();
     if !Path::new("/dev/full").exists() {
         return; // Linux only
     }
@@ -482,6 +497,7 @@ fn a_full_disk_names_the_recording_file_and_stops() {
 fn magservo_with_file_limit(kib: u64, wait_s: u64, args: &[&str]) -> Option<(i32, String)> {
     use std::io::Read;
     let mut child = std::process::Command::new("bash")
+        .env("MAGSERVO_CACHE_DIR", common::cache_dir())
         .arg("-c")
         .arg(format!("trap '' XFSZ; ulimit -f {kib}; exec \"$0\" \"$@\""))
         .arg(env!("CARGO_BIN_EXE_magservo"))
@@ -513,6 +529,7 @@ fn magservo_with_file_limit(kib: u64, wait_s: u64, args: &[&str]) -> Option<(i32
 
 #[test]
 fn a_disk_that_fills_mid_run_stops_the_run_and_keeps_what_was_written() {
+    crate::common::init();
     if !Path::new("/bin/bash").exists() {
         return;
     }

@@ -78,6 +78,7 @@ fn cold_statistics(n: usize, rounds: u64) -> (usize, usize, f64, f64) {
 
 #[test]
 fn cold_solves_reach_the_best_known_norm_and_the_twin_gets_its_forces() {
+    crate::common::init();
     // 30 problems (the 1000-problem version is ignored below; BENCHMARKS.md has its figures).
     let (reached, unsat, median, p95) = cold_statistics(30, 3);
     assert!(unsat >= 20, "only {unsat} of 30 within the limits");
@@ -95,6 +96,7 @@ fn cold_solves_reach_the_best_known_norm_and_the_twin_gets_its_forces() {
 #[test]
 #[ignore = "long: 1000 problems, minutes"]
 fn cold_statistics_over_1000_problems() {
+    crate::common::init();
     let (reached, unsat, median, p95) = cold_statistics(1000, 10);
     eprintln!(
         "reached best known {reached}/{unsat} unsaturated; twin force error median {:.3}% p95 {:.3}%",
@@ -106,6 +108,7 @@ fn cold_statistics_over_1000_problems() {
 
 #[test]
 fn warm_solves_follow_a_trajectory_to_rounding() {
+    crate::common::init();
     let rig = MulticoilRig::default();
     let model = rig.field_model(None).unwrap();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
@@ -128,6 +131,7 @@ fn warm_solves_follow_a_trajectory_to_rounding() {
 
 #[test]
 fn allocated_currents_levitate_both_robots_in_the_twin() {
+    crate::common::init();
     // Each robot asks for its apparent weight upward: in the twin's physical field (the model
     // error only) they hover, moving at a small fraction of their free-fall Stokes speed.
     use magservo_core::{ActuatorCommand, ActuatorUnit, CoilDriver};
@@ -167,6 +171,7 @@ fn allocated_currents_levitate_both_robots_in_the_twin() {
 
 #[test]
 fn allocate_cli_single_and_file() {
+    crate::common::init();
     let rig = concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/batmag.toml");
     let (ok, out, err) = magservo(&[
         "allocate",
@@ -242,6 +247,7 @@ fn allocate_cli_single_and_file() {
 #[test]
 #[ignore = "figures for BENCHMARKS.md"]
 fn sda_rank1_force_errors_and_gaps() {
+    crate::common::init();
     let rig = MulticoilRig::default();
     let model = rig.field_model(None).unwrap();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);

@@ -45,6 +45,7 @@ fn column(path: &Path, name: &str) -> Vec<f64> {
 
 #[test]
 fn replay_of_a_full_recording_is_the_recording_bit_for_bit() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let rec = record(dir.path(), 0.05, 1);
     let out = dir.path().join("replayed.csv");
@@ -91,6 +92,7 @@ fn assert_replays_bit_for_bit(dir: &Path, a: ServoArgs, ticks: u64) {
 
 #[test]
 fn a_flux_drive_recording_replays_its_hall_volts_bit_for_bit() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let a = ServoArgs {
         seconds: Some(0.02),
@@ -108,6 +110,7 @@ fn a_flux_drive_recording_replays_its_hall_volts_bit_for_bit() {
 
 #[test]
 fn a_force_verify_recording_replays_with_its_feedforward_phases() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     // Two phases of 0.01 s (16 ticks each): the replay has to rebuild the same sinusoidal
     // feed-forward from `# task` and `# seconds` to match the recorded commands.
@@ -122,6 +125,7 @@ fn a_force_verify_recording_replays_with_its_feedforward_phases() {
 
 #[test]
 fn another_rig_shows_what_the_controller_would_have_commanded() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let rec = record(dir.path(), 0.03, 1);
     // Half the gain: the P law's force on the same positions is exactly half.
@@ -164,6 +168,7 @@ fn another_rig_shows_what_the_controller_would_have_commanded() {
 
 #[test]
 fn a_thinned_recording_replays_its_frames_at_their_ticks() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let rec = record(dir.path(), 0.05, 4);
     let toml = std::fs::read_to_string(rec.join("rig.toml")).unwrap();
@@ -187,6 +192,7 @@ fn a_thinned_recording_replays_its_frames_at_their_ticks() {
 
 #[test]
 fn a_plain_image_sequence_is_tracked_frame_by_frame() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let rec = record(dir.path(), 0.03, 1);
     let out = dir.path().join("seq.csv");
@@ -215,6 +221,7 @@ fn a_plain_image_sequence_is_tracked_frame_by_frame() {
 
 #[test]
 fn what_cannot_be_replayed_is_said() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     // An ideal-measurement recording has no frames.
     let rec = dir.path().join("ideal");
@@ -254,6 +261,7 @@ fn what_cannot_be_replayed_is_said() {
 
 #[test]
 fn a_recording_cut_short_mid_row_still_replays() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let rec = record(dir.path(), 0.02, 1);
     let path = rec.join("ticks.csv");

@@ -33,6 +33,7 @@ fn png_size(p: &Path) -> (u32, u32) {
 
 #[test]
 fn indentation_csv_gives_force_and_gain_figures() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("indent.csv");
     let mut a = args(Task::Indent, 0.05);
@@ -58,6 +59,7 @@ fn indentation_csv_gives_force_and_gain_figures() {
 
 #[test]
 fn recording_ticks_give_position_and_current_figures() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     // Ideal measurement: the frames carry no pixels and the recording keeps none (it used to
     // fail on the first empty frame).
@@ -80,6 +82,7 @@ fn recording_ticks_give_position_and_current_figures() {
 
 #[test]
 fn unknown_csv_is_an_error_naming_file_and_header() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("other.csv");
     std::fs::write(&p, "a,b\n1,2\n").unwrap();
@@ -103,6 +106,7 @@ fn unknown_csv_is_an_error_naming_file_and_header() {
 
 #[test]
 fn hold_out_is_the_per_tick_csv() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("hold.csv");
     let mut a = args(Task::Hold, 0.05);
@@ -122,6 +126,7 @@ fn hold_out_is_the_per_tick_csv() {
 
 #[test]
 fn flux_drive_records_hall_volts_under_their_own_columns() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("flux.csv");
     let mut a = args(Task::Hold, 0.02);

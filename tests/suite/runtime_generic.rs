@@ -40,6 +40,7 @@ fn force_map(b: BodyId) -> SMatrix<f64, 3, N_COILS> {
 
 #[test]
 fn the_fake_force_map_has_full_rank() {
+    crate::common::init();
     let m = DMatrix::from_fn(6, N_COILS, |r, k| force_map(r / 3)[(r % 3, k)]);
     let sv = m.singular_values();
     let (max, min) = (sv.max(), sv.min());
@@ -311,6 +312,7 @@ fn check_run(records: &[Record], plant: &Shared, tol_m: f64) {
 
 #[test]
 fn nine_coil_two_body_stereo_rig_runs_lock_step() {
+    crate::common::init();
     let plant = plant(None);
     let mut source = StereoCameras {
         plant: plant.clone(),
@@ -341,6 +343,7 @@ fn nine_coil_two_body_stereo_rig_runs_lock_step() {
 
 #[test]
 fn nine_coil_two_body_stereo_rig_runs_threaded() {
+    crate::common::init();
     let plant = plant(None);
     let source = StereoCameras {
         plant: plant.clone(),
@@ -371,6 +374,7 @@ fn nine_coil_two_body_stereo_rig_runs_threaded() {
 
 #[test]
 fn losing_both_views_stops_all_nine_coils() {
+    crate::common::init();
     for threaded in [false, true] {
         let plant = plant(Some(40));
         let source = StereoCameras {
@@ -429,6 +433,7 @@ fn losing_both_views_stops_all_nine_coils() {
 
 #[test]
 fn a_command_in_the_wrong_unit_is_refused_and_stops_the_coils() {
+    crate::common::init();
     let plant = plant(None);
     let mut source = StereoCameras {
         plant: plant.clone(),

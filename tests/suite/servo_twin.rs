@@ -26,6 +26,7 @@ fn table(report: &str) -> String {
 
 #[test]
 fn servo_holds_the_bead_with_the_predicted_brownian_motion() {
+    crate::common::init();
     let s = run(&args(1.0, 3)).unwrap();
     assert_eq!(s.ending, Ending::Completed, "{}", s.report);
     let (m, sd) = (s.error.mean(), s.error.std());
@@ -68,6 +69,7 @@ fn assert_holds_at_theory(s: &magservo::servo_cmd::ServoSummary, tolerance: f64)
 
 #[test]
 fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
+    crate::common::init();
     // 000's rig: voltage allocation 000:(6) and the flux loop (with B error, remanence,
     // hysteresis and Hall noise in the actuator twin) inside every servo tick. The loop is
     // fast and accurate enough that the Brownian statistics are those of the current drive.
@@ -85,6 +87,7 @@ fn flux_drive_holds_the_bead_through_the_100_khz_loop() {
 
 #[test]
 fn pi_law_holds_the_bead_with_zero_mean_error() {
+    crate::common::init();
     // 001 IV.C's PI law, T_i = 12 ms (about 19 ticks): stable (spectral radius < 1), the mean
     // error well under the Brownian std, the std within 20% of the delayed PI loop's theory
     // (as for the P law; ~1300 samples).
@@ -103,6 +106,7 @@ fn pi_law_holds_the_bead_with_zero_mean_error() {
 
 #[test]
 fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
+    crate::common::init();
     // 000 IV.C on the twin: mean of (drag from the measured velocity − Hall-sensor force)
     // within 0.05 pN of zero, std within 5% of the thermal force of the tick with the
     // tracker's velocity noise added (about 1300 samples per phase: the std is known to 2%);
@@ -137,6 +141,7 @@ fn force_verify_drag_minus_magnetic_force_is_the_thermal_force() {
 
 #[test]
 fn same_seed_same_output() {
+    crate::common::init();
     // The whole tick stream through the image path (every tracker, control and coil column of
     // `--out`), bit for bit; another seed differs.
     let dir = tempfile::tempdir().unwrap();
@@ -159,6 +164,7 @@ fn same_seed_same_output() {
 
 #[test]
 fn cutting_the_frame_source_zeroes_the_coils_in_the_same_tick() {
+    crate::common::init();
     let mut a = args(1.0, 5);
     a.measurement = Some(magservo::rig::Measurement::Ideal);
     a.cut_after = Some(200);
@@ -173,6 +179,7 @@ fn cutting_the_frame_source_zeroes_the_coils_in_the_same_tick() {
 
 #[test]
 fn cutting_the_frame_source_in_live_mode_zeroes_the_coils_within_one_tick() {
+    crate::common::init();
     let mut a = args(1.0, 5);
     a.cut_after = Some(200);
     a.live = true;
@@ -206,6 +213,7 @@ fn cutting_the_frame_source_in_live_mode_zeroes_the_coils_within_one_tick() {
 
 #[test]
 fn live_mode_holds_the_bead() {
+    crate::common::init();
     let mut a = args(0.5, 2);
     a.live = true;
     let s = run(&a).unwrap();
@@ -222,6 +230,7 @@ fn live_mode_holds_the_bead() {
 
 #[test]
 fn above_the_jury_bound_the_loop_diverges_and_stops_safely() {
+    crate::common::init();
     let rig = Rig::default();
     let bound = magservo_servo::theory::jury_max_gain_n_per_m(rig.drag_n_s_per_m(), rig.dt_s());
     let mut a = args(2.0, 4);
@@ -235,6 +244,7 @@ fn above_the_jury_bound_the_loop_diverges_and_stops_safely() {
 
 #[test]
 fn recording_writes_frames_ticks_and_config() {
+    crate::common::init();
     let dir = tempfile::tempdir().unwrap();
     let mut a = args(0.1, 1);
     a.record = Some(dir.path().join("rec"));
@@ -258,6 +268,7 @@ fn recording_writes_frames_ticks_and_config() {
 
 #[test]
 fn multi_run_tasks_record_one_directory_per_run() {
+    crate::common::init();
     // Circles: one recording per allocation; indent: one per frequency. Every tick a row with
     // the twin's true position filled in, the run named in rig.toml.
     let dir = tempfile::tempdir().unwrap();
@@ -292,6 +303,7 @@ fn multi_run_tasks_record_one_directory_per_run() {
 
 #[test]
 fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
+    crate::common::init();
     // 2 µm at 5 µm/s (001 IV.B) takes 0.4 s; a step would saturate the coils and outrun the
     // tracker's 4 px jump limit.
     let mut a = args(1.0, 6);
@@ -314,6 +326,7 @@ fn moves_to_a_distant_target_at_the_set_point_speed_then_holds() {
 
 #[test]
 fn grid_task_visits_75_positions_with_smaller_currents_for_the_optimal_allocation() {
+    crate::common::init();
     // 001 IV.B, shortened holds (0.5 s) in the ideal-measurement mode.
     let mut a = args(0.5, 9);
     a.task = magservo::servo_cmd::Task::Grid;
@@ -338,6 +351,7 @@ fn grid_task_visits_75_positions_with_smaller_currents_for_the_optimal_allocatio
 
 #[test]
 fn circles_task_tracks_with_the_pi_law() {
+    crate::common::init();
     // 001 IV.C: the first 40 µm circle (the schedule capped at 40 s), PI law.
     let mut a = args(40.0, 10);
     a.task = magservo::servo_cmd::Task::Circles;
@@ -365,6 +379,7 @@ fn circles_task_tracks_with_the_pi_law() {
 
 #[test]
 fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
+    crate::common::init();
     // 000 IV.D on the twin's cell (ideal measurement, 2.3 nm z noise): one second of cycles at
     // each frequency, 1606 samples each.
     let mut a = args(1.0, 1);
@@ -426,6 +441,7 @@ fn indent_task_controls_the_interaction_force_at_1_10_and_100_hz() {
 
 #[test]
 fn servo_args_default_is_the_empty_command_line() {
+    crate::common::init();
     let d = ServoArgs::default();
     assert_eq!(d.task, magservo::servo_cmd::Task::Hold);
     assert_eq!((d.seed, d.record_frame_every), (1, 16));
@@ -435,6 +451,7 @@ fn servo_args_default_is_the_empty_command_line() {
 
 #[test]
 fn gain_exponent_option_takes_0_to_1_and_names_the_bad_value() {
+    crate::common::init();
     use magservo::servo_cmd::parse_gain_exponent;
     assert_eq!(parse_gain_exponent("0.5"), Ok(0.5));
     assert_eq!(parse_gain_exponent("0"), Ok(0.0));
@@ -446,6 +463,7 @@ fn gain_exponent_option_takes_0_to_1_and_names_the_bad_value() {
 
 #[test]
 fn realtime_live_run_reports_its_deadlines() {
+    crate::common::init();
     let mut a = args(0.01, 1);
     (a.live, a.realtime, a.json) = (true, true, true);
     let s = run(&a).unwrap();

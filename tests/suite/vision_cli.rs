@@ -42,6 +42,7 @@ fn assert_near_truth(g: &Row, w: &Row) {
 
 #[test]
 fn zstack_table_and_3d_track_against_the_truth() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let (z, t) = (d.path().join("z"), d.path().join("t"));
     let lut = d.path().join("bead.lut.csv");
@@ -128,6 +129,7 @@ fn zstack_table_and_3d_track_against_the_truth() {
 
 #[test]
 fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let (z, s) = (d.path().join("z"), d.path().join("s"));
     let lut = d.path().join("lut.csv");
@@ -207,6 +209,7 @@ fn reference_bead_gives_drift_free_positions_and_8_bit_works() {
 
 #[test]
 fn unreadable_frame_is_reported_and_skipped_and_bad_input_is_named() {
+    crate::common::init();
     let d = tempfile::tempdir().unwrap();
     let t = d.path().join("t");
     magservo_ok(&[
@@ -286,6 +289,7 @@ fn rms_of(
 
 #[test]
 fn a_bead_jumping_every_frame_is_re_acquired_as_well_as_frame_by_frame() {
+    crate::common::init();
     // Issue 15: a tracked start after a big jump used to converge to a wrong minimum and be
     // written as valid. Every frame here is a jump: up to ±4 px and anywhere in 4 µm of z.
     let d = tempfile::tempdir().unwrap();

@@ -1,14 +1,39 @@
 //! Helpers shared by the tests that run the `magservo` binary.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::OnceLock;
+
+/// The suite's table cache, `target/tmp/table-cache`, installed in this process and given to
+/// every `magservo` it starts, with the binary's build id: a table (allocation, the twin's z
+/// look-up table) is built once per build, whether a test needs it in-process or through the
+/// binary, and the tests never touch the user's cache.
+pub fn cache_dir() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("table-cache");
+        let exe = Path::new(env!("CARGO_BIN_EXE_magservo"));
+        let store = magservo::table_cache::DiskTableStore::for_build_of(dir.clone(), exe);
+        magservo::table_cache::install(store);
+        dir
+    })
+}
+
+/// Install the suite's table cache ([`cache_dir`]) before a test runs the pipeline in-process.
+pub fn init() {
+    cache_dir();
+}
+
+/// `magservo` as a command, with the suite's table cache.
+pub fn command() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_magservo"));
+    c.env("MAGSERVO_CACHE_DIR", cache_dir());
+    c
+}
 
 /// Run magservo with `args`: (success, stdout, stderr).
 pub fn magservo(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
-        .args(args)
-        .output()
-        .expect("run magservo");
+    let out = command().args(args).output().expect("run magservo");
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -31,10 +56,7 @@ pub fn p(path: &Path) -> &str {
 /// Run magservo with `args`: (exit status, stdout, stderr). The statuses are 0 (done),
 /// 1 (bad input or usage) and 2 (a fault stopped the coils).
 pub fn magservo_status(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_magservo"))
-        .args(args)
-        .output()
-        .expect("run magservo");
+    let out = command().args(args).output().expect("run magservo");
     (
         out.status.code().expect("exited, not killed by a signal"),
         String::from_utf8_lossy(&out.stdout).into_owned(),
