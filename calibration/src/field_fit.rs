@@ -153,14 +153,25 @@ fn targets(grid: &FieldGrid, idx: &[usize]) -> DMatrix<f64> {
 }
 
 /// Ridge solutions for every λ of `lambdas` from one SVD: c(λ) = V diag(s/(s²+λ s₀²)) Uᵀ b.
+/// A tall design matrix is first reduced by a Householder QR, A = Q R, and the SVD taken of
+/// the square R = U_R S Vᵀ (then Uᵀ b = U_Rᵀ Qᵀ b): the same factors, without accumulating
+/// Givens rotations into a U of A's height.
 fn ridge(a: &DMatrix<f64>, b: &DMatrix<f64>, lambdas: &[f64]) -> Vec<DMatrix<f64>> {
-    let svd = a.clone().svd(true, true);
+    let n = a.ncols();
+    let (svd, qtb) = if a.nrows() > n {
+        let qr = a.clone().qr();
+        let mut qtb = b.clone();
+        qr.q_tr_mul(&mut qtb);
+        (qr.r().svd(true, true), qtb.rows(0, n).into_owned())
+    } else {
+        (a.clone().svd(true, true), b.clone())
+    };
     let (Some(u), Some(vt)) = (svd.u.as_ref(), svd.v_t.as_ref()) else {
         return Vec::new();
     };
     let s = &svd.singular_values;
     let s0 = s.max();
-    let utb = u.transpose() * b;
+    let utb = u.transpose() * qtb;
     lambdas
         .iter()
         .map(|&l| {
