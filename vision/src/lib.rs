@@ -15,7 +15,11 @@
 //! * [`xy::symmetric_centre`]: mirror-symmetry centre (~0.01 px), the coarse refinement step;
 //! * [`drift::DriftCompensator`]: dual-bead drift compensation (001 II.C), control minus
 //!   reference;
-//! * [`tracker::DualBeadTracker`]: the per-frame stage of the servo pipeline.
+//! * [`tracker::DualBeadTracker`]: the per-frame stage of the servo pipeline;
+//! * [`colour`]: HSV thresholds and the largest 8-connected blob of RGB images, the image
+//!   position of a dyed sphere (002 III.A);
+//! * [`stereo`]: linear (DLT) triangulation of two views and its reprojection error (002
+//!   III.A).
 //!
 //! # Conventions
 //!
@@ -41,6 +45,7 @@
 //! assert!((l.z_m.unwrap() + 5.43e-6).abs() < 1e-9);
 //! ```
 
+pub mod colour;
 pub mod drift;
 pub mod fit3d;
 pub mod kernel;
@@ -48,6 +53,7 @@ pub mod kernel;
 mod kernel_avx2;
 pub mod locate;
 pub mod register;
+pub mod stereo;
 pub mod tracker;
 pub mod xy;
 pub mod zlut;
@@ -77,4 +83,7 @@ pub enum VisionError {
     /// A look-up table is malformed.
     #[error("z look-up table: {0}")]
     BadLut(String),
+    /// A colour range, image or search region that colour tracking cannot use.
+    #[error("colour tracking: {0}")]
+    BadColour(String),
 }

@@ -1,0 +1,591 @@
+//! Colour tracking of dyed spheres (002 III.A, Fig. 5): RGB → HSV, a per-robot threshold
+//! range (hue wraps through 0°), 8-connected components of the pixels inside it, and the
+//! largest component's centroid as the robot's image position. A robot is lost when no
+//! component reaches the minimum area.
+//!
+//! The components are found run by run (each row's runs of inside pixels joined to the
+//! overlapping runs of the row above through a union–find), so no mask image is stored and
+//! the cost is one HSV test per pixel of the searched region. A search region (ROI) around
+//! the predicted position makes that a small fraction of the frame.
+//!
+//! Positions follow the crate's convention: the centre of pixel (row 0, col 0) is
+//! (x, y) = (0, 0), x the column and y the row (OpenCV's).
+
+use magservo_core::{CameraImage, Pixels};
+
+use crate::VisionError;
+
+/// A colour in HSV: hue in degrees [0, 360), saturation and value in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hsv {
+    /// Hue, degrees in [0, 360); 0 for a grey.
+    pub h_deg: f64,
+    /// Saturation (max − min)/max in [0, 1]; 0 for black.
+    pub s: f64,
+    /// Value max/255 in [0, 1].
+    pub v: f64,
+}
+
+/// The hexcone HSV of an 8-bit RGB triple (the definition OpenCV's `cvtColor` uses, with H in
+/// degrees rather than OpenCV's H/2 for 8-bit images).
+pub fn rgb_to_hsv([r, g, b]: [u8; 3]) -> Hsv {
+    let max = r.max(g).max(b);
+    let min = r.min(g).min(b);
+    let v = f64::from(max) / 255.0;
+    if max == 0 {
+        return Hsv {
+            h_deg: 0.0,
+            s: 0.0,
+            v,
+        };
+    }
+    let d = f64::from(max - min);
+    let s = d / f64::from(max);
+    if max == min {
+        return Hsv { h_deg: 0.0, s, v };
+    }
+    let top = max;
+    let (r, g, b) = (f64::from(r), f64::from(g), f64::from(b));
+    let h = if f64::from(top) == r {
+        60.0 * (g - b) / d
+    } else if f64::from(top) == g {
+        120.0 + 60.0 * (b - r) / d
+    } else {
+        240.0 + 60.0 * (r - g) / d
+    };
+    Hsv {
+        h_deg: if h < 0.0 { h + 360.0 } else { h },
+        s,
+        v,
+    }
+}
+
+/// The HSV box of one robot's dye: hue from `hue_deg[0]` to `hue_deg[1]` (through 0° when the
+/// first is larger: 340..20 is red), saturation and value each an inclusive range in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HsvRange {
+    /// Hue range, degrees, each in [0, 360]; wraps through 0° when `[0] > [1]`.
+    pub hue_deg: [f64; 2],
+    /// Saturation range, inclusive, in [0, 1].
+    pub sat: [f64; 2],
+    /// Value range, inclusive, in [0, 1].
+    pub val: [f64; 2],
+}
+
+impl HsvRange {
+    /// A range, checked: finite hues in [0, 360], saturation and value ranges in [0, 1] with
+    /// low ≤ high.
+    pub fn new(hue_deg: [f64; 2], sat: [f64; 2], val: [f64; 2]) -> Result<Self, VisionError> {
+        let bad = |what: &str, r: [f64; 2], hi: f64| {
+            VisionError::BadColour(format!(
+                "{what} {}:{} must be finite, within 0..{hi}{}",
+                r[0],
+                r[1],
+                if hi == 1.0 { ", low <= high" } else { "" }
+            ))
+        };
+        let within =
+            |r: [f64; 2], hi: f64| r.iter().all(|v| v.is_finite() && (0.0..=hi).contains(v));
+        if !within(hue_deg, 360.0) {
+            return Err(bad("hue (degrees)", hue_deg, 360.0));
+        }
+        for (what, r) in [("saturation", sat), ("value", val)] {
+            if !within(r, 1.0) || r[0] > r[1] {
+                return Err(bad(what, r, 1.0));
+            }
+        }
+        Ok(Self { hue_deg, sat, val })
+    }
+
+    /// Whether `c` is inside: saturation and value in their ranges, and the hue between the
+    /// two bounds, going up from the first (through 360° = 0° when the first is larger).
+    pub fn contains(&self, c: Hsv) -> bool {
+        let [h0, h1] = self.hue_deg;
+        let hue = if h0 <= h1 {
+            (h0..=h1).contains(&c.h_deg)
+        } else {
+            c.h_deg >= h0 || c.h_deg <= h1
+        };
+        hue && (self.sat[0]..=self.sat[1]).contains(&c.s)
+            && (self.val[0]..=self.val[1]).contains(&c.v)
+    }
+}
+
+/// An [`HsvRange`] prepared for testing pixels: saturation and value depend only on a pixel's
+/// largest and smallest channel, so their test is one look-up in a 256×256 bit table built
+/// once; the hue is computed only for the pixels that pass it. The result is exactly
+/// `range.contains(rgb_to_hsv(rgb))`.
+#[derive(Clone)]
+pub struct ColourClass {
+    range: HsvRange,
+    /// Bit `max * 256 + min`: saturation and value of such a pixel are in the range.
+    sv: Box<[u64; 1024]>,
+}
+
+impl std::fmt::Debug for ColourClass {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ColourClass")
+            .field("range", &self.range)
+            .finish()
+    }
+}
+
+impl ColourClass {
+    /// Prepare `range` (a 8 KiB table).
+    pub fn new(range: HsvRange) -> Self {
+        let mut sv = Box::new([0u64; 1024]);
+        for max in 0..=255u8 {
+            for min in 0..=max {
+                // Any pixel with these extremes has this S and V (the hue plays no part).
+                let c = rgb_to_hsv([max, min, min]);
+                let ok = (range.sat[0]..=range.sat[1]).contains(&c.s)
+                    && (range.val[0]..=range.val[1]).contains(&c.v);
+                if ok {
+                    let i = usize::from(max) * 256 + usize::from(min);
+                    sv[i / 64] |= 1 << (i % 64);
+                }
+            }
+        }
+        Self { range, sv }
+    }
+
+    /// The range it tests.
+    pub fn range(&self) -> &HsvRange {
+        &self.range
+    }
+
+    /// Whether the pixel `rgb` is inside the range.
+    #[inline]
+    pub fn contains_rgb(&self, rgb: [u8; 3]) -> bool {
+        let [r, g, b] = rgb;
+        let max = r.max(g).max(b);
+        let min = r.min(g).min(b);
+        let i = usize::from(max) * 256 + usize::from(min);
+        self.sv[i / 64] >> (i % 64) & 1 == 1 && self.range.contains(rgb_to_hsv(rgb))
+    }
+}
+
+/// A rectangle of pixels: columns `x0..x0 + width`, rows `y0..y0 + height`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PixelRect {
+    /// First column.
+    pub x0: usize,
+    /// First row.
+    pub y0: usize,
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+}
+
+impl PixelRect {
+    /// The rectangle of `width`×`height` pixels centred on (x, y) px, clipped to a frame of
+    /// `frame_w`×`frame_h`; `None` when nothing of it is inside.
+    pub fn around(
+        x: f64,
+        y: f64,
+        width: usize,
+        height: usize,
+        frame_w: usize,
+        frame_h: usize,
+    ) -> Option<Self> {
+        if !(x.is_finite() && y.is_finite()) {
+            return None;
+        }
+        let span = |c: f64, n: usize, limit: usize| -> Option<(usize, usize)> {
+            let lo = (c - n as f64 / 2.0).round();
+            let hi = lo + n as f64;
+            let lo = lo.max(0.0);
+            let hi = hi.min(limit as f64);
+            (hi > lo).then_some((lo as usize, (hi - lo) as usize))
+        };
+        let (x0, w) = span(x, width, frame_w)?;
+        let (y0, h) = span(y, height, frame_h)?;
+        Some(Self {
+            x0,
+            y0,
+            width: w,
+            height: h,
+        })
+    }
+}
+
+/// One 8-connected component of the pixels inside a range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Blob {
+    /// Pixels in the component.
+    pub area_px: usize,
+    /// Centroid column, px.
+    pub x_px: f64,
+    /// Centroid row, px.
+    pub y_px: f64,
+    /// Bounding box, inclusive: first and last column, first and last row.
+    pub bbox: [usize; 4],
+}
+
+/// A run of inside pixels on one row: columns `c0..=c1`, and its component label.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    c0: usize,
+    c1: usize,
+    label: usize,
+}
+
+/// Per-component sums while labelling.
+#[derive(Debug, Clone, Copy)]
+struct Acc {
+    n: usize,
+    sx: f64,
+    sy: f64,
+    bbox: [usize; 4],
+}
+
+fn find(parent: &mut [usize], mut i: usize) -> usize {
+    while parent[i] != i {
+        parent[i] = parent[parent[i]];
+        i = parent[i];
+    }
+    i
+}
+
+/// Every 8-connected component of the pixels of `image` (RGB-8) whose HSV is inside the
+/// colour class, within `roi` (the whole frame when `None`), largest first (ties: the one
+/// found first).
+pub fn blobs(
+    image: &CameraImage,
+    class: &ColourClass,
+    roi: Option<PixelRect>,
+) -> Result<Vec<Blob>, VisionError> {
+    let Pixels::Rgb8(px) = &image.pixels else {
+        return Err(VisionError::BadColour(
+            "colour tracking needs an RGB-8 image, not a mono one".into(),
+        ));
+    };
+    let r = roi.unwrap_or(PixelRect {
+        x0: 0,
+        y0: 0,
+        width: image.width,
+        height: image.height,
+    });
+    if r.x0 + r.width > image.width || r.y0 + r.height > image.height {
+        return Err(VisionError::BadColour(format!(
+            "search region {}x{} at ({}, {}) leaves the {}x{} image",
+            r.width, r.height, r.x0, r.y0, image.width, image.height
+        )));
+    }
+    let mut parent: Vec<usize> = Vec::new();
+    let mut acc: Vec<Acc> = Vec::new();
+    let mut above: Vec<Run> = Vec::new();
+    let mut here: Vec<Run> = Vec::new();
+    for row in r.y0..r.y0 + r.height {
+        here.clear();
+        let line = &px[3 * (row * image.width)..3 * ((row + 1) * image.width)];
+        let mut col = r.x0;
+        let end = r.x0 + r.width;
+        while col < end {
+            let inside =
+                |c: usize| class.contains_rgb([line[3 * c], line[3 * c + 1], line[3 * c + 2]]);
+            if !inside(col) {
+                col += 1;
+                continue;
+            }
+            let c0 = col;
+            while col + 1 < end && inside(col + 1) {
+                col += 1;
+            }
+            let c1 = col;
+            col += 1;
+            // Join every run of the row above that touches this one, diagonals included.
+            let mut label: Option<usize> = None;
+            for a in above.iter().filter(|a| a.c1 + 1 >= c0 && a.c0 <= c1 + 1) {
+                let ra = find(&mut parent, a.label);
+                match label {
+                    None => label = Some(ra),
+                    Some(l) => {
+                        let rl = find(&mut parent, l);
+                        if rl != ra {
+                            let (keep, gone) = (rl.min(ra), rl.max(ra));
+                            parent[gone] = keep;
+                            let g = acc[gone];
+                            let k = &mut acc[keep];
+                            k.n += g.n;
+                            k.sx += g.sx;
+                            k.sy += g.sy;
+                            k.bbox = [
+                                k.bbox[0].min(g.bbox[0]),
+                                k.bbox[1].max(g.bbox[1]),
+                                k.bbox[2].min(g.bbox[2]),
+                                k.bbox[3].max(g.bbox[3]),
+                            ];
+                            label = Some(keep);
+                        }
+                    }
+                }
+            }
+            let label = match label {
+                Some(l) => find(&mut parent, l),
+                None => {
+                    parent.push(parent.len());
+                    acc.push(Acc {
+                        n: 0,
+                        sx: 0.0,
+                        sy: 0.0,
+                        bbox: [c0, c1, row, row],
+                    });
+                    parent.len() - 1
+                }
+            };
+            let n = c1 - c0 + 1;
+            let a = &mut acc[label];
+            a.n += n;
+            // Σ columns c0..=c1 = n (c0 + c1)/2.
+            a.sx += n as f64 * (c0 + c1) as f64 / 2.0;
+            a.sy += (n * row) as f64;
+            a.bbox = [
+                a.bbox[0].min(c0),
+                a.bbox[1].max(c1),
+                a.bbox[2].min(row),
+                a.bbox[3].max(row),
+            ];
+            here.push(Run { c0, c1, label });
+        }
+        std::mem::swap(&mut above, &mut here);
+    }
+    let mut out: Vec<Blob> = (0..parent.len())
+        .filter(|&i| parent[i] == i)
+        .map(|i| {
+            let a = acc[i];
+            Blob {
+                area_px: a.n,
+                x_px: a.sx / a.n as f64,
+                y_px: a.sy / a.n as f64,
+                bbox: a.bbox,
+            }
+        })
+        .collect();
+    out.sort_by_key(|b| std::cmp::Reverse(b.area_px));
+    Ok(out)
+}
+
+/// The largest component ([`blobs`]) if it has at least `min_area_px` pixels; `None`: the
+/// robot is lost in this image (no pixel of its colour, or only specks).
+pub fn largest_blob(
+    image: &CameraImage,
+    class: &ColourClass,
+    roi: Option<PixelRect>,
+    min_area_px: usize,
+) -> Result<Option<Blob>, VisionError> {
+    Ok(blobs(image, class, roi)?
+        .into_iter()
+        .next()
+        .filter(|b| b.area_px >= min_area_px.max(1)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(w: usize, h: usize, paint: impl Fn(usize, usize) -> [u8; 3]) -> CameraImage {
+        let mut px = Vec::with_capacity(3 * w * h);
+        for row in 0..h {
+            for col in 0..w {
+                px.extend(paint(row, col));
+            }
+        }
+        CameraImage {
+            width: w,
+            height: h,
+            pixels: Pixels::Rgb8(px),
+        }
+    }
+
+    #[test]
+    fn hsv_of_the_primaries_greys_and_a_mix() {
+        let h = |c| rgb_to_hsv(c);
+        assert_eq!(
+            h([255, 0, 0]),
+            Hsv {
+                h_deg: 0.0,
+                s: 1.0,
+                v: 1.0
+            }
+        );
+        assert_eq!(h([0, 255, 0]).h_deg, 120.0);
+        assert_eq!(h([0, 0, 255]).h_deg, 240.0);
+        assert_eq!(h([255, 0, 255]).h_deg, 300.0);
+        assert_eq!(
+            h([0, 0, 0]),
+            Hsv {
+                h_deg: 0.0,
+                s: 0.0,
+                v: 0.0
+            }
+        );
+        let g = h([128, 128, 128]);
+        assert_eq!((g.h_deg, g.s), (0.0, 0.0));
+        assert!((g.v - 128.0 / 255.0).abs() < 1e-15);
+        // Orange: max r = 255, min b = 0, g = 128: H = 60·128/255.
+        let o = h([255, 128, 0]);
+        assert!((o.h_deg - 60.0 * 128.0 / 255.0).abs() < 1e-12);
+        // Just below red: b slightly above g gives a hue just under 360.
+        assert!(h([255, 0, 3]).h_deg > 359.0);
+    }
+
+    #[test]
+    fn a_hue_range_with_the_first_bound_larger_wraps_through_zero() {
+        let red = HsvRange::new([340.0, 20.0], [0.5, 1.0], [0.2, 1.0]).unwrap();
+        let at = |h_deg| Hsv {
+            h_deg,
+            s: 0.8,
+            v: 0.8,
+        };
+        for h in [340.0, 350.0, 359.9, 0.0, 10.0, 20.0] {
+            assert!(red.contains(at(h)), "{h}");
+        }
+        for h in [21.0, 120.0, 339.0] {
+            assert!(!red.contains(at(h)), "{h}");
+        }
+        let green = HsvRange::new([90.0, 150.0], [0.5, 1.0], [0.2, 1.0]).unwrap();
+        assert!(
+            green.contains(at(120.0)) && !green.contains(at(0.0)) && !green.contains(at(350.0))
+        );
+        // Saturation and value bound it too.
+        assert!(!red.contains(Hsv { s: 0.4, ..at(0.0) }));
+        assert!(!red.contains(Hsv { v: 0.1, ..at(0.0) }));
+        // Bad ranges are refused with what is wrong.
+        for (h, s, v) in [
+            ([f64::NAN, 20.0], [0.0, 1.0], [0.0, 1.0]),
+            ([0.0, 361.0], [0.0, 1.0], [0.0, 1.0]),
+            ([0.0, 20.0], [0.6, 0.5], [0.0, 1.0]),
+            ([0.0, 20.0], [0.0, 1.0], [0.0, 1.5]),
+        ] {
+            let e = HsvRange::new(h, s, v).unwrap_err().to_string();
+            assert!(e.contains("must be finite"), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_largest_blob_wins_its_centroid_is_exact_and_diagonals_connect() {
+        // A red disc of radius 6 at (20.3, 14.6), a smaller red square, a green disc, and a
+        // diagonal chain of red pixels that must form one component.
+        let disc = |row: usize, col: usize, cx: f64, cy: f64, r: f64| {
+            let (dx, dy) = (col as f64 - cx, row as f64 - cy);
+            dx * dx + dy * dy <= r * r
+        };
+        let img = image(64, 40, |row, col| {
+            if disc(row, col, 20.3, 14.6, 6.0) {
+                [230, 20, 30]
+            } else if (40..44).contains(&col) && (5..9).contains(&row) {
+                [250, 10, 10]
+            } else if disc(row, col, 45.0, 30.0, 7.0) {
+                [20, 220, 40]
+            } else if (30..36).contains(&row) && col == row - 25 {
+                [240, 0, 0]
+            } else {
+                [40, 40, 50]
+            }
+        });
+        let red = ColourClass::new(HsvRange::new([340.0, 20.0], [0.5, 1.0], [0.3, 1.0]).unwrap());
+        let all = blobs(&img, &red, None).unwrap();
+        let (n, sx, sy) = (0..40).flat_map(|r| (0..64).map(move |c| (r, c))).fold(
+            (0usize, 0.0, 0.0),
+            |(n, sx, sy), (r, c)| {
+                if disc(r, c, 20.3, 14.6, 6.0) {
+                    (n + 1, sx + c as f64, sy + r as f64)
+                } else {
+                    (n, sx, sy)
+                }
+            },
+        );
+        assert_eq!(all.len(), 3, "{all:?}");
+        assert_eq!(all[0].area_px, n);
+        assert!((all[0].x_px - sx / n as f64).abs() < 1e-12);
+        assert!((all[0].y_px - sy / n as f64).abs() < 1e-12);
+        assert_eq!(all[1].area_px, 16);
+        assert_eq!(all[1].bbox, [40, 43, 5, 8]);
+        // The diagonal chain: six pixels joined only at their corners.
+        assert_eq!(all[2].area_px, 6);
+        assert_eq!(all[2].bbox, [5, 10, 30, 35]);
+        // Green is found by its own range; a region around it sees only it.
+        let green = ColourClass::new(HsvRange::new([90.0, 150.0], [0.5, 1.0], [0.3, 1.0]).unwrap());
+        let g = largest_blob(&img, &green, None, 10).unwrap().unwrap();
+        assert!((g.x_px - 45.0).abs() < 1e-9 && (g.y_px - 30.0).abs() < 1e-9);
+        let roi = PixelRect::around(20.0, 15.0, 20, 20, 64, 40).unwrap();
+        let b = largest_blob(&img, &red, Some(roi), 10).unwrap().unwrap();
+        assert_eq!(b.area_px, n);
+        // Lost: no pixel of the colour, or only a speck below the minimum area.
+        let blue = ColourClass::new(HsvRange::new([200.0, 260.0], [0.5, 1.0], [0.3, 1.0]).unwrap());
+        assert_eq!(largest_blob(&img, &blue, None, 1).unwrap(), None);
+        let speck = PixelRect {
+            x0: 4,
+            y0: 29,
+            width: 4,
+            height: 4,
+        };
+        assert_eq!(largest_blob(&img, &red, Some(speck), 5).unwrap(), None);
+    }
+
+    #[test]
+    fn the_prepared_class_agrees_with_the_hsv_test_on_every_grey_level_and_a_colour_sweep() {
+        let ranges = [
+            HsvRange::new([340.0, 20.0], [0.5, 1.0], [0.3, 1.0]).unwrap(),
+            HsvRange::new([90.0, 150.0], [0.25, 0.75], [0.2, 0.9]).unwrap(),
+            HsvRange::new([0.0, 360.0], [0.0, 0.0], [0.0, 1.0]).unwrap(),
+        ];
+        for range in ranges {
+            let class = ColourClass::new(range);
+            for r in (0..=255u8).step_by(3) {
+                for g in (0..=255u8).step_by(5) {
+                    for b in (0..=255u8).step_by(7) {
+                        let c = [r, g, b];
+                        assert_eq!(
+                            class.contains_rgb(c),
+                            range.contains(rgb_to_hsv(c)),
+                            "{c:?}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn u_shapes_merge_and_bad_input_is_refused() {
+        // A U: two columns joined at the bottom row; the runs meet only there.
+        let img = image(10, 8, |row, col| {
+            if (col == 2 || col == 7) && row < 7 || row == 7 && (2..=7).contains(&col) {
+                [255, 0, 0]
+            } else {
+                [0, 0, 0]
+            }
+        });
+        let red = ColourClass::new(HsvRange::new([350.0, 10.0], [0.5, 1.0], [0.5, 1.0]).unwrap());
+        let b = blobs(&img, &red, None).unwrap();
+        assert_eq!(b.len(), 1, "{b:?}");
+        assert_eq!(b[0].area_px, 7 + 7 + 6);
+        let mono = CameraImage {
+            width: 2,
+            height: 1,
+            pixels: Pixels::Mono16(vec![0, 0]),
+        };
+        assert!(blobs(&mono, &red, None).is_err());
+        let outside = PixelRect {
+            x0: 5,
+            y0: 0,
+            width: 6,
+            height: 8,
+        };
+        assert!(blobs(&img, &red, Some(outside)).is_err());
+        assert_eq!(PixelRect::around(f64::NAN, 0.0, 4, 4, 10, 8), None);
+        assert_eq!(PixelRect::around(-50.0, 0.0, 4, 4, 10, 8), None);
+        assert_eq!(
+            PixelRect::around(9.0, 0.0, 6, 4, 10, 8),
+            Some(PixelRect {
+                x0: 6,
+                y0: 0,
+                width: 4,
+                height: 2
+            })
+        );
+    }
+}
