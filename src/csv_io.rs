@@ -284,7 +284,7 @@ fn writer<W: Write>(w: W) -> csv::Writer<W> {
         .from_writer(w)
 }
 
-/// Rows written through the `csv` crate to `w`, each flushed as it is written (a crash leaves
+/// Rows written through the `csv` crate to `w`, each flushed as it is pushed (a crash leaves
 /// whole rows): cells holding a comma, a quote or a line break are quoted, and a write error
 /// names `path`.
 pub struct CsvRows<W: Write> {
@@ -317,11 +317,19 @@ impl<W: Write> CsvRows<W> {
             .with_context(|| format!("writing {}", self.path.display()))
     }
 
-    /// Append one serde record (a struct's fields in order; `None` an empty cell) and flush.
+    /// Append one serde record (a struct's fields in order; `None` an empty cell), buffered:
+    /// [`CsvRows::flush`] writes it out (`track` flushes once per frame, so a crash leaves
+    /// whole frames).
     pub fn serialize(&mut self, record: impl serde::Serialize) -> Result<()> {
         self.w
             .serialize(record)
-            .and_then(|()| self.w.flush().map_err(csv::Error::from))
+            .with_context(|| format!("writing {}", self.path.display()))
+    }
+
+    /// Write the buffered records to the file.
+    pub fn flush(&mut self) -> Result<()> {
+        self.w
+            .flush()
             .with_context(|| format!("writing {}", self.path.display()))
     }
 
@@ -374,18 +382,11 @@ impl CsvText {
 
 /// Write a numeric table (header, then rows; numbers in Rust's shortest round-trip form).
 pub fn write_table(path: &Path, headers: &[String], rows: &[Vec<f64>]) -> Result<()> {
-    write_atomically(path, |w| {
-        let mut c = csv::Writer::from_writer(w);
-        c.write_record(headers)
-            .with_context(|| format!("writing {}", path.display()))?;
-        for r in rows {
-            c.write_record(r.iter().map(|v| v.to_string()))
-                .with_context(|| format!("writing {}", path.display()))?;
-        }
-        c.flush()
-            .with_context(|| format!("writing {}", path.display()))?;
-        Ok(())
-    })
+    let mut t = CsvText::new(headers)?;
+    for r in rows {
+        t.push(&r.iter().map(f64::to_string).collect::<Vec<_>>())?;
+    }
+    t.write(path)
 }
 
 #[cfg(test)]

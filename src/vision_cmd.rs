@@ -1135,7 +1135,8 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
             };
             out.serialize(row)?;
         }
-        // Each row is flushed: a crash mid-run leaves every finished row on disk.
+        // Flushed per frame: a crash mid-run leaves every finished frame on disk.
+        out.flush()?;
         progress.set(i as u64 + 1);
     }
     drop(progress);

@@ -294,6 +294,13 @@ impl TiffStackSource {
         })
     }
 
+    /// The page chain ended after the current page: no further page; a cycle that was cut
+    /// there is reported by the next read.
+    fn end_of_chain(&mut self) {
+        self.decoder = None;
+        self.broken = self.cycle.take().map(|c| cycle_err(&self.path, c));
+    }
+
     fn read_page(&mut self) -> Result<Option<Frame>, DatasetError> {
         if let Some(e) = self.broken.take() {
             return Err(e);
@@ -425,8 +432,7 @@ impl TiffStackSource {
                 self.decoder = None;
             }
         } else {
-            self.decoder = None;
-            self.broken = self.cycle.take().map(|c| cycle_err(&self.path, c));
+            self.end_of_chain();
         }
         Ok(Some(frame))
     }
@@ -457,8 +463,7 @@ impl TiffStackSource {
                         return Err(tiff_err(&self.path, page + 1, e2));
                     }
                 } else {
-                    self.decoder = None;
-                    self.broken = self.cycle.take().map(|c| cycle_err(&self.path, c));
+                    self.end_of_chain();
                 }
                 Ok(Some((page, Err(e))))
             }
