@@ -21,6 +21,7 @@ pub mod fuzzing;
 pub mod indent_cmd;
 pub mod multicoil_cmd;
 pub mod multicoil_rig;
+pub mod multicoil_servo;
 pub mod pipeline;
 pub mod progress;
 pub mod record;

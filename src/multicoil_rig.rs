@@ -37,6 +37,8 @@ pub struct MulticoilRig {
     pub medium: Medium,
     /// The workspace.
     pub workspace: Workspace,
+    /// The 25 Hz servo of 002 III.B.
+    pub servo: Servo,
     /// Directory of the file (for relative paths); not a key.
     #[serde(skip)]
     pub dir: PathBuf,
@@ -55,6 +57,7 @@ impl Default for MulticoilRig {
             robots: Robots::default(),
             medium: Medium::default(),
             workspace: Workspace::default(),
+            servo: Servo::default(),
             dir: PathBuf::new(),
             built_in: true,
         }
@@ -223,6 +226,62 @@ impl Default for Workspace {
     }
 }
 
+/// `[servo]`: the two-robot servo of 002 III.B (`magservo servo --task great-circles`, ...):
+/// per robot a Luenberger observer, the waypoint filter of four coincident poles and a PID
+/// with velocity and acceleration feed-forward (`magservo_servo::two_robot`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Servo {
+    /// Loop rate, Hz. Default 25 (002 III.A).
+    pub rate_hz: f64,
+    /// Closed-loop bandwidth of the PI law, Hz: K_p = c ω, K_i = c ω²/4 with c each robot's
+    /// Stokes drag (poles at −ω/2). Default 0.8 (ωT = 0.2 at 25 Hz).
+    pub bandwidth_hz: f64,
+    /// Derivative gain as a multiple of the drag c (K_d = this × c). Default 0 (with v = F/c
+    /// a derivative term only rescales the loop).
+    pub kd_over_drag: f64,
+    /// Integral force limit, multiples of each robot's weight less buoyancy. Default 2.
+    pub integral_limit_weights: f64,
+    /// Double pole of the observer's error, z-plane, [0, 1). Default 0.5.
+    pub observer_pole: f64,
+    /// Waypoint filter τ per mm of observed distance to the waypoint, s/mm. Default 0.4.
+    pub tau_per_mm: f64,
+    /// Shortest waypoint τ, s. Default 0.1.
+    pub tau_min_s: f64,
+    /// Longest waypoint τ, s. Default 2.
+    pub tau_max_s: f64,
+    /// Hold at the paths' start before they move, s. Default 4.
+    pub approach_s: f64,
+    /// Where the twin's robots start, relative to their paths' start, mm. Default
+    /// [0, 0, -0.5] (at rest half a millimetre below).
+    pub start_offset_mm: [f64; 3],
+    /// From a camera exposure to the new currents, ms (002 III.A: 20 ms to process both
+    /// images). Default 20.
+    pub latency_ms: f64,
+    /// Noise of the ideal measurement per axis, µm (the twin's true position plus this, in
+    /// place of the stereo cameras). Default 5.
+    pub measurement_noise_um: f64,
+}
+
+impl Default for Servo {
+    fn default() -> Self {
+        Self {
+            rate_hz: 25.0,
+            bandwidth_hz: 0.8,
+            kd_over_drag: 0.0,
+            integral_limit_weights: 2.0,
+            observer_pole: 0.5,
+            tau_per_mm: 0.4,
+            tau_min_s: 0.1,
+            tau_max_s: 2.0,
+            approach_s: 4.0,
+            start_offset_mm: [0.0, 0.0, -0.5],
+            latency_ms: 20.0,
+            measurement_noise_um: 5.0,
+        }
+    }
+}
+
 fn check(ok: bool, key: &str, value: impl std::fmt::Debug, why: &str) -> Result<()> {
     if ok {
         Ok(())
@@ -302,6 +361,54 @@ impl MulticoilRig {
         pos("medium.density_kg_per_m3", self.medium.density_kg_per_m3)?;
         pos("medium.viscosity_pa_s", self.medium.viscosity_pa_s)?;
         pos("workspace.half_side_mm", self.workspace.half_side_mm)?;
+        let sv = &self.servo;
+        check(
+            sv.rate_hz.is_finite() && (0.1..=10_000.0).contains(&sv.rate_hz),
+            "servo.rate_hz",
+            sv.rate_hz,
+            "must be from 0.1 to 10000",
+        )?;
+        pos("servo.bandwidth_hz", sv.bandwidth_hz)?;
+        check(
+            sv.bandwidth_hz < 0.25 * sv.rate_hz,
+            "servo.bandwidth_hz",
+            sv.bandwidth_hz,
+            "must be below a quarter of servo.rate_hz (ωT < π/2)",
+        )?;
+        nonneg("servo.kd_over_drag", sv.kd_over_drag)?;
+        nonneg("servo.integral_limit_weights", sv.integral_limit_weights)?;
+        check(
+            (0.0..1.0).contains(&sv.observer_pole),
+            "servo.observer_pole",
+            sv.observer_pole,
+            "must be in [0, 1)",
+        )?;
+        nonneg("servo.tau_per_mm", sv.tau_per_mm)?;
+        pos("servo.tau_min_s", sv.tau_min_s)?;
+        check(
+            sv.tau_max_s.is_finite() && sv.tau_max_s >= sv.tau_min_s,
+            "servo.tau_max_s",
+            sv.tau_max_s,
+            "must be finite and >= servo.tau_min_s",
+        )?;
+        nonneg("servo.approach_s", sv.approach_s)?;
+        check(
+            sv.start_offset_mm
+                .iter()
+                .all(|v| v.is_finite() && v.abs() <= 10.0),
+            "servo.start_offset_mm",
+            sv.start_offset_mm,
+            "must be finite, each within ±10 mm",
+        )?;
+        check(
+            sv.latency_ms.is_finite()
+                && sv.latency_ms >= 0.0
+                && sv.latency_ms * 1e-3 * sv.rate_hz <= 1.0,
+            "servo.latency_ms",
+            sv.latency_ms,
+            "must be from 0 to one tick (1000/servo.rate_hz)",
+        )?;
+        nonneg("servo.measurement_noise_um", sv.measurement_noise_um)?;
         check(
             self.workspace.half_side_mm < c.tip_distance_mm,
             "workspace.half_side_mm",
@@ -350,7 +457,7 @@ impl MulticoilRig {
 
     /// The twin: the physical field, the coil bank (water-cooled heating of 002 II.B, no
     /// supply noise, seeded) and the two robots at `positions_m`, in the 22 mm glass cube of
-    /// 002 IV.
+    /// 002 IV. Each sphere's field jet is reused within 25 µm ([`magservo_sim::multicoil::JetCache`]).
     pub fn twin(&self, positions_m: [Vector3<f64>; 2]) -> Result<MulticoilTwin> {
         let coils = TwinCoilBank::new(
             self.n_coils(),
@@ -376,6 +483,7 @@ impl MulticoilRig {
             viscosity_pa_s: self.medium.viscosity_pa_s,
             container_half_m: 11e-3,
             substeps: 4,
+            jets: magservo_sim::multicoil::JetCache::within(25e-6),
         })
     }
 

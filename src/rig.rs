@@ -1454,6 +1454,7 @@ mod tests {
         }
         assert_eq!(a.len(), 9);
         assert!((m.k_mag(1) - d.k_mag(1)).abs() < 1e-30);
+        assert_eq!(m.servo, d.servo);
         // A hexapole command refuses it, naming the kind, and the other way round.
         let e = format!("{:#}", load_hexapole(Some(&path)).unwrap_err());
         assert!(e.contains("batmag.toml") && e.contains("multicoil"), "{e}");

@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::{Args, Parser};
@@ -46,6 +46,16 @@ pub enum Task {
     /// cycles each, default 1), release; force error, indentation-gain estimate. Default
     /// measurement: ideal.
     Indent,
+    /// Multicoil rig (002 IV; without --rig the built-in one, identical to rigs/batmag.toml):
+    /// two robots on perpendicular great circles of a 3 mm sphere at 209 µm/s; error RMS ±
+    /// SD per robot against 002's 97 ± 47 µm.
+    GreatCircles,
+    /// Multicoil rig (002 IV): robot 1 held at the centre, robot 2 on a vortex about it at
+    /// 122 µm/s (002: 82 ± 40 and 77 ± 32 µm).
+    Vortex,
+    /// Multicoil rig (002 IV): robot 1 traces U and robot 2 T, sinusoidal speed on each
+    /// stroke, mean 171 µm/s (002: 71 ± 41 µm for the 250 µm robot).
+    Letters,
 }
 
 /// Options of `magservo servo`. [`Default`] is the command line without options (as a test
@@ -137,6 +147,20 @@ impl Task {
             Task::Grid => "grid",
             Task::Circles => "circles",
             Task::Indent => "indent",
+            Task::GreatCircles => "great-circles",
+            Task::Vortex => "vortex",
+            Task::Letters => "letters",
+        }
+    }
+
+    /// The multicoil experiment of this task, if it is one.
+    pub fn multicoil(self) -> Option<magservo_servo::trajectory::Experiment> {
+        use magservo_servo::trajectory::Experiment;
+        match self {
+            Task::GreatCircles => Some(Experiment::GreatCircles),
+            Task::Vortex => Some(Experiment::Vortex),
+            Task::Letters => Some(Experiment::Letters),
+            _ => None,
         }
     }
 }
@@ -236,6 +260,29 @@ const FORCE_VERIFY_FAR_PHASE: [(&str, f64, f64); 1] = [("5 pN at 1 Hz at (30,30,
 /// 160 bytes a tick, 0.26 MB per second at 1606 Hz), so an hour stays under 1 GB.
 pub const MAX_SECONDS: f64 = 3600.0;
 
+/// `servo` on a multicoil rig.
+fn run_multicoil(
+    args: &ServoArgs,
+    rig: &crate::multicoil_rig::MulticoilRig,
+    exp: magservo_servo::trajectory::Experiment,
+) -> Result<ServoSummary> {
+    crate::multicoil_servo::check_options(args)?;
+    let s =
+        crate::multicoil_servo::run(rig, exp, args.seconds, args.seed, None, args.out.as_deref())?;
+    let name = args
+        .rig
+        .as_ref()
+        .map_or("built-in rig".to_string(), |p| p.display().to_string());
+    let failed = s.fault.clone().unwrap_or_default();
+    let json = serde_json::to_value(&s)?;
+    Ok(ServoSummary::of_task(
+        s.report(&name),
+        s.fault.is_none(),
+        &failed,
+        json,
+    ))
+}
+
 /// Run `magservo servo`.
 pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     use crate::args::check_range;
@@ -254,7 +301,34 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if let (Some(out), Some(rig)) = (&args.out, &args.rig) {
         crate::csv_io::refuse_overwrite(out, &[rig.as_path()])?;
     }
-    let mut rig = crate::rig::load_hexapole(args.rig.as_deref())?;
+    let file = match &args.rig {
+        Some(p) => Some(crate::rig::RigFile::load(p)?),
+        None => None,
+    };
+    if let Some(exp) = args.task.multicoil() {
+        let rig = match file {
+            None => crate::multicoil_rig::MulticoilRig::default(),
+            Some(crate::rig::RigFile::Multicoil(r)) => *r,
+            Some(other) => bail!(
+                "--task {} runs on a multicoil rig; rig file {} is a {} rig",
+                args.task.name(),
+                args.rig.as_deref().unwrap_or(Path::new("")).display(),
+                other.kind().name()
+            ),
+        };
+        return run_multicoil(args, &rig, exp);
+    }
+    let mut rig = match file {
+        None => Rig::default(),
+        Some(crate::rig::RigFile::Hexapole(r)) => *r,
+        Some(other) => bail!(
+            "--task {} runs on a hexapole rig; rig file {} is a {} rig (its tasks: \
+             great-circles, vortex, letters)",
+            args.task.name(),
+            args.rig.as_deref().unwrap_or(Path::new("")).display(),
+            other.kind().name()
+        ),
+    };
     if let Some(g) = args.gain {
         rig.servo.gain_pn_per_um = Some(g);
     }

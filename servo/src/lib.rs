@@ -5,7 +5,10 @@
 //! Brownian-motion theory of the delayed loop 001:(16)–(18) ([`theory`]), reference generators
 //! (scheduled targets and feed-forward forces, [`reference`](mod@reference); 001's grid and circle
 //! schedules, [`schedule`]), the interaction-force controller
-//! of 000 IV.A–B ([`indent`]) and its contact sequence of 000 IV.D ([`contact`]).
+//! of 000 IV.A–B ([`indent`]) and its contact sequence of 000 IV.D ([`contact`]); for the
+//! multi-coil rig of 002 III.B, the Luenberger observer ([`observer`]), the waypoint filter of
+//! four coincident poles ([`waypoint`]), the PID with velocity and acceleration feed-forward
+//! ([`pid`]), composed per robot in [`two_robot`], and the paths of 002 IV ([`trajectory`]).
 //!
 //! Entry points: build a [`PositionServo`] with a gain, call [`PositionServo::step`] once per
 //! tick with the (delayed) measured position; it returns the desired force in the measurement
@@ -26,10 +29,15 @@
 pub mod contact;
 pub mod force_verify;
 pub mod indent;
+pub mod observer;
+pub mod pid;
 pub mod reference;
 pub mod schedule;
 pub mod stats;
 pub mod theory;
+pub mod trajectory;
+pub mod two_robot;
+pub mod waypoint;
 
 use magservo_core::{ForceRequest, PositionEstimate};
 use nalgebra::Vector3;
@@ -40,6 +48,16 @@ pub enum ServoError {
     /// A gain is negative or not finite.
     #[error("gain {axis} = {value} N/m must be finite and >= 0")]
     BadGain { axis: usize, value: f64 },
+    /// A parameter is out of its range.
+    #[error("{name} = {value}: {why}")]
+    BadParameter {
+        /// Which parameter.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+        /// What it must be.
+        why: &'static str,
+    },
 }
 
 /// The position law of 001:(15): `F_d[k] = K_p e[k] + K_i T Σ_{j≤k} e[j]` with

@@ -374,6 +374,13 @@ impl MulticoilField {
         self.coils.len()
     }
 
+    /// True when every core is linear (no saturation): the field is linear in the currents.
+    pub fn is_linear(&self) -> bool {
+        self.coils
+            .iter()
+            .all(|c| c.saturation_t.is_none_or(|js| js <= 0.0))
+    }
+
     /// Flux density, T, at `p_m` (m, rig frame) for coil currents `currents_a` (A).
     pub fn field(&self, p_m: &Vector3<f64>, currents_a: &[f64]) -> Vector3<f64> {
         self.coils
@@ -699,6 +706,31 @@ pub struct MulticoilTwin {
     pub container_half_m: f64,
     /// Integration substeps per [`Self::step`].
     pub substeps: usize,
+    /// Reuse of each sphere's field jet between substeps (see [`JetCache`]).
+    pub jets: JetCache,
+}
+
+/// Each sphere's per-ampere field and gradient ([`FieldJet`]) kept between substeps while the
+/// sphere stays within `radius_m` of where it was computed; the field is then linearised
+/// about that point, B(p) ≈ B̃(p₀)I + ∂B̃(p₀)I·(p − p₀), the gradient held: a relative error of
+/// ~radius/ℓ ≈ 5e-4 for 5 µm and the ~10 mm distance ℓ to the sources, below the fitted
+/// model's. A `radius_m` of 0, or a saturating core (not linear in the current), evaluates
+/// the exact field at every substep (7 field evaluations of every coil per sphere).
+#[derive(Debug, Clone, Default)]
+pub struct JetCache {
+    /// Largest distance from the jet's point at which it is reused, m (0: never).
+    pub radius_m: f64,
+    entries: Vec<Option<(Vector3<f64>, FieldJet)>>,
+}
+
+impl JetCache {
+    /// A cache reusing jets within `radius_m` (m).
+    pub fn within(radius_m: f64) -> Self {
+        Self {
+            radius_m,
+            entries: Vec::new(),
+        }
+    }
 }
 
 impl MulticoilTwin {
@@ -734,13 +766,40 @@ impl MulticoilTwin {
         (self.magnetic_force_n(j) + self.apparent_weight_n(j)) / self.drag_n_s_per_m(j)
     }
 
+    /// The magnetic force on sphere `j`, N, through [`Self::jets`] (exact when the cache is
+    /// off or the core saturates).
+    fn cached_force_n(&mut self, j: usize) -> Vector3<f64> {
+        let r = self.jets.radius_m;
+        if r <= 0.0 || !self.field.is_linear() {
+            return self.magnetic_force_n(j);
+        }
+        let s = self.spheres[j];
+        if self.jets.entries.len() < self.spheres.len() {
+            self.jets.entries.resize(self.spheres.len(), None);
+        }
+        let fresh = matches!(&self.jets.entries[j], Some((p0, _)) if (s.pos_m - p0).norm() <= r);
+        if !fresh {
+            self.jets.entries[j] = Some((s.pos_m, self.field.jet(&s.pos_m)));
+        }
+        let Some((p0, jet)) = &self.jets.entries[j] else {
+            return self.magnetic_force_n(j);
+        };
+        let i = self.coils.currents_a();
+        let g = jet.gradient_t_per_m(i);
+        let b = jet.field_t(i) + g * (s.pos_m - p0);
+        let k = magservo_actuation::multicoil::k_mag(s.radius_m, s.chi);
+        magservo_actuation::multicoil::dipole_force(k, &b, &g)
+    }
+
     /// Advance `dt_s`: the spheres move, the coils heat.
     pub fn step(&mut self, dt_s: f64) {
         let n = self.substeps.max(1);
         let h = dt_s / n as f64;
         for _ in 0..n {
             let v: Vec<Vector3<f64>> = (0..self.spheres.len())
-                .map(|j| self.velocity_m_per_s(j))
+                .map(|j| {
+                    (self.cached_force_n(j) + self.apparent_weight_n(j)) / self.drag_n_s_per_m(j)
+                })
                 .collect();
             for (s, v) in self.spheres.iter_mut().zip(v) {
                 let lim = self.container_half_m - s.radius_m;
@@ -752,6 +811,104 @@ impl MulticoilTwin {
             }
         }
         self.coils.advance(dt_s);
+    }
+}
+
+/// The multi-coil twin on its servo clock, shared by the source (the cameras' exposures) and
+/// the driver (the coil amplifiers) of a run.
+///
+/// Time advances when a command arrives ([`CoilDriver::apply`]): the previous currents stay on
+/// for `latency_s` (exposure to new currents: image processing and allocation), then the new
+/// ones until the next exposure, one tick `dt_s` after the last. So a run that applies one
+/// command per exposure (the runtime's lock-step) sees exposure k at k·dt_s.
+#[derive(Debug)]
+pub struct ClockedTwin {
+    /// The twin.
+    pub twin: MulticoilTwin,
+    /// Tick, s.
+    pub dt_s: f64,
+    /// Exposure to new currents, s (≤ dt_s).
+    pub latency_s: f64,
+    /// Time now, s.
+    pub time_s: f64,
+    /// Exposures taken.
+    pub exposures: u64,
+    /// The robots' true positions at the last exposure, m.
+    pub exposed_m: Vec<Vector3<f64>>,
+}
+
+/// Shared handle of a [`ClockedTwin`].
+#[derive(Debug, Clone)]
+pub struct MulticoilHandle(std::sync::Arc<std::sync::Mutex<ClockedTwin>>);
+
+impl MulticoilHandle {
+    /// `twin` at time 0 on a clock of tick `dt_s` (s) with `latency_s` (s, 0..=dt_s).
+    pub fn new(twin: MulticoilTwin, dt_s: f64, latency_s: f64) -> Result<Self, SimError> {
+        if !(dt_s.is_finite() && dt_s > 0.0) {
+            return Err(SimError::BadParameter {
+                name: "dt_s",
+                value: dt_s,
+                why: "must be finite and > 0",
+            });
+        }
+        if !(latency_s.is_finite() && (0.0..=dt_s).contains(&latency_s)) {
+            return Err(SimError::BadParameter {
+                name: "latency_s",
+                value: latency_s,
+                why: "must be from 0 to one tick",
+            });
+        }
+        Ok(Self(std::sync::Arc::new(std::sync::Mutex::new(
+            ClockedTwin {
+                twin,
+                dt_s,
+                latency_s,
+                time_s: 0.0,
+                exposures: 0,
+                exposed_m: Vec::new(),
+            },
+        ))))
+    }
+
+    /// Lock it (a poisoned lock is still usable: the twin has no invariant a panic breaks).
+    pub fn lock(&self) -> std::sync::MutexGuard<'_, ClockedTwin> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Take an exposure now: (index, time s); the robots' true positions are kept in
+    /// [`ClockedTwin::exposed_m`].
+    pub fn expose(&self) -> (u64, f64) {
+        let mut t = self.lock();
+        let index = t.exposures;
+        t.exposures += 1;
+        t.exposed_m = t.twin.spheres.iter().map(|s| s.pos_m).collect();
+        (index, t.time_s)
+    }
+}
+
+impl CoilDriver for MulticoilHandle {
+    fn n_coils(&self) -> usize {
+        self.lock().twin.coils.n_coils()
+    }
+
+    fn unit(&self) -> ActuatorUnit {
+        ActuatorUnit::Amps
+    }
+
+    /// The old currents for the latency, then `cmd` (validated by the amplifiers: a bad one
+    /// leaves every coil at zero and is an error) until the next exposure.
+    fn apply(&mut self, cmd: &ActuatorCommand) -> Result<(), DriverError> {
+        let mut t = self.lock();
+        let (lat, dt) = (t.latency_s, t.dt_s);
+        t.twin.step(lat);
+        let r = t.twin.coils.apply(cmd);
+        t.twin.step(dt - lat);
+        t.time_s += dt;
+        r
+    }
+
+    fn safe_stop(&mut self) {
+        self.lock().twin.coils.safe_stop();
     }
 }
 
@@ -936,6 +1093,7 @@ mod tests {
             viscosity_pa_s: 0.97,
             container_half_m: 11e-3,
             substeps: 4,
+            jets: JetCache::default(),
         }
     }
 

@@ -10,6 +10,7 @@ mod field_cli;
 mod fuzz_regressions;
 mod hostile_input;
 mod multicoil_alloc;
+mod multicoil_servo;
 mod replay;
 mod report_cli;
 mod runtime_generic;

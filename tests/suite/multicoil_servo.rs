@@ -1,0 +1,159 @@
+//! The 25 Hz two-robot servo of 002 III.B on the multi-coil twin (`servo --task
+//! great-circles | vortex | letters`), short runs.
+
+use magservo::chain::ControlChain;
+use magservo::multicoil_rig::MulticoilRig;
+use magservo::multicoil_servo::{self, Exposure, IdealPositions, TwinExposures, TwoRobotControl};
+use magservo::runtime::{run_lockstep, Ending, Estimator};
+use magservo_actuation::multicoil::allocation::MulticoilAllocation;
+use magservo_actuation::Fault;
+use magservo_core::PositionEstimate;
+use magservo_servo::trajectory::Experiment;
+use magservo_servo::two_robot::MultiRobotServo;
+use magservo_sim::multicoil::MulticoilHandle;
+use nalgebra::Vector3;
+
+#[test]
+fn great_circles_and_vortex_start_within_microns_and_the_currents_within_limits() {
+    crate::common::init();
+    // 6 s: the 4 s approach from 0.5 mm below the start, then 2 s of path. The ideal
+    // measurement's noise is 5 µm per axis (8.7 µm in 3-D); the loop (ωT = 0.2, observer
+    // pole 0.5) passes about a third of it, and the path's start from rest at full speed
+    // adds up to vτ = 21 µm for a few ticks: 4.5 µm RMS measured, bound 10 µm (002: ~80-100).
+    let rig = MulticoilRig::default();
+    for task in [Experiment::GreatCircles, Experiment::Vortex] {
+        let s = multicoil_servo::run(&rig, task, Some(6.0), 1, None, None).unwrap();
+        assert_eq!(s.fault, None, "{task:?}");
+        assert_eq!(s.ticks, 150);
+        for (j, r) in s.robots.iter().enumerate() {
+            assert!(r.error_rms_um < 10.0, "{task:?} robot {}: {r:?}", j + 1);
+            assert!(r.error_max_um < 30.0, "{task:?} robot {}: {r:?}", j + 1);
+            assert!((r.measurement_rms_um - 8.7).abs() < 1.5, "{r:?}");
+        }
+        assert!(s.peak_current_a <= rig.coils.current_limit_a, "{s:?}");
+        assert!(s.peak_temperature_c >= s.coolant_c && s.peak_temperature_c < 60.0);
+    }
+}
+
+/// The ideal measurement until `lost_from`, then lost tracking.
+struct LosesTrack {
+    inner: IdealPositions,
+    lost_from: u64,
+}
+
+impl Estimator<Exposure> for LosesTrack {
+    type Estimate = Vec<PositionEstimate>;
+    fn estimate(&mut self, e: &Exposure) -> Result<Vec<PositionEstimate>, Fault> {
+        if e.index >= self.lost_from {
+            return Err(Fault::LostTracking {
+                tick: e.index,
+                reason: "robot 2 not seen by camera 1".into(),
+            });
+        }
+        self.inner.estimate(e)
+    }
+}
+
+#[test]
+fn a_lost_robot_puts_every_coil_to_zero_and_stops_the_run() {
+    crate::common::init();
+    let rig = MulticoilRig::default();
+    let designs = multicoil_servo::designs(&rig, Experiment::GreatCircles).unwrap();
+    let servo = MultiRobotServo::new(designs, 0.04, 4.0).unwrap();
+    let start = [servo.path_at(0, 0.0), servo.path_at(1, 0.0)];
+    let handle = MulticoilHandle::new(rig.twin(start).unwrap(), 0.04, 0.02).unwrap();
+    let model = rig.field_model(None).unwrap();
+    let alloc = MulticoilAllocation::new(model, vec![rig.k_mag(0), rig.k_mag(1)], 2.5);
+    let mut chain = ControlChain::new(TwoRobotControl { servo }, alloc, 2.5);
+    let mut est = LosesTrack {
+        inner: IdealPositions {
+            handle: handle.clone(),
+            noise_m: 5e-6,
+            rng: magservo_datasets::beads::seeded_rng(2),
+        },
+        lost_from: 20,
+    };
+    let mut commands = Vec::new();
+    let mut sink = |_: &Exposure, rec: &magservo::chain::TickRecord<_, _>| {
+        commands.push(rec.command().values.clone());
+        Ok(())
+    };
+    let ending = run_lockstep(
+        &mut TwinExposures(handle.clone()),
+        &mut handle.clone(),
+        &mut est,
+        &mut chain,
+        100,
+        &mut sink,
+    )
+    .unwrap();
+    let Ending::Fault(f) = ending else {
+        panic!("{ending:?}")
+    };
+    assert!(f.contains("tick 20") && f.contains("robot 2"), "{f}");
+    assert_eq!(commands.len(), 21);
+    // Holding both robots needs current before the loss, none at it.
+    assert!(
+        commands[19].iter().any(|i| i.abs() > 0.1),
+        "{:?}",
+        commands[19]
+    );
+    assert!(commands[20].iter().all(|&i| i == 0.0), "{:?}", commands[20]);
+    assert!(handle
+        .lock()
+        .twin
+        .coils
+        .currents_a()
+        .iter()
+        .all(|&i| i == 0.0));
+    // The robots, unpowered, sink (weight less buoyancy, Stokes drag) from where they were.
+    let z = handle.lock().twin.spheres[0].pos_m.z;
+    assert!(z <= start[0].z + 1e-4, "{z} {:?}", Vector3::from(start[0]));
+}
+
+#[test]
+fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs() {
+    crate::common::init();
+    let out = crate::common::command()
+        .args(["servo", "--task", "vortex", "--seconds", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["task"], "vortex");
+    assert_eq!(j["ticks"], 50);
+    assert!(
+        j["robots"][1]["error_rms_um"].as_f64().unwrap() < 30.0,
+        "{j}"
+    );
+    let hex = concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/hexapole.toml");
+    let out = crate::common::command()
+        .args(["servo", "--task", "letters", "--rig", hex])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("multicoil") && err.contains("hexapole.toml"),
+        "{err}"
+    );
+    let bat = concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/batmag.toml");
+    let out = crate::common::command()
+        .args(["servo", "--rig", bat])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("great-circles"),
+        "{err}"
+    );
+    let out = crate::common::command()
+        .args(["servo", "--task", "vortex", "--live"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--live"), "{err}");
+}
