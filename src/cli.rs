@@ -86,6 +86,17 @@ enum Command {
     ///
     /// Example: magservo track beads/stack.tif --lut bead.lut.csv --out positions.csv
     Track(crate::vision_cmd::TrackArgs),
+    /// Track the multi-coil rig's two robots in 3-D from two cameras (002 III.A): per view
+    /// the largest blob of each robot's HSV range, undistorted through the camera file's lens
+    /// model, triangulated (DLT refined on the reprojection error). A robot missing in a view
+    /// is lost in that frame (empty position); one seen only in part in a view is flagged
+    /// occluded and placed on the full view's ray at the depth of its last position.
+    ///
+    /// Writes frame,robot,x_m,y_m,z_m,reproj_px,lost,occluded (m in camera 1's frame, or the
+    /// rig's with --world; robot 1, 2 in the rig file's order).
+    ///
+    /// Example: magservo track-stereo --cameras scenes/stereo.toml --left scenes/left --right scenes/right --out pos.csv --truth scenes/truth.csv
+    TrackStereo(crate::stereo_cmd::TrackStereoArgs),
     /// Evaluate a multi-coil field model (`calibrate field --out`) at points (002 III.C).
     ///
     /// Reads x_m,y_m,z_m per row and writes them with each coil's field per ampere
@@ -181,6 +192,10 @@ pub fn main() -> ExitCode {
             true
         }),
         Command::Track(args) => crate::vision_cmd::run_track(&args).map(|s| {
+            print!("{s}");
+            true
+        }),
+        Command::TrackStereo(args) => crate::stereo_cmd::run_track(&args).map(|s| {
             print!("{s}");
             true
         }),

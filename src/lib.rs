@@ -32,6 +32,7 @@ pub mod rerun_log;
 pub mod rig;
 pub mod runtime;
 pub mod servo_cmd;
+pub mod stereo_cmd;
 pub mod table_cache;
 pub mod tasks;
 pub mod vision_cmd;

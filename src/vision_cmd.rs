@@ -40,6 +40,16 @@ pub enum GenerateWhat {
     ///
     /// Example: magservo generate teslameter --rig rigs/batmag.toml --grid 10 --out grid.csv
     Teslameter(crate::field_cmd::GenerateTeslameterArgs),
+    /// Stereo colour frames of the multi-coil twin (002 III.A): its two 2048x2048 RGB cameras
+    /// on the workspace's open sides (+x, +y; 27 µm per pixel at the centre, OpenCV lens model
+    /// with distortion) see the two dyed robots at independent random positions per frame:
+    /// perspective silhouettes, shading, a specular highlight, occlusion, the glass cube's
+    /// edges, vignetting, noise. Writes DIR/left and DIR/right (frame_00000.png ...),
+    /// DIR/truth.csv (frame,robot,x_m,y_m,z_m in camera 1's frame, rig_x_m.. in the rig's,
+    /// overlap) and DIR/stereo.toml (the cameras, for `track-stereo --cameras`).
+    ///
+    /// Example: magservo generate stereo --frames 10 --out scenes
+    Stereo(crate::stereo_cmd::GenerateStereoArgs),
 }
 
 /// Kinds of generated stacks.
@@ -438,6 +448,7 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
     let a = match what {
         GenerateWhat::Beads(a) => a,
         GenerateWhat::Teslameter(t) => return crate::field_cmd::run_generate_teslameter(t),
+        GenerateWhat::Stereo(t) => return crate::stereo_cmd::run_generate(t),
     };
     check_generate_beads(a)?;
     let optics = optics_of(a);

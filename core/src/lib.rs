@@ -28,6 +28,7 @@
 //! assert_eq!(c.len(), 6);
 //! ```
 
+pub mod camera;
 pub mod clock;
 pub mod command;
 pub mod frames;

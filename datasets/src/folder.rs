@@ -160,9 +160,102 @@ pub fn write_png(path: &Path, frame: &Frame) -> Result<(), DatasetError> {
     w.write_image_data(&data).map_err(|e| bad(path, e))
 }
 
+/// Write an RGB-8 image as an 8-bit colour PNG (fast compression).
+pub fn write_png_rgb(path: &Path, image: &magservo_core::CameraImage) -> Result<(), DatasetError> {
+    let magservo_core::Pixels::Rgb8(px) = &image.pixels else {
+        return Err(bad(path, "not an RGB image"));
+    };
+    let file = File::create(path).map_err(|e| io_err(path, e))?;
+    let mut enc = png::Encoder::new(
+        std::io::BufWriter::new(file),
+        image.width as u32,
+        image.height as u32,
+    );
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    // Noisy camera images hardly compress: the fast coder is ~5x quicker for a few % more.
+    enc.set_compression(png::Compression::Fast);
+    let mut w = enc.write_header().map_err(|e| bad(path, e))?;
+    w.write_image_data(px).map_err(|e| bad(path, e))?;
+    w.finish().map_err(|e| bad(path, e))
+}
+
+/// Read a PNG as RGB-8: colour as it is (alpha dropped), grey replicated to three channels,
+/// 16-bit samples scaled to 8 bits (the high byte).
+pub fn read_png_rgb(path: &Path) -> Result<magservo_core::CameraImage, DatasetError> {
+    let file = File::open(path).map_err(|e| io_err(path, e))?;
+    let mut decoder = png::Decoder::new(BufReader::new(file));
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder.read_info().map_err(|e| bad(path, e))?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    let max = crate::tiff_stack::MAX_PAGE_PIXELS;
+    if u64::from(w) * u64::from(h) > max {
+        return Err(bad(
+            path,
+            format!("{w}x{h} pixels: images of at most {max} pixels are read"),
+        ));
+    }
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| bad(path, "image too large"))?;
+    let mut buf = vec![0u8; size];
+    let info = reader.next_frame(&mut buf).map_err(|e| bad(path, e))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    let channels = match info.color_type {
+        png::ColorType::Grayscale => 1,
+        png::ColorType::GrayscaleAlpha => 2,
+        png::ColorType::Rgb => 3,
+        png::ColorType::Rgba => 4,
+        png::ColorType::Indexed => return Err(bad(path, "indexed colour after expansion")),
+    };
+    let bytes = if info.bit_depth == png::BitDepth::Sixteen {
+        2
+    } else {
+        1
+    };
+    let sample = |i: usize| buf[i * bytes];
+    let mut px = Vec::with_capacity(3 * w * h);
+    for p in 0..w * h {
+        let base = p * channels;
+        if channels < 3 {
+            let g = sample(base);
+            px.extend([g, g, g]);
+        } else {
+            px.extend([sample(base), sample(base + 1), sample(base + 2)]);
+        }
+    }
+    Ok(magservo_core::CameraImage {
+        width: w,
+        height: h,
+        pixels: magservo_core::Pixels::Rgb8(px),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rgb_png_round_trips_and_grey_reads_as_three_equal_channels() {
+        let dir = tempfile::tempdir().unwrap();
+        let px: Vec<u8> = (0..3 * 5 * 4).map(|i| (i * 7 % 256) as u8).collect();
+        let img = magservo_core::CameraImage {
+            width: 5,
+            height: 4,
+            pixels: magservo_core::Pixels::Rgb8(px),
+        };
+        let p = dir.path().join("c.png");
+        write_png_rgb(&p, &img).unwrap();
+        assert_eq!(read_png_rgb(&p).unwrap(), img);
+        let f = Frame::new(0, 0.0, 2, 1, 8, vec![10, 200]).unwrap();
+        let g = dir.path().join("g.png");
+        write_png(&g, &f).unwrap();
+        let back = read_png_rgb(&g).unwrap();
+        assert_eq!(
+            back.pixels,
+            magservo_core::Pixels::Rgb8(vec![10, 10, 10, 200, 200, 200])
+        );
+    }
 
     #[test]
     fn natural_order_and_png_round_trip_8_and_16_bit() {

@@ -13,6 +13,7 @@ pub mod cell;
 pub mod flux_rig;
 pub mod hexapole;
 pub mod multicoil;
+pub mod stereo;
 pub mod testing;
 
 pub use hexapole::{

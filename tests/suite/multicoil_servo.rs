@@ -1,5 +1,6 @@
-//! The 25 Hz two-robot servo of 002 III.B on the multi-coil twin (`servo --task
-//! great-circles | vortex | letters`), short runs.
+//! The multi-coil rig's 25 Hz two-robot servo of 002 III.B on its twin (`servo --task
+//! great-circles | vortex | letters`, short runs) and its stereo colour cameras
+//! (`generate stereo`, `track-stereo`).
 
 use magservo::chain::ControlChain;
 use magservo::multicoil_rig::MulticoilRig;
@@ -156,4 +157,75 @@ fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--live"), "{err}");
+}
+
+#[test]
+fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
+    crate::common::init();
+    // Two frame pairs of the twin's 2048² cameras (27 µm/px), robots anywhere in ±3 mm. The
+    // plain pipeline (HSV blob centroid, undistortion, refined DLT) measures 4–5 µm rms on
+    // such scenes (20 frames, seed 3); the bound is the 10 µm goal.
+    let dir = tempfile::tempdir().unwrap();
+    let scenes = dir.path().join("s");
+    let out = crate::common::command()
+        .args([
+            "generate", "stereo", "--frames", "2", "--seed", "5", "--out",
+        ])
+        .arg(&scenes)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let pos = dir.path().join("pos.csv");
+    let out = crate::common::command()
+        .arg("track-stereo")
+        .arg("--cameras")
+        .arg(scenes.join("stereo.toml"))
+        .arg("--left")
+        .arg(scenes.join("left"))
+        .arg("--right")
+        .arg(scenes.join("right"))
+        .arg("--out")
+        .arg(&pos)
+        .arg("--world")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&pos).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("frame,robot,x_m,y_m,z_m,reproj_px,lost,occluded")
+    );
+    let truth = std::fs::read_to_string(scenes.join("truth.csv")).unwrap();
+    let truth: Vec<Vec<String>> = truth
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    let mut n = 0;
+    for (row, t) in lines.zip(&truth) {
+        let c: Vec<&str> = row.split(',').collect();
+        assert_eq!((c[0], c[1]), (t[0].as_str(), t[1].as_str()));
+        if t[8] == "1" {
+            continue; // the silhouettes overlap in a view
+        }
+        assert_eq!((c[6], c[7]), ("0", "0"), "{row}");
+        // --world: the rig frame, truth's rig_x_m.. columns.
+        let e: f64 = (0..3)
+            .map(|a| (c[2 + a].parse::<f64>().unwrap() - t[5 + a].parse::<f64>().unwrap()).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(e < 10e-6, "{row} vs {t:?}: {e}");
+        assert!(c[5].parse::<f64>().unwrap() < 0.5, "{row}");
+        n += 1;
+    }
+    assert!(n >= 3, "{n}");
 }

@@ -54,6 +54,7 @@ mod kernel_avx2;
 pub mod locate;
 pub mod register;
 pub mod stereo;
+pub mod stereo_track;
 pub mod tracker;
 pub mod xy;
 pub mod zlut;

@@ -1,0 +1,498 @@
+//! `magservo generate stereo` (the multi-coil twin's two RGB cameras, rendered frames with
+//! ground truth) and `magservo track-stereo` (HSV blobs in both views, undistortion, DLT
+//! triangulation refined on the reprojection error; 002 III.A).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use magservo_core::camera::{Camera, Intrinsics};
+use magservo_datasets::folder::{image_files, read_png_rgb, write_png_rgb};
+use magservo_sim::stereo::{batmag_cameras, render, DyedSphere, Look, DYES};
+use magservo_vision::colour::{ColourClass, HsvRange};
+use magservo_vision::stereo_track::{track_pair, StereoSettings};
+use nalgebra::{Matrix3, Vector3};
+use rand::Rng as _;
+use serde::{Deserialize, Serialize};
+
+use crate::csv_io::{CsvRows, Partial};
+
+/// A stereo camera file: both cameras' intrinsics (OpenCV's convention) and the pose of
+/// camera 2 in camera 1's frame, `X_cam2 = R X_cam1 + T` (OpenCV's `stereoCalibrate`);
+/// optionally the rig (world) frame, `X_cam1 = R X_rig + t`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StereoFile {
+    /// Camera 1.
+    pub cam1: Intrinsics,
+    /// Camera 2.
+    pub cam2: Intrinsics,
+    /// Camera 2 relative to camera 1.
+    pub stereo: Pose,
+    /// The rig frame in camera 1, if known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub world: Option<Pose>,
+}
+
+/// A rigid transform `X' = R X + T` (T in m).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pose {
+    /// Rotation, rows.
+    #[serde(rename = "R")]
+    pub r: [[f64; 3]; 3],
+    /// Translation, m.
+    #[serde(rename = "T")]
+    pub t: [f64; 3],
+}
+
+impl Pose {
+    fn of(r: &Matrix3<f64>, t: &Vector3<f64>) -> Self {
+        Self {
+            r: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
+            t: [t.x, t.y, t.z],
+        }
+    }
+    fn rotation(&self) -> Matrix3<f64> {
+        Matrix3::from_fn(|i, j| self.r[i][j])
+    }
+    fn translation(&self) -> Vector3<f64> {
+        Vector3::from(self.t)
+    }
+    fn validate(&self, key: &str) -> Result<()> {
+        let r = self.rotation();
+        let orth = (r.transpose() * r - Matrix3::identity()).norm();
+        if !(orth < 1e-6 && (r.determinant() - 1.0).abs() < 1e-6) {
+            bail!(
+                "{key}.R is not a rotation (|RᵀR − I| = {orth:.2e}, det {})",
+                r.determinant()
+            );
+        }
+        if !self.t.iter().all(|v| v.is_finite()) {
+            bail!("{key}.T = {:?} must be finite", self.t);
+        }
+        Ok(())
+    }
+}
+
+impl StereoFile {
+    /// Read and check `path`; errors name it and the key.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading camera file {}", path.display()))?;
+        let f: StereoFile =
+            toml::from_str(&text).with_context(|| format!("camera file {}", path.display()))?;
+        let ctx = || format!("camera file {}", path.display());
+        f.cam1
+            .validate()
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{}: [cam1]", ctx()))?;
+        f.cam2
+            .validate()
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{}: [cam2]", ctx()))?;
+        f.stereo.validate("stereo").with_context(ctx)?;
+        if let Some(w) = &f.world {
+            w.validate("world").with_context(ctx)?;
+        }
+        Ok(f)
+    }
+
+    /// The two cameras with camera 1's frame as the reference.
+    pub fn cameras(&self) -> [Camera; 2] {
+        [
+            Camera {
+                intrinsics: self.cam1,
+                r: Matrix3::identity(),
+                t: Vector3::zeros(),
+            },
+            Camera {
+                intrinsics: self.cam2,
+                r: self.stereo.rotation(),
+                t: self.stereo.translation(),
+            },
+        ]
+    }
+
+    /// The file of two cameras posed in the rig frame (`X_cam = R X_rig + t` each).
+    pub fn of_rig_cameras(c: &[Camera; 2]) -> Self {
+        // X_cam2 = R2 X_rig + t2 = R2 R1ᵀ (X_cam1 − t1) + t2.
+        let r = c[1].r * c[0].r.transpose();
+        let t = c[1].t - r * c[0].t;
+        Self {
+            cam1: c[0].intrinsics,
+            cam2: c[1].intrinsics,
+            stereo: Pose::of(&r, &t),
+            world: Some(Pose::of(&c[0].r, &c[0].t)),
+        }
+    }
+}
+
+/// Options of `magservo generate stereo`.
+#[derive(Debug, Clone, Args)]
+pub struct GenerateStereoArgs {
+    /// Output directory: left/ and right/ (frame_00000.png ...), truth.csv, stereo.toml.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Frames.
+    #[arg(long, default_value_t = 10)]
+    pub frames: usize,
+    /// The robots are placed uniformly at random in a cube of this half side about the
+    /// centre, independently in every frame, mm.
+    #[arg(long, value_name = "MM", default_value_t = 3.0)]
+    pub range_mm: f64,
+    /// Smallest distance between the two robots' surfaces, mm (0 lets them touch; overlaps in
+    /// a view, occlusions, happen at any value).
+    #[arg(long, value_name = "MM", default_value_t = 0.2)]
+    pub min_gap_mm: f64,
+    /// Noise per colour channel, DN rms.
+    #[arg(long, value_name = "DN", default_value_t = 2.0)]
+    pub noise_dn: f64,
+    /// Multicoil rig file (the robots' radii). Default: the built-in rig (= rigs/batmag.toml).
+    #[arg(long, value_name = "FILE")]
+    pub rig: Option<PathBuf>,
+    /// Seed of the positions and the noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Largest number of frames `generate stereo` writes (24 MB of PNG per frame pair).
+pub const MAX_STEREO_FRAMES: usize = 10_000;
+
+/// Run `magservo generate stereo`.
+pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
+    use crate::args::check_range;
+    if !(1..=MAX_STEREO_FRAMES).contains(&a.frames) {
+        bail!("--frames {}: must be 1 to {MAX_STEREO_FRAMES}", a.frames);
+    }
+    check_range("--range-mm", a.range_mm, 0.0, 10.0)?;
+    check_range("--min-gap-mm", a.min_gap_mm, 0.0, 5.0)?;
+    check_range("--noise-dn", a.noise_dn, 0.0, 100.0)?;
+    let rig = crate::rig::load_multicoil(a.rig.as_deref())?;
+    let radii = [
+        rig.robots.radius_um[0] * 1e-6,
+        rig.robots.radius_um[1] * 1e-6,
+    ];
+    let cams = batmag_cameras();
+    for side in ["left", "right"] {
+        std::fs::create_dir_all(a.out.join(side))
+            .with_context(|| format!("creating {}", a.out.join(side).display()))?;
+    }
+    let look = Look {
+        noise_dn: a.noise_dn,
+        ..Look::default()
+    };
+    let mut rng = magservo_datasets::beads::seeded_rng(a.seed);
+    let truth_path = a.out.join("truth.csv");
+    let mut truth = CsvRows::new(
+        &truth_path,
+        Partial::create(&truth_path)?,
+        &[
+            "frame", "robot", "x_m", "y_m", "z_m", "rig_x_m", "rig_y_m", "rig_z_m", "overlap",
+        ],
+    )?;
+    let half = a.range_mm * 1e-3;
+    for f in 0..a.frames {
+        let place = |rng: &mut magservo_datasets::beads::ImageRng| {
+            Vector3::from_fn(|_, _| rng.random_range(-half..=half))
+        };
+        let p1 = place(&mut rng);
+        let mut p2 = place(&mut rng);
+        let mut tries = 0;
+        while (p2 - p1).norm() < radii[0] + radii[1] + a.min_gap_mm * 1e-3 {
+            p2 = place(&mut rng);
+            tries += 1;
+            if tries > 10_000 {
+                bail!(
+                    "--range-mm {} is too small for two robots {} mm apart",
+                    a.range_mm,
+                    a.min_gap_mm
+                );
+            }
+        }
+        let spheres = [
+            DyedSphere {
+                centre_m: p1,
+                radius_m: radii[0],
+                albedo: DYES[0],
+            },
+            DyedSphere {
+                centre_m: p2,
+                radius_m: radii[1],
+                albedo: DYES[1],
+            },
+        ];
+        // Overlap: the silhouettes touch in some view (one may hide part of the other).
+        let overlap = cams.iter().any(|c| {
+            let (Some(u1), Some(u2)) = (c.project(&p1), c.project(&p2)) else {
+                return false;
+            };
+            let px_r = |p: &Vector3<f64>, r: f64| c.intrinsics.fx * r / c.to_camera(p).z;
+            let d = ((u1[0] - u2[0]).powi(2) + (u1[1] - u2[1]).powi(2)).sqrt();
+            d < px_r(&p1, radii[0]) + px_r(&p2, radii[1])
+        });
+        for (side, cam) in ["left", "right"].iter().zip(&cams) {
+            let img = render(cam, &spheres, &look, &mut rng);
+            let path = a.out.join(side).join(format!("frame_{f:05}.png"));
+            write_png_rgb(&path, &img).with_context(|| format!("writing {}", path.display()))?;
+        }
+        for (j, s) in spheres.iter().enumerate() {
+            let c = cams[0].to_camera(&s.centre_m);
+            truth.push(&crate::cells![
+                f,
+                j + 1,
+                c.x,
+                c.y,
+                c.z,
+                s.centre_m.x,
+                s.centre_m.y,
+                s.centre_m.z,
+                u8::from(overlap)
+            ])?;
+        }
+    }
+    let mut w = truth.into_inner()?;
+    std::io::Write::flush(&mut w)?;
+    w.finish()?;
+    let file = StereoFile::of_rig_cameras(&cams);
+    let mut text = String::from(
+        "# The multi-coil twin's stereo cameras (magservo generate stereo): OpenCV's\n\
+         # intrinsics per camera, X_cam2 = R X_cam1 + T, and the rig frame X_cam1 = R X_rig + T.\n",
+    );
+    text += &toml::to_string(&file)?;
+    crate::csv_io::write_text(&a.out.join("stereo.toml"), &text)?;
+    Ok(format!(
+        "wrote {} frame pairs of 2048x2048 RGB to {}/left and {}/right, truth.csv and stereo.toml\n",
+        a.frames,
+        a.out.display(),
+        a.out.display()
+    ))
+}
+
+/// Parse `--hsv ROBOT=H1:H2,S1:S2,V1:V2` (H in degrees, H1 > H2 wraps through 0°; S and V
+/// in 0–1).
+pub fn parse_hsv(s: &str) -> Result<(usize, HsvRange), String> {
+    let (robot, ranges) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?}: expected ROBOT=H1:H2,S1:S2,V1:V2"))?;
+    let robot: usize = robot
+        .trim()
+        .parse()
+        .map_err(|_| format!("{s:?}: robot {robot:?} is not 1 or 2"))?;
+    if !(1..=2).contains(&robot) {
+        return Err(format!("{s:?}: robot {robot} is not 1 or 2"));
+    }
+    let parts: Vec<&str> = ranges.split(',').collect();
+    if parts.len() != 3 {
+        return Err(format!("{s:?}: expected three ranges H1:H2,S1:S2,V1:V2"));
+    }
+    let pair = |p: &str| -> Result<[f64; 2], String> {
+        let (a, b) = p
+            .split_once(':')
+            .ok_or_else(|| format!("{s:?}: range {p:?} is not LO:HI"))?;
+        let f = |x: &str| {
+            x.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("{s:?}: {x:?} is not a number"))
+        };
+        Ok([f(a)?, f(b)?])
+    };
+    let range = HsvRange::new(pair(parts[0])?, pair(parts[1])?, pair(parts[2])?)
+        .map_err(|e| format!("{s:?}: {e}"))?;
+    Ok((robot - 1, range))
+}
+
+/// The twin's dyes' HSV ranges (robot 1 red-orange, robot 2 blue).
+pub fn default_ranges() -> [HsvRange; 2] {
+    let r = |h: [f64; 2]| HsvRange::new(h, [0.45, 1.0], [0.08, 1.0]);
+    match (r([340.0, 35.0]), r([195.0, 245.0])) {
+        (Ok(a), Ok(b)) => [a, b],
+        // Constant, valid ranges.
+        _ => unreachable!("default HSV ranges"),
+    }
+}
+
+/// Options of `magservo track-stereo`.
+#[derive(Debug, Clone, Args)]
+pub struct TrackStereoArgs {
+    /// Camera file (`generate stereo` writes one; `calibrate stereo` will).
+    #[arg(long, value_name = "FILE.toml")]
+    pub cameras: PathBuf,
+    /// Folder of camera 1's images (PNG, name order = frame order).
+    #[arg(long, value_name = "DIR")]
+    pub left: PathBuf,
+    /// Folder of camera 2's images, paired with --left by position in name order.
+    #[arg(long, value_name = "DIR")]
+    pub right: PathBuf,
+    /// Output CSV: frame,robot,x_m,y_m,z_m,reproj_px,lost,occluded.
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: PathBuf,
+    /// A robot's HSV range, ROBOT=H1:H2,S1:S2,V1:V2 (H in degrees, H1 > H2 wraps through 0°;
+    /// S, V in 0–1); repeat for robot 2. Default: the twin's dyes (1=340:35,0.45:1,0.08:1
+    /// and 2=195:245,0.45:1,0.08:1).
+    #[arg(long, value_name = "RANGE", value_parser = parse_hsv)]
+    pub hsv: Vec<(usize, HsvRange)>,
+    /// Positions in the camera file's rig frame ([world]) instead of camera 1's.
+    #[arg(long)]
+    pub world: bool,
+    /// Smallest blob, px.
+    #[arg(long, value_name = "PX", default_value_t = 20)]
+    pub min_area_px: usize,
+    /// Ground truth (generate stereo's truth.csv): print the error per robot.
+    #[arg(long, value_name = "FILE.csv")]
+    pub truth: Option<PathBuf>,
+}
+
+/// Run `magservo track-stereo`.
+pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
+    crate::csv_io::refuse_overwrite(&a.out, &[a.cameras.as_path()])?;
+    let file = StereoFile::load(&a.cameras)?;
+    if a.world && file.world.is_none() {
+        bail!(
+            "--world: camera file {} has no [world] pose",
+            a.cameras.display()
+        );
+    }
+    let cams = file.cameras();
+    let mut ranges = default_ranges();
+    for (j, r) in &a.hsv {
+        ranges[*j] = *r;
+    }
+    let classes: Vec<ColourClass> = ranges.iter().map(|r| ColourClass::new(*r)).collect();
+    let left = image_files(&a.left)?;
+    let right = image_files(&a.right)?;
+    if left.len() != right.len() {
+        bail!(
+            "--left {} has {} images, --right {} has {}: the views pair by name order",
+            a.left.display(),
+            left.len(),
+            a.right.display(),
+            right.len()
+        );
+    }
+    if left.is_empty() {
+        bail!("--left {}: no images", a.left.display());
+    }
+    let truth = match &a.truth {
+        Some(p) => Some(crate::csv_io::read_table(
+            p,
+            &["frame", "robot", "x_m", "y_m", "z_m"],
+        )?),
+        None => None,
+    };
+    let to_out = |x: Vector3<f64>| match (&file.world, a.world) {
+        (Some(w), true) => Pose::rotation(w).transpose() * (x - Pose::translation(w)),
+        _ => x,
+    };
+    let partial = Partial::create(&a.out)?;
+    let mut out = CsvRows::new(
+        &a.out,
+        partial,
+        &[
+            "frame",
+            "robot",
+            "x_m",
+            "y_m",
+            "z_m",
+            "reproj_px",
+            "lost",
+            "occluded",
+        ],
+    )?;
+    let settings = StereoSettings {
+        min_area_px: a.min_area_px,
+        ..StereoSettings::default()
+    };
+    let mut last: Option<Vec<Vector3<f64>>> = None;
+    let mut err2 = [0.0f64; 2];
+    let mut nerr = [0usize; 2];
+    let mut lost = [0usize; 2];
+    let mut occluded = [0usize; 2];
+    for (f, (l, r)) in left.iter().zip(&right).enumerate() {
+        let il = read_png_rgb(l).with_context(|| format!("frame {f}"))?;
+        let ir = read_png_rgb(r).with_context(|| format!("frame {f}"))?;
+        let fixes = track_pair(
+            &cams,
+            [&il, &ir],
+            &classes,
+            None,
+            last.as_deref(),
+            &settings,
+        )
+        .with_context(|| format!("frame {f} ({})", l.display()))?;
+        let mut now = Vec::new();
+        for (j, fix) in fixes.iter().enumerate() {
+            let cells = match fix.pos_m {
+                Some(x) => {
+                    now.push(x);
+                    let o = to_out(x);
+                    if let Some(t) = &truth {
+                        if let Some(want) = truth_of(t, f, j + 1) {
+                            if !fix.occluded {
+                                err2[j] += (x - want).norm_squared();
+                                nerr[j] += 1;
+                            }
+                        }
+                    }
+                    occluded[j] += usize::from(fix.occluded);
+                    crate::cells![
+                        f,
+                        j + 1,
+                        o.x,
+                        o.y,
+                        o.z,
+                        fix.reproj_px,
+                        0,
+                        u8::from(fix.occluded)
+                    ]
+                }
+                None => {
+                    lost[j] += 1;
+                    now.push(
+                        last.as_ref()
+                            .and_then(|v| v.get(j).copied())
+                            .unwrap_or_default(),
+                    );
+                    crate::cells![f, j + 1, "", "", "", "", 1, 0]
+                }
+            };
+            out.push(&cells)?;
+        }
+        last = Some(now);
+    }
+    let mut w = out.into_inner()?;
+    std::io::Write::flush(&mut w)?;
+    w.finish()?;
+    let mut s = format!(
+        "tracked {} frame pairs into {}\n",
+        left.len(),
+        a.out.display()
+    );
+    for j in 0..2 {
+        s += &format!(
+            "robot {}: lost in {} frames, occluded in {}",
+            j + 1,
+            lost[j],
+            occluded[j]
+        );
+        if truth.is_some() {
+            s += &format!(
+                "; error against truth {:.1} µm rms over {} unoccluded frames",
+                (err2[j] / nerr[j].max(1) as f64).sqrt() * 1e6,
+                nerr[j]
+            );
+        }
+        s += "\n";
+    }
+    Ok(s)
+}
+
+/// The truth of `robot` (1-based) in `frame`, camera 1's frame, m.
+fn truth_of(t: &crate::csv_io::Table, frame: usize, robot: usize) -> Option<Vector3<f64>> {
+    let (cf, cr) = (t.column("frame")?, t.column("robot")?);
+    let (cx, cy, cz) = (t.column("x_m")?, t.column("y_m")?, t.column("z_m")?);
+    t.rows
+        .iter()
+        .find(|r| r[cf] as usize == frame && r[cr] as usize == robot)
+        .map(|r| Vector3::new(r[cx], r[cy], r[cz]))
+}
