@@ -1,6 +1,8 @@
 //! Speed of the colour tracker and the triangulation (002 III.A), single core:
 //! * `blob_2048_full`: both robots' largest blobs in one 2048×2048 RGB-8 image, searched over
 //!   the whole frame (issue goal: both images of a stereo pair in ≤ 4 ms, so ≤ 2 ms here);
+//! * `blob_2048_coarse4`: the same, coarse to fine (every 4th row and column, then the
+//!   candidates' boxes at full resolution);
 //! * `blob_2048_roi64`: the same in 64×64 regions around the predicted positions (goal: the
 //!   pair in ≤ 0.2 ms);
 //! * `sum_2048` (baseline): one pass summing the image's bytes, the memory-bound floor the
@@ -13,7 +15,9 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use magservo_core::{CameraImage, Pixels};
-use magservo_vision::colour::{largest_blob, ColourClass, HsvRange, PixelRect};
+use magservo_vision::colour::{
+    largest_blob, largest_blob_coarse, ColourClass, HsvRange, PixelRect,
+};
 use magservo_vision::stereo::{project, projection, triangulate_dlt, triangulate_refined};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
@@ -63,6 +67,13 @@ fn benches(c: &mut Criterion) {
         b.iter(|| {
             let r = largest_blob(black_box(&img), &red, None, 10).expect("image");
             let g = largest_blob(black_box(&img), &green, None, 10).expect("image");
+            (r, g)
+        })
+    });
+    g.bench_function("blob_2048_coarse4", |b| {
+        b.iter(|| {
+            let r = largest_blob_coarse(black_box(&img), &red, 4, 10).expect("image");
+            let g = largest_blob_coarse(black_box(&img), &green, 4, 10).expect("image");
             (r, g)
         })
     });

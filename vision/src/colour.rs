@@ -381,6 +381,64 @@ pub fn largest_blob(
         .filter(|b| b.area_px >= min_area_px.max(1)))
 }
 
+/// [`largest_blob`] over the whole frame, coarse to fine: the pixels of every `step`-th row
+/// and column are labelled first (a 1/step² subsample, copied), then every coarse component's
+/// box, scaled back and grown by 2·`step` on each side, is labelled at full resolution and the
+/// largest full-resolution blob is returned. A blob that holds a `step`×`step` square always
+/// has a coarse sample and so is found whole, if it is compact (a blob joined only through
+/// parts thinner than `step` may be seen as pieces); with `step` = 1 this is [`largest_blob`]. Ties between equal areas go to the coarse component found first.
+pub fn largest_blob_coarse(
+    image: &CameraImage,
+    class: &ColourClass,
+    step: usize,
+    min_area_px: usize,
+) -> Result<Option<Blob>, VisionError> {
+    let step = step.max(1);
+    if step == 1 {
+        return largest_blob(image, class, None, min_area_px);
+    }
+    let Pixels::Rgb8(px) = &image.pixels else {
+        return Err(VisionError::BadColour(
+            "colour tracking needs an RGB-8 image, got a mono one".into(),
+        ));
+    };
+    let (w, h) = (image.width, image.height);
+    let (cw, ch) = (w.div_ceil(step), h.div_ceil(step));
+    let mut small = Vec::with_capacity(3 * cw * ch);
+    for row in (0..h).step_by(step) {
+        let line = &px[3 * row * w..3 * (row + 1) * w];
+        for col in (0..w).step_by(step) {
+            small.extend_from_slice(&line[3 * col..3 * col + 3]);
+        }
+    }
+    let coarse = CameraImage {
+        width: cw,
+        height: ch,
+        pixels: Pixels::Rgb8(small),
+    };
+    let mut best: Option<Blob> = None;
+    for c in blobs(&coarse, class, None)? {
+        let [c0, c1, r0, r1] = c.bbox;
+        let grow = 2 * step;
+        let x0 = (c0 * step).saturating_sub(grow);
+        let y0 = (r0 * step).saturating_sub(grow);
+        let x1 = ((c1 + 1) * step + grow).min(w);
+        let y1 = ((r1 + 1) * step + grow).min(h);
+        let roi = PixelRect {
+            x0,
+            y0,
+            width: x1 - x0,
+            height: y1 - y0,
+        };
+        if let Some(b) = largest_blob(image, class, Some(roi), min_area_px)? {
+            if best.is_none_or(|x| b.area_px > x.area_px) {
+                best = Some(b);
+            }
+        }
+    }
+    Ok(best)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -462,6 +520,35 @@ mod tests {
             let e = HsvRange::new(h, s, v).unwrap_err().to_string();
             assert!(e.contains("must be finite"), "{e}");
         }
+    }
+
+    #[test]
+    fn the_coarse_to_fine_search_finds_the_same_largest_blob() {
+        // Discs of radius 3..12 px at many sub-pixel positions on a noisy-free background, a
+        // decoy of the same colour that is smaller: at steps 2, 4 and 6 the coarse search
+        // returns exactly the full-frame answer (same area, same centroid to rounding).
+        let red = ColourClass::new(HsvRange::new([340.0, 20.0], [0.5, 1.0], [0.3, 1.0]).unwrap());
+        for (i, r) in [3.0, 5.5, 8.0, 12.0].into_iter().enumerate() {
+            let (cx, cy) = (37.3 + 11.1 * i as f64, 61.7 - 7.3 * i as f64);
+            let img = image(128, 96, |row, col| {
+                let (dx, dy) = (col as f64 - cx, row as f64 - cy);
+                let (ex, ey) = (col as f64 - 110.0, row as f64 - 12.0);
+                if dx * dx + dy * dy <= r * r || ex * ex + ey * ey <= 2.0 {
+                    [220, 30, 25]
+                } else {
+                    [90, 95, 100]
+                }
+            });
+            let want = largest_blob(&img, &red, None, 5).unwrap().unwrap();
+            for step in [1, 2, 4, 6] {
+                let got = largest_blob_coarse(&img, &red, step, 5).unwrap().unwrap();
+                assert_eq!(got.area_px, want.area_px, "r {r} step {step}");
+                assert!((got.x_px - want.x_px).abs() < 1e-9 && (got.y_px - want.y_px).abs() < 1e-9);
+            }
+        }
+        // Nothing of the colour: lost at any step.
+        let grey = image(32, 32, |_, _| [90, 95, 100]);
+        assert_eq!(largest_blob_coarse(&grey, &red, 4, 1).unwrap(), None);
     }
 
     #[test]

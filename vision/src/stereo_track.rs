@@ -16,7 +16,7 @@ use magservo_core::camera::Camera;
 use magservo_core::CameraImage;
 use nalgebra::Vector3;
 
-use crate::colour::{largest_blob, Blob, ColourClass, PixelRect};
+use crate::colour::{largest_blob, largest_blob_coarse, Blob, ColourClass, PixelRect};
 use crate::stereo::{reprojection_rms_px, triangulate_refined};
 use crate::VisionError;
 
@@ -46,6 +46,9 @@ pub struct StereoSettings {
     pub occlusion_ratio: f64,
     /// Gauss–Newton steps of the triangulation.
     pub refine_iterations: usize,
+    /// Without a search region, views are searched coarse to fine with this step
+    /// ([`largest_blob_coarse`]; 1: every pixel).
+    pub coarse_step: usize,
 }
 
 impl Default for StereoSettings {
@@ -54,6 +57,7 @@ impl Default for StereoSettings {
             min_area_px: 20,
             occlusion_ratio: 0.7,
             refine_iterations: 5,
+            coarse_step: 4,
         }
     }
 }
@@ -77,7 +81,15 @@ pub fn track_pair(
         let mut blobs = [None; 2];
         for v in 0..2 {
             let roi = rois.and_then(|r| r.get(j)).and_then(|r| r[v]);
-            blobs[v] = largest_blob(images[v], class, roi, settings.min_area_px)?;
+            blobs[v] = match roi {
+                Some(_) => largest_blob(images[v], class, roi, settings.min_area_px)?,
+                None => largest_blob_coarse(
+                    images[v],
+                    class,
+                    settings.coarse_step,
+                    settings.min_area_px,
+                )?,
+            };
         }
         let tri = match blobs {
             [Some(b1), Some(b2)] => {
