@@ -261,6 +261,10 @@ pub struct Servo {
     /// Noise of the ideal measurement per axis, µm (the twin's true position plus this, in
     /// place of the stereo cameras). Default 5.
     pub measurement_noise_um: f64,
+    /// The twin's coils start at this temperature, °C (to see the thermal protection act).
+    /// Default: the coolant's (15.6 °C).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coil_start_c: Option<f64>,
 }
 
 impl Default for Servo {
@@ -278,6 +282,7 @@ impl Default for Servo {
             start_offset_mm: [0.0, 0.0, -0.5],
             latency_ms: 20.0,
             measurement_noise_um: 5.0,
+            coil_start_c: None,
         }
     }
 }
@@ -409,6 +414,14 @@ impl MulticoilRig {
             "must be from 0 to one tick (1000/servo.rate_hz)",
         )?;
         nonneg("servo.measurement_noise_um", sv.measurement_noise_um)?;
+        if let Some(t) = sv.coil_start_c {
+            check(
+                t.is_finite() && (-50.0..=200.0).contains(&t),
+                "servo.coil_start_c",
+                t,
+                "must be from -50 to 200 °C",
+            )?;
+        }
         check(
             self.workspace.half_side_mm < c.tip_distance_mm,
             "workspace.half_side_mm",

@@ -8,13 +8,16 @@
 //! (`[servo] measurement_noise_um`), swapped in where the stereo colour tracker will go: the
 //! figures say how well the servo, the allocator and the fitted field model do, not the
 //! cameras. The twin moves the robots in the physical field (not the fitted model the
-//! allocator uses) with Stokes drag, weight and buoyancy; the coils heat.
+//! allocator uses) with Stokes drag, weight and buoyancy; the coils heat, and the allocator
+//! runs under thermal protection ([`ThermallyLimited`]: temperatures from the supply's V and
+//! I by 002:(2), the limit derated from 100 °C, a stop at 120 °C).
 
 use std::io::Write as _;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use magservo_actuation::multicoil::allocation::MulticoilAllocation;
+use magservo_actuation::multicoil::allocation::{MulticoilAllocation, ThermallyLimited};
+use magservo_actuation::multicoil::thermal::{CoilThermal, ThermalProtection};
 use magservo_actuation::multicoil::HarmonicFieldModel;
 use magservo_actuation::Fault;
 use magservo_core::{Capture, ForceRequest, PositionEstimate, SourceError};
@@ -156,6 +159,8 @@ pub struct RobotFigures {
     pub mean_speed_um_per_s: f64,
     /// RMS of measured minus true position (3-D), µm.
     pub measurement_rms_um: f64,
+    /// Ticks on the path (after the approach) the figures are over.
+    pub path_ticks: u64,
 }
 
 /// A run's outcome.
@@ -212,7 +217,18 @@ impl MulticoilServoSummary {
             self.seed
         );
         let paper = paper_figures(self.task);
-        for (j, r) in self.robots.iter().enumerate() {
+        if self.robots.iter().all(|r| r.path_ticks == 0) {
+            let _ = writeln!(
+                s,
+                "no tick on the paths yet: they start after the approach ([servo] approach_s)"
+            );
+        }
+        for (j, r) in self
+            .robots
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.path_ticks > 0)
+        {
             let p = match paper[j] {
                 Some((e, sd, v)) if v > 0.0 => format!(" (002: {e} ± {sd} µm at {v} µm/s)"),
                 Some((e, sd, _)) => format!(" (002: {e} ± {sd} µm, held)"),
@@ -346,10 +362,30 @@ pub fn run(
         .first()
         .copied()
         .unwrap_or(f64::NAN);
+    let mut twin = twin;
+    if let Some(t) = sv.coil_start_c {
+        for k in 0..rig.n_coils() {
+            twin.coils.set_temperature_c(k, t);
+        }
+    }
     let handle = MulticoilHandle::new(twin, dt, sv.latency_ms * 1e-3)?;
     let model: HarmonicFieldModel = rig.field_model(field)?;
     let k_mag = vec![rig.k_mag(0), rig.k_mag(1)];
-    let allocator = MulticoilAllocation::new(model, k_mag, rig.coils.current_limit_a);
+    let mut protection = ThermalProtection::new(
+        CoilThermal::batmag_cooled(),
+        rig.n_coils(),
+        rig.coils.current_limit_a,
+    );
+    if let Some(t) = sv.coil_start_c {
+        // Until a coil carries enough current for 002:(2), its estimate is the start.
+        protection.temperature_c.iter_mut().for_each(|x| *x = t);
+    }
+    let allocator = ThermallyLimited::new(
+        MulticoilAllocation::new(model, k_mag, rig.coils.current_limit_a),
+        protection,
+        handle.clone(),
+        dt,
+    );
     let mut chain = ControlChain::new(
         TwoRobotControl {
             servo: servo.clone(),
@@ -465,6 +501,7 @@ pub fn run(
                     0.0
                 },
                 measurement_rms_um: (a.m2 / n).sqrt() * 1e6,
+                path_ticks: a.n as u64,
             }
         })
         .collect();

@@ -88,6 +88,18 @@ pub enum ActuationError {
         value: f64,
         why: &'static str,
     },
+    /// A coil reached its stop temperature (002 II.B): every coil must stop.
+    #[error(
+        "thermal stop: coil {coil} at {temperature_c:.1} °C, at or above {stop_c} °C (002 II.B)"
+    )]
+    ThermalStop {
+        /// The coil, from 1.
+        coil: usize,
+        /// Its temperature, °C.
+        temperature_c: f64,
+        /// The stop temperature, °C.
+        stop_c: f64,
+    },
     /// A position is outside the force model's valid region.
     #[error("position {pos_m:?} m is outside the force model's valid region: {region}")]
     OutsideRegion { pos_m: [f64; 3], region: String },

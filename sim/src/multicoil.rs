@@ -601,6 +601,13 @@ impl TwinCoilBank {
         &self.temperature_c
     }
 
+    /// Set coil `k`'s temperature, °C (a twin knob: start a run with hot coils).
+    pub fn set_temperature_c(&mut self, k: usize, t_c: f64) {
+        if let Some(t) = self.temperature_c.get_mut(k) {
+            *t = t_c;
+        }
+    }
+
     /// Let `dt_s` pass with the currents held: the coils heat.
     pub fn advance(&mut self, dt_s: f64) {
         for (t, &i) in self.temperature_c.iter_mut().zip(&self.currents_a) {
@@ -883,6 +890,15 @@ impl MulticoilHandle {
         t.exposures += 1;
         t.exposed_m = t.twin.spheres.iter().map(|s| s.pos_m).collect();
         (index, t.time_s)
+    }
+}
+
+impl magservo_actuation::multicoil::allocation::SupplyReadings for MulticoilHandle {
+    /// The coil bank's supply: each coil's V = I·R(T) and I.
+    fn readings(&mut self) -> Vec<Option<(f64, f64)>> {
+        let mut t = self.lock();
+        let n = t.twin.coils.n_coils();
+        (0..n).map(|k| t.twin.coils.supply_reading(k)).collect()
     }
 }
 

@@ -229,3 +229,25 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
     }
     assert!(n >= 3, "{n}");
 }
+
+#[test]
+fn hot_coils_derate_the_current_and_overheated_ones_stop_the_run() {
+    crate::common::init();
+    // 002 II.B: the limit falls linearly from 100 °C to zero at 120 °C. Coils starting at
+    // 110 °C allow 1.25 A (rising as the water cooling brings them down: the figure allows
+    // 10% for the first seconds' cooling); at 125 °C the first tick is a thermal stop.
+    let mut rig = MulticoilRig::default();
+    rig.servo.coil_start_c = Some(110.0);
+    let s = multicoil_servo::run(&rig, Experiment::Vortex, Some(3.0), 1, None, None).unwrap();
+    assert_eq!(s.fault, None);
+    assert!(
+        s.peak_current_a > 0.5 && s.peak_current_a <= 1.25 * 1.1,
+        "{s:?}"
+    );
+    rig.servo.coil_start_c = Some(125.0);
+    let s = multicoil_servo::run(&rig, Experiment::Vortex, Some(3.0), 1, None, None).unwrap();
+    let f = s.fault.unwrap_or_default();
+    assert!(f.contains("thermal stop") && f.contains("tick 0"), "{f}");
+    assert_eq!(s.peak_current_a, 0.0);
+    assert_eq!(s.ticks, 1);
+}

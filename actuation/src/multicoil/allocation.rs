@@ -731,6 +731,101 @@ impl<M: FieldModel + std::fmt::Debug> ForceAllocator for MulticoilAllocation<M> 
     }
 }
 
+/// Where the coils' supply readings come from: each coil's (voltage V, current A), `None`
+/// for a coil the supply cannot read. The multi-coil twin's coil bank is one.
+pub trait SupplyReadings: std::fmt::Debug {
+    /// One reading per coil, now.
+    fn readings(&mut self) -> Vec<Option<(f64, f64)>>;
+}
+
+/// [`MulticoilAllocation`] under thermal protection (002 II.B): before each tick's solve the
+/// coils' temperatures are advanced by the thermal model over the tick with the last currents
+/// and replaced by the supply's measurement where it has one (002:(2)); a coil at the stop
+/// temperature is an allocation fault (the guard stops every coil), and otherwise the solve's
+/// current limit is the lowest coil's derated limit — one bound for all coils, since the QCQP
+/// takes one, which is conservative for the cooler coils.
+#[derive(Debug)]
+pub struct ThermallyLimited<M: FieldModel, S: SupplyReadings> {
+    /// The allocator; its `i_max_a` is set every tick.
+    pub inner: MulticoilAllocation<M>,
+    /// The temperatures and the limits they allow.
+    pub protection: super::thermal::ThermalProtection,
+    /// The supply.
+    pub supply: S,
+    /// Tick, s.
+    pub dt_s: f64,
+    last_a: Vec<f64>,
+    started: bool,
+}
+
+impl<M: FieldModel, S: SupplyReadings> ThermallyLimited<M, S> {
+    /// `inner` protected by `protection`, with the supply `supply`, at tick `dt_s` (s).
+    pub fn new(
+        inner: MulticoilAllocation<M>,
+        protection: super::thermal::ThermalProtection,
+        supply: S,
+        dt_s: f64,
+    ) -> Self {
+        let n = protection.temperature_c.len();
+        Self {
+            inner,
+            protection,
+            supply,
+            dt_s,
+            last_a: vec![0.0; n],
+            started: false,
+        }
+    }
+
+    /// The lowest coil limit now, A.
+    pub fn limit_a(&self) -> f64 {
+        (0..self.protection.temperature_c.len())
+            .map(|k| self.protection.limit_for(k))
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+impl<M: FieldModel + std::fmt::Debug, S: SupplyReadings> ForceAllocator for ThermallyLimited<M, S> {
+    fn n_coils(&self) -> usize {
+        self.inner.n_coils()
+    }
+
+    fn unit(&self) -> ActuatorUnit {
+        ActuatorUnit::Amps
+    }
+
+    fn allocate(&mut self, requests: &[ForceRequest]) -> Result<Vec<f64>, ActuationError> {
+        if self.started {
+            self.protection.step(&self.last_a, self.dt_s);
+        }
+        self.started = true;
+        for (k, r) in self.supply.readings().into_iter().enumerate() {
+            if let Some((v, i)) = r {
+                self.protection.measure(k, v, i);
+            }
+        }
+        if let Some(k) = self.protection.overheated() {
+            self.last_a.iter_mut().for_each(|i| *i = 0.0);
+            return Err(ActuationError::ThermalStop {
+                coil: k + 1,
+                temperature_c: self.protection.temperature_c[k],
+                stop_c: self.protection.stop_c,
+            });
+        }
+        self.inner.i_max_a = self.limit_a().min(self.protection.limit_a);
+        match self.inner.allocate(requests) {
+            Ok(i) => {
+                self.last_a.clone_from(&i);
+                Ok(i)
+            }
+            Err(e) => {
+                self.last_a.iter_mut().for_each(|i| *i = 0.0);
+                Err(e)
+            }
+        }
+    }
+}
+
 /// Relative force error ‖F(I) − f‖/‖f‖ over all `bodies` when the currents `i_a` (A) drive
 /// the field `model` (e.g. a twin's true field, to see what a model's error costs).
 pub fn force_error_rel(model: &dyn FieldModel, bodies: &[BodyRequest], i_a: &[f64]) -> f64 {
@@ -1006,6 +1101,62 @@ mod tests {
             Err(ActuationError::BodyCount { .. })
         ));
         assert_eq!(a.unit(), ActuatorUnit::Amps);
+    }
+
+    /// A supply that reports every coil at one temperature through 002:(1).
+    #[derive(Debug)]
+    struct HotSupply(f64);
+
+    impl SupplyReadings for HotSupply {
+        fn readings(&mut self) -> Vec<Option<(f64, f64)>> {
+            let r = crate::multicoil::thermal::CoilThermal::batmag_cooled().resistance;
+            (0..9)
+                .map(|_| Some((r.resistance_ohm(self.0), 1.0)))
+                .collect()
+        }
+    }
+
+    #[test]
+    fn thermal_protection_derates_the_limit_and_stops_at_120_c() {
+        use crate::multicoil::thermal::{CoilThermal, ThermalProtection};
+        let req = [
+            ForceRequest {
+                body: 0,
+                force_m: Vector3::new(1e-6, 0.0, 2e-6),
+                pos_m: Vector3::new(1e-3, 0.0, 0.0),
+            },
+            ForceRequest {
+                body: 1,
+                force_m: Vector3::new(0.0, -1e-6, 1e-6),
+                pos_m: Vector3::new(-3e-3, 2e-3, 1e-3),
+            },
+        ];
+        let alloc = || {
+            MulticoilAllocation::new(
+                model(),
+                vec![k_mag(350e-6, 1000.0), k_mag(250e-6, 1000.0)],
+                2.5,
+            )
+        };
+        let prot = || ThermalProtection::new(CoilThermal::batmag_cooled(), 9, 2.5);
+        // 110 °C measured (V = 1 A · R(110 °C)): half the rating, and the solve keeps to it.
+        let mut a = ThermallyLimited::new(alloc(), prot(), HotSupply(110.0), 0.04);
+        let i = a.allocate(&req).expect("within the derated limit");
+        assert!((a.limit_a() - 1.25).abs() < 1e-9, "{}", a.limit_a());
+        assert!(i.iter().all(|v| v.abs() <= 1.25 + 1e-9), "{i:?}");
+        // 121 °C: a thermal stop naming the coil.
+        let mut a = ThermallyLimited::new(alloc(), prot(), HotSupply(121.0), 0.04);
+        match a.allocate(&req) {
+            Err(ActuationError::ThermalStop {
+                coil,
+                temperature_c,
+                ..
+            }) => {
+                assert_eq!(coil, 1);
+                assert!((temperature_c - 121.0).abs() < 1e-9);
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]
