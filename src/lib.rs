@@ -30,6 +30,7 @@ pub mod report_cmd;
 #[cfg(feature = "rerun")]
 pub mod rerun_log;
 pub mod rig;
+pub mod rig_check;
 pub mod runtime;
 pub mod servo_cmd;
 pub mod stereo_cmd;

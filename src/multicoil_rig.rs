@@ -18,6 +18,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::rig::RigKind;
+use crate::rig_check::{check, nonneg, pos};
 
 /// The multi-coil rig file.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -287,22 +288,6 @@ impl Default for Servo {
     }
 }
 
-fn check(ok: bool, key: &str, value: impl std::fmt::Debug, why: &str) -> Result<()> {
-    if ok {
-        Ok(())
-    } else {
-        bail!("{key} = {value:?} {why}")
-    }
-}
-
-fn pos(key: &str, v: f64) -> Result<()> {
-    check(v > 0.0 && v.is_finite(), key, v, "must be finite and > 0")
-}
-
-fn nonneg(key: &str, v: f64) -> Result<()> {
-    check(v >= 0.0 && v.is_finite(), key, v, "must be finite and >= 0")
-}
-
 /// Largest number of coils a rig file may list.
 pub const MAX_COILS: usize = 64;
 
@@ -321,7 +306,7 @@ impl MulticoilRig {
             check(
                 d.iter().all(|v| v.is_finite()) && (-90.0..=90.0).contains(&d[1]),
                 &format!("coils.directions_deg[{k}]"),
-                d,
+                format!("{d:?}"),
                 "must be finite with the elevation within [-90, 90]",
             )?;
         }
@@ -332,7 +317,7 @@ impl MulticoilRig {
             c.winding_diameters_mm[1] > c.winding_diameters_mm[0]
                 && c.winding_diameters_mm[1].is_finite(),
             "coils.winding_diameters_mm",
-            c.winding_diameters_mm,
+            format!("{:?}", c.winding_diameters_mm),
             "must be [inner, outer] with outer > inner",
         )?;
         pos("coils.winding_length_mm", c.winding_length_mm)?;
@@ -350,7 +335,12 @@ impl MulticoilRig {
             ("teslameter.offset_mt", t.offset_mt),
             ("teslameter.misalignment_deg", t.misalignment_deg),
         ] {
-            check(v.iter().all(|x| x.is_finite()), key, v, "must be finite")?;
+            check(
+                v.iter().all(|x| x.is_finite()),
+                key,
+                format!("{v:?}"),
+                "must be finite",
+            )?;
         }
         for j in 0..2 {
             pos(&format!("robots.radius_um[{j}]"), self.robots.radius_um[j])?;
@@ -402,7 +392,7 @@ impl MulticoilRig {
                 .iter()
                 .all(|v| v.is_finite() && v.abs() <= 10.0),
             "servo.start_offset_mm",
-            sv.start_offset_mm,
+            format!("{:?}", sv.start_offset_mm),
             "must be finite, each within ±10 mm",
         )?;
         check(

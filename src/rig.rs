@@ -6,6 +6,7 @@
 
 use std::path::Path;
 
+use crate::rig_check::{check, count, pos, range, ranges};
 use anyhow::{bail, Context, Result};
 use magservo_actuation::current_model::ProbeMagnetics;
 use magservo_actuation::flux_control::{
@@ -619,51 +620,6 @@ impl Default for Twin {
 
 fn um(v: [f64; 3]) -> Vector3<f64> {
     Vector3::new(v[0], v[1], v[2]) * 1e-6
-}
-
-fn check(ok: bool, key: &str, value: impl std::fmt::Display, why: &str) -> Result<()> {
-    if !ok {
-        bail!("{key} = {value}: {why}");
-    }
-    Ok(())
-}
-
-/// `key`'s value must be a finite number in `lo..=hi`.
-fn range(key: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
-    use crate::args::num;
-    check(
-        v.is_finite() && (lo..=hi).contains(&v),
-        key,
-        num(v),
-        &format!("must be a finite number from {} to {}", num(lo), num(hi)),
-    )
-}
-
-/// Every component of `key` must be a finite number in `lo..=hi`.
-fn ranges(key: &str, v: &[f64], lo: f64, hi: f64) -> Result<()> {
-    for (i, &c) in v.iter().enumerate() {
-        range(&format!("{key}[{i}]"), c, lo, hi)?;
-    }
-    Ok(())
-}
-
-/// An integer `key` must be in `lo..=hi`.
-fn count(key: &str, v: usize, lo: usize, hi: usize) -> Result<()> {
-    check(
-        (lo..=hi).contains(&v),
-        key,
-        v,
-        &format!("must be {lo} to {hi}"),
-    )
-}
-
-fn pos(key: &str, v: f64) -> Result<()> {
-    check(
-        v.is_finite() && v > 0.0,
-        key,
-        v,
-        "must be a finite number > 0",
-    )
 }
 
 impl Rig {
