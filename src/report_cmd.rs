@@ -7,6 +7,9 @@
 //!   100 Hz beside the twin's true 000:(25);
 //! * `servo --record DIR`'s `ticks.csv`: `positions.png` (measured minus set-point per axis
 //!   over time, 001 Fig.8) and `currents.png` (the six coil currents);
+//! * `servo --task great-circles|vortex|letters --out` (multicoil, per tick): `paths.png`
+//!   (002 Fig. 6: preset and true paths of both robots in three projections), `errors.png`,
+//!   `currents.png`;
 //! * `servo --task grid|circles --out` (per window): `windows_std.png` (Brownian std per
 //!   window for both allocations, 001 Fig.10/14) and `windows_current.png` (current norm,
 //!   001 Fig.11).
@@ -261,6 +264,19 @@ const AXES: [RGBColor; 6] = [
     RGBColor(0, 150, 170),
 ];
 
+/// Nine coils' colours: the six axes' and three more.
+const COIL_COLOURS: [RGBColor; 9] = [
+    AXES[0],
+    AXES[1],
+    AXES[2],
+    AXES[3],
+    AXES[4],
+    AXES[5],
+    RGBColor(110, 70, 30),
+    RGBColor(230, 90, 170),
+    RGBColor(60, 60, 60),
+];
+
 fn indent(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
     let freq = t.col("freq_hz");
     let phase = t.text("phase");
@@ -437,6 +453,113 @@ fn ticks(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(vec![positions, commands])
 }
 
+/// `servo --task great-circles|vortex|letters --out`: `paths.png` (002 Fig. 6: each robot's
+/// preset path, grey dots, and its true path, in the three projections), `errors.png` (the
+/// distance between them over time) and `currents.png` (every coil).
+fn multicoil(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
+    const MM: f64 = 1e3;
+    let time = t.col("t_s").to_vec();
+    let robot_colour = [RED, BLUE_];
+    let labels = [["path 1", "robot 1"], ["path 2", "robot 2"]];
+    let axis_names = ["x", "y", "z"];
+    let mut panels = Vec::new();
+    for (a, b, title) in [
+        (1, 2, "y-z (camera 1's view)"),
+        (0, 2, "x-z (camera 2's view)"),
+        (0, 1, "x-y (from above)"),
+    ] {
+        let mut series = Vec::new();
+        for j in 0..2 {
+            for (what, colour, points) in [("path", GREY, true), ("true", robot_colour[j], false)] {
+                let col = |c: usize| {
+                    t.col(&format!("r{}_{what}_{}_m", j + 1, axis_names[c]))
+                        .iter()
+                        .map(|v| v * MM)
+                        .collect::<Vec<f64>>()
+                };
+                series.push(Series {
+                    label: labels[j][usize::from(!points)],
+                    x: col(a),
+                    y: col(b),
+                    color: colour,
+                    points,
+                });
+            }
+        }
+        panels.push(Panel {
+            title: title.into(),
+            x_label: ["x [mm]", "y [mm]", "z [mm]"][a],
+            y_label: ["x [mm]", "y [mm]", "z [mm]"][b],
+            series,
+        });
+    }
+    let paths = dir.join("paths.png");
+    draw(&paths, (1500, 520), 1, 3, &panels)?;
+    let err = |j: usize| -> Vec<f64> {
+        (0..t.rows)
+            .map(|i| {
+                (0..3)
+                    .map(|c| {
+                        let n = axis_names[c];
+                        t.col(&format!("r{j}_true_{n}_m"))[i]
+                            - t.col(&format!("r{j}_path_{n}_m"))[i]
+                    })
+                    .map(|d| d * d)
+                    .sum::<f64>()
+                    .sqrt()
+                    * 1e6
+            })
+            .collect()
+    };
+    let errors = dir.join("errors.png");
+    draw(
+        &errors,
+        (1200, 500),
+        1,
+        1,
+        &[Panel {
+            title: "distance to the preset path".into(),
+            x_label: "t [s]",
+            y_label: "error [um]",
+            series: (1..=2)
+                .map(|j| Series {
+                    label: ["robot 1", "robot 2"][j - 1],
+                    x: time.clone(),
+                    y: err(j),
+                    color: robot_colour[j - 1],
+                    points: false,
+                })
+                .collect(),
+        }],
+    )?;
+    let n_coils = (1..).take_while(|k| t.has(&[&format!("i{k}_a")])).count();
+    const COIL_LABELS: [&str; 12] = [
+        "I1", "I2", "I3", "I4", "I5", "I6", "I7", "I8", "I9", "I10", "I11", "I12",
+    ];
+    let currents = dir.join("currents.png");
+    draw(
+        &currents,
+        (1200, 500),
+        1,
+        1,
+        &[Panel {
+            title: "coil currents".into(),
+            x_label: "t [s]",
+            y_label: "current [A]",
+            series: (1..=n_coils.min(12))
+                .map(|k| Series {
+                    label: COIL_LABELS[k - 1],
+                    x: time.clone(),
+                    y: t.col(&format!("i{k}_a")).to_vec(),
+                    color: COIL_COLOURS[(k - 1) % COIL_COLOURS.len()],
+                    points: false,
+                })
+                .collect(),
+        }],
+    )?;
+    Ok(vec![paths, errors, currents])
+}
+
 fn windows(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
     let method = t.text("method");
     let mut methods: Vec<String> = Vec::new();
@@ -511,13 +634,20 @@ pub fn run(args: &ReportArgs) -> Result<String> {
     {
         register_font()?;
         ("recording ticks.csv", ticks(&t, &dir)?)
+    } else if t.has(&["t_s", "r1_path_x_m", "r1_true_x_m", "r2_true_z_m", "i1_a"]) {
+        register_font()?;
+        (
+            "multicoil servo (servo --task great-circles|vortex|letters --out)",
+            multicoil(&t, &dir)?,
+        )
     } else if t.has(&["method", "window", "std_x_nm", "current_norm_a"]) {
         register_font()?;
         ("grid/circles windows", windows(&t, &dir)?)
     } else {
         bail!(
             "{}: not a CSV `report` knows (header: {}); it reads `servo --task indent --out`, a \
-             recording's ticks.csv and `servo --task grid|circles --out`",
+             recording's ticks.csv, `servo --task grid|circles --out` and `servo --task \
+             great-circles|vortex|letters --out`",
             args.csv.display(),
             t.names.join(",")
         );

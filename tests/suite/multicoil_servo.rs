@@ -131,6 +131,38 @@ fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs()
         j["robots"][1]["error_rms_um"].as_f64().unwrap() < 30.0,
         "{j}"
     );
+    // --out and its figures (002 Fig. 6).
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("v.csv");
+    let out = crate::common::command()
+        .args(["servo", "--task", "vortex", "--seconds", "5", "--out"])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 1 + 125);
+    assert!(text.starts_with("tick,t_s,r1_path_x_m,"), "{}", &text[..80]);
+    let out = crate::common::command()
+        .arg("report")
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in ["paths.png", "errors.png", "currents.png"] {
+        assert!(
+            std::fs::metadata(dir.path().join(f)).unwrap().len() > 1000,
+            "{f}"
+        );
+    }
     let hex = concat!(env!("CARGO_MANIFEST_DIR"), "/rigs/hexapole.toml");
     let out = crate::common::command()
         .args(["servo", "--task", "letters", "--rig", hex])
