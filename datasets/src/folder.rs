@@ -85,7 +85,17 @@ pub fn read_image(path: &Path, index: u64) -> Result<Frame, DatasetError> {
     }
 }
 
-fn read_png(path: &Path, index: u64) -> Result<Frame, DatasetError> {
+/// A decoded PNG: width, height, channels (1–4 after expansion), 16-bit samples, the bytes.
+struct Decoded {
+    w: usize,
+    h: usize,
+    channels: usize,
+    sixteen: bool,
+    buf: Vec<u8>,
+}
+
+/// Decode `path` (palette and low bit depths expanded), refusing images over the page limit.
+fn decode_png(path: &Path) -> Result<Decoded, DatasetError> {
     let file = File::open(path).map_err(|e| io_err(path, e))?;
     let mut decoder = png::Decoder::new(BufReader::new(file));
     decoder.set_transformations(png::Transformations::EXPAND);
@@ -103,7 +113,6 @@ fn read_png(path: &Path, index: u64) -> Result<Frame, DatasetError> {
         .ok_or_else(|| bad(path, "image too large"))?;
     let mut buf = vec![0u8; size];
     let info = reader.next_frame(&mut buf).map_err(|e| bad(path, e))?;
-    let (w, h) = (info.width as usize, info.height as usize);
     let channels = match info.color_type {
         png::ColorType::Grayscale => 1,
         png::ColorType::GrayscaleAlpha => 2,
@@ -113,7 +122,23 @@ fn read_png(path: &Path, index: u64) -> Result<Frame, DatasetError> {
             return Err(bad(path, "indexed colour after expansion"));
         }
     };
-    let sixteen = info.bit_depth == png::BitDepth::Sixteen;
+    Ok(Decoded {
+        w: info.width as usize,
+        h: info.height as usize,
+        channels,
+        sixteen: info.bit_depth == png::BitDepth::Sixteen,
+        buf,
+    })
+}
+
+fn read_png(path: &Path, index: u64) -> Result<Frame, DatasetError> {
+    let Decoded {
+        w,
+        h,
+        channels,
+        sixteen,
+        buf,
+    } = decode_png(path)?;
     let bytes_per = if sixteen { 2 } else { 1 };
     let data = &buf[..w * h * channels * bytes_per];
     let sample = |i: usize| -> f64 {
@@ -183,36 +208,14 @@ pub fn write_png_rgb(path: &Path, image: &magservo_core::CameraImage) -> Result<
 /// Read a PNG as RGB-8: colour as it is (alpha dropped), grey replicated to three channels,
 /// 16-bit samples scaled to 8 bits (the high byte).
 pub fn read_png_rgb(path: &Path) -> Result<magservo_core::CameraImage, DatasetError> {
-    let file = File::open(path).map_err(|e| io_err(path, e))?;
-    let mut decoder = png::Decoder::new(BufReader::new(file));
-    decoder.set_transformations(png::Transformations::EXPAND);
-    let mut reader = decoder.read_info().map_err(|e| bad(path, e))?;
-    let (w, h) = (reader.info().width, reader.info().height);
-    let max = crate::tiff_stack::MAX_PAGE_PIXELS;
-    if u64::from(w) * u64::from(h) > max {
-        return Err(bad(
-            path,
-            format!("{w}x{h} pixels: images of at most {max} pixels are read"),
-        ));
-    }
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| bad(path, "image too large"))?;
-    let mut buf = vec![0u8; size];
-    let info = reader.next_frame(&mut buf).map_err(|e| bad(path, e))?;
-    let (w, h) = (info.width as usize, info.height as usize);
-    let channels = match info.color_type {
-        png::ColorType::Grayscale => 1,
-        png::ColorType::GrayscaleAlpha => 2,
-        png::ColorType::Rgb => 3,
-        png::ColorType::Rgba => 4,
-        png::ColorType::Indexed => return Err(bad(path, "indexed colour after expansion")),
-    };
-    let bytes = if info.bit_depth == png::BitDepth::Sixteen {
-        2
-    } else {
-        1
-    };
+    let Decoded {
+        w,
+        h,
+        channels,
+        sixteen,
+        buf,
+    } = decode_png(path)?;
+    let bytes = if sixteen { 2 } else { 1 };
     let sample = |i: usize| buf[i * bytes];
     let mut px = Vec::with_capacity(3 * w * h);
     for p in 0..w * h {

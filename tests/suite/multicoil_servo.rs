@@ -14,6 +14,17 @@ use magservo_servo::two_robot::MultiRobotServo;
 use magservo_sim::multicoil::MulticoilHandle;
 use nalgebra::Vector3;
 
+/// Run `cmd`; its output, after asserting that it succeeded (stderr in the message).
+fn succeeds(cmd: &mut std::process::Command) -> std::process::Output {
+    let out = cmd.output().expect("the binary starts");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 #[test]
 fn great_circles_and_vortex_start_within_microns_and_the_currents_within_limits() {
     crate::common::init();
@@ -115,15 +126,14 @@ fn a_lost_robot_puts_every_coil_to_zero_and_stops_the_run() {
 #[test]
 fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs() {
     crate::common::init();
-    let out = crate::common::command()
-        .args(["servo", "--task", "vortex", "--seconds", "2", "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = succeeds(crate::common::command().args([
+        "servo",
+        "--task",
+        "vortex",
+        "--seconds",
+        "2",
+        "--json",
+    ]));
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(j["task"], "vortex");
     assert_eq!(j["ticks"], 50);
@@ -134,29 +144,15 @@ fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs()
     // --out and its figures (002 Fig. 6).
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("v.csv");
-    let out = crate::common::command()
-        .args(["servo", "--task", "vortex", "--seconds", "5", "--out"])
-        .arg(&csv)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    succeeds(
+        crate::common::command()
+            .args(["servo", "--task", "vortex", "--seconds", "5", "--out"])
+            .arg(&csv),
     );
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().count(), 1 + 125);
     assert!(text.starts_with("tick,t_s,r1_path_x_m,"), "{}", &text[..80]);
-    let out = crate::common::command()
-        .arg("report")
-        .arg(&csv)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeds(crate::common::command().arg("report").arg(&csv));
     for f in ["paths.png", "errors.png", "currents.png"] {
         assert!(
             std::fs::metadata(dir.path().join(f)).unwrap().len() > 1000,
@@ -212,23 +208,18 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         String::from_utf8_lossy(&out.stderr)
     );
     let pos = dir.path().join("pos.csv");
-    let out = crate::common::command()
-        .arg("track-stereo")
-        .arg("--cameras")
-        .arg(scenes.join("stereo.toml"))
-        .arg("--left")
-        .arg(scenes.join("left"))
-        .arg("--right")
-        .arg(scenes.join("right"))
-        .arg("--out")
-        .arg(&pos)
-        .arg("--world")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    succeeds(
+        crate::common::command()
+            .arg("track-stereo")
+            .arg("--cameras")
+            .arg(scenes.join("stereo.toml"))
+            .arg("--left")
+            .arg(scenes.join("left"))
+            .arg("--right")
+            .arg(scenes.join("right"))
+            .arg("--out")
+            .arg(&pos)
+            .arg("--world"),
     );
     let text = std::fs::read_to_string(&pos).unwrap();
     let mut lines = text.lines();

@@ -1060,12 +1060,9 @@ mod tests {
         assert!(t.saturated || t.force_error_rel < 1e-9);
     }
 
-    #[test]
-    fn force_allocator_warm_starts_and_refuses_unknown_bodies() {
-        let m = model();
-        let mut a =
-            MulticoilAllocation::new(m, vec![k_mag(350e-6, 1000.0), k_mag(250e-6, 1000.0)], 100.0);
-        let mut req = [
+    /// Robot 1 at (1, 0, 0) mm asking (1, 0, 2) µN, robot 2 at (−3, 2, 1) mm asking (0, −1, 1) µN.
+    fn two_requests() -> [ForceRequest; 2] {
+        [
             ForceRequest {
                 body: 0,
                 force_m: Vector3::new(1e-6, 0.0, 2e-6),
@@ -1076,7 +1073,15 @@ mod tests {
                 force_m: Vector3::new(0.0, -1e-6, 1e-6),
                 pos_m: Vector3::new(-3e-3, 2e-3, 1e-3),
             },
-        ];
+        ]
+    }
+
+    #[test]
+    fn force_allocator_warm_starts_and_refuses_unknown_bodies() {
+        let m = model();
+        let mut a =
+            MulticoilAllocation::new(m, vec![k_mag(350e-6, 1000.0), k_mag(250e-6, 1000.0)], 100.0);
+        let mut req = two_requests();
         let i0 = a.allocate(&req).expect("cold");
         assert_eq!(i0.len(), 9);
         assert!(a.last.as_ref().expect("kept").starts >= 1);
@@ -1119,18 +1124,7 @@ mod tests {
     #[test]
     fn thermal_protection_derates_the_limit_and_stops_at_120_c() {
         use crate::multicoil::thermal::{CoilThermal, ThermalProtection};
-        let req = [
-            ForceRequest {
-                body: 0,
-                force_m: Vector3::new(1e-6, 0.0, 2e-6),
-                pos_m: Vector3::new(1e-3, 0.0, 0.0),
-            },
-            ForceRequest {
-                body: 1,
-                force_m: Vector3::new(0.0, -1e-6, 1e-6),
-                pos_m: Vector3::new(-3e-3, 2e-3, 1e-3),
-            },
-        ];
+        let req = two_requests();
         let alloc = || {
             MulticoilAllocation::new(
                 model(),
