@@ -470,14 +470,7 @@ impl MulticoilRig {
             1,
         )
         .context("multi-coil twin")?;
-        let spheres = (0..2)
-            .map(|j| Sphere {
-                radius_m: self.robots.radius_um[j] * 1e-6,
-                density_kg_per_m3: self.robots.density_kg_per_m3[j],
-                chi: self.robots.susceptibility[j],
-                pos_m: positions_m[j],
-            })
-            .collect();
+        let spheres = (0..2).map(|j| self.sphere(j, positions_m[j])).collect();
         Ok(MulticoilTwin {
             field: self.twin_field()?,
             coils,
@@ -488,6 +481,16 @@ impl MulticoilRig {
             substeps: 4,
             jets: magservo_sim::multicoil::JetCache::within(25e-6),
         })
+    }
+
+    /// Robot `j` (0 or 1) as the twin's sphere at `pos_m` (m).
+    pub fn sphere(&self, j: usize, pos_m: Vector3<f64>) -> Sphere {
+        Sphere {
+            radius_m: self.robots.radius_um[j] * 1e-6,
+            density_kg_per_m3: self.robots.density_kg_per_m3[j],
+            chi: self.robots.susceptibility[j],
+            pos_m,
+        }
     }
 
     /// The twin teslameter's errors.

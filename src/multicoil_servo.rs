@@ -12,7 +12,6 @@
 //! runs under thermal protection ([`ThermallyLimited`]: temperatures from the supply's V and
 //! I by 002:(2), the limit derated from 100 °C, a stop at 120 °C).
 
-use std::io::Write as _;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
@@ -22,6 +21,7 @@ use magservo_actuation::multicoil::HarmonicFieldModel;
 use magservo_actuation::Fault;
 use magservo_core::{Capture, ForceRequest, PositionEstimate, SourceError};
 use magservo_servo::pid::PidGains;
+use magservo_servo::theory::stokes_drag_n_s_per_m;
 use magservo_servo::trajectory::Experiment;
 use magservo_servo::two_robot::{MultiRobotServo, RobotDesign, RobotTick};
 use magservo_servo::waypoint::WaypointLaw;
@@ -276,10 +276,10 @@ pub fn designs(rig: &MulticoilRig, task: Experiment) -> Result<Vec<RobotDesign>>
         .into_iter()
         .enumerate()
         .map(|(j, path)| {
-            let r = rig.robots.radius_um[j] * 1e-6;
-            let v = 4.0 / 3.0 * std::f64::consts::PI * r.powi(3);
-            let drag = 6.0 * std::f64::consts::PI * rig.medium.viscosity_pa_s * r;
-            let rho = rig.robots.density_kg_per_m3[j];
+            let s = rig.sphere(j, Vector3::zeros());
+            let v = s.volume_m3();
+            let drag = stokes_drag_n_s_per_m(s.radius_m, rig.medium.viscosity_pa_s);
+            let rho = s.density_kg_per_m3;
             let weight = (rho - rig.medium.density_kg_per_m3) * v * G_M_PER_S2;
             let mut gains = PidGains::for_overdamped(
                 drag,
@@ -355,19 +355,20 @@ pub fn run(
         servo.path_at(0, 0.0) + offset,
         servo.path_at(1, 0.0) + offset,
     ];
-    let twin = rig.twin(start)?;
+    let mut twin = rig.twin(start)?;
     let coolant_c = twin
         .coils
         .temperature_c()
         .first()
         .copied()
         .unwrap_or(f64::NAN);
-    let mut twin = twin;
     if let Some(t) = sv.coil_start_c {
         for k in 0..rig.n_coils() {
             twin.coils.set_temperature_c(k, t);
         }
     }
+    // Until a coil carries enough current for 002:(2), its estimate is where the twin starts.
+    let start_c = twin.coils.temperature_c().to_vec();
     let handle = MulticoilHandle::new(twin, dt, sv.latency_ms * 1e-3)?;
     let model: HarmonicFieldModel = rig.field_model(field)?;
     let k_mag = vec![rig.k_mag(0), rig.k_mag(1)];
@@ -376,10 +377,7 @@ pub fn run(
         rig.n_coils(),
         rig.coils.current_limit_a,
     );
-    if let Some(t) = sv.coil_start_c {
-        // Until a coil carries enough current for 002:(2), its estimate is the start.
-        protection.temperature_c.iter_mut().for_each(|x| *x = t);
-    }
+    protection.temperature_c = start_c;
     let allocator = ThermallyLimited::new(
         MulticoilAllocation::new(model, k_mag, rig.coils.current_limit_a),
         protection,
@@ -426,11 +424,11 @@ pub fn run(
         peak_i = cmd.values.iter().fold(peak_i, |m, v| m.max(v.abs()));
         peak_t = peak_t.max(t_max);
         let t = e.timestamp_s;
+        let paths = [servo.path_at(0, t), servo.path_at(1, t)];
         for (j, a) in acc.iter_mut().enumerate() {
             let Some(p) = exposed.get(j) else { continue };
-            let path = servo.path_at(j, t);
             if t >= approach - 1e-9 {
-                let err = (p - path).norm();
+                let err = (p - paths[j]).norm();
                 a.e2 += err * err;
                 a.e1 += err;
                 a.emax = a.emax.max(err);
@@ -448,11 +446,11 @@ pub fn run(
         }
         if let Some((w, path)) = rows.as_mut() {
             let mut cells: Vec<String> = vec![e.index.to_string(), t.to_string()];
-            for j in 0..2 {
+            for (j, path_j) in paths.iter().enumerate() {
                 let r = rec.control.get(j);
                 let meas = rec.track.as_ref().and_then(|m| m.get(j)).map(|m| m.pos_m);
                 let truth = exposed.get(j).copied();
-                for v in [Some(servo.path_at(j, t)), meas, truth, r.map(|r| r.force_n)] {
+                for v in [Some(*path_j), meas, truth, r.map(|r| r.force_n)] {
                     for a in 0..3 {
                         cells.push(v.map_or(String::new(), |v| v[a].to_string()));
                     }
@@ -477,9 +475,7 @@ pub fn run(
     )?;
     let wall_s = wall.elapsed().as_secs_f64();
     if let Some((w, _)) = rows {
-        let mut partial = w.into_inner()?;
-        partial.flush()?;
-        partial.finish()?;
+        w.into_inner()?.finish()?;
     }
     let ran = handle.lock().exposures;
     let robots = acc

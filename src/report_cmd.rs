@@ -496,18 +496,12 @@ fn multicoil(t: &Table, dir: &Path) -> Result<Vec<PathBuf>> {
     let paths = dir.join("paths.png");
     draw(&paths, (1500, 520), 1, 3, &panels)?;
     let err = |j: usize| -> Vec<f64> {
+        let [tx, ty, tz, px, py, pz] = ["true_x", "true_y", "true_z", "path_x", "path_y", "path_z"]
+            .map(|c| t.col(&format!("r{j}_{c}_m")));
         (0..t.rows)
             .map(|i| {
-                (0..3)
-                    .map(|c| {
-                        let n = axis_names[c];
-                        t.col(&format!("r{j}_true_{n}_m"))[i]
-                            - t.col(&format!("r{j}_path_{n}_m"))[i]
-                    })
-                    .map(|d| d * d)
-                    .sum::<f64>()
-                    .sqrt()
-                    * 1e6
+                let d = [tx[i] - px[i], ty[i] - py[i], tz[i] - pz[i]];
+                d.iter().map(|v| v * v).sum::<f64>().sqrt() * 1e6
             })
             .collect()
     };

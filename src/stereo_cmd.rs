@@ -251,9 +251,7 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
             ])?;
         }
     }
-    let mut w = truth.into_inner()?;
-    std::io::Write::flush(&mut w)?;
-    w.finish()?;
+    truth.into_inner()?.finish()?;
     let file = StereoFile::of_rig_cameras(&cams);
     let mut text = String::from(
         "# The multi-coil twin's stereo cameras (magservo generate stereo): OpenCV's\n\
@@ -374,10 +372,10 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         bail!("--left {}: no images", a.left.display());
     }
     let truth = match &a.truth {
-        Some(p) => Some(crate::csv_io::read_table(
+        Some(p) => Some(truth_by_frame(&crate::csv_io::read_table(
             p,
             &["frame", "robot", "x_m", "y_m", "z_m"],
-        )?),
+        )?)),
         None => None,
     };
     let to_out = |x: Vector3<f64>| match (&file.world, a.world) {
@@ -427,7 +425,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
                     now.push(x);
                     let o = to_out(x);
                     if let Some(t) = &truth {
-                        if let Some(want) = truth_of(t, f, j + 1) {
+                        if let Some(want) = t.get(&(f, j + 1)) {
                             if !fix.occluded {
                                 err2[j] += (x - want).norm_squared();
                                 nerr[j] += 1;
@@ -460,9 +458,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         }
         last = Some(now);
     }
-    let mut w = out.into_inner()?;
-    std::io::Write::flush(&mut w)?;
-    w.finish()?;
+    out.into_inner()?.finish()?;
     let mut s = format!(
         "tracked {} frame pairs into {}\n",
         left.len(),
@@ -487,12 +483,18 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
     Ok(s)
 }
 
-/// The truth of `robot` (1-based) in `frame`, camera 1's frame, m.
-fn truth_of(t: &crate::csv_io::Table, frame: usize, robot: usize) -> Option<Vector3<f64>> {
-    let (cf, cr) = (t.column("frame")?, t.column("robot")?);
-    let (cx, cy, cz) = (t.column("x_m")?, t.column("y_m")?, t.column("z_m")?);
+/// The truth table's positions (camera 1's frame, m) by (frame, robot from 1); `read_table`
+/// has required frame, robot, x_m, y_m, z_m as its first five columns.
+fn truth_by_frame(
+    t: &crate::csv_io::Table,
+) -> std::collections::HashMap<(usize, usize), Vector3<f64>> {
     t.rows
         .iter()
-        .find(|r| r[cf] as usize == frame && r[cr] as usize == robot)
-        .map(|r| Vector3::new(r[cx], r[cy], r[cz]))
+        .map(|r| {
+            (
+                (r[0] as usize, r[1] as usize),
+                Vector3::new(r[2], r[3], r[4]),
+            )
+        })
+        .collect()
 }

@@ -8,7 +8,7 @@
 //! y_d = y(1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2y²) + 2 p2 x y, and (u, v) = (fx x_d + cx,
 //! fy y_d + cy). [`Camera::undistort`] inverts it by Newton's method on the 2×2 Jacobian.
 
-use nalgebra::{Matrix2, Matrix3, Matrix3x4, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Intrinsics and distortion of one camera (OpenCV's names and convention).
@@ -155,14 +155,6 @@ impl Camera {
         let [x, y] = self.intrinsics.undistort(pixel)?;
         Some((self.r.transpose() * Vector3::new(x, y, 1.0)).normalize())
     }
-
-    /// The projection matrix K [R | t] of the undistorted pixels.
-    pub fn projection(&self) -> Matrix3x4<f64> {
-        let mut rt = Matrix3x4::zeros();
-        rt.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.r);
-        rt.set_column(3, &self.t);
-        self.intrinsics.k() * rt
-    }
 }
 
 #[cfg(test)]
@@ -240,8 +232,8 @@ mod tests {
         let d = cam.ray(px).unwrap();
         let along = (x - cam.centre()).normalize();
         assert!((d - along).norm() < 1e-12, "{d} {along}");
-        // The projection matrix maps to the undistorted pixel.
-        let ph = cam.projection() * x.push(1.0);
+        // K (R x + t) is the undistorted pixel.
+        let ph = cam.intrinsics.k() * cam.to_camera(&x);
         let ideal = cam.intrinsics.undistort_pixel(px).unwrap();
         assert!((ph.x / ph.z - ideal[0]).abs() < 1e-8 && (ph.y / ph.z - ideal[1]).abs() < 1e-8);
         assert!(cam.project(&Vector3::new(1.0, 0.0, 0.0)).is_none());

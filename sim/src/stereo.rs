@@ -204,7 +204,9 @@ pub fn render(
         .iter()
         .filter_map(|(a, b)| Some((cam.project(a)?, cam.project(b)?)))
         .collect();
-    let edge_px = look.edge_width_m / 27e-6 + 4.0;
+    // The edge lines' width in pixels at the camera's distance, plus a margin for the lens's
+    // bending of the straight projected lines.
+    let edge_px = k.fx * look.edge_width_m / o.norm() + 4.0;
     let half_diag2 = (w as f64 / 2.0).powi(2) + (h as f64 / 2.0).powi(2);
     let shade = |dir: &Vector3<f64>| -> Sample {
         // Nearest sphere hit along the ray, else the background (edges darken it).

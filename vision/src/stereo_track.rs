@@ -17,7 +17,7 @@ use magservo_core::CameraImage;
 use nalgebra::Vector3;
 
 use crate::colour::{largest_blob, largest_blob_coarse, Blob, ColourClass, PixelRect};
-use crate::stereo::{reprojection_rms_px, triangulate_refined};
+use crate::stereo::{projection, reprojection_rms_px, triangulate_refined};
 use crate::VisionError;
 
 /// Both views' undistorted blob centres and the triangulated point.
@@ -73,7 +73,7 @@ pub fn track_pair(
     predicted: Option<&[Vector3<f64>]>,
     settings: &StereoSettings,
 ) -> Result<Vec<StereoFix>, VisionError> {
-    let p = [cameras[0].projection(), cameras[1].projection()];
+    let p = cameras.map(|c| projection(&c.intrinsics.k(), &c.r, &c.t));
     // First pass: blobs and the plain triangulation of every robot.
     let mut found: Vec<([Option<Blob>; 2], Option<Triangulated>)> =
         Vec::with_capacity(classes.len());
@@ -126,13 +126,12 @@ pub fn track_pair(
                 && o.bbox[2] <= b.bbox[3] + 2
                 && b.bbox[2] <= o.bbox[3] + 2
         });
-        let other = found[j].0[1 - v].map(|o| {
-            let s = |w: usize| (cameras[w].intrinsics.fx / cameras[w].to_camera(&x).z).powi(2);
-            o.area_px as f64 / s(1 - v)
-        });
-        let small = other.is_some_and(|a| {
-            (b.area_px as f64 / (cameras[v].intrinsics.fx / depth).powi(2))
-                < settings.occlusion_ratio * a
+        // Blob area over (f/Z)²: the same for the same sphere in either view.
+        let sphere_area = |w: usize, blob: &Blob| {
+            blob.area_px as f64 / (cameras[w].intrinsics.fx / cameras[w].to_camera(&x).z).powi(2)
+        };
+        let small = found[j].0[1 - v].is_some_and(|o| {
+            sphere_area(v, &b) < settings.occlusion_ratio * sphere_area(1 - v, &o)
         });
         touched || small
     };
