@@ -14,7 +14,7 @@ fn requests(rig: &MulticoilRig, dx: f64) -> [BodyRequest; 2] {
         BodyRequest {
             k_mag: rig.k_mag(0),
             pos_m: Vector3::new(2e-3 + dx, 0.0, 0.0),
-            force_n: Vector3::new(0.0, 0.0, 12e-6),
+            force_n: Vector3::new(0.0, 0.0, 18e-6),
         },
         BodyRequest {
             k_mag: rig.k_mag(1),
@@ -29,7 +29,7 @@ fn bench(c: &mut Criterion) {
     let model = rig.field_model(None).unwrap();
     let lim = rig.coils.current_limit_a;
     let p = Vector3::new(3e-3, -4e-3, 5e-3);
-    c.bench_function("field_jet_order11", |b| b.iter(|| model.jet(black_box(&p))));
+    c.bench_function("field_jet", |b| b.iter(|| model.jet(black_box(&p))));
     let req = requests(&rig, 0.0);
     c.bench_function("problem_setup", |b| {
         b.iter(|| Qcqp::new(&model, black_box(&req), lim).unwrap())

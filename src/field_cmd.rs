@@ -53,7 +53,7 @@ pub struct CalibrateFieldArgs {
     /// Output field model (TOML; point a rig's `[field] model` at it).
     #[arg(long, value_name = "FIELD.toml")]
     pub out: PathBuf,
-    /// Polynomial order of the field (default: chosen by cross-validation, 1 to 11).
+    /// Polynomial order of the field (default: chosen by cross-validation, 1 to 14).
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=MAX_ORDER as i64))]
     pub order: Option<u32>,
     /// Ridge weight relative to the largest squared singular value (default: by

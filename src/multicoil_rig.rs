@@ -12,7 +12,7 @@ use magservo_actuation::multicoil::thermal::CoilThermal;
 use magservo_actuation::multicoil::{k_mag, FieldModelFile, HarmonicFieldModel};
 use magservo_sim::multicoil::{
     nine_coil_arrangement, CoilGeometry, MulticoilField, MulticoilTwin, Sphere, TeslameterErrors,
-    TwinCoilBank,
+    TwinCoilBank, BATMAG_TIP_DISTANCE_M,
 };
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -77,7 +77,7 @@ pub struct Coils {
     /// 135°, 225°, 315°), leaving +x, +y and +z open for the cameras (002 gives no
     /// coordinates).
     pub directions_deg: Vec<[f64; 2]>,
-    /// Distance from the centre to each core's tip, mm. Default 40.
+    /// Distance from the centre to each core's tip, mm. Default 35 (the twin's choice).
     pub tip_distance_mm: f64,
     /// Turns per winding. Default 1274.
     pub turns: f64,
@@ -112,7 +112,7 @@ impl Default for Coils {
         Self {
             current_limit_a: 2.5,
             directions_deg: dirs,
-            tip_distance_mm: 40.0,
+            tip_distance_mm: BATMAG_TIP_DISTANCE_M * 1e3,
             turns: 1274.0,
             winding_diameters_mm: [20.0, 41.0],
             winding_length_mm: 50.0,
@@ -576,7 +576,7 @@ mod tests {
         for (a, b) in g.iter().zip(nine_coil_arrangement()) {
             assert!((a.axis - b).norm() < 1e-12);
         }
-        let mut want = CoilGeometry::batmag(g[0].axis, 40e-3);
+        let mut want = CoilGeometry::batmag(g[0].axis, BATMAG_TIP_DISTANCE_M);
         want.axis = g[0].axis;
         assert_eq!(g[0], want);
     }

@@ -8,13 +8,14 @@ use magservo_calibration::field_fit::{
 };
 use magservo_sim::multicoil::{
     nine_coil_arrangement, CoilGeometry, MulticoilField, Teslameter, TeslameterErrors,
+    BATMAG_TIP_DISTANCE_M,
 };
 use nalgebra::Vector3;
 
 fn twin() -> MulticoilField {
     let coils: Vec<CoilGeometry> = nine_coil_arrangement()
         .iter()
-        .map(|&u| CoilGeometry::batmag(u, 40e-3))
+        .map(|&u| CoilGeometry::batmag(u, BATMAG_TIP_DISTANCE_M))
         .collect();
     MulticoilField::new(&coils).unwrap()
 }
@@ -41,15 +42,20 @@ fn default_fit_reaches_the_issue_goals_and_002_order_5_is_model_limited() {
     let full = field_errors(&model, &field, &full_pts);
     let inner = field_errors(&model, &field, &inner_pts);
     // The goals of the issue: field at the teslameter's noise floor over the full cube (~1% of
-    // the rms field; the floor here is 0.1 mT/√2 ≈ 0.07 mT/A against ~9.5 mT/A rms = 0.75%),
-    // gradient ≤ 3% over the full cube and ≤ 1% over the inner 22 mm cube. Measured (seed 7):
-    // 0.36%, 1.2%, 0.33%.
+    // the rms field; the floor here is 0.1 mT/√2 ≈ 0.07 mT/A against ~14.3 mT/A rms = 0.50%),
+    // gradient ≤ 3% over the full cube and ≤ 1% over the inner 22 mm cube. Measured (order 14
+    // chosen; `calibrate field --check-twin` on the seed-1 grid): 0.36%, 1.8%, 0.31%.
     assert!(full.field_rms_pct <= 1.0, "{full:?}");
     assert!(full.gradient_rms_pct <= 3.0, "{full:?}");
     assert!(inner.gradient_rms_pct <= 1.0, "{inner:?}");
-    // The cross-validated error reaches the noise of the grid (σ/√2 per component) within 20%.
+    // Against the truth the fit is below one reading's noise: it averages the grid's noise.
     let noise = 1e-4 / 2f64.sqrt();
-    assert!(rep.cv_rms_t_per_a < 1.2 * noise, "{rep:?}");
+    let noise_pct = 100.0 * noise / rep.rms_field_t_per_a;
+    assert!(full.field_rms_pct < noise_pct, "{full:?} vs {noise_pct}%");
+    // The cross-validated error holds out points on the cube's faces and corners, so it also
+    // measures extrapolation 4.7 mm from the coil tips: within 1.5× the noise (measured 1.35×;
+    // order 11, the previous limit, 1.7×).
+    assert!(rep.cv_rms_t_per_a < 1.5 * noise, "{rep:?}");
 
     // 002's order 5 is limited by the model, not by the noise: its held-out error is many
     // times the noise (measured 8.8×) and its gradient error over the full cube is large

@@ -28,8 +28,8 @@
 //! The twin's choice leaves the +x and +y sides (the two cameras, 002 III.A) and the top (+z)
 //! open: every coil axis is at least 50° from +x, +y and +z. One coil below (−z), one on −x, a
 //! lower ring of four at elevation −35° (azimuths 45°, 135°, 225°, 315°) and an upper ring of
-//! three at elevation +25° (azimuths 135°, 225°, 315°). The core tips are 40 mm from the centre,
-//! outside the cube's 30.3 mm half-diagonal.
+//! three at elevation +25° (azimuths 135°, 225°, 315°). The core tips are
+//! [`BATMAG_TIP_DISTANCE_M`] (35 mm) from the centre, outside the cube's 30.3 mm half-diagonal.
 
 use magservo_actuation::multicoil::thermal::CoilThermal;
 use magservo_actuation::multicoil::{FieldJet, FieldModel};
@@ -116,6 +116,11 @@ pub struct CoilGeometry {
     /// Saturation polarisation J_s = μ₀M_s, T; `None`: linear core.
     pub core_saturation_t: Option<f64>,
 }
+
+/// The twin's distance from the workspace centre to each core's tip, m. 002 gives none; at
+/// 35 mm the nine coils deliver both robots' forces on 002's paths within 2.5 A (at 40 mm they
+/// saturate off-centre, BENCHMARKS.md), and the tips stay outside the 35 mm cube's corners.
+pub const BATMAG_TIP_DISTANCE_M: f64 = 35e-3;
 
 impl CoilGeometry {
     /// A BatMag coil (002 Table II) on `axis` with its tip `tip_distance_m` from the centre:
@@ -973,7 +978,7 @@ mod tests {
     fn batmag() -> Vec<CoilGeometry> {
         nine_coil_arrangement()
             .iter()
-            .map(|&u| CoilGeometry::batmag(u, 40e-3))
+            .map(|&u| CoilGeometry::batmag(u, BATMAG_TIP_DISTANCE_M))
             .collect()
     }
 
@@ -981,11 +986,12 @@ mod tests {
     fn solenoid_on_axis_matches_its_closed_form() {
         // A thin core alone (no winding) is a solenoid sheet of surface current J/μ₀: on its
         // axis B = (J/2)(cos θ₁ − cos θ₂), the classic finite-solenoid formula.
-        let mut g = CoilGeometry::batmag(Vector3::z(), 40e-3);
+        let mut g = CoilGeometry::batmag(Vector3::z(), BATMAG_TIP_DISTANCE_M);
         g.turns = 0.0;
         let f = MulticoilField::new(&[g.clone()]).expect("field");
         let (r, s0, s1) = (g.core_radius_m, g.tip_distance_m, g.tip_distance_m + 0.1);
-        for z in [0.0, 0.01, -0.015, 0.03] {
+        // The last point 10 mm from the tip (the cube-corner test checks nearer).
+        for z in [0.0, 0.01, -0.015, s0 - 0.01] {
             let d0 = s0 - z;
             let d1 = s1 - z;
             let want = 0.5
@@ -1042,7 +1048,7 @@ mod tests {
 
     #[test]
     fn saturation_bends_the_core_but_not_the_winding() {
-        let mut g = CoilGeometry::batmag(Vector3::z(), 40e-3);
+        let mut g = CoilGeometry::batmag(Vector3::z(), BATMAG_TIP_DISTANCE_M);
         let lin = MulticoilField::new(&[g.clone()]).expect("field");
         g.core_saturation_t = Some(1.0);
         let sat = MulticoilField::new(&[g]).expect("field");

@@ -82,14 +82,14 @@ fn cold_solves_reach_the_best_known_norm_and_the_twin_gets_its_forces() {
     // 30 problems (the 1000-problem version is ignored below; BENCHMARKS.md has its figures).
     let (reached, unsat, median, p95) = cold_statistics(30, 3);
     assert!(unsat >= 20, "only {unsat} of 30 within the limits");
-    // 99.4% over 1000 problems (862 of 867 within the limits; the ignored test below); this
-    // sample of 24 reaches it in all, one miss is allowed.
+    // 99.2% over 1000 problems (979 of 987 within the limits; the ignored test below); this
+    // sample reaches it in all, one miss is allowed.
     assert!(
         reached + 1 >= unsat,
         "{reached} of {unsat} reached the best known norm"
     );
     // The goal: force error in the true field ≤ 1% median, ≤ 5% p95 (model error of
-    // the order-11 fit: measured 0.29% median, 0.72% p95 over 1000 problems).
+    // the order-14 fit: measured 0.26% median, 0.65% p95 over 1000 problems).
     assert!(median <= 0.01 && p95 <= 0.05, "median {median}, p95 {p95}");
 }
 

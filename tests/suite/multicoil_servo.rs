@@ -26,21 +26,38 @@ fn succeeds(cmd: &mut std::process::Command) -> std::process::Output {
 }
 
 #[test]
-fn great_circles_and_vortex_start_within_microns_and_the_currents_within_limits() {
+fn each_experiment_completes_within_microns_at_002s_speeds_inside_the_limits() {
     crate::common::init();
-    // 6 s: the 4 s approach from 0.5 mm below the start, then 2 s of path. The ideal
-    // measurement's noise is 5 µm per axis (8.7 µm in 3-D); the loop (ωT = 0.2, observer
-    // pole 0.5) passes about a third of it, and the path's start from rest at full speed
-    // adds up to vτ = 21 µm for a few ticks: 4.5 µm RMS measured, bound 10 µm (002: ~80-100).
+    // 002 IV's three experiments, whole (great circles 94 s, vortex 180 s, letters 46 s of
+    // servo time; a few seconds to run). The ideal measurement's noise is 5 µm per axis
+    // (8.7 µm in 3-D); the loop (ωT = 0.2, observer pole 0.5) passes about a third of it, and
+    // each path's start from rest at full speed adds up to vτ = 21 µm for a few ticks:
+    // 3.4–3.8 µm RMS measured, bound 10 µm (the goal: ≤ 30 µm; 002: 71–97 µm).
     let rig = MulticoilRig::default();
-    for task in [Experiment::GreatCircles, Experiment::Vortex] {
-        let s = multicoil_servo::run(&rig, task, Some(6.0), 1, None, None).unwrap();
+    for task in [
+        Experiment::GreatCircles,
+        Experiment::Vortex,
+        Experiment::Letters,
+    ] {
+        let s = multicoil_servo::run(&rig, task, None, 1, None, None).unwrap();
         assert_eq!(s.fault, None, "{task:?}");
-        assert_eq!(s.ticks, 150);
         for (j, r) in s.robots.iter().enumerate() {
             assert!(r.error_rms_um < 10.0, "{task:?} robot {}: {r:?}", j + 1);
             assert!(r.error_max_um < 30.0, "{task:?} robot {}: {r:?}", j + 1);
             assert!((r.measurement_rms_um - 8.7).abs() < 1.5, "{r:?}");
+        }
+        // At 002's speeds: 209 µm/s on the great circles, 122 µm/s on the vortex (measured
+        // 210, 210 and 125 µm/s along the true positions after the approach).
+        let speeds: Vec<f64> = s.robots.iter().map(|r| r.mean_speed_um_per_s).collect();
+        match task {
+            Experiment::GreatCircles => {
+                assert!(
+                    speeds.iter().all(|v| (v / 209.0 - 1.0).abs() < 0.05),
+                    "{speeds:?}"
+                )
+            }
+            Experiment::Vortex => assert!((speeds[1] / 122.0 - 1.0).abs() < 0.05, "{speeds:?}"),
+            Experiment::Letters => assert!(speeds.iter().all(|&v| v > 100.0), "{speeds:?}"),
         }
         assert!(s.peak_current_a <= rig.coils.current_limit_a, "{s:?}");
         assert!(s.peak_temperature_c >= s.coolant_c && s.peak_temperature_c < 60.0);

@@ -189,9 +189,9 @@ impl HarmonicFieldModel {
     }
 }
 
-/// Largest field order a model file may ask for (keeps the basis, 168 terms per coil at 11,
+/// Largest field order a model file may ask for (keeps the basis, 255 terms per coil at 14,
 /// and its evaluation small).
-pub const MAX_ORDER: usize = 11;
+pub const MAX_ORDER: usize = 14;
 
 impl FieldModel for HarmonicFieldModel {
     fn outside_region(&self, p_m: &Vector3<f64>) -> Option<String> {
