@@ -11,6 +11,7 @@
 
 pub mod allocate_cmd;
 pub mod args;
+pub mod camera_cmd;
 pub mod chain;
 pub mod cli;
 pub mod csv_io;

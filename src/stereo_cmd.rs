@@ -47,7 +47,8 @@ pub struct Pose {
 }
 
 impl Pose {
-    fn of(r: &Matrix3<f64>, t: &Vector3<f64>) -> Self {
+    /// The pose of rotation `r` and translation `t` (m).
+    pub fn of(r: &Matrix3<f64>, t: &Vector3<f64>) -> Self {
         Self {
             r: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
             t: [t.x, t.y, t.z],
@@ -313,7 +314,7 @@ pub fn default_ranges() -> [HsvRange; 2] {
 /// Options of `magservo track-stereo`.
 #[derive(Debug, Clone, Args)]
 pub struct TrackStereoArgs {
-    /// Camera file (`generate stereo` writes one; `calibrate stereo` will).
+    /// Camera file (`generate stereo` and `calibrate stereo` write one).
     #[arg(long, value_name = "FILE.toml")]
     pub cameras: PathBuf,
     /// Folder of camera 1's images (PNG, name order = frame order).

@@ -50,6 +50,15 @@ pub enum GenerateWhat {
     ///
     /// Example: magservo generate stereo --frames 10 --out scenes
     Stereo(crate::stereo_cmd::GenerateStereoArgs),
+    /// Chessboard images for calibrating the multi-coil twin's two cameras (issue 17): a
+    /// flat board (default 9x6 inner corners of 2.5 mm) in random poses about the workspace
+    /// centre, tilted towards one camera (DIR/left/cam1_NN.png, DIR/right/cam2_NN.png) or
+    /// seen by both (pair_NN.png in both folders), ray-cast through each camera's lens model
+    /// with vignetting and noise. DIR/stereo.toml holds the true cameras and DIR/poses.csv
+    /// every board pose, to check `calibrate camera` and `calibrate stereo` against.
+    ///
+    /// Example: magservo generate chessboard --out boards
+    Chessboard(crate::camera_cmd::GenerateChessboardArgs),
 }
 
 /// Kinds of generated stacks.
@@ -178,6 +187,29 @@ pub enum CalibrateWhat {
     ///
     /// Example: magservo calibrate field grid.csv --out field.toml --check-twin
     Field(crate::field_cmd::CalibrateFieldArgs),
+    /// Calibrate one camera from chessboard images (OpenCV, feature opencv).
+    ///
+    /// findChessboardCorners and cornerSubPix in every PNG of DIR (RGB or grey), then
+    /// calibrateCameraExtended: fx, fy, cx, cy (px; OpenCV's convention, the centre of pixel
+    /// (0,0) at (0,0)), k1, k2, p1, p2, k3, each with its standard deviation (with a narrow
+    /// field of view the principal point is poorly determined: the deviation shows it), and
+    /// the reprojection error over all and per image; images without the board are listed as
+    /// rejected. Tilt the board by 30-45° in varied directions: fronto-parallel views alone
+    /// cannot separate the focal length from the distance.
+    ///
+    /// Example: magservo calibrate camera boards/left --square-mm 2.5 --out cam1.toml
+    Camera(crate::camera_cmd::CalibrateCameraArgs),
+    /// Calibrate a stereo pair's relative pose from chessboard images seen by both cameras
+    /// (OpenCV's stereoCalibrate with both cameras' intrinsics fixed, feature opencv).
+    ///
+    /// Images of --left and --right with the same file name are a pair. Writes the stereo
+    /// file `track-stereo --cameras` reads: both cameras and X_cam2 = R X_cam1 + T (m). Every
+    /// detection is put into the board's own corner order (the corner whose outer square is
+    /// black first, seen from the printed side), so both cameras label the same corners; a
+    /// board with cols + rows even looks the same after a half turn and is refused.
+    ///
+    /// Example: magservo calibrate stereo --left boards/left --right boards/right --square-mm 2.5 --cam1 cam1.toml --cam2 cam2.toml --out stereo.toml
+    Stereo(crate::camera_cmd::CalibrateStereoArgs),
 }
 
 /// Options of `magservo calibrate zlut`.
@@ -449,6 +481,7 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
         GenerateWhat::Beads(a) => a,
         GenerateWhat::Teslameter(t) => return crate::field_cmd::run_generate_teslameter(t),
         GenerateWhat::Stereo(t) => return crate::stereo_cmd::run_generate(t),
+        GenerateWhat::Chessboard(t) => return crate::camera_cmd::run_generate(t),
     };
     check_generate_beads(a)?;
     let optics = optics_of(a);
@@ -614,6 +647,8 @@ pub fn run_calibrate(what: &CalibrateWhat) -> Result<String> {
     let a = match what {
         CalibrateWhat::Zlut(a) => a,
         CalibrateWhat::Field(f) => return crate::field_cmd::run_calibrate_field(f),
+        CalibrateWhat::Camera(c) => return crate::camera_cmd::run_calibrate_camera(c),
+        CalibrateWhat::Stereo(c) => return crate::camera_cmd::run_calibrate_stereo(c),
     };
     crate::csv_io::refuse_overwrite(
         &a.out,

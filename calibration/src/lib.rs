@@ -1,9 +1,9 @@
 //! # magservo-calibration
 //!
 //! Turning measurements into model parameters. This first version builds z look-up tables from
-//! z-stacks ([`zlut_from_zstack`]) and reports their quality, and fits a multi-coil rig's field
-//! model to a teslameter grid ([`field_fit`]); camera and actuator calibrations follow in later
-//! issues.
+//! z-stacks ([`zlut_from_zstack`]) and reports their quality, fits a multi-coil rig's field
+//! model to a teslameter grid ([`field_fit`]), and calibrates cameras and stereo pairs from
+//! chessboard images ([`camera_cal`]; the OpenCV part behind feature `opencv`).
 //!
 //! # Conventions
 //!
@@ -20,6 +20,7 @@
 //! assert!(report.step_consistency_nm < 5.0);
 //! ```
 
+pub mod camera_cal;
 pub mod field_fit;
 
 use magservo_core::Frame;
@@ -38,6 +39,9 @@ pub enum CalibrationError {
     /// A teslameter grid or its field fit is unusable.
     #[error("field calibration: {0}")]
     Field(String),
+    /// Camera or stereo calibration: bad board, too few views, OpenCV's error.
+    #[error("camera calibration: {0}")]
+    Camera(String),
 }
 
 /// How good a z look-up table is.

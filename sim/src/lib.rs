@@ -6,10 +6,12 @@
 //! that renders the control and reference beads with `magservo-datasets`' off-focus bead
 //! generator, with shot noise and slow stage drift. [`hexapole::TwinCamera`] and
 //! [`hexapole::TwinCoils`] expose it behind the `FrameSource` and `CoilDriver` traits, so the
-//! pipeline cannot tell it from hardware.
+//! pipeline cannot tell it from hardware. [`multicoil`] is the 9-coil rig of paper 002,
+//! [`stereo`] its two colour cameras and [`chessboard`] their calibration boards.
 
 pub mod actuator;
 pub mod cell;
+pub mod chessboard;
 pub mod flux_rig;
 pub mod hexapole;
 pub mod multicoil;

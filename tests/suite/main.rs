@@ -6,6 +6,7 @@ mod common;
 
 mod actuation_cli;
 mod allocation_props;
+mod camera_cli;
 mod field_cli;
 mod fuzz_regressions;
 mod hostile_input;

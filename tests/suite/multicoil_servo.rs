@@ -1,5 +1,5 @@
 //! The multi-coil rig's 25 Hz two-robot servo of 002 III.B on its twin (`servo --task
-//! great-circles | vortex | letters`, short runs) and its stereo colour cameras
+//! great-circles | vortex | letters`, whole runs) and its stereo colour cameras
 //! (`generate stereo`, `track-stereo`).
 
 use magservo::chain::ControlChain;
