@@ -173,6 +173,166 @@ fn cube_edges(h: f64) -> Vec<(Vector3<f64>, Vector3<f64>)> {
     e
 }
 
+/// One camera's view of a scene, prepared for rendering pixel by pixel.
+struct View<'a> {
+    cam: &'a Camera,
+    spheres: &'a [DyedSphere],
+    look: &'a Look,
+    /// Camera centre, rig frame, m.
+    o: Vector3<f64>,
+    /// Towards the light, normalised.
+    l: Vector3<f64>,
+    /// The cube's edges (at most 16).
+    edges: Vec<(Vector3<f64>, Vector3<f64>)>,
+    /// Each sphere's pixel box (its silhouette ± 3 px), [u0, u1, v0, v1].
+    boxes: Vec<[f64; 4]>,
+    /// The cube's edges projected; they are traced only near these lines.
+    edge_lines: Vec<([f64; 2], [f64; 2])>,
+    /// Half width around the projected edge lines that is traced, px.
+    edge_px: f64,
+    half_diag2: f64,
+}
+
+impl<'a> View<'a> {
+    fn new(cam: &'a Camera, spheres: &'a [DyedSphere], look: &'a Look) -> Self {
+        let k = &cam.intrinsics;
+        let o = cam.centre();
+        // The cube's edges that the camera sees whole, and their projections.
+        let (edges, edge_lines) = if look.cube_half_m > 0.0 {
+            cube_edges(look.cube_half_m)
+        } else {
+            Vec::new()
+        }
+        .into_iter()
+        .filter_map(|(a, b)| Some(((a, b), (cam.project(&a)?, cam.project(&b)?))))
+        .unzip();
+        let boxes = spheres.iter().map(|s| sphere_box(cam, s, 3.0)).collect();
+        Self {
+            cam,
+            spheres,
+            look,
+            o,
+            l: look.light_dir.normalize(),
+            edges,
+            boxes,
+            edge_lines,
+            // The edge lines' width in pixels at the camera's distance, plus a margin for the
+            // lens's bending of the straight projected lines.
+            edge_px: k.fx * look.edge_width_m / o.norm() + 4.0,
+            half_diag2: (k.width as f64 / 2.0).powi(2) + (k.height as f64 / 2.0).powi(2),
+        }
+    }
+
+    /// What the ray `dir` sees: the nearest sphere hit, else the background, darkened where
+    /// the ray passes one of the cube's edges in `near_edges` (a bit set of `edges`).
+    fn shade(&self, dir: &Vector3<f64>, near_edges: u16) -> Sample {
+        let (o, l, look) = (&self.o, &self.l, self.look);
+        let mut best: Option<(f64, &DyedSphere)> = None;
+        for s in self.spheres {
+            if let Some(t) = hit(o, dir, s) {
+                if best.is_none_or(|(bt, _)| t < bt) {
+                    best = Some((t, s));
+                }
+            }
+        }
+        if let Some((t, s)) = best {
+            let p = o + dir * t;
+            let n = (p - s.centre_m) / s.radius_m;
+            let diffuse = look.ambient + (1.0 - look.ambient) * n.dot(l).max(0.0);
+            let half = (l - dir).normalize();
+            let spec = look.specular.0 * n.dot(&half).max(0.0).powf(look.specular.1);
+            return Sample::Object(s.albedo.map(|a| look.object_dn * (a * diffuse + spec)));
+        }
+        let on_edge = self.edges.iter().enumerate().any(|(i, (a, b))| {
+            near_edges & (1 << i) != 0
+                && ray_segment_distance(o, dir, a, b) < look.edge_width_m / 2.0
+        });
+        Sample::Background(if on_edge { 0.35 } else { 1.0 })
+    }
+
+    /// The noise-free value of pixel (`col`, `row`) per channel, DN.
+    fn pixel(&self, col: usize, row: usize) -> [f64; 3] {
+        let k = &self.cam.intrinsics;
+        let (u, vv) = (col as f64, row as f64);
+        let near_sphere = self
+            .boxes
+            .iter()
+            .any(|b| u >= b[0] && u <= b[1] && vv >= b[2] && vv <= b[3]);
+        // The cube's edges whose projected line passes within edge_px: only their rays are
+        // traced (12 edges: a u16 holds them).
+        let near_edges = self
+            .edge_lines
+            .iter()
+            .enumerate()
+            .fold(0u16, |set, (i, (a, b))| {
+                let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+                let len2 = dx * dx + dy * dy;
+                let s = (((u - a[0]) * dx + (vv - a[1]) * dy) / len2.max(1e-12)).clamp(0.0, 1.0);
+                let (ex, ey) = (a[0] + s * dx - u, a[1] + s * dy - vv);
+                if ex * ex + ey * ey < self.edge_px * self.edge_px {
+                    set | (1 << i)
+                } else {
+                    set
+                }
+            });
+        let near_edge = near_edges != 0;
+        let rho2 = ((u - k.width as f64 / 2.0).powi(2) + (vv - k.height as f64 / 2.0).powi(2))
+            / self.half_diag2;
+        let bg = self.look.background_dn * (1.0 - self.look.vignetting * rho2);
+        if !(near_sphere || near_edge) {
+            return [bg; 3];
+        }
+        // The lens model is undistorted at the pixel's centre and half a pixel along each
+        // axis only; the sub-samples' normalised image points are interpolated linearly
+        // between (the lens's curvature over a pixel moves them by ~1e-7 px).
+        let und = |du: f64, dv: f64| k.undistort([u + du, vv + dv]);
+        let (Some(c0), Some(cu), Some(cv)) = (und(0.0, 0.0), und(0.5, 0.0), und(0.0, 0.5)) else {
+            return [bg; 3];
+        };
+        let rt = self.cam.r.transpose();
+        let ray = |du: f64, dv: f64| {
+            let x = c0[0] + 2.0 * (du * (cu[0] - c0[0]) + dv * (cv[0] - c0[0]));
+            let y = c0[1] + 2.0 * (du * (cu[1] - c0[1]) + dv * (cv[1] - c0[1]));
+            (rt * Vector3::new(x, y, 1.0)).normalize()
+        };
+        let n = 4;
+        let m = (n * n) as f64;
+        let mut acc = [0.0; 3];
+        for sy in 0..n {
+            for sx in 0..n {
+                let d = ray(
+                    (sx as f64 + 0.5) / n as f64 - 0.5,
+                    (sy as f64 + 0.5) / n as f64 - 0.5,
+                );
+                let c = match self.shade(&d, near_edges) {
+                    Sample::Object(c) => c,
+                    Sample::Background(level) => [level * bg; 3],
+                };
+                for ch in 0..3 {
+                    acc[ch] += c[ch] / m;
+                }
+            }
+        }
+        acc
+    }
+}
+
+/// The pixel box `[u0, u1, v0, v1]` of `s`'s silhouette in `cam`, widened by `margin_px`
+/// (NaN when its centre does not project).
+fn sphere_box(cam: &Camera, s: &DyedSphere, margin_px: f64) -> [f64; 4] {
+    let k = &cam.intrinsics;
+    let c = cam.to_camera(&s.centre_m);
+    let r_px = k.fx.max(k.fy) * s.radius_m / (c.z - s.radius_m).max(1e-9) + margin_px;
+    let p = cam.project(&s.centre_m).unwrap_or([f64::NAN; 2]);
+    [p[0] - r_px, p[0] + r_px, p[1] - r_px, p[1] + r_px]
+}
+
+/// A value plus Gaussian noise of `noise_dn`, rounded and clamped to 8 bits.
+fn quantise(value: f64, noise_dn: f64, rng: &mut impl rand::Rng) -> u8 {
+    let noisy = value + noise_dn * rng.sample::<f64, _>(rand_distr::StandardNormal);
+    noisy.round().clamp(0.0, 255.0) as u8
+}
+
 /// Render one camera's RGB-8 image of `spheres` under `look`, noise from `rng`.
 pub fn render(
     cam: &Camera,
@@ -182,99 +342,14 @@ pub fn render(
 ) -> CameraImage {
     let k = &cam.intrinsics;
     let (w, h) = (k.width, k.height);
-    let o = cam.centre();
-    let l = look.light_dir.normalize();
-    let edges = if look.cube_half_m > 0.0 {
-        cube_edges(look.cube_half_m)
-    } else {
-        Vec::new()
-    };
-    // Each sphere's pixel box (its silhouette ± 3 px); edges are traced only near their
-    // projected lines.
-    let boxes: Vec<[f64; 4]> = spheres
-        .iter()
-        .map(|s| {
-            let c = cam.to_camera(&s.centre_m);
-            let r_px = k.fx.max(k.fy) * s.radius_m / (c.z - s.radius_m).max(1e-9) + 3.0;
-            let p = cam.project(&s.centre_m).unwrap_or([f64::NAN; 2]);
-            [p[0] - r_px, p[0] + r_px, p[1] - r_px, p[1] + r_px]
-        })
-        .collect();
-    let edge_lines: Vec<([f64; 2], [f64; 2])> = edges
-        .iter()
-        .filter_map(|(a, b)| Some((cam.project(a)?, cam.project(b)?)))
-        .collect();
-    // The edge lines' width in pixels at the camera's distance, plus a margin for the lens's
-    // bending of the straight projected lines.
-    let edge_px = k.fx * look.edge_width_m / o.norm() + 4.0;
-    let half_diag2 = (w as f64 / 2.0).powi(2) + (h as f64 / 2.0).powi(2);
-    let shade = |dir: &Vector3<f64>| -> Sample {
-        // Nearest sphere hit along the ray, else the background (edges darken it).
-        let mut best: Option<(f64, &DyedSphere)> = None;
-        for s in spheres {
-            if let Some(t) = hit(&o, dir, s) {
-                if best.is_none_or(|(bt, _)| t < bt) {
-                    best = Some((t, s));
-                }
-            }
-        }
-        if let Some((t, s)) = best {
-            let p = o + dir * t;
-            let n = (p - s.centre_m) / s.radius_m;
-            let diffuse = look.ambient + (1.0 - look.ambient) * n.dot(&l).max(0.0);
-            let half = (l - dir).normalize();
-            let spec = look.specular.0 * n.dot(&half).max(0.0).powf(look.specular.1);
-            return Sample::Object(s.albedo.map(|a| look.object_dn * (a * diffuse + spec)));
-        }
-        let on_edge = edges
-            .iter()
-            .any(|(a, b)| ray_segment_distance(&o, dir, a, b) < look.edge_width_m / 2.0);
-        Sample::Background(if on_edge { 0.35 } else { 1.0 })
-    };
+    let view = View::new(cam, spheres, look);
     let mut px = vec![0u8; 3 * w * h];
     for row in 0..h {
         for col in 0..w {
-            let (u, vv) = (col as f64, row as f64);
-            let near_sphere = boxes
-                .iter()
-                .any(|b| u >= b[0] && u <= b[1] && vv >= b[2] && vv <= b[3]);
-            let near_edge = edge_lines.iter().any(|(a, b)| {
-                let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-                let len2 = dx * dx + dy * dy;
-                let s = (((u - a[0]) * dx + (vv - a[1]) * dy) / len2.max(1e-12)).clamp(0.0, 1.0);
-                let (ex, ey) = (a[0] + s * dx - u, a[1] + s * dy - vv);
-                ex * ex + ey * ey < edge_px * edge_px
-            });
-            let rho2 = ((u - w as f64 / 2.0).powi(2) + (vv - h as f64 / 2.0).powi(2)) / half_diag2;
-            let bg = look.background_dn * (1.0 - look.vignetting * rho2);
-            let mut acc = [0.0; 3];
-            if near_sphere || near_edge {
-                let n = 4;
-                let m = (n * n) as f64;
-                for sy in 0..n {
-                    for sx in 0..n {
-                        let sub = [
-                            u + (sx as f64 + 0.5) / n as f64 - 0.5,
-                            vv + (sy as f64 + 0.5) / n as f64 - 0.5,
-                        ];
-                        let c = match cam.ray(sub).map(|d| shade(&d)) {
-                            Some(Sample::Object(c)) => c,
-                            Some(Sample::Background(level)) => [level * bg; 3],
-                            None => [bg; 3],
-                        };
-                        for ch in 0..3 {
-                            acc[ch] += c[ch] / m;
-                        }
-                    }
-                }
-            } else {
-                acc = [bg; 3];
-            }
+            let acc = view.pixel(col, row);
             let i = 3 * (row * w + col);
             for ch in 0..3 {
-                let noisy =
-                    acc[ch] + look.noise_dn * rng.sample::<f64, _>(rand_distr::StandardNormal);
-                px[i + ch] = noisy.round().clamp(0.0, 255.0) as u8;
+                px[i + ch] = quantise(acc[ch], look.noise_dn, rng);
             }
         }
     }
@@ -282,6 +357,121 @@ pub fn render(
         width: w,
         height: h,
         pixels: Pixels::Rgb8(px),
+    }
+}
+
+/// A pixel rectangle, columns `x0..x1`, rows `y0..y1`.
+type Window = [usize; 4];
+
+/// The stereo cameras as a servo's frame source: full-size frames in which only windows around
+/// the spheres are rendered anew each exposure, so that a 25 Hz servo need not ray-trace two
+/// 4-Mpixel frames per tick.
+///
+/// Each window is the sphere's silhouette box widened by `margin_px`, rendered exactly as
+/// [`render`] renders it (shading, occlusion, the cube's edges, vignetting, noise). Outside
+/// every window a frame holds the noise-free background (vignetting and the cube's edges,
+/// rendered once): the one deviation from [`render`], invisible to a colour tracker, since
+/// the 2 DN noise of a grey background never passes a robot's saturation threshold. Frames
+/// are shared ([`std::sync::Arc`]); when the previous ones are no longer held, their buffers
+/// are reused and only the old windows are restored.
+#[derive(Debug, Clone)]
+pub struct StereoTwin {
+    /// The two cameras, rig frame.
+    pub cameras: [Camera; 2],
+    /// Lighting and sensor.
+    pub look: Look,
+    /// Window margin around each silhouette, px.
+    pub margin_px: f64,
+    background: [Vec<u8>; 2],
+    frames: std::sync::Arc<[CameraImage; 2]>,
+    windows: [Vec<Window>; 2],
+}
+
+impl StereoTwin {
+    /// The twin of `cameras` under `look`; renders both backgrounds (a second or so at
+    /// 2048²).
+    pub fn new(cameras: [Camera; 2], look: Look, margin_px: f64) -> Self {
+        let background = cameras.map(|c| {
+            let view = View::new(&c, &[], &look);
+            let (w, h) = (c.intrinsics.width, c.intrinsics.height);
+            let mut px = vec![0u8; 3 * w * h];
+            for row in 0..h {
+                for col in 0..w {
+                    let acc = view.pixel(col, row);
+                    let i = 3 * (row * w + col);
+                    for ch in 0..3 {
+                        px[i + ch] = acc[ch].round().clamp(0.0, 255.0) as u8;
+                    }
+                }
+            }
+            px
+        });
+        let frames = std::array::from_fn(|v| CameraImage {
+            width: cameras[v].intrinsics.width,
+            height: cameras[v].intrinsics.height,
+            pixels: Pixels::Rgb8(background[v].clone()),
+        });
+        Self {
+            cameras,
+            look,
+            margin_px,
+            background,
+            frames: std::sync::Arc::new(frames),
+            windows: [Vec::new(), Vec::new()],
+        }
+    }
+
+    /// Both cameras' frames of `spheres`, noise from `rng`.
+    pub fn expose(
+        &mut self,
+        spheres: &[DyedSphere],
+        rng: &mut impl rand::Rng,
+    ) -> std::sync::Arc<[CameraImage; 2]> {
+        let frames = std::sync::Arc::make_mut(&mut self.frames);
+        for (v, frame) in frames.iter_mut().enumerate() {
+            let cam = &self.cameras[v];
+            let (w, h) = (cam.intrinsics.width, cam.intrinsics.height);
+            let Pixels::Rgb8(px) = &mut frame.pixels else {
+                unreachable!("the twin's frames are RGB-8")
+            };
+            for &[x0, x1, y0, y1] in &self.windows[v] {
+                for row in y0..y1 {
+                    let (a, b) = (3 * (row * w + x0), 3 * (row * w + x1));
+                    px[a..b].copy_from_slice(&self.background[v][a..b]);
+                }
+            }
+            let view = View::new(cam, spheres, &self.look);
+            let windows: Vec<Window> = spheres
+                .iter()
+                .filter_map(|s| {
+                    let b = sphere_box(cam, s, 3.0 + self.margin_px);
+                    if !b.iter().all(|v| v.is_finite()) {
+                        return None;
+                    }
+                    let clip = |lo: f64, hi: f64, n: usize| {
+                        let lo = lo.floor().max(0.0);
+                        let hi = (hi.ceil() + 1.0).min(n as f64);
+                        (hi > lo).then_some((lo as usize, hi as usize))
+                    };
+                    let (x0, x1) = clip(b[0], b[1], w)?;
+                    let (y0, y1) = clip(b[2], b[3], h)?;
+                    Some([x0, x1, y0, y1])
+                })
+                .collect();
+            for &[x0, x1, y0, y1] in &windows {
+                for row in y0..y1 {
+                    for col in x0..x1 {
+                        let acc = view.pixel(col, row);
+                        let i = 3 * (row * w + col);
+                        for ch in 0..3 {
+                            px[i + ch] = quantise(acc[ch], self.look.noise_dn, rng);
+                        }
+                    }
+                }
+            }
+            self.windows[v] = windows;
+        }
+        self.frames.clone()
     }
 }
 
@@ -342,5 +532,65 @@ mod tests {
             inside[0] > 2 * inside[2] / 2 && outside[0] > 180,
             "{inside:?} {outside:?}"
         );
+    }
+
+    #[test]
+    fn the_servo_twin_renders_what_render_renders_and_restores_old_windows() {
+        let [c1, c2] = batmag_cameras();
+        // 256×256 crops around the centre keep the test fast.
+        let crop = |c: Camera| {
+            let mut s = c;
+            s.intrinsics.cx -= 1024.0 - 128.0;
+            s.intrinsics.cy -= 1024.0 - 128.0;
+            s.intrinsics.width = 256;
+            s.intrinsics.height = 256;
+            s
+        };
+        let cams = [crop(c1), crop(c2)];
+        // Noise-free, so that every pixel can be compared; the cube is made small enough
+        // for its edges to cross the crops.
+        let look = Look {
+            noise_dn: 0.0,
+            cube_half_m: 1.5e-3,
+            ..Look::default()
+        };
+        let mut twin = StereoTwin::new(cams, look, 6.0);
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(3);
+        let scene = |a: f64| {
+            [
+                DyedSphere {
+                    centre_m: Vector3::new(0.3e-3 * a, 0.5e-3, -0.2e-3 * a),
+                    radius_m: 350e-6,
+                    albedo: DYES[0],
+                },
+                DyedSphere {
+                    centre_m: Vector3::new(-0.6e-3, -0.4e-3 * a, 0.3e-3),
+                    radius_m: 250e-6,
+                    albedo: DYES[1],
+                },
+            ]
+        };
+        for a in [1.0, -1.5, 0.5] {
+            let spheres = scene(a);
+            let frames = twin.expose(&spheres, &mut rng);
+            for v in 0..2 {
+                let want = render(&cams[v], &spheres, &look, &mut rng);
+                assert_eq!(frames[v], want, "view {v} at {a}");
+            }
+        }
+        // With noise, the pixels outside every window stay the noise-free background.
+        twin.look.noise_dn = 2.0;
+        let spheres = scene(1.0);
+        let frames = twin.expose(&spheres, &mut rng);
+        let clean = render(&cams[0], &[], &look, &mut rng);
+        let (Pixels::Rgb8(a), Pixels::Rgb8(b)) = (&frames[0].pixels, &clean.pixels) else {
+            unreachable!()
+        };
+        let differ = a.iter().zip(b).filter(|(x, y)| x != y).count();
+        let windows: usize = twin.windows[0]
+            .iter()
+            .map(|w| 3 * (w[1] - w[0]) * (w[3] - w[2]))
+            .sum();
+        assert!(differ > 0 && differ <= windows, "{differ} of {windows}");
     }
 }
