@@ -115,6 +115,26 @@ impl StereoFile {
         ]
     }
 
+    /// The two cameras posed in the rig frame (`X_cam = R X_rig + t` each), when the file
+    /// holds the rig frame (`[world]`).
+    pub fn rig_cameras(&self) -> Option<[Camera; 2]> {
+        let w = self.world.as_ref()?;
+        let (rw, tw) = (w.rotation(), w.translation());
+        let (r, t) = (self.stereo.rotation(), self.stereo.translation());
+        Some([
+            Camera {
+                intrinsics: self.cam1,
+                r: rw,
+                t: tw,
+            },
+            Camera {
+                intrinsics: self.cam2,
+                r: r * rw,
+                t: r * tw + t,
+            },
+        ])
+    }
+
     /// The file of two cameras posed in the rig frame (`X_cam = R X_rig + t` each).
     pub fn of_rig_cameras(c: &[Camera; 2]) -> Self {
         // X_cam2 = R2 X_rig + t2 = R2 R1ᵀ (X_cam1 − t1) + t2.
@@ -403,8 +423,9 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         ..StereoSettings::default()
     };
     let mut last: Option<Vec<Vector3<f64>>> = None;
-    let mut err2 = [0.0f64; 2];
-    let mut nerr = [0usize; 2];
+    // Per robot, squared error and count over [unoccluded, occluded] frames.
+    let mut err2 = [[0.0f64; 2]; 2];
+    let mut nerr = [[0usize; 2]; 2];
     let mut lost = [0usize; 2];
     let mut occluded = [0usize; 2];
     for (f, (l, r)) in left.iter().zip(&right).enumerate() {
@@ -427,10 +448,9 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
                     let o = to_out(x);
                     if let Some(t) = &truth {
                         if let Some(want) = t.get(&(f, j + 1)) {
-                            if !fix.occluded {
-                                err2[j] += (x - want).norm_squared();
-                                nerr[j] += 1;
-                            }
+                            let k = usize::from(fix.occluded);
+                            err2[j][k] += (x - want).norm_squared();
+                            nerr[j][k] += 1;
                         }
                     }
                     occluded[j] += usize::from(fix.occluded);
@@ -473,10 +493,14 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
             occluded[j]
         );
         if truth.is_some() {
+            let rms = |k: usize| (err2[j][k] / nerr[j][k].max(1) as f64).sqrt() * 1e6;
             s += &format!(
-                "; error against truth {:.1} µm rms over {} unoccluded frames",
-                (err2[j] / nerr[j].max(1) as f64).sqrt() * 1e6,
-                nerr[j]
+                "; error against truth {:.1} µm rms over {} unoccluded frames, {:.1} µm rms \
+                 over {} occluded",
+                rms(0),
+                nerr[j][0],
+                rms(1),
+                nerr[j][1]
             );
         }
         s += "\n";

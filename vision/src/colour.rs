@@ -100,14 +100,19 @@ impl HsvRange {
     /// Whether `c` is inside: saturation and value in their ranges, and the hue between the
     /// two bounds, going up from the first (through 360° = 0° when the first is larger).
     pub fn contains(&self, c: Hsv) -> bool {
-        let [h0, h1] = self.hue_deg;
-        let hue = if h0 <= h1 {
-            (h0..=h1).contains(&c.h_deg)
-        } else {
-            c.h_deg >= h0 || c.h_deg <= h1
-        };
-        hue && (self.sat[0]..=self.sat[1]).contains(&c.s)
+        self.contains_hue(c.h_deg)
+            && (self.sat[0]..=self.sat[1]).contains(&c.s)
             && (self.val[0]..=self.val[1]).contains(&c.v)
+    }
+
+    /// Whether the hue `h_deg` is between the two bounds, going up from the first.
+    pub fn contains_hue(&self, h_deg: f64) -> bool {
+        let [h0, h1] = self.hue_deg;
+        if h0 <= h1 {
+            (h0..=h1).contains(&h_deg)
+        } else {
+            h_deg >= h0 || h_deg <= h1
+        }
     }
 }
 
@@ -364,6 +369,105 @@ pub fn blobs(
         })
         .collect();
     out.sort_by_key(|b| std::cmp::Reverse(b.area_px));
+    Ok(out)
+}
+
+/// The outline of `blob` where it borders the background: the midpoints of the cracks
+/// between the class's pixels in the blob's box and the background pixels outside it, those
+/// 4-connected to the box's surroundings (so the holes a specular highlight leaves inside are
+/// not outline). A background pixel is below the class's saturation and either grey
+/// (saturation < 0.1) or of the class's hue (the dye mixed with the background at the
+/// silhouette). Cracks against other pixels (another robot, or pixels mixed with it) are left
+/// out: there the edge is the other robot's silhouette, not this one's. Points in px, centre
+/// of pixel (0, 0) at (0, 0).
+pub fn outline_on_background(
+    image: &CameraImage,
+    class: &ColourClass,
+    blob: &Blob,
+) -> Result<Vec<[f64; 2]>, VisionError> {
+    let Pixels::Rgb8(px) = &image.pixels else {
+        return Err(VisionError::BadColour(
+            "colour tracking needs an RGB-8 image, not a mono one".into(),
+        ));
+    };
+    let (w, h) = (image.width, image.height);
+    let [c0, c1, r0, r1] = blob.bbox;
+    if c1 >= w || r1 >= h || c0 > c1 || r0 > r1 {
+        return Err(VisionError::BadColour(format!(
+            "blob box {:?} leaves the {w}x{h} image",
+            blob.bbox
+        )));
+    }
+    // The box grown by one pixel (clipped to the image).
+    let (x0, x1, y0, y1) = (
+        c0.saturating_sub(1),
+        (c1 + 1).min(w - 1),
+        r0.saturating_sub(1),
+        (r1 + 1).min(h - 1),
+    );
+    let (rw, rh) = (x1 - x0 + 1, y1 - y0 + 1);
+    let rgb = |c: usize, r: usize| {
+        let i = 3 * (r * w + c);
+        [px[i], px[i + 1], px[i + 2]]
+    };
+    let inside: Vec<bool> = (0..rw * rh)
+        .map(|i| class.contains_rgb(rgb(x0 + i % rw, y0 + i / rw)))
+        .collect();
+    // The outside: non-class pixels reached from the grown box's rim, 4-connected.
+    let mut outside = vec![false; rw * rh];
+    let mut stack: Vec<usize> = (0..rw * rh)
+        .filter(|&i| {
+            let (c, r) = (i % rw, i / rw);
+            (c == 0 || r == 0 || c + 1 == rw || r + 1 == rh) && !inside[i]
+        })
+        .collect();
+    for &i in &stack {
+        outside[i] = true;
+    }
+    while let Some(i) = stack.pop() {
+        let (c, r) = (i % rw, i / rw);
+        let mut visit = |j: usize| {
+            if !inside[j] && !outside[j] {
+                outside[j] = true;
+                stack.push(j);
+            }
+        };
+        if c > 0 {
+            visit(i - 1);
+        }
+        if c + 1 < rw {
+            visit(i + 1);
+        }
+        if r > 0 {
+            visit(i - rw);
+        }
+        if r + 1 < rh {
+            visit(i + rw);
+        }
+    }
+    let s_min = class.range().sat[0];
+    let mut out = Vec::new();
+    for r in 0..rh {
+        for c in 0..rw {
+            if !inside[r * rw + c] {
+                continue;
+            }
+            for (dc, dr) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                let (nc, nr) = (c as i64 + dc, r as i64 + dr);
+                if nc < 0 || nr < 0 || nc >= rw as i64 || nr >= rh as i64 {
+                    continue;
+                }
+                let (nc, nr) = (nc as usize, nr as usize);
+                let bg = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
+                if outside[nr * rw + nc] && bg(rgb_to_hsv(rgb(x0 + nc, y0 + nr))) {
+                    out.push([
+                        (x0 + c) as f64 + 0.5 * dc as f64,
+                        (y0 + r) as f64 + 0.5 * dr as f64,
+                    ]);
+                }
+            }
+        }
+    }
     Ok(out)
 }
 
@@ -674,5 +778,42 @@ mod tests {
                 height: 2
             })
         );
+    }
+
+    #[test]
+    fn the_outline_on_the_background_skips_highlight_holes_and_the_occluder() {
+        // A red disc of radius 10 px at (30, 30) with a white highlight hole at its centre,
+        // a blue disc overlapping its right side, on grey.
+        let img = image(64, 64, |row, col| {
+            let (x, y) = (col as f64, row as f64);
+            let red = (x - 30.0).powi(2) + (y - 30.0).powi(2) <= 100.0;
+            let hole = (x - 28.0).powi(2) + (y - 27.0).powi(2) <= 4.0;
+            let blue = (x - 42.0).powi(2) + (y - 30.0).powi(2) <= 36.0;
+            if blue {
+                [30, 60, 220]
+            } else if hole {
+                [255, 250, 250]
+            } else if red {
+                [220, 50, 30]
+            } else {
+                [200, 200, 200]
+            }
+        });
+        let class =
+            ColourClass::new(HsvRange::new([340.0, 35.0], [0.45, 1.0], [0.08, 1.0]).unwrap());
+        let b = largest_blob(&img, &class, None, 10).unwrap().unwrap();
+        let pts = outline_on_background(&img, &class, &b).unwrap();
+        assert!(pts.len() > 40, "{}", pts.len());
+        for q in &pts {
+            let d = ((q[0] - 30.0).powi(2) + (q[1] - 30.0).powi(2)).sqrt();
+            // Cracks of the digital disc lie within a pixel of its radius, none at the hole
+            // (2 px from the centre) and none against a blue pixel (a crack against one lies
+            // within 6.5 px of the blue centre).
+            assert!((d - 10.0).abs() < 1.0, "{q:?} at {d}");
+            let on_blue = (q[0] - 42.0).powi(2) + (q[1] - 30.0).powi(2) <= 6.5 * 6.5;
+            assert!(!on_blue, "{q:?}");
+        }
+        // Points on both sides of the disc's left half, none beyond the occluder's edge.
+        assert!(pts.iter().any(|q| q[0] < 21.0) && pts.iter().any(|q| q[1] < 21.0));
     }
 }

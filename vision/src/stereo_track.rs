@@ -3,20 +3,29 @@
 //! through the camera's lens model, and the two views triangulated (DLT refined by
 //! Gauss–Newton on the reprojection error, [`crate::stereo`]).
 //!
-//! A robot whose blob is missing in a view is lost in that frame (no position is reported).
-//! It is flagged occluded in a view when another robot's blob touches its own there and that
-//! robot is nearer to the camera, or when its blob is much smaller (below `occlusion_ratio`)
-//! than the other view's implies at that view's distance: its centroid there is the visible
-//! part's, not the sphere's. Its position is then the full view's ray, at the depth along it
-//! of the prediction (`predicted`, when given and within 1 mm of the plain estimate) or of
-//! the plain estimate: the two coordinates that view sees are exact, the depth is the
-//! prediction's or the clipped blob's.
+//! A robot is flagged occluded in a view when another robot's blob touches its own there and
+//! that robot is nearer to the camera, or when its blob is much smaller (below
+//! `occlusion_ratio`) than the other view's implies at that view's distance: its centroid
+//! there is the visible part's, not the sphere's. Its image centre there is then the circle
+//! fitted to the part of its outline that borders the background
+//! ([`outline_on_background`]), with the radius the full view's blob implies at this view's
+//! distance (free when both views are occluded), and the two views are triangulated as
+//! usual. Where too little outline is left for the fit, the position is the full view's ray
+//! at the depth along it of the prediction (`predicted`, when given and within 1 mm of the
+//! plain estimate) or of the plain estimate.
+//!
+//! A robot whose blob is missing in one view is hidden there when its predicted image
+//! position falls on a nearer robot's blob: its position is the other view's ray at the
+//! prediction's depth, flagged occluded. Otherwise a robot missing in a view is lost in that
+//! frame (no position is reported).
 
 use magservo_core::camera::Camera;
 use magservo_core::CameraImage;
 use nalgebra::Vector3;
 
-use crate::colour::{largest_blob, largest_blob_coarse, Blob, ColourClass, PixelRect};
+use crate::colour::{
+    largest_blob, largest_blob_coarse, outline_on_background, Blob, ColourClass, PixelRect,
+};
 use crate::stereo::{projection, reprojection_rms_px, triangulate_refined};
 use crate::VisionError;
 
@@ -35,6 +44,9 @@ pub struct StereoFix {
     pub blobs: [Option<Blob>; 2],
     /// One view sees only part of the robot.
     pub occluded: bool,
+    /// The depth along one view's ray is the prediction's (too little of the robot was seen
+    /// in the other view).
+    pub from_prediction: bool,
 }
 
 /// Settings of [`track_pair`].
@@ -138,51 +150,283 @@ pub fn track_pair(
     let mut out = Vec::with_capacity(classes.len());
     for (j, (blobs, tri)) in found.iter().enumerate() {
         let Some((u1, u2, x)) = *tri else {
-            out.push(StereoFix {
-                pos_m: None,
-                reproj_px: f64::NAN,
-                blobs: *blobs,
-                occluded: false,
-            });
+            out.push(
+                hidden_behind(cameras, &found, j, predicted).unwrap_or(StereoFix {
+                    pos_m: None,
+                    reproj_px: f64::NAN,
+                    blobs: *blobs,
+                    occluded: false,
+                    from_prediction: false,
+                }),
+            );
             continue;
         };
         let hidden = [hidden_in(j, 0), hidden_in(j, 1)];
-        let fix = match hidden {
-            [false, false] => StereoFix {
+        let fix = if hidden == [false, false] {
+            StereoFix {
                 pos_m: Some(x),
                 reproj_px: reprojection_rms_px(&p[0], &p[1], u1, u2, &x),
                 blobs: *blobs,
                 occluded: false,
-            },
-            [true, true] => StereoFix {
+                from_prediction: false,
+            }
+        } else if let Some((v1, v2, xf)) = refit_hidden(
+            cameras,
+            &p,
+            images,
+            &classes[j],
+            blobs,
+            hidden,
+            &x,
+            settings,
+        )? {
+            StereoFix {
+                pos_m: Some(xf),
+                reproj_px: reprojection_rms_px(&p[0], &p[1], v1, v2, &xf),
+                blobs: *blobs,
+                occluded: true,
+                from_prediction: false,
+            }
+        } else if hidden == [true, true] {
+            StereoFix {
                 pos_m: Some(x),
                 reproj_px: f64::NAN,
                 blobs: *blobs,
                 occluded: true,
-            },
-            [h0, _] => {
-                // The full view's ray is exact; the depth along it from the prediction when
-                // it is near (within 1 mm of the plain estimate), else from the plain estimate.
-                let full = usize::from(h0);
-                let b = blobs[full].unwrap_or_else(|| unreachable!("triangulated"));
-                let pos = cameras[full].ray([b.x_px, b.y_px]).map(|d| {
-                    let o = cameras[full].centre();
-                    let anchor = predicted
-                        .and_then(|pr| pr.get(j))
-                        .filter(|pr| (*pr - x).norm() < 1e-3)
-                        .copied()
-                        .unwrap_or(x);
-                    o + d * (anchor - o).dot(&d)
-                });
-                StereoFix {
-                    pos_m: pos.or(Some(x)),
-                    reproj_px: f64::NAN,
-                    blobs: *blobs,
-                    occluded: true,
-                }
+                from_prediction: false,
+            }
+        } else {
+            // The full view's ray is exact; the depth along it from the prediction when it is
+            // near (within 1 mm of the plain estimate), else from the plain estimate.
+            let full = usize::from(hidden[0]);
+            let b = blobs[full].unwrap_or_else(|| unreachable!("triangulated"));
+            let near = predicted
+                .and_then(|pr| pr.get(j))
+                .filter(|pr| (*pr - x).norm() < 1e-3)
+                .copied();
+            let anchor = near.unwrap_or(x);
+            let pos = cameras[full].ray([b.x_px, b.y_px]).map(|d| {
+                let o = cameras[full].centre();
+                o + d * (anchor - o).dot(&d)
+            });
+            StereoFix {
+                pos_m: pos.or(Some(x)),
+                reproj_px: f64::NAN,
+                blobs: *blobs,
+                occluded: true,
+                from_prediction: near.is_some(),
             }
         };
         out.push(fix);
     }
     Ok(out)
+}
+
+/// Robot `j`, whose blob is missing in one view only: hidden there when its predicted image
+/// position falls on (within 3 px of) the blob of a robot nearer to that camera; then the
+/// other view's ray at the prediction's depth.
+fn hidden_behind(
+    cameras: &[Camera; 2],
+    found: &[([Option<Blob>; 2], Option<Triangulated>)],
+    j: usize,
+    predicted: Option<&[Vector3<f64>]>,
+) -> Option<StereoFix> {
+    let blobs = found[j].0;
+    let pred = *predicted?.get(j)?;
+    let (seen, missing) = match blobs {
+        [Some(_), None] => (0, 1),
+        [None, Some(_)] => (1, 0),
+        _ => return None,
+    };
+    let cam = &cameras[missing];
+    let at = cam.project(&pred)?;
+    let depth = cam.to_camera(&pred).z;
+    let behind = found.iter().enumerate().any(|(k, (bk, tk))| {
+        let (Some(o), Some((_, _, xk))) = (bk[missing], tk) else {
+            return false;
+        };
+        k != j
+            && cam.to_camera(xk).z < depth
+            && at[0] >= o.bbox[0] as f64 - 3.0
+            && at[0] <= o.bbox[1] as f64 + 3.0
+            && at[1] >= o.bbox[2] as f64 - 3.0
+            && at[1] <= o.bbox[3] as f64 + 3.0
+    });
+    if !behind {
+        return None;
+    }
+    let b = blobs[seen]?;
+    let d = cameras[seen].ray([b.x_px, b.y_px])?;
+    let o = cameras[seen].centre();
+    Some(StereoFix {
+        pos_m: Some(o + d * (pred - o).dot(&d)),
+        reproj_px: f64::NAN,
+        blobs,
+        occluded: true,
+        from_prediction: true,
+    })
+}
+
+/// Smallest number of outline points a circle is fitted to.
+const MIN_OUTLINE_POINTS: usize = 12;
+
+/// Re-measure an occluded robot: in each hidden view the circle fitted to its outline against
+/// the background ([`fit_circle`]), radius from the full view's blob area scaled by the two
+/// views' f/Z (free when both are hidden), started at the plain estimate `x`'s projection;
+/// the full view keeps its centroid; then the two views triangulated. `None` when a fit fails (too few points, a
+/// singular or poor fit, or a centre further than the radius from the start).
+#[allow(clippy::too_many_arguments)]
+fn refit_hidden(
+    cameras: &[Camera; 2],
+    p: &[nalgebra::Matrix3x4<f64>; 2],
+    images: [&CameraImage; 2],
+    class: &ColourClass,
+    blobs: &[Option<Blob>; 2],
+    hidden: [bool; 2],
+    x: &Vector3<f64>,
+    settings: &StereoSettings,
+) -> Result<Option<Triangulated>, VisionError> {
+    let mut centre = [[0.0; 2]; 2];
+    for v in 0..2 {
+        let Some(b) = blobs[v] else { return Ok(None) };
+        if !hidden[v] {
+            centre[v] = [b.x_px, b.y_px];
+            continue;
+        }
+        let scale = |w: usize| cameras[w].intrinsics.fx / cameras[w].to_camera(x).z;
+        let radius = match (hidden[1 - v], blobs[1 - v]) {
+            (false, Some(o)) => {
+                // The blob's area-equivalent radius: its threshold shrinks the silhouette as
+                // it does the outline's.
+                let r = (o.area_px as f64 / std::f64::consts::PI).sqrt();
+                Some(r * scale(v) / scale(1 - v))
+            }
+            _ => None,
+        };
+        let Some(start) = cameras[v].project(x) else {
+            return Ok(None);
+        };
+        let pts = outline_on_background(images[v], class, &b)?;
+        let Some((c, r)) = fit_circle(&pts, start, radius) else {
+            return Ok(None);
+        };
+        let shift = ((c[0] - start[0]).powi(2) + (c[1] - start[1]).powi(2)).sqrt();
+        if shift > r {
+            return Ok(None);
+        }
+        centre[v] = c;
+    }
+    let ideal = |v: usize| cameras[v].intrinsics.undistort_pixel(centre[v]);
+    let (Some(u1), Some(u2)) = (ideal(0), ideal(1)) else {
+        return Ok(None);
+    };
+    Ok(
+        triangulate_refined(&p[0], &p[1], u1, u2, settings.refine_iterations)
+            .map(|xf| (u1, u2, xf)),
+    )
+}
+
+/// The circle through `pts` (px) in least squares of the geometric distance, Σ(|p − c| − ρ)²,
+/// by Gauss–Newton from centre `start`: the centre alone when `radius` is given, else centre
+/// and radius. Points further from the fitted circle than max(0.75 px, 3 × 1.4826 × the
+/// median absolute residual) are dropped and the fit repeated (at most four rounds): the
+/// outline of a partly hidden sphere keeps a few crack points where the two silhouettes and
+/// the background meet. Returns (centre, radius); `None` with fewer than
+/// [`MIN_OUTLINE_POINTS`] points left, a singular step, or an RMS residual above 0.75 px.
+pub fn fit_circle(
+    pts: &[[f64; 2]],
+    start: [f64; 2],
+    radius: Option<f64>,
+) -> Option<([f64; 2], f64)> {
+    let dist = |c: [f64; 2], q: &[f64; 2]| ((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2)).sqrt();
+    let mut keep: Vec<[f64; 2]> = pts.to_vec();
+    let mut c = start;
+    let mut rho = 0.0;
+    for _ in 0..4 {
+        if keep.len() < MIN_OUTLINE_POINTS {
+            return None;
+        }
+        rho = radius
+            .unwrap_or_else(|| keep.iter().map(|q| dist(c, q)).sum::<f64>() / keep.len() as f64);
+        for _ in 0..20 {
+            // Normal equations of the residuals |q − c| − ρ in (cx, cy[, ρ]).
+            let mut a = nalgebra::Matrix3::<f64>::zeros();
+            let mut g = Vector3::<f64>::zeros();
+            for q in &keep {
+                let d = dist(c, q).max(1e-9);
+                let jac = Vector3::new(-(q[0] - c[0]) / d, -(q[1] - c[1]) / d, -1.0);
+                a += jac * jac.transpose();
+                g += jac * (d - rho);
+            }
+            let step = if radius.is_some() {
+                let a2 = a.fixed_view::<2, 2>(0, 0).into_owned();
+                let g2 = g.fixed_rows::<2>(0).into_owned();
+                let s = a2.try_inverse()? * g2;
+                Vector3::new(s[0], s[1], 0.0)
+            } else {
+                a.try_inverse()? * g
+            };
+            c = [c[0] - step[0], c[1] - step[1]];
+            rho -= step[2];
+            if step.norm() < 1e-6 || step.norm().is_nan() {
+                break;
+            }
+        }
+        let mut res: Vec<f64> = keep.iter().map(|q| (dist(c, q) - rho).abs()).collect();
+        res.sort_by(f64::total_cmp);
+        let limit = (3.0 * 1.4826 * res[res.len() / 2]).max(0.75);
+        let before = keep.len();
+        keep.retain(|q| (dist(c, q) - rho).abs() <= limit);
+        if keep.len() == before {
+            break;
+        }
+    }
+    let rms = (keep.iter().map(|q| (dist(c, q) - rho).powi(2)).sum::<f64>()
+        / keep.len().max(1) as f64)
+        .sqrt();
+    (keep.len() >= MIN_OUTLINE_POINTS && rms.is_finite() && rms < 0.75 && rho > 0.0)
+        .then_some((c, rho))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arc(c: [f64; 2], r: f64, from_deg: f64, to_deg: f64, n: usize) -> Vec<[f64; 2]> {
+        (0..n)
+            .map(|i| {
+                let a = (from_deg + (to_deg - from_deg) * i as f64 / (n - 1) as f64).to_radians();
+                // A deterministic ±0.2 px wobble, as pixel cracks have.
+                let w = 0.2 * (7.0 * a).sin();
+                [c[0] + (r + w) * a.cos(), c[1] + (r + w) * a.sin()]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_circle_is_fitted_to_a_partial_arc_with_outliers_dropped() {
+        let c = [100.3, 57.8];
+        let mut pts = arc(c, 12.9, -120.0, 150.0, 80);
+        // Seven cracks where the silhouettes meet, 5–7 px inside.
+        pts.extend((0..7).map(|i| [c[0] + 6.0 + 0.3 * i as f64, c[1] - 1.0 + 0.4 * i as f64]));
+        let start = [c[0] + 2.5, c[1] - 2.0];
+        let (free, r) = fit_circle(&pts, start, None).unwrap();
+        assert!(
+            (free[0] - c[0]).abs() < 0.05 && (free[1] - c[1]).abs() < 0.05,
+            "{free:?}"
+        );
+        assert!((r - 12.9).abs() < 0.05, "{r}");
+        let (fixed, r) = fit_circle(&pts, start, Some(12.9)).unwrap();
+        assert!(
+            (fixed[0] - c[0]).abs() < 0.05 && (fixed[1] - c[1]).abs() < 0.05,
+            "{fixed:?}"
+        );
+        assert_eq!(r, 12.9);
+        // Too few points, or points on no circle, give no fit.
+        assert!(fit_circle(&pts[..MIN_OUTLINE_POINTS - 1], start, None).is_none());
+        let scatter: Vec<[f64; 2]> = (0..40)
+            .map(|i| [(i * 37 % 23) as f64, (i * 53 % 29) as f64])
+            .collect();
+        assert!(fit_circle(&scatter, [10.0, 10.0], Some(5.0)).is_none());
+    }
 }
