@@ -40,6 +40,8 @@ pub struct MulticoilRig {
     pub workspace: Workspace,
     /// The 25 Hz servo of 002 III.B.
     pub servo: Servo,
+    /// The stereo colour cameras (002 III.A).
+    pub cameras: Cameras,
     /// Directory of the file (for relative paths); not a key.
     #[serde(skip)]
     pub dir: PathBuf,
@@ -59,6 +61,7 @@ impl Default for MulticoilRig {
             medium: Medium::default(),
             workspace: Workspace::default(),
             servo: Servo::default(),
+            cameras: Cameras::default(),
             dir: PathBuf::new(),
             built_in: true,
         }
@@ -259,8 +262,11 @@ pub struct Servo {
     /// From a camera exposure to the new currents, ms (002 III.A: 20 ms to process both
     /// images). Default 20.
     pub latency_ms: f64,
-    /// Noise of the ideal measurement per axis, µm (the twin's true position plus this, in
-    /// place of the stereo cameras). Default 5.
+    /// How the robots' positions reach the servo: `"image"` (the twin's stereo frames
+    /// through the colour tracker and triangulation, `[cameras]`) or `"ideal"` (the twin's
+    /// true position plus `measurement_noise_um`). Default `"image"`.
+    pub measurement: crate::rig::Measurement,
+    /// Noise of the ideal measurement per axis, µm. Default 5.
     pub measurement_noise_um: f64,
     /// The twin's coils start at this temperature, °C (to see the thermal protection act).
     /// Default: the coolant's (15.6 °C).
@@ -282,8 +288,36 @@ impl Default for Servo {
             approach_s: 4.0,
             start_offset_mm: [0.0, 0.0, -0.5],
             latency_ms: 20.0,
+            measurement: crate::rig::Measurement::Image,
             measurement_noise_um: 5.0,
             coil_start_c: None,
+        }
+    }
+}
+
+/// `[cameras]`: the two orthogonal RGB cameras of 002 III.A and the servo's colour tracker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Cameras {
+    /// Stereo camera file (`generate stereo`, or `calibrate stereo --world-image`) relative
+    /// to the rig file; it must hold the rig frame (`[world]`), since the servo's paths are
+    /// in the rig frame. Default empty: the twin's own cameras
+    /// (`magservo_sim::stereo::batmag_cameras`).
+    pub file: String,
+    /// The twin cameras' noise per colour channel, DN rms. Default 2.
+    pub noise_dn: f64,
+    /// The tracker searches each robot in a window this many pixels beyond its silhouette
+    /// around its predicted image position; a robot not found there is searched in the whole
+    /// frame. Default 12 (≈ 0.3 mm at 002's 27 µm per pixel).
+    pub roi_margin_px: f64,
+}
+
+impl Default for Cameras {
+    fn default() -> Self {
+        Self {
+            file: String::new(),
+            noise_dn: 2.0,
+            roi_margin_px: 12.0,
         }
     }
 }
@@ -292,6 +326,24 @@ impl Default for Servo {
 pub const MAX_COILS: usize = 64;
 
 impl MulticoilRig {
+    /// The stereo cameras in the rig frame: `[cameras] file` (which must hold `[world]`),
+    /// else the twin's own.
+    pub fn stereo_cameras(&self) -> Result<[magservo_core::camera::Camera; 2]> {
+        if self.cameras.file.is_empty() {
+            return Ok(magservo_sim::stereo::batmag_cameras());
+        }
+        let path = self.dir.join(&self.cameras.file);
+        let file = crate::stereo_cmd::StereoFile::load(&path)
+            .with_context(|| format!("[cameras] file = {:?}", self.cameras.file))?;
+        file.rig_cameras().with_context(|| {
+            format!(
+                "[cameras] file {}: it has no [world] pose, and the servo needs the cameras in \
+                 the rig frame (calibrate stereo --world-image writes one)",
+                path.display()
+            )
+        })
+    }
+
     /// Check every value; errors name the key.
     pub fn validate(&self) -> Result<()> {
         let c = &self.coils;
@@ -404,6 +456,19 @@ impl MulticoilRig {
             "must be from 0 to one tick (1000/servo.rate_hz)",
         )?;
         nonneg("servo.measurement_noise_um", sv.measurement_noise_um)?;
+        check(
+            self.cameras.noise_dn.is_finite() && (0.0..=100.0).contains(&self.cameras.noise_dn),
+            "cameras.noise_dn",
+            self.cameras.noise_dn,
+            "must be from 0 to 100",
+        )?;
+        check(
+            self.cameras.roi_margin_px.is_finite()
+                && (2.0..=500.0).contains(&self.cameras.roi_margin_px),
+            "cameras.roi_margin_px",
+            self.cameras.roi_margin_px,
+            "must be from 2 to 500",
+        )?;
         if let Some(t) = sv.coil_start_c {
             check(
                 t.is_finite() && (-50.0..=200.0).contains(&t),

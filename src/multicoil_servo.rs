@@ -4,10 +4,13 @@
 //! filter, PID with feed-forward; 002 III.B) → [`MulticoilAllocation`] (002 III.C–D, warm
 //! KKT-Newton on the fitted field model) → guard → the twin's coil amplifiers, at 25 Hz.
 //!
-//! The measurement is the twin's true position at the exposure plus white noise
-//! (`[servo] measurement_noise_um`), swapped in where the stereo colour tracker will go: the
-//! figures say how well the servo, the allocator and the fitted field model do, not the
-//! cameras. The twin moves the robots in the physical field (not the fitted model the
+//! The measurement (`[servo] measurement`, `--measurement`) is either the image path (the
+//! twin's two RGB cameras render each exposure, [`StereoTwin`]; [`StereoPositions`] finds
+//! each robot's HSV blob in a window around its predicted image position, triangulates and
+//! flags occlusions, 002 III.A) or the ideal one, the twin's true position plus white noise
+//! ([`IdealPositions`]), which says how well the servo, the allocator and the fitted field
+//! model do without the cameras. A robot that the tracker loses stops the coils. The twin
+//! moves the robots in the physical field (not the fitted model the
 //! allocator uses) with Stokes drag, weight and buoyancy; the coils heat, and the allocator
 //! runs under thermal protection ([`ThermallyLimited`]: temperatures from the supply's V and
 //! I by 002:(2), the limit derated from 100 °C, a stop at 120 °C).
@@ -19,28 +22,36 @@ use magservo_actuation::multicoil::allocation::{MulticoilAllocation, ThermallyLi
 use magservo_actuation::multicoil::thermal::{CoilThermal, ThermalProtection};
 use magservo_actuation::multicoil::HarmonicFieldModel;
 use magservo_actuation::Fault;
-use magservo_core::{Capture, ForceRequest, PositionEstimate, SourceError};
+use magservo_core::camera::Camera;
+use magservo_core::{CameraImage, Capture, ForceRequest, PositionEstimate, SourceError};
 use magservo_servo::pid::PidGains;
 use magservo_servo::theory::stokes_drag_n_s_per_m;
 use magservo_servo::trajectory::Experiment;
 use magservo_servo::two_robot::{MultiRobotServo, RobotDesign, RobotTick};
 use magservo_servo::waypoint::WaypointLaw;
 use magservo_sim::multicoil::{MulticoilHandle, G_M_PER_S2};
+use magservo_sim::stereo::{DyedSphere, Look, StereoTwin, DYES};
+use magservo_vision::colour::{ColourClass, PixelRect};
+use magservo_vision::stereo_track::{track_pair, StereoFix, StereoSettings};
 use nalgebra::Vector3;
 use rand::Rng as _;
 
 use crate::chain::{ControlChain, ForceControl, TickRecord};
 use crate::csv_io::{CsvRows, Partial};
 use crate::multicoil_rig::MulticoilRig;
+use crate::rig::Measurement;
 use crate::runtime::{run_lockstep, Acquire, Ending, Estimator};
 
-/// One exposure of the twin (the ideal measurement needs no image).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One exposure of the twin: its tick and time, and both cameras' frames on the image path
+/// (the ideal measurement needs none).
+#[derive(Debug, Clone)]
 pub struct Exposure {
     /// Exposure counter, the tick.
     pub index: u64,
     /// Exposure time, s.
     pub timestamp_s: f64,
+    /// Camera 1's and camera 2's frames, if rendered.
+    pub frames: Option<std::sync::Arc<[CameraImage; 2]>>,
 }
 
 impl Capture for Exposure {
@@ -52,7 +63,7 @@ impl Capture for Exposure {
     }
 }
 
-/// The twin's exposures, one per tick.
+/// The twin's exposures without images, one per tick (the ideal measurement's source).
 #[derive(Debug)]
 pub struct TwinExposures(pub MulticoilHandle);
 
@@ -60,8 +71,26 @@ impl Acquire for TwinExposures {
     type Item = Exposure;
     fn acquire(&mut self) -> Result<Option<Exposure>, SourceError> {
         let (index, timestamp_s) = self.0.expose();
-        Ok(Some(Exposure { index, timestamp_s }))
+        Ok(Some(Exposure {
+            index,
+            timestamp_s,
+            frames: None,
+        }))
     }
+}
+
+/// One robot's measured position.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobotMeasurement {
+    /// Position, rig frame, m.
+    pub estimate: PositionEstimate,
+    /// One view saw only part of the robot (the position leans on the other view and the
+    /// prediction).
+    pub occluded: bool,
+    /// RMS reprojection error of the two blob centres, px (NaN when occluded or ideal).
+    pub reproj_px: f64,
+    /// Found by a whole-frame search (the first exposure, or lost from its windows).
+    pub searched_whole: bool,
 }
 
 /// The ideal measurement: every robot's true position at the exposure plus white Gaussian
@@ -77,23 +106,249 @@ pub struct IdealPositions {
 }
 
 impl Estimator<Exposure> for IdealPositions {
-    type Estimate = Vec<PositionEstimate>;
-    fn estimate(&mut self, e: &Exposure) -> Result<Vec<PositionEstimate>, Fault> {
+    type Estimate = Vec<RobotMeasurement>;
+    fn estimate(&mut self, e: &Exposure) -> Result<Vec<RobotMeasurement>, Fault> {
         let exposed = self.handle.lock().exposed_m.clone();
         Ok(exposed
             .iter()
             .enumerate()
-            .map(|(body, p)| PositionEstimate {
-                body,
-                tick: e.index,
-                timestamp_s: e.timestamp_s,
-                pos_m: p + Vector3::from_fn(|_, _| {
-                    self.noise_m * self.rng.sample::<f64, _>(rand_distr::StandardNormal)
-                }),
+            .map(|(body, p)| RobotMeasurement {
+                estimate: PositionEstimate {
+                    body,
+                    tick: e.index,
+                    timestamp_s: e.timestamp_s,
+                    pos_m: p + Vector3::from_fn(|_, _| {
+                        self.noise_m * self.rng.sample::<f64, _>(rand_distr::StandardNormal)
+                    }),
+                },
+                occluded: false,
+                reproj_px: f64::NAN,
+                searched_whole: false,
             })
             .collect())
     }
 }
+
+/// The twin's stereo cameras as the frame source: each tick's exposure of the dyed robots
+/// (robot j in `DYES[j]`, radius `radii_m[j]`) where the twin has them.
+#[derive(Debug)]
+pub struct TwinStereoFrames {
+    /// The twin.
+    pub handle: MulticoilHandle,
+    /// Its cameras.
+    pub cameras: StereoTwin,
+    /// Robot radii, m.
+    pub radii_m: Vec<f64>,
+    /// Sensor noise generator.
+    pub rng: magservo_datasets::beads::ImageRng,
+}
+
+impl Acquire for TwinStereoFrames {
+    type Item = Exposure;
+    fn acquire(&mut self) -> Result<Option<Exposure>, SourceError> {
+        let (index, timestamp_s) = self.handle.expose();
+        let exposed = self.handle.lock().exposed_m.clone();
+        let spheres: Vec<DyedSphere> = exposed
+            .iter()
+            .zip(&self.radii_m)
+            .zip(DYES.iter().cycle())
+            .map(|((p, r), dye)| DyedSphere {
+                centre_m: *p,
+                radius_m: *r,
+                albedo: *dye,
+            })
+            .collect();
+        let frames = self.cameras.expose(&spheres, &mut self.rng);
+        Ok(Some(Exposure {
+            index,
+            timestamp_s,
+            frames: Some(frames),
+        }))
+    }
+}
+
+/// The image path's estimator: in both views each robot's largest blob of its colour class,
+/// searched in a window around the robot's predicted image position (the last two positions
+/// extrapolated; the silhouette's radius plus `roi_margin_px` on each side), triangulated and
+/// checked for occlusion ([`track_pair`], 002 III.A). A robot not found in its windows is
+/// searched in the whole frame (coarse to fine); one not found there either is lost tracking.
+#[derive(Debug)]
+pub struct StereoPositions {
+    /// The cameras, rig frame.
+    pub cameras: [Camera; 2],
+    /// Robot j's colours.
+    pub classes: Vec<ColourClass>,
+    /// Tracker settings.
+    pub settings: StereoSettings,
+    /// Robot radii, m (the windows' size).
+    pub radii_m: Vec<f64>,
+    /// Window margin beyond the silhouette, px.
+    pub roi_margin_px: f64,
+    /// Each robot's last positions measured in both views (time s, position m), newest last.
+    history: Vec<std::collections::VecDeque<(f64, Vector3<f64>)>>,
+}
+
+/// Positions [`StereoPositions`] predicts from: 0.4 s at 25 Hz, which averages the
+/// measurement noise down in the velocity (σ_v ≈ σ √12 / (N^1.5 T)) while a path's curvature
+/// over it stays below a micrometre.
+pub const HISTORY: usize = 10;
+
+impl StereoPositions {
+    /// An estimator with no history (its first exposure is searched whole).
+    pub fn new(
+        cameras: [Camera; 2],
+        classes: Vec<ColourClass>,
+        radii_m: Vec<f64>,
+        roi_margin_px: f64,
+    ) -> Self {
+        Self {
+            cameras,
+            classes,
+            settings: StereoSettings::default(),
+            radii_m,
+            roi_margin_px,
+            history: Vec::new(),
+        }
+    }
+
+    /// Each robot's predicted position at `t_s`, m: the least-squares line through its last
+    /// [`HISTORY`] positions measured in both views, extrapolated (constant velocity; one
+    /// position: constant).
+    fn predicted(&self, t_s: f64) -> Option<Vec<Vector3<f64>>> {
+        if self.history.len() != self.classes.len() {
+            return None;
+        }
+        self.history
+            .iter()
+            .map(|h| {
+                let n = h.len() as f64;
+                let (first, _) = *h.front()?;
+                let tm = h.iter().map(|(t, _)| t - first).sum::<f64>() / n;
+                let pm = h.iter().map(|(_, p)| p).sum::<Vector3<f64>>() / n;
+                let stt: f64 = h.iter().map(|(t, _)| (t - first - tm).powi(2)).sum();
+                let v = if stt > 0.0 {
+                    h.iter()
+                        .map(|(t, p)| (p - pm) * (t - first - tm))
+                        .sum::<Vector3<f64>>()
+                        / stt
+                } else {
+                    Vector3::zeros()
+                };
+                Some(pm + v * (t_s - first - tm))
+            })
+            .collect()
+    }
+
+    /// The search windows around `predicted`, per robot and view.
+    fn windows(&self, predicted: &[Vector3<f64>]) -> Vec<[Option<PixelRect>; 2]> {
+        predicted
+            .iter()
+            .zip(&self.radii_m)
+            .map(|(p, r)| {
+                std::array::from_fn(|v| {
+                    let cam = &self.cameras[v];
+                    let k = &cam.intrinsics;
+                    let uv = cam.project(p)?;
+                    let z = cam.to_camera(p).z;
+                    let side = 2.0 * (k.fx.max(k.fy) * r / z.max(1e-9) + self.roi_margin_px);
+                    let n = side.ceil() as usize;
+                    PixelRect::around(uv[0], uv[1], n, n, k.width, k.height)
+                })
+            })
+            .collect()
+    }
+
+    fn track(
+        &self,
+        frames: &[CameraImage; 2],
+        windows: Option<&[[Option<PixelRect>; 2]]>,
+        predicted: Option<&[Vector3<f64>]>,
+        tick: u64,
+    ) -> Result<Vec<StereoFix>, Fault> {
+        track_pair(
+            &self.cameras,
+            [&frames[0], &frames[1]],
+            &self.classes,
+            windows,
+            predicted,
+            &self.settings,
+        )
+        .map_err(|e| Fault::LostTracking {
+            tick,
+            reason: e.to_string(),
+        })
+    }
+}
+
+impl Estimator<Exposure> for StereoPositions {
+    type Estimate = Vec<RobotMeasurement>;
+    fn estimate(&mut self, e: &Exposure) -> Result<Vec<RobotMeasurement>, Fault> {
+        let Some(frames) = &e.frames else {
+            return Err(Fault::Upstream {
+                tick: e.index,
+                reason: "the exposure has no camera frames".into(),
+            });
+        };
+        let predicted = self.predicted(e.timestamp_s);
+        let windows = predicted.as_deref().map(|p| self.windows(p));
+        let mut fixes = self.track(frames, windows.as_deref(), predicted.as_deref(), e.index)?;
+        let whole = windows.is_none() || fixes.iter().any(|f| f.pos_m.is_none());
+        if whole && windows.is_some() {
+            fixes = self.track(frames, None, predicted.as_deref(), e.index)?;
+        }
+        let mut out = Vec::with_capacity(fixes.len());
+        for (body, f) in fixes.iter().enumerate() {
+            let Some(pos_m) = f.pos_m else {
+                self.history.clear();
+                let views: Vec<&str> = ["camera 1", "camera 2"]
+                    .into_iter()
+                    .zip(&f.blobs)
+                    .filter(|(_, b)| b.is_none())
+                    .map(|(n, _)| n)
+                    .collect();
+                return Err(Fault::LostTracking {
+                    tick: e.index,
+                    reason: format!(
+                        "robot {} not found in {} (no blob of its colours of {} px or more)",
+                        body + 1,
+                        if views.is_empty() {
+                            "both views' rays (they do not meet)".to_string()
+                        } else {
+                            views.join(" and ")
+                        },
+                        self.settings.min_area_px
+                    ),
+                });
+            };
+            out.push(RobotMeasurement {
+                estimate: PositionEstimate {
+                    body,
+                    tick: e.index,
+                    timestamp_s: e.timestamp_s,
+                    pos_m,
+                },
+                occluded: f.occluded,
+                reproj_px: f.reproj_px,
+                searched_whole: whole,
+            });
+        }
+        self.history.resize(out.len(), Default::default());
+        for ((h, m), f) in self.history.iter_mut().zip(&out).zip(&fixes) {
+            // A position whose depth is the prediction's would only echo it.
+            if !f.from_prediction {
+                h.push_back((e.timestamp_s, m.estimate.pos_m));
+                if h.len() > HISTORY {
+                    h.pop_front();
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A measurement stage of this servo: an exposure → every robot's position.
+pub trait MeasureRobots: Estimator<Exposure, Estimate = Vec<RobotMeasurement>> {}
+impl<T: Estimator<Exposure, Estimate = Vec<RobotMeasurement>>> MeasureRobots for T {}
 
 /// [`MultiRobotServo`] as the chain's controller: one force request per robot at its
 /// observed position; a failed measurement is passed on (the guard stops the coils) and
@@ -104,12 +359,12 @@ pub struct TwoRobotControl {
     pub servo: MultiRobotServo,
 }
 
-impl ForceControl<Vec<PositionEstimate>> for TwoRobotControl {
+impl ForceControl<Vec<RobotMeasurement>> for TwoRobotControl {
     type Output = Vec<RobotTick>;
     fn step(
         &mut self,
         tick: u64,
-        estimate: Result<&Vec<PositionEstimate>, Fault>,
+        estimate: Result<&Vec<RobotMeasurement>, Fault>,
     ) -> (Vec<RobotTick>, Result<Vec<ForceRequest>, Fault>) {
         let est = match estimate {
             Ok(e) => e,
@@ -118,8 +373,8 @@ impl ForceControl<Vec<PositionEstimate>> for TwoRobotControl {
                 return (Vec::new(), Err(f));
             }
         };
-        let t = est.first().map_or(0.0, |e| e.timestamp_s);
-        let pos: Vec<Vector3<f64>> = est.iter().map(|e| e.pos_m).collect();
+        let t = est.first().map_or(0.0, |e| e.estimate.timestamp_s);
+        let pos: Vec<Vector3<f64>> = est.iter().map(|e| e.estimate.pos_m).collect();
         match self.servo.step(t, &pos) {
             Ok(out) => {
                 let req = out
@@ -157,8 +412,15 @@ pub struct RobotFigures {
     pub error_max_um: f64,
     /// Mean speed of the true position, µm/s.
     pub mean_speed_um_per_s: f64,
-    /// RMS of measured minus true position (3-D), µm.
+    /// RMS of measured minus true position (3-D) over the unoccluded ticks on the path, µm.
     pub measurement_rms_um: f64,
+    /// Ticks (all, the approach included) with the robot occluded in one view.
+    pub occluded_ticks: u64,
+    /// RMS of measured minus true position over those ticks, µm (0 when none).
+    pub occluded_measurement_rms_um: f64,
+    /// Ticks whose exposure was searched whole for this robot (the first, and after a miss
+    /// in its windows).
+    pub whole_frame_searches: u64,
     /// Ticks on the path (after the approach) the figures are over.
     pub path_ticks: u64,
 }
@@ -176,6 +438,8 @@ pub struct MulticoilServoSummary {
     pub seconds: f64,
     /// Seed of the measurement noise.
     pub seed: u64,
+    /// How positions reached the servo.
+    pub measurement: Measurement,
     /// Robot 1, robot 2.
     pub robots: Vec<RobotFigures>,
     /// Largest |I| over every coil and tick, A.
@@ -208,12 +472,16 @@ impl MulticoilServoSummary {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "servo {} on the multicoil twin ({rig_name}): {} ticks at {} Hz ({:.1} s), ideal \
-             measurement, seed {}",
+            "servo {} on the multicoil twin ({rig_name}): {} ticks at {} Hz ({:.1} s), {}, seed \
+             {}",
             self.task.name(),
             self.ticks,
             self.rate_hz,
             self.seconds,
+            match self.measurement {
+                Measurement::Image => "stereo cameras and colour tracker",
+                Measurement::Ideal => "ideal measurement",
+            },
             self.seed
         );
         let paper = paper_figures(self.task);
@@ -246,6 +514,14 @@ impl MulticoilServoSummary {
                 r.mean_speed_um_per_s,
                 r.measurement_rms_um
             );
+            if self.measurement == Measurement::Image {
+                let _ = writeln!(
+                    s,
+                    "  occluded in one view in {} ticks (measurement {:.1} µm rms there); {} \
+                     whole-frame searches",
+                    r.occluded_ticks, r.occluded_measurement_rms_um, r.whole_frame_searches
+                );
+            }
         }
         let _ = writeln!(
             s,
@@ -328,6 +604,10 @@ struct Accum {
     emax: f64,
     n: f64,
     m2: f64,
+    nm: f64,
+    occluded: u64,
+    o2: f64,
+    whole: u64,
     path_len: f64,
     last: Option<Vector3<f64>>,
     t0: Option<f64>,
@@ -391,12 +671,49 @@ pub fn run(
         allocator,
         rig.coils.current_limit_a,
     );
-    let mut source = TwinExposures(handle.clone());
-    let mut estimator = IdealPositions {
-        handle: handle.clone(),
-        noise_m: sv.measurement_noise_um * 1e-6,
-        rng: magservo_datasets::beads::seeded_rng(seed ^ 0x2B07_5E50),
-    };
+    let radii_m: Vec<f64> = rig.robots.radius_um.iter().map(|r| r * 1e-6).collect();
+    let (mut source, mut estimator): (Box<dyn Acquire<Item = Exposure>>, Box<dyn MeasureRobots>) =
+        match sv.measurement {
+            Measurement::Ideal => (
+                Box::new(TwinExposures(handle.clone())),
+                Box::new(IdealPositions {
+                    handle: handle.clone(),
+                    noise_m: sv.measurement_noise_um * 1e-6,
+                    rng: magservo_datasets::beads::seeded_rng(seed ^ 0x2B07_5E50),
+                }),
+            ),
+            Measurement::Image => {
+                let cameras = rig.stereo_cameras()?;
+                let look = Look {
+                    noise_dn: rig.cameras.noise_dn,
+                    ..Look::default()
+                };
+                // The twin renders a window 4 px wider than the tracker searches.
+                let twin_cameras = StereoTwin::new(
+                    magservo_sim::stereo::batmag_cameras(),
+                    look,
+                    rig.cameras.roi_margin_px + 4.0,
+                );
+                let classes = crate::stereo_cmd::default_ranges()
+                    .iter()
+                    .map(|r| ColourClass::new(*r))
+                    .collect();
+                (
+                    Box::new(TwinStereoFrames {
+                        handle: handle.clone(),
+                        cameras: twin_cameras,
+                        radii_m: radii_m.clone(),
+                        rng: magservo_datasets::beads::seeded_rng(seed ^ 0x5737_E2E0),
+                    }),
+                    Box::new(StereoPositions::new(
+                        cameras,
+                        classes,
+                        radii_m.clone(),
+                        rig.cameras.roi_margin_px,
+                    )),
+                )
+            }
+        };
     let mut driver = handle.clone();
     let mut rows = match out {
         Some(p) => Some((
@@ -408,7 +725,7 @@ pub fn run(
     let mut acc: [Accum; 2] = Default::default();
     let (mut peak_i, mut peak_t): (f64, f64) = (0.0, coolant_c);
     let approach = servo.approach_s();
-    let mut sink = |e: &Exposure, rec: &TickRecord<Vec<PositionEstimate>, Vec<RobotTick>>| {
+    let mut sink = |e: &Exposure, rec: &TickRecord<Vec<RobotMeasurement>, Vec<RobotTick>>| {
         let (exposed, t_max) = {
             let t = handle.lock();
             let tmax = t
@@ -427,14 +744,23 @@ pub fn run(
         let paths = [servo.path_at(0, t), servo.path_at(1, t)];
         for (j, a) in acc.iter_mut().enumerate() {
             let Some(p) = exposed.get(j) else { continue };
+            let m = rec.track.as_ref().and_then(|m| m.get(j));
+            if let Some(m) = m {
+                a.whole += u64::from(m.searched_whole);
+                if m.occluded {
+                    a.occluded += 1;
+                    a.o2 += (m.estimate.pos_m - p).norm_squared();
+                }
+            }
             if t >= approach - 1e-9 {
                 let err = (p - paths[j]).norm();
                 a.e2 += err * err;
                 a.e1 += err;
                 a.emax = a.emax.max(err);
                 a.n += 1.0;
-                if let Some(m) = rec.track.as_ref().and_then(|m| m.get(j)) {
-                    a.m2 += (m.pos_m - p).norm_squared();
+                if let Some(m) = m.filter(|m| !m.occluded) {
+                    a.m2 += (m.estimate.pos_m - p).norm_squared();
+                    a.nm += 1.0;
                 }
                 if let Some(l) = a.last {
                     a.path_len += (p - l).norm();
@@ -448,7 +774,11 @@ pub fn run(
             let mut cells: Vec<String> = vec![e.index.to_string(), t.to_string()];
             for (j, path_j) in paths.iter().enumerate() {
                 let r = rec.control.get(j);
-                let meas = rec.track.as_ref().and_then(|m| m.get(j)).map(|m| m.pos_m);
+                let meas = rec
+                    .track
+                    .as_ref()
+                    .and_then(|m| m.get(j))
+                    .map(|m| m.estimate.pos_m);
                 let truth = exposed.get(j).copied();
                 for v in [Some(*path_j), meas, truth, r.map(|r| r.force_n)] {
                     for a in 0..3 {
@@ -466,9 +796,9 @@ pub fn run(
     };
     let wall = std::time::Instant::now();
     let ending = run_lockstep(
-        &mut source,
+        &mut *source,
         &mut driver,
-        &mut estimator,
+        &mut *estimator,
         &mut chain,
         ticks,
         &mut sink,
@@ -496,7 +826,10 @@ pub fn run(
                 } else {
                     0.0
                 },
-                measurement_rms_um: (a.m2 / n).sqrt() * 1e6,
+                measurement_rms_um: (a.m2 / a.nm.max(1.0)).sqrt() * 1e6,
+                occluded_ticks: a.occluded,
+                occluded_measurement_rms_um: (a.o2 / a.occluded.max(1) as f64).sqrt() * 1e6,
+                whole_frame_searches: a.whole,
                 path_ticks: a.n as u64,
             }
         })
@@ -507,6 +840,7 @@ pub fn run(
         rate_hz: sv.rate_hz,
         seconds: ran as f64 * dt,
         seed,
+        measurement: sv.measurement,
         robots,
         peak_current_a: peak_i,
         current_limit_a: rig.coils.current_limit_a,
@@ -524,7 +858,6 @@ pub fn run(
 pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
     let hexapole_only = [
         ("--gain", a.gain.is_some()),
-        ("--measurement", a.measurement.is_some()),
         ("--integral-time-ms", a.integral_time_ms.is_some()),
         ("--target-um", a.target_um.is_some()),
         ("--record", a.record.is_some()),
@@ -536,8 +869,8 @@ pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
     ];
     if let Some((name, _)) = hexapole_only.iter().find(|(_, set)| *set) {
         bail!(
-            "{name} is not available on a multicoil rig yet: its servo runs lock-step on the \
-             ideal measurement, with --seconds, --seed, --out and --json"
+            "{name} is not available on a multicoil rig yet: its servo runs lock-step, with \
+             --measurement, --seconds, --seed, --out and --json"
         );
     }
     Ok(())

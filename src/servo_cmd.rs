@@ -89,8 +89,9 @@ pub struct ServoArgs {
     #[arg(long, value_name = "PN_PER_UM")]
     pub gain: Option<f64>,
     /// How the position reaches the servo: image (rendered frames, tracker, drift
-    /// compensation) or ideal (the twin's true position at capture time plus the rig's
-    /// `twin.ideal_noise_nm`; fast, skips the image path). Default: the rig's (image).
+    /// compensation; on a multicoil rig both stereo cameras and the colour tracker) or ideal
+    /// (the twin's true position at capture time plus the rig's `twin.ideal_noise_nm`, or
+    /// `servo.measurement_noise_um`; skips the image path). Default: the rig's (image).
     #[arg(long, value_enum, value_name = "MODE")]
     pub measurement: Option<crate::rig::Measurement>,
     /// Integral time T_i of a PI law (K_i = K_p/T_i, 001 IV.C), ms. Default: the rig's (P law).
@@ -267,8 +268,18 @@ fn run_multicoil(
     exp: magservo_servo::trajectory::Experiment,
 ) -> Result<ServoSummary> {
     crate::multicoil_servo::check_options(args)?;
-    let s =
-        crate::multicoil_servo::run(rig, exp, args.seconds, args.seed, None, args.out.as_deref())?;
+    let mut rig = rig.clone();
+    if let Some(m) = args.measurement {
+        rig.servo.measurement = m;
+    }
+    let s = crate::multicoil_servo::run(
+        &rig,
+        exp,
+        args.seconds,
+        args.seed,
+        None,
+        args.out.as_deref(),
+    )?;
     let name = args
         .rig
         .as_ref()

@@ -4,14 +4,18 @@
 
 use magservo::chain::ControlChain;
 use magservo::multicoil_rig::MulticoilRig;
-use magservo::multicoil_servo::{self, Exposure, IdealPositions, TwinExposures, TwoRobotControl};
+use magservo::multicoil_servo::{
+    self, Exposure, IdealPositions, RobotMeasurement, TwinExposures, TwoRobotControl,
+};
 use magservo::runtime::{run_lockstep, Ending, Estimator};
 use magservo_actuation::multicoil::allocation::MulticoilAllocation;
 use magservo_actuation::Fault;
-use magservo_core::PositionEstimate;
 use magservo_servo::trajectory::Experiment;
 use magservo_servo::two_robot::MultiRobotServo;
 use magservo_sim::multicoil::MulticoilHandle;
+use magservo_sim::stereo::{batmag_cameras, DyedSphere, Look, StereoTwin, DYES};
+use magservo_vision::colour::ColourClass;
+use magservo_vision::stereo_track::{track_pair, StereoSettings};
 use nalgebra::Vector3;
 
 /// Run `cmd`; its output, after asserting that it succeeded (stderr in the message).
@@ -33,7 +37,8 @@ fn each_experiment_completes_within_microns_at_002s_speeds_inside_the_limits() {
     // (8.7 µm in 3-D); the loop (ωT = 0.2, observer pole 0.5) passes about a third of it, and
     // each path's start from rest at full speed adds up to vτ = 21 µm for a few ticks:
     // 3.4–3.8 µm RMS measured, bound 10 µm (the goal: ≤ 30 µm; 002: 71–97 µm).
-    let rig = MulticoilRig::default();
+    let mut rig = MulticoilRig::default();
+    rig.servo.measurement = magservo::rig::Measurement::Ideal;
     for task in [
         Experiment::GreatCircles,
         Experiment::Vortex,
@@ -71,8 +76,8 @@ struct LosesTrack {
 }
 
 impl Estimator<Exposure> for LosesTrack {
-    type Estimate = Vec<PositionEstimate>;
-    fn estimate(&mut self, e: &Exposure) -> Result<Vec<PositionEstimate>, Fault> {
+    type Estimate = Vec<RobotMeasurement>;
+    fn estimate(&mut self, e: &Exposure) -> Result<Vec<RobotMeasurement>, Fault> {
         if e.index >= self.lost_from {
             return Err(Fault::LostTracking {
                 tick: e.index,
@@ -290,4 +295,153 @@ fn hot_coils_derate_the_current_and_overheated_ones_stop_the_run() {
     assert!(f.contains("thermal stop") && f.contains("tick 0"), "{f}");
     assert_eq!(s.peak_current_a, 0.0);
     assert_eq!(s.ticks, 1);
+}
+
+#[test]
+fn the_image_path_servo_tracks_robot_1_behind_robot_2_within_microns() {
+    crate::common::init();
+    // `letters`, first 10 s (approach 4 s): both robots at z = 1.5 mm, robot 2 (x = +1 mm)
+    // in front of robot 1 (x = −3 mm) in camera 1, which then sees robot 1 only around it.
+    // Measured (seed 1): robot 1 occluded in 208 ticks, measured there 4.8 µm rms (outline
+    // circle in camera 1); unoccluded 4.4–5.0 µm rms; path errors 3.8 and 5.5 µm RMS. Bounds:
+    // the goals (tracking ≤ 10 µm, occluded ≤ 25 µm; the servo's error well under
+    // 30 µm: 10 µm), and one whole-frame search only (the first exposure): every later
+    // exposure found both robots in their windows.
+    let rig = MulticoilRig::default();
+    assert_eq!(rig.servo.measurement, magservo::rig::Measurement::Image);
+    let s = multicoil_servo::run(&rig, Experiment::Letters, Some(10.0), 1, None, None).unwrap();
+    assert_eq!(s.fault, None);
+    let r1 = &s.robots[0];
+    assert!(r1.occluded_ticks > 100, "{r1:?}");
+    assert!(r1.occluded_measurement_rms_um < 25.0, "{r1:?}");
+    for r in &s.robots {
+        assert!(
+            r.measurement_rms_um < 10.0 && r.error_rms_um < 10.0,
+            "{r:?}"
+        );
+        assert_eq!(r.whole_frame_searches, 1, "{r:?}");
+    }
+    assert_eq!(s.robots[1].occluded_ticks, 0);
+    assert!(s.peak_current_a <= rig.coils.current_limit_a);
+}
+
+#[test]
+#[ignore = "the three whole experiments on the image path: about 70 s in release"]
+fn each_experiment_completes_on_the_image_path_within_microns() {
+    crate::common::init();
+    // Measured (seed 1, `servo --task ...`): path errors 3.8–5.1 µm RMS, measurement
+    // 3.9–5.3 µm rms, occluded 4.1–7.0 µm rms (letters: robot 1 in 310 ticks; vortex: 300
+    // and 511 ticks). Bounds: the goals as in the short test above.
+    let rig = MulticoilRig::default();
+    for task in [
+        Experiment::GreatCircles,
+        Experiment::Vortex,
+        Experiment::Letters,
+    ] {
+        let s = multicoil_servo::run(&rig, task, None, 1, None, None).unwrap();
+        assert_eq!(s.fault, None, "{task:?}");
+        for r in &s.robots {
+            assert!(
+                r.error_rms_um < 10.0 && r.measurement_rms_um < 10.0,
+                "{task:?} {r:?}"
+            );
+            assert!(r.occluded_measurement_rms_um < 25.0, "{task:?} {r:?}");
+        }
+        assert!(s.peak_current_a <= rig.coils.current_limit_a, "{task:?}");
+    }
+}
+
+/// The twin's two cameras' frames of robot 1 (350 µm) at `p1` and robot 2 (250 µm) at `p2`
+/// (m), and the tracker's colour classes.
+fn stereo_scene(
+    p1: Vector3<f64>,
+    p2: Vector3<f64>,
+) -> (
+    [magservo_core::camera::Camera; 2],
+    std::sync::Arc<[magservo_core::CameraImage; 2]>,
+    Vec<ColourClass>,
+) {
+    let cams = batmag_cameras();
+    let mut twin = StereoTwin::new(cams, Look::default(), 10.0);
+    let spheres = [(p1, 350e-6), (p2, 250e-6)].map(|(c, r)| DyedSphere {
+        centre_m: c,
+        radius_m: r,
+        albedo: if r > 300e-6 { DYES[0] } else { DYES[1] },
+    });
+    let mut rng = magservo_datasets::beads::seeded_rng(11);
+    let frames = twin.expose(&spheres, &mut rng);
+    let classes = magservo::stereo_cmd::default_ranges()
+        .iter()
+        .map(|r| ColourClass::new(*r))
+        .collect();
+    (cams, frames, classes)
+}
+
+#[test]
+fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
+    crate::common::init();
+    let settings = StereoSettings::default();
+    let um = |v: Vector3<f64>| v * 1e6;
+    // Partly: robot 1 behind robot 2 in camera 1 (which looks along −x), 0.35 mm lower.
+    // Its outline circle there (radius from camera 2's blob) measures it within a few µm
+    // (measured 4.7 µm); the plain centroid of the visible part is 1.9 px (52 µm) off.
+    let (p1, p2) = (
+        Vector3::new(-3e-3, 0.03e-3, 1.15e-3),
+        Vector3::new(1.4e-3, 0.0, 1.497e-3),
+    );
+    let (cams, frames, classes) = stereo_scene(p1, p2);
+    let fixes = track_pair(
+        &cams,
+        [&frames[0], &frames[1]],
+        &classes,
+        None,
+        None,
+        &settings,
+    )
+    .unwrap();
+    assert!(
+        fixes[0].occluded && !fixes[0].from_prediction,
+        "{:?}",
+        fixes[0]
+    );
+    assert!(!fixes[1].occluded);
+    for (f, p) in fixes.iter().zip([p1, p2]) {
+        let e = um(f.pos_m.unwrap() - p);
+        assert!(e.norm() < 10.0, "{e:?}");
+    }
+    // Wholly: robot 2 right behind robot 1 in camera 1. Camera 2 sees x and z; its depth,
+    // y, is the prediction's (here 30 µm off in y, 50 µm in x and z, which camera 2 fixes).
+    let (p1, p2) = (
+        Vector3::new(1e-3, 0.0, 0.2e-3),
+        Vector3::new(-1e-3, 0.01e-3, 0.21e-3),
+    );
+    let (cams, frames, classes) = stereo_scene(p1, p2);
+    let predicted = [p1, p2 + Vector3::new(50e-6, 30e-6, -50e-6)];
+    let fixes = track_pair(
+        &cams,
+        [&frames[0], &frames[1]],
+        &classes,
+        None,
+        Some(&predicted),
+        &settings,
+    )
+    .unwrap();
+    assert!(fixes[1].blobs[0].is_none() && fixes[1].occluded && fixes[1].from_prediction);
+    let e = um(fixes[1].pos_m.unwrap() - p2);
+    assert!(
+        e.x.abs() < 8.0 && e.z.abs() < 8.0 && (e.y - 30.0).abs() < 8.0,
+        "{e:?}"
+    );
+    assert!(um(fixes[0].pos_m.unwrap() - p1).norm() < 10.0);
+    // Without a prediction there is nothing to place it by: lost, not guessed.
+    let fixes = track_pair(
+        &cams,
+        [&frames[0], &frames[1]],
+        &classes,
+        None,
+        None,
+        &settings,
+    )
+    .unwrap();
+    assert_eq!(fixes[1].pos_m, None);
 }
