@@ -250,6 +250,22 @@ impl<'a> View<'a> {
         Sample::Background(if on_edge { 0.35 } else { 1.0 })
     }
 
+    /// The whole frame, RGB-8, each channel's noise-free value through `quantise`.
+    fn frame(&self, mut quantise: impl FnMut(f64) -> u8) -> Vec<u8> {
+        let (w, h) = (self.cam.intrinsics.width, self.cam.intrinsics.height);
+        let mut px = vec![0u8; 3 * w * h];
+        for row in 0..h {
+            for col in 0..w {
+                let acc = self.pixel(col, row);
+                let i = 3 * (row * w + col);
+                for ch in 0..3 {
+                    px[i + ch] = quantise(acc[ch]);
+                }
+            }
+        }
+        px
+    }
+
     /// The noise-free value of pixel (`col`, `row`) per channel, DN.
     fn pixel(&self, col: usize, row: usize) -> [f64; 3] {
         let k = &self.cam.intrinsics;
@@ -341,22 +357,12 @@ pub fn render(
     rng: &mut impl rand::Rng,
 ) -> CameraImage {
     let k = &cam.intrinsics;
-    let (w, h) = (k.width, k.height);
-    let view = View::new(cam, spheres, look);
-    let mut px = vec![0u8; 3 * w * h];
-    for row in 0..h {
-        for col in 0..w {
-            let acc = view.pixel(col, row);
-            let i = 3 * (row * w + col);
-            for ch in 0..3 {
-                px[i + ch] = quantise(acc[ch], look.noise_dn, rng);
-            }
-        }
-    }
     CameraImage {
-        width: w,
-        height: h,
-        pixels: Pixels::Rgb8(px),
+        width: k.width,
+        height: k.height,
+        pixels: Pixels::Rgb8(
+            View::new(cam, spheres, look).frame(|v| quantise(v, look.noise_dn, rng)),
+        ),
     }
 }
 
@@ -391,21 +397,8 @@ impl StereoTwin {
     /// The twin of `cameras` under `look`; renders both backgrounds (a second or so at
     /// 2048²).
     pub fn new(cameras: [Camera; 2], look: Look, margin_px: f64) -> Self {
-        let background = cameras.map(|c| {
-            let view = View::new(&c, &[], &look);
-            let (w, h) = (c.intrinsics.width, c.intrinsics.height);
-            let mut px = vec![0u8; 3 * w * h];
-            for row in 0..h {
-                for col in 0..w {
-                    let acc = view.pixel(col, row);
-                    let i = 3 * (row * w + col);
-                    for ch in 0..3 {
-                        px[i + ch] = acc[ch].round().clamp(0.0, 255.0) as u8;
-                    }
-                }
-            }
-            px
-        });
+        let background =
+            cameras.map(|c| View::new(&c, &[], &look).frame(|v| v.round().clamp(0.0, 255.0) as u8));
         let frames = std::array::from_fn(|v| CameraImage {
             width: cameras[v].intrinsics.width,
             height: cameras[v].intrinsics.height,

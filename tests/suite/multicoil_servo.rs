@@ -351,16 +351,13 @@ fn each_experiment_completes_on_the_image_path_within_microns() {
     }
 }
 
-/// The twin's two cameras' frames of robot 1 (350 µm) at `p1` and robot 2 (250 µm) at `p2`
-/// (m), and the tracker's colour classes.
-fn stereo_scene(
+/// Robot 1 (350 µm) at `p1` and robot 2 (250 µm) at `p2` (m) in the twin's two cameras'
+/// frames, tracked with the default settings from `predicted`.
+fn track_scene(
     p1: Vector3<f64>,
     p2: Vector3<f64>,
-) -> (
-    [magservo_core::camera::Camera; 2],
-    std::sync::Arc<[magservo_core::CameraImage; 2]>,
-    Vec<ColourClass>,
-) {
+    predicted: Option<&[Vector3<f64>]>,
+) -> Vec<magservo_vision::stereo_track::StereoFix> {
     let cams = batmag_cameras();
     let mut twin = StereoTwin::new(cams, Look::default(), 10.0);
     let spheres = [(p1, 350e-6), (p2, 250e-6)].map(|(c, r)| DyedSphere {
@@ -370,17 +367,25 @@ fn stereo_scene(
     });
     let mut rng = magservo_datasets::beads::seeded_rng(11);
     let frames = twin.expose(&spheres, &mut rng);
-    let classes = magservo::stereo_cmd::default_ranges()
+    let classes: Vec<ColourClass> = magservo::stereo_cmd::default_ranges()
         .iter()
         .map(|r| ColourClass::new(*r))
         .collect();
-    (cams, frames, classes)
+    let settings = StereoSettings::default();
+    track_pair(
+        &cams,
+        [&frames[0], &frames[1]],
+        &classes,
+        None,
+        predicted,
+        &settings,
+    )
+    .expect("RGB frames of the twin")
 }
 
 #[test]
 fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     crate::common::init();
-    let settings = StereoSettings::default();
     let um = |v: Vector3<f64>| v * 1e6;
     // Partly: robot 1 behind robot 2 in camera 1 (which looks along −x), 0.35 mm lower.
     // Its outline circle there (radius from camera 2's blob) measures it within a few µm
@@ -389,16 +394,7 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
         Vector3::new(-3e-3, 0.03e-3, 1.15e-3),
         Vector3::new(1.4e-3, 0.0, 1.497e-3),
     );
-    let (cams, frames, classes) = stereo_scene(p1, p2);
-    let fixes = track_pair(
-        &cams,
-        [&frames[0], &frames[1]],
-        &classes,
-        None,
-        None,
-        &settings,
-    )
-    .unwrap();
+    let fixes = track_scene(p1, p2, None);
     assert!(
         fixes[0].occluded && !fixes[0].from_prediction,
         "{:?}",
@@ -415,17 +411,8 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
         Vector3::new(1e-3, 0.0, 0.2e-3),
         Vector3::new(-1e-3, 0.01e-3, 0.21e-3),
     );
-    let (cams, frames, classes) = stereo_scene(p1, p2);
     let predicted = [p1, p2 + Vector3::new(50e-6, 30e-6, -50e-6)];
-    let fixes = track_pair(
-        &cams,
-        [&frames[0], &frames[1]],
-        &classes,
-        None,
-        Some(&predicted),
-        &settings,
-    )
-    .unwrap();
+    let fixes = track_scene(p1, p2, Some(&predicted));
     assert!(fixes[1].blobs[0].is_none() && fixes[1].occluded && fixes[1].from_prediction);
     let e = um(fixes[1].pos_m.unwrap() - p2);
     assert!(
@@ -434,14 +421,6 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     );
     assert!(um(fixes[0].pos_m.unwrap() - p1).norm() < 10.0);
     // Without a prediction there is nothing to place it by: lost, not guessed.
-    let fixes = track_pair(
-        &cams,
-        [&frames[0], &frames[1]],
-        &classes,
-        None,
-        None,
-        &settings,
-    )
-    .unwrap();
+    let fixes = track_scene(p1, p2, None);
     assert_eq!(fixes[1].pos_m, None);
 }
