@@ -424,3 +424,45 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     let fixes = track_scene(p1, p2, None);
     assert_eq!(fixes[1].pos_m, None);
 }
+
+#[test]
+fn the_servo_tracks_with_a_stereo_camera_file_holding_the_rig_frame() {
+    crate::common::init();
+    // `[cameras] file`: the twin's cameras written as `generate stereo` writes them (camera 1's
+    // frame, camera 2 relative to it, the rig frame in [world]) are the twin's cameras again.
+    let dir = tempfile::tempdir().unwrap();
+    let cams = batmag_cameras();
+    let file = magservo::stereo_cmd::StereoFile::of_rig_cameras(&cams);
+    std::fs::write(
+        dir.path().join("stereo.toml"),
+        toml::to_string(&file).unwrap(),
+    )
+    .unwrap();
+    let mut rig = MulticoilRig {
+        dir: dir.path().to_path_buf(),
+        ..MulticoilRig::default()
+    };
+    rig.cameras.file = "stereo.toml".into();
+    let back = rig.stereo_cameras().unwrap();
+    for (a, b) in back.iter().zip(&cams) {
+        assert!((a.r - b.r).norm() < 1e-12 && (a.t - b.t).norm() < 1e-12);
+        assert_eq!(a.intrinsics, b.intrinsics);
+    }
+    let s = multicoil_servo::run(&rig, Experiment::GreatCircles, Some(5.0), 1, None, None).unwrap();
+    assert_eq!(s.fault, None);
+    assert!(
+        s.robots.iter().all(|r| r.measurement_rms_um < 10.0),
+        "{s:?}"
+    );
+    // Without the rig frame the servo cannot use it, and says which file and key.
+    let mut bare = file.clone();
+    bare.world = None;
+    std::fs::write(
+        dir.path().join("bare.toml"),
+        toml::to_string(&bare).unwrap(),
+    )
+    .unwrap();
+    rig.cameras.file = "bare.toml".into();
+    let e = format!("{:#}", rig.stereo_cameras().unwrap_err());
+    assert!(e.contains("bare.toml") && e.contains("[world]"), "{e}");
+}
