@@ -310,6 +310,10 @@ pub struct Cameras {
     /// around its predicted image position; a robot not found there is searched in the whole
     /// frame. Default 12 (≈ 0.3 mm at 002's 27 µm per pixel).
     pub roi_margin_px: f64,
+    /// Robot 1's and robot 2's colours, `"H1:H2,S1:S2,V1:V2"` (H in degrees, H1 > H2 wraps
+    /// through 0°; S and V in 0–1), for the servo and `track-stereo`. Default: the twin's
+    /// dyes, `"340:35,0.45:1,0.08:1"` (red-orange) and `"195:245,0.45:1,0.08:1"` (blue).
+    pub hsv: [String; 2],
 }
 
 impl Default for Cameras {
@@ -318,6 +322,7 @@ impl Default for Cameras {
             file: String::new(),
             noise_dn: 2.0,
             roi_margin_px: 12.0,
+            hsv: crate::stereo_cmd::DEFAULT_HSV.map(String::from),
         }
     }
 }
@@ -342,6 +347,15 @@ impl MulticoilRig {
                 path.display()
             )
         })
+    }
+
+    /// The robots' HSV ranges (`[cameras] hsv`); errors name the key.
+    pub fn colour_ranges(&self) -> Result<[magservo_vision::colour::HsvRange; 2]> {
+        let parse = |j: usize| {
+            crate::stereo_cmd::parse_hsv_range(&self.cameras.hsv[j])
+                .map_err(|e| anyhow::anyhow!("cameras.hsv[{j}] = {:?}: {e}", self.cameras.hsv[j]))
+        };
+        Ok([parse(0)?, parse(1)?])
     }
 
     /// Check every value; errors name the key.
@@ -469,6 +483,7 @@ impl MulticoilRig {
             self.cameras.roi_margin_px,
             "must be from 2 to 500",
         )?;
+        self.colour_ranges()?;
         if let Some(t) = sv.coil_start_c {
             check(
                 t.is_finite() && (-50.0..=200.0).contains(&t),
@@ -659,5 +674,20 @@ mod tests {
         r.robots.radius_um[1] = -1.0;
         let e = r.validate().expect_err("neg");
         assert!(e.to_string().contains("robots.radius_um[1]"), "{e}");
+        let mut r = MulticoilRig::default();
+        r.cameras.hsv[1] = "195:245,0.45:1".into();
+        let e = r.validate().expect_err("two ranges");
+        assert!(e.to_string().contains("cameras.hsv[1]"), "{e}");
+        let mut r = MulticoilRig::default();
+        r.cameras.hsv[0] = "340:35,0.9:0.45,0.08:1".into();
+        let e = r.validate().expect_err("low > high");
+        assert!(
+            e.to_string().contains("cameras.hsv[0]") && e.to_string().contains("saturation"),
+            "{e}"
+        );
+        assert_eq!(
+            MulticoilRig::default().colour_ranges().expect("valid"),
+            crate::stereo_cmd::default_ranges()
+        );
     }
 }

@@ -694,7 +694,8 @@ pub fn run(
                     look,
                     rig.cameras.roi_margin_px + 4.0,
                 );
-                let classes = crate::stereo_cmd::default_ranges()
+                let classes = rig
+                    .colour_ranges()?
                     .iter()
                     .map(|r| ColourClass::new(*r))
                     .collect();

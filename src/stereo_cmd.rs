@@ -301,30 +301,40 @@ pub fn parse_hsv(s: &str) -> Result<(usize, HsvRange), String> {
     if !(1..=2).contains(&robot) {
         return Err(format!("{s:?}: robot {robot} is not 1 or 2"));
     }
-    let parts: Vec<&str> = ranges.split(',').collect();
+    let range = parse_hsv_range(ranges).map_err(|e| format!("{s:?}: {e}"))?;
+    Ok((robot - 1, range))
+}
+
+/// Parse `H1:H2,S1:S2,V1:V2` (H in degrees, H1 > H2 wraps through 0°; S and V in 0–1).
+pub fn parse_hsv_range(s: &str) -> Result<HsvRange, String> {
+    let parts: Vec<&str> = s.split(',').collect();
     if parts.len() != 3 {
         return Err(format!("{s:?}: expected three ranges H1:H2,S1:S2,V1:V2"));
     }
     let pair = |p: &str| -> Result<[f64; 2], String> {
         let (a, b) = p
             .split_once(':')
-            .ok_or_else(|| format!("{s:?}: range {p:?} is not LO:HI"))?;
+            .ok_or_else(|| format!("range {p:?} is not LO:HI"))?;
         let f = |x: &str| {
             x.trim()
                 .parse::<f64>()
-                .map_err(|_| format!("{s:?}: {x:?} is not a number"))
+                .map_err(|_| format!("{x:?} is not a number"))
         };
         Ok([f(a)?, f(b)?])
     };
-    let range = HsvRange::new(pair(parts[0])?, pair(parts[1])?, pair(parts[2])?)
-        .map_err(|e| format!("{s:?}: {e}"))?;
-    Ok((robot - 1, range))
+    HsvRange::new(pair(parts[0])?, pair(parts[1])?, pair(parts[2])?).map_err(|e| e.to_string())
 }
 
-/// The twin's dyes' HSV ranges (robot 1 red-orange, robot 2 blue).
+/// The twin's dyes' HSV ranges, robot 1 (red-orange) and robot 2 (blue), as `[cameras] hsv`
+/// and `--hsv` write them.
+pub const DEFAULT_HSV: [&str; 2] = ["340:35,0.45:1,0.08:1", "195:245,0.45:1,0.08:1"];
+
+/// The twin's dyes' HSV ranges ([`DEFAULT_HSV`]).
 pub fn default_ranges() -> [HsvRange; 2] {
-    let r = |h: [f64; 2]| HsvRange::new(h, [0.45, 1.0], [0.08, 1.0]);
-    match (r([340.0, 35.0]), r([195.0, 245.0])) {
+    match (
+        parse_hsv_range(DEFAULT_HSV[0]),
+        parse_hsv_range(DEFAULT_HSV[1]),
+    ) {
         (Ok(a), Ok(b)) => [a, b],
         // Constant, valid ranges.
         _ => unreachable!("default HSV ranges"),
@@ -347,10 +357,14 @@ pub struct TrackStereoArgs {
     #[arg(long, value_name = "FILE.csv")]
     pub out: PathBuf,
     /// A robot's HSV range, ROBOT=H1:H2,S1:S2,V1:V2 (H in degrees, H1 > H2 wraps through 0°;
-    /// S, V in 0–1); repeat for robot 2. Default: the twin's dyes (1=340:35,0.45:1,0.08:1
-    /// and 2=195:245,0.45:1,0.08:1).
+    /// S, V in 0–1); repeat for robot 2. Default: the rig's `[cameras] hsv` (built in: the
+    /// twin's dyes, 1=340:35,0.45:1,0.08:1 and 2=195:245,0.45:1,0.08:1).
     #[arg(long, value_name = "RANGE", value_parser = parse_hsv)]
     pub hsv: Vec<(usize, HsvRange)>,
+    /// Multicoil rig file whose `[cameras] hsv` gives the robots' colours. Default: the
+    /// built-in rig (= rigs/batmag.toml).
+    #[arg(long, value_name = "FILE")]
+    pub rig: Option<PathBuf>,
     /// Positions in the camera file's rig frame ([world]) instead of camera 1's.
     #[arg(long)]
     pub world: bool,
@@ -373,7 +387,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         );
     }
     let cams = file.cameras();
-    let mut ranges = default_ranges();
+    let mut ranges = crate::rig::load_multicoil(a.rig.as_deref())?.colour_ranges()?;
     for (j, r) in &a.hsv {
         ranges[*j] = *r;
     }

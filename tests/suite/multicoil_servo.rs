@@ -273,6 +273,38 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         n += 1;
     }
     assert!(n >= 3, "{n}");
+    // The rig file's colours: robot 2 given a green range is not seen in any frame.
+    let rig = dir.path().join("green.toml");
+    std::fs::write(
+        &rig,
+        "rig = \"multicoil\"\n[cameras]\nhsv = [\"340:35,0.45:1,0.08:1\", \"100:140,0.45:1,0.08:1\"]\n",
+    )
+    .unwrap();
+    let green = dir.path().join("green.csv");
+    succeeds(
+        crate::common::command()
+            .arg("track-stereo")
+            .arg("--cameras")
+            .arg(scenes.join("stereo.toml"))
+            .arg("--left")
+            .arg(scenes.join("left"))
+            .arg("--right")
+            .arg(scenes.join("right"))
+            .arg("--rig")
+            .arg(&rig)
+            .arg("--out")
+            .arg(&green),
+    );
+    let text = std::fs::read_to_string(&green).unwrap();
+    let robot2: Vec<&str> = text
+        .lines()
+        .filter(|l| l.split(',').nth(1) == Some("2"))
+        .collect();
+    assert_eq!(robot2.len(), 2);
+    assert!(
+        robot2.iter().all(|l| l.split(',').nth(6) == Some("1")),
+        "{text}"
+    );
 }
 
 #[test]
