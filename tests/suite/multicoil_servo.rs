@@ -229,21 +229,25 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let pos = dir.path().join("pos.csv");
-    succeeds(
-        crate::common::command()
-            .arg("track-stereo")
-            .arg("--cameras")
-            .arg(scenes.join("stereo.toml"))
-            .arg("--left")
-            .arg(scenes.join("left"))
-            .arg("--right")
-            .arg(scenes.join("right"))
-            .arg("--out")
-            .arg(&pos)
-            .arg("--world"),
-    );
-    let text = std::fs::read_to_string(&pos).unwrap();
+    // track-stereo on the scenes into `out`, with `extra` options; the CSV's text.
+    let track = |out: &str, extra: &[&std::ffi::OsStr]| {
+        let out = dir.path().join(out);
+        succeeds(
+            crate::common::command()
+                .arg("track-stereo")
+                .arg("--cameras")
+                .arg(scenes.join("stereo.toml"))
+                .arg("--left")
+                .arg(scenes.join("left"))
+                .arg("--right")
+                .arg(scenes.join("right"))
+                .arg("--out")
+                .arg(&out)
+                .args(extra),
+        );
+        std::fs::read_to_string(&out).unwrap()
+    };
+    let text = track("pos.csv", &["--world".as_ref()]);
     let mut lines = text.lines();
     assert_eq!(
         lines.next(),
@@ -280,22 +284,7 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         "rig = \"multicoil\"\n[cameras]\nhsv = [\"340:35,0.45:1,0.08:1\", \"100:140,0.45:1,0.08:1\"]\n",
     )
     .unwrap();
-    let green = dir.path().join("green.csv");
-    succeeds(
-        crate::common::command()
-            .arg("track-stereo")
-            .arg("--cameras")
-            .arg(scenes.join("stereo.toml"))
-            .arg("--left")
-            .arg(scenes.join("left"))
-            .arg("--right")
-            .arg(scenes.join("right"))
-            .arg("--rig")
-            .arg(&rig)
-            .arg("--out")
-            .arg(&green),
-    );
-    let text = std::fs::read_to_string(&green).unwrap();
+    let text = track("green.csv", &["--rig".as_ref(), rig.as_os_str()]);
     let robot2: Vec<&str> = text
         .lines()
         .filter(|l| l.split(',').nth(1) == Some("2"))
