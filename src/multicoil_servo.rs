@@ -87,8 +87,6 @@ pub struct RobotMeasurement {
     /// One view saw only part of the robot (the position leans on the other view and the
     /// prediction).
     pub occluded: bool,
-    /// RMS reprojection error of the two blob centres, px (NaN when occluded or ideal).
-    pub reproj_px: f64,
     /// Found by a whole-frame search (the first exposure, or lost from its windows).
     pub searched_whole: bool,
 }
@@ -122,7 +120,6 @@ impl Estimator<Exposure> for IdealPositions {
                     }),
                 },
                 occluded: false,
-                reproj_px: f64::NAN,
                 searched_whole: false,
             })
             .collect())
@@ -168,8 +165,9 @@ impl Acquire for TwinStereoFrames {
 }
 
 /// The image path's estimator: in both views each robot's largest blob of its colour class,
-/// searched in a window around the robot's predicted image position (the last two positions
-/// extrapolated; the silhouette's radius plus `roi_margin_px` on each side), triangulated and
+/// searched in a window around the robot's predicted image position (the least-squares line
+/// through its last [`HISTORY`] two-view positions, extrapolated; the silhouette's radius plus
+/// `roi_margin_px` on each side), triangulated and
 /// checked for occlusion ([`track_pair`], 002 III.A). A robot not found in its windows is
 /// searched in the whole frame (coarse to fine); one not found there either is lost tracking.
 #[derive(Debug)]
@@ -328,7 +326,6 @@ impl Estimator<Exposure> for StereoPositions {
                     pos_m,
                 },
                 occluded: f.occluded,
-                reproj_px: f.reproj_px,
                 searched_whole: whole,
             });
         }
@@ -347,8 +344,7 @@ impl Estimator<Exposure> for StereoPositions {
 }
 
 /// A measurement stage of this servo: an exposure → every robot's position.
-pub trait MeasureRobots: Estimator<Exposure, Estimate = Vec<RobotMeasurement>> {}
-impl<T: Estimator<Exposure, Estimate = Vec<RobotMeasurement>>> MeasureRobots for T {}
+pub type MeasureRobots = dyn Estimator<Exposure, Estimate = Vec<RobotMeasurement>>;
 
 /// [`MultiRobotServo`] as the chain's controller: one force request per robot at its
 /// observed position; a failed measurement is passed on (the guard stops the coils) and
@@ -672,7 +668,7 @@ pub fn run(
         rig.coils.current_limit_a,
     );
     let radii_m: Vec<f64> = rig.robots.radius_um.iter().map(|r| r * 1e-6).collect();
-    let (mut source, mut estimator): (Box<dyn Acquire<Item = Exposure>>, Box<dyn MeasureRobots>) =
+    let (mut source, mut estimator): (Box<dyn Acquire<Item = Exposure>>, Box<MeasureRobots>) =
         match sv.measurement {
             Measurement::Ideal => (
                 Box::new(TwinExposures(handle.clone())),
@@ -709,7 +705,7 @@ pub fn run(
                     Box::new(StereoPositions::new(
                         cameras,
                         classes,
-                        radii_m.clone(),
+                        radii_m,
                         rig.cameras.roi_margin_px,
                     )),
                 )

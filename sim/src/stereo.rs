@@ -251,11 +251,20 @@ impl<'a> View<'a> {
     }
 
     /// The whole frame, RGB-8, each channel's noise-free value through `quantise`.
-    fn frame(&self, mut quantise: impl FnMut(f64) -> u8) -> Vec<u8> {
+    fn frame(&self, quantise: impl FnMut(f64) -> u8) -> Vec<u8> {
         let (w, h) = (self.cam.intrinsics.width, self.cam.intrinsics.height);
         let mut px = vec![0u8; 3 * w * h];
-        for row in 0..h {
-            for col in 0..w {
+        self.fill(&mut px, [0, w, 0, h], quantise);
+        px
+    }
+
+    /// Render the pixels of `window` into the frame buffer `px` (RGB-8, the camera's size),
+    /// each channel's noise-free value through `quantise`.
+    fn fill(&self, px: &mut [u8], window: Window, mut quantise: impl FnMut(f64) -> u8) {
+        let w = self.cam.intrinsics.width;
+        let [x0, x1, y0, y1] = window;
+        for row in y0..y1 {
+            for col in x0..x1 {
                 let acc = self.pixel(col, row);
                 let i = 3 * (row * w + col);
                 for ch in 0..3 {
@@ -263,7 +272,6 @@ impl<'a> View<'a> {
                 }
             }
         }
-        px
     }
 
     /// The noise-free value of pixel (`col`, `row`) per channel, DN.
@@ -366,7 +374,7 @@ pub fn render(
     }
 }
 
-/// A pixel rectangle, columns `x0..x1`, rows `y0..y1`.
+/// A pixel rectangle `[x0, x1, y0, y1]`: columns `x0..x1`, rows `y0..y1`.
 type Window = [usize; 4];
 
 /// The stereo cameras as a servo's frame source: full-size frames in which only windows around
@@ -451,16 +459,8 @@ impl StereoTwin {
                     Some([x0, x1, y0, y1])
                 })
                 .collect();
-            for &[x0, x1, y0, y1] in &windows {
-                for row in y0..y1 {
-                    for col in x0..x1 {
-                        let acc = view.pixel(col, row);
-                        let i = 3 * (row * w + col);
-                        for ch in 0..3 {
-                            px[i + ch] = quantise(acc[ch], self.look.noise_dn, rng);
-                        }
-                    }
-                }
+            for window in &windows {
+                view.fill(px, *window, |v| quantise(v, self.look.noise_dn, rng));
             }
             self.windows[v] = windows;
         }

@@ -29,6 +29,25 @@ fn succeeds(cmd: &mut std::process::Command) -> std::process::Output {
     out
 }
 
+/// 002 IV's three experiments run whole on `rig` (seed 1), each asserted to end without a
+/// fault.
+fn whole_experiments(
+    rig: &MulticoilRig,
+) -> Vec<(Experiment, multicoil_servo::MulticoilServoSummary)> {
+    [
+        Experiment::GreatCircles,
+        Experiment::Vortex,
+        Experiment::Letters,
+    ]
+    .into_iter()
+    .map(|task| {
+        let s = multicoil_servo::run(rig, task, None, 1, None, None).expect("the run starts");
+        assert_eq!(s.fault, None, "{task:?}");
+        (task, s)
+    })
+    .collect()
+}
+
 #[test]
 fn each_experiment_completes_within_microns_at_002s_speeds_inside_the_limits() {
     crate::common::init();
@@ -39,13 +58,7 @@ fn each_experiment_completes_within_microns_at_002s_speeds_inside_the_limits() {
     // 3.4–3.8 µm RMS measured, bound 10 µm (the goal: ≤ 30 µm; 002: 71–97 µm).
     let mut rig = MulticoilRig::default();
     rig.servo.measurement = magservo::rig::Measurement::Ideal;
-    for task in [
-        Experiment::GreatCircles,
-        Experiment::Vortex,
-        Experiment::Letters,
-    ] {
-        let s = multicoil_servo::run(&rig, task, None, 1, None, None).unwrap();
-        assert_eq!(s.fault, None, "{task:?}");
+    for (task, s) in whole_experiments(&rig) {
         for (j, r) in s.robots.iter().enumerate() {
             assert!(r.error_rms_um < 10.0, "{task:?} robot {}: {r:?}", j + 1);
             assert!(r.error_max_um < 30.0, "{task:?} robot {}: {r:?}", j + 1);
@@ -354,13 +367,7 @@ fn each_experiment_completes_on_the_image_path_within_microns() {
     // 3.9–5.3 µm rms, occluded 4.1–7.0 µm rms (letters: robot 1 in 310 ticks; vortex: 300
     // and 511 ticks). Bounds: the goals as in the short test above.
     let rig = MulticoilRig::default();
-    for task in [
-        Experiment::GreatCircles,
-        Experiment::Vortex,
-        Experiment::Letters,
-    ] {
-        let s = multicoil_servo::run(&rig, task, None, 1, None, None).unwrap();
-        assert_eq!(s.fault, None, "{task:?}");
+    for (task, s) in whole_experiments(&rig) {
         for r in &s.robots {
             assert!(
                 r.error_rms_um < 10.0 && r.measurement_rms_um < 10.0,

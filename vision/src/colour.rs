@@ -446,6 +446,7 @@ pub fn outline_on_background(
         }
     }
     let s_min = class.range().sat[0];
+    let background = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
     let mut out = Vec::new();
     for r in 0..rh {
         for c in 0..rw {
@@ -458,8 +459,7 @@ pub fn outline_on_background(
                     continue;
                 }
                 let (nc, nr) = (nc as usize, nr as usize);
-                let bg = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
-                if outside[nr * rw + nc] && bg(rgb_to_hsv(rgb(x0 + nc, y0 + nr))) {
+                if outside[nr * rw + nc] && background(rgb_to_hsv(rgb(x0 + nc, y0 + nr))) {
                     out.push([
                         (x0 + c) as f64 + 0.5 * dc as f64,
                         (y0 + r) as f64 + 0.5 * dr as f64,

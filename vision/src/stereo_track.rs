@@ -204,11 +204,7 @@ pub fn track_pair(
                 .and_then(|pr| pr.get(j))
                 .filter(|pr| (*pr - x).norm() < 1e-3)
                 .copied();
-            let anchor = near.unwrap_or(x);
-            let pos = cameras[full].ray([b.x_px, b.y_px]).map(|d| {
-                let o = cameras[full].centre();
-                o + d * (anchor - o).dot(&d)
-            });
+            let pos = on_ray(&cameras[full], &b, &near.unwrap_or(x));
             StereoFix {
                 pos_m: pos.or(Some(x)),
                 reproj_px: f64::NAN,
@@ -255,16 +251,20 @@ fn hidden_behind(
     if !behind {
         return None;
     }
-    let b = blobs[seen]?;
-    let d = cameras[seen].ray([b.x_px, b.y_px])?;
-    let o = cameras[seen].centre();
     Some(StereoFix {
-        pos_m: Some(o + d * (pred - o).dot(&d)),
+        pos_m: Some(on_ray(&cameras[seen], &blobs[seen]?, &pred)?),
         reproj_px: f64::NAN,
         blobs,
         occluded: true,
         from_prediction: true,
     })
+}
+
+/// The point of `cam`'s ray through `blob`'s centroid at `anchor`'s depth along it.
+fn on_ray(cam: &Camera, blob: &Blob, anchor: &Vector3<f64>) -> Option<Vector3<f64>> {
+    let d = cam.ray([blob.x_px, blob.y_px])?;
+    let o = cam.centre();
+    Some(o + d * (anchor - o).dot(&d))
 }
 
 /// Smallest number of outline points a circle is fitted to.
@@ -273,8 +273,9 @@ const MIN_OUTLINE_POINTS: usize = 12;
 /// Re-measure an occluded robot: in each hidden view the circle fitted to its outline against
 /// the background ([`fit_circle`]), radius from the full view's blob area scaled by the two
 /// views' f/Z (free when both are hidden), started at the plain estimate `x`'s projection;
-/// the full view keeps its centroid; then the two views triangulated. `None` when a fit fails (too few points, a
-/// singular or poor fit, or a centre further than the radius from the start).
+/// the full view keeps its centroid; then the two views triangulated. `None` when a fit fails
+/// (too few points, a singular or poor fit, or a centre further than the radius from the
+/// start).
 #[allow(clippy::too_many_arguments)]
 fn refit_hidden(
     cameras: &[Camera; 2],
