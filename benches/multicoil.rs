@@ -88,6 +88,7 @@ fn stereo(c: &mut Criterion) {
         index: i,
         timestamp_s: i as f64 * 0.04,
         frames: Some(frames.clone()),
+        truth: None,
     };
     // The first exposure is searched whole; from the second on, in the windows.
     tracker.estimate(&exposure(0)).unwrap();

@@ -30,6 +30,7 @@ use magservo_servo::trajectory::Experiment;
 use magservo_servo::two_robot::{MultiRobotServo, RobotDesign, RobotTick};
 use magservo_servo::waypoint::WaypointLaw;
 use magservo_sim::multicoil::{MulticoilHandle, G_M_PER_S2};
+use magservo_sim::pacing::{Pacer, Pacing, PacingReport};
 use magservo_sim::stereo::{DyedSphere, Look, StereoTwin, DYES};
 use magservo_vision::colour::{ColourClass, PixelRect};
 use magservo_vision::stereo_track::{track_pair, StereoFix, StereoSettings};
@@ -40,10 +41,10 @@ use crate::chain::{ControlChain, ForceControl, TickRecord};
 use crate::csv_io::{CsvRows, Partial};
 use crate::multicoil_rig::MulticoilRig;
 use crate::rig::Measurement;
-use crate::runtime::{run_lockstep, Acquire, Ending, Estimator};
+use crate::runtime::{run_lockstep, run_threaded, Acquire, Ending, Estimator};
 
-/// One exposure of the twin: its tick and time, and both cameras' frames on the image path
-/// (the ideal measurement needs none).
+/// One exposure of the twin: its tick and time, both cameras' frames on the image path (the
+/// ideal measurement needs none), and what the twin knew at it.
 #[derive(Debug, Clone)]
 pub struct Exposure {
     /// Exposure counter, the tick.
@@ -52,6 +53,18 @@ pub struct Exposure {
     pub timestamp_s: f64,
     /// Camera 1's and camera 2's frames, if rendered.
     pub frames: Option<std::sync::Arc<[CameraImage; 2]>>,
+    /// The twin's state at the exposure (a rig's cameras have none).
+    pub truth: Option<ExposedTruth>,
+}
+
+/// The twin's state at an exposure, carried with it so that a threaded run's later stages
+/// and its recorder see this exposure's, not the twin's state when they run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExposedTruth {
+    /// Every robot's true position, rig frame, m.
+    pub pos_m: Vec<Vector3<f64>>,
+    /// The hottest coil, °C.
+    pub hottest_coil_c: f64,
 }
 
 impl Capture for Exposure {
@@ -63,19 +76,45 @@ impl Capture for Exposure {
     }
 }
 
+/// Take the twin's next exposure when `clock` says it is due (no frames).
+fn expose(handle: &MulticoilHandle, clock: &mut Pacer) -> Exposure {
+    clock.wait(|| handle.lock().clock());
+    let (index, timestamp_s) = handle.expose();
+    let t = handle.lock();
+    Exposure {
+        index,
+        timestamp_s,
+        frames: None,
+        truth: Some(ExposedTruth {
+            pos_m: t.exposed_m.clone(),
+            hottest_coil_c: t.hottest_coil_c(),
+        }),
+    }
+}
+
 /// The twin's exposures without images, one per tick (the ideal measurement's source).
 #[derive(Debug)]
-pub struct TwinExposures(pub MulticoilHandle);
+pub struct TwinExposures {
+    /// The twin.
+    pub handle: MulticoilHandle,
+    /// When exposures are due.
+    pub clock: Pacer,
+}
+
+impl TwinExposures {
+    /// Exposures of the twin behind `handle`, whenever asked.
+    pub fn new(handle: MulticoilHandle) -> Self {
+        Self {
+            handle,
+            clock: Pacer::default(),
+        }
+    }
+}
 
 impl Acquire for TwinExposures {
     type Item = Exposure;
     fn acquire(&mut self) -> Result<Option<Exposure>, SourceError> {
-        let (index, timestamp_s) = self.0.expose();
-        Ok(Some(Exposure {
-            index,
-            timestamp_s,
-            frames: None,
-        }))
+        Ok(Some(expose(&self.handle, &mut self.clock)))
     }
 }
 
@@ -95,8 +134,6 @@ pub struct RobotMeasurement {
 /// noise of `noise_m` per axis.
 #[derive(Debug)]
 pub struct IdealPositions {
-    /// The twin.
-    pub handle: MulticoilHandle,
     /// Noise std per axis, m.
     pub noise_m: f64,
     /// Noise generator.
@@ -106,8 +143,14 @@ pub struct IdealPositions {
 impl Estimator<Exposure> for IdealPositions {
     type Estimate = Vec<RobotMeasurement>;
     fn estimate(&mut self, e: &Exposure) -> Result<Vec<RobotMeasurement>, Fault> {
-        let exposed = self.handle.lock().exposed_m.clone();
-        Ok(exposed
+        let Some(truth) = &e.truth else {
+            return Err(Fault::Upstream {
+                tick: e.index,
+                reason: "the ideal measurement needs the twin's exposures".into(),
+            });
+        };
+        Ok(truth
+            .pos_m
             .iter()
             .enumerate()
             .map(|(body, p)| RobotMeasurement {
@@ -138,13 +181,15 @@ pub struct TwinStereoFrames {
     pub radii_m: Vec<f64>,
     /// Sensor noise generator.
     pub rng: magservo_datasets::beads::ImageRng,
+    /// When exposures are due.
+    pub clock: Pacer,
 }
 
 impl Acquire for TwinStereoFrames {
     type Item = Exposure;
     fn acquire(&mut self) -> Result<Option<Exposure>, SourceError> {
-        let (index, timestamp_s) = self.handle.expose();
-        let exposed = self.handle.lock().exposed_m.clone();
+        let mut e = expose(&self.handle, &mut self.clock);
+        let exposed = e.truth.as_ref().map_or(&[][..], |t| &t.pos_m[..]);
         let spheres: Vec<DyedSphere> = exposed
             .iter()
             .zip(&self.radii_m)
@@ -155,12 +200,8 @@ impl Acquire for TwinStereoFrames {
                 albedo: *dye,
             })
             .collect();
-        let frames = self.cameras.expose(&spheres, &mut self.rng);
-        Ok(Some(Exposure {
-            index,
-            timestamp_s,
-            frames: Some(frames),
-        }))
+        e.frames = Some(self.cameras.expose(&spheres, &mut self.rng));
+        Ok(Some(e))
     }
 }
 
@@ -344,7 +385,69 @@ impl Estimator<Exposure> for StereoPositions {
 }
 
 /// A measurement stage of this servo: an exposure → every robot's position.
-pub type MeasureRobots = dyn Estimator<Exposure, Estimate = Vec<RobotMeasurement>>;
+pub type MeasureRobots = dyn Estimator<Exposure, Estimate = Vec<RobotMeasurement>> + Send;
+
+/// The twin's source of a run: exposures alone (ideal measurement) or with both cameras'
+/// frames (image path).
+#[derive(Debug)]
+pub enum TwinSource {
+    /// [`TwinExposures`].
+    Ideal(TwinExposures),
+    /// [`TwinStereoFrames`].
+    Image(Box<TwinStereoFrames>),
+}
+
+impl Acquire for TwinSource {
+    type Item = Exposure;
+    fn acquire(&mut self) -> Result<Option<Exposure>, SourceError> {
+        match self {
+            Self::Ideal(s) => s.acquire(),
+            Self::Image(s) => s.acquire(),
+        }
+    }
+}
+
+/// How [`run_with`] executes the pipeline.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Execution {
+    /// One thread, one stage after the other, tick by tick (deterministic).
+    LockStep,
+    /// The runtime's threads `camera`, `tracker`, `control` and `coils` with the recorder on
+    /// the caller's, the twin's exposures paced as given (`servo --live`; `--realtime` is
+    /// [`Pacing::WallClock`]).
+    Threaded(Pacing),
+}
+
+/// One stage's latency over a threaded run, µs.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StageLatency {
+    /// Stage (thread) name.
+    pub name: &'static str,
+    /// Ticks timed.
+    pub count: usize,
+    /// Mean, µs.
+    pub mean_us: f64,
+    /// Median, µs.
+    pub p50_us: f64,
+    /// 99th percentile, µs.
+    pub p99_us: f64,
+    /// Largest, µs.
+    pub max_us: f64,
+}
+
+/// What a threaded run measured.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ThreadedFigures {
+    /// Per stage.
+    pub stages: Vec<StageLatency>,
+    /// Messages each edge dropped (latest-value edges drop when a stage falls behind).
+    pub drops: Vec<(&'static str, u64)>,
+    /// On the wall clock: frames, missed deadlines, late frames.
+    pub realtime: Option<PacingReport>,
+    /// The stage table as printed.
+    #[serde(skip)]
+    pub table: String,
+}
 
 /// [`MultiRobotServo`] as the chain's controller: one force request per robot at its
 /// observed position; a failed measurement is passed on (the guard stops the coils) and
@@ -450,6 +553,8 @@ pub struct MulticoilServoSummary {
     pub fault: Option<String>,
     /// Wall time per tick, µs (the twin's physics included).
     pub wall_us_per_tick: f64,
+    /// Stage latencies and edge drops of a threaded run (`--live`).
+    pub threaded: Option<ThreadedFigures>,
 }
 
 /// 002 IV's reported errors (RMS ± SD, µm) and mean speeds (µm/s) per robot, where given.
@@ -529,6 +634,22 @@ impl MulticoilServoSummary {
             self.coolant_c,
             self.wall_us_per_tick
         );
+        if let Some(t) = &self.threaded {
+            let _ = writeln!(s, "\n{}", t.table);
+            if let Some(r) = &t.realtime {
+                let _ = writeln!(
+                    s,
+                    "realtime at {} Hz: {} frames, {} ticks missed their deadline (command not \
+                     at the coils when the next frame came), {} frames a tick or more late \
+                     (latest {:.2} ms after its tick)",
+                    self.rate_hz,
+                    r.frames,
+                    r.missed_deadlines,
+                    r.late_frames,
+                    r.max_lateness_s * 1e3
+                );
+            }
+        }
         match &self.fault {
             None => s.push_str("completed\n"),
             Some(f) => {
@@ -611,7 +732,7 @@ struct Accum {
 }
 
 /// Run `task` on the rig's twin for at most `seconds` (default: the whole experiment), seeded,
-/// writing every tick to `out` when given.
+/// writing every tick to `out` when given; lock-step.
 pub fn run(
     rig: &MulticoilRig,
     task: Experiment,
@@ -619,6 +740,19 @@ pub fn run(
     seed: u64,
     field: Option<&Path>,
     out: Option<&Path>,
+) -> Result<MulticoilServoSummary> {
+    run_with(rig, task, seconds, seed, field, out, Execution::LockStep)
+}
+
+/// [`run`], executed as `execution` says.
+pub fn run_with(
+    rig: &MulticoilRig,
+    task: Experiment,
+    seconds: Option<f64>,
+    seed: u64,
+    field: Option<&Path>,
+    out: Option<&Path>,
+    execution: Execution,
 ) -> Result<MulticoilServoSummary> {
     let sv = &rig.servo;
     let dt = 1.0 / sv.rate_hz;
@@ -668,50 +802,57 @@ pub fn run(
         rig.coils.current_limit_a,
     );
     let radii_m: Vec<f64> = rig.robots.radius_um.iter().map(|r| r * 1e-6).collect();
-    let (mut source, mut estimator): (Box<dyn Acquire<Item = Exposure>>, Box<MeasureRobots>) =
-        match sv.measurement {
-            Measurement::Ideal => (
-                Box::new(TwinExposures(handle.clone())),
-                Box::new(IdealPositions {
+    let clock = Pacer::new(match execution {
+        Execution::LockStep => Pacing::Free,
+        Execution::Threaded(p) => p,
+    });
+    let pacing = clock.report();
+    let (source, estimator): (TwinSource, Box<MeasureRobots>) = match sv.measurement {
+        Measurement::Ideal => (
+            TwinSource::Ideal(TwinExposures {
+                handle: handle.clone(),
+                clock,
+            }),
+            Box::new(IdealPositions {
+                noise_m: sv.measurement_noise_um * 1e-6,
+                rng: magservo_datasets::beads::seeded_rng(seed ^ 0x2B07_5E50),
+            }),
+        ),
+        Measurement::Image => {
+            let cameras = rig.stereo_cameras()?;
+            let look = Look {
+                noise_dn: rig.cameras.noise_dn,
+                ..Look::default()
+            };
+            // The twin renders a window 4 px wider than the tracker searches.
+            let twin_cameras = StereoTwin::new(
+                magservo_sim::stereo::batmag_cameras(),
+                look,
+                rig.cameras.roi_margin_px + 4.0,
+            );
+            let classes = rig
+                .colour_ranges()?
+                .iter()
+                .map(|r| ColourClass::new(*r))
+                .collect();
+            (
+                TwinSource::Image(Box::new(TwinStereoFrames {
                     handle: handle.clone(),
-                    noise_m: sv.measurement_noise_um * 1e-6,
-                    rng: magservo_datasets::beads::seeded_rng(seed ^ 0x2B07_5E50),
-                }),
-            ),
-            Measurement::Image => {
-                let cameras = rig.stereo_cameras()?;
-                let look = Look {
-                    noise_dn: rig.cameras.noise_dn,
-                    ..Look::default()
-                };
-                // The twin renders a window 4 px wider than the tracker searches.
-                let twin_cameras = StereoTwin::new(
-                    magservo_sim::stereo::batmag_cameras(),
-                    look,
-                    rig.cameras.roi_margin_px + 4.0,
-                );
-                let classes = rig
-                    .colour_ranges()?
-                    .iter()
-                    .map(|r| ColourClass::new(*r))
-                    .collect();
-                (
-                    Box::new(TwinStereoFrames {
-                        handle: handle.clone(),
-                        cameras: twin_cameras,
-                        radii_m: radii_m.clone(),
-                        rng: magservo_datasets::beads::seeded_rng(seed ^ 0x5737_E2E0),
-                    }),
-                    Box::new(StereoPositions::new(
-                        cameras,
-                        classes,
-                        radii_m,
-                        rig.cameras.roi_margin_px,
-                    )),
-                )
-            }
-        };
-    let mut driver = handle.clone();
+                    cameras: twin_cameras,
+                    radii_m: radii_m.clone(),
+                    rng: magservo_datasets::beads::seeded_rng(seed ^ 0x5737_E2E0),
+                    clock,
+                })),
+                Box::new(StereoPositions::new(
+                    cameras,
+                    classes,
+                    radii_m,
+                    rig.cameras.roi_margin_px,
+                )),
+            )
+        }
+    };
+    let driver = handle.clone();
     let mut rows = match out {
         Some(p) => Some((
             CsvRows::new(p, Partial::create(p)?, &columns(rig.n_coils()))?,
@@ -722,18 +863,13 @@ pub fn run(
     let mut acc: [Accum; 2] = Default::default();
     let (mut peak_i, mut peak_t): (f64, f64) = (0.0, coolant_c);
     let approach = servo.approach_s();
+    let mut recorded = 0u64;
     let mut sink = |e: &Exposure, rec: &TickRecord<Vec<RobotMeasurement>, Vec<RobotTick>>| {
-        let (exposed, t_max) = {
-            let t = handle.lock();
-            let tmax = t
-                .twin
-                .coils
-                .temperature_c()
-                .iter()
-                .copied()
-                .fold(f64::NEG_INFINITY, f64::max);
-            (t.exposed_m.clone(), tmax)
-        };
+        recorded += 1;
+        let (exposed, t_max) = e
+            .truth
+            .as_ref()
+            .map_or((&[][..], f64::NAN), |t| (&t.pos_m[..], t.hottest_coil_c));
         let cmd = rec.command();
         peak_i = cmd.values.iter().fold(peak_i, |m, v| m.max(v.abs()));
         peak_t = peak_t.max(t_max);
@@ -792,19 +928,54 @@ pub fn run(
         Ok(())
     };
     let wall = std::time::Instant::now();
-    let ending = run_lockstep(
-        &mut *source,
-        &mut driver,
-        &mut *estimator,
-        &mut chain,
-        ticks,
-        &mut sink,
-    )?;
+    let (ending, live) = match execution {
+        Execution::LockStep => {
+            let (mut source, mut driver, mut estimator) = (source, driver, estimator);
+            let ending = run_lockstep(
+                &mut source,
+                &mut driver,
+                &mut *estimator,
+                &mut chain,
+                ticks,
+                &mut sink,
+            )?;
+            (ending, None)
+        }
+        Execution::Threaded(_) => {
+            // The coils' watchdog: a loaded machine can stall a thread for a tenth of a
+            // second; a rig would use a few ticks.
+            let watchdog = std::time::Duration::from_secs(2);
+            let (ending, report) =
+                run_threaded(source, driver, estimator, chain, ticks, watchdog, &mut sink)?;
+            (ending, Some(report))
+        }
+    };
     let wall_s = wall.elapsed().as_secs_f64();
     if let Some((w, _)) = rows {
         w.into_inner()?.finish()?;
     }
-    let ran = handle.lock().exposures;
+    let ran = recorded;
+    let threaded = live.map(|r| ThreadedFigures {
+        stages: r
+            .stages
+            .iter()
+            .map(|(name, st)| {
+                let (count, mean_us, p50_us, p99_us, max_us) = st.summary();
+                StageLatency {
+                    name,
+                    count,
+                    mean_us,
+                    p50_us,
+                    p99_us,
+                    max_us,
+                }
+            })
+            .collect(),
+        drops: r.drops.clone(),
+        realtime: matches!(execution, Execution::Threaded(Pacing::WallClock))
+            .then(|| *pacing.lock().unwrap_or_else(|e| e.into_inner())),
+        table: r.table(),
+    });
     let robots = acc
         .iter()
         .enumerate()
@@ -848,6 +1019,7 @@ pub fn run(
             Ending::Fault(f) => Some(f),
         },
         wall_us_per_tick: wall_s / ran.max(1) as f64 * 1e6,
+        threaded,
     })
 }
 
@@ -859,15 +1031,14 @@ pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
         ("--target-um", a.target_um.is_some()),
         ("--record", a.record.is_some()),
         ("--rerun", a.rerun.is_some()),
-        ("--live", a.live),
         ("--allocation", a.allocation.is_some()),
         ("--drive", a.drive.is_some()),
         ("--cut-after", a.cut_after.is_some()),
     ];
     if let Some((name, _)) = hexapole_only.iter().find(|(_, set)| *set) {
         bail!(
-            "{name} is not available on a multicoil rig yet: its servo runs lock-step, with \
-             --measurement, --seconds, --seed, --out and --json"
+            "{name} is not available on a multicoil rig yet: its servo runs with \
+             --measurement, --seconds, --seed, --out, --live, --realtime and --json"
         );
     }
     Ok(())

@@ -272,13 +272,22 @@ fn run_multicoil(
     if let Some(m) = args.measurement {
         rig.servo.measurement = m;
     }
-    let s = crate::multicoil_servo::run(
+    use crate::multicoil_servo::Execution;
+    use magservo_sim::pacing::Pacing;
+    let execution = match (args.live, args.realtime) {
+        (true, true) => Execution::Threaded(Pacing::WallClock),
+        // A tick takes a few ms of the 40; the timeout only matters on a stalled machine.
+        (true, false) => Execution::Threaded(Pacing::Pipeline(Duration::from_secs(1))),
+        _ => Execution::LockStep,
+    };
+    let s = crate::multicoil_servo::run_with(
         &rig,
         exp,
         args.seconds,
         args.seed,
         None,
         args.out.as_deref(),
+        execution,
     )?;
     let name = args
         .rig

@@ -669,37 +669,7 @@ impl TruthSource for TwinHandle {
     }
 }
 
-/// How the twin's camera clock runs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Pacing {
-    /// A frame whenever asked (lock-step: the runtime asks once per tick).
-    Free,
-    /// Threaded mode paced by the pipeline: before advancing to the next tick the camera waits
-    /// (up to the timeout) until the coils received a command for the current tick, as if the
-    /// pipeline always met its deadline. Without this a loaded machine would drop frames and
-    /// lengthen the loop delay, which the simulated physics would faithfully turn into
-    /// instability.
-    Pipeline(std::time::Duration),
-    /// The rig's own clock: frame k is delivered at the start plus k ticks of wall time (or as
-    /// soon as it is rendered, when the camera is behind); a tick whose command has not
-    /// reached the coils when the next frame is delivered missed its deadline (the coils keep
-    /// the previous command, as a rig's amplifiers do).
-    WallClock,
-}
-
-/// What the wall-clock camera measured ([`Pacing::WallClock`]).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct PacingReport {
-    /// Frames delivered.
-    pub frames: u64,
-    /// Ticks whose command was not at the coils when the next frame was delivered.
-    pub missed_deadlines: u64,
-    /// Frames delivered later than their tick's start by a whole tick or more (the camera,
-    /// rendering, could not keep the rate).
-    pub late_frames: u64,
-    /// The latest a frame was delivered after its tick's start, s.
-    pub max_lateness_s: f64,
-}
+pub use crate::pacing::{Pacing, PacingReport};
 
 /// The twin's camera: renders the frame captured `delay_ticks` ago each tick, paced by its
 /// [`Pacing`].
@@ -708,9 +678,7 @@ pub struct TwinCamera {
     /// The twin.
     pub handle: TwinHandle,
     /// Its clock.
-    pub pacing: Pacing,
-    start: Option<std::time::Instant>,
-    report: std::sync::Arc<Mutex<PacingReport>>,
+    pub clock: crate::pacing::Pacer,
 }
 
 impl TwinCamera {
@@ -718,16 +686,14 @@ impl TwinCamera {
     pub fn new(handle: TwinHandle) -> Self {
         Self {
             handle,
-            pacing: Pacing::Free,
-            start: None,
-            report: Default::default(),
+            clock: crate::pacing::Pacer::default(),
         }
     }
 
     /// Pace the twin by the pipeline (threaded mode), waiting at most `timeout` per tick.
     pub fn paced(self, timeout: std::time::Duration) -> Self {
         Self {
-            pacing: Pacing::Pipeline(timeout),
+            clock: crate::pacing::Pacer::new(Pacing::Pipeline(timeout)),
             ..self
         }
     }
@@ -735,60 +701,28 @@ impl TwinCamera {
     /// Run the camera on the wall clock at the twin's tick ([`Pacing::WallClock`]).
     pub fn wall_clock(self) -> Self {
         Self {
-            pacing: Pacing::WallClock,
+            clock: crate::pacing::Pacer::new(Pacing::WallClock),
             ..self
         }
     }
 
     /// A handle on the wall-clock camera's counts (they keep counting while it runs).
     pub fn report(&self) -> std::sync::Arc<Mutex<PacingReport>> {
-        self.report.clone()
+        self.clock.report()
     }
 }
 
 impl FrameSource for TwinCamera {
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
-        match self.pacing {
-            Pacing::Free => {}
-            Pacing::Pipeline(timeout) => {
-                let start = std::time::Instant::now();
-                loop {
-                    {
-                        let t = self.handle.lock();
-                        if !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick) {
-                            break;
-                        }
-                    }
-                    if start.elapsed() > timeout {
-                        break;
-                    }
-                    std::thread::sleep(std::time::Duration::from_micros(20));
-                }
+        let handle = &self.handle;
+        self.clock.wait(|| {
+            let t = handle.lock();
+            crate::pacing::ClockState {
+                next_tick: t.tick + u64::from(t.started),
+                dt_s: t.cfg.dt_s,
+                caught_up: !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick),
             }
-            Pacing::WallClock => {
-                let (tick, dt) = {
-                    let t = self.handle.lock();
-                    (t.tick + u64::from(t.started), t.cfg.dt_s)
-                };
-                let start = *self.start.get_or_insert_with(std::time::Instant::now);
-                let due = std::time::Duration::from_secs_f64(tick as f64 * dt);
-                let now = start.elapsed();
-                if now < due {
-                    std::thread::sleep(due - now);
-                }
-                let late = start.elapsed().saturating_sub(due).as_secs_f64();
-                // Now, as this frame is delivered: is the last tick's command at the coils?
-                let met = {
-                    let t = self.handle.lock();
-                    !t.started || t.last_command_tick.is_some_and(|c| c >= t.tick)
-                };
-                let mut r = self.report.lock().unwrap_or_else(|e| e.into_inner());
-                r.frames += 1;
-                r.missed_deadlines += u64::from(!met);
-                r.late_frames += u64::from(late >= dt);
-                r.max_lateness_s = r.max_lateness_s.max(late);
-            }
-        }
+        });
         Ok(Some(self.handle.lock().next_frame()))
     }
 }

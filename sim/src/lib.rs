@@ -15,6 +15,7 @@ pub mod chessboard;
 pub mod flux_rig;
 pub mod hexapole;
 pub mod multicoil;
+pub mod pacing;
 pub mod stereo;
 pub mod testing;
 

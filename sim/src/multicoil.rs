@@ -829,10 +829,14 @@ impl MulticoilTwin {
 /// The multi-coil twin on its servo clock, shared by the source (the cameras' exposures) and
 /// the driver (the coil amplifiers) of a run.
 ///
-/// Time advances when a command arrives ([`CoilDriver::apply`]): the previous currents stay on
-/// for `latency_s` (exposure to new currents: image processing and allocation), then the new
-/// ones until the next exposure, one tick `dt_s` after the last. So a run that applies one
-/// command per exposure (the runtime's lock-step) sees exposure k at k·dt_s.
+/// Time advances one tick per exposure's command ([`CoilDriver::apply`]): the previous
+/// currents stay on for `latency_s` (exposure to new currents: image processing and
+/// allocation), then the new ones until the next exposure, one tick `dt_s` after the last. So
+/// a run that applies one command per exposure (the runtime's lock-step, or threaded mode
+/// paced by the pipeline) sees exposure k at k·dt_s. In threaded mode on the wall clock a
+/// command can miss its tick: an exposure taken before the last one's command arrived first
+/// runs that tick on the old currents (the amplifiers keep them), and the late command (its
+/// [`ActuatorCommand::tick`] already run) then only switches the currents.
 #[derive(Debug)]
 pub struct ClockedTwin {
     /// The twin.
@@ -845,8 +849,31 @@ pub struct ClockedTwin {
     pub time_s: f64,
     /// Exposures taken.
     pub exposures: u64,
+    /// Ticks simulated (each exposure's, once its command arrived or the next exposure came).
+    pub ticks_run: u64,
     /// The robots' true positions at the last exposure, m.
     pub exposed_m: Vec<Vector3<f64>>,
+}
+
+impl ClockedTwin {
+    /// The clock as the camera sees it before its next exposure.
+    pub fn clock(&self) -> crate::pacing::ClockState {
+        crate::pacing::ClockState {
+            next_tick: self.exposures,
+            dt_s: self.dt_s,
+            caught_up: self.ticks_run >= self.exposures,
+        }
+    }
+
+    /// The hottest coil now, °C.
+    pub fn hottest_coil_c(&self) -> f64 {
+        self.twin
+            .coils
+            .temperature_c()
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max)
+    }
 }
 
 /// Shared handle of a [`ClockedTwin`].
@@ -877,6 +904,7 @@ impl MulticoilHandle {
                 latency_s,
                 time_s: 0.0,
                 exposures: 0,
+                ticks_run: 0,
                 exposed_m: Vec::new(),
             },
         ))))
@@ -891,6 +919,13 @@ impl MulticoilHandle {
     /// [`ClockedTwin::exposed_m`].
     pub fn expose(&self) -> (u64, f64) {
         let mut t = self.lock();
+        if t.ticks_run < t.exposures {
+            // The last exposure's command missed its tick: the old currents ran it.
+            let dt = t.dt_s;
+            t.twin.step(dt);
+            t.time_s += dt;
+            t.ticks_run = t.exposures;
+        }
         let index = t.exposures;
         t.exposures += 1;
         t.exposed_m = t.twin.spheres.iter().map(|s| s.pos_m).collect();
@@ -917,14 +952,19 @@ impl CoilDriver for MulticoilHandle {
     }
 
     /// The old currents for the latency, then `cmd` (validated by the amplifiers: a bad one
-    /// leaves every coil at zero and is an error) until the next exposure.
+    /// leaves every coil at zero and is an error) until the next exposure. A command whose tick
+    /// has already run (it missed its deadline) only switches the currents.
     fn apply(&mut self, cmd: &ActuatorCommand) -> Result<(), DriverError> {
         let mut t = self.lock();
+        if t.ticks_run >= t.exposures || cmd.tick < t.ticks_run {
+            return t.twin.coils.apply(cmd);
+        }
         let (lat, dt) = (t.latency_s, t.dt_s);
         t.twin.step(lat);
         let r = t.twin.coils.apply(cmd);
         t.twin.step(dt - lat);
         t.time_s += dt;
+        t.ticks_run += 1;
         r
     }
 
@@ -1168,6 +1208,46 @@ mod tests {
             let fd = 0.5 * k * (b2(s.pos_m + d) - b2(s.pos_m - d)) / (2.0 * h);
             assert!((f[a] - fd).abs() < 1e-5 * f.norm(), "{a}: {} {fd}", f[a]);
         }
+    }
+
+    #[test]
+    fn one_tick_runs_per_exposure_and_a_late_command_only_switches_the_currents() {
+        let s = Sphere {
+            radius_m: 350e-6,
+            density_kg_per_m3: 7870.0,
+            chi: 1000.0,
+            pos_m: Vector3::new(0.0, 0.0, 1e-3),
+        };
+        let mut h = MulticoilHandle::new(twin_with(vec![s]), 0.04, 0.02).expect("clock");
+        let amps = |tick: u64, i: f64| {
+            ActuatorCommand::new(tick, vec![i; 9], ActuatorUnit::Amps, 2.5).expect("command")
+        };
+        assert!(h.lock().clock().caught_up);
+        // Lock-step: exposure, its command, one tick.
+        assert_eq!(h.expose(), (0, 0.0));
+        assert!(!h.lock().clock().caught_up);
+        h.apply(&amps(0, 0.5)).expect("applied");
+        assert!(h.lock().clock().caught_up);
+        assert_eq!(h.lock().time_s, 0.04);
+        // Exposure 1's command misses its tick: exposure 2 first runs tick 1 on 0.5 A.
+        assert_eq!(h.expose(), (1, 0.04));
+        let z1 = h.lock().twin.spheres[0].pos_m.z;
+        assert_eq!(h.expose(), (2, 0.08));
+        assert!(
+            h.lock().twin.spheres[0].pos_m.z < z1,
+            "the robot sank in tick 1"
+        );
+        assert_eq!(h.lock().twin.coils.currents_a()[0], 0.5);
+        // Exposure 1's late command only switches the currents; exposure 2's runs tick 2.
+        h.apply(&amps(1, 1.0))
+            .expect("a late command is still applied");
+        assert_eq!(h.lock().time_s, 0.08, "tick 1 has run");
+        assert_eq!(h.lock().twin.coils.currents_a()[0], 1.0);
+        h.apply(&amps(2, 1.5)).expect("applied");
+        assert_eq!(h.lock().time_s, 0.12);
+        assert_eq!(h.lock().twin.coils.currents_a()[0], 1.5);
+        assert_eq!(h.lock().ticks_run, 3);
+        assert!(h.lock().clock().caught_up);
     }
 
     #[test]

@@ -114,7 +114,6 @@ fn a_lost_robot_puts_every_coil_to_zero_and_stops_the_run() {
     let mut chain = ControlChain::new(TwoRobotControl { servo }, alloc, 2.5);
     let mut est = LosesTrack {
         inner: IdealPositions {
-            handle: handle.clone(),
             noise_m: 5e-6,
             rng: magservo_datasets::beads::seeded_rng(2),
         },
@@ -126,7 +125,7 @@ fn a_lost_robot_puts_every_coil_to_zero_and_stops_the_run() {
         Ok(())
     };
     let ending = run_lockstep(
-        &mut TwinExposures(handle.clone()),
+        &mut TwinExposures::new(handle.clone()),
         &mut handle.clone(),
         &mut est,
         &mut chain,
@@ -215,11 +214,72 @@ fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs()
         "{err}"
     );
     let out = crate::common::command()
-        .args(["servo", "--task", "vortex", "--live"])
+        .args(["servo", "--task", "vortex", "--record", "rec"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("--live"), "{err}");
+    assert!(!out.status.success() && err.contains("--record"), "{err}");
+}
+
+#[test]
+fn the_threaded_servo_equals_lock_step_and_keeps_25_hz_on_the_wall_clock() {
+    crate::common::init();
+    // Threaded and paced by the pipeline, the image path gives lock-step's ticks exactly: each
+    // exposure waits for the last one's command, and carries its own truth to the recorder.
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, live: &[&str]| {
+        let csv = dir.path().join(name);
+        let out = succeeds(
+            crate::common::command()
+                .args(["servo", "--task", "letters", "--seconds", "2", "--json"])
+                .args(live)
+                .arg("--out")
+                .arg(&csv),
+        );
+        let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        (std::fs::read_to_string(&csv).unwrap(), j)
+    };
+    let (lock_step, j0) = run("lock.csv", &[]);
+    let (threaded, j1) = run("live.csv", &["--live"]);
+    assert_eq!(lock_step.lines().count(), 1 + 50);
+    assert!(
+        lock_step == threaded,
+        "threaded ticks differ from lock-step"
+    );
+    assert!(j0["threaded"].is_null(), "{j0}");
+    let stages: Vec<&str> = j1["threaded"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(stages, ["camera", "tracker", "control", "coils"]);
+    assert!(j1["threaded"]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|s| s["count"] == 50));
+    // On the wall clock: 25 frames in (at least) 1 s, counted; the figures stay in microns.
+    let started = std::time::Instant::now();
+    let out = succeeds(crate::common::command().args([
+        "servo",
+        "--task",
+        "great-circles",
+        "--seconds",
+        "1",
+        "--measurement",
+        "ideal",
+        "--live",
+        "--realtime",
+        "--json",
+    ]));
+    assert!(started.elapsed().as_secs_f64() > 0.96);
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rt = &j["threaded"]["realtime"];
+    assert_eq!(rt["frames"], 25, "{j}");
+    assert!(rt["missed_deadlines"].as_u64().is_some(), "{rt}");
+    assert_eq!(j["ticks"], 25);
+    assert!(j["fault"].is_null(), "{j}");
 }
 
 #[test]
