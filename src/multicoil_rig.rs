@@ -596,6 +596,22 @@ impl MulticoilRig {
         (!self.field.model.is_empty()).then(|| self.dir.join(&self.field.model))
     }
 
+    /// The rig as a file in `dir` (a recording's `rig.toml`): the field model and the camera
+    /// file by absolute path, the built-in rig's embedded field model written beside it.
+    pub fn to_toml_in(&self, dir: &Path) -> Result<String> {
+        let mut rig = self.clone();
+        if self.built_in && self.field.model == SHIPPED_FIELD_MODEL {
+            crate::csv_io::write_text(&dir.join(SHIPPED_FIELD_MODEL), SHIPPED_FIELD_MODEL_TEXT)?;
+        } else if let Some(p) = self.field_model_path() {
+            rig.field.model = std::path::absolute(&p)?.display().to_string();
+        }
+        if !self.cameras.file.is_empty() {
+            let p = std::path::absolute(self.dir.join(&self.cameras.file))?;
+            rig.cameras.file = p.display().to_string();
+        }
+        Ok(toml::to_string_pretty(&rig)?)
+    }
+
     /// The rig's field model: `[field] model` (relative to the rig file), the embedded copy
     /// of the shipped model for the built-in rig, or `override_path` when given.
     pub fn field_model(&self, override_path: Option<&Path>) -> Result<HarmonicFieldModel> {

@@ -555,6 +555,8 @@ pub struct MulticoilServoSummary {
     pub wall_us_per_tick: f64,
     /// Stage latencies and edge drops of a threaded run (`--live`).
     pub threaded: Option<ThreadedFigures>,
+    /// Frame pairs written by `--record` (0 on the ideal measurement).
+    pub recorded_frames: Option<usize>,
 }
 
 /// 002 IV's reported errors (RMS ± SD, µm) and mean speeds (µm/s) per robot, where given.
@@ -634,6 +636,9 @@ impl MulticoilServoSummary {
             self.coolant_c,
             self.wall_us_per_tick
         );
+        if let Some(n) = self.recorded_frames {
+            let _ = writeln!(s, "recorded {} ticks and {n} frame pairs", self.ticks);
+        }
         if let Some(t) = &self.threaded {
             let _ = writeln!(s, "\n{}", t.table);
             if let Some(r) = &t.realtime {
@@ -697,6 +702,121 @@ pub fn designs(rig: &MulticoilRig, task: Experiment) -> Result<Vec<RobotDesign>>
         .collect())
 }
 
+/// A recording's CSV file, flushed row by row.
+type Rows = CsvRows<std::io::BufWriter<std::fs::File>>;
+
+/// `servo --record DIR` on the multicoil rig. DIR holds `ticks.csv` (the `--out` columns, one
+/// row per tick, flushed as written), `rig.toml` (the rig, opening with `# record_frame_every`,
+/// `# seed`, `# task` and `# seconds`; its field model beside it for the built-in rig) and, on
+/// the image path, every N-th exposure's frames as `left/frame_TTTTTT.png` and
+/// `right/frame_TTTTTT.png` (T the tick; each written whole, then renamed), their truth as
+/// `truth.csv` and the cameras the tracker used as `stereo.toml`: `track-stereo --cameras
+/// DIR/stereo.toml --left DIR/left --right DIR/right --truth DIR/truth.csv` tracks them again.
+#[derive(Debug)]
+pub struct StereoRecording {
+    dir: std::path::PathBuf,
+    every: u64,
+    ticks: Rows,
+    frames: Option<(Rows, [Camera; 2], Vec<f64>)>,
+    written: usize,
+}
+
+impl StereoRecording {
+    /// Create DIR and its files. `cameras` (the tracker's, rig frame) and `radii_m` are given
+    /// on the image path; `header` opens rig.toml.
+    pub fn create(
+        dir: &Path,
+        rig: &MulticoilRig,
+        header: &str,
+        every: u64,
+        cameras: Option<([Camera; 2], Vec<f64>)>,
+    ) -> Result<Self> {
+        // Frames of an earlier recording would pair with this one's.
+        for side in ["left", "right"] {
+            if std::fs::read_dir(dir.join(side)).is_ok_and(|mut it| it.next().is_some()) {
+                bail!(
+                    "--record {}: {side}/ is not empty (an earlier recording?); record into a \
+                     new directory",
+                    dir.display()
+                );
+            }
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let rows = |name: &str, header: &[String]| -> Result<_> {
+            let path = dir.join(name);
+            let f = std::fs::File::create(&path)
+                .with_context(|| format!("creating {}", path.display()))?;
+            CsvRows::new(&path, std::io::BufWriter::new(f), header)
+        };
+        let text = format!(
+            "# {} = {every}\n{header}{}",
+            crate::record::FRAME_EVERY_KEY,
+            rig.to_toml_in(dir)?
+        );
+        crate::csv_io::write_text(&dir.join("rig.toml"), &text)?;
+        let ticks = rows("ticks.csv", &columns(rig.n_coils()))?;
+        let frames = match cameras {
+            None => None,
+            Some((cams, radii)) => {
+                for side in ["left", "right"] {
+                    let d = dir.join(side);
+                    std::fs::create_dir_all(&d)
+                        .with_context(|| format!("creating {}", d.display()))?;
+                }
+                let file = crate::stereo_cmd::StereoFile::of_rig_cameras(&cams);
+                let text = format!(
+                    "# The cameras the servo's tracker used (magservo servo --record).\n{}",
+                    toml::to_string(&file)?
+                );
+                crate::csv_io::write_text(&dir.join("stereo.toml"), &text)?;
+                let header: Vec<String> = crate::stereo_cmd::TRUTH_COLUMNS
+                    .iter()
+                    .map(|c| c.to_string())
+                    .collect();
+                Some((rows("truth.csv", &header)?, cams, radii))
+            }
+        };
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            every,
+            ticks,
+            frames,
+            written: 0,
+        })
+    }
+
+    /// Record one tick: its `--out` row and, every N-th tick, its frames and their truth.
+    pub fn push(&mut self, e: &Exposure, row: &[String]) -> Result<()> {
+        if let (Some((truth, cams, radii)), Some(frames), Some(t)) =
+            (self.frames.as_mut(), &e.frames, &e.truth)
+        {
+            if e.index.is_multiple_of(self.every) {
+                for (side, img) in ["left", "right"].iter().zip(frames.iter()) {
+                    let path = self
+                        .dir
+                        .join(side)
+                        .join(format!("frame_{:06}.png", e.index));
+                    let tmp = path.with_extension("png.partial");
+                    magservo_datasets::folder::write_png_rgb(&tmp, img)
+                        .with_context(|| format!("recording tick {}", e.index))?;
+                    std::fs::rename(&tmp, &path)
+                        .with_context(|| format!("renaming to {}", path.display()))?;
+                }
+                let robots: Vec<(Vector3<f64>, f64)> =
+                    t.pos_m.iter().copied().zip(radii.iter().copied()).collect();
+                crate::stereo_cmd::push_truth(truth, cams, self.written, &robots)?;
+                self.written += 1;
+            }
+        }
+        self.ticks.push(row)
+    }
+
+    /// Frame pairs written so far.
+    pub fn frames_written(&self) -> usize {
+        self.written
+    }
+}
+
 /// Columns of `--out`.
 fn columns(n_coils: usize) -> Vec<String> {
     let mut c = vec!["tick".to_string(), "t_s".to_string()];
@@ -741,19 +861,43 @@ pub fn run(
     field: Option<&Path>,
     out: Option<&Path>,
 ) -> Result<MulticoilServoSummary> {
-    run_with(rig, task, seconds, seed, field, out, Execution::LockStep)
+    let outputs = Outputs {
+        out: out.map(Path::to_path_buf),
+        ..Outputs::default()
+    };
+    run_with(
+        rig,
+        task,
+        seconds,
+        seed,
+        field,
+        &outputs,
+        Execution::LockStep,
+    )
 }
 
-/// [`run`], executed as `execution` says.
+/// What a run writes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Outputs {
+    /// `--out`: every tick as CSV.
+    pub out: Option<std::path::PathBuf>,
+    /// `--record`: a [`StereoRecording`] directory.
+    pub record: Option<std::path::PathBuf>,
+    /// `--record-frame-every` (0 is taken as 1).
+    pub record_frame_every: u64,
+}
+
+/// [`run`] writing `outputs`, executed as `execution` says.
 pub fn run_with(
     rig: &MulticoilRig,
     task: Experiment,
     seconds: Option<f64>,
     seed: u64,
     field: Option<&Path>,
-    out: Option<&Path>,
+    outputs: &Outputs,
     execution: Execution,
 ) -> Result<MulticoilServoSummary> {
+    let out = outputs.out.as_deref();
     let sv = &rig.servo;
     let dt = 1.0 / sv.rate_hz;
     let designs = designs(rig, task)?;
@@ -807,6 +951,7 @@ pub fn run_with(
         Execution::Threaded(p) => p,
     });
     let pacing = clock.report();
+    let mut recorded_cameras = None;
     let (source, estimator): (TwinSource, Box<MeasureRobots>) = match sv.measurement {
         Measurement::Ideal => (
             TwinSource::Ideal(TwinExposures {
@@ -820,6 +965,7 @@ pub fn run_with(
         ),
         Measurement::Image => {
             let cameras = rig.stereo_cameras()?;
+            recorded_cameras = Some((cameras, radii_m.clone()));
             let look = Look {
                 noise_dn: rig.cameras.noise_dn,
                 ..Look::default()
@@ -858,6 +1004,19 @@ pub fn run_with(
             CsvRows::new(p, Partial::create(p)?, &columns(rig.n_coils()))?,
             p,
         )),
+        None => None,
+    };
+    let mut recording = match &outputs.record {
+        Some(dir) => Some(StereoRecording::create(
+            dir,
+            rig,
+            &format!(
+                "# seed = {seed}\n# task = {}\n# seconds = {duration}\n",
+                task.name()
+            ),
+            outputs.record_frame_every.max(1),
+            recorded_cameras,
+        )?),
         None => None,
     };
     let mut acc: [Accum; 2] = Default::default();
@@ -903,7 +1062,7 @@ pub fn run_with(
                 a.t1 = t;
             }
         }
-        if let Some((w, path)) = rows.as_mut() {
+        if rows.is_some() || recording.is_some() {
             let mut cells: Vec<String> = vec![e.index.to_string(), t.to_string()];
             for (j, path_j) in paths.iter().enumerate() {
                 let r = rec.control.get(j);
@@ -922,8 +1081,13 @@ pub fn run_with(
             cells.extend(cmd.values.iter().map(|v| v.to_string()));
             cells.push(t_max.to_string());
             cells.push(rec.fault.clone().unwrap_or_default());
-            w.push(&cells)
-                .with_context(|| format!("--out {}", path.display()))?;
+            if let Some((w, path)) = rows.as_mut() {
+                w.push(&cells)
+                    .with_context(|| format!("--out {}", path.display()))?;
+            }
+            if let Some(r) = recording.as_mut() {
+                r.push(e, &cells)?;
+            }
         }
         Ok(())
     };
@@ -955,6 +1119,7 @@ pub fn run_with(
         w.into_inner()?.finish()?;
     }
     let ran = recorded;
+    let recorded_frames = recording.as_ref().map(StereoRecording::frames_written);
     let threaded = live.map(|r| ThreadedFigures {
         stages: r
             .stages
@@ -1020,6 +1185,7 @@ pub fn run_with(
         },
         wall_us_per_tick: wall_s / ran.max(1) as f64 * 1e6,
         threaded,
+        recorded_frames,
     })
 }
 
@@ -1029,7 +1195,6 @@ pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
         ("--gain", a.gain.is_some()),
         ("--integral-time-ms", a.integral_time_ms.is_some()),
         ("--target-um", a.target_um.is_some()),
-        ("--record", a.record.is_some()),
         ("--rerun", a.rerun.is_some()),
         ("--allocation", a.allocation.is_some()),
         ("--drive", a.drive.is_some()),
@@ -1038,7 +1203,8 @@ pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
     if let Some((name, _)) = hexapole_only.iter().find(|(_, set)| *set) {
         bail!(
             "{name} is not available on a multicoil rig yet: its servo runs with \
-             --measurement, --seconds, --seed, --out, --live, --realtime and --json"
+             --measurement, --seconds, --seed, --out, --record, --record-frame-every, --live, \
+             --realtime and --json"
         );
     }
     Ok(())

@@ -102,11 +102,14 @@ pub struct ServoArgs {
     pub target_um: Option<[f64; 3]>,
     /// Record into DIR: frames.tif (TIFF stack), ticks.csv (every stage per tick), rig.toml.
     /// Grid and circles record each allocation into DIR/ls-newton (or the rig's method) and
-    /// DIR/constant, indent each frequency into DIR/1hz, DIR/10hz, DIR/100hz.
+    /// DIR/constant, indent each frequency into DIR/1hz, DIR/10hz, DIR/100hz. On the
+    /// multicoil rig: ticks.csv (the --out columns), rig.toml, and on the image path left/ and
+    /// right/ (PNG), truth.csv and stereo.toml, which track-stereo reads.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
     /// Keep every N-th frame in frames.tif. Disk per second of servo time at 512x512 and
-    /// 1606 Hz: 842 MB at N = 1, 53 MB at 16, 8.4 MB at 100, plus 0.9 MB of ticks.csv.
+    /// 1606 Hz: 842 MB at N = 1, 53 MB at 16, 8.4 MB at 100, plus 0.9 MB of ticks.csv. On the
+    /// multicoil rig (two 2048x2048 PNG at 25 Hz): 19 MB at N = 1, 1.2 MB at 16.
     #[arg(long, value_name = "N", default_value_t = 16)]
     pub record_frame_every: u64,
     /// Log positions, target, currents and frames to a rerun recording FILE.rrd (feature `rerun`).
@@ -280,13 +283,18 @@ fn run_multicoil(
         (true, false) => Execution::Threaded(Pacing::Pipeline(Duration::from_secs(1))),
         _ => Execution::LockStep,
     };
+    let outputs = crate::multicoil_servo::Outputs {
+        out: args.out.clone(),
+        record: args.record.clone(),
+        record_frame_every: args.record_frame_every,
+    };
     let s = crate::multicoil_servo::run_with(
         &rig,
         exp,
         args.seconds,
         args.seed,
         None,
-        args.out.as_deref(),
+        &outputs,
         execution,
     )?;
     let name = args

@@ -205,13 +205,7 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
     };
     let mut rng = magservo_datasets::beads::seeded_rng(a.seed);
     let truth_path = a.out.join("truth.csv");
-    let mut truth = CsvRows::new(
-        &truth_path,
-        Partial::create(&truth_path)?,
-        &[
-            "frame", "robot", "x_m", "y_m", "z_m", "rig_x_m", "rig_y_m", "rig_z_m", "overlap",
-        ],
-    )?;
+    let mut truth = CsvRows::new(&truth_path, Partial::create(&truth_path)?, &TRUTH_COLUMNS)?;
     let half = a.range_mm * 1e-3;
     for f in 0..a.frames {
         let place = |rng: &mut magservo_datasets::beads::ImageRng| {
@@ -243,34 +237,12 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
                 albedo: DYES[1],
             },
         ];
-        // Overlap: the silhouettes touch in some view (one may hide part of the other).
-        let overlap = cams.iter().any(|c| {
-            let (Some(u1), Some(u2)) = (c.project(&p1), c.project(&p2)) else {
-                return false;
-            };
-            let px_r = |p: &Vector3<f64>, r: f64| c.intrinsics.fx * r / c.to_camera(p).z;
-            let d = ((u1[0] - u2[0]).powi(2) + (u1[1] - u2[1]).powi(2)).sqrt();
-            d < px_r(&p1, radii[0]) + px_r(&p2, radii[1])
-        });
         for (side, cam) in ["left", "right"].iter().zip(&cams) {
             let img = render(cam, &spheres, &look, &mut rng);
             let path = a.out.join(side).join(format!("frame_{f:05}.png"));
             write_png_rgb(&path, &img).with_context(|| format!("writing {}", path.display()))?;
         }
-        for (j, s) in spheres.iter().enumerate() {
-            let c = cams[0].to_camera(&s.centre_m);
-            truth.push(&crate::cells![
-                f,
-                j + 1,
-                c.x,
-                c.y,
-                c.z,
-                s.centre_m.x,
-                s.centre_m.y,
-                s.centre_m.z,
-                u8::from(overlap)
-            ])?;
-        }
+        push_truth(&mut truth, &cams, f, &[(p1, radii[0]), (p2, radii[1])])?;
     }
     truth.into_inner()?.finish()?;
     let file = StereoFile::of_rig_cameras(&cams);
@@ -286,6 +258,51 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
         a.out.display(),
         a.out.display()
     ))
+}
+
+/// Columns of a stereo scene's `truth.csv` (`generate stereo`, `servo --record`), what
+/// `track-stereo --truth` reads: each robot's centre in camera 1's frame and the rig's, m, and
+/// whether the two silhouettes touch in some view.
+pub const TRUTH_COLUMNS: [&str; 9] = [
+    "frame", "robot", "x_m", "y_m", "z_m", "rig_x_m", "rig_y_m", "rig_z_m", "overlap",
+];
+
+/// Write frame `f`'s truth rows: robot j (1-based in the file) at `robots[j]` = (centre in the
+/// rig frame m, radius m), seen by `cams`.
+pub fn push_truth<W: std::io::Write>(
+    rows: &mut CsvRows<W>,
+    cams: &[magservo_core::camera::Camera; 2],
+    f: usize,
+    robots: &[(Vector3<f64>, f64)],
+) -> Result<()> {
+    // Overlap: two silhouettes touch in some view (one may hide part of the other).
+    let overlap = cams.iter().any(|c| {
+        let disc = |(p, r): &(Vector3<f64>, f64)| {
+            c.project(p)
+                .map(|u| (u, c.intrinsics.fx * r / c.to_camera(p).z))
+        };
+        let discs: Vec<_> = robots.iter().filter_map(disc).collect();
+        discs.iter().enumerate().any(|(i, (u1, r1))| {
+            discs[i + 1..].iter().any(|(u2, r2)| {
+                ((u1[0] - u2[0]).powi(2) + (u1[1] - u2[1]).powi(2)).sqrt() < r1 + r2
+            })
+        })
+    });
+    for (j, (p, _)) in robots.iter().enumerate() {
+        let c = cams[0].to_camera(p);
+        rows.push(&crate::cells![
+            f,
+            j + 1,
+            c.x,
+            c.y,
+            c.z,
+            p.x,
+            p.y,
+            p.z,
+            u8::from(overlap)
+        ])?;
+    }
+    Ok(())
 }
 
 /// Parse `--hsv ROBOT=H1:H2,S1:S2,V1:V2` (H in degrees, H1 > H2 wraps through 0°; S and V

@@ -214,11 +214,11 @@ fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs()
         "{err}"
     );
     let out = crate::common::command()
-        .args(["servo", "--task", "vortex", "--record", "rec"])
+        .args(["servo", "--task", "vortex", "--rerun", "run.rrd"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("--record"), "{err}");
+    assert!(!out.status.success() && err.contains("--rerun"), "{err}");
 }
 
 #[test]
@@ -553,4 +553,95 @@ fn the_servo_tracks_with_a_stereo_camera_file_holding_the_rig_frame() {
     rig.cameras.file = "bare.toml".into();
     let e = format!("{:#}", rig.stereo_cameras().unwrap_err());
     assert!(e.contains("bare.toml") && e.contains("[world]"), "{e}");
+}
+
+#[test]
+fn a_recording_reruns_from_its_rig_file_and_its_frames_track_again() {
+    crate::common::init();
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    succeeds(
+        crate::common::command()
+            .args(["servo", "--task", "letters", "--seconds", "2"])
+            .args(["--record-frame-every", "10", "--record"])
+            .arg(&rec),
+    );
+    let ticks = std::fs::read_to_string(rec.join("ticks.csv")).unwrap();
+    assert_eq!(ticks.lines().count(), 1 + 50);
+    let rig = std::fs::read_to_string(rec.join("rig.toml")).unwrap();
+    assert!(
+        rig.starts_with("# record_frame_every = 10\n# seed = 1\n# task = letters\n"),
+        "{rig}"
+    );
+    let names = |side: &str| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(rec.join(side))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let want: Vec<String> = (0..5).map(|k| format!("frame_{:06}.png", 10 * k)).collect();
+    assert_eq!(names("left"), want);
+    assert_eq!(names("right"), want);
+    // A second recording into the same directory would mix its frames with these: refused,
+    // before anything is overwritten.
+    let out = crate::common::command()
+        .args(["servo", "--task", "letters", "--seconds", "1", "--record"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("left/ is not empty"),
+        "{err}"
+    );
+    assert!(std::fs::read_to_string(rec.join("ticks.csv")).unwrap() == ticks);
+    // The rig file (with the built-in field model written beside it) runs the same ticks.
+    let again = dir.path().join("again.csv");
+    succeeds(
+        crate::common::command()
+            .args(["servo", "--task", "letters", "--seconds", "2", "--rig"])
+            .arg(rec.join("rig.toml"))
+            .arg("--out")
+            .arg(&again),
+    );
+    assert!(std::fs::read_to_string(&again).unwrap() == ticks);
+    // The recorded frames track again, against the recorded truth, within the 10 µm.
+    let pos = dir.path().join("pos.csv");
+    succeeds(
+        crate::common::command()
+            .arg("track-stereo")
+            .arg("--cameras")
+            .arg(rec.join("stereo.toml"))
+            .arg("--left")
+            .arg(rec.join("left"))
+            .arg("--right")
+            .arg(rec.join("right"))
+            .arg("--out")
+            .arg(&pos),
+    );
+    let rows = |p: &std::path::Path| -> Vec<Vec<String>> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(String::from).collect())
+            .collect()
+    };
+    let (tracked, truth) = (rows(&pos), rows(&rec.join("truth.csv")));
+    assert_eq!(tracked.len(), 10);
+    assert_eq!(truth.len(), 10);
+    for (t, w) in tracked.iter().zip(&truth) {
+        assert_eq!(t[..2], w[..2], "frame and robot");
+        let xyz =
+            |r: &[String]| -> Vec<f64> { r[2..5].iter().map(|v| v.parse().unwrap()).collect() };
+        let d: f64 = xyz(t)
+            .iter()
+            .zip(xyz(w))
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(d < 10e-6, "frame {} robot {}: {d} m off", t[0], t[1]);
+    }
 }
