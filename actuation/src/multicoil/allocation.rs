@@ -1,13 +1,14 @@
 //! Two-robot force-to-current allocation of the multi-coil rig (002 III.D): the nonconvex
 //! quadratically constrained quadratic program
 //!
-//! min ‖I‖²  subject to  Iᵀ Q_c I = f_c (c = 1..3·bodies),  |I_k| ≤ I_max,
+//! min ‖I‖²  subject to  Iᵀ Q_c I = f_c (c = 1..3·bodies),  |I_k| ≤ I_max,k,
 //!
 //! where F_{j,i} = Iᵀ Q_{j,i} I is the force on body j ([`super::force_quadratic_forms`]).
 //!
 //! * [`Qcqp::solve_local`]: Newton on the KKT conditions (a feasibility phase of minimum-norm
 //!   Gauss–Newton steps, then Newton on ∇L = 2I − Jᵀλ = 0, g = 0 with a merit line search),
-//!   analytic Jacobians J = [2 Q_c I], active-set bounds, and a second-order check: a KKT point
+//!   analytic Jacobians J = [2 Q_c I], active-set bounds (one limit per coil: 002 has one for
+//!   all, a hot coil's derated one is lower), and a second-order check: a KKT point
 //!   whose reduced Hessian Zᵀ(E − Σλ_c Q_c)Z is not positive definite is a saddle, left along
 //!   its negative curvature. Warm-started from the previous tick it converges in a few steps.
 //! * [`Qcqp::solve_cold`]: multi-start of the local solver (002 App. C: one start finds the
@@ -25,7 +26,7 @@
 //!   Clarabel behind a BLAS feature); the dual has only 3·bodies variables, so a dedicated
 //!   barrier method needs no system library.
 //! * [`saturate_002_13`]: when no solution is within the limits, I* = I/α with
-//!   α = max_k |I_k|/I_max (002:(13)); every force scales by 1/α², direction kept.
+//!   α = max_k |I_k|/I_max,k (002:(13), per coil); every force scales by 1/α², direction kept.
 //! * [`Qcqp::force_jacobian`]: 002:(16), with its condition number as the singularity measure
 //!   of 002 App. B.
 
@@ -58,7 +59,8 @@ pub struct Qcqp {
     /// f_c / scale, A².
     f: DVector<f64>,
     scale: f64,
-    i_max: f64,
+    /// Limit of each coil, A.
+    i_max: Vec<f64>,
 }
 
 /// A local solution.
@@ -167,8 +169,34 @@ impl Qcqp {
             q,
             f: DVector::from_vec(f) / scale,
             scale,
-            i_max: i_max_a,
+            i_max: vec![i_max_a; n],
         })
+    }
+
+    /// The same problem with coil k limited to ±`limits_a[k]` (A), e.g. each coil's derated
+    /// limit.
+    pub fn with_coil_limits(mut self, limits_a: &[f64]) -> Result<Self, ActuationError> {
+        if limits_a.len() != self.n {
+            return Err(ActuationError::BadParameter {
+                name: "coil limits",
+                value: limits_a.len() as f64,
+                why: "must give one limit per coil",
+            });
+        }
+        if let Some(&bad) = limits_a.iter().find(|v| !(**v > 0.0 && v.is_finite())) {
+            return Err(ActuationError::BadParameter {
+                name: "coil limit",
+                value: bad,
+                why: "must be finite and > 0",
+            });
+        }
+        self.i_max = limits_a.to_vec();
+        Ok(self)
+    }
+
+    /// Each coil's limit, A.
+    pub fn coil_limits_a(&self) -> &[f64] {
+        &self.i_max
     }
 
     /// Number of coils.
@@ -405,7 +433,7 @@ impl Qcqp {
 
     /// The local solver with the coils of `fixed` starting on their bounds: a free coil past
     /// its limit is put on it, a bound coil whose multiplier says the optimum lies inside is
-    /// released (μ_k = −s_k (2I_k − (Jᵀλ)_k) ≥ 0 for a coil at s_k·I_max), one change per
+    /// released (μ_k = −s_k (2I_k − (Jᵀλ)_k) ≥ 0 for a coil at s_k·I_max,k), one change per
     /// round.
     fn solve_active_set(&self, start: &[f64], mut fixed: Vec<Option<f64>>) -> Option<Solution> {
         let start = DVector::from_column_slice(start);
@@ -422,11 +450,13 @@ impl Qcqp {
                 .currents_a
                 .iter()
                 .enumerate()
-                .filter(|(k, v)| fixed[*k].is_none() && v.abs() > self.i_max * (1.0 + 1e-12))
-                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                .filter(|(k, v)| fixed[*k].is_none() && v.abs() > self.i_max[*k] * (1.0 + 1e-12))
+                .max_by(|a, b| {
+                    (a.1.abs() / self.i_max[a.0]).total_cmp(&(b.1.abs() / self.i_max[b.0]))
+                })
                 .map(|(k, v)| (k, *v));
             let change = if let Some((k, v)) = worst {
-                fixed[k] = Some(self.i_max * v.signum());
+                fixed[k] = Some(self.i_max[k] * v.signum());
                 true
             } else {
                 // Multipliers of the bound coils (scaled units).
@@ -471,7 +501,8 @@ impl Qcqp {
     fn within_limits(&self, s: &Solution) -> bool {
         s.currents_a
             .iter()
-            .all(|v| v.abs() <= self.i_max * (1.0 + 1e-12))
+            .zip(&self.i_max)
+            .all(|(v, m)| v.abs() <= m * (1.0 + 1e-12))
     }
 
     /// Multi-start cold solve: `starts` starts — the rank-1 currents of a coarse SDP relaxation,
@@ -526,7 +557,7 @@ impl Qcqp {
             Some(s) => s,
             None => {
                 let mut s = best_any?;
-                s.currents_a = saturate_002_13(&s.currents_a, self.i_max);
+                s.currents_a = saturate_002_13(&s.currents_a, &self.i_max);
                 s.sq_norm_a2 = s.currents_a.iter().map(|v| v * v).sum();
                 let g = self.residual(&DVector::from_column_slice(&s.currents_a));
                 s.force_error_rel = g.norm() / self.f_norm();
@@ -547,7 +578,8 @@ impl Qcqp {
             // The previous tick's active set: coils that were on their bounds start there.
             let fixed = prev
                 .iter()
-                .map(|v| (v.abs() >= self.i_max * (1.0 - 1e-12)).then(|| self.i_max * v.signum()))
+                .zip(&self.i_max)
+                .map(|(v, m)| (v.abs() >= m * (1.0 - 1e-12)).then(|| m * v.signum()))
                 .collect();
             if let Some(s) = self.solve_active_set(prev, fixed) {
                 if self.within_limits(&s) {
@@ -647,8 +679,10 @@ pub struct MulticoilAllocation<M: FieldModel> {
     pub model: M,
     /// k_mag of each body, A·m²/T (index = body id).
     pub k_mag: Vec<f64>,
-    /// Current limit per coil, A.
+    /// Current limit of every coil, A.
     pub i_max_a: f64,
+    /// Each coil's own limit, A, where set (it replaces `i_max_a`).
+    pub coil_limits_a: Option<Vec<f64>>,
     /// Starts of a cold solve.
     pub starts: usize,
     /// Seed of the cold solve's random starts.
@@ -664,6 +698,7 @@ impl<M: FieldModel> MulticoilAllocation<M> {
             model,
             k_mag,
             i_max_a,
+            coil_limits_a: None,
             starts: COLD_STARTS,
             seed: 1,
             last: None,
@@ -698,7 +733,11 @@ impl<M: FieldModel> MulticoilAllocation<M> {
                 force_n: r.force_m,
             });
         }
-        Qcqp::new(&self.model, &bodies, self.i_max_a)
+        let p = Qcqp::new(&self.model, &bodies, self.i_max_a)?;
+        match &self.coil_limits_a {
+            Some(l) => p.with_coil_limits(l),
+            None => Ok(p),
+        }
     }
 }
 
@@ -741,12 +780,11 @@ pub trait SupplyReadings: std::fmt::Debug {
 /// [`MulticoilAllocation`] under thermal protection (002 II.B): before each tick's solve the
 /// coils' temperatures are advanced by the thermal model over the tick with the last currents
 /// and replaced by the supply's measurement where it has one (002:(2)); a coil at the stop
-/// temperature is an allocation fault (the guard stops every coil), and otherwise the solve's
-/// current limit is the lowest coil's derated limit — one bound for all coils, since the QCQP
-/// takes one, which is conservative for the cooler coils.
+/// temperature is an allocation fault (the guard stops every coil), and otherwise each coil is
+/// bounded by its own derated limit in the solve (a hot coil does not hold back the cool ones).
 #[derive(Debug)]
 pub struct ThermallyLimited<M: FieldModel, S: SupplyReadings> {
-    /// The allocator; its `i_max_a` is set every tick.
+    /// The allocator; its `coil_limits_a` are set every tick.
     pub inner: MulticoilAllocation<M>,
     /// The temperatures and the limits they allow.
     pub protection: super::thermal::ThermalProtection,
@@ -779,9 +817,16 @@ impl<M: FieldModel, S: SupplyReadings> ThermallyLimited<M, S> {
 
     /// The lowest coil limit now, A.
     pub fn limit_a(&self) -> f64 {
-        (0..self.protection.temperature_c.len())
-            .map(|k| self.protection.limit_for(k))
+        self.coil_limits_a()
+            .into_iter()
             .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Each coil's limit now, A: its derated one, at most the rating.
+    pub fn coil_limits_a(&self) -> Vec<f64> {
+        (0..self.protection.temperature_c.len())
+            .map(|k| self.protection.limit_for(k).min(self.protection.limit_a))
+            .collect()
     }
 }
 
@@ -812,7 +857,7 @@ impl<M: FieldModel + std::fmt::Debug, S: SupplyReadings> ForceAllocator for Ther
                 stop_c: self.protection.stop_c,
             });
         }
-        self.inner.i_max_a = self.limit_a().min(self.protection.limit_a);
+        self.inner.coil_limits_a = Some(self.coil_limits_a());
         match self.inner.allocate(requests) {
             Ok(i) => {
                 self.last_a.clone_from(&i);
@@ -877,10 +922,15 @@ fn null_space(j: &DMatrix<f64>) -> DMatrix<f64> {
     DMatrix::from_columns(&out)
 }
 
-/// 002:(13): I* = I/α with α = max_k |I_k|/I_max when α > 1 (else I unchanged). Every force,
-/// quadratic in I, scales by 1/α², its direction kept.
-pub fn saturate_002_13(i_a: &[f64], i_max_a: f64) -> Vec<f64> {
-    let alpha = i_a.iter().map(|v| v.abs() / i_max_a).fold(0.0, f64::max);
+/// 002:(13): I* = I/α with α = max_k |I_k|/I_max,k when α > 1 (else I unchanged), coil k's
+/// limit `i_max_a[k]` (002 has one for all). Every force, quadratic in I, scales by 1/α², its
+/// direction kept.
+pub fn saturate_002_13(i_a: &[f64], i_max_a: &[f64]) -> Vec<f64> {
+    let alpha = i_a
+        .iter()
+        .zip(i_max_a)
+        .map(|(v, m)| v.abs() / m)
+        .fold(0.0, f64::max);
     if alpha > 1.0 {
         i_a.iter().map(|v| v / alpha).collect()
     } else {
@@ -1041,17 +1091,14 @@ mod tests {
         let p = problem(4, 100.0);
         let s = p.solve_cold(16, 1).expect("solution");
         let lim = 0.5 * s.currents_a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let sat = saturate_002_13(&s.currents_a, lim);
+        let sat = saturate_002_13(&s.currents_a, &[lim; 9]);
         assert!(sat.iter().all(|v| v.abs() <= lim * (1.0 + 1e-15)));
         let (f0, f1) = (p.forces_n(&s.currents_a), p.forces_n(&sat));
         for (a, b) in f0.iter().zip(&f1) {
             assert!((b - a / 4.0).abs() < 1e-12 * a.abs().max(1e-12), "{a} {b}");
         }
         // The cold solve with that limit is within it: on the bounds (active set) or scaled.
-        let tight = Qcqp {
-            i_max: lim,
-            ..p.clone()
-        };
+        let tight = p.clone().with_coil_limits(&[lim; 9]).expect("limits");
         let t = tight.solve_cold(16, 1).expect("bounded");
         assert!(
             t.currents_a.iter().all(|v| v.abs() <= lim * (1.0 + 1e-12)),
@@ -1151,6 +1198,74 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    /// Coil 1 (index 0) read at `hot_c`, the others at 20 °C.
+    #[derive(Debug)]
+    struct OneHotCoil(f64);
+
+    impl SupplyReadings for OneHotCoil {
+        fn readings(&mut self) -> Vec<Option<(f64, f64)>> {
+            let r = crate::multicoil::thermal::CoilThermal::batmag_cooled().resistance;
+            (0..9)
+                .map(|k| {
+                    let t = if k == 0 { self.0 } else { 20.0 };
+                    Some((r.resistance_ohm(t), 1.0))
+                })
+                .collect()
+        }
+    }
+
+    #[test]
+    fn a_hot_coil_is_bounded_by_its_own_limit_and_the_cool_ones_by_theirs() {
+        use crate::multicoil::thermal::{CoilThermal, ThermalProtection};
+        let req = two_requests();
+        let alloc = MulticoilAllocation::new(
+            model(),
+            vec![k_mag(350e-6, 1000.0), k_mag(250e-6, 1000.0)],
+            2.5,
+        );
+        // The unconstrained optimum, and the coil that carries the most.
+        let free = alloc.clone().allocate(&req).expect("solution");
+        let peak = free.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        // Scale the request so that its optimum needs 2 A on its busiest coil, and heat coil 1
+        // (110 °C: derated to 1.25 A) — coil 1 carries some current in that optimum.
+        assert!(free[0].abs() > 0.05 * peak, "{free:?}");
+        let s = (2.0 / peak).powi(2);
+        let req: Vec<ForceRequest> = req
+            .iter()
+            .map(|r| ForceRequest {
+                force_m: r.force_m * s,
+                ..*r
+            })
+            .collect();
+        let prot = ThermalProtection::new(CoilThermal::batmag_cooled(), 9, 2.5);
+        let mut a = ThermallyLimited::new(alloc.clone(), prot, OneHotCoil(110.0), 0.04);
+        let i = a.allocate(&req).expect("within the limits");
+        let limits = a.coil_limits_a();
+        assert!((limits[0] - 1.25).abs() < 1e-9 && limits[1..].iter().all(|l| *l == 2.5));
+        for (k, (v, l)) in i.iter().zip(&limits).enumerate() {
+            assert!(
+                v.abs() <= l * (1.0 + 1e-9),
+                "coil {}: {v} A over {l} A",
+                k + 1
+            );
+        }
+        // The force is met exactly, and some cool coil carries more than the hot one may: the
+        // old single bound (the hottest coil's, for all) would have forbidden it.
+        let p = alloc.problem(&req).expect("problem");
+        let got = p.forces_n(&i);
+        let want: Vec<f64> = req.iter().flat_map(|r| r.force_m.iter().copied()).collect();
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() < 1e-6 * w.abs().max(1e-9),
+                "{got:?} vs {want:?}"
+            );
+        }
+        assert!(i[1..].iter().any(|v| v.abs() > 1.25), "{i:?}");
+        // Bad limits are errors naming the key.
+        assert!(p.clone().with_coil_limits(&[1.0; 8]).is_err());
+        assert!(p.with_coil_limits(&[f64::NAN; 9]).is_err());
     }
 
     #[test]
