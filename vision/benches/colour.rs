@@ -2,7 +2,9 @@
 //! * `blob_2048_full`: both robots' largest blobs in one 2048×2048 RGB-8 image, searched over
 //!   the whole frame (issue goal: both images of a stereo pair in ≤ 4 ms, so ≤ 2 ms here);
 //! * `blob_2048_coarse4`: the same, coarse to fine (every 4th row and column, then the
-//!   candidates' boxes at full resolution);
+//!   candidates' boxes at full resolution), one search per robot;
+//! * `blobs_2048_coarse4_one_pass`: the same, both robots' classes tested in one pass over
+//!   the subsample (what `track_pair` does without regions);
 //! * `blob_2048_roi64`: the same in 64×64 regions around the predicted positions (goal: the
 //!   pair in ≤ 0.2 ms);
 //! * `sum_2048` (baseline): one pass summing the image's bytes, the memory-bound floor the
@@ -16,7 +18,7 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use magservo_core::{CameraImage, Pixels};
 use magservo_vision::colour::{
-    largest_blob, largest_blob_coarse, ColourClass, HsvRange, PixelRect,
+    largest_blob, largest_blob_coarse, largest_blobs_coarse, ColourClass, HsvRange, PixelRect,
 };
 use magservo_vision::stereo::{project, projection, triangulate_dlt, triangulate_refined};
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -76,6 +78,10 @@ fn benches(c: &mut Criterion) {
             let g = largest_blob_coarse(black_box(&img), &green, 4, 10).expect("image");
             (r, g)
         })
+    });
+    let both = [red.clone(), green.clone()];
+    g.bench_function("blobs_2048_coarse4_one_pass", |b| {
+        b.iter(|| largest_blobs_coarse(black_box(&img), &both, 4, 10).expect("image"))
     });
     let roi_r = PixelRect::around(702.0, 1199.0, 64, 64, 2048, 2048);
     let roi_g = PixelRect::around(1298.0, 802.0, 64, 64, 2048, 2048);

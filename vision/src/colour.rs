@@ -278,24 +278,31 @@ pub fn blobs(
             r.width, r.height, r.x0, r.y0, image.width, image.height
         )));
     }
+    let w = image.width;
+    Ok(components(r, |row, col| {
+        let i = 3 * (row * w + col);
+        class.contains_rgb([px[i], px[i + 1], px[i + 2]])
+    }))
+}
+
+/// Every 8-connected component of the pixels of the rectangle `r` where `inside(row, col)`
+/// holds, largest first (ties: the one found first); positions in `r`'s coordinates.
+fn components(r: PixelRect, mut inside: impl FnMut(usize, usize) -> bool) -> Vec<Blob> {
     let mut parent: Vec<usize> = Vec::new();
     let mut acc: Vec<Acc> = Vec::new();
     let mut above: Vec<Run> = Vec::new();
     let mut here: Vec<Run> = Vec::new();
     for row in r.y0..r.y0 + r.height {
         here.clear();
-        let line = &px[3 * (row * image.width)..3 * ((row + 1) * image.width)];
         let mut col = r.x0;
         let end = r.x0 + r.width;
         while col < end {
-            let inside =
-                |c: usize| class.contains_rgb([line[3 * c], line[3 * c + 1], line[3 * c + 2]]);
-            if !inside(col) {
+            if !inside(row, col) {
                 col += 1;
                 continue;
             }
             let c0 = col;
-            while col + 1 < end && inside(col + 1) {
+            while col + 1 < end && inside(row, col + 1) {
                 col += 1;
             }
             let c1 = col;
@@ -369,7 +376,7 @@ pub fn blobs(
         })
         .collect();
     out.sort_by_key(|b| std::cmp::Reverse(b.area_px));
-    Ok(out)
+    out
 }
 
 /// The outline of `blob` where it borders the background: the midpoints of the cracks
@@ -486,20 +493,48 @@ pub fn largest_blob(
 }
 
 /// [`largest_blob`] over the whole frame, coarse to fine: the pixels of every `step`-th row
-/// and column are labelled first (a 1/step² subsample, copied), then every coarse component's
-/// box, scaled back and grown by 2·`step` on each side, is labelled at full resolution and the
+/// and column are classified first (a 1/step² subsample), then every coarse component's box,
+/// scaled back and grown by 2·`step` on each side, is labelled at full resolution and the
 /// largest full-resolution blob is returned. A blob that holds a `step`×`step` square always
 /// has a coarse sample and so is found whole, if it is compact (a blob joined only through
-/// parts thinner than `step` may be seen as pieces); with `step` = 1 this is [`largest_blob`]. Ties between equal areas go to the coarse component found first.
+/// parts thinner than `step` may be seen as pieces); with `step` = 1 this is [`largest_blob`].
+/// Ties between equal areas go to the coarse component found first.
 pub fn largest_blob_coarse(
     image: &CameraImage,
     class: &ColourClass,
     step: usize,
     min_area_px: usize,
 ) -> Result<Option<Blob>, VisionError> {
+    Ok(coarse_search(image, &[class], step, min_area_px)?
+        .pop()
+        .flatten())
+}
+
+/// [`largest_blob_coarse`] for every class at once: the subsample is read once and each of
+/// its pixels tested against every class (one coarse pass for all the robots of a frame; more
+/// than eight classes are searched one by one).
+pub fn largest_blobs_coarse(
+    image: &CameraImage,
+    classes: &[ColourClass],
+    step: usize,
+    min_area_px: usize,
+) -> Result<Vec<Option<Blob>>, VisionError> {
+    let refs: Vec<&ColourClass> = classes.iter().collect();
+    coarse_search(image, &refs, step, min_area_px)
+}
+
+fn coarse_search(
+    image: &CameraImage,
+    classes: &[&ColourClass],
+    step: usize,
+    min_area_px: usize,
+) -> Result<Vec<Option<Blob>>, VisionError> {
     let step = step.max(1);
-    if step == 1 {
-        return largest_blob(image, class, None, min_area_px);
+    if step == 1 || classes.len() > 8 {
+        return classes
+            .iter()
+            .map(|c| largest_blob(image, c, None, min_area_px))
+            .collect();
     }
     let Pixels::Rgb8(px) = &image.pixels else {
         return Err(VisionError::BadColour(
@@ -508,39 +543,62 @@ pub fn largest_blob_coarse(
     };
     let (w, h) = (image.width, image.height);
     let (cw, ch) = (w.div_ceil(step), h.div_ceil(step));
-    let mut small = Vec::with_capacity(3 * cw * ch);
-    for row in (0..h).step_by(step) {
-        let line = &px[3 * row * w..3 * (row + 1) * w];
-        for col in (0..w).step_by(step) {
-            small.extend_from_slice(&line[3 * col..3 * col + 3]);
+    // Bit j of a coarse pixel: class j holds it. A pixel no class's saturation and value
+    // admit (most of the frame: the background) is rejected by one look-up in their union.
+    let mut any_sv = [0u64; 1024];
+    for c in classes {
+        for (a, b) in any_sv.iter_mut().zip(c.sv.iter()) {
+            *a |= b;
         }
     }
-    let coarse = CameraImage {
-        width: cw,
-        height: ch,
-        pixels: Pixels::Rgb8(small),
-    };
-    let mut best: Option<Blob> = None;
-    for c in blobs(&coarse, class, None)? {
-        let [c0, c1, r0, r1] = c.bbox;
-        let grow = 2 * step;
-        let x0 = (c0 * step).saturating_sub(grow);
-        let y0 = (r0 * step).saturating_sub(grow);
-        let x1 = ((c1 + 1) * step + grow).min(w);
-        let y1 = ((r1 + 1) * step + grow).min(h);
-        let roi = PixelRect {
-            x0,
-            y0,
-            width: x1 - x0,
-            height: y1 - y0,
-        };
-        if let Some(b) = largest_blob(image, class, Some(roi), min_area_px)? {
-            if best.is_none_or(|x| b.area_px > x.area_px) {
-                best = Some(b);
+    let mut mask = vec![0u8; cw * ch];
+    for (cr, row) in (0..h).step_by(step).enumerate() {
+        let line = &px[3 * row * w..3 * (row + 1) * w];
+        let out = &mut mask[cr * cw..(cr + 1) * cw];
+        for (m, col) in out.iter_mut().zip((0..w).step_by(step)) {
+            let [r, g, b] = [line[3 * col], line[3 * col + 1], line[3 * col + 2]];
+            let i = usize::from(r.max(g).max(b)) * 256 + usize::from(r.min(g).min(b));
+            if any_sv[i / 64] >> (i % 64) & 1 == 0 {
+                continue;
+            }
+            for (j, c) in classes.iter().enumerate() {
+                if c.contains_rgb([r, g, b]) {
+                    *m |= 1 << j;
+                }
             }
         }
     }
-    Ok(best)
+    let whole = PixelRect {
+        x0: 0,
+        y0: 0,
+        width: cw,
+        height: ch,
+    };
+    let mut found = Vec::with_capacity(classes.len());
+    for (j, class) in classes.iter().enumerate() {
+        let mut best: Option<Blob> = None;
+        for c in components(whole, |r, col| mask[r * cw + col] >> j & 1 == 1) {
+            let [c0, c1, r0, r1] = c.bbox;
+            let grow = 2 * step;
+            let x0 = (c0 * step).saturating_sub(grow);
+            let y0 = (r0 * step).saturating_sub(grow);
+            let x1 = ((c1 + 1) * step + grow).min(w);
+            let y1 = ((r1 + 1) * step + grow).min(h);
+            let roi = PixelRect {
+                x0,
+                y0,
+                width: x1 - x0,
+                height: y1 - y0,
+            };
+            if let Some(b) = largest_blob(image, class, Some(roi), min_area_px)? {
+                if best.is_none_or(|x| b.area_px > x.area_px) {
+                    best = Some(b);
+                }
+            }
+        }
+        found.push(best);
+    }
+    Ok(found)
 }
 
 #[cfg(test)]
@@ -653,6 +711,40 @@ mod tests {
         // Nothing of the colour: lost at any step.
         let grey = image(32, 32, |_, _| [90, 95, 100]);
         assert_eq!(largest_blob_coarse(&grey, &red, 4, 1).unwrap(), None);
+    }
+
+    #[test]
+    fn one_coarse_pass_for_several_classes_finds_what_each_search_finds() {
+        // A red and a blue disc, a red decoy and a blue pixel speck, and a class that matches
+        // nothing: the one-pass search gives each class's own coarse-to-fine answer.
+        let range =
+            |h: [f64; 2]| ColourClass::new(HsvRange::new(h, [0.5, 1.0], [0.3, 1.0]).unwrap());
+        let classes = [
+            range([340.0, 20.0]),
+            range([200.0, 250.0]),
+            range([90.0, 150.0]),
+        ];
+        let img = image(160, 120, |row, col| {
+            let d2 = |x: f64, y: f64| (col as f64 - x).powi(2) + (row as f64 - y).powi(2);
+            if d2(40.3, 50.6) <= 64.0 || d2(140.0, 100.0) <= 4.0 {
+                [220, 30, 25]
+            } else if d2(90.7, 30.2) <= 36.0 || d2(10.0, 110.0) <= 0.5 {
+                [30, 60, 210]
+            } else {
+                [90, 95, 100]
+            }
+        });
+        for step in [1, 2, 4] {
+            let all = largest_blobs_coarse(&img, &classes, step, 1).unwrap();
+            let each: Vec<Option<Blob>> = classes
+                .iter()
+                .map(|c| largest_blob_coarse(&img, c, step, 1).unwrap())
+                .collect();
+            assert_eq!(all, each, "step {step}");
+            assert!(all[0].is_some() && all[1].is_some() && all[2].is_none());
+            let want = largest_blob(&img, &classes[1], None, 1).unwrap();
+            assert_eq!(all[1], want, "step {step}");
+        }
     }
 
     #[test]

@@ -24,7 +24,8 @@ use magservo_core::CameraImage;
 use nalgebra::Vector3;
 
 use crate::colour::{
-    largest_blob, largest_blob_coarse, outline_on_background, Blob, ColourClass, PixelRect,
+    largest_blob, largest_blob_coarse, largest_blobs_coarse, outline_on_background, Blob,
+    ColourClass, PixelRect,
 };
 use crate::stereo::{projection, reprojection_rms_px, triangulate_refined};
 use crate::VisionError;
@@ -89,13 +90,32 @@ pub fn track_pair(
     // First pass: blobs and the plain triangulation of every robot.
     let mut found: Vec<([Option<Blob>; 2], Option<Triangulated>)> =
         Vec::with_capacity(classes.len());
+    // Without regions, each view's subsample is classified once for every robot.
+    let whole: Option<[Vec<Option<Blob>>; 2]> = match rois {
+        None => Some([
+            largest_blobs_coarse(
+                images[0],
+                classes,
+                settings.coarse_step,
+                settings.min_area_px,
+            )?,
+            largest_blobs_coarse(
+                images[1],
+                classes,
+                settings.coarse_step,
+                settings.min_area_px,
+            )?,
+        ]),
+        Some(_) => None,
+    };
     for (j, class) in classes.iter().enumerate() {
         let mut blobs = [None; 2];
         for v in 0..2 {
             let roi = rois.and_then(|r| r.get(j)).and_then(|r| r[v]);
-            blobs[v] = match roi {
-                Some(_) => largest_blob(images[v], class, roi, settings.min_area_px)?,
-                None => largest_blob_coarse(
+            blobs[v] = match (roi, &whole) {
+                (Some(_), _) => largest_blob(images[v], class, roi, settings.min_area_px)?,
+                (None, Some(w)) => w[v][j],
+                (None, None) => largest_blob_coarse(
                     images[v],
                     class,
                     settings.coarse_step,
