@@ -240,10 +240,7 @@ pub struct CameraFile {
 impl CameraFile {
     /// Read and check `path`; errors name it.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading camera file {}", path.display()))?;
-        let f: CameraFile =
-            toml::from_str(&text).with_context(|| format!("camera file {}", path.display()))?;
+        let f: CameraFile = crate::csv_io::read_toml(path, "camera file")?;
         f.camera
             .validate()
             .map_err(anyhow::Error::msg)

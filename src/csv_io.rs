@@ -153,6 +153,14 @@ pub fn read_text_table(path: &Path) -> Result<TextTable> {
     Ok(TextTable { headers, rows })
 }
 
+/// Read the TOML file `path` as a `T`; errors name it as `what` (e.g. "camera file") and,
+/// from the parser, the key and line.
+pub fn read_toml<T: serde::de::DeserializeOwned>(path: &Path, what: &str) -> Result<T> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {what} {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{what} {}", path.display()))
+}
+
 /// Refuse an output path that is one of the inputs (same file after resolving links).
 pub fn refuse_overwrite(out: &Path, inputs: &[&Path]) -> Result<()> {
     let Ok(o) = out.canonicalize() else {

@@ -79,10 +79,7 @@ impl Pose {
 impl StereoFile {
     /// Read and check `path`; errors name it and the key.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading camera file {}", path.display()))?;
-        let f: StereoFile =
-            toml::from_str(&text).with_context(|| format!("camera file {}", path.display()))?;
+        let f: StereoFile = crate::csv_io::read_toml(path, "camera file")?;
         let ctx = || format!("camera file {}", path.display());
         f.cam1
             .validate()
