@@ -157,6 +157,23 @@ fn a_lost_robot_puts_every_coil_to_zero_and_stops_the_run() {
     assert!(z <= start[0].z + 1e-4, "{z} {:?}", Vector3::from(start[0]));
 }
 
+/// `track-stereo` on `dir`'s `stereo.toml`, `left/` and `right/` into `out`, with `extra`.
+fn track_stereo(dir: &std::path::Path, out: &std::path::Path, extra: &[&std::ffi::OsStr]) {
+    succeeds(
+        crate::common::command()
+            .arg("track-stereo")
+            .arg("--cameras")
+            .arg(dir.join("stereo.toml"))
+            .arg("--left")
+            .arg(dir.join("left"))
+            .arg("--right")
+            .arg(dir.join("right"))
+            .arg("--out")
+            .arg(out)
+            .args(extra),
+    );
+}
+
 #[test]
 fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs() {
     crate::common::init();
@@ -305,19 +322,7 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
     // track-stereo on the scenes into `out`, with `extra` options; the CSV's text.
     let track = |out: &str, extra: &[&std::ffi::OsStr]| {
         let out = dir.path().join(out);
-        succeeds(
-            crate::common::command()
-                .arg("track-stereo")
-                .arg("--cameras")
-                .arg(scenes.join("stereo.toml"))
-                .arg("--left")
-                .arg(scenes.join("left"))
-                .arg("--right")
-                .arg(scenes.join("right"))
-                .arg("--out")
-                .arg(&out)
-                .args(extra),
-        );
+        track_stereo(&scenes, &out, extra);
         std::fs::read_to_string(&out).unwrap()
     };
     let text = track("pos.csv", &["--world".as_ref()]);
@@ -609,18 +614,7 @@ fn a_recording_reruns_from_its_rig_file_and_its_frames_track_again() {
     assert!(std::fs::read_to_string(&again).unwrap() == ticks);
     // The recorded frames track again, against the recorded truth, within the 10 µm.
     let pos = dir.path().join("pos.csv");
-    succeeds(
-        crate::common::command()
-            .arg("track-stereo")
-            .arg("--cameras")
-            .arg(rec.join("stereo.toml"))
-            .arg("--left")
-            .arg(rec.join("left"))
-            .arg("--right")
-            .arg(rec.join("right"))
-            .arg("--out")
-            .arg(&pos),
-    );
+    track_stereo(&rec, &pos, &[]);
     let rows = |p: &std::path::Path| -> Vec<Vec<String>> {
         std::fs::read_to_string(p)
             .unwrap()
