@@ -10,8 +10,9 @@ use magservo_calibration::zlut_from_zstack;
 use magservo_core::Frame;
 use magservo_datasets::beads::{render, seeded_rng, BeadModel, BeadOptics, BeadScene, Sensor};
 use magservo_datasets::tiff_stack::{TiffStackSource, TiffStackWriter};
-use magservo_vision::locate::{locate_xy_own, Localizer, LocateFailure};
+use magservo_vision::locate::{locate_xy_own, Localization, Localizer, LocateFailure};
 use magservo_vision::register::{find_beads, Bins};
+use magservo_vision::tracker::keep_or_redo;
 use magservo_vision::zlut::ZLut;
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -1029,74 +1030,52 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         frames += 1;
         let mut results: Vec<Row> = Vec::with_capacity(tracks.len());
         for (k, t) in tracks.iter_mut().enumerate() {
-            let attempt = |x0: f64, y0: f64, z: Option<f64>, fit: Option<(f64, f64)>| {
-                let r = match &localizer {
-                    Some(loc) => loc
-                        .locate_tracked(&frame, x0, y0, z, fit)
-                        .map(|l| ((l.x_px, l.y_px, l.z_m, l.quality), l.fit)),
-                    None => locate_xy_own(&frame, x0, y0, own_bins, a.passes as usize)
-                        .map(|(x, y, q)| ((x, y, None, q), None)),
-                };
-                (x0, y0, r)
-            };
-            // A tracked start (the previous frame's x-y-z and fit) is tried first. One that
-            // fails, fits below min_quality, ends far from where it started (more than
-            // --max-jump-px, or more than a pixel: a big step may have converged to a wrong
-            // minimum) or moved z by more than two table steps is redone from scratch in the
-            // same frame (bead search, z seeded over the whole table), and the better fit of
-            // the two (by quality) is kept.
-            type Attempt = (
-                f64,
-                f64,
-                Result<(Located, Option<(f64, f64)>), LocateFailure>,
-            );
-            let settled = |a_: &Attempt| {
-                let (x0, y0, Ok((v, _))) = a_ else {
-                    return false;
-                };
-                let jump = (v.0 - x0).hypot(v.1 - y0);
-                let z_ok = match (t.z, v.2) {
-                    (Some(h), Some(z)) => (z - h).abs() <= 2.0 * lut_step_m,
-                    (None, _) => true,
-                    (Some(_), None) => false,
-                };
-                v.3 >= a.min_quality && jump <= a.max_jump_px.min(1.0) && z_ok
-            };
-            let quality = |a_: &Attempt| match &a_.2 {
-                Ok((v, _)) => v.3,
-                Err(_) => f64::NEG_INFINITY,
-            };
-            let mut tried: Option<Attempt> = t.pos.map(|(x0, y0)| attempt(x0, y0, t.z, t.fit));
-            if !tried.as_ref().is_some_and(settled) {
+            // A tracked start (the previous frame's x-y-z and fit) is tried first; one that
+            // fails, fits below --min-quality, ends far from where it started (more than
+            // --max-jump-px, or more than a pixel) or moved z by more than two table steps is
+            // redone from scratch in the same frame (a bead search, then the bead's own
+            // profile and, with a table, z seeded over the whole of it with three times the
+            // passes), and the better fit of the two is kept (`keep_or_redo`).
+            let search = || {
                 let (sx, sy) = find_in(&frame, t.roi);
-                // From scratch: the search's centre refined against the bead's own profile
-                // (a z seed needs the centre to a fraction of a pixel), then the full fit
-                // with up to three times the passes.
-                let (sx, sy) = match &localizer {
+                match &localizer {
                     Some(loc) => locate_xy_own(&frame, sx, sy, loc.lut().bins(), 3)
                         .map_or((sx, sy), |(x, y, _)| (x, y)),
                     None => (sx, sy),
-                };
-                let fresh = match &scratch {
-                    Some(loc) => (
-                        sx,
-                        sy,
-                        loc.locate_tracked(&frame, sx, sy, None, None)
-                            .map(|l| ((l.x_px, l.y_px, l.z_m, l.quality), l.fit)),
-                    ),
-                    None => attempt(sx, sy, None, None),
-                };
-                let better = match &tried {
-                    None => true,
-                    Some(old) => {
-                        fresh.2.is_ok() && quality(&fresh) >= quality(old) || old.2.is_err()
-                    }
-                };
-                if better {
-                    tried = Some(fresh);
                 }
-            }
-            let (x0, y0, r) = tried.expect("an attempt was made");
+            };
+            let own = |x0: f64, y0: f64| {
+                locate_xy_own(&frame, x0, y0, own_bins, a.passes as usize).map(|(x, y, q)| {
+                    Localization {
+                        x_px: x,
+                        y_px: y,
+                        z_m: None,
+                        quality: q,
+                        last_step_px: f64::NAN,
+                        fit: None,
+                    }
+                })
+            };
+            let ((x0, y0), r) = keep_or_redo(
+                t.pos,
+                t.z,
+                lut_step_m,
+                a.min_quality,
+                a.max_jump_px.min(1.0),
+                |x0, y0| match &localizer {
+                    Some(loc) => loc.locate_tracked(&frame, x0, y0, t.z, t.fit),
+                    None => own(x0, y0),
+                },
+                || {
+                    let (sx, sy) = search();
+                    let r = match &scratch {
+                        Some(loc) => loc.locate_tracked(&frame, sx, sy, None, None),
+                        None => own(sx, sy),
+                    };
+                    ((sx, sy), r)
+                },
+            );
+            let r = r.map(|l| ((l.x_px, l.y_px, l.z_m, l.quality), l.fit));
             match r {
                 Ok((v, fit)) if v.3 >= a.min_quality => {
                     t.pos = Some((v.0, v.1));

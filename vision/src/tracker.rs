@@ -3,9 +3,55 @@
 use magservo_core::{BeadObservation, Frame, PositionEstimate};
 
 use crate::drift::DriftCompensator;
-use crate::locate::{Localizer, LocateFailure};
+use crate::locate::{Localization, Localizer, LocateFailure};
 use crate::zlut::ZLut;
 use crate::VisionError;
+
+/// A fit's start point (px) and its outcome.
+pub type Attempt = ((f64, f64), Result<Localization, LocateFailure>);
+
+/// One frame of a bead followed through a sequence (the servo's [`DualBeadTracker`] and
+/// `magservo track`): the fit `tracked` from the previous frame's position `start` is kept when
+/// it settled — quality at least `min_quality`, within `settle_px` of its start, and z (with a
+/// previous z `last_z`) within two table steps `z_step_m` of it. Otherwise, or without a start,
+/// the fit is redone from scratch in the same frame (`fresh`: a bead search or the last
+/// position, the bead's own profile, z seeded over the whole table), and the better of the two
+/// by quality is returned (a failed fit loses to any other). A big step can converge to a wrong
+/// minimum whose quality is still fair; redoing it is what keeps a sequence at the per-frame
+/// accuracy.
+pub fn keep_or_redo(
+    start: Option<(f64, f64)>,
+    last_z: Option<f64>,
+    z_step_m: f64,
+    min_quality: f64,
+    settle_px: f64,
+    tracked: impl FnOnce(f64, f64) -> Result<Localization, LocateFailure>,
+    fresh: impl FnOnce() -> Attempt,
+) -> Attempt {
+    let tried = start.map(|(x0, y0)| ((x0, y0), tracked(x0, y0)));
+    let settled = |((x0, y0), r): &Attempt| {
+        let Ok(l) = r else { return false };
+        let jump = (l.x_px - x0).hypot(l.y_px - y0);
+        let z_ok = match (last_z, l.z_m) {
+            (Some(h), Some(z)) => (z - h).abs() <= 2.0 * z_step_m,
+            (None, _) => true,
+            (Some(_), None) => false,
+        };
+        l.quality >= min_quality && jump <= settle_px && z_ok
+    };
+    match tried {
+        Some(t) if settled(&t) => t,
+        Some(t) => {
+            let f = fresh();
+            match (&t.1, &f.1) {
+                (Ok(a), Ok(b)) if b.quality >= a.quality => f,
+                (Ok(_), _) => t,
+                (Err(_), _) => f,
+            }
+        }
+        None => fresh(),
+    }
+}
 
 /// Configuration of [`DualBeadTracker`].
 #[derive(Debug, Clone)]
@@ -83,40 +129,33 @@ impl DualBeadTracker {
         bead: usize,
     ) -> Result<(BeadObservation, Option<(f64, f64)>), VisionError> {
         let (x0, y0) = self.last_px[bead];
-        let tracked =
-            self.localizer
-                .locate_tracked(frame, x0, y0, self.last_z[bead], self.last_fit[bead]);
-        // A doubtful tracked fit (failed, below min_quality, more than a pixel from its start
-        // or z more than two table steps from the last frame's) is redone from scratch in the
-        // same frame: the centre refined on the bead's own profile, z seeded over the whole
-        // table, three times the passes. The better fit by quality is kept, then judged.
+        // A doubtful tracked fit is redone from scratch from the last position: the centre
+        // refined on the bead's own profile, z seeded over the whole table, three times the
+        // passes ([`keep_or_redo`]).
         let z_step = {
             let z = self.localizer.lut().z_values_m();
             (z[z.len() - 1] - z[0]) / (z.len() - 1) as f64
         };
-        let settled = |l: &crate::locate::Localization| {
-            let jump = (l.x_px - x0).hypot(l.y_px - y0);
-            let z_ok = match (self.last_z[bead], l.z_m) {
-                (Some(h), Some(z)) => (z - h).abs() <= 2.0 * z_step,
-                (None, _) => true,
-                (Some(_), None) => false,
-            };
-            l.quality >= self.config.min_quality && jump <= 1.0 && z_ok
-        };
-        let l = match tracked {
-            Ok(l) if settled(&l) => Ok(l),
-            tracked => {
+        let (_, l) = keep_or_redo(
+            Some((x0, y0)),
+            self.last_z[bead],
+            z_step,
+            self.config.min_quality,
+            1.0,
+            |x, y| {
+                self.localizer
+                    .locate_tracked(frame, x, y, self.last_z[bead], self.last_fit[bead])
+            },
+            || {
                 let bins = self.localizer.lut().bins();
                 let (sx, sy) = crate::locate::locate_xy_own(frame, x0, y0, bins, 3)
                     .map_or((x0, y0), |(x, y, _)| (x, y));
-                let fresh = self.scratch.locate_tracked(frame, sx, sy, None, None);
-                match (tracked, fresh) {
-                    (Ok(t), Ok(f)) => Ok(if f.quality >= t.quality { f } else { t }),
-                    (Ok(t), Err(_)) => Ok(t),
-                    (Err(_), f) => f,
-                }
-            }
-        };
+                (
+                    (sx, sy),
+                    self.scratch.locate_tracked(frame, sx, sy, None, None),
+                )
+            },
+        );
         let l = l.map_err(|e| match e {
             LocateFailure::Outside => VisionError::RoiOutside {
                 frame: frame.index,
@@ -202,5 +241,79 @@ impl DualBeadTracker {
                 pos_m,
             },
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(x: f64, y: f64, z: Option<f64>, quality: f64) -> Result<Localization, LocateFailure> {
+        Ok(Localization {
+            x_px: x,
+            y_px: y,
+            z_m: z,
+            quality,
+            last_step_px: 0.0,
+            fit: None,
+        })
+    }
+
+    /// [`keep_or_redo`] from (10, 10) with the last z at 0, table step 100 nm, quality 0.9 and a
+    /// settle distance of 1 px; `fresh` at (20, 20) with quality `fq`. Returns the start used
+    /// and whether `fresh` ran.
+    fn decide(
+        tracked: Result<Localization, LocateFailure>,
+        fq: f64,
+        start: Option<(f64, f64)>,
+    ) -> ((f64, f64), bool) {
+        let ran = std::cell::Cell::new(false);
+        let (s, _) = keep_or_redo(
+            start,
+            Some(0.0),
+            100e-9,
+            0.9,
+            1.0,
+            |_, _| tracked,
+            || {
+                ran.set(true);
+                ((20.0, 20.0), at(20.0, 20.0, Some(0.0), fq))
+            },
+        );
+        (s, ran.get())
+    }
+
+    #[test]
+    fn a_settled_fit_is_kept_and_a_doubtful_one_redone_keeping_the_better() {
+        let from = Some((10.0, 10.0));
+        // Settled: no redo.
+        assert_eq!(
+            decide(at(10.5, 10.0, Some(50e-9), 0.95), 0.99, from),
+            ((10.0, 10.0), false)
+        );
+        // Each doubt redoes it; the better quality wins (ties go to the redone fit).
+        for doubtful in [
+            at(11.5, 10.0, Some(0.0), 0.95),    // jumped more than 1 px
+            at(10.0, 10.0, Some(0.0), 0.5),     // below min_quality
+            at(10.0, 10.0, Some(300e-9), 0.95), // z moved three table steps
+            at(10.0, 10.0, None, 0.95),         // z lost
+            Err(LocateFailure::NoFit),
+        ] {
+            let q = doubtful.as_ref().map_or(f64::NEG_INFINITY, |l| l.quality);
+            assert_eq!(decide(doubtful, 0.97, from), ((20.0, 20.0), true), "{q}");
+            if q.is_finite() {
+                assert_eq!(decide(doubtful, q - 0.01, from), ((10.0, 10.0), true));
+                assert_eq!(decide(doubtful, q, from), ((20.0, 20.0), true));
+            }
+        }
+        // A redo of NaN quality never replaces a fit; without a start there is only the redo.
+        assert_eq!(
+            decide(at(11.5, 10.0, Some(0.0), 0.95), f64::NAN, from).0,
+            (10.0, 10.0)
+        );
+        assert_eq!(
+            decide(Err(LocateFailure::NoFit), 0.2, None),
+            ((20.0, 20.0), true)
+        );
     }
 }
