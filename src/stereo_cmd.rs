@@ -388,6 +388,11 @@ pub struct TrackStereoArgs {
     /// Ground truth (generate stereo's truth.csv): print the error per robot.
     #[arg(long, value_name = "FILE.csv")]
     pub truth: Option<PathBuf>,
+    /// Print the summary as one JSON object: `frames`, `out` and per robot `robot`, `lost`,
+    /// `occluded` and, with --truth, `unoccluded_frames`, `error_rms_um`, `occluded_frames`,
+    /// `occluded_error_rms_um` (camera 1's frame, or the rig's with --world).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Run `magservo track-stereo`.
@@ -508,6 +513,31 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         last = Some(now);
     }
     out.into_inner()?.finish()?;
+    if a.json {
+        let rms = |j: usize, k: usize| (err2[j][k] / nerr[j][k].max(1) as f64).sqrt() * 1e6;
+        let robots: Vec<serde_json::Value> = (0..2)
+            .map(|j| {
+                let mut r = serde_json::json!({
+                    "robot": j + 1,
+                    "lost": lost[j],
+                    "occluded": occluded[j],
+                });
+                if truth.is_some() {
+                    r["unoccluded_frames"] = nerr[j][0].into();
+                    r["error_rms_um"] = rms(j, 0).into();
+                    r["occluded_frames"] = nerr[j][1].into();
+                    r["occluded_error_rms_um"] = rms(j, 1).into();
+                }
+                r
+            })
+            .collect();
+        let j = serde_json::json!({
+            "frames": left.len(),
+            "out": a.out.display().to_string(),
+            "robots": robots,
+        });
+        return Ok(format!("{j}\n"));
+    }
     let mut s = format!(
         "tracked {} frame pairs into {}\n",
         left.len(),

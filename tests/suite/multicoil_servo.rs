@@ -158,7 +158,11 @@ fn a_lost_robot_puts_every_coil_to_zero_and_stops_the_run() {
 }
 
 /// `track-stereo` on `dir`'s `stereo.toml`, `left/` and `right/` into `out`, with `extra`.
-fn track_stereo(dir: &std::path::Path, out: &std::path::Path, extra: &[&std::ffi::OsStr]) {
+fn track_stereo(
+    dir: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&std::ffi::OsStr],
+) -> std::process::Output {
     succeeds(
         crate::common::command()
             .arg("track-stereo")
@@ -171,7 +175,7 @@ fn track_stereo(dir: &std::path::Path, out: &std::path::Path, extra: &[&std::ffi
             .arg("--out")
             .arg(out)
             .args(extra),
-    );
+    )
 }
 
 #[test]
@@ -322,7 +326,7 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
     // track-stereo on the scenes into `out`, with `extra` options; the CSV's text.
     let track = |out: &str, extra: &[&std::ffi::OsStr]| {
         let out = dir.path().join(out);
-        track_stereo(&scenes, &out, extra);
+        let _ = track_stereo(&scenes, &out, extra);
         std::fs::read_to_string(&out).unwrap()
     };
     let text = track("pos.csv", &["--world".as_ref()]);
@@ -355,6 +359,24 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         n += 1;
     }
     assert!(n >= 3, "{n}");
+    // --json with --truth: the same errors, per robot, in camera 1's frame.
+    let truth_csv = scenes.join("truth.csv");
+    let out = track_stereo(
+        &scenes,
+        &dir.path().join("j.csv"),
+        &["--truth".as_ref(), truth_csv.as_os_str(), "--json".as_ref()],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["frames"], 2, "{j}");
+    for r in j["robots"].as_array().unwrap() {
+        assert_eq!(r["lost"], 0, "{j}");
+        let frames =
+            r["unoccluded_frames"].as_u64().unwrap() + r["occluded_frames"].as_u64().unwrap();
+        assert_eq!(frames, 2, "{j}");
+        for key in ["error_rms_um", "occluded_error_rms_um"] {
+            assert!(r[key].as_f64().unwrap() < 10.0, "{key}: {j}");
+        }
+    }
     // The rig file's colours: robot 2 given a green range is not seen in any frame.
     let rig = dir.path().join("green.toml");
     std::fs::write(
@@ -614,7 +636,7 @@ fn a_recording_reruns_from_its_rig_file_and_its_frames_track_again() {
     assert!(std::fs::read_to_string(&again).unwrap() == ticks);
     // The recorded frames track again, against the recorded truth, within the 10 µm.
     let pos = dir.path().join("pos.csv");
-    track_stereo(&rec, &pos, &[]);
+    let _ = track_stereo(&rec, &pos, &[]);
     let rows = |p: &std::path::Path| -> Vec<Vec<String>> {
         std::fs::read_to_string(p)
             .unwrap()
