@@ -642,17 +642,7 @@ impl MulticoilServoSummary {
         if let Some(t) = &self.threaded {
             let _ = writeln!(s, "\n{}", t.table);
             if let Some(r) = &t.realtime {
-                let _ = writeln!(
-                    s,
-                    "realtime at {} Hz: {} frames, {} ticks missed their deadline (command not \
-                     at the coils when the next frame came), {} frames a tick or more late \
-                     (latest {:.2} ms after its tick)",
-                    self.rate_hz,
-                    r.frames,
-                    r.missed_deadlines,
-                    r.late_frames,
-                    r.max_lateness_s * 1e3
-                );
+                let _ = writeln!(s, "{}", r.summary(self.rate_hz));
             }
         }
         match &self.fault {

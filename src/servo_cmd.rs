@@ -798,15 +798,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     }
     let paced = *pacing.lock().unwrap_or_else(|e| e.into_inner());
     if args.realtime {
-        writeln!(
-            out,
-            "realtime at {} Hz: {} frames, {} ticks missed their deadline (command not at the coils when the next frame came), {} frames a tick or more late (latest {:.2} ms after its tick)",
-            rig.loop_.rate_hz,
-            paced.frames,
-            paced.missed_deadlines,
-            paced.late_frames,
-            paced.max_lateness_s * 1e3
-        )?;
+        writeln!(out, "{}", paced.summary(rig.loop_.rate_hz))?;
     }
     let exit_ok = matches!(ending, Ending::Completed);
     let peak_a = final_currents_a.iter().fold(0.0_f64, |m, i| m.max(i.abs()));

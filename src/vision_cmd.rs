@@ -935,10 +935,7 @@ pub fn run_track(a: &TrackArgs) -> Result<String> {
         None => None,
     };
     // The table's z step, m (a tracked z that moves more than two of them is rechecked).
-    let lut_step_m = lut.as_ref().map_or(f64::INFINITY, |l| {
-        let z = l.z_values_m();
-        (z[z.len() - 1] - z[0]) / (z.len() - 1) as f64
-    });
+    let lut_step_m = lut.as_ref().map_or(f64::INFINITY, ZLut::mean_step_m);
     let localizer = lut.map(|l| {
         let mut loc = Localizer::new(l);
         loc.passes = a.passes as usize;

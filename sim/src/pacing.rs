@@ -37,6 +37,21 @@ pub struct PacingReport {
     pub max_lateness_s: f64,
 }
 
+impl PacingReport {
+    /// The report's sentence for a run at `rate_hz`.
+    pub fn summary(&self, rate_hz: f64) -> String {
+        format!(
+            "realtime at {rate_hz} Hz: {} frames, {} ticks missed their deadline (command not at \
+             the coils when the next frame came), {} frames a tick or more late (latest {:.2} ms \
+             after its tick)",
+            self.frames,
+            self.missed_deadlines,
+            self.late_frames,
+            self.max_lateness_s * 1e3
+        )
+    }
+}
+
 /// Where a twin's clock stands when its camera is about to deliver a frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ClockState {

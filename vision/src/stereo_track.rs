@@ -91,21 +91,10 @@ pub fn track_pair(
     let mut found: Vec<([Option<Blob>; 2], Option<Triangulated>)> =
         Vec::with_capacity(classes.len());
     // Without regions, each view's subsample is classified once for every robot.
+    let search =
+        |image| largest_blobs_coarse(image, classes, settings.coarse_step, settings.min_area_px);
     let whole: Option<[Vec<Option<Blob>>; 2]> = match rois {
-        None => Some([
-            largest_blobs_coarse(
-                images[0],
-                classes,
-                settings.coarse_step,
-                settings.min_area_px,
-            )?,
-            largest_blobs_coarse(
-                images[1],
-                classes,
-                settings.coarse_step,
-                settings.min_area_px,
-            )?,
-        ]),
+        None => Some([search(images[0])?, search(images[1])?]),
         Some(_) => None,
     };
     for (j, class) in classes.iter().enumerate() {

@@ -132,14 +132,10 @@ impl DualBeadTracker {
         // A doubtful tracked fit is redone from scratch from the last position: the centre
         // refined on the bead's own profile, z seeded over the whole table, three times the
         // passes ([`keep_or_redo`]).
-        let z_step = {
-            let z = self.localizer.lut().z_values_m();
-            (z[z.len() - 1] - z[0]) / (z.len() - 1) as f64
-        };
         let (_, l) = keep_or_redo(
             Some((x0, y0)),
             self.last_z[bead],
-            z_step,
+            self.localizer.lut().mean_step_m(),
             self.config.min_quality,
             1.0,
             |x, y| {

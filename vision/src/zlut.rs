@@ -283,6 +283,11 @@ impl ZLut {
             bin_px: self.bin_px,
         }
     }
+    /// The mean z step between entries, m.
+    pub fn mean_step_m(&self) -> f64 {
+        let (first, last) = self.range_m();
+        (last - first) / (self.z_m.len() - 1) as f64
+    }
     /// (first, last) z of the table, m.
     pub fn range_m(&self) -> (f64, f64) {
         (self.z_m[0], self.z_m[self.z_m.len() - 1])
