@@ -8,14 +8,13 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use magservo_calibration::zlut_from_zstack;
 use magservo_core::Frame;
-use magservo_datasets::beads::{render, seeded_rng, BeadModel, BeadOptics, BeadScene, Sensor};
+use magservo_datasets::beads::{render, seeded_rng, BeadModel, BeadOptics, Sensor};
+use magservo_datasets::sequence::{BeadSequence, SequenceKind};
 use magservo_datasets::tiff_stack::{TiffStackSource, TiffStackWriter};
 use magservo_vision::locate::{locate_xy_own, Localization, Localizer, LocateFailure};
 use magservo_vision::register::{find_beads, Bins};
 use magservo_vision::tracker::keep_or_redo;
 use magservo_vision::zlut::ZLut;
-use rand::Rng;
-use rand_distr::StandardNormal;
 
 /// What `magservo generate` makes.
 #[derive(Debug, Subcommand)]
@@ -528,61 +527,39 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
     let mut writer = TiffStackWriter::create(&stack_path)?;
     let mut truth = crate::csv_io::CsvText::new(&["frame", "bead", "x_px", "y_px", "z_um"])?;
     let mut zcsv = crate::csv_io::CsvText::new(&["frame", "z_um"])?;
-    let mut pos_rng = seeded_rng(a.seed);
     let mut img_rng = seeded_rng(a.seed ^ 0x5EED_1A6E);
-    // A random sub-pixel start so that no table or test sits on the pixel grid by accident.
-    let mut sub = || pos_rng.random::<f64>() - 0.5;
-    let (cx, cy) = (w as f64 / 2.0 + sub(), h as f64 / 2.0 + sub());
     let px_m = optics.sample_pixel_m();
-    let step_z_m = a.step_px * px_m;
-    let mut control = (cx, cy, a.z_um * 1e-6);
-    let reference0 = (w as f64 * 0.2 + sub(), cy + sub(), a.z_um * 1e-6 - 1e-6);
-    if a.kind == StackKind::Dual {
-        control.0 = w as f64 * 0.65 + sub();
-    }
-    let d = a.drift_nm_per_frame;
+    let kind = match a.kind {
+        StackKind::Zstack => SequenceKind::Zstack {
+            z_start_m: a.z_start_um * 1e-6,
+            z_step_m: a.z_step_um * 1e-6,
+        },
+        StackKind::Track => SequenceKind::Track {
+            z_m: a.z_um * 1e-6,
+            step_px: a.step_px,
+        },
+        StackKind::Dual => SequenceKind::Dual {
+            z_m: a.z_um * 1e-6,
+            step_px: a.step_px,
+            drift_m_per_frame: a.drift_nm_per_frame.map(|d| d * 1e-9),
+        },
+        StackKind::Scatter => SequenceKind::Scatter {
+            jitter_px: a.jitter_px,
+            z_start_m: a.z_start_um * 1e-6,
+            z_span_m: a.z_span_um * 1e-6,
+        },
+    };
+    let sequence = BeadSequence::new(kind, w, h, px_m, a.seed);
     let mut progress = crate::progress::Progress::new("generate beads", n as u64, "frames");
-    for i in 0..n {
+    for (i, scene) in sequence.take(n).enumerate() {
         progress.set(i as u64);
-        let beads: Vec<(f64, f64, f64)> = match a.kind {
-            StackKind::Zstack => {
-                let z = (a.z_start_um + i as f64 * a.z_step_um) * 1e-6;
-                zcsv.serialize((i, z * 1e6))?;
-                vec![(cx, cy, z)]
-            }
-            StackKind::Scatter => {
-                let mut u = || pos_rng.random::<f64>();
-                let x = cx + a.jitter_px * (2.0 * u() - 1.0);
-                let y = cy + a.jitter_px * (2.0 * u() - 1.0);
-                let z = (a.z_start_um + a.z_span_um * u()) * 1e-6;
-                vec![(x, y, z)]
-            }
-            StackKind::Track | StackKind::Dual => {
-                if i > 0 {
-                    let mut g = || -> f64 { pos_rng.sample(StandardNormal) };
-                    control.0 += a.step_px * g();
-                    control.1 += a.step_px * g();
-                    control.2 += step_z_m * g();
-                }
-                if a.kind == StackKind::Track {
-                    vec![control]
-                } else {
-                    let t = i as f64;
-                    let vib = 0.5 * (2.0 * std::f64::consts::PI * t / 7.3).sin();
-                    let drift = (
-                        (d[0] * t + 10.0 * vib) * 1e-9 / px_m,
-                        (d[1] * t + 10.0 * vib) * 1e-9 / px_m,
-                        (d[2] * t + 10.0 * vib) * 1e-9,
-                    );
-                    let shift = |p: (f64, f64, f64)| (p.0 + drift.0, p.1 + drift.1, p.2 + drift.2);
-                    vec![shift(control), shift(reference0)]
-                }
-            }
-        };
-        for (b, &(x, y, z)) in beads.iter().enumerate() {
+        if a.kind == StackKind::Zstack {
+            // The nominal piezo position, as a z-stack's log would give it.
+            zcsv.serialize((i, a.z_start_um + i as f64 * a.z_step_um))?;
+        }
+        for (b, &(x, y, z)) in scene.beads.iter().enumerate() {
             truth.serialize((i, b, x, y, z * 1e6))?;
         }
-        let scene = BeadScene { beads };
         let f = render(&model, &sensor, w, h, &scene, i as u64, 0.0, &mut img_rng);
         writer.push(&f)?;
     }
