@@ -1,5 +1,6 @@
 //! The control chain of any rig, composed once: reference and controller ([`ForceControl`]:
-//! estimate → per-body force requests) → allocator ([`ForceAllocator`]: requests → one value
+//! estimate → per-body force requests; the hexapole's holds a `servo::reference::BodyReference`
+//! per body, the multi-coil rig's a waypoint filter per robot) → allocator ([`ForceAllocator`]: requests → one value
 //! per coil in the rig's unit) → guard ([`CoilGuard`]: per-coil limits, latched safe stop). The
 //! runtime drives it through [`Controller`]; the hexapole's chain is
 //! `ControlChain<HexapoleController, HexapoleAllocation>` (`pipeline.rs`), and a 9-coil,

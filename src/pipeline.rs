@@ -5,7 +5,7 @@
 //! * Estimators (frame → [`BeadEstimate`]): [`TrackStage`], the dual-bead tracker on rendered
 //!   or recorded frames, and [`IdealMeasurement`], the twin's true position plus noise, swapped
 //!   in its place (no branch in the tracker, no NaN pixels: its estimate has no observations).
-//! * The control chain [`ControlStage`]: reference (ramp, [`TargetPath`], [`FeedForward`]) →
+//! * The control chain [`ControlStage`]: reference ([`BodyReference`]: ramp, path, feed-forward) →
 //!   controller (P/PI 001:(15), the interaction-force controller 000 IV.A–B on z) → allocator
 //!   ([`HexapoleAllocation`]) → guard ([`CoilGuard`](magservo_actuation::CoilGuard)).
 
@@ -22,7 +22,7 @@ use magservo_core::{
     ActuatorUnit, BeadObservation, Capture, ForceRequest, Frame, PositionEstimate,
 };
 use magservo_servo::contact::{IndentRecord, IndentStage};
-use magservo_servo::reference::{FeedForward, TargetPath};
+use magservo_servo::reference::BodyReference;
 use magservo_servo::{PositionServo, SetpointRamp};
 use magservo_sim::{HexapoleTwin, TwinHandle};
 use magservo_vision::drift::DriftCompensator;
@@ -196,22 +196,16 @@ pub type ControlStage = ControlChain<HexapoleController, HexapoleAllocation>;
 /// Everything that happened in one hexapole tick.
 pub type TickRecord = crate::chain::TickRecord<BeadEstimate, ControlOutput>;
 
-/// The hexapole's reference and controller: the set-point ramps towards `target_m` (or follows
-/// a [`TargetPath`]), the position servo 001:(15) gives the force on the probe (body 0), plus
-/// any [`FeedForward`] forces; in task `indent` the interaction-force controller replaces the z
-/// force. The chain allocates it with the rig's method (001 III, in frame A) and guards it.
+/// The hexapole's reference and controller: the [`BodyReference`] of the probe (body 0: its
+/// set-point ramp, path and feed-forward) → the position servo 001:(15) plus the feed-forward
+/// force; in task `indent` the interaction-force controller replaces the z force. The chain
+/// allocates it with the rig's method (001 III, in frame A) and guards it.
 #[derive(Debug)]
 pub struct HexapoleController {
+    /// The probe's reference.
+    pub reference: BodyReference,
     /// Position servo.
     pub servo: PositionServo,
-    /// Feed-forward forces added to the servo's (tasks such as `force-verify`).
-    pub feedforward: Vec<FeedForward>,
-    /// A scheduled target (tasks `grid`, `circles`); overrides `target_m` every tick.
-    pub path: Option<TargetPath>,
-    /// Target, m (frame M).
-    pub target_m: Vector3<f64>,
-    /// Slew-limited set-point towards the target.
-    pub ramp: SetpointRamp,
     /// Task `indent`: the interaction-force controller replaces the z force.
     pub indent: Option<IndentStage>,
 }
@@ -239,15 +233,12 @@ impl ForceControl<BeadEstimate> for HexapoleController {
         if let Some(ind) = &mut self.indent {
             ind.last = None;
         }
-        if let Some(p) = &self.path {
-            self.target_m = p.target_at(tick);
-        }
-        let setpoint_m = self.ramp.step(&self.target_m);
-        let ff: Vector3<f64> = self.feedforward.iter().map(|s| s.at(tick)).sum();
+        let reference = self.reference.step(tick);
+        let setpoint_m = reference.setpoint_m;
         let request = estimate.and_then(|e| {
             let p = &e.position;
             let mut req = self.servo.step(p, &setpoint_m);
-            req.force_m += ff;
+            req.force_m += reference.feedforward_n;
             if let Some(ind) = &mut self.indent {
                 req.force_m.z = ind
                     .force_z(tick, p.pos_m.z)
@@ -408,16 +399,14 @@ pub fn control_stage(rig: &Rig) -> Result<ControlStage> {
         ActuatorUnit::Amps => rig.actuator.max_current_a,
         ActuatorUnit::HallVolts => rig.actuator.hall_limit_v,
     };
+    let ramp = SetpointRamp::new(
+        rig.start_m(),
+        rig.servo.max_speed_um_per_s * 1e-6,
+        rig.dt_s(),
+    );
     let controller = HexapoleController {
+        reference: BodyReference::hold(rig.target_m(), ramp),
         servo: rig.position_servo()?,
-        feedforward: Vec::new(),
-        path: None,
-        target_m: rig.target_m(),
-        ramp: SetpointRamp::new(
-            rig.start_m(),
-            rig.servo.max_speed_um_per_s * 1e-6,
-            rig.dt_s(),
-        ),
         indent: None,
     };
     Ok(ControlChain::new(

@@ -597,7 +597,7 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
             bail!("a force-verify recording whose rig.toml has no `# seconds = T`: its phases are unknown");
         };
         let phase_ticks = (s / dt).round() as u64;
-        control.controller.feedforward = crate::servo_cmd::phase_feedforward(
+        control.controller.reference.feedforward = crate::servo_cmd::phase_feedforward(
             &crate::servo_cmd::FORCE_VERIFY_PHASES,
             phase_ticks,
             dt,

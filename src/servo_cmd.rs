@@ -487,7 +487,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
     let (track, mut control, lut) = build_stages(&rig, &mut twin)?;
     if force_verify {
-        control.controller.feedforward = phase_feedforward(phases_of, phase_ticks, dt);
+        control.controller.reference.feedforward = phase_feedforward(phases_of, phase_ticks, dt);
     }
     let gamma = twin.drag_n_s_per_m();
     let kp = rig.gain_n_per_m();

@@ -70,7 +70,7 @@ fn run_once(
     let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
     let (track, mut control, _) = build_stages(rig, &mut twin)?;
     control.allocator.allocator = current_allocator(rig, method)?;
-    control.controller.path = Some(path.clone());
+    control.controller.reference.path = Some(path.clone());
     let (camera, coils, handle) = twin.into_handles();
     let mut estimator = twin_estimator(rig, track, &handle, args.seed)?;
     let mut acc: Vec<Acc> = windows.iter().map(|_| Acc::default()).collect();

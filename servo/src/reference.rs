@@ -1,8 +1,58 @@
 //! Reference generators for the position servo: scheduled targets ([`TargetPath`] of
 //! [`PathSegment`]s: holds and constant-speed circles, 001 IV.B–C) and sinusoidal feed-forward
-//! forces ([`FeedForward`], 000 IV.C's `f_Id`).
+//! forces ([`FeedForward`], 000 IV.C's `f_Id`), composed per body by [`BodyReference`], the
+//! first stage of a control chain (reference → controller → allocator → guard).
 
 use nalgebra::Vector3;
+
+use crate::SetpointRamp;
+
+/// One body's reference: a target (fixed, or a [`TargetPath`] that overrides it every tick),
+/// the slew-limited set-point that ramps towards it, and feed-forward forces added to the
+/// controller's.
+#[derive(Debug, Clone)]
+pub struct BodyReference {
+    /// Target, m (frame M); a path's target of the tick once `path` is set.
+    pub target_m: Vector3<f64>,
+    /// A scheduled target (tasks `grid`, `circles`).
+    pub path: Option<TargetPath>,
+    /// Set-point ramp towards the target.
+    pub ramp: SetpointRamp,
+    /// Feed-forward forces (task `force-verify`), summed.
+    pub feedforward: Vec<FeedForward>,
+}
+
+/// A reference's output for one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceSample {
+    /// Set-point, m (frame M).
+    pub setpoint_m: Vector3<f64>,
+    /// Feed-forward force, N (frame M).
+    pub feedforward_n: Vector3<f64>,
+}
+
+impl BodyReference {
+    /// Hold `target_m`, ramping there with `ramp`; no path and no feed-forward.
+    pub fn hold(target_m: Vector3<f64>, ramp: SetpointRamp) -> Self {
+        Self {
+            target_m,
+            path: None,
+            ramp,
+            feedforward: Vec::new(),
+        }
+    }
+
+    /// Advance to `tick`: the path's target (if any), one ramp step, the feed-forward sum.
+    pub fn step(&mut self, tick: u64) -> ReferenceSample {
+        if let Some(p) = &self.path {
+            self.target_m = p.target_at(tick);
+        }
+        ReferenceSample {
+            setpoint_m: self.ramp.step(&self.target_m),
+            feedforward_n: self.feedforward.iter().map(|s| s.at(tick)).sum(),
+        }
+    }
+}
 
 /// A sinusoidal feed-forward force `amplitude_n · sin(2π f (k − start) T)` over ticks
 /// `[start_tick, end_tick)`, frame M (000 IV.C's desired force `f_Id`).
@@ -118,6 +168,38 @@ impl TargetPath {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_reference_ramps_to_its_path_and_sums_its_feedforward() {
+        let dt = 1e-3;
+        // 1 mm/s at 1 ms: 1 um per tick.
+        let ramp = SetpointRamp::new(Vector3::zeros(), 1e-3, dt);
+        let mut r = BodyReference::hold(Vector3::new(3e-6, 0.0, 0.0), ramp);
+        let s: Vec<_> = (0..4).map(|k| r.step(k).setpoint_m.x).collect();
+        assert!((s[0] - 1e-6).abs() < 1e-18 && (s[1] - 2e-6).abs() < 1e-18);
+        assert_eq!((s[2], s[3]), (3e-6, 3e-6));
+        let target_m = Vector3::new(0.0, 1.5e-6, 0.0);
+        r.path = Some(TargetPath {
+            segments: vec![PathSegment::Hold {
+                start_tick: 0,
+                target_m,
+            }],
+        });
+        let ff = FeedForward {
+            start_tick: 0,
+            end_tick: 100,
+            amplitude_n: Vector3::new(1e-12, 0.0, 0.0),
+            freq_hz: 250.0,
+            dt_s: dt,
+        };
+        r.feedforward = vec![ff, ff];
+        let a = r.step(1);
+        assert_eq!(r.target_m, target_m, "the path overrides the target");
+        // One step of at most 1 um from (3, 0, 0) towards (0, 1.5, 0) um.
+        assert!(((a.setpoint_m - Vector3::new(3e-6, 0.0, 0.0)).norm() - 1e-6).abs() < 1e-15);
+        // Tick 1 at 250 Hz and 1 ms is a quarter period: sin = 1, twice.
+        assert!((a.feedforward_n.x - 2e-12).abs() < 1e-24);
+    }
 
     #[test]
     fn path_holds_then_circles_at_its_speed() {
