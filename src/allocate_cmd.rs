@@ -38,9 +38,8 @@ pub enum CoordFrame {
 /// Options of `magservo allocate`.
 #[derive(Debug, Clone, Args)]
 pub struct AllocateArgs {
-    /// Rig file (TOML). Default: the built-in hexapole rig.
-    #[arg(long, value_name = "FILE")]
-    pub rig: Option<PathBuf>,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
     /// Probe position, µm.
     #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, default_value = "0,0,0")]
     pub pos_um: [f64; 3],
@@ -150,7 +149,7 @@ pub const MAX_FORCE_PN: f64 = 1e6;
 
 /// Run `magservo allocate`; returns the text to print.
 pub fn run(args: &AllocateArgs) -> Result<String> {
-    if let Some(path) = &args.rig {
+    if let Some(path) = &args.rig.file {
         if let crate::rig::RigFile::Multicoil(rig) = crate::rig::RigFile::load(path)? {
             return crate::multicoil_cmd::run(&rig, args);
         }
@@ -169,7 +168,7 @@ pub fn run(args: &AllocateArgs) -> Result<String> {
     if let Some((name, _)) = multicoil_only.iter().find(|(_, set)| *set) {
         bail!("{name} is a multicoil option: pass --rig rigs/batmag.toml");
     }
-    let rig = load_rig(&args.rig)?;
+    let rig = load_rig(&args.rig.file)?;
     let method = args.method.unwrap_or(rig.allocation.method);
     if let Some(n) = args.points {
         let (lo, hi) = if args.volume { (6, 100_000) } else { (2, 41) };

@@ -45,3 +45,28 @@ pub fn check_count(what: &str, v: u64, lo: u64, hi: u64) -> anyhow::Result<()> {
         anyhow::bail!("{what} {v}: must be {lo} to {hi}")
     }
 }
+
+/// `--rig FILE`, shared by every command that runs or reads a rig (flattened into its `Args`).
+#[derive(Debug, Clone, Default, PartialEq, clap::Args)]
+pub struct RigOption {
+    /// Rig file (TOML): `rig = "hexapole"` (the default kind) or `rig = "multicoil"`. Default:
+    /// the command's built-in rig, identical to rigs/hexapole.toml (or rigs/batmag.toml for
+    /// the multi-coil commands).
+    #[arg(long = "rig", id = "rig", value_name = "FILE")]
+    pub file: Option<std::path::PathBuf>,
+}
+
+/// `--seed N`, shared by every command with random streams (flattened into its `Args`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
+pub struct SeedOption {
+    /// Seed of the command's random streams (sensor noise, positions, poses): a lock-step run
+    /// with the same seed repeats itself bit for bit.
+    #[arg(long = "seed", id = "seed", value_name = "N", default_value_t = 1)]
+    pub value: u64,
+}
+
+impl Default for SeedOption {
+    fn default() -> Self {
+        Self { value: 1 }
+    }
+}

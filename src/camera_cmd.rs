@@ -44,9 +44,8 @@ pub struct GenerateChessboardArgs {
     /// Noise per channel, DN rms.
     #[arg(long, value_name = "DN", default_value_t = 2.0)]
     pub noise_dn: f64,
-    /// Seed of the poses and the noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub seed: crate::args::SeedOption,
 }
 
 /// Largest number of board images per kind `generate chessboard` writes.
@@ -77,7 +76,7 @@ pub fn run_generate(a: &GenerateChessboardArgs) -> Result<String> {
         noise_dn: a.noise_dn,
         ..BoardLook::default()
     };
-    let mut rng = magservo_datasets::beads::seeded_rng(a.seed);
+    let mut rng = magservo_datasets::beads::seeded_rng(a.seed.value);
     // Board centres within ±3 mm of the rig's centre (the workspace the robots use).
     let spread = 3e-3;
     let mut shots: Vec<(String, BoardPose, [bool; 2])> = Vec::new();

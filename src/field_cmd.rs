@@ -21,9 +21,8 @@ use crate::rig::load_multicoil;
 /// Options of `magservo generate teslameter`.
 #[derive(Debug, Clone, Args)]
 pub struct GenerateTeslameterArgs {
-    /// The multi-coil rig file (default: the built-in BatMag twin, as rigs/batmag.toml).
-    #[arg(long, value_name = "RIG.toml")]
-    pub rig: Option<PathBuf>,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
     /// Points per axis of the cubic grid (002: 10).
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(2..=40))]
     pub grid: u32,
@@ -33,9 +32,8 @@ pub struct GenerateTeslameterArgs {
     /// Current of each coil during its readings, A (at most the rig's limit).
     #[arg(long, default_value_t = 1.0, value_name = "A")]
     pub current_a: f64,
-    /// Seed of the teslameter's noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub seed: crate::args::SeedOption,
     /// A perfect teslameter (no noise, offset or misalignment).
     #[arg(long)]
     pub noiseless: bool,
@@ -46,6 +44,8 @@ pub struct GenerateTeslameterArgs {
 
 /// Options of `magservo calibrate field`.
 #[derive(Debug, Clone, Args)]
+#[command(mut_arg("rig", |a| a.help(
+    "The multi-coil rig for --check-twin. Default: the built-in BatMag twin (= rigs/batmag.toml).")))]
 pub struct CalibrateFieldArgs {
     /// Teslameter grid: x_m,y_m,z_m then Bx_c1,By_c1,Bz_c1,...,Bz_cN per row.
     #[arg(value_name = "GRID.csv")]
@@ -71,9 +71,8 @@ pub struct CalibrateFieldArgs {
     /// workspace cube and the inner 22 mm cube.
     #[arg(long)]
     pub check_twin: bool,
-    /// The multi-coil rig for --check-twin (default: the built-in BatMag twin).
-    #[arg(long, value_name = "RIG.toml")]
-    pub rig: Option<PathBuf>,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
     /// Print the report as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -108,7 +107,7 @@ fn field_headers(n: usize) -> Vec<String> {
 /// coil alone at +I and −I, the grid storing (B₊ − B₋)/(2I) (the offset cancels, as in a
 /// careful measurement; the noise of the two readings averages).
 pub fn run_generate_teslameter(a: &GenerateTeslameterArgs) -> Result<String> {
-    let rig = load_multicoil(a.rig.as_deref())?;
+    let rig = load_multicoil(a.rig.file.as_deref())?;
     let limit = rig.coils.current_limit_a;
     if !(a.current_a > 0.0 && a.current_a <= limit) {
         bail!(
@@ -134,7 +133,7 @@ pub fn run_generate_teslameter(a: &GenerateTeslameterArgs) -> Result<String> {
     };
     let field = rig.twin_field()?;
     let n = rig.n_coils();
-    let mut meter = Teslameter::new(field, errors, a.seed).context("teslameter")?;
+    let mut meter = Teslameter::new(field, errors, a.seed.value).context("teslameter")?;
     let pts = cube_grid(Vector3::zeros(), half_mm * 1e-3, a.grid as usize);
     let grid = meter
         .measure_grid(&pts, a.current_a)
@@ -251,7 +250,7 @@ pub fn run_calibrate_field(a: &CalibrateFieldArgs) -> Result<String> {
     };
     let (model, rep) = fit_harmonic(&grid, &opts).with_context(|| a.grid.display().to_string())?;
     let check = if a.check_twin {
-        Some(check_against_twin(&model, a.rig.as_deref())?)
+        Some(check_against_twin(&model, a.rig.file.as_deref())?)
     } else {
         None
     };

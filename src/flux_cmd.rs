@@ -19,12 +19,10 @@ use crate::rig::Rig;
 /// Options shared by the flux experiments.
 #[derive(Debug, Clone, Args)]
 pub struct FluxCommon {
-    /// Rig file (TOML). Default: the built-in hexapole rig.
-    #[arg(long, value_name = "FILE")]
-    pub rig: Option<PathBuf>,
-    /// Seed of the Hall-sensor noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
+    #[command(flatten)]
+    pub seed: crate::args::SeedOption,
     /// Prefilter preview steps d of 000:(20) (0..=2). Default: the rig's (0).
     #[arg(long, value_name = "D")]
     pub preview: Option<usize>,
@@ -135,7 +133,7 @@ pub struct FluxHysteresisArgs {
 }
 
 fn load(common: &FluxCommon) -> Result<Rig> {
-    let mut rig = crate::rig::load_hexapole(common.rig.as_deref())?;
+    let mut rig = crate::rig::load_hexapole(common.rig.file.as_deref())?;
     if let Some(d) = common.preview {
         rig.flux.preview = d;
     }
@@ -230,7 +228,7 @@ pub fn run_flux_response(args: &FluxResponseArgs) -> Result<String> {
     let design = rig.flux_design()?;
     nyquist_check(&design, args.f_max_hz)?;
     let freqs = log_space(args.f_min_hz, args.f_max_hz, args.points)?;
-    let (seed, ideal) = (args.common.seed, args.common.ideal);
+    let (seed, ideal) = (args.common.seed.value, args.common.ideal);
     let make = || make_rig(&rig, seed, ideal).map_err(to_sim);
     let pts = flux_response(&make, args.pole - 1, args.amplitude_v, &freqs)?;
     let mut s = String::new();
@@ -331,7 +329,7 @@ pub fn run_force_response(args: &ForceResponseArgs) -> Result<String> {
     )?;
     let axis = args.axis.index();
     let setup = ff.setup(axis, args.allocate_every);
-    let seed = args.common.seed;
+    let seed = args.common.seed.value;
     let make = || make_rig(&rig, seed, args.common.ideal).map_err(to_sim);
     let ideal = || make_rig(&rig, seed, true).map_err(to_sim);
     let pts = force_response(
@@ -441,7 +439,7 @@ pub fn run_flux_hysteresis(args: &FluxHysteresisArgs) -> Result<String> {
     let decimate = 10;
     let mut runs: Vec<(&str, HysteresisRun)> = Vec::new();
     for (name, closed) in [("current-based", false), ("flux control", true)] {
-        let mut fr = make_rig(&rig, args.common.seed, args.common.ideal)?;
+        let mut fr = make_rig(&rig, args.common.seed.value, args.common.ideal)?;
         runs.push((
             name,
             hysteresis_run(&mut fr, &b, &setup, request, closed, decimate)?,

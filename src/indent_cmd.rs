@@ -114,7 +114,7 @@ fn run_once(
         approach_limit_ticks: ticks_of(0.25),
         dt_s: dt,
     };
-    let mut cfg = rig.twin_config(args.seed)?;
+    let mut cfg = rig.twin_config(args.seed.value)?;
     cfg.cell = Some(rig.cell_surface());
     let start_z = cfg.start_pos_m.z;
     let mut twin = HexapoleTwin::new(cfg)?;
@@ -133,7 +133,7 @@ fn run_once(
         schedule,
     ));
     let (camera, coils, handle) = twin.into_handles();
-    let mut estimator = twin_estimator(rig, track, &handle, args.seed)?;
+    let mut estimator = twin_estimator(rig, track, &handle, args.seed.value)?;
     // The approach over the default 0.2 µm gap at 0.5 pN takes ~30 ticks; the runtime runs
     // the longest schedule and the ticks after `Done` are left out.
     let total = schedule.approach_limit_ticks
@@ -160,7 +160,7 @@ fn run_once(
         &format!("{freq_hz}hz"),
         &format!("indent task at {freq_hz} Hz"),
         rig,
-        args.seed,
+        args.seed.value,
         args.record_frame_every,
     )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
@@ -305,7 +305,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
     writeln!(
         s,
         "magservo servo --task indent (000 IV.D): hexapole twin, seed {}, {} measurement (z noise {} nm), K_p = {:.3} pN/um",
-        args.seed,
+        args.seed.value,
         if rig.twin.measurement == Measurement::Ideal { "ideal" } else { "image" },
         z_noise_nm(&rig),
         rig.gain_n_per_m() * 1e6,
@@ -436,7 +436,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
     }
     let json = serde_json::json!({
         "task": args.task,
-        "seed": args.seed,
+        "seed": args.seed.value,
         "measurement": rig.twin.measurement,
         "gain_pn_per_um": rig.gain_n_per_m() * 1e6,
         "completed": ok,

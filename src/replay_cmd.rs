@@ -37,15 +37,17 @@ use crate::runtime::{run_lockstep, Ending};
 
 /// Options of `magservo replay`.
 #[derive(Debug, Clone, PartialEq, Args)]
+#[command(mut_arg("rig", |a| a.help(
+    "Rig file (TOML): another rig for the recording (changed gains, allocation or limits: what \
+     would the controller have commanded). Default: the recording's rig.toml; for an image \
+     sequence, the built-in hexapole rig.")))]
 pub struct ReplayArgs {
     /// A `servo --record` directory (frames.tif, ticks.csv, rig.toml), or an image sequence:
     /// a multi-page TIFF, a folder of .png/.tif images, or a video (feature `opencv`).
     pub input: PathBuf,
-    /// Rig file (TOML): another rig for the recording (changed gains, allocation or limits:
-    /// what would the controller have commanded). Default: the recording's rig.toml; for an
-    /// image sequence, the built-in hexapole rig.
-    #[arg(long, value_name = "FILE")]
-    pub rig: Option<PathBuf>,
+    /// `--rig`: another rig for the recording.
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
     /// z look-up table (`calibrate zlut --out`) for the tracker. Default: the rig twin's own
     /// table, calibrated from its rendered z-stack as `servo` does (right for twin
     /// recordings; give the rig's own table for real images).
@@ -281,7 +283,7 @@ fn plan_recording(a: &ReplayArgs) -> Result<Plan> {
     let text = std::fs::read_to_string(&rig_file)
         .with_context(|| format!("reading {}", rig_file.display()))?;
     let info = recording_comments(&text);
-    let rig_path = a.rig.clone().unwrap_or(rig_file.clone());
+    let rig_path = a.rig.file.clone().unwrap_or(rig_file.clone());
     let rig = crate::rig::load_hexapole(Some(&rig_path))?;
     let task = info.get("task").cloned().unwrap_or_else(|| "hold".into());
     if !matches!(task.as_str(), "hold" | "force-verify") {
@@ -410,7 +412,7 @@ fn plan_sequence(a: &ReplayArgs) -> Result<Plan> {
     if a.frame_every.is_some() {
         bail!("--frame-every is for a recording directory; an image sequence is replayed frame by frame");
     }
-    let rig = crate::rig::load_hexapole(a.rig.as_deref())?;
+    let rig = crate::rig::load_hexapole(a.rig.file.as_deref())?;
     let input = crate::vision_cmd::Input::open(&a.input)?;
     let mut src = SequenceFrames {
         input,
@@ -448,7 +450,7 @@ fn plan_sequence(a: &ReplayArgs) -> Result<Plan> {
     src.first = Some(first);
     Ok(Plan {
         rig,
-        rig_path: a.rig.clone(),
+        rig_path: a.rig.file.clone(),
         source: Box::new(src),
         recorded: None,
         start_px: Some((control, reference)),
@@ -552,7 +554,7 @@ pub fn run(a: &ReplayArgs) -> Result<ReplaySummary> {
         if recording {
             inputs.push(a.input.join("ticks.csv"));
         }
-        inputs.extend(a.rig.clone());
+        inputs.extend(a.rig.file.clone());
         inputs.extend(a.lut.clone());
         let refs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
         crate::csv_io::refuse_overwrite(out, &refs)?;

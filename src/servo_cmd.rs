@@ -73,18 +73,16 @@ pub struct ServoArgs {
     /// (their per-tick rows: --record).
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
-    /// Rig file (TOML). Default: the built-in hexapole rig, identical to rigs/hexapole.toml.
-    #[arg(long, value_name = "FILE")]
-    pub rig: Option<PathBuf>,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
     /// Seconds of servo time: the run (hold; default 3), each phase (force-verify; default 3),
     /// each hold (grid; default 10, as 001 IV.B), a cap on the whole schedule (circles;
     /// default: all thirteen circles), or the indentation cycles per frequency (indent;
     /// default 1, rounded to whole cycles). At most 3600.
     #[arg(long, value_name = "S")]
     pub seconds: Option<f64>,
-    /// Seed of the thermal force and the camera noise (printed with every run).
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub seed: crate::args::SeedOption,
     /// Proportional gain K_p, pN/µm. Default: half the Jury bound 001:(18) for the rig.
     #[arg(long, value_name = "PN_PER_UM")]
     pub gain: Option<f64>,
@@ -292,13 +290,14 @@ fn run_multicoil(
         &rig,
         exp,
         args.seconds,
-        args.seed,
+        args.seed.value,
         None,
         &outputs,
         execution,
     )?;
     let name = args
         .rig
+        .file
         .as_ref()
         .map_or("built-in rig".to_string(), |p| p.display().to_string());
     let failed = s.fault.clone().unwrap_or_default();
@@ -326,10 +325,10 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     if args.record_frame_every == 0 {
         bail!("--record-frame-every 0: must be 1 or more");
     }
-    if let (Some(out), Some(rig)) = (&args.out, &args.rig) {
+    if let (Some(out), Some(rig)) = (&args.out, &args.rig.file) {
         crate::csv_io::refuse_overwrite(out, &[rig.as_path()])?;
     }
-    let file = match &args.rig {
+    let file = match &args.rig.file {
         Some(p) => Some(crate::rig::RigFile::load(p)?),
         None => None,
     };
@@ -340,7 +339,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             Some(other) => bail!(
                 "--task {} runs on a multicoil rig; rig file {} is a {} rig",
                 args.task.name(),
-                args.rig.as_deref().unwrap_or(Path::new("")).display(),
+                args.rig.file.as_deref().unwrap_or(Path::new("")).display(),
                 other.kind().name()
             ),
         };
@@ -353,7 +352,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
             "--task {} runs on a hexapole rig; rig file {} is a {} rig (its tasks: \
              great-circles, vortex, letters)",
             args.task.name(),
-            args.rig.as_deref().unwrap_or(Path::new("")).display(),
+            args.rig.file.as_deref().unwrap_or(Path::new("")).display(),
             other.kind().name()
         ),
     };
@@ -428,7 +427,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     let mut far_args = args.clone();
     (far_args.record, far_args.rerun, far_args.out) = (None, None, None);
     // Its own thermal and noise streams (the same seed would replay phase 1's).
-    far_args.seed = args.seed ^ 0x0003_F0F3;
+    far_args.seed.value = args.seed.value ^ 0x0003_F0F3;
     let s3 = run_rig(&far_args, &far, &FORCE_VERIFY_FAR_PHASE)?;
     s.force_verify.extend(s3.force_verify);
     s.exit_ok &= s3.exit_ok;
@@ -440,7 +439,7 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
         "phase 3 ran in a second twin (seed {}) started at (30, 30, 15) um with the ideal \
          measurement ({} ticks; the probe swings to 51 um, out of the camera field and the z \
          table) and the allocation's LS fit over +-{} um\n",
-        far_args.seed, s3.ticks, far.allocation.ls_half_range_um
+        far_args.seed.value, s3.ticks, far.allocation.ls_half_range_um
     );
     if !s3.exit_ok {
         s.report += &format!("phase 3 did not complete:\n{}", s3.report);
@@ -484,7 +483,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     } else {
         phase_ticks
     };
-    let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
+    let mut twin = HexapoleTwin::new(rig.twin_config(args.seed.value)?)?;
     let (track, mut control, lut) = build_stages(&rig, &mut twin)?;
     if force_verify {
         control.controller.reference.feedforward = phase_feedforward(phases_of, phase_ticks, dt);
@@ -505,14 +504,14 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     };
     let target = rig.target_m();
     let (camera, coils, handle) = twin.into_handles();
-    let estimator = crate::pipeline::twin_estimator(&rig, track, &handle, args.seed)?;
+    let estimator = crate::pipeline::twin_estimator(&rig, track, &handle, args.seed.value)?;
 
     let mut head = String::new();
     writeln!(
         head,
         "magservo servo: hexapole twin, task {:?}, seed {}, {} ticks at {} Hz ({} s{}), {} mode",
         args.task,
-        args.seed,
+        args.seed.value,
         ticks,
         rig.loop_.rate_hz,
         seconds,
@@ -563,7 +562,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
             dir,
             &format!(
                 "# seed = {}\n# task = {}\n# seconds = {seconds}\n{}",
-                args.seed,
+                args.seed.value,
                 args.task.name(),
                 rig.to_toml()?
             ),
@@ -829,7 +828,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     let nm = |v: Vector3<f64>| [v[0] * 1e9, v[1] * 1e9, v[2] * 1e9];
     let json = serde_json::json!({
         "task": args.task,
-        "seed": args.seed,
+        "seed": args.seed.value,
         "ticks": ran,
         "rate_hz": rig.loop_.rate_hz,
         "drive": rig.actuator.drive,

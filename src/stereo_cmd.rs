@@ -166,12 +166,10 @@ pub struct GenerateStereoArgs {
     /// Noise per colour channel, DN rms.
     #[arg(long, value_name = "DN", default_value_t = 2.0)]
     pub noise_dn: f64,
-    /// Multicoil rig file (the robots' radii). Default: the built-in rig (= rigs/batmag.toml).
-    #[arg(long, value_name = "FILE")]
-    pub rig: Option<PathBuf>,
-    /// Seed of the positions and the noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
+    #[command(flatten)]
+    pub seed: crate::args::SeedOption,
 }
 
 /// Largest number of frames `generate stereo` writes (24 MB of PNG per frame pair).
@@ -186,7 +184,7 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
     check_range("--range-mm", a.range_mm, 0.0, 10.0)?;
     check_range("--min-gap-mm", a.min_gap_mm, 0.0, 5.0)?;
     check_range("--noise-dn", a.noise_dn, 0.0, 100.0)?;
-    let rig = crate::rig::load_multicoil(a.rig.as_deref())?;
+    let rig = crate::rig::load_multicoil(a.rig.file.as_deref())?;
     let radii = [
         rig.robots.radius_um[0] * 1e-6,
         rig.robots.radius_um[1] * 1e-6,
@@ -200,7 +198,7 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
         noise_dn: a.noise_dn,
         ..Look::default()
     };
-    let mut rng = magservo_datasets::beads::seeded_rng(a.seed);
+    let mut rng = magservo_datasets::beads::seeded_rng(a.seed.value);
     let truth_path = a.out.join("truth.csv");
     let mut truth = CsvRows::new(&truth_path, Partial::create(&truth_path)?, &TRUTH_COLUMNS)?;
     let half = a.range_mm * 1e-3;
@@ -357,6 +355,9 @@ pub fn default_ranges() -> [HsvRange; 2] {
 
 /// Options of `magservo track-stereo`.
 #[derive(Debug, Clone, Args)]
+#[command(mut_arg("rig", |a| a.help(
+    "Multicoil rig file whose `[cameras] hsv` gives the robots' colours. Default: the built-in \
+     rig (= rigs/batmag.toml).")))]
 pub struct TrackStereoArgs {
     /// Camera file (`generate stereo` and `calibrate stereo` write one).
     #[arg(long, value_name = "FILE.toml")]
@@ -375,10 +376,8 @@ pub struct TrackStereoArgs {
     /// twin's dyes, 1=340:35,0.45:1,0.08:1 and 2=195:245,0.45:1,0.08:1).
     #[arg(long, value_name = "RANGE", value_parser = parse_hsv)]
     pub hsv: Vec<(usize, HsvRange)>,
-    /// Multicoil rig file whose `[cameras] hsv` gives the robots' colours. Default: the
-    /// built-in rig (= rigs/batmag.toml).
-    #[arg(long, value_name = "FILE")]
-    pub rig: Option<PathBuf>,
+    #[command(flatten)]
+    pub rig: crate::args::RigOption,
     /// Positions in the camera file's rig frame ([world]) instead of camera 1's.
     #[arg(long)]
     pub world: bool,
@@ -406,7 +405,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         );
     }
     let cams = file.cameras();
-    let mut ranges = crate::rig::load_multicoil(a.rig.as_deref())?.colour_ranges()?;
+    let mut ranges = crate::rig::load_multicoil(a.rig.file.as_deref())?.colour_ranges()?;
     for (j, r) in &a.hsv {
         ranges[*j] = *r;
     }

@@ -67,12 +67,12 @@ fn run_once(
         windows,
         ticks,
     } = built.map_err(|e| anyhow::anyhow!("--seconds: {e}"))?;
-    let mut twin = HexapoleTwin::new(rig.twin_config(args.seed)?)?;
+    let mut twin = HexapoleTwin::new(rig.twin_config(args.seed.value)?)?;
     let (track, mut control, _) = build_stages(rig, &mut twin)?;
     control.allocator.allocator = current_allocator(rig, method)?;
     control.controller.reference.path = Some(path.clone());
     let (camera, coils, handle) = twin.into_handles();
-    let mut estimator = twin_estimator(rig, track, &handle, args.seed)?;
+    let mut estimator = twin_estimator(rig, track, &handle, args.seed.value)?;
     let mut acc: Vec<Acc> = windows.iter().map(|_| Acc::default()).collect();
     let mut wi = 0usize;
     #[cfg(feature = "rerun")]
@@ -88,7 +88,7 @@ fn run_once(
         method.name(),
         &format!("{:?} task, {} allocation", args.task, method.name()),
         rig,
-        args.seed,
+        args.seed.value,
         args.record_frame_every,
     )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
@@ -181,7 +181,7 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
         s,
         "magservo servo --task {}: hexapole twin, seed {}, {} measurement, K_p = {:.3} pN/um{}, set-point speed {} um/s",
         if args.task == Task::Grid { "grid (001 IV.B, Fig.9-12)" } else { "circles (001 IV.C, Fig.13-15)" },
-        args.seed,
+        args.seed.value,
         if rig.twin.measurement == Measurement::Ideal {
             "ideal (true position + noise; images, tracker and drift skipped)"
         } else {
@@ -328,7 +328,7 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
     }
     let json = serde_json::json!({
         "task": args.task,
-        "seed": args.seed,
+        "seed": args.seed.value,
         "measurement": rig.twin.measurement,
         "gain_pn_per_um": rig.gain_n_per_m() * 1e6,
         "completed": all_completed,

@@ -118,9 +118,8 @@ pub struct GenerateBeadsArgs {
     /// dual: stage drift per frame, nm (x, y, z).
     #[arg(long, value_name = "X,Y,Z", value_parser = crate::args::parse_xyz, allow_hyphen_values = true, default_value = "2,-1,0.5")]
     pub drift_nm_per_frame: [f64; 3],
-    /// Seed of the positions and the noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub seed: crate::args::SeedOption,
     /// Output bits per pixel (8 to 16).
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u8).range(8..=16))]
     pub bit_depth: u8,
@@ -527,7 +526,7 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
     let mut writer = TiffStackWriter::create(&stack_path)?;
     let mut truth = crate::csv_io::CsvText::new(&["frame", "bead", "x_px", "y_px", "z_um"])?;
     let mut zcsv = crate::csv_io::CsvText::new(&["frame", "z_um"])?;
-    let mut img_rng = seeded_rng(a.seed ^ 0x5EED_1A6E);
+    let mut img_rng = seeded_rng(a.seed.value ^ 0x5EED_1A6E);
     let px_m = optics.sample_pixel_m();
     let kind = match a.kind {
         StackKind::Zstack => SequenceKind::Zstack {
@@ -549,7 +548,7 @@ pub fn run_generate(what: &GenerateWhat) -> Result<String> {
             z_span_m: a.z_span_um * 1e-6,
         },
     };
-    let sequence = BeadSequence::new(kind, w, h, px_m, a.seed);
+    let sequence = BeadSequence::new(kind, w, h, px_m, a.seed.value);
     let mut progress = crate::progress::Progress::new("generate beads", n as u64, "frames");
     for (i, scene) in sequence.take(n).enumerate() {
         progress.set(i as u64);

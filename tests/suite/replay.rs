@@ -25,7 +25,7 @@ fn record(dir: &Path, seconds: f64, every: u64) -> PathBuf {
 fn replay(input: &Path) -> ReplayArgs {
     ReplayArgs {
         input: input.to_path_buf(),
-        rig: None,
+        rig: Default::default(),
         lut: None,
         out: None,
         rerun: None,
@@ -142,7 +142,7 @@ fn another_rig_shows_what_the_controller_would_have_commanded() {
     .unwrap();
     let out = dir.path().join("half.csv");
     let s = run(&ReplayArgs {
-        rig: Some(rig),
+        rig: magservo::args::RigOption { file: Some(rig) },
         out: Some(out.clone()),
         ..replay(&rec)
     })

@@ -11,7 +11,7 @@ fn args(task: Task, seconds: f64) -> ServoArgs {
     ServoArgs {
         task,
         seconds: Some(seconds),
-        seed: 2,
+        seed: magservo::args::SeedOption { value: 2 },
         record_frame_every: 64,
         ..ServoArgs::default()
     }

@@ -11,7 +11,7 @@ use magservo::servo_cmd::ServoArgs;
 fn args(seconds: f64, seed: u64) -> ServoArgs {
     ServoArgs {
         seconds: Some(seconds),
-        seed,
+        seed: magservo::args::SeedOption { value: seed },
         ..ServoArgs::default()
     }
 }
@@ -444,9 +444,9 @@ fn servo_args_default_is_the_empty_command_line() {
     crate::common::init();
     let d = ServoArgs::default();
     assert_eq!(d.task, magservo::servo_cmd::Task::Hold);
-    assert_eq!((d.seed, d.record_frame_every), (1, 16));
+    assert_eq!((d.seed.value, d.record_frame_every), (1, 16));
     assert_eq!(d.gain_exponent, 1.0 / 3.0);
-    assert!(d.seconds.is_none() && d.rig.is_none() && !d.live);
+    assert!(d.seconds.is_none() && d.rig.file.is_none() && !d.live);
 }
 
 #[test]
