@@ -165,7 +165,7 @@ fn run_once(
     )?;
     let mut sink = |frame: &Frame, rec: &TickRecord| -> Result<()> {
         if let Some(r) = recorder.as_mut() {
-            r.push(frame, rec, handle.ground_truth(frame).as_ref())?;
+            r.push_tick(frame, rec, handle.ground_truth(frame).as_ref())?;
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {

@@ -501,6 +501,11 @@ impl MulticoilRig {
         Ok(())
     }
 
+    /// Number of robots (bodies).
+    pub fn n_robots(&self) -> usize {
+        self.robots.radius_um.len()
+    }
+
     /// Number of coils.
     pub fn n_coils(&self) -> usize {
         self.coils.directions_deg.len()

@@ -23,7 +23,9 @@ use magservo_actuation::multicoil::thermal::{CoilThermal, ThermalProtection};
 use magservo_actuation::multicoil::HarmonicFieldModel;
 use magservo_actuation::Fault;
 use magservo_core::camera::Camera;
-use magservo_core::{CameraImage, Capture, ForceRequest, PositionEstimate, SourceError};
+use magservo_core::{
+    ActuatorUnit, CameraImage, Capture, ForceRequest, PositionEstimate, SourceError,
+};
 use magservo_servo::pid::PidGains;
 use magservo_servo::theory::stokes_drag_n_s_per_m;
 use magservo_servo::trajectory::Experiment;
@@ -40,6 +42,7 @@ use rand::Rng as _;
 use crate::chain::{ControlChain, ForceControl, TickRecord};
 use crate::csv_io::{CsvRows, Partial};
 use crate::multicoil_rig::MulticoilRig;
+use crate::record::{FrameSink, Recording};
 use crate::rig::Measurement;
 use crate::runtime::{run_lockstep, run_threaded, Acquire, Ending, Estimator};
 
@@ -692,125 +695,122 @@ pub fn designs(rig: &MulticoilRig, task: Experiment) -> Result<Vec<RobotDesign>>
         .collect())
 }
 
-/// A recording's CSV file, flushed row by row.
-type Rows = CsvRows<std::io::BufWriter<std::fs::File>>;
+/// `servo --record DIR` on the multicoil rig: a [`Recording`] whose `ticks.csv` has the
+/// `--out` columns and whose `rig.toml` opens with `# record_frame_every`, `# seed`, `# task`
+/// and `# seconds` (its field model beside it for the built-in rig). On the image path every
+/// N-th exposure's frames go to [`StereoPngFrames`].
+pub type StereoRecording = Recording<StereoPngFrames>;
 
-/// `servo --record DIR` on the multicoil rig. DIR holds `ticks.csv` (the `--out` columns, one
-/// row per tick, flushed as written), `rig.toml` (the rig, opening with `# record_frame_every`,
-/// `# seed`, `# task` and `# seconds`; its field model beside it for the built-in rig) and, on
-/// the image path, every N-th exposure's frames as `left/frame_TTTTTT.png` and
-/// `right/frame_TTTTTT.png` (T the tick; each written whole, then renamed), their truth as
-/// `truth.csv` and the cameras the tracker used as `stereo.toml`: `track-stereo --cameras
-/// DIR/stereo.toml --left DIR/left --right DIR/right --truth DIR/truth.csv` tracks them again.
+/// A recording's stereo frames: `left/frame_TTTTTT.png` and `right/frame_TTTTTT.png` (T the
+/// tick; each written whole, then renamed), their truth as `truth.csv` and the cameras the
+/// tracker used as `stereo.toml`: `track-stereo --cameras DIR/stereo.toml --left DIR/left
+/// --right DIR/right --truth DIR/truth.csv` tracks them again.
 #[derive(Debug)]
-pub struct StereoRecording {
+pub struct StereoPngFrames {
     dir: std::path::PathBuf,
-    every: u64,
-    ticks: Rows,
-    frames: Option<(Rows, [Camera; 2], Vec<f64>)>,
+    truth: CsvRows<std::fs::File>,
+    cameras: [Camera; 2],
+    radii_m: Vec<f64>,
     written: usize,
 }
 
-impl StereoRecording {
-    /// Create DIR and its files. `cameras` (the tracker's, rig frame) and `radii_m` are given
-    /// on the image path; `header` opens rig.toml.
-    pub fn create(
-        dir: &Path,
-        rig: &MulticoilRig,
-        header: &str,
-        every: u64,
-        cameras: Option<([Camera; 2], Vec<f64>)>,
-    ) -> Result<Self> {
-        // Frames of an earlier recording would pair with this one's.
+impl StereoPngFrames {
+    /// Create `dir/left`, `dir/right`, `dir/stereo.toml` (the tracker's `cameras`, rig frame)
+    /// and `dir/truth.csv`.
+    pub fn create(dir: &Path, cameras: [Camera; 2], radii_m: Vec<f64>) -> Result<Self> {
         for side in ["left", "right"] {
-            if std::fs::read_dir(dir.join(side)).is_ok_and(|mut it| it.next().is_some()) {
-                bail!(
-                    "--record {}: {side}/ is not empty (an earlier recording?); record into a \
-                     new directory",
-                    dir.display()
-                );
-            }
+            let d = dir.join(side);
+            std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
         }
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let rows = |name: &str, header: &[String]| -> Result<_> {
-            let path = dir.join(name);
-            let f = std::fs::File::create(&path)
-                .with_context(|| format!("creating {}", path.display()))?;
-            CsvRows::new(&path, std::io::BufWriter::new(f), header)
-        };
+        let file = crate::stereo_cmd::StereoFile::of_rig_cameras(&cameras);
         let text = format!(
-            "# {} = {every}\n{header}{}",
-            crate::record::FRAME_EVERY_KEY,
-            rig.to_toml_in(dir)?
+            "# The cameras the servo's tracker used (magservo servo --record).\n{}",
+            toml::to_string(&file)?
         );
-        crate::csv_io::write_text(&dir.join("rig.toml"), &text)?;
-        let ticks = rows("ticks.csv", &columns(rig.n_coils()))?;
-        let frames = match cameras {
-            None => None,
-            Some((cams, radii)) => {
-                for side in ["left", "right"] {
-                    let d = dir.join(side);
-                    std::fs::create_dir_all(&d)
-                        .with_context(|| format!("creating {}", d.display()))?;
-                }
-                let file = crate::stereo_cmd::StereoFile::of_rig_cameras(&cams);
-                let text = format!(
-                    "# The cameras the servo's tracker used (magservo servo --record).\n{}",
-                    toml::to_string(&file)?
-                );
-                crate::csv_io::write_text(&dir.join("stereo.toml"), &text)?;
-                let header: Vec<String> = crate::stereo_cmd::TRUTH_COLUMNS
-                    .iter()
-                    .map(|c| c.to_string())
-                    .collect();
-                Some((rows("truth.csv", &header)?, cams, radii))
-            }
-        };
+        crate::csv_io::write_text(&dir.join("stereo.toml"), &text)?;
+        let path = dir.join("truth.csv");
+        let f =
+            std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         Ok(Self {
             dir: dir.to_path_buf(),
-            every,
-            ticks,
-            frames,
+            truth: CsvRows::new(&path, f, &crate::stereo_cmd::TRUTH_COLUMNS)?,
+            cameras,
+            radii_m,
             written: 0,
         })
     }
+}
 
-    /// Record one tick: its `--out` row and, every N-th tick, its frames and their truth.
-    pub fn push(&mut self, e: &Exposure, row: &[String]) -> Result<()> {
-        if let (Some((truth, cams, radii)), Some(frames), Some(t)) =
-            (self.frames.as_mut(), &e.frames, &e.truth)
-        {
-            if e.index.is_multiple_of(self.every) {
-                for (side, img) in ["left", "right"].iter().zip(frames.iter()) {
-                    let path = self
-                        .dir
-                        .join(side)
-                        .join(format!("frame_{:06}.png", e.index));
-                    let tmp = path.with_extension("png.partial");
-                    magservo_datasets::folder::write_png_rgb(&tmp, img)
-                        .with_context(|| format!("recording tick {}", e.index))?;
-                    std::fs::rename(&tmp, &path)
-                        .with_context(|| format!("renaming to {}", path.display()))?;
-                }
-                let robots: Vec<(Vector3<f64>, f64)> =
-                    t.pos_m.iter().copied().zip(radii.iter().copied()).collect();
-                crate::stereo_cmd::push_truth(truth, cams, self.written, &robots)?;
-                self.written += 1;
-            }
+impl FrameSink for StereoPngFrames {
+    type Input = Exposure;
+    /// The exposure's two frames and their truth (nothing for an exposure without either).
+    fn push(&mut self, e: &Exposure) -> Result<()> {
+        let (Some(frames), Some(t)) = (&e.frames, &e.truth) else {
+            return Ok(());
+        };
+        for (side, img) in ["left", "right"].iter().zip(frames.iter()) {
+            let path = self
+                .dir
+                .join(side)
+                .join(format!("frame_{:06}.png", e.index));
+            let tmp = path.with_extension("png.partial");
+            magservo_datasets::folder::write_png_rgb(&tmp, img)
+                .with_context(|| format!("recording tick {}", e.index))?;
+            std::fs::rename(&tmp, &path)
+                .with_context(|| format!("renaming to {}", path.display()))?;
         }
-        self.ticks.push(row)
+        let robots: Vec<(Vector3<f64>, f64)> = t
+            .pos_m
+            .iter()
+            .copied()
+            .zip(self.radii_m.iter().copied())
+            .collect();
+        crate::stereo_cmd::push_truth(&mut self.truth, &self.cameras, self.written, &robots)?;
+        self.written += 1;
+        Ok(())
     }
-
-    /// Frame pairs written so far.
-    pub fn frames_written(&self) -> usize {
+    fn written(&self) -> usize {
         self.written
     }
 }
 
-/// Columns of `--out`.
-fn columns(n_coils: usize) -> Vec<String> {
+/// `--record DIR`: refuses a DIR whose `left/` or `right/` holds files (an earlier
+/// recording's frames would pair with this one's), then creates the [`StereoRecording`].
+fn create_recording(
+    dir: &Path,
+    rig: &MulticoilRig,
+    header: &str,
+    every: u64,
+    cameras: Option<([Camera; 2], Vec<f64>)>,
+) -> Result<StereoRecording> {
+    for side in ["left", "right"] {
+        if std::fs::read_dir(dir.join(side)).is_ok_and(|mut it| it.next().is_some()) {
+            bail!(
+                "--record {}: {side}/ is not empty (an earlier recording?); record into a new \
+                 directory",
+                dir.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let toml = format!("{header}{}", rig.to_toml_in(dir)?);
+    Recording::create(
+        dir,
+        &toml,
+        every,
+        &columns(rig.n_robots(), rig.n_coils()),
+        |dir| {
+            cameras
+                .map(|(c, r)| StereoPngFrames::create(dir, c, r))
+                .transpose()
+        },
+    )
+}
+
+/// Columns of `--out` for `n_bodies` robots and `n_coils` coils (currents, A).
+fn columns(n_bodies: usize, n_coils: usize) -> Vec<String> {
     let mut c = vec!["tick".to_string(), "t_s".to_string()];
-    for j in 1..=2 {
+    for j in 1..=n_bodies {
         for what in ["path", "meas", "true", "force"] {
             let unit = if what == "force" { "n" } else { "m" };
             for a in ["x", "y", "z"] {
@@ -818,7 +818,7 @@ fn columns(n_coils: usize) -> Vec<String> {
             }
         }
     }
-    c.extend((1..=n_coils).map(|k| format!("i{k}_a")));
+    c.extend(crate::record::coil_columns(n_coils, ActuatorUnit::Amps));
     c.push("t_max_c".into());
     c.push("fault".into());
     c
@@ -991,13 +991,17 @@ pub fn run_with(
     let driver = handle.clone();
     let mut rows = match out {
         Some(p) => Some((
-            CsvRows::new(p, Partial::create(p)?, &columns(rig.n_coils()))?,
+            CsvRows::new(
+                p,
+                Partial::create(p)?,
+                &columns(rig.n_robots(), rig.n_coils()),
+            )?,
             p,
         )),
         None => None,
     };
     let mut recording = match &outputs.record {
-        Some(dir) => Some(StereoRecording::create(
+        Some(dir) => Some(create_recording(
             dir,
             rig,
             &format!(
@@ -1076,7 +1080,7 @@ pub fn run_with(
                     .with_context(|| format!("--out {}", path.display()))?;
             }
             if let Some(r) = recording.as_mut() {
-                r.push(e, &cells)?;
+                r.push(e.index, e, &cells)?;
             }
         }
         Ok(())

@@ -21,18 +21,28 @@ pos_x_um,pos_y_um,pos_z_um,setpoint_x_um,setpoint_y_um,setpoint_z_um,\
 force_x_pn,force_y_pn,force_z_pn,i1_a,i2_a,i3_a,i4_a,i5_a,i6_a,current_scale,\
 true_x_um,true_y_um,true_z_um,drift_x_um,drift_y_um,drift_z_um,fault";
 
-/// Column names of `ticks.csv` for a command of `n_coils` values in `unit`: the coil columns
-/// are `i1_a..` (currents, A) or `v1_v..` (desired Hall voltages, V, flux drive), the scale
-/// column `current_scale` or `command_scale`. For 6 coils in A this is [`CSV_HEADER`]'s.
+/// The coil columns of a tick log for a command of `n_coils` values in `unit`: `i1_a..` (currents,
+/// A) or `v1_v..` (desired Hall voltages, V, flux drive).
+pub fn coil_columns(n_coils: usize, unit: ActuatorUnit) -> impl Iterator<Item = String> {
+    let (prefix, suffix) = match unit {
+        ActuatorUnit::Amps => ("i", "a"),
+        ActuatorUnit::HallVolts => ("v", "v"),
+    };
+    (1..=n_coils).map(move |k| format!("{prefix}{k}_{suffix}"))
+}
+
+/// Column names of the hexapole's `ticks.csv` for a command of `n_coils` values in `unit`: the
+/// coil columns of [`coil_columns`], the scale column `current_scale` (A) or `command_scale`
+/// (V). For 6 coils in A this is [`CSV_HEADER`]'s.
 pub fn csv_columns(n_coils: usize, unit: ActuatorUnit) -> Vec<String> {
-    let (prefix, suffix, scale) = match unit {
-        ActuatorUnit::Amps => ("i", "a", "current_scale"),
-        ActuatorUnit::HallVolts => ("v", "v", "command_scale"),
+    let scale = match unit {
+        ActuatorUnit::Amps => "current_scale",
+        ActuatorUnit::HallVolts => "command_scale",
     };
     let mut cols = Vec::new();
     for c in CSV_HEADER.split(',') {
         match c {
-            "i1_a" => cols.extend((1..=n_coils).map(|k| format!("{prefix}{k}_{suffix}"))),
+            "i1_a" => cols.extend(coil_columns(n_coils, unit)),
             "i2_a" | "i3_a" | "i4_a" | "i5_a" | "i6_a" => {}
             "current_scale" => cols.push(scale.to_owned()),
             c => cols.push(c.to_owned()),
@@ -93,43 +103,128 @@ pub fn tick_cells(rec: &TickRecord, truth: Option<&GroundTruth>) -> Vec<String> 
 /// other comment lines: `# seed = S`, `# task = hold`, `# seconds = T` (see `replay`).
 pub const FRAME_EVERY_KEY: &str = "record_frame_every";
 
-/// Writes a recording directory.
-#[derive(Debug)]
-pub struct Recorder {
-    /// ticks.csv, a row per tick.
-    csv: CsvRows<File>,
-    /// None: the per-tick CSV alone (`servo --out`).
-    frames: Option<TiffStackWriter>,
-    frame_every: u64,
-}
-
 fn opt(v: Option<f64>, scale: f64) -> String {
     v.map(|x| format!("{}", x * scale)).unwrap_or_default()
 }
 
-impl Recorder {
-    /// Create `dir` and its files; `rig_toml` is written as `rig.toml` after the
-    /// [`FRAME_EVERY_KEY`] comment; the coil columns are
-    /// for `n_coils` values in `unit` ([`csv_header`]).
+/// Where a recording's frames go: the input of every N-th tick, as the rig's cameras gave it
+/// (the hexapole's mono frame into a TIFF stack, [`TiffFrames`]; the multi-coil rig's stereo
+/// pair as PNG files, `multicoil_servo::StereoPngFrames`).
+pub trait FrameSink {
+    /// One tick's camera input.
+    type Input: ?Sized;
+    /// Store `input`.
+    fn push(&mut self, input: &Self::Input) -> Result<()>;
+    /// Inputs stored so far.
+    fn written(&self) -> usize;
+}
+
+/// A recording directory of any rig: `rig.toml` (opening with `# record_frame_every = N`, then
+/// the caller's text), `ticks.csv` (the rig's columns, one row per tick, each flushed as it is
+/// written, so a crash leaves a readable file) and every N-th tick's frames (ticks 0, N, 2N,
+/// ...) through a [`FrameSink`]. Without frames it is the per-tick CSV alone (`servo --out`).
+#[derive(Debug)]
+pub struct Recording<S> {
+    ticks: CsvRows<File>,
+    frames: Option<S>,
+    frame_every: u64,
+}
+
+impl<S: FrameSink> Recording<S> {
+    /// Create `dir`, its `rig.toml` (`rig_toml` after the [`FRAME_EVERY_KEY`] comment) and
+    /// `ticks.csv` with `columns`; `frames` then opens the frame sink in `dir` (None: no frames,
+    /// as on the ideal measurement).
     pub fn create(
+        dir: &Path,
+        rig_toml: &str,
+        frame_every: u64,
+        columns: &[String],
+        frames: impl FnOnce(&Path) -> Result<Option<S>>,
+    ) -> Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let frame_every = frame_every.max(1);
+        let rig_toml = format!("# {FRAME_EVERY_KEY} = {frame_every}\n{rig_toml}");
+        crate::csv_io::write_text(&dir.join("rig.toml"), &rig_toml)?;
+        let ticks = Self::ticks_csv(&dir.join("ticks.csv"), columns)?;
+        Ok(Self {
+            ticks,
+            frames: frames(dir)?,
+            frame_every,
+        })
+    }
+
+    /// The per-tick CSV alone, at `path`, with `columns`.
+    pub fn csv_only(path: &Path, columns: &[String]) -> Result<Self> {
+        Ok(Self {
+            ticks: Self::ticks_csv(path, columns)?,
+            frames: None,
+            frame_every: 1,
+        })
+    }
+
+    fn ticks_csv(path: &Path, columns: &[String]) -> Result<CsvRows<File>> {
+        let f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        CsvRows::new(path, f, columns)
+    }
+
+    /// Record tick `tick`: its input through the frame sink (every N-th tick), then its `row`,
+    /// flushed.
+    pub fn push(&mut self, tick: u64, input: &S::Input, row: &[String]) -> Result<()> {
+        if let Some(frames) = &mut self.frames {
+            if tick.is_multiple_of(self.frame_every) {
+                frames.push(input)?;
+            }
+        }
+        self.ticks.push(row)
+    }
+
+    /// Frames (or frame sets) stored so far.
+    pub fn frames_written(&self) -> usize {
+        self.frames.as_ref().map_or(0, FrameSink::written)
+    }
+}
+
+/// The hexapole's frames: a multi-page 16-bit TIFF, `frames.tif`.
+#[derive(Debug)]
+pub struct TiffFrames(TiffStackWriter);
+
+impl FrameSink for TiffFrames {
+    type Input = Frame;
+    fn push(&mut self, frame: &Frame) -> Result<()> {
+        // Ideal-measurement frames carry no pixels: nothing to store.
+        if !frame.pixels.is_empty() {
+            self.0.push(frame)?;
+        }
+        Ok(())
+    }
+    fn written(&self) -> usize {
+        self.0.pages()
+    }
+}
+
+/// The hexapole's recording: `frames.tif` and [`csv_columns`]' `ticks.csv`.
+pub type Recorder = Recording<TiffFrames>;
+
+impl Recording<TiffFrames> {
+    /// Create the hexapole recording `dir` for a command of `n_coils` values in `unit`.
+    pub fn hexapole(
         dir: &Path,
         rig_toml: &str,
         frame_every: u64,
         n_coils: usize,
         unit: ActuatorUnit,
     ) -> Result<Self> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let frame_every = frame_every.max(1);
-        let rig_toml = format!("# {FRAME_EVERY_KEY} = {frame_every}\n{rig_toml}");
-        std::fs::write(dir.join("rig.toml"), rig_toml)
-            .with_context(|| format!("writing {}/rig.toml", dir.display()))?;
-        let csv = Self::ticks_csv(&dir.join("ticks.csv"), n_coils, unit)?;
-        let frames = TiffStackWriter::create(&dir.join("frames.tif"))?;
-        Ok(Self {
-            csv,
-            frames: Some(frames),
+        Self::create(
+            dir,
+            rig_toml,
             frame_every,
-        })
+            &csv_columns(n_coils, unit),
+            |dir| {
+                Ok(Some(TiffFrames(TiffStackWriter::create(
+                    &dir.join("frames.tif"),
+                )?)))
+            },
+        )
     }
 
     /// One run's recording of a multi-run task (grid and circles: one per allocation; indent:
@@ -147,7 +242,7 @@ impl Recorder {
             return Ok(None);
         };
         let toml = format!("# seed = {seed}\n# run: {what}\n{}", rig.to_toml()?);
-        Self::create(
+        Self::hexapole(
             &root.join(name),
             &toml,
             frame_every,
@@ -157,42 +252,19 @@ impl Recorder {
         .map(Some)
     }
 
-    /// The per-tick CSV alone, at `path` (`servo --out` for hold and force-verify); the same
-    /// columns as a recording's ticks.csv.
-    pub fn csv_only(path: &Path, n_coils: usize, unit: ActuatorUnit) -> Result<Self> {
-        Ok(Self {
-            csv: Self::ticks_csv(path, n_coils, unit)?,
-            frames: None,
-            frame_every: 1,
-        })
+    /// The hexapole's per-tick CSV alone, at `path` (`servo --out` for hold and force-verify).
+    pub fn hexapole_csv(path: &Path, n_coils: usize, unit: ActuatorUnit) -> Result<Self> {
+        Self::csv_only(path, &csv_columns(n_coils, unit))
     }
 
-    /// `path` created with [`csv_columns`]'s header.
-    fn ticks_csv(path: &Path, n_coils: usize, unit: ActuatorUnit) -> Result<CsvRows<File>> {
-        let f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        CsvRows::new(path, f, &csv_columns(n_coils, unit))
-    }
-
-    /// Record one tick: the frame into frames.tif (every `frame_every`-th), its row
-    /// ([`tick_cells`]) into the CSV, flushed.
-    pub fn push(
+    /// Record one hexapole tick: the frame (every N-th) and its row ([`tick_cells`]).
+    pub fn push_tick(
         &mut self,
         frame: &Frame,
         rec: &TickRecord,
         truth: Option<&GroundTruth>,
     ) -> Result<()> {
-        // Ideal-measurement frames carry no pixels: nothing to store.
-        if let Some(frames) = &mut self.frames {
-            if frame.index.is_multiple_of(self.frame_every) && !frame.pixels.is_empty() {
-                frames.push(frame)?;
-            }
-        }
-        self.csv.push(&tick_cells(rec, truth))
-    }
-
-    /// Frames written to the TIFF stack.
-    pub fn frames_written(&self) -> usize {
-        self.frames.as_ref().map_or(0, |f| f.pages())
+        self.push(frame.index, frame, &tick_cells(rec, truth))
     }
 }
 
@@ -208,7 +280,7 @@ mod tests {
     fn a_fault_message_with_commas_quotes_and_lines_round_trips_through_ticks_csv() {
         let dir = tempfile::tempdir().expect("dir");
         let path = dir.path().join("ticks.csv");
-        let mut rec = Recorder::csv_only(&path, 6, ActuatorUnit::Amps).expect("create");
+        let mut rec = Recorder::hexapole_csv(&path, 6, ActuatorUnit::Amps).expect("create");
         let fault = "tick 3: left the workspace: at (1, 2, 3) um, \"outside\"\nsecond line";
         let mut tick = TickRecord {
             tick: 3,
@@ -226,10 +298,10 @@ mod tests {
             fault: Some(fault.to_owned()),
         };
         let frame = Frame::new(3, 0.5, 1, 1, 16, vec![0]).expect("frame");
-        rec.push(&frame, &tick, None).expect("row");
+        rec.push_tick(&frame, &tick, None).expect("row");
         tick.tick = 4;
         tick.fault = None;
-        rec.push(&frame, &tick, None).expect("row");
+        rec.push_tick(&frame, &tick, None).expect("row");
         drop(rec);
         let t = crate::csv_io::read_text_table(&path).expect("read");
         assert_eq!(t.headers.join(","), CSV_HEADER);

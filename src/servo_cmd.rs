@@ -558,7 +558,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     }
 
     let mut recorder = match &args.record {
-        Some(dir) => Some(Recorder::create(
+        Some(dir) => Some(Recorder::hexapole(
             dir,
             &format!(
                 "# seed = {}\n# task = {}\n# seconds = {seconds}\n{}",
@@ -574,7 +574,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
     };
     // hold / force-verify: `--out` is the per-tick CSV (a recording's ticks.csv columns).
     let mut out_csv = match &args.out {
-        Some(p) => Some(Recorder::csv_only(
+        Some(p) => Some(Recorder::hexapole_csv(
             p,
             control.guard.n_coils(),
             control.guard.unit(),
@@ -628,10 +628,10 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
             }
         }
         if let Some(r) = recorder.as_mut() {
-            r.push(frame, rec, truth.as_ref())?;
+            r.push_tick(frame, rec, truth.as_ref())?;
         }
         if let Some(r) = out_csv.as_mut() {
-            r.push(frame, rec, truth.as_ref())?;
+            r.push_tick(frame, rec, truth.as_ref())?;
         }
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
@@ -847,12 +847,8 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         "currents_off_tick": currents_off_tick,
         "coils": coils,
         "force_verify": phases,
-        "realtime": args.realtime.then(|| serde_json::json!({
-            "frames": paced.frames,
-            "missed_deadlines": paced.missed_deadlines,
-            "late_frames": paced.late_frames,
-            "max_lateness_ms": paced.max_lateness_s * 1e3,
-        })),
+        // The same keys as the multicoil servo's `threaded.realtime`.
+        "realtime": args.realtime.then_some(paced),
     });
     Ok(ServoSummary {
         report: out,

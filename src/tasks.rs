@@ -98,7 +98,7 @@ fn run_once(
         }
         let capture = frame.capture_tick(dt);
         if let Some(r) = recorder.as_mut() {
-            r.push(frame, rec, handle.ground_truth(frame).as_ref())?;
+            r.push_tick(frame, rec, handle.ground_truth(frame).as_ref())?;
         }
         while wi < windows.len() && capture >= windows[wi].to {
             wi += 1;

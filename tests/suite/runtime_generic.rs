@@ -1,6 +1,6 @@
 //! A second, fake rig built here in the test: 9 coils, 2 bodies, two RGB cameras, a trivial
 //! controller and allocator. It runs through the same runtime (lock-step and threaded), control
-//! chain and guard as the hexapole; nothing of those is copied for it.
+//! chain, guard and recorder as the hexapole; nothing of those is copied for it.
 
 // The fixtures' impls (outside #[test] functions) lock a test-only mutex.
 #![allow(clippy::unwrap_used)]
@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use magservo::chain::{ControlChain, ForceControl, TickRecord};
+use magservo::record::{coil_columns, FrameSink, Recording};
 use magservo::runtime::{run_lockstep, run_threaded, Acquire, Ending, Estimator};
 use magservo_actuation::{ActuationError, Fault, ForceAllocator};
 use magservo_core::{
@@ -310,6 +311,21 @@ fn check_run(records: &[Record], plant: &Shared, tol_m: f64) {
     assert_eq!(p.currents_a, vec![0.0; N_COILS]);
 }
 
+/// The fake rig's frames for a recording: only counted (a real rig writes image files).
+struct CountedFrames(usize);
+
+impl FrameSink for CountedFrames {
+    type Input = FrameSet;
+    fn push(&mut self, set: &FrameSet) -> anyhow::Result<()> {
+        assert_eq!(set.cameras.len(), 2);
+        self.0 += 1;
+        Ok(())
+    }
+    fn written(&self) -> usize {
+        self.0
+    }
+}
+
 #[test]
 fn nine_coil_two_body_stereo_rig_runs_lock_step() {
     crate::common::init();
@@ -320,6 +336,16 @@ fn nine_coil_two_body_stereo_rig_runs_lock_step() {
     };
     let mut driver = Amplifiers(plant.clone(), ActuatorUnit::Amps);
     let mut records = Vec::new();
+    // The recorder of every rig, sized from this one's coils and unit, every 10th frame set.
+    let dir = tempfile::tempdir().unwrap();
+    let columns: Vec<String> = ["tick".to_string()]
+        .into_iter()
+        .chain(coil_columns(N_COILS, ActuatorUnit::Amps))
+        .collect();
+    let mut recording = Recording::create(dir.path(), "# fake rig\n", 10, &columns, |_| {
+        Ok(Some(CountedFrames(0)))
+    })
+    .unwrap();
     let ending = run_lockstep(
         &mut source,
         &mut driver,
@@ -328,6 +354,9 @@ fn nine_coil_two_body_stereo_rig_runs_lock_step() {
         150,
         &mut |set: &FrameSet, rec: &Record| {
             assert_eq!(set.cameras.len(), 2);
+            let mut row = vec![rec.tick.to_string()];
+            row.extend(rec.command().values.iter().map(f64::to_string));
+            recording.push(rec.tick, set, &row)?;
             records.push(rec.clone());
             Ok(())
         },
@@ -335,6 +364,14 @@ fn nine_coil_two_body_stereo_rig_runs_lock_step() {
     .unwrap();
     assert_eq!(ending, Ending::Completed);
     assert_eq!(records.len(), 150);
+    assert_eq!(recording.frames_written(), 15);
+    drop(recording);
+    let ticks = magservo::csv_io::read_text_table(&dir.path().join("ticks.csv")).unwrap();
+    assert_eq!(ticks.headers.len(), 1 + N_COILS);
+    assert_eq!(ticks.headers[N_COILS], "i9_a");
+    assert_eq!(ticks.rows.len(), 150);
+    let rig_toml = std::fs::read_to_string(dir.path().join("rig.toml")).unwrap();
+    assert_eq!(rig_toml, "# record_frame_every = 10\n# fake rig\n");
     // The spot centroid is good to a few hundredths of a pixel (10 um): 2 um is ample and
     // far below the 50-100 um the bodies travel.
     check_run(&records, &plant, 2e-6);

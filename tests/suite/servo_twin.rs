@@ -478,7 +478,7 @@ fn realtime_live_run_reports_its_deadlines() {
         s.ticks
     );
     assert!(r["missed_deadlines"].as_u64().unwrap() < frames);
-    assert!(r["max_lateness_ms"].as_f64().unwrap() >= 0.0);
+    assert!(r["max_lateness_s"].as_f64().unwrap() >= 0.0);
     // Without --live the flag is a usage error (clap: `requires`).
     let (code, _, err) = common::magservo_status(&["servo", "--realtime"]);
     assert_eq!(code, 1, "{err}");
