@@ -16,33 +16,24 @@ use crate::pipeline::{build_stages, current_allocator, twin_estimator, TickRecor
 use crate::rig::{Measurement, Rig};
 use crate::runtime::{run_lockstep, Ending};
 use crate::servo_cmd::{ServoArgs, ServoSummary, Task};
-use magservo_servo::stats::AxisStats;
+use magservo_servo::schedule::{MethodComparison, MethodWindows, WindowAnalysis, WindowStats};
 
-/// Statistics of one analysed window (a grid position or a circle).
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct WindowStats {
-    /// What the window is (grid point or circle).
-    pub label: String,
-    /// Nominal target (grid) or circle centre, µm.
-    pub target_um: [f64; 3],
-    /// Samples.
-    pub samples: u64,
-    /// Mean of measured minus target (grid: steady-state error; circles: tracking error), nm.
-    pub mean_error_nm: [f64; 3],
-    /// Standard deviation of the measured position about the target (Brownian motion), nm.
-    pub std_nm: [f64; 3],
-    /// Mean absolute current per coil, A.
-    pub mean_abs_current_a: [f64; 6],
-    /// Mean of the current vector's norm, A.
-    pub mean_current_norm_a: f64,
-}
-
-#[derive(Default)]
-struct Acc {
-    err: AxisStats,
-    abs_current: [f64; 6],
-    norm: f64,
-    n: u64,
+/// `servo --task grid | circles --json`: the run's settings and its [`MethodComparison`].
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PathTaskReport {
+    /// The task.
+    pub task: Task,
+    /// Seed.
+    pub seed: u64,
+    /// Ideal or image measurement.
+    pub measurement: Measurement,
+    /// Proportional gain, pN/µm.
+    pub gain_pn_per_um: f64,
+    /// Both runs ran to the end.
+    pub completed: bool,
+    /// Both allocations, window by window.
+    #[serde(flatten)]
+    pub comparison: MethodComparison,
 }
 
 fn run_once(
@@ -73,8 +64,7 @@ fn run_once(
     control.controller.reference.path = Some(path.clone());
     let (camera, coils, handle) = twin.into_handles();
     let mut estimator = twin_estimator(rig, track, &handle, args.seed.value)?;
-    let mut acc: Vec<Acc> = windows.iter().map(|_| Acc::default()).collect();
-    let mut wi = 0usize;
+    let mut analysis = WindowAnalysis::new(&windows);
     #[cfg(feature = "rerun")]
     let mut rr = args
         .rerun
@@ -100,22 +90,13 @@ fn run_once(
         if let Some(r) = recorder.as_mut() {
             r.push_tick(frame, rec, handle.ground_truth(frame).as_ref())?;
         }
-        while wi < windows.len() && capture >= windows[wi].to {
-            wi += 1;
-        }
-        if wi < windows.len() && capture >= windows[wi].from {
-            if let Some(t) = &rec.track {
-                // Compare with the target at the capture time (the set-point the bead was
-                // asked to be at when the frame was taken).
-                acc[wi].err.push(t.position.pos_m - path.target_at(capture));
-                let i = &rec.command().values;
-                for (a, c) in acc[wi].abs_current.iter_mut().zip(i) {
-                    *a += c.abs();
-                }
-                acc[wi].norm += i.iter().map(|c| c * c).sum::<f64>().sqrt();
-                acc[wi].n += 1;
-            }
-        }
+        // Compared with the target at the capture time (the set-point the bead was asked to
+        // be at when the frame was taken).
+        let error = rec
+            .track
+            .as_ref()
+            .map(|t| t.position.pos_m - path.target_at(capture));
+        analysis.push(capture, error, &rec.command().values);
         Ok(())
     };
     let (mut source, mut coils) = (camera, coils);
@@ -133,36 +114,7 @@ fn run_once(
     if let Some(r) = rr.take() {
         r.finish()?;
     }
-    let stats = windows
-        .iter()
-        .zip(&acc)
-        .map(|(w, a)| {
-            let n = a.n.max(1) as f64;
-            let (m, s) = (a.err.mean(), a.err.std());
-            WindowStats {
-                label: w.label.clone(),
-                target_um: w.target_um,
-                samples: a.n,
-                mean_error_nm: [m[0] * 1e9, m[1] * 1e9, m[2] * 1e9],
-                std_nm: [s[0] * 1e9, s[1] * 1e9, s[2] * 1e9],
-                mean_abs_current_a: a.abs_current.map(|v| v / n),
-                mean_current_norm_a: a.norm / n,
-            }
-        })
-        .collect();
-    Ok((stats, ending, ticks, wall))
-}
-
-fn mean3(rows: &[WindowStats], f: impl Fn(&WindowStats) -> [f64; 3]) -> [f64; 3] {
-    let n = rows.len().max(1) as f64;
-    let mut m = [0.0; 3];
-    for r in rows {
-        let v = f(r);
-        for k in 0..3 {
-            m[k] += v[k] / n;
-        }
-    }
-    m
+    Ok((analysis.finish(), ending, ticks, wall))
 }
 
 /// Run a path task with the rig's optimal method and with constant constraints.
@@ -207,80 +159,23 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
         all_completed &= matches!(ending, Ending::Completed);
         results.push((method, rows));
     }
-    let (opt, con) = (&results[0].1, &results[1].1);
-    writeln!(
-        s,
-        "\n{:<14} | {:^38} | {:^38}",
-        "",
-        format!("{} allocation", results[0].0.name()),
-        "constant constraints"
-    )?;
-    writeln!(
-        s,
-        "{:<14} | {:>24} {:>13} | {:>24} {:>13}",
-        if args.task == Task::Grid {
-            "position"
-        } else {
-            "circle"
-        },
-        "error x,y,z [nm]",
-        "std [nm] |I|",
-        "error x,y,z [nm]",
-        "std [nm] |I|"
-    )?;
-    for (a, b) in opt.iter().zip(con) {
-        let fmt = |r: &WindowStats| {
-            format!(
-                "{:>7.1} {:>7.1} {:>7.1} {:>5.1}/{:>5.1}/{:>5.1} {:>5.3}",
-                r.mean_error_nm[0],
-                r.mean_error_nm[1],
-                r.mean_error_nm[2],
-                r.std_nm[0],
-                r.std_nm[1],
-                r.std_nm[2],
-                r.mean_current_norm_a
-            )
-        };
-        writeln!(s, "{:<14} | {} | {}", a.label, fmt(a), fmt(b))?;
-    }
-    let smaller_i = opt
+    let mut runs = results
         .iter()
-        .zip(con)
-        .filter(|(a, b)| a.mean_current_norm_a < b.mean_current_norm_a)
-        .count();
-    let smaller_std = opt
-        .iter()
-        .zip(con)
-        .filter(|(a, b)| a.std_nm.iter().sum::<f64>() < b.std_nm.iter().sum::<f64>())
-        .count();
-    let (so, sc) = (mean3(opt, |r| r.std_nm), mean3(con, |r| r.std_nm));
-    let abs_err = |r: &WindowStats| r.mean_error_nm.map(f64::abs);
-    let (eo, ec) = (mean3(opt, abs_err), mean3(con, abs_err));
-    let io = opt.iter().map(|r| r.mean_current_norm_a).sum::<f64>() / opt.len().max(1) as f64;
-    let ic = con.iter().map(|r| r.mean_current_norm_a).sum::<f64>() / con.len().max(1) as f64;
-    writeln!(
-        s,
-        "\nmean over {} windows:        |error| x,y,z [nm]      std x,y,z [nm]        |I| [A]",
-        opt.len()
-    )?;
-    writeln!(
-        s,
-        "  {:<24} {:>6.1} {:>6.1} {:>6.1}   {:>6.1} {:>6.1} {:>6.1}   {:>8.3}",
-        results[0].0.name(),
-        eo[0],
-        eo[1],
-        eo[2],
-        so[0],
-        so[1],
-        so[2],
-        io
-    )?;
-    writeln!(
-        s,
-        "  {:<24} {:>6.1} {:>6.1} {:>6.1}   {:>6.1} {:>6.1} {:>6.1}   {:>8.3}",
-        "constant", ec[0], ec[1], ec[2], sc[0], sc[1], sc[2], ic
-    )?;
-    writeln!(s, "optimal allocation: smaller currents at {smaller_i}/{n}, smaller Brownian std at {smaller_std}/{n}", n = opt.len())?;
+        .map(|(m, rows)| MethodWindows {
+            method: m.name().to_string(),
+            windows: rows.clone(),
+        });
+    let (optimal_run, constant_run) = (runs.next(), runs.next());
+    let (Some(optimal_run), Some(constant_run)) = (optimal_run, constant_run) else {
+        anyhow::bail!("a path task runs two allocations");
+    };
+    let window_kind = if args.task == Task::Grid {
+        "position"
+    } else {
+        "circle"
+    };
+    let comparison = MethodComparison::new(optimal_run, constant_run, window_kind);
+    write!(s, "{comparison}")?;
     if let Some(p) = &args.out {
         let mut csv = crate::csv_io::CsvText::new(&[
             "method",
@@ -326,20 +221,18 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
         csv.write(p)?;
         writeln!(s, "wrote {}", p.display())?;
     }
-    let json = serde_json::json!({
-        "task": args.task,
-        "seed": args.seed.value,
-        "measurement": rig.twin.measurement,
-        "gain_pn_per_um": rig.gain_n_per_m() * 1e6,
-        "completed": all_completed,
-        "methods": results.iter().map(|(m, rows)| serde_json::json!({"method": m.name(), "windows": rows})).collect::<Vec<_>>(),
-        "optimal_smaller_currents": smaller_i,
-        "optimal_smaller_std": smaller_std,
-    });
+    let report = PathTaskReport {
+        task: args.task,
+        seed: args.seed.value,
+        measurement: rig.twin.measurement,
+        gain_pn_per_um: rig.gain_n_per_m() * 1e6,
+        completed: all_completed,
+        comparison,
+    };
     Ok(ServoSummary::of_task(
         s,
         all_completed,
         "a task run stopped early",
-        json,
+        serde_json::to_value(&report)?,
     ))
 }
