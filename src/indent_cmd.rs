@@ -15,8 +15,10 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use magservo_core::{Frame, TruthSource};
-use magservo_servo::contact::{IndentPhase, IndentRecord, IndentSchedule, IndentStage};
-use magservo_servo::indent::{follow_at_cycle, IndentConfig, IndentController};
+use magservo_servo::contact::{
+    IndentPhase, IndentRecord, IndentSample, IndentSchedule, IndentStage, IndentStats, SurfaceTruth,
+};
+use magservo_servo::indent::{IndentConfig, IndentController};
 use magservo_sim::HexapoleTwin;
 
 use crate::pipeline::{build_stages, twin_estimator, TickRecord};
@@ -31,76 +33,12 @@ const CONTACT_FORCE_N: f64 = 0.5e-12;
 /// 000 IV.D: amplitude of `10 pN (1 + cos ωt)`, N.
 const AMPLITUDE_N: f64 = 10e-12;
 
-/// The statistics of one frequency's run, over its indentation cycles.
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct IndentStats {
-    /// Indentation frequency, Hz.
-    pub freq_hz: f64,
-    /// Whole cycles run.
-    pub cycles: u64,
-    /// Ticks in the statistics.
-    pub samples: u64,
-    /// Whether the run went through its whole schedule without a fault.
-    pub completed: bool,
-    /// Mean of the magnetic force applied minus the desired force, pN.
-    pub force_error_mean_pn: f64,
-    /// Standard deviation of the same, pN.
-    pub force_error_std_pn: f64,
-    /// Mean of the surface's force on the probe minus the desired force, pN.
-    pub interaction_error_mean_pn: f64,
-    /// Standard deviation of the same, pN.
-    pub interaction_error_std_pn: f64,
-    /// Largest deformation of the cell, nm.
-    pub max_deformation_nm: f64,
-    /// Mean estimated indentation gain where the deformation is under a third of its maximum,
-    /// m/N.
-    pub gain_shallow_m_per_n: f64,
-    /// The same where it is over two thirds of its maximum, m/N.
-    pub gain_deep_m_per_n: f64,
-    /// The twin's true gain 000:(25) over the same ticks, shallow, m/N.
-    pub true_gain_shallow_m_per_n: f64,
-    /// The twin's true gain over the same ticks, deep, m/N.
-    pub true_gain_deep_m_per_n: f64,
-    /// Lag of the estimated gain behind the true one at the cycle's frequency (from their
-    /// Fourier components over the cycles), ticks; negative: ahead.
-    pub gain_lag_ticks: f64,
-    /// Amplitude of the estimated gain's swing over the cycle relative to the true one's (from
-    /// the same Fourier components).
-    pub gain_swing_ratio: f64,
-    /// The estimator's force exponent m of the gain at the end of the cycles (module doc of
-    /// `magservo_servo::indent`, item 5).
-    pub gain_exponent: f64,
-    /// Ticks from the true first contact to its detection.
-    pub contact_detection_ticks: Option<u64>,
-    /// Largest |f̂_E − f_E| over the cycles, pN (f_E: the true elastic force).
-    pub max_elastic_estimate_error_pn: f64,
-}
-
-/// One tick of a run, for `--out`.
-#[derive(Debug, Clone, Copy)]
-struct Row {
-    tick: u64,
-    rec: IndentRecord,
-    /// Magnetic force along −z over the tick, N.
-    f_m_n: f64,
-    cell: Option<magservo_sim::hexapole::CellTick>,
-}
-
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len().max(1) as f64;
-    let m = v.iter().sum::<f64>() / n;
-    (
-        m,
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt(),
-    )
-}
-
 fn run_once(
     args: &ServoArgs,
     rig: &Rig,
     freq_hz: f64,
     seconds: f64,
-) -> Result<(IndentStats, Vec<Row>, Ending, f64)> {
+) -> Result<(IndentStats, Vec<IndentSample>, Ending, f64)> {
     let dt = rig.dt_s();
     let ticks_of = |s: f64| (s / dt).round() as u64;
     let cycles = ((seconds * freq_hz).round() as u64).max(1);
@@ -196,15 +134,20 @@ fn run_once(
     }
     let twin = handle.lock();
     let forces = twin.tick_forces();
-    let rows: Vec<Row> = records
+    let rows: Vec<IndentSample> = records
         .iter()
         .filter(|(t, _)| done_at.is_none_or(|d| *t <= d))
         .filter_map(|&(tick, rec)| {
-            forces.get(tick as usize).map(|f| Row {
+            forces.get(tick as usize).map(|f| IndentSample {
                 tick,
                 rec,
-                f_m_n: -f.applied_m.z,
-                cell: f.cell,
+                applied_force_n: -f.applied_m.z,
+                surface: f.cell.map(|c| SurfaceTruth {
+                    deformation_m: c.deformation_m,
+                    elastic_force_n: c.elastic_force_n,
+                    interaction_force_n: c.interaction_force_n,
+                    indentation_gain_m_per_n: c.indentation_gain_m_per_n,
+                }),
             })
         })
         .collect();
@@ -218,70 +161,17 @@ fn run_once(
         .as_ref()
         .and_then(|i| i.controller.contact_tick());
     drop(twin);
-
-    let cyc: Vec<&Row> = rows
-        .iter()
-        .filter(|r| r.rec.phase == IndentPhase::Indent)
-        .collect();
-    let err: Vec<f64> = cyc.iter().map(|r| r.f_m_n - r.rec.step.f_id_n).collect();
-    let inter: Vec<f64> = cyc
-        .iter()
-        .filter_map(|r| r.cell.map(|c| c.interaction_force_n - r.rec.step.f_id_n))
-        .collect();
-    let (em, es) = mean_std(&err);
-    let (im, is) = mean_std(&inter);
-    let deform: Vec<f64> = cyc
-        .iter()
-        .map(|r| r.cell.map_or(0.0, |c| c.deformation_m))
-        .collect();
-    let max_d = deform.iter().cloned().fold(0.0, f64::max);
-    let a_hat: Vec<f64> = cyc.iter().map(|r| r.rec.step.a_hat_m_per_n).collect();
-    let a_true: Vec<f64> = cyc
-        .iter()
-        .map(|r| r.cell.map_or(f64::NAN, |c| c.indentation_gain_m_per_n))
-        .collect();
-    let theta: Vec<f64> = cyc.iter().map(|r| r.rec.theta_rad).collect();
-    let (lag, swing) = follow_at_cycle(&a_hat, &a_true, &theta, freq_hz * rig.dt_s());
-    let band = |v: &[f64], lo: f64, hi: f64| {
-        let x: Vec<f64> = v
-            .iter()
-            .zip(&deform)
-            .filter(|(_, d)| (lo..hi).contains(*d))
-            .map(|(a, _)| *a)
-            .collect();
-        mean_std(&x).0
-    };
-    let max_fe = cyc
-        .iter()
-        .filter_map(|r| {
-            r.cell
-                .map(|c| (r.rec.step.f_e_hat_n - c.elastic_force_n).abs())
-        })
-        .fold(0.0, f64::max);
-    let stats = IndentStats {
+    let stats = IndentStats::of_run(
         freq_hz,
         cycles,
-        samples: err.len() as u64,
-        completed: matches!(ending, Ending::Completed)
-            && rows.iter().any(|r| r.rec.phase == IndentPhase::Release),
-        force_error_mean_pn: em * 1e12,
-        force_error_std_pn: es * 1e12,
-        interaction_error_mean_pn: im * 1e12,
-        interaction_error_std_pn: is * 1e12,
-        max_deformation_nm: max_d * 1e9,
-        gain_shallow_m_per_n: band(&a_hat, 0.0, max_d / 3.0),
-        gain_deep_m_per_n: band(&a_hat, 2.0 * max_d / 3.0, f64::INFINITY),
-        true_gain_shallow_m_per_n: band(&a_true, 0.0, max_d / 3.0),
-        true_gain_deep_m_per_n: band(&a_true, 2.0 * max_d / 3.0, f64::INFINITY),
-        gain_lag_ticks: lag,
-        gain_swing_ratio: swing,
-        gain_exponent: cyc.last().map_or(f64::NAN, |r| r.rec.step.gain_exponent),
-        contact_detection_ticks: match (first_contact, detected) {
+        freq_hz * rig.dt_s(),
+        &rows,
+        matches!(ending, Ending::Completed),
+        match (first_contact, detected) {
             (Some(c), Some(d)) => Some(d.saturating_sub(c)),
             _ => None,
         },
-        max_elastic_estimate_error_pn: max_fe * 1e12,
-    };
+    );
     Ok((stats, rows, ending, wall))
 }
 
@@ -353,7 +243,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
         ok &= st.completed;
         if args.out.is_some() {
             for r in &rows {
-                let c = r.cell;
+                let c = r.surface;
                 csv.push(&[
                     f.to_string(),
                     r.tick.to_string(),
@@ -363,7 +253,7 @@ pub fn run(args: &ServoArgs, rig: Rig) -> Result<ServoSummary> {
                         .to_owned(),
                     format!("{:.5}", r.rec.theta_rad),
                     format!("{:.5}", r.rec.step.f_id_n * 1e12),
-                    format!("{:.5}", r.f_m_n * 1e12),
+                    format!("{:.5}", r.applied_force_n * 1e12),
                     format!("{:.5}", r.rec.step.f_d_n * 1e12),
                     format!("{:.5}", r.rec.step.f_e_hat_n * 1e12),
                     c.map_or(String::new(), |c| {
