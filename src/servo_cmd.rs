@@ -250,6 +250,53 @@ impl ServoSummary {
     }
 }
 
+/// `servo --json` of the hold and force-verify tasks (field names carry their units).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct HoldReport {
+    /// The task.
+    pub task: Task,
+    /// Seed.
+    pub seed: u64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Servo rate, Hz.
+    pub rate_hz: f64,
+    /// Current or flux drive.
+    pub drive: crate::rig::Drive,
+    /// The allocation method's name.
+    pub allocation: &'static str,
+    /// Proportional gain, pN/µm.
+    pub gain_pn_per_um: f64,
+    /// The Jury stability bound 001:(18), pN/µm.
+    pub jury_bound_pn_per_um: f64,
+    /// Ran without a fault.
+    pub completed: bool,
+    /// How the run ended.
+    pub ending: String,
+    /// Mean of measured minus target after settling, nm per axis.
+    pub mean_error_nm: [f64; 3],
+    /// Its standard deviation, nm per axis.
+    pub std_measured_nm: [f64; 3],
+    /// The theoretical standard deviation 001:(17), nm.
+    pub std_theory_nm: f64,
+    /// Standard deviation of the true position, nm per axis.
+    pub std_true_nm: [f64; 3],
+    /// Standard deviation of the tracker's error against the truth, nm per axis.
+    pub tracker_error_std_nm: [f64; 3],
+    /// Coil values at the end (A, or V in flux drive).
+    pub final_currents_a: [f64; 6],
+    /// Tick at which the coils were put to zero.
+    pub stopped_at_tick: Option<u64>,
+    /// Flux drive: the tick since which every current is below the off threshold.
+    pub currents_off_tick: Option<u64>,
+    /// What is true of the coils at the end, in words.
+    pub coils: String,
+    /// `force-verify`: one entry per phase.
+    pub force_verify: Vec<PhaseStats>,
+    /// `--realtime`: the wall-clock camera's figures.
+    pub realtime: Option<magservo_sim::pacing::PacingReport>,
+}
+
 /// 000 IV.C's phases: (name, amplitude per axis in pN, frequency in Hz).
 pub const FORCE_VERIFY_PHASES: [(&str, f64, f64); 2] =
     [("0.5 pN at 1 Hz", 0.5, 1.0), ("5 pN at 10 Hz", 5.0, 10.0)];
@@ -826,30 +873,31 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         Ending::Fault(f) => writeln!(out, "SAFE STOP: {f}; {coils}")?,
     }
     let nm = |v: Vector3<f64>| [v[0] * 1e9, v[1] * 1e9, v[2] * 1e9];
-    let json = serde_json::json!({
-        "task": args.task,
-        "seed": args.seed.value,
-        "ticks": ran,
-        "rate_hz": rig.loop_.rate_hz,
-        "drive": rig.actuator.drive,
-        "allocation": rig.allocation.method.name(),
-        "gain_pn_per_um": kp * 1e6,
-        "jury_bound_pn_per_um": bound * 1e6,
-        "completed": exit_ok,
-        "ending": format!("{ending:?}"),
-        "mean_error_nm": nm(error.mean()),
-        "std_measured_nm": nm(error.std()),
-        "std_theory_nm": theory_std * 1e9,
-        "std_true_nm": nm(truth.std()),
-        "tracker_error_std_nm": nm(tracker_error.std()),
-        "final_currents_a": final_currents_a,
-        "stopped_at_tick": stopped_at_tick,
-        "currents_off_tick": currents_off_tick,
-        "coils": coils,
-        "force_verify": phases,
+    let report = HoldReport {
+        task: args.task,
+        seed: args.seed.value,
+        ticks: ran,
+        rate_hz: rig.loop_.rate_hz,
+        drive: rig.actuator.drive,
+        allocation: rig.allocation.method.name(),
+        gain_pn_per_um: kp * 1e6,
+        jury_bound_pn_per_um: bound * 1e6,
+        completed: exit_ok,
+        ending: format!("{ending:?}"),
+        mean_error_nm: nm(error.mean()),
+        std_measured_nm: nm(error.std()),
+        std_theory_nm: theory_std * 1e9,
+        std_true_nm: nm(truth.std()),
+        tracker_error_std_nm: nm(tracker_error.std()),
+        final_currents_a,
+        stopped_at_tick,
+        currents_off_tick,
+        coils: coils.clone(),
+        force_verify: phases.clone(),
         // The same keys as the multicoil servo's `threaded.realtime`.
-        "realtime": args.realtime.then_some(paced),
-    });
+        realtime: args.realtime.then_some(paced),
+    };
+    let json = serde_json::to_value(&report)?;
     Ok(ServoSummary {
         report: out,
         exit_ok,
