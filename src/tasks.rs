@@ -159,12 +159,10 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
         all_completed &= matches!(ending, Ending::Completed);
         results.push((method, rows));
     }
-    let mut runs = results
-        .iter()
-        .map(|(m, rows)| MethodWindows {
-            method: m.name().to_string(),
-            windows: rows.clone(),
-        });
+    let mut runs = results.iter().map(|(m, rows)| MethodWindows {
+        method: m.name().to_string(),
+        windows: rows.clone(),
+    });
     let (optimal_run, constant_run) = (runs.next(), runs.next());
     let (Some(optimal_run), Some(constant_run)) = (optimal_run, constant_run) else {
         anyhow::bail!("a path task runs two allocations");

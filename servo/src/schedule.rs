@@ -245,7 +245,8 @@ impl WindowAnalysis {
         }
         let acc = &mut self.sums[self.current];
         acc.err.push(e);
-        acc.abs_current.resize(currents_a.len().max(acc.abs_current.len()), 0.0);
+        acc.abs_current
+            .resize(currents_a.len().max(acc.abs_current.len()), 0.0);
         for (a, c) in acc.abs_current.iter_mut().zip(currents_a) {
             *a += c.abs();
         }
@@ -375,7 +376,10 @@ impl fmt::Display for MethodComparison {
             f,
             "\nmean over {n} windows:        |error| x,y,z [nm]      std x,y,z [nm]        |I| [A]"
         )?;
-        for (name, rows) in [(opt.method.as_str(), &opt.windows), ("constant", &con.windows)] {
+        for (name, rows) in [
+            (opt.method.as_str(), &opt.windows),
+            ("constant", &con.windows),
+        ] {
             let (e, s) = (mean3(rows, abs_err), mean3(rows, |r| r.std_nm));
             writeln!(
                 f,
@@ -423,7 +427,11 @@ mod tests {
             a.push(k, (k != 15).then_some(e), &i);
         }
         let w = a.finish();
-        assert_eq!((w[0].samples, w[1].samples), (9, 10), "tick 15 had no measurement");
+        assert_eq!(
+            (w[0].samples, w[1].samples),
+            (9, 10),
+            "tick 15 had no measurement"
+        );
         assert!((w[0].mean_error_nm[0] - 1.0).abs() < 1e-9 && w[0].std_nm[0] < 1e-9);
         // The sample std (n - 1) of ten values of ±2 nm: 2·sqrt(10/9).
         let sd = 2.0 * (10.0f64 / 9.0).sqrt();
