@@ -873,8 +873,11 @@ pub struct Outputs {
     pub out: Option<std::path::PathBuf>,
     /// `--record`: a [`StereoRecording`] directory.
     pub record: Option<std::path::PathBuf>,
-    /// `--record-frame-every` (0 is taken as 1).
+    /// `--record-frame-every` (0 is taken as 1): of the recording's and of the rerun log's
+    /// frames.
     pub record_frame_every: u64,
+    /// `--rerun`: the run as a rerun recording (feature `rerun`).
+    pub rerun: Option<std::path::PathBuf>,
 }
 
 /// [`run`] writing `outputs`, executed as `execution` says.
@@ -1013,6 +1016,14 @@ pub fn run_with(
         )?),
         None => None,
     };
+    #[cfg(not(feature = "rerun"))]
+    anyhow::ensure!(outputs.rerun.is_none(), "--rerun needs the `rerun` feature");
+    #[cfg(feature = "rerun")]
+    let mut rr = outputs
+        .rerun
+        .as_deref()
+        .map(|p| crate::rerun_log::RerunLogger::create(p, outputs.record_frame_every))
+        .transpose()?;
     let mut acc: [Accum; 2] = Default::default();
     let (mut peak_i, mut peak_t): (f64, f64) = (0.0, coolant_c);
     let approach = servo.approach_s();
@@ -1055,6 +1066,26 @@ pub fn run_with(
                 a.t0.get_or_insert(t);
                 a.t1 = t;
             }
+        }
+        #[cfg(feature = "rerun")]
+        if let Some(r) = rr.as_mut() {
+            let robots: Vec<crate::rerun_log::RobotLog> = paths
+                .iter()
+                .enumerate()
+                .map(|(j, path_j)| crate::rerun_log::RobotLog {
+                    radius_m: rig.robots.radius_um[j] * 1e-6,
+                    path_m: Some(*path_j),
+                    measured_m: rec
+                        .track
+                        .as_ref()
+                        .and_then(|m| m.get(j))
+                        .map(|m| m.estimate.pos_m),
+                    true_m: exposed.get(j).copied(),
+                    force_n: rec.control.get(j).map(|r| r.force_n),
+                })
+                .collect();
+            let hottest = e.truth.as_ref().map(|t| t.hottest_coil_c);
+            r.log_robots(e.index, t, &robots, cmd, hottest, e.frames.as_deref())?;
         }
         if rows.is_some() || recording.is_some() {
             let mut cells: Vec<String> = vec![e.index.to_string(), t.to_string()];
@@ -1114,6 +1145,10 @@ pub fn run_with(
     }
     let ran = recorded;
     let recorded_frames = recording.as_ref().map(StereoRecording::frames_written);
+    #[cfg(feature = "rerun")]
+    if let Some(r) = rr {
+        r.finish()?;
+    }
     let threaded = live.map(|r| ThreadedFigures {
         stages: r
             .stages
@@ -1189,7 +1224,6 @@ pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
         ("--gain", a.gain.is_some()),
         ("--integral-time-ms", a.integral_time_ms.is_some()),
         ("--target-um", a.target_um.is_some()),
-        ("--rerun", a.rerun.is_some()),
         ("--allocation", a.allocation.is_some()),
         ("--drive", a.drive.is_some()),
         ("--cut-after", a.cut_after.is_some()),
@@ -1197,8 +1231,8 @@ pub fn check_options(a: &crate::servo_cmd::ServoArgs) -> Result<()> {
     if let Some((name, _)) = hexapole_only.iter().find(|(_, set)| *set) {
         bail!(
             "{name} is not available on a multicoil rig yet: its servo runs with \
-             --measurement, --seconds, --seed, --out, --record, --record-frame-every, --live, \
-             --realtime and --json"
+             --measurement, --seconds, --seed, --out, --record, --record-frame-every, --rerun, \
+             --live, --realtime and --json"
         );
     }
     Ok(())

@@ -110,7 +110,8 @@ pub struct ServoArgs {
     /// multicoil rig (two 2048x2048 PNG at 25 Hz): 19 MB at N = 1, 1.2 MB at 16.
     #[arg(long, value_name = "N", default_value_t = 16)]
     pub record_frame_every: u64,
-    /// Log positions, target, currents and frames to a rerun recording FILE.rrd (feature `rerun`).
+    /// Log positions, targets, currents and frames (every --record-frame-every N-th) to a rerun
+    /// recording FILE.rrd (feature `rerun`), on either rig.
     #[arg(long, value_name = "FILE.rrd")]
     pub rerun: Option<PathBuf>,
     /// Threaded live mode (one thread per stage) instead of deterministic lock-step.
@@ -332,6 +333,7 @@ fn run_multicoil(
         out: args.out.clone(),
         record: args.record.clone(),
         record_frame_every: args.record_frame_every,
+        rerun: args.rerun.clone(),
     };
     let s = crate::multicoil_servo::run_with(
         &rig,
@@ -374,6 +376,12 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     }
     if let (Some(out), Some(rig)) = (&args.out, &args.rig.file) {
         crate::csv_io::refuse_overwrite(out, &[rig.as_path()])?;
+    }
+    #[cfg(not(feature = "rerun"))]
+    if args.rerun.is_some() {
+        bail!(
+            "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
+        );
     }
     let file = match &args.rig.file {
         Some(p) => Some(crate::rig::RigFile::load(p)?),
@@ -420,12 +428,6 @@ pub fn run(args: &ServoArgs) -> Result<ServoSummary> {
     }
     if let Some(m) = args.measurement {
         rig.twin.measurement = m;
-    }
-    #[cfg(not(feature = "rerun"))]
-    if args.rerun.is_some() {
-        bail!(
-            "--rerun needs magservo built with the `rerun` feature (cargo build --features rerun)"
-        );
     }
     if args.live && matches!(args.task, Task::Grid | Task::Circles | Task::Indent) {
         bail!(

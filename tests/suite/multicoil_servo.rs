@@ -234,12 +234,29 @@ fn servo_runs_the_multicoil_tasks_from_the_command_line_and_refuses_mixed_rigs()
         !out.status.success() && err.contains("great-circles"),
         "{err}"
     );
+    // A hexapole-only option is refused, naming it.
     let out = crate::common::command()
-        .args(["servo", "--task", "vortex", "--rerun", "run.rrd"])
+        .args(["servo", "--task", "vortex", "--gain", "5"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("--rerun"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("--gain is not available on a multicoil rig"),
+        "{err}"
+    );
+    // --rerun runs on this rig in a binary with the `rerun` feature (checked by .ci/run with
+    // `rerun rrd verify`); without it the error says how to build one.
+    if !cfg!(feature = "rerun") {
+        let out = crate::common::command()
+            .args(["servo", "--task", "vortex", "--rerun", "run.rrd"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains("`rerun` feature"),
+            "{err}"
+        );
+    }
 }
 
 #[test]
