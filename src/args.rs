@@ -46,6 +46,19 @@ pub fn check_count(what: &str, v: u64, lo: u64, hi: u64) -> anyhow::Result<()> {
     }
 }
 
+/// Parse `WxH` (two positive integers), px.
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
+    let p = |v: &str| v.trim().parse::<usize>().map_err(|e| format!("{v:?}: {e}"));
+    let (w, h) = (p(w)?, p(h)?);
+    if w < 16 || h < 16 {
+        return Err(format!("{w}x{h}: frames must be at least 16x16"));
+    }
+    Ok((w, h))
+}
+
 /// `--rig FILE`, shared by every command that runs or reads a rig (flattened into its `Args`).
 #[derive(Debug, Clone, Default, PartialEq, clap::Args)]
 pub struct RigOption {

@@ -69,11 +69,11 @@ enum Command {
     FluxHysteresis(crate::flux_cmd::FluxHysteresisArgs),
     /// Generate synthetic data with ground truth (bead image stacks, teslameter grids).
     #[command(subcommand)]
-    Generate(crate::vision_cmd::GenerateWhat),
+    Generate(crate::generate_cmd::GenerateWhat),
     /// Calibrate from measurements (z look-up tables from z-stacks, field models from
     /// teslameter grids).
     #[command(subcommand)]
-    Calibrate(crate::vision_cmd::CalibrateWhat),
+    Calibrate(crate::calibrate_cmd::CalibrateWhat),
     /// Track beads in 3-D in an image file: x-y by continuous registration against the bead's
     /// own radial template, z by fitting the look-up table's model (001 II.B); with a reference
     /// bead, drift-free positions relative to it (001 II.C).
@@ -85,7 +85,7 @@ enum Command {
     /// skipped.
     ///
     /// Example: magservo track beads/stack.tif --lut bead.lut.csv --out positions.csv
-    Track(crate::vision_cmd::TrackArgs),
+    Track(crate::track_cmd::TrackArgs),
     /// Track the multi-coil rig's two robots in 3-D from two cameras (002 III.A): per view
     /// the largest blob of each robot's HSV range, undistorted through the camera file's lens
     /// model, triangulated (DLT refined on the reprojection error). A robot missing in a view
@@ -183,15 +183,15 @@ pub fn main() -> ExitCode {
             print!("{s}");
             true
         }),
-        Command::Generate(what) => crate::vision_cmd::run_generate(&what).map(|s| {
+        Command::Generate(what) => crate::generate_cmd::run_generate(&what).map(|s| {
             print!("{s}");
             true
         }),
-        Command::Calibrate(what) => crate::vision_cmd::run_calibrate(&what).map(|s| {
+        Command::Calibrate(what) => crate::calibrate_cmd::run_calibrate(&what).map(|s| {
             print!("{s}");
             true
         }),
-        Command::Track(args) => crate::vision_cmd::run_track(&args).map(|s| {
+        Command::Track(args) => crate::track_cmd::run_track(&args).map(|s| {
             print!("{s}");
             true
         }),

@@ -5,12 +5,13 @@
 //! ([`chain`]) that know no rig, the hexapole's stages ([`pipeline`]), recordings
 //! ([`record`]), rerun logging (feature `rerun`), and one module per subcommand owning its
 //! options and `run` (`servo` in [`servo_cmd`] with its tasks in [`tasks`] and
-//! [`indent_cmd`], [`allocate_cmd`], [`flux_cmd`], the image-file verbs in [`vision_cmd`],
-//! [`report_cmd`]); [`cli`] only dispatches. Algorithms live in the library crates; this crate
+//! [`indent_cmd`], [`allocate_cmd`], [`flux_cmd`], the image-file verbs [`generate_cmd`], [`calibrate_cmd`],
+//! [`track_cmd`], [`report_cmd`], ...); [`cli`] only dispatches. Algorithms live in the library crates; this crate
 //! holds only glue, threads, files and clocks.
 
 pub mod allocate_cmd;
 pub mod args;
+pub mod calibrate_cmd;
 pub mod camera_cmd;
 pub mod chain;
 pub mod cli;
@@ -19,6 +20,7 @@ pub mod field_cmd;
 pub mod flux_cmd;
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod generate_cmd;
 pub mod indent_cmd;
 pub mod multicoil_cmd;
 pub mod multicoil_rig;
@@ -37,4 +39,4 @@ pub mod servo_cmd;
 pub mod stereo_cmd;
 pub mod table_cache;
 pub mod tasks;
-pub mod vision_cmd;
+pub mod track_cmd;

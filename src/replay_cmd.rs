@@ -215,7 +215,7 @@ impl FrameSource for RecordingFrames {
 /// The frames of a plain image sequence: frame k is tick k at k·dt; unreadable frames and
 /// frames of another size than the first are skipped (named on stderr).
 struct SequenceFrames {
-    input: crate::vision_cmd::Input,
+    input: crate::track_cmd::Input,
     dt_s: f64,
     first: Option<Frame>,
     size: Option<(usize, usize)>,
@@ -413,7 +413,7 @@ fn plan_sequence(a: &ReplayArgs) -> Result<Plan> {
         bail!("--frame-every is for a recording directory; an image sequence is replayed frame by frame");
     }
     let rig = crate::rig::load_hexapole(a.rig.file.as_deref())?;
-    let input = crate::vision_cmd::Input::open(&a.input)?;
+    let input = crate::track_cmd::Input::open(&a.input)?;
     let mut src = SequenceFrames {
         input,
         dt_s: rig.dt_s(),
