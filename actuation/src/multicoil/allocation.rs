@@ -213,22 +213,65 @@ impl Qcqp {
             .collect()
     }
 
+    /// Q_c I into `out` (length n), by hand: nalgebra's general product costs more than the
+    /// 81 multiply-adds at this size.
+    fn q_times(&self, c: usize, i: &[f64], out: &mut [f64]) {
+        let n = self.n;
+        let q = self.q[c].as_slice();
+        out.fill(0.0);
+        // Column-major: column k of Q_c scaled by I_k.
+        for (k, &ik) in i.iter().enumerate() {
+            for (o, &qv) in out.iter_mut().zip(&q[k * n..(k + 1) * n]) {
+                *o += qv * ik;
+            }
+        }
+    }
+
+    /// The residual g_c = Iᵀ Q_c I − f_c and the scaled Jacobian rows 2 Q_c I (Q_c is
+    /// symmetric), from one product per constraint.
+    fn residual_and_jac(&self, i: &DVector<f64>) -> (DVector<f64>, DMatrix<f64>) {
+        let (m, n) = (self.q.len(), self.n);
+        let mut g = DVector::zeros(m);
+        let mut j = DMatrix::zeros(m, n);
+        let mut qi = [0.0; 64];
+        let qi = if n <= qi.len() {
+            &mut qi[..n]
+        } else {
+            return (self.residual(i), self.jac(i));
+        };
+        for c in 0..m {
+            self.q_times(c, i.as_slice(), qi);
+            g[c] = qi.iter().zip(i.iter()).map(|(a, b)| a * b).sum::<f64>() - self.f[c];
+            for (k, v) in qi.iter().enumerate() {
+                j[(c, k)] = 2.0 * v;
+            }
+        }
+        (g, j)
+    }
+
+    /// Iᵀ Q_c I, column by column (no product vector stored).
+    fn quad(&self, c: usize, i: &[f64]) -> f64 {
+        self.q[c]
+            .as_slice()
+            .chunks_exact(self.n)
+            .zip(i)
+            .map(|(col, ik)| ik * col.iter().zip(i).map(|(a, b)| a * b).sum::<f64>())
+            .sum()
+    }
+
     fn residual(&self, i: &DVector<f64>) -> DVector<f64> {
-        DVector::from_iterator(
-            self.q.len(),
-            self.q
-                .iter()
-                .zip(self.f.iter())
-                .map(|(q, f)| i.dot(&(q * i)) - f),
-        )
+        DVector::from_fn(self.q.len(), |c, _| self.quad(c, i.as_slice()) - self.f[c])
     }
 
     /// Scaled Jacobian rows 2 Q_c I.
     fn jac(&self, i: &DVector<f64>) -> DMatrix<f64> {
+        let mut qi = vec![0.0; self.n];
         let mut j = DMatrix::zeros(self.q.len(), self.n);
-        for (c, q) in self.q.iter().enumerate() {
-            let row = q * i * 2.0;
-            j.row_mut(c).copy_from(&row.transpose());
+        for c in 0..self.q.len() {
+            self.q_times(c, i.as_slice(), &mut qi);
+            for (k, v) in qi.iter().enumerate() {
+                j[(c, k)] = 2.0 * v;
+            }
         }
         j
     }
@@ -335,10 +378,13 @@ impl Qcqp {
                 .solve(&(&jf * &i_f * 2.0));
             let nf = free.len();
             let merit = |i: &DVector<f64>, l: &DVector<f64>| {
-                let jf = cols(&self.jac(i));
-                let i_f = i.select_rows(free.iter());
-                let grad = &i_f * 2.0 - jf.transpose() * l;
-                grad.norm_squared() + self.residual(i).norm_squared()
+                let (g, j) = self.residual_and_jac(i);
+                let grad = free
+                    .iter()
+                    .map(|&k| 2.0 * i[k] - j.column(k).dot(l))
+                    .map(|v| v * v)
+                    .sum::<f64>();
+                grad + g.norm_squared()
             };
             let mut phi = merit(&i, &lambda);
             let mut stalled = false;
@@ -348,7 +394,8 @@ impl Qcqp {
                     break;
                 }
                 iters += 1;
-                let jf = cols(&self.jac(&i));
+                let (g, j) = self.residual_and_jac(&i);
+                let jf = cols(&j);
                 let i_f = i.select_rows(free.iter());
                 let h = self
                     .s_matrix(&lambda)
@@ -362,7 +409,7 @@ impl Qcqp {
                 let mut rhs = DVector::zeros(nf + m);
                 rhs.rows_mut(0, nf)
                     .copy_from(&(-(&i_f * 2.0 - jf.transpose() * &lambda)));
-                rhs.rows_mut(nf, m).copy_from(&(-self.residual(&i)));
+                rhs.rows_mut(nf, m).copy_from(&(-g));
                 let d = k.lu().solve(&rhs)?;
                 let mut t = 1.0;
                 loop {
