@@ -166,10 +166,55 @@ pub struct GenerateStereoArgs {
     /// Noise per colour channel, DN rms.
     #[arg(long, value_name = "DN", default_value_t = 2.0)]
     pub noise_dn: f64,
+    /// Also write each camera's frames as a video, DIR/left.avi and DIR/right.avi (MJPEG at
+    /// 25 Hz, lossy; feature `opencv`), for `track-stereo --left DIR/left.avi ...`.
+    #[arg(long)]
+    pub video: bool,
     #[command(flatten)]
     pub rig: crate::args::RigOption,
     #[command(flatten)]
     pub seed: crate::args::SeedOption,
+}
+
+/// The two video files of `generate stereo --video` (feature `opencv`).
+#[cfg(feature = "opencv")]
+struct StereoVideos([magservo_datasets::video::RgbVideoWriter; 2]);
+
+#[cfg(feature = "opencv")]
+impl StereoVideos {
+    fn create(dir: &Path, width: usize, height: usize) -> Result<Self> {
+        use magservo_datasets::video::RgbVideoWriter;
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let make = |side: &str| {
+            RgbVideoWriter::create(&dir.join(format!("{side}.avi")), width, height, 25.0)
+        };
+        Ok(Self([make("left")?, make("right")?]))
+    }
+    fn push(&mut self, view: usize, img: &magservo_core::CameraImage) -> Result<()> {
+        Ok(self.0[view].push(img)?)
+    }
+    fn finish(self) -> Result<()> {
+        let [l, r] = self.0;
+        l.finish()?;
+        Ok(r.finish()?)
+    }
+}
+
+/// Without `opencv` there is no video writer: `--video` is refused before anything is written.
+#[cfg(not(feature = "opencv"))]
+struct StereoVideos;
+
+#[cfg(not(feature = "opencv"))]
+impl StereoVideos {
+    fn create(_: &Path, _: usize, _: usize) -> Result<Self> {
+        bail!("--video needs the `opencv` feature (cargo run --features opencv -- generate stereo ...)")
+    }
+    fn push(&mut self, _: usize, _: &magservo_core::CameraImage) -> Result<()> {
+        Ok(())
+    }
+    fn finish(self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Largest number of frames `generate stereo` writes (24 MB of PNG per frame pair).
@@ -190,6 +235,12 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
         rig.robots.radius_um[1] * 1e-6,
     ];
     let cams = batmag_cameras();
+    let mut videos = if a.video {
+        let (w, h) = (cams[0].intrinsics.width, cams[0].intrinsics.height);
+        Some(StereoVideos::create(&a.out, w, h)?)
+    } else {
+        None
+    };
     for side in ["left", "right"] {
         std::fs::create_dir_all(a.out.join(side))
             .with_context(|| format!("creating {}", a.out.join(side).display()))?;
@@ -232,14 +283,20 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
                 albedo: DYES[1],
             },
         ];
-        for (side, cam) in ["left", "right"].iter().zip(&cams) {
+        for (v, (side, cam)) in ["left", "right"].iter().zip(&cams).enumerate() {
             let img = render(cam, &spheres, &look, &mut rng);
             let path = a.out.join(side).join(format!("frame_{f:05}.png"));
             write_png_rgb(&path, &img).with_context(|| format!("writing {}", path.display()))?;
+            if let Some(vid) = videos.as_mut() {
+                vid.push(v, &img)?;
+            }
         }
         push_truth(&mut truth, &cams, f, &[(p1, radii[0]), (p2, radii[1])])?;
     }
     truth.into_inner()?.finish()?;
+    if let Some(v) = videos {
+        v.finish()?;
+    }
     let file = StereoFile::of_rig_cameras(&cams);
     let mut text = String::from(
         "# The multi-coil twin's stereo cameras (magservo generate stereo): OpenCV's\n\
@@ -248,10 +305,16 @@ pub fn run_generate(a: &GenerateStereoArgs) -> Result<String> {
     text += &toml::to_string(&file)?;
     crate::csv_io::write_text(&a.out.join("stereo.toml"), &text)?;
     Ok(format!(
-        "wrote {} frame pairs of 2048x2048 RGB to {}/left and {}/right, truth.csv and stereo.toml\n",
+        "wrote {} frame pairs of 2048x2048 RGB to {}/left and {}/right{}, truth.csv and \
+         stereo.toml\n",
         a.frames,
         a.out.display(),
-        a.out.display()
+        a.out.display(),
+        if a.video {
+            ", left.avi and right.avi"
+        } else {
+            ""
+        }
     ))
 }
 
@@ -362,11 +425,12 @@ pub struct TrackStereoArgs {
     /// Camera file (`generate stereo` and `calibrate stereo` write one).
     #[arg(long, value_name = "FILE.toml")]
     pub cameras: PathBuf,
-    /// Folder of camera 1's images (PNG, name order = frame order).
-    #[arg(long, value_name = "DIR")]
+    /// Camera 1's images: a folder of PNG files (name order = frame order) or, with the
+    /// `opencv` feature, a colour video file.
+    #[arg(long, value_name = "DIR|VIDEO")]
     pub left: PathBuf,
-    /// Folder of camera 2's images, paired with --left by position in name order.
-    #[arg(long, value_name = "DIR")]
+    /// Camera 2's images, paired with --left frame by frame (by position in name order).
+    #[arg(long, value_name = "DIR|VIDEO")]
     pub right: PathBuf,
     /// Output CSV: frame,robot,x_m,y_m,z_m,reproj_px,lost,occluded.
     #[arg(long, value_name = "FILE.csv")]
@@ -394,6 +458,69 @@ pub struct TrackStereoArgs {
     pub json: bool,
 }
 
+/// One camera's images for `track-stereo`: a folder of PNG files (name order = frame order)
+/// or, with the `opencv` feature, a colour video file.
+enum ViewInput {
+    Folder(Vec<PathBuf>),
+    #[cfg(feature = "opencv")]
+    Video(PathBuf, Box<magservo_datasets::video::VideoSource>),
+}
+
+impl ViewInput {
+    /// `path` of option `opt`: a folder, else a video.
+    fn open(opt: &str, path: &Path) -> Result<Self> {
+        if path.is_dir() {
+            return Ok(Self::Folder(image_files(path)?));
+        }
+        #[cfg(feature = "opencv")]
+        {
+            let v = magservo_datasets::video::VideoSource::open_file(path)
+                .with_context(|| format!("{opt} {}", path.display()))?;
+            Ok(Self::Video(path.to_path_buf(), Box::new(v)))
+        }
+        #[cfg(not(feature = "opencv"))]
+        bail!(
+            "{opt} {}: not a folder; video files need the `opencv` feature \
+             (cargo run --features opencv -- track-stereo ...)",
+            path.display()
+        )
+    }
+
+    /// Images in all, when known before reading (a folder).
+    fn len(&self) -> Option<usize> {
+        match self {
+            Self::Folder(f) => Some(f.len()),
+            #[cfg(feature = "opencv")]
+            Self::Video(..) => None,
+        }
+    }
+
+    /// Frame `f` (read in order); None after the last.
+    fn next(&mut self, f: usize) -> Result<Option<magservo_core::CameraImage>> {
+        match self {
+            Self::Folder(files) => files
+                .get(f)
+                .map(|p| read_png_rgb(p).with_context(|| format!("frame {f}")))
+                .transpose(),
+            #[cfg(feature = "opencv")]
+            Self::Video(path, v) => v
+                .next_rgb()
+                .with_context(|| format!("{} frame {f}", path.display())),
+        }
+    }
+
+    /// What frame `f` is, for messages.
+    fn name(&self, f: usize) -> String {
+        match self {
+            Self::Folder(files) => files
+                .get(f)
+                .map_or(String::new(), |p| p.display().to_string()),
+            #[cfg(feature = "opencv")]
+            Self::Video(path, _) => format!("{} frame {f}", path.display()),
+        }
+    }
+}
+
 /// Run `magservo track-stereo`.
 pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
     crate::csv_io::refuse_overwrite(&a.out, &[a.cameras.as_path()])?;
@@ -410,19 +537,19 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         ranges[*j] = *r;
     }
     let classes: Vec<ColourClass> = ranges.iter().map(|r| ColourClass::new(*r)).collect();
-    let left = image_files(&a.left)?;
-    let right = image_files(&a.right)?;
-    if left.len() != right.len() {
-        bail!(
-            "--left {} has {} images, --right {} has {}: the views pair by name order",
-            a.left.display(),
-            left.len(),
-            a.right.display(),
-            right.len()
-        );
-    }
-    if left.is_empty() {
+    let mut left = ViewInput::open("--left", &a.left)?;
+    let mut right = ViewInput::open("--right", &a.right)?;
+    if left.len() == Some(0) {
         bail!("--left {}: no images", a.left.display());
+    }
+    if let (Some(l), Some(r)) = (left.len(), right.len()) {
+        if l != r {
+            bail!(
+                "--left {} has {l} images, --right {} has {r}: the views pair by name order",
+                a.left.display(),
+                a.right.display(),
+            );
+        }
     }
     let truth = match &a.truth {
         Some(p) => Some(truth_by_frame(&crate::csv_io::read_table(
@@ -460,9 +587,19 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
     let mut nerr = [[0usize; 2]; 2];
     let mut lost = [0usize; 2];
     let mut occluded = [0usize; 2];
-    for (f, (l, r)) in left.iter().zip(&right).enumerate() {
-        let il = read_png_rgb(l).with_context(|| format!("frame {f}"))?;
-        let ir = read_png_rgb(r).with_context(|| format!("frame {f}"))?;
+    let mut frames = 0;
+    for f in 0.. {
+        let (il, ir) = match (left.next(f)?, right.next(f)?) {
+            (Some(l), Some(r)) => (l, r),
+            (None, None) => break,
+            (l, _) => bail!(
+                "{} ends at frame {f} and {} goes on: the views pair frame by frame",
+                if l.is_none() { "--left" } else { "--right" },
+                if l.is_none() { "--right" } else { "--left" },
+            ),
+        };
+        frames += 1;
+        let what = left.name(f);
         let fixes = track_pair(
             &cams,
             [&il, &ir],
@@ -471,7 +608,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
             last.as_deref(),
             &settings,
         )
-        .with_context(|| format!("frame {f} ({})", l.display()))?;
+        .with_context(|| format!("frame {f} ({what})"))?;
         let mut now = Vec::new();
         for (j, fix) in fixes.iter().enumerate() {
             let cells = match fix.pos_m {
@@ -511,6 +648,9 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
         }
         last = Some(now);
     }
+    if frames == 0 {
+        bail!("--left {}: no images", a.left.display());
+    }
     out.into_inner()?.finish()?;
     if a.json {
         let rms = |j: usize, k: usize| (err2[j][k] / nerr[j][k].max(1) as f64).sqrt() * 1e6;
@@ -531,17 +671,13 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
             })
             .collect();
         let j = serde_json::json!({
-            "frames": left.len(),
+            "frames": frames,
             "out": a.out.display().to_string(),
             "robots": robots,
         });
         return Ok(format!("{j}\n"));
     }
-    let mut s = format!(
-        "tracked {} frame pairs into {}\n",
-        left.len(),
-        a.out.display()
-    );
+    let mut s = format!("tracked {} frame pairs into {}\n", frames, a.out.display());
     for j in 0..2 {
         s += &format!(
             "robot {}: lost in {} frames, occluded in {}",

@@ -1,13 +1,15 @@
 //! Video files and live cameras through OpenCV's `VideoCapture` (feature `opencv`).
 //!
-//! Colour frames are converted to grey (`COLOR_BGR2GRAY`); 8-bit and 16-bit grey frames are
-//! passed through. Frames are stamped `index / fps` (the container's frame rate; a camera that
+//! As a [`FrameSource`], colour frames are converted to grey (`COLOR_BGR2GRAY`); 8-bit and
+//! 16-bit grey frames are passed through. [`VideoSource::next_rgb`] gives 8-bit colour frames
+//! as RGB-8 images instead (the multi-coil rig's colour tracking), and [`write_rgb_video`]
+//! writes them (MJPEG, OpenCV's built-in encoder). Frames are stamped `index / fps` (the container's frame rate; a camera that
 //! reports none is stamped at 1 frame per second of index: use the runtime's clock for live
 //! time). Frames of more than [`MAX_PAGE_PIXELS`] pixels (the TIFF reader's limit) are
 //! refused: on opening, from the container's declared size, and per frame.
 
-use magservo_core::{Frame, FrameSource, SourceError};
-use opencv::core::{Mat, CV_16U, CV_8U};
+use magservo_core::{CameraImage, Frame, FrameSource, Pixels, SourceError};
+use opencv::core::{Mat, Size, CV_16U, CV_8U, CV_8UC3};
 use opencv::prelude::*;
 use opencv::{imgproc, videoio};
 
@@ -102,13 +104,68 @@ impl VideoSource {
         let cap = videoio::VideoCapture::new_def(index).map_err(|e| verr(&what, e))?;
         Self::from_capture(what, cap, MAX_PAGE_PIXELS)
     }
+}
 
-    fn read(&mut self) -> Result<Option<Frame>, DatasetError> {
+/// A continuous copy of `m` when its rows are not contiguous (a view), else `m`.
+fn continuous<'a>(m: &'a Mat, copy: &'a mut Mat, what: &str) -> Result<&'a Mat, DatasetError> {
+    if m.is_continuous() {
+        return Ok(m);
+    }
+    *copy = m.try_clone().map_err(|e| verr(what, e))?;
+    Ok(copy)
+}
+
+impl VideoSource {
+    /// Decode the next frame into `self.mat`; false at the end.
+    fn grab(&mut self) -> Result<bool, DatasetError> {
         let ok = self
             .cap
             .read(&mut self.mat)
             .map_err(|e| verr(&self.what, e))?;
-        if !ok || self.mat.empty() {
+        Ok(ok && !self.mat.empty())
+    }
+
+    /// The next frame as an RGB-8 image (BGR and BGRA frames converted); `None` at the end. A
+    /// grey or deeper than 8-bit frame is an error naming the frame: colour tracking needs
+    /// colour.
+    pub fn next_rgb(&mut self) -> Result<Option<CameraImage>, DatasetError> {
+        if !self.grab()? {
+            return Ok(None);
+        }
+        let frame = format!("frame {}", self.index);
+        let (ch, depth) = (self.mat.channels(), self.mat.depth());
+        let code = match ch {
+            3 => imgproc::COLOR_BGR2RGB,
+            4 => imgproc::COLOR_BGRA2RGB,
+            _ => {
+                return Err(verr(
+                    &self.what,
+                    format!("{frame}: {ch} channel(s); colour tracking needs a colour video"),
+                ))
+            }
+        };
+        if depth != CV_8U {
+            return Err(verr(
+                &self.what,
+                format!("{frame}: depth {depth}; colour frames of 8 bits per channel are read"),
+            ));
+        }
+        imgproc::cvt_color_def(&self.mat, &mut self.grey, code).map_err(|e| verr(&self.what, e))?;
+        let (w, h) = (self.grey.cols() as usize, self.grey.rows() as usize);
+        check_size(&self.what, &frame, w as f64, h as f64, self.max_pixels)?;
+        let mut copy = Mat::default();
+        let src = continuous(&self.grey, &mut copy, &self.what)?;
+        let bytes = src.data_bytes().map_err(|e| verr(&self.what, e))?.to_vec();
+        self.index += 1;
+        Ok(Some(CameraImage {
+            width: w,
+            height: h,
+            pixels: Pixels::Rgb8(bytes),
+        }))
+    }
+
+    fn read(&mut self) -> Result<Option<Frame>, DatasetError> {
+        if !self.grab()? {
             return Ok(None);
         }
         let src = if self.mat.channels() == 1 {
@@ -123,13 +180,8 @@ impl VideoSource {
         check_size(&self.what, &frame, w as f64, h as f64, self.max_pixels)?;
         let depth = src.depth();
         // A view's rows are not contiguous: copy it into a fresh (continuous) Mat.
-        let copy;
-        let continuous = if src.is_continuous() {
-            src
-        } else {
-            copy = src.try_clone().map_err(|e| verr(&self.what, e))?;
-            &copy
-        };
+        let mut copy = Mat::default();
+        let continuous = continuous(src, &mut copy, &self.what)?;
         let bytes = continuous.data_bytes().map_err(|e| verr(&self.what, e))?;
         let (pixels, bits) = match depth {
             d if d == CV_8U => (bytes.iter().map(|&b| b as u16).collect(), 8),
@@ -152,6 +204,99 @@ impl VideoSource {
         self.index += 1;
         Ok(Some(frame))
     }
+}
+
+/// An MJPEG video written frame by frame from RGB-8 images of one size (OpenCV's built-in
+/// encoder, so every OpenCV build has it; lossy: flat colour survives to a few levels).
+pub struct RgbVideoWriter {
+    what: String,
+    writer: videoio::VideoWriter,
+    size: (usize, usize),
+    bgr: Mat,
+    frames: u64,
+}
+
+impl std::fmt::Debug for RgbVideoWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RgbVideoWriter")
+            .field("what", &self.what)
+            .field("frames", &self.frames)
+            .finish()
+    }
+}
+
+impl RgbVideoWriter {
+    /// Create `path` for `width`×`height` frames at `fps`.
+    pub fn create(
+        path: &std::path::Path,
+        width: usize,
+        height: usize,
+        fps: f64,
+    ) -> Result<Self, DatasetError> {
+        let what = path.display().to_string();
+        let fourcc =
+            videoio::VideoWriter::fourcc('M', 'J', 'P', 'G').map_err(|e| verr(&what, e))?;
+        let size = Size::new(width as i32, height as i32);
+        let writer = videoio::VideoWriter::new_def(path.as_os_str(), fourcc, fps, size)
+            .map_err(|e| verr(&what, e))?;
+        if !writer.is_opened().map_err(|e| verr(&what, e))? {
+            return Err(verr(&what, "OpenCV could not open it for writing"));
+        }
+        Ok(Self {
+            what,
+            writer,
+            size: (width, height),
+            bgr: Mat::default(),
+            frames: 0,
+        })
+    }
+
+    /// Append one RGB-8 frame of the video's size.
+    pub fn push(&mut self, f: &CameraImage) -> Result<(), DatasetError> {
+        let (w, h) = self.size;
+        let k = self.frames;
+        let Pixels::Rgb8(px) = &f.pixels else {
+            return Err(verr(&self.what, format!("frame {k}: not an RGB-8 image")));
+        };
+        if (f.width, f.height) != (w, h) {
+            return Err(verr(
+                &self.what,
+                format!("frame {k}: {}x{}, not {w}x{h}", f.width, f.height),
+            ));
+        }
+        let rgb = Mat::new_rows_cols_with_data(h as i32, 3 * w as i32, px)
+            .and_then(|m| m.reshape(3, h as i32).and_then(|m| m.try_clone()))
+            .map_err(|e| verr(&self.what, e))?;
+        debug_assert_eq!(rgb.typ(), CV_8UC3);
+        imgproc::cvt_color_def(&rgb, &mut self.bgr, imgproc::COLOR_RGB2BGR)
+            .map_err(|e| verr(&self.what, e))?;
+        self.writer
+            .write(&self.bgr)
+            .map_err(|e| verr(&self.what, e))?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Close the file.
+    pub fn finish(mut self) -> Result<(), DatasetError> {
+        self.writer.release().map_err(|e| verr(&self.what, e))
+    }
+}
+
+/// Write `frames` (RGB-8, all of one size) to `path` as an MJPEG video at `fps`.
+pub fn write_rgb_video(
+    path: &std::path::Path,
+    frames: &[CameraImage],
+    fps: f64,
+) -> Result<(), DatasetError> {
+    let Some(first) = frames.first() else {
+        return Err(verr(&path.display().to_string(), "no frames to write"));
+    };
+    let mut w = RgbVideoWriter::create(path, first.width, first.height, fps)?;
+    for f in frames {
+        w.push(f)?;
+    }
+    w.finish()
 }
 
 impl FrameSource for VideoSource {
@@ -198,6 +343,36 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 5);
+    }
+
+    #[test]
+    fn an_rgb_video_round_trips_frame_by_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rgb.avi");
+        // Flat frames of three colours (MJPEG keeps flat colour to a few levels).
+        let colours = [[200u8, 40, 40], [40, 200, 40], [40, 40, 200]];
+        let frames: Vec<CameraImage> = colours
+            .iter()
+            .map(|c| CameraImage {
+                width: 64,
+                height: 48,
+                pixels: Pixels::Rgb8(c.iter().copied().cycle().take(3 * 64 * 48).collect()),
+            })
+            .collect();
+        write_rgb_video(&path, &frames, 25.0).unwrap();
+        let mut src = VideoSource::open_file(&path).unwrap();
+        for (k, c) in colours.iter().enumerate() {
+            let img = src.next_rgb().unwrap().expect("a frame");
+            assert_eq!((img.width, img.height), (64, 48));
+            let got = img.rgb(24, 32).unwrap();
+            for ch in 0..3 {
+                let d = (got[ch] as i32 - c[ch] as i32).abs();
+                assert!(d <= 6, "frame {k} channel {ch}: {got:?} against {c:?}");
+            }
+        }
+        assert!(src.next_rgb().unwrap().is_none());
+        let err = write_rgb_video(&dir.path().join("none.avi"), &[], 25.0).unwrap_err();
+        assert!(err.to_string().contains("no frames"), "{err}");
     }
 
     #[test]

@@ -411,6 +411,39 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         robot2.iter().all(|l| l.split(',').nth(6) == Some("1")),
         "{text}"
     );
+    // Videos need the `opencv` feature (.ci/run tracks generated videos with it); without
+    // it both ends refuse them, naming the option, before anything is written.
+    if !cfg!(feature = "opencv") {
+        let v = dir.path().join("v");
+        let out = crate::common::command()
+            .args(["generate", "stereo", "--frames", "1", "--video", "--out"])
+            .arg(&v)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains("--video needs the `opencv` feature"),
+            "{err}"
+        );
+        assert!(!v.exists());
+        let out = crate::common::command()
+            .arg("track-stereo")
+            .arg("--cameras")
+            .arg(scenes.join("stereo.toml"))
+            .arg("--left")
+            .arg(scenes.join("left.avi"))
+            .arg("--right")
+            .arg(scenes.join("right"))
+            .arg("--out")
+            .arg(dir.path().join("v.csv"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains("--left") && err.contains("`opencv` feature"),
+            "{err}"
+        );
+    }
 }
 
 #[test]
