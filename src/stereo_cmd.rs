@@ -442,7 +442,7 @@ pub struct TrackStereoArgs {
     pub hsv: Vec<(usize, HsvRange)>,
     #[command(flatten)]
     pub rig: crate::args::RigOption,
-    /// Positions in the camera file's rig frame ([world]) instead of camera 1's.
+    /// Positions in the camera file's rig frame (`[world]`) instead of camera 1's.
     #[arg(long)]
     pub world: bool,
     /// Smallest blob, px.

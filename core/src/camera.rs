@@ -6,7 +6,7 @@
 //! and r² = x² + y²,
 //! x_d = x(1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²),
 //! y_d = y(1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2y²) + 2 p2 x y, and (u, v) = (fx x_d + cx,
-//! fy y_d + cy). [`Camera::undistort`] inverts it by Newton's method on the 2×2 Jacobian.
+//! fy y_d + cy). [`Intrinsics::undistort`] inverts it by Newton's method on the 2×2 Jacobian.
 
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};

@@ -1,4 +1,4 @@
-//! The Luenberger observer of 002 III.B (its ref. [33]): position and velocity of a robot from
+//! The Luenberger observer of 002 III.B (its ref. \[33\]): position and velocity of a robot from
 //! its noisy measured positions and the commanded force.
 //!
 //! Model per axis, tick T: the robot is overdamped (002:(3), (5)–(8) at Re < 0.01: v = F/c), so

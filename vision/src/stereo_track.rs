@@ -342,7 +342,7 @@ fn refit_hidden(
 /// median absolute residual) are dropped and the fit repeated (at most four rounds): the
 /// outline of a partly hidden sphere keeps a few crack points where the two silhouettes and
 /// the background meet. Returns (centre, radius); `None` with fewer than
-/// [`MIN_OUTLINE_POINTS`] points left, a singular step, or an RMS residual above 0.75 px.
+/// `MIN_OUTLINE_POINTS` (12) points left, a singular step, or an RMS residual above 0.75 px.
 pub fn fit_circle(
     pts: &[[f64; 2]],
     start: [f64; 2],
