@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use magservo_calibration::camera_cal::Board;
+use magservo_calibration::camera_cal::{Board, FixedIntrinsics};
 use magservo_core::camera::Intrinsics;
 use magservo_datasets::folder::write_png_rgb;
 use magservo_sim::chessboard::{
@@ -170,6 +170,12 @@ pub struct CalibrateCameraArgs {
     /// Output camera file (TOML): intrinsics, their standard deviations, the RMS.
     #[arg(long, value_name = "FILE.toml")]
     pub out: PathBuf,
+    /// Intrinsics to hold fixed, a comma list of k2, k3 (at 0), tangential (p1 = p2 = 0),
+    /// principal-point (at the image centre). On a narrow field (long focal length, boards
+    /// seen at small angles) k3, and often k2, are barely observable: their deviations in the
+    /// report say so, and fixing them steadies the rest. Fixed ones report a deviation of 0.
+    #[arg(long, value_name = "LIST", value_parser = FixedIntrinsics::parse)]
+    pub fix: Option<FixedIntrinsics>,
     /// Print the result as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -286,7 +292,7 @@ pub use with_opencv::{run_calibrate_camera, run_calibrate_stereo};
 mod with_opencv {
     use super::*;
     use magservo_calibration::camera_cal::opencv_cal::{
-        board_pose, calibrate_camera, calibrate_stereo, find_corners,
+        board_pose, calibrate_camera_fixing, calibrate_stereo, find_corners,
     };
     use magservo_datasets::folder::{image_files, read_png_rgb};
     use std::fmt::Write as _;
@@ -354,7 +360,7 @@ mod with_opencv {
         let files = pngs(&a.dir)?;
         let (corners, (w, h)) = detect(&files, &b)?;
         let used: Vec<Vec<[f64; 2]>> = corners.iter().flatten().cloned().collect();
-        let cal = calibrate_camera(&used, &b, w, h)
+        let cal = calibrate_camera_fixing(&used, &b, w, h, a.fix.unwrap_or_default())
             .with_context(|| format!("calibrating from {}", a.dir.display()))?;
         let mut reports = Vec::new();
         let mut k = 0;
@@ -391,14 +397,20 @@ mod with_opencv {
                 k3: sd[8],
             },
         };
+        let fixed = a.fix.unwrap_or_default().names();
         let text = format!(
-            "# magservo calibrate camera {}: {} of {} images, {}x{} board of {} mm squares\n{}",
+            "# magservo calibrate camera {}: {} of {} images, {}x{} board of {} mm squares{}\n{}",
             a.dir.display(),
             used.len(),
             files.len(),
             b.cols,
             b.rows,
             a.square_mm,
+            if fixed.is_empty() {
+                String::new()
+            } else {
+                format!(", fixed: {}", fixed.join(","))
+            },
             toml::to_string(&file)?
         );
         crate::csv_io::write_text(&a.out, &text)?;
@@ -407,6 +419,7 @@ mod with_opencv {
             let mut j = intrinsics_json(kk, cal.rms_px);
             j["std_dev"] = serde_json::to_value(file.std_dev)?;
             j["images"] = serde_json::to_value(&reports)?;
+            j["fixed"] = serde_json::to_value(&fixed)?;
             return Ok(format!("{j}\n"));
         }
         let mut s = format!(

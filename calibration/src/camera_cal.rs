@@ -172,6 +172,64 @@ pub fn normalise_order(
     Ok(true)
 }
 
+/// Intrinsics held fixed in a calibration (`calibrate camera --fix`), OpenCV's flags: a fixed
+/// distortion term stays 0 and a fixed principal point stays at the image centre ((w − 1)/2,
+/// (h − 1)/2, OpenCV's convention). On a narrow field (long focal length, small board angles)
+/// k2 and k3 are barely observable and fixing them at 0 is the usual remedy.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FixedIntrinsics {
+    /// k2 = 0.
+    pub k2: bool,
+    /// k3 = 0.
+    pub k3: bool,
+    /// p1 = p2 = 0.
+    pub tangential: bool,
+    /// (cx, cy) at the image centre.
+    pub principal_point: bool,
+}
+
+impl FixedIntrinsics {
+    /// Which of fx, fy, cx, cy, k1, k2, p1, p2, k3 are estimated.
+    pub fn free(&self) -> [bool; 9] {
+        let (pp, tg) = (!self.principal_point, !self.tangential);
+        [true, true, pp, pp, true, !self.k2, tg, tg, !self.k3]
+    }
+
+    /// The fixed ones' names, in `parse`'s spelling.
+    pub fn names(&self) -> Vec<&'static str> {
+        [
+            (self.k2, "k2"),
+            (self.k3, "k3"),
+            (self.tangential, "tangential"),
+            (self.principal_point, "principal-point"),
+        ]
+        .iter()
+        .filter(|(on, _)| *on)
+        .map(|(_, n)| *n)
+        .collect()
+    }
+
+    /// Parse a comma list of `k2`, `k3`, `tangential`, `principal-point`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let mut f = Self::default();
+        for name in s.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            match name {
+                "k2" => f.k2 = true,
+                "k3" => f.k3 = true,
+                "tangential" => f.tangential = true,
+                "principal-point" => f.principal_point = true,
+                other => {
+                    return Err(format!(
+                        "{other:?}: the intrinsics that can be fixed are k2, k3, tangential and \
+                         principal-point"
+                    ))
+                }
+            }
+        }
+        Ok(f)
+    }
+}
+
 /// Standard deviations of fx, fy, cx, cy, k1, k2, p1, p2, k3 of a calibration: the
 /// least-squares covariance σ² (JᵀJ)⁻¹ over the intrinsics and every view's pose (rotation
 /// vector and translation), J the reprojection residuals' Jacobian (central differences),
@@ -187,6 +245,18 @@ pub fn intrinsics_std_dev(
     board: &Board,
     k: &magservo_core::camera::Intrinsics,
     poses: &[(Matrix3<f64>, Vector3<f64>)],
+) -> [f64; 9] {
+    intrinsics_std_dev_free(views, board, k, poses, [true; 9])
+}
+
+/// [`intrinsics_std_dev`] with only the intrinsics marked in `free` estimated (the others
+/// were held fixed: their deviation is 0).
+pub fn intrinsics_std_dev_free(
+    views: &[Vec<[f64; 2]>],
+    board: &Board,
+    k: &magservo_core::camera::Intrinsics,
+    poses: &[(Matrix3<f64>, Vector3<f64>)],
+    free: [bool; 9],
 ) -> [f64; 9] {
     use magservo_core::camera::Camera;
     let obj: Vec<Vector3<f64>> = board
@@ -228,9 +298,15 @@ pub fn intrinsics_std_dev(
     if n <= np {
         return [f64::INFINITY; 9];
     }
-    let sigma2 = e0.iter().map(|e| e * e).sum::<f64>() / (n - np) as f64;
-    let mut jac = DMatrix::<f64>::zeros(n, np);
-    for j in 0..np {
+    // The estimated parameters: the free intrinsics and every pose.
+    let cols: Vec<usize> = (0..np).filter(|&j| j >= 9 || free[j]).collect();
+    let nc = cols.len();
+    if n <= nc {
+        return [f64::INFINITY; 9];
+    }
+    let sigma2 = e0.iter().map(|e| e * e).sum::<f64>() / (n - nc) as f64;
+    let mut jac = DMatrix::<f64>::zeros(n, nc);
+    for (c, &j) in cols.iter().enumerate() {
         // Steps: 1e-6 of a focal length or centre, 1e-7 of the distortion terms, 1e-7 rad,
         // 1e-8 m: each far above rounding and well inside the linear range.
         let h = match j {
@@ -247,20 +323,23 @@ pub fn intrinsics_std_dev(
             return [f64::INFINITY; 9];
         };
         for i in 0..n {
-            jac[(i, j)] = (ep[i] - em[i]) / (2.0 * h);
+            jac[(i, c)] = (ep[i] - em[i]) / (2.0 * h);
         }
     }
     let jtj = jac.transpose() * &jac;
-    let d: Vec<f64> = (0..np).map(|j| 1.0 / jtj[(j, j)].sqrt()).collect();
+    let d: Vec<f64> = (0..nc).map(|j| 1.0 / jtj[(j, j)].sqrt()).collect();
     if d.iter().any(|v| !v.is_finite()) {
         return [f64::INFINITY; 9];
     }
-    let scaled = DMatrix::from_fn(np, np, |i, j| jtj[(i, j)] * d[i] * d[j]);
+    let scaled = DMatrix::from_fn(nc, nc, |i, j| jtj[(i, j)] * d[i] * d[j]);
     let Some(chol) = scaled.cholesky() else {
         return [f64::INFINITY; 9];
     };
     let inv = chol.inverse();
-    std::array::from_fn(|j| (sigma2 * inv[(j, j)]).sqrt() * d[j])
+    std::array::from_fn(|j| match cols.iter().position(|&c| c == j) {
+        Some(c) => (sigma2 * inv[(c, c)]).sqrt() * d[c],
+        None => 0.0,
+    })
 }
 
 /// One camera's calibration.
@@ -294,7 +373,9 @@ pub struct StereoCalibration {
 /// OpenCV's chessboard detection and calibration (feature `opencv`).
 #[cfg(feature = "opencv")]
 pub mod opencv_cal {
-    use super::{normalise_order, Board, CameraCalibration, Corners, StereoCalibration};
+    use super::{
+        normalise_order, Board, CameraCalibration, Corners, FixedIntrinsics, StereoCalibration,
+    };
     use crate::CalibrationError;
     use magservo_core::camera::Intrinsics;
     use magservo_core::{CameraImage, Pixels};
@@ -423,6 +504,19 @@ pub mod opencv_cal {
         width: usize,
         height: usize,
     ) -> Result<CameraCalibration, CalibrationError> {
+        calibrate_camera_fixing(views, board, width, height, FixedIntrinsics::default())
+    }
+
+    /// [`calibrate_camera`] with the intrinsics of `fixed` held (OpenCV's `CALIB_FIX_K2`,
+    /// `CALIB_FIX_K3`, `CALIB_ZERO_TANGENT_DIST`, `CALIB_FIX_PRINCIPAL_POINT`); their standard
+    /// deviations are 0.
+    pub fn calibrate_camera_fixing(
+        views: &[Vec<[f64; 2]>],
+        board: &Board,
+        width: usize,
+        height: usize,
+        fixed: FixedIntrinsics,
+    ) -> Result<CameraCalibration, CalibrationError> {
         if views.len() < 3 {
             return Err(CalibrationError::Camera(format!(
                 "{} views with the board found: calibration needs at least 3 (10–20 in varied tilts is usual)",
@@ -436,6 +530,15 @@ pub mod opencv_cal {
         let mut rvecs = Vector::<Mat>::new();
         let mut tvecs = Vector::<Mat>::new();
         let (mut sdi, mut sde, mut pve) = (Mat::default(), Mat::default(), Mat::default());
+        let flags = [
+            (fixed.k2, calib3d::CALIB_FIX_K2),
+            (fixed.k3, calib3d::CALIB_FIX_K3),
+            (fixed.tangential, calib3d::CALIB_ZERO_TANGENT_DIST),
+            (fixed.principal_point, calib3d::CALIB_FIX_PRINCIPAL_POINT),
+        ]
+        .iter()
+        .filter(|(on, _)| *on)
+        .fold(0, |f, (_, flag)| f | flag);
         let rms = calib3d::calibrate_camera_extended(
             &obj,
             &img,
@@ -447,7 +550,7 @@ pub mod opencv_cal {
             &mut sdi,
             &mut sde,
             &mut pve,
-            0,
+            flags,
             criteria(30, f64::EPSILON)?,
         )
         .map_err(|e| cverr("calibrateCameraExtended", e))?;
@@ -472,7 +575,13 @@ pub mod opencv_cal {
         }
         Ok(CameraCalibration {
             intrinsics,
-            std_dev: super::intrinsics_std_dev(views, board, &intrinsics, &poses),
+            std_dev: super::intrinsics_std_dev_free(
+                views,
+                board,
+                &intrinsics,
+                &poses,
+                fixed.free(),
+            ),
             rms_px: rms,
             per_view_rms_px: flat(&pve)?,
             poses,
@@ -583,6 +692,34 @@ pub mod opencv_cal {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fixed_intrinsics_parse_from_a_list_and_name_what_is_free() {
+        let f = FixedIntrinsics::parse("k3, tangential").unwrap();
+        assert_eq!(
+            f,
+            FixedIntrinsics {
+                k3: true,
+                tangential: true,
+                ..FixedIntrinsics::default()
+            }
+        );
+        assert_eq!(
+            f.free(),
+            [true, true, true, true, true, true, false, false, false]
+        );
+        let pp = FixedIntrinsics::parse("principal-point,k2").unwrap();
+        assert_eq!(
+            pp.free(),
+            [true, true, false, false, true, false, true, true, true]
+        );
+        let err = FixedIntrinsics::parse("k3,fx").unwrap_err();
+        assert!(
+            err.contains("\"fx\"") && err.contains("principal-point"),
+            "{err}"
+        );
+        assert_eq!(pp.names(), vec!["k2", "principal-point"]);
+    }
 
     #[test]
     fn boards_parse_and_name_their_fault() {

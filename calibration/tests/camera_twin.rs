@@ -6,9 +6,9 @@
 #![allow(clippy::unwrap_used)]
 
 use magservo_calibration::camera_cal::opencv_cal::{
-    board_pose, calibrate_camera, calibrate_stereo, find_corners,
+    board_pose, calibrate_camera, calibrate_camera_fixing, calibrate_stereo, find_corners,
 };
-use magservo_calibration::camera_cal::Board;
+use magservo_calibration::camera_cal::{Board, FixedIntrinsics};
 use magservo_sim::chessboard::{poses_between, poses_facing, render_board, BoardLook, Chessboard};
 use magservo_sim::stereo::batmag_cameras;
 use magservo_vision::stereo::{projection, triangulate_refined};
@@ -95,6 +95,39 @@ fn rendered_boards_recover_the_twin_cameras_and_their_pose() {
             (got.cx - want.cx).abs() < 3.0 * cal.std_dev[2] + 1.0,
             "{got:?} {:?}",
             cal.std_dev
+        );
+        // --fix k3: the twin's lens has k3 = 0, so holding it there is the true model. It
+        // stays exactly 0 with a deviation of 0, the focal length keeps the goal, and the
+        // deviations of the rest cannot grow (with one correlated parameter fewer, each
+        // variance is a Schur complement of the free fit's; 2% allows for the residual
+        // variance's own change).
+        let fixed = FixedIntrinsics {
+            k3: true,
+            ..FixedIntrinsics::default()
+        };
+        let held = calibrate_camera_fixing(&views, &board, 2048, 2048, fixed).unwrap();
+        assert_eq!((held.intrinsics.k3, held.std_dev[8]), (0.0, 0.0));
+        assert!(
+            (held.intrinsics.fx / want.fx - 1.0).abs() < 5e-3,
+            "{held:?}"
+        );
+        assert!(held.rms_px <= 0.1, "{}", held.rms_px);
+        for j in 0..8 {
+            assert!(
+                held.std_dev[j] <= 1.02 * cal.std_dev[j],
+                "parameter {j}: {:?} against {:?}",
+                held.std_dev,
+                cal.std_dev
+            );
+        }
+        eprintln!(
+            "camera {} with k3 fixed: fx {:+.3}% (sd {:.1} px, free {:.1}), k2 sd {:.3} (free {:.3})",
+            k + 1,
+            100.0 * (held.intrinsics.fx / want.fx - 1.0),
+            held.std_dev[0],
+            cal.std_dev[0],
+            held.std_dev[5],
+            cal.std_dev[5]
         );
         fitted.push(*got);
     }
