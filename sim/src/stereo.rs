@@ -184,7 +184,8 @@ struct View<'a> {
     l: Vector3<f64>,
     /// The cube's edges (at most 16).
     edges: Vec<(Vector3<f64>, Vector3<f64>)>,
-    /// Each sphere's pixel box (its silhouette ± 3 px), [u0, u1, v0, v1].
+    /// Each sphere's pixel box (its silhouette ± 3 px), [u0, u1, v0, v1]; pixels are traced in
+    /// the disc inscribed in it.
     boxes: Vec<[f64; 4]>,
     /// The cube's edges projected; they are traced only near these lines.
     edge_lines: Vec<([f64; 2], [f64; 2])>,
@@ -278,10 +279,12 @@ impl<'a> View<'a> {
     fn pixel(&self, col: usize, row: usize) -> [f64; 3] {
         let k = &self.cam.intrinsics;
         let (u, vv) = (col as f64, row as f64);
-        let near_sphere = self
-            .boxes
-            .iter()
-            .any(|b| u >= b[0] && u <= b[1] && vv >= b[2] && vv <= b[3]);
+        // Within the disc inscribed in the box: the silhouette's bound plus 3 px (the box's
+        // corners beyond it see only background, as the samples there would).
+        let near_sphere = self.boxes.iter().any(|b| {
+            let (cu, cv, half) = ((b[0] + b[1]) / 2.0, (b[2] + b[3]) / 2.0, (b[1] - b[0]) / 2.0);
+            (u - cu).powi(2) + (vv - cv).powi(2) <= half * half
+        });
         // The cube's edges whose projected line passes within edge_px: only their rays are
         // traced (12 edges: a u16 holds them).
         let near_edges = self
