@@ -282,7 +282,11 @@ impl<'a> View<'a> {
         // Within the disc inscribed in the box: the silhouette's bound plus 3 px (the box's
         // corners beyond it see only background, as the samples there would).
         let near_sphere = self.boxes.iter().any(|b| {
-            let (cu, cv, half) = ((b[0] + b[1]) / 2.0, (b[2] + b[3]) / 2.0, (b[1] - b[0]) / 2.0);
+            let (cu, cv, half) = (
+                (b[0] + b[1]) / 2.0,
+                (b[2] + b[3]) / 2.0,
+                (b[1] - b[0]) / 2.0,
+            );
             (u - cu).powi(2) + (vv - cv).powi(2) <= half * half
         });
         // The cube's edges whose projected line passes within edge_px: only their rays are
