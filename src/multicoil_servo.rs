@@ -1067,40 +1067,44 @@ pub fn run_with(
                 a.t1 = t;
             }
         }
+        // Per robot: the path point, the measurement, the truth at the exposure and the
+        // requested force, for the rerun log and the CSV rows.
+        let per_robot: Vec<[Option<Vector3<f64>>; 4]> = paths
+            .iter()
+            .enumerate()
+            .map(|(j, path_j)| {
+                let meas = rec.track.as_ref().and_then(|m| m.get(j));
+                [
+                    Some(*path_j),
+                    meas.map(|m| m.estimate.pos_m),
+                    exposed.get(j).copied(),
+                    rec.control.get(j).map(|r| r.force_n),
+                ]
+            })
+            .collect();
         #[cfg(feature = "rerun")]
         if let Some(r) = rr.as_mut() {
-            let robots: Vec<crate::rerun_log::RobotLog> = paths
+            let robots: Vec<crate::rerun_log::RobotLog> = per_robot
                 .iter()
                 .enumerate()
-                .map(|(j, path_j)| crate::rerun_log::RobotLog {
-                    radius_m: rig.robots.radius_um[j] * 1e-6,
-                    path_m: Some(*path_j),
-                    measured_m: rec
-                        .track
-                        .as_ref()
-                        .and_then(|m| m.get(j))
-                        .map(|m| m.estimate.pos_m),
-                    true_m: exposed.get(j).copied(),
-                    force_n: rec.control.get(j).map(|r| r.force_n),
-                })
+                .map(
+                    |(j, &[path_m, measured_m, true_m, force_n])| crate::rerun_log::RobotLog {
+                        radius_m: rig.robots.radius_um[j] * 1e-6,
+                        path_m,
+                        measured_m,
+                        true_m,
+                        force_n,
+                    },
+                )
                 .collect();
             let hottest = e.truth.as_ref().map(|t| t.hottest_coil_c);
             r.log_robots(e.index, t, &robots, cmd, hottest, e.frames.as_deref())?;
         }
         if rows.is_some() || recording.is_some() {
             let mut cells: Vec<String> = vec![e.index.to_string(), t.to_string()];
-            for (j, path_j) in paths.iter().enumerate() {
-                let r = rec.control.get(j);
-                let meas = rec
-                    .track
-                    .as_ref()
-                    .and_then(|m| m.get(j))
-                    .map(|m| m.estimate.pos_m);
-                let truth = exposed.get(j).copied();
-                for v in [Some(*path_j), meas, truth, r.map(|r| r.force_n)] {
-                    for a in 0..3 {
-                        cells.push(v.map_or(String::new(), |v| v[a].to_string()));
-                    }
+            for v in per_robot.iter().flatten() {
+                for a in 0..3 {
+                    cells.push(v.map_or(String::new(), |v| v[a].to_string()));
                 }
             }
             cells.extend(cmd.values.iter().map(|v| v.to_string()));

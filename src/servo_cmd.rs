@@ -894,7 +894,7 @@ fn run_rig(args: &ServoArgs, rig: &Rig, phases_of: &[(&str, f64, f64)]) -> Resul
         final_currents_a,
         stopped_at_tick,
         currents_off_tick,
-        coils: coils.clone(),
+        coils,
         force_verify: phases.clone(),
         // The same keys as the multicoil servo's `threaded.realtime`.
         realtime: args.realtime.then_some(paced),

@@ -599,7 +599,6 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
             ),
         };
         frames += 1;
-        let what = left.name(f);
         let fixes = track_pair(
             &cams,
             [&il, &ir],
@@ -608,7 +607,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
             last.as_deref(),
             &settings,
         )
-        .with_context(|| format!("frame {f} ({what})"))?;
+        .with_context(|| format!("frame {f} ({})", left.name(f)))?;
         let mut now = Vec::new();
         for (j, fix) in fixes.iter().enumerate() {
             let cells = match fix.pos_m {

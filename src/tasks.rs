@@ -143,7 +143,7 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
         rig.servo.integral_time_ms.map(|t| format!(", PI with T_i = {t} ms")).unwrap_or_default(),
         rig.servo.max_speed_um_per_s
     )?;
-    let mut results = Vec::new();
+    let mut runs = Vec::new();
     let mut all_completed = true;
     for method in [optimal, AllocationMethod::Constant] {
         let (rows, ending, ticks, wall) = run_once(args, &rig, method)
@@ -157,16 +157,14 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
             ending
         )?;
         all_completed &= matches!(ending, Ending::Completed);
-        results.push((method, rows));
+        runs.push(MethodWindows {
+            method: method.name().to_string(),
+            windows: rows,
+        });
     }
-    let mut runs = results.iter().map(|(m, rows)| MethodWindows {
-        method: m.name().to_string(),
-        windows: rows.clone(),
-    });
-    let (optimal_run, constant_run) = (runs.next(), runs.next());
-    let (Some(optimal_run), Some(constant_run)) = (optimal_run, constant_run) else {
-        anyhow::bail!("a path task runs two allocations");
-    };
+    let [optimal_run, constant_run]: [MethodWindows; 2] = runs
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("a path task runs two allocations"))?;
     let window_kind = if args.task == Task::Grid {
         "position"
     } else {
@@ -196,10 +194,10 @@ pub fn run(args: &ServoArgs, mut rig: Rig) -> Result<ServoSummary> {
             "i6_a",
             "current_norm_a",
         ])?;
-        for (m, rows) in &results {
-            for r in rows {
+        for run in &comparison.methods {
+            for r in &run.windows {
                 let mut row = Vec::from(crate::cells![
-                    m.name(),
+                    run.method,
                     r.label,
                     r.target_um[0],
                     r.target_um[1],
