@@ -89,15 +89,29 @@ impl RerunLogger {
         Ok(())
     }
 
+    /// A mono 16-bit image of `width`×`height` at `entity`.
+    fn mono(&self, entity: &str, width: usize, height: usize, pixels: &[u16]) -> Result<()> {
+        let size = [width as u32, height as u32];
+        self.rec.log(
+            entity,
+            &rerun::Image::from_elements(pixels, size, ColorModel::L),
+        )?;
+        Ok(())
+    }
+
     /// A camera image (mono 16-bit or RGB 8-bit) at `entity`.
     fn image(&self, entity: &str, img: &CameraImage) -> Result<()> {
-        let size = [img.width as u32, img.height as u32];
-        let image = match &img.pixels {
-            Pixels::Mono16(p) => rerun::Image::from_elements(p, size, ColorModel::L),
-            Pixels::Rgb8(p) => rerun::Image::from_elements(p, size, ColorModel::RGB),
-        };
-        self.rec.log(entity, &image)?;
-        Ok(())
+        match &img.pixels {
+            Pixels::Mono16(p) => self.mono(entity, img.width, img.height, p),
+            Pixels::Rgb8(p) => {
+                let size = [img.width as u32, img.height as u32];
+                self.rec.log(
+                    entity,
+                    &rerun::Image::from_elements(p, size, ColorModel::RGB),
+                )?;
+                Ok(())
+            }
+        }
     }
 
     /// Log one multi-coil tick: each robot's path point, measurement, truth (m) and force
@@ -191,14 +205,7 @@ impl RerunLogger {
         }
         // Ideal-measurement frames carry no pixels.
         if frame.index.is_multiple_of(self.frame_every) && !frame.pixels.is_empty() {
-            r.log(
-                "camera/frame",
-                &rerun::Image::from_elements(
-                    &frame.pixels,
-                    [frame.width as u32, frame.height as u32],
-                    ColorModel::L,
-                ),
-            )?;
+            self.mono("camera/frame", frame.width, frame.height, &frame.pixels)?;
         }
         Ok(())
     }

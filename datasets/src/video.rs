@@ -2,10 +2,10 @@
 //!
 //! As a [`FrameSource`], colour frames are converted to grey (`COLOR_BGR2GRAY`); 8-bit and
 //! 16-bit grey frames are passed through. [`VideoSource::next_rgb`] gives 8-bit colour frames
-//! as RGB-8 images instead (the multi-coil rig's colour tracking), and [`write_rgb_video`]
-//! writes them (MJPEG, OpenCV's built-in encoder). Frames are stamped `index / fps` (the container's frame rate; a camera that
-//! reports none is stamped at 1 frame per second of index: use the runtime's clock for live
-//! time). Frames of more than [`MAX_PAGE_PIXELS`] pixels (the TIFF reader's limit) are
+//! as RGB-8 images instead (the multi-coil rig's colour tracking), and [`RgbVideoWriter`]
+//! writes them (MJPEG, OpenCV's built-in encoder). Frames are stamped `index / fps` (the
+//! container's frame rate; a camera that reports none is stamped at 1 frame per second of
+//! index: use the runtime's clock for live time). Frames of more than [`MAX_PAGE_PIXELS`] pixels (the TIFF reader's limit) are
 //! refused: on opening, from the container's declared size, and per frame.
 
 use magservo_core::{CameraImage, Frame, FrameSource, Pixels, SourceError};
@@ -23,7 +23,8 @@ pub struct VideoSource {
     index: u64,
     fps: f64,
     mat: Mat,
-    grey: Mat,
+    /// The colour conversion's output (grey, or RGB for [`Self::next_rgb`]).
+    converted: Mat,
     /// Largest frame read, pixels.
     max_pixels: u64,
 }
@@ -56,6 +57,15 @@ fn check_size(what: &str, frame: &str, w: f64, h: f64, max: u64) -> Result<(), D
     ))
 }
 
+/// A continuous copy of `m` when its rows are not contiguous (a view), else `m`.
+fn continuous<'a>(m: &'a Mat, copy: &'a mut Mat, what: &str) -> Result<&'a Mat, DatasetError> {
+    if m.is_continuous() {
+        return Ok(m);
+    }
+    *copy = m.try_clone().map_err(|e| verr(what, e))?;
+    Ok(copy)
+}
+
 impl VideoSource {
     fn from_capture(
         what: String,
@@ -85,7 +95,7 @@ impl VideoSource {
                 1.0
             },
             mat: Mat::default(),
-            grey: Mat::default(),
+            converted: Mat::default(),
             max_pixels,
         })
     }
@@ -104,18 +114,7 @@ impl VideoSource {
         let cap = videoio::VideoCapture::new_def(index).map_err(|e| verr(&what, e))?;
         Self::from_capture(what, cap, MAX_PAGE_PIXELS)
     }
-}
 
-/// A continuous copy of `m` when its rows are not contiguous (a view), else `m`.
-fn continuous<'a>(m: &'a Mat, copy: &'a mut Mat, what: &str) -> Result<&'a Mat, DatasetError> {
-    if m.is_continuous() {
-        return Ok(m);
-    }
-    *copy = m.try_clone().map_err(|e| verr(what, e))?;
-    Ok(copy)
-}
-
-impl VideoSource {
     /// Decode the next frame into `self.mat`; false at the end.
     fn grab(&mut self) -> Result<bool, DatasetError> {
         let ok = self
@@ -150,11 +149,15 @@ impl VideoSource {
                 format!("{frame}: depth {depth}; colour frames of 8 bits per channel are read"),
             ));
         }
-        imgproc::cvt_color_def(&self.mat, &mut self.grey, code).map_err(|e| verr(&self.what, e))?;
-        let (w, h) = (self.grey.cols() as usize, self.grey.rows() as usize);
+        imgproc::cvt_color_def(&self.mat, &mut self.converted, code)
+            .map_err(|e| verr(&self.what, e))?;
+        let (w, h) = (
+            self.converted.cols() as usize,
+            self.converted.rows() as usize,
+        );
         check_size(&self.what, &frame, w as f64, h as f64, self.max_pixels)?;
         let mut copy = Mat::default();
-        let src = continuous(&self.grey, &mut copy, &self.what)?;
+        let src = continuous(&self.converted, &mut copy, &self.what)?;
         let bytes = src.data_bytes().map_err(|e| verr(&self.what, e))?.to_vec();
         self.index += 1;
         Ok(Some(CameraImage {
@@ -171,9 +174,9 @@ impl VideoSource {
         let src = if self.mat.channels() == 1 {
             &self.mat
         } else {
-            imgproc::cvt_color_def(&self.mat, &mut self.grey, imgproc::COLOR_BGR2GRAY)
+            imgproc::cvt_color_def(&self.mat, &mut self.converted, imgproc::COLOR_BGR2GRAY)
                 .map_err(|e| verr(&self.what, e))?;
-            &self.grey
+            &self.converted
         };
         let (w, h) = (src.cols() as usize, src.rows() as usize);
         let frame = format!("frame {}", self.index);
