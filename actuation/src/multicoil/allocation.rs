@@ -233,11 +233,13 @@ impl Qcqp {
         let (m, n) = (self.q.len(), self.n);
         let mut g = DVector::zeros(m);
         let mut j = DMatrix::zeros(m, n);
-        let mut qi = [0.0; 64];
-        let qi = if n <= qi.len() {
-            &mut qi[..n]
+        // Q_c I on the stack for up to 64 coils (this runs several times per Newton step).
+        let (mut stack, mut heap) = ([0.0; 64], Vec::new());
+        let qi: &mut [f64] = if n <= stack.len() {
+            &mut stack[..n]
         } else {
-            return (self.residual(i), self.jac(i));
+            heap.resize(n, 0.0);
+            &mut heap
         };
         for c in 0..m {
             self.q_times(c, i.as_slice(), qi);
@@ -265,15 +267,7 @@ impl Qcqp {
 
     /// Scaled Jacobian rows 2 Q_c I.
     fn jac(&self, i: &DVector<f64>) -> DMatrix<f64> {
-        let mut qi = vec![0.0; self.n];
-        let mut j = DMatrix::zeros(self.q.len(), self.n);
-        for c in 0..self.q.len() {
-            self.q_times(c, i.as_slice(), &mut qi);
-            for (k, v) in qi.iter().enumerate() {
-                j[(c, k)] = 2.0 * v;
-            }
-        }
-        j
+        self.residual_and_jac(i).1
     }
 
     /// 002:(16): ∂F_c/∂I_k (N/A), one row per force component, and its condition number
