@@ -6,30 +6,31 @@
 //! | `exact` | 001:(6)–(7) exact minimum norm (the reference) | [`ExactAllocator`] |
 //! | `taylor` | 001:(10)–(11) | [`TableAllocator`] over a Taylor [`InverseTable`] |
 //! | `ls` | 001:(12), 000:(3)–(4), (6) | [`TableAllocator`] over a least-squares table |
-//! | `ls-newton` (default) | 001:(12) refined by Newton on the exact force constraints | [`TableAllocator`] with `newton_steps = 4` |
+//! | `ls-newton` (default) | 001:(12) refined by Newton on the KKT conditions of 001:(7) | [`TableAllocator`] with `newton_steps = 10` |
 //!
 //! The optimal allocators work on any [`QuadraticForceModel`]: with the current model they
 //! return currents (A, 001), with the flux model 000:(5) Hall voltages `v_d` (V, 000:(6)). All
 //! use 001:(6)'s scaling `x(F) = √|F̂| x(F/|F|)`, so the allocation is exactly homogeneous and
 //! [`crate::saturate_keeping_direction`] keeps the force direction under the coil limit.
 //!
-//! **`ls-newton`.** The LS seed `x₀` is refined by minimum-norm Newton steps on the three
-//! exact force equations, `x ← x + Jᵀ(JJᵀ)⁻¹(r − F̂(x))`, `J = ∂F̂/∂x` (analytic), until the
-//! relative force residual is below 1e-5 (at most four steps; convergence is quadratic, so a
-//! 2% seed needs two or three). A seed that needs an implausibly large step (over 60% of ‖x‖:
-//! it sits on a branch that does not hold at this position, see [`crate::inverse_table`]) or
-//! does not converge goes to the exact solver seeded with it. At seams of the table the seed is
-//! the lowest-current branch whose force is within 10% (the refinement fixes the rest). Measured
-//! over 3000 random requests in the ±45 µm cube: 0.1% fall back to the exact solver (those take
-//! its time instead of well under 1 µs); the force error is below 0.001% everywhere; the current
-//! norm is the minimum for the median request, within 3.4% of it at the 95th percentile and 16%
-//! at the 99th, worst 1.63× where the optimum sits on a branch the table does not hold.
+//! **`ls-newton`.** Newton on the KKT conditions of 001:(7) (the minimum-norm optimum, not just
+//! a feasible point) from the LS table's input `x₀` (at seams, the lowest-current branch whose
+//! force is within 10%), and from the stored seeds of the other KKT branches for the request's
+//! cell of direction × position ([`crate::branch_seeds`]) unless the first point is certified
+//! global (`M(λ) ⪰ 0`, [`crate::exact`]); the KKT point of least norm wins, each converged to a
+//! KKT residual below 1e-8 (force error ≤ 1e-8 relative). When none converges, the exact solver
+//! seeded with `x₀`. Measured over 20,000 random requests in the ±45 µm cube
+//! (`tests/ls_newton_norm.rs`): the norm is within 0.1% of `exact`'s for all but 4 (worst
+//! +0.58%); Newton on the force equations alone from the same seed (the previous default) was
+//! more than 0.1% above it for 13% of requests (worst +58%), mostly where another branch than
+//! the table's is the optimum. The price is time: about six times the table lookup alone
+//! (BENCHMARKS.md).
 
 use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::exact::solve_unit;
+use crate::exact::{is_psd, kkt_newton_to, multipliers_for, scale_onto, solve_unit};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::inverse_table::InverseTable;
 use crate::{ActuationError, CurrentForceModel, Currents};
@@ -267,7 +268,7 @@ pub fn optimal_allocator(
         AllocationMethod::LsNewton => Box::new(TableAllocator::new(
             model.clone(),
             table_for(model, cfg, TableKind::LeastSquares)?,
-            4,
+            10,
         )),
     })
 }
@@ -284,7 +285,7 @@ pub enum AllocationMethod {
     Taylor,
     /// 001:(12).
     Ls,
-    /// 001:(12) plus one Newton step on the exact constraints (default).
+    /// 001:(12) refined by KKT Newton to the minimum norm of 001:(7) (default).
     LsNewton,
 }
 
@@ -411,51 +412,91 @@ impl TableAllocator {
 
     /// [`TableAllocator::unit_input`], and whether the refinement had to fall back to the
     /// exact solver (the rare slow path; the accuracy tests count it).
+    ///
+    /// **Refinement** (`newton_steps > 0`, the default `ls-newton`): Newton on the KKT
+    /// conditions of 001:(7) ([`crate::exact::kkt_newton_to`], at most `newton_steps` steps
+    /// from the table's seed, ten more from a branch seed) from the table's input (at seams,
+    /// the lowest-current branch whose force is within 10%), then from each seed of the other
+    /// branches stored for the request's cell ([`crate::branch_seeds`]) unless the first point
+    /// is certified global (`M(λ) ⪰ 0`); the KKT point of least norm wins. A seed within
+    /// `|cos| > 0.995` of a point already found is skipped, and one whose scaled norm is well
+    /// above the best so far (`SEED_SCREEN`) is not run. When no start converges, the exact
+    /// solver ([`solve_unit`]) seeded with the table's input.
     #[inline]
     pub fn unit_input_traced(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> (Vec6, bool) {
         if self.newton_steps == 0 {
             return (self.table.unit_input(r, p_hat), false);
         }
-        // Refined: at seams, the lowest-current branch whose seed is within 10% in force.
         let x = self.table.unit_input_with_slack(r, p_hat, 0.1);
-        match refine(&self.model, r, p_hat, x, self.newton_steps) {
+        let n = self.model.n_matrices(p_hat);
+        let seeds = self.table.branch_seeds_at(r, p_hat);
+        let mut found: [Vec6; 4] = [Vec6::zeros(); 4];
+        let mut n_found = 0;
+        let mut best: Option<Vec6> = None;
+        for (k, seed) in std::iter::once(&x).chain(seeds).enumerate() {
+            let known = found[..n_found]
+                .iter()
+                .any(|y| (y.dot(seed) / (y.norm() * seed.norm())).abs() > 0.995);
+            if known {
+                continue;
+            }
+            let steps = if k == 0 {
+                self.newton_steps
+            } else {
+                self.newton_steps + 10
+            };
+            let bound = best.map_or(f64::INFINITY, |b| b.norm_squared());
+            let Some((xk, lk)) = kkt_point(&n, r, seed, steps, bound) else {
+                continue;
+            };
+            if n_found < found.len() {
+                found[n_found] = xk;
+                n_found += 1;
+            }
+            if best.is_none_or(|b| xk.norm_squared() < b.norm_squared()) {
+                best = Some(xk);
+            }
+            if k == 0 && (seeds.is_empty() || is_psd(&n, &lk, 1e-9)) {
+                break;
+            }
+        }
+        match best {
             Some(x) => (x, false),
-            None => (
-                solve_unit(&self.model.n_matrices(p_hat), r, Some(&x)).map_or(x, |s| s.x),
-                true,
-            ),
+            None => (solve_unit(&n, r, Some(&x)).map_or(x, |s| s.x), true),
         }
     }
 }
 
-/// Relative force residual below which the Newton refinement stops (the default method's
-/// target is 0.1%; this leaves two orders of margin).
-const REFINE_TOL: f64 = 1e-5;
+/// Largest KKT residual (relative force error and stationarity) at which a refined input is
+/// accepted: far below the default method's target of 0.001% in force, and small enough that
+/// norms of different branches compare to ~1e-10.
+const REFINE_TOL: f64 = 1e-8;
 
-/// Minimum-norm Newton steps on the exact force equations `F̂(x) = r` from `x`; None when a
-/// step is implausibly large (a seed on the wrong side of a branch switch) or the residual is
-/// still above `REFINE_TOL` after `max_steps`.
+/// A branch seed scaled onto the request whose `‖x‖²` exceeds the best point found so far by
+/// this factor is not run: its branch is far from the optimum. Measured over 20,000 requests
+/// (`tests/ls_newton_norm.rs`): 1.2 misses no more minima than running every seed (4 above
+/// 0.1%) in 0.76× the time; 1.1 misses 6, 1.03 misses 93.
+const SEED_SCREEN: f64 = 1.2;
+
+/// The KKT point of 001:(7) reached by Newton from `seed` (scaled onto r, either sign) in at
+/// most `max_steps` steps, with its multipliers; None when it does not converge to
+/// `REFINE_TOL`, when the scaled seed is `SEED_SCREEN` above `give_up_above`, or when the run
+/// gives up on it ([`kkt_newton_to`]).
 #[inline]
-pub fn refine(
-    model: &QuadraticForceModel,
+fn kkt_point(
+    n: &[nalgebra::Matrix6<f64>; 3],
     r: &Vector3<f64>,
-    p_hat: &Vector3<f64>,
-    mut x: Vec6,
+    seed: &Vec6,
     max_steps: usize,
-) -> Option<Vec6> {
-    for _ in 0..max_steps {
-        let (f, j) = model.force_hat_and_jacobian(p_hat, &x);
-        let res = r - f;
-        if res.norm() < REFINE_TOL {
-            return Some(x);
-        }
-        let dx = j.transpose() * ((j * j.transpose()).try_inverse()? * res);
-        if dx.norm() > 0.6 * x.norm() {
-            return None;
-        }
-        x += dx;
+    give_up_above: f64,
+) -> Option<(Vec6, Vector3<f64>)> {
+    let x0 = scale_onto(n, r, seed).or_else(|| scale_onto(n, r, &(-seed)))?;
+    if x0.norm_squared() > SEED_SCREEN * give_up_above {
+        return None;
     }
-    ((r - model.force_hat(p_hat, &x)).norm() < REFINE_TOL).then_some(x)
+    let l0 = multipliers_for(n, &x0);
+    let (x, l, res) = kkt_newton_to(n, r, x0, l0, max_steps, REFINE_TOL, give_up_above)?;
+    (res < REFINE_TOL).then_some((x, l))
 }
 
 impl Allocator for TableAllocator {

@@ -81,44 +81,127 @@ pub fn scale_onto(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, x: &Vec6) -> Option<V
     (proj > 0.0).then(|| x / proj.sqrt())
 }
 
-/// Newton on the KKT system `M(λ) x = 0`, `xᵀ N_k x = r_k` from (x, λ). Returns the converged
-/// point and its residual, or None when it does not converge in `max_iter` steps.
+/// The KKT residuals of 001:(7) at (x, λ): `M(λ) x` and `xᵀN_k x − r_k`, with the columns
+/// `N_k x` the Newton matrix reuses.
+struct KktResidual {
+    /// `N_k x`.
+    cols: [Vec6; 3],
+    /// `M(λ) x`.
+    r1: Vec6,
+    /// `xᵀN_k x − r_k`.
+    r2: Vector3<f64>,
+    /// Largest of `|M x|` and `|xᵀN x − r| / |r|`.
+    res: f64,
+}
+
+impl KktResidual {
+    #[inline]
+    fn at(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, x: &Vec6, l: &Vector3<f64>) -> Self {
+        let cols = [n[0] * x, n[1] * x, n[2] * x];
+        // M x = x + Σ λ_k N_k x.
+        let r1 = x + cols[0] * l[0] + cols[1] * l[1] + cols[2] * l[2];
+        let r2 = Vector3::new(x.dot(&cols[0]), x.dot(&cols[1]), x.dot(&cols[2])) - r;
+        let res = r1.amax().max(r2.amax() / r.norm().max(1e-300));
+        Self { cols, r1, r2, res }
+    }
+
+    /// The Newton step solving `[M A; 2Aᵀ 0] [dx; dλ] = −[M x; xᵀN x − r]` with
+    /// `A = [N_1 x, N_2 x, N_3 x]` (`M x = 0` is ½∇ₓ of the Lagrangian, `2Aᵀ` the constraints'
+    /// Jacobian); None when the matrix is singular. Gaussian elimination with partial pivoting
+    /// on the augmented 9×10 array, written out: M is indefinite away from a certified optimum
+    /// and the lower-right block is zero, so the pivoting is needed; nalgebra's general LU took
+    /// a fifth longer per Newton step at this size.
+    #[inline]
+    fn step(&self, n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Option<SVector<f64, 9>> {
+        let (cols, r1, r2) = (&self.cols, &self.r1, &self.r2);
+        let m = m_of(n, l);
+        let ms = m.as_slice();
+        let mut a = [[0.0_f64; 10]; 9];
+        for i in 0..6 {
+            // M is symmetric: its column i (contiguous, column-major) is its row i.
+            a[i][..6].copy_from_slice(&ms[6 * i..6 * i + 6]);
+            for k in 0..3 {
+                a[i][6 + k] = cols[k][i];
+                a[6 + k][i] = 2.0 * cols[k][i];
+            }
+            a[i][9] = -r1[i];
+        }
+        for k in 0..3 {
+            a[6 + k][9] = -r2[k];
+        }
+        for c in 0..9 {
+            let mut piv = c;
+            for row in c + 1..9 {
+                if a[row][c].abs() > a[piv][c].abs() {
+                    piv = row;
+                }
+            }
+            if a[piv][c] == 0.0 || !a[piv][c].is_finite() {
+                return None;
+            }
+            a.swap(c, piv);
+            let inv = 1.0 / a[c][c];
+            let pivot_row = a[c];
+            for row in a.iter_mut().skip(c + 1) {
+                let f = row[c] * inv;
+                // Full-width rows (left of c the pivot row is zero): a fixed trip count.
+                for (v, p) in row.iter_mut().zip(&pivot_row) {
+                    *v -= f * p;
+                }
+            }
+        }
+        let mut step = SVector::<f64, 9>::zeros();
+        for c in (0..9).rev() {
+            let mut v = a[c][9];
+            for j in c + 1..9 {
+                v -= a[c][j] * step[j];
+            }
+            step[c] = v / a[c][c];
+        }
+        Some(step)
+    }
+}
+
+/// Newton on the KKT system `M(λ) x = 0`, `xᵀ N_k x = r_k` from (x, λ).
+/// Returns the converged point and its residual, or None when it does not converge in
+/// `max_iter` steps.
 pub fn kkt_newton(
+    n: &[Matrix6<f64>; 3],
+    r: &Vector3<f64>,
+    x: Vec6,
+    l: Vector3<f64>,
+    max_iter: usize,
+) -> Option<(Vec6, Vector3<f64>, f64)> {
+    kkt_newton_to(n, r, x, l, max_iter, 1e-14, f64::INFINITY).filter(|k| k.2 < 1e-10)
+}
+
+/// [`kkt_newton`] stopping once the largest residual is below `tol`; returns the last point
+/// and its residual (which may be above `tol` after `max_iter` steps), None on divergence.
+/// A caller that only wants a point of smaller norm than one it has passes that `‖x‖²` as
+/// `give_up_above`: once the residual is below 1e-3 (the norm then known to about that) and
+/// `‖x‖²` exceeds it by more than 1%, the run stops with None (`f64::INFINITY`: never).
+pub fn kkt_newton_to(
     n: &[Matrix6<f64>; 3],
     r: &Vector3<f64>,
     mut x: Vec6,
     mut l: Vector3<f64>,
     max_iter: usize,
+    tol: f64,
+    give_up_above: f64,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
-    let scale = r.norm().max(1e-300);
-    let mut res = f64::INFINITY;
     for it in 0..=max_iter {
-        let m = m_of(n, &l);
-        let r1 = m * x;
-        let r2 = constraint(n, &x) - r;
-        res = r1.amax().max(r2.amax() / scale);
-        if !res.is_finite() {
+        let k = KktResidual::at(n, r, &x, &l);
+        if !k.res.is_finite() || (k.res < 1e-3 && x.norm_squared() > 1.01 * give_up_above) {
             return None;
         }
-        if res < 1e-14 || it == max_iter {
-            break;
+        if k.res < tol || it == max_iter {
+            return Some((x, l, k.res));
         }
-        let cols = [n[0] * x, n[1] * x, n[2] * x];
-        let mut jac = SMatrix::<f64, 9, 9>::zeros();
-        jac.fixed_view_mut::<6, 6>(0, 0).copy_from(&m);
-        for (k, col) in cols.iter().enumerate() {
-            jac.fixed_view_mut::<6, 1>(0, 6 + k).copy_from(col);
-            jac.fixed_view_mut::<1, 6>(6 + k, 0)
-                .copy_from(&(col.transpose() * 2.0));
-        }
-        let mut rhs = SVector::<f64, 9>::zeros();
-        rhs.fixed_rows_mut::<6>(0).copy_from(&(-r1));
-        rhs.fixed_rows_mut::<3>(6).copy_from(&(-r2));
-        let step = jac.lu().solve(&rhs)?;
+        let step = k.step(n, &l)?;
         x += step.fixed_rows::<6>(0);
         l += step.fixed_rows::<3>(6);
     }
-    (res < 1e-10).then_some((x, l, res))
+    None
 }
 
 /// `M(λ) ⪰ 0` within `tol` (Cholesky of `M + tol I`).

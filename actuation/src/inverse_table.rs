@@ -39,6 +39,7 @@
 
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
 
+use crate::branch_seeds::BranchSeeds;
 use crate::exact::{dual_barrier, dual_seeds, kkt_newton, multipliers_for, scale_onto, solve_unit};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::{ActuationError, N_POLES};
@@ -132,6 +133,14 @@ impl DirectionGrid {
         (t0, q0 % self.n_phi, t - t0 as f64, q - q0 as f64)
     }
 
+    /// The cell (index `t0·n_phi + q0` of its first corner) around unit direction `r`, as
+    /// [`DirectionGrid::locate`] numbers it.
+    #[inline]
+    pub fn locate_frac_cell(&self, r: &Vector3<f64>) -> usize {
+        let (t0, q0, _, _) = self.locate_frac(r);
+        t0 * self.n_phi + q0
+    }
+
     /// The 4×4 stencil of node indices around cell `(t0, q0)` (θ clamped at the poles, φ
     /// periodic), row-major in (θ, φ) from `(t0 − 1, q0 − 1)`.
     pub fn stencil(&self, t0: usize, q0: usize) -> [usize; 16] {
@@ -205,6 +214,8 @@ pub struct InverseTable {
     stencil_signs: Vec<Option<[f64; 16]>>,
     /// The model the table inverts (seam cells check each branch's force with it).
     model: QuadraticForceModel,
+    /// Seeds of the other KKT branches per direction × position cell (least squares only).
+    branch_seeds: BranchSeeds,
 }
 
 /// Borrowed parts of an [`InverseTable`] (the codec's view).
@@ -214,6 +225,7 @@ pub(crate) struct TableParts<'a> {
     pub seam_pool: &'a [NodeCoeffs],
     pub stencil_signs: &'a [Option<[f64; 16]>],
     pub model: &'a QuadraticForceModel,
+    pub branch_seeds: &'a BranchSeeds,
 }
 
 /// The seam branches' corner sets as indices into a pool of the distinct ones (bitwise).
@@ -574,6 +586,7 @@ impl InverseTable {
             seam_pool,
             stencil_signs,
             model.clone(),
+            BranchSeeds::none(),
         ))
     }
 
@@ -785,7 +798,7 @@ impl InverseTable {
                 None => (*x_opt, found),
             }
         };
-        Self::build(
+        let mut table = Self::build(
             model,
             grid,
             TableKind::LeastSquares,
@@ -793,7 +806,9 @@ impl InverseTable {
             points_per_axis,
             &fit,
             &analyse,
-        )
+        )?;
+        table.branch_seeds = BranchSeeds::build(&table, &axis);
+        Ok(table)
     }
 
     /// The Taylor model 001:(10)–(11) with gradient and Hessian by central differences of
@@ -855,6 +870,7 @@ impl InverseTable {
             seam_pool: &self.seam_pool,
             stencil_signs: &self.stencil_signs,
             model: &self.model,
+            branch_seeds: &self.branch_seeds,
         }
     }
 
@@ -870,6 +886,7 @@ impl InverseTable {
         seam_pool: Vec<NodeCoeffs>,
         stencil_signs: Vec<Option<[f64; 16]>>,
         model: QuadraticForceModel,
+        branch_seeds: BranchSeeds,
     ) -> Self {
         Self {
             kind,
@@ -881,12 +898,30 @@ impl InverseTable {
             seam_pool,
             stencil_signs,
             model,
+            branch_seeds,
         }
     }
 
     /// Number of seam cells (cells whose corners are on different branches).
     pub fn seam_cells(&self) -> usize {
         self.seams.len()
+    }
+
+    /// The model the table inverts.
+    pub fn model(&self) -> &QuadraticForceModel {
+        &self.model
+    }
+
+    /// The seeds of the other KKT branches ([`crate::branch_seeds`]).
+    pub fn branch_seeds(&self) -> &BranchSeeds {
+        &self.branch_seeds
+    }
+
+    /// The seeds of the other KKT branches for unit direction `r` at p̂ (empty for most
+    /// requests, and always for a Taylor table).
+    #[inline]
+    pub fn branch_seeds_at(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> &[Vec6] {
+        self.branch_seeds.get(self.grid.locate_frac_cell(r), p_hat)
     }
 
     /// The model's normalised input for unit direction `r` at `p̂`: the four surrounding

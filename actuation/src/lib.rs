@@ -30,6 +30,7 @@
 //! ```
 
 pub mod allocation;
+pub mod branch_seeds;
 pub mod current_model;
 pub mod evaluation;
 pub mod exact;

@@ -5,17 +5,19 @@
 //! Layout (little-endian): the magic `MSINVT02`; the *recipe* — kind, direction grid, range,
 //! points per axis and the whole force model (ℓ, M, g, output and input maps, unit) — then
 //! the node coefficients, the seam branches' pool of distinct corner coefficients, the seam
-//! cells (sorted) as pool indices, the bicubic stencil signs, and a [`checksum`] of everything
-//! before it. Decoding checks the magic, the checksum, that
+//! cells (sorted) as pool indices, the bicubic stencil signs, the branch seeds
+//! ([`crate::branch_seeds`]: position cells per axis, cube half-width, row offsets, seeds), and
+//! a [`checksum`] of everything before it. Decoding checks the magic, the checksum, that
 //! the recipe is exactly the one asked for (bit for bit), every count against the grid and
 //! the bytes left, and that every value is finite: a truncated, corrupt or stale entry is an
 //! error, never a table.
 
+use crate::branch_seeds::BranchSeeds;
 use crate::force_model::QuadraticForceModel;
 use crate::inverse_table::{DirectionGrid, InverseTable, NodeCoeffs, TableKind, N_COEFF, N_OCT};
 use crate::N_POLES;
 
-const MAGIC: &[u8; 8] = b"MSINVT02";
+const MAGIC: &[u8; 8] = b"MSINVT03";
 const NODE_VALUES: usize = N_OCT * N_POLES * N_COEFF;
 
 /// FNV-1a, 64 bit: a stable hash (the same on every machine and toolchain) for cache keys and
@@ -130,6 +132,15 @@ pub fn encode(table: &InverseTable) -> Vec<u8> {
             }
         }
     }
+    let b = p.branch_seeds;
+    put_u64(&mut w, b.cells_per_axis as u64);
+    put_f64(&mut w, b.half_width);
+    put_u64(&mut w, b.offsets.len() as u64);
+    for o in &b.offsets {
+        w.extend_from_slice(&o.to_le_bytes());
+    }
+    put_u64(&mut w, b.pool.len() as u64);
+    b.pool.iter().flatten().for_each(|v| put_f64(&mut w, *v));
     let sum = checksum(&w);
     put_u64(&mut w, sum);
     w
@@ -280,6 +291,7 @@ pub fn decode(
             f => return Err(format!("stencil flag {f}")),
         });
     }
+    let branch_seeds = branch_seeds(&mut r, n_cells, kind)?;
     if r.at != body.len() {
         return Err(format!("{} bytes after the table", body.len() - r.at));
     }
@@ -293,7 +305,62 @@ pub fn decode(
         seam_pool,
         stencil_signs,
         model.clone(),
+        branch_seeds,
     ))
+}
+
+/// The branch-seed section: offsets rising from 0 to the pool's length, one row per direction
+/// cell × position cell (none for a Taylor table), every seed finite.
+fn branch_seeds(
+    r: &mut Reader<'_>,
+    n_cells: usize,
+    kind: TableKind,
+) -> Result<BranchSeeds, String> {
+    let cells_per_axis = r.u64()?;
+    if cells_per_axis > 64 || (kind == TableKind::Taylor && cells_per_axis != 0) {
+        return Err(format!(
+            "branch seeds: {cells_per_axis} position cells per axis"
+        ));
+    }
+    let cells_per_axis = cells_per_axis as usize;
+    let half_width = r.f64()?;
+    let rows = if cells_per_axis == 0 {
+        0
+    } else {
+        n_cells * cells_per_axis.pow(3) + 1
+    };
+    let n_off = r.count("branch seed offsets", rows, 4)?;
+    if n_off != rows {
+        return Err(format!("{n_off} branch seed offsets for {rows}"));
+    }
+    let mut offsets = Vec::with_capacity(n_off);
+    for _ in 0..n_off {
+        let o = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
+        if offsets.last().is_some_and(|&prev| o < prev) || (offsets.is_empty() && o != 0) {
+            return Err(format!("branch seed offset {o} out of order"));
+        }
+        offsets.push(o);
+    }
+    let n_pool = r.count("branch seeds", usize::MAX, 6 * 8)?;
+    if offsets.last().map_or(0, |&o| o as usize) != n_pool {
+        return Err(format!(
+            "branch seed offsets end before/after the {n_pool} seeds"
+        ));
+    }
+    let mut pool = Vec::with_capacity(n_pool);
+    for _ in 0..n_pool {
+        let mut x = crate::force_model::Vec6::zeros();
+        for v in x.iter_mut() {
+            *v = r.f64()?;
+        }
+        pool.push(x);
+    }
+    Ok(BranchSeeds {
+        cells_per_axis,
+        half_width,
+        offsets,
+        pool,
+    })
 }
 
 #[cfg(test)]
@@ -318,6 +385,8 @@ mod tests {
         // Bit for bit: the same bytes again, and the same inputs everywhere.
         assert_eq!(encode(&back), bytes);
         assert_eq!(back.seam_cells(), t.seam_cells());
+        assert!(!t.branch_seeds().is_empty());
+        assert_eq!(back.branch_seeds(), t.branch_seeds());
         for k in 0..200 {
             let a = k as f64 * 0.37;
             let r = Vector3::new(

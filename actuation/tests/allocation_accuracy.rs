@@ -43,10 +43,10 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
         let ratio =
             ls_newton.allocate(&f, &p).unwrap().norm() / exact.allocate(&f, &p).unwrap().norm();
         ratios.push(ratio);
-        // Never below the exact minimum: ls-newton stops at a relative force residual of 1e-5,
-        // and ‖x‖ ∝ √|F|, so it may undercut the minimum by at most about half that.
+        // Never below the exact minimum: ls-newton stops at a KKT residual of 1e-8 (force
+        // relative), and ‖x‖ ∝ √|F|, so it may undercut the minimum by at most about half that.
         assert!(
-            ratio > 1.0 - 1e-5,
+            ratio > 1.0 - 1e-8,
             "ls-newton beat the exact minimum: {ratio}"
         );
     }
@@ -54,7 +54,7 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
     // The exact-solver fallback is rare (measured 0.1% of 3000 requests): at most 1%.
     let table = magservo_actuation::table_for(&m, &TableConfig::default(), TableKind::LeastSquares)
         .unwrap();
-    let refined = TableAllocator::new(m.clone(), table, 4);
+    let refined = TableAllocator::new(m.clone(), table, 10);
     let fallbacks = samples(600, 11)
         .iter()
         .filter(|(p, f)| {
@@ -66,13 +66,12 @@ fn default_ls_newton_is_below_0_1_percent_everywhere_and_near_minimum_norm() {
         fallbacks <= 6,
         "{fallbacks} of 600 fell back to the exact solver"
     );
-    // Current norm against the minimum (module docs: median 1, 95th percentile 1.034, 99th
-    // 1.16 over 3000 samples; the table does not hold every branch the optimum visits).
+    // Current norm against the minimum: the KKT refinement from the table and the branch
+    // seeds reaches it (4 of 20,000 requests more than 0.1% above, `ls_newton_norm.rs`).
     ratios.sort_by(f64::total_cmp);
     let q = |f: f64| ratios[((ratios.len() - 1) as f64 * f) as usize];
-    assert!(q(0.5) < 1.001, "median {}", q(0.5));
-    assert!(q(0.95) < 1.05, "95th percentile {}", q(0.95));
-    assert!(q(0.99) < 1.25, "99th percentile {}", q(0.99));
+    assert!(q(0.5) < 1.0 + 1e-9, "median {}", q(0.5));
+    assert!(q(0.99) < 1.001, "99th percentile {}", q(0.99));
 }
 
 #[test]
