@@ -22,7 +22,7 @@ enum Command {
     ///
     /// Runs camera → 3-D dual-bead tracker → drift compensation → proportional servo
     /// 001:(15) → current allocation (default: the least-squares inverse model 001:(12) refined
-    /// by Newton on the exact force equations) → current limits and safe stop → coils, on the
+    /// to the minimum norm of 001:(7) by KKT Newton) → current limits and safe stop → coils, on the
     /// hexapole digital twin. Prints per axis the mean position error and
     /// the standard deviation of the bead's Brownian motion beside the value theory predicts for
     /// the gain and the two-tick delay (001:(17)).
@@ -31,8 +31,8 @@ enum Command {
     ///
     /// Inverts the force model with the chosen method - constant constraints 001:(2)-(5), the
     /// exact minimum-norm allocation 001:(7) solved numerically, the Taylor model 001:(10)-(11),
-    /// the least-squares model 001:(12), or ls-newton (the LS model refined by Newton on the
-    /// exact force equations; the default) - applies the coil limit keeping the force
+    /// the least-squares model 001:(12), or ls-newton (the LS model refined to 001:(7)'s minimum
+    /// norm by KKT Newton; the default) - applies the coil limit keeping the force
     /// direction, and prints the inputs, the force they produce through the forward model and
     /// the percent error. `--sweep` prints 001:Fig.6 (max error against distance from the centre
     /// for every method), `--volume` 001:Fig.7 (force production volumes).

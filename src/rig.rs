@@ -212,7 +212,7 @@ impl Default for Cell {
 #[serde(deny_unknown_fields, default)]
 pub struct Allocation {
     /// `constant`, `exact`, `taylor`, `ls` or `ls-newton`. Default `ls-newton`: the
-    /// least-squares model 001:(12) refined by Newton on the exact force equations.
+    /// least-squares model 001:(12) refined to 001:(7)'s minimum norm by KKT Newton.
     pub method: AllocationMethod,
     /// Direction grid step of the Taylor/LS tables, degrees. Default 10.
     pub direction_step_deg: f64,
