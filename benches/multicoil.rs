@@ -49,6 +49,10 @@ fn bench(c: &mut Criterion) {
         b.iter(|| q0.solve_cold(black_box(COLD_STARTS), 1).unwrap())
     });
     c.bench_function("sdp_bound", |b| b.iter(|| q0.sdp_bound().unwrap()));
+    #[cfg(feature = "sdp-openblas")]
+    c.bench_function("sdp_bound_clarabel", |b| {
+        b.iter(|| q0.sdp_bound_clarabel().unwrap())
+    });
 }
 
 fn stereo(c: &mut Criterion) {

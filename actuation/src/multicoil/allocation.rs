@@ -636,6 +636,13 @@ impl Qcqp {
         self.sdp(1e-10)
     }
 
+    /// The same relaxation solved by Clarabel's interior-point SDP ([`super::conic`]), for
+    /// cross-checks; None unless Clarabel reports it solved.
+    #[cfg(feature = "sdp-openblas")]
+    pub fn sdp_bound_clarabel(&self) -> Option<super::conic::ConicBound> {
+        super::conic::trace_sdp(self.n, &self.q, &self.f)
+    }
+
     /// The barrier method until the relative gap n·μ/fᵀλ is below `gap_rel`.
     fn sdp(&self, gap_rel: f64) -> Option<SdpBound> {
         let m = self.q.len();
@@ -1071,6 +1078,23 @@ mod tests {
             }
         }
         assert!(tight >= 1, "no tight case: the tightness check never ran");
+    }
+
+    #[cfg(feature = "sdp-openblas")]
+    #[test]
+    fn the_sdp_bound_matches_clarabels_conic_solution() {
+        // Our dual barrier (1e-10 relative gap) against Clarabel's primal–dual interior point
+        // (1e-12 tolerances) on the same relaxation: agreement to 1e-7 relative leaves room
+        // for both solvers' stopping rules.
+        for seed in 0..10 {
+            let p = problem(seed, 100.0);
+            let ours = p.sdp_bound().expect("barrier").lower_bound_a2;
+            let theirs = p.sdp_bound_clarabel().expect("clarabel");
+            assert!(
+                (ours - theirs.lower_bound_a2).abs() <= 1e-7 * ours.abs(),
+                "seed {seed}: barrier {ours} vs clarabel {theirs:?}"
+            );
+        }
     }
 
     #[test]

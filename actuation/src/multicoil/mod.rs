@@ -14,6 +14,8 @@
 //! uses (17): F_i = k_mag Iᵀ B̂_iᵀ B̃ I, pinned by a test against (k/2)∇|B|².
 
 pub mod allocation;
+#[cfg(feature = "sdp-openblas")]
+pub mod conic;
 pub mod harmonic;
 pub mod thermal;
 
