@@ -30,7 +30,7 @@ use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::exact::{is_psd, kkt_newton_to, multipliers_for, scale_onto, solve_unit};
+use crate::exact::{abs_cos, is_psd, kkt_newton_to, multipliers_for, scale_onto, solve_unit};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::inverse_table::InverseTable;
 use crate::{ActuationError, CurrentForceModel, Currents};
@@ -434,9 +434,7 @@ impl TableAllocator {
         let mut n_found = 0;
         let mut best: Option<Vec6> = None;
         for (k, seed) in std::iter::once(&x).chain(seeds).enumerate() {
-            let known = found[..n_found]
-                .iter()
-                .any(|y| (y.dot(seed) / (y.norm() * seed.norm())).abs() > 0.995);
+            let known = found[..n_found].iter().any(|y| abs_cos(y, seed) > 0.995);
             if known {
                 continue;
             }

@@ -29,7 +29,7 @@
 
 use nalgebra::Vector3;
 
-use crate::exact::{kkt_newton, multipliers_for, scale_onto, solve_unit};
+use crate::exact::{abs_cos, kkt_from, solve_unit};
 use crate::force_model::Vec6;
 use crate::inverse_table::{DirectionGrid, InverseTable};
 
@@ -116,10 +116,8 @@ impl BranchSeeds {
             .collect();
         // The table's local minimum from its own input (as ls-newton runs it).
         let table_min = |r: &Vector3<f64>, g: usize, p: &Vector3<f64>| -> Option<Vec6> {
-            let n = &n_mats[g];
             let s = table.unit_input_with_slack(r, p, 0.1);
-            let x0 = scale_onto(n, r, &s).or_else(|| scale_onto(n, r, &(-s)))?;
-            kkt_newton(n, r, x0, multipliers_for(n, &x0), 30).map(|k| k.0)
+            kkt_from(&n_mats[g], r, &s, 30).map(|k| k.0)
         };
         // Per node and fit position: (the table's minimum norm, the global minimum). Nodes at a
         // pole share one direction.
@@ -143,9 +141,23 @@ impl BranchSeeds {
                     .collect(),
             );
         }
-        let same = |a: &Vec6, b: &Vec6| (a.dot(b) / (a.norm() * b.norm())).abs() > SAME_COS;
+        let same = |a: &Vec6, b: &Vec6| abs_cos(a, b) > SAME_COS;
         let n_dir_cells = (grid.n_theta - 1) * grid.n_phi;
         let n3 = n_cells_axis.pow(3);
+        let cell_index = |cell: usize| {
+            [
+                cell / (n_cells_axis * n_cells_axis),
+                cell / n_cells_axis % n_cells_axis,
+                cell % n_cells_axis,
+            ]
+        };
+        // N_k at each position cell's centre (the same for every direction cell).
+        let n_cen: Vec<_> = (0..n3)
+            .map(|cell| {
+                let [ci, cj, ck] = cell_index(cell);
+                model.n_matrices(&((pos(ci, cj, ck) + pos(ci + 1, cj + 1, ck + 1)) * 0.5))
+            })
+            .collect();
         let mut offsets = Vec::with_capacity(n_dir_cells * n3 + 1);
         let mut pool: Vec<Vec6> = Vec::new();
         offsets.push(0u32);
@@ -154,12 +166,8 @@ impl BranchSeeds {
                 let q1 = (q + 1) % grid.n_phi;
                 let corners = [(t, q), (t, q1), (t + 1, q), (t + 1, q1)];
                 let r_cen = cell_direction(&grid, t, q);
-                for cell in 0..n3 {
-                    let (ci, cj, ck) = (
-                        cell / (n_cells_axis * n_cells_axis),
-                        cell / n_cells_axis % n_cells_axis,
-                        cell % n_cells_axis,
-                    );
+                for (cell, n_c) in n_cen.iter().enumerate() {
+                    let [ci, cj, ck] = cell_index(cell);
                     let mut switching = false;
                     let mut globals: Vec<Vec6> = Vec::with_capacity(32);
                     for &(a, b) in &corners {
@@ -175,18 +183,9 @@ impl BranchSeeds {
                         }
                     }
                     // The branches at the cell's centre.
-                    let p_cen = (pos(ci, cj, ck) + pos(ci + 1, cj + 1, ck + 1)) * 0.5;
-                    let n = model.n_matrices(&p_cen);
                     let mut branches: Vec<Vec6> = Vec::new();
                     for x in &globals {
-                        let Some(x0) =
-                            scale_onto(&n, &r_cen, x).or_else(|| scale_onto(&n, &r_cen, &(-x)))
-                        else {
-                            continue;
-                        };
-                        if let Some((xc, _, _)) =
-                            kkt_newton(&n, &r_cen, x0, multipliers_for(&n, &x0), 30)
-                        {
+                        if let Some((xc, _, _)) = kkt_from(n_c, &r_cen, x, 30) {
                             if !branches.iter().any(|y| same(y, &xc)) {
                                 branches.push(xc);
                             }
@@ -211,11 +210,7 @@ impl BranchSeeds {
             for q in 0..grid.n_phi {
                 let dir_cell = t * grid.n_phi + q;
                 for cell in 0..n3 {
-                    let c = [
-                        (cell / (n_cells_axis * n_cells_axis)) as isize,
-                        (cell / n_cells_axis % n_cells_axis) as isize,
-                        (cell % n_cells_axis) as isize,
-                    ];
+                    let c = cell_index(cell).map(|v| v as isize);
                     let row = |d: [isize; 3]| -> &[Vec6] {
                         if d.iter().any(|&v| v < 0 || v >= na) {
                             return &[];
@@ -223,21 +218,16 @@ impl BranchSeeds {
                         let k = dir_cell * n3 + ((d[0] * na + d[1]) * na + d[2]) as usize;
                         &pool[offsets[k] as usize..offsets[k + 1] as usize]
                     };
-                    let mut cands: Vec<Vec6> = row(c).to_vec();
-                    let own = cands.len();
+                    let mut kept: Vec<Vec6> = row(c).to_vec();
                     for a in 0..3 {
                         for s in [-1, 1] {
                             let mut d = c;
                             d[a] += s;
-                            cands.extend_from_slice(row(d));
-                        }
-                    }
-                    let mut kept: Vec<Vec6> = cands[..own].to_vec();
-                    for x in &cands[own..] {
-                        let near =
-                            |y: &Vec6| (y.dot(x) / (y.norm() * x.norm())).abs() > NEIGHBOUR_COS;
-                        if !kept.iter().any(near) {
-                            kept.push(*x);
+                            for x in row(d) {
+                                if !kept.iter().any(|y| abs_cos(y, x) > NEIGHBOUR_COS) {
+                                    kept.push(*x);
+                                }
+                            }
                         }
                     }
                     dilated.extend(kept);
@@ -267,7 +257,7 @@ fn cell_direction(grid: &DirectionGrid, t: usize, q: usize) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::exact::{is_psd, kkt_newton_to};
+    use crate::exact::{is_psd, kkt_newton, kkt_newton_to, multipliers_for, scale_onto};
     use crate::CurrentForceModel;
 
     #[test]

@@ -162,6 +162,25 @@ impl KktResidual {
     }
 }
 
+/// `|cos|` of the angle between two inputs: ±x are the same point of 001:(7) (its constraints
+/// are quadratic), so callers compare branch points by it.
+#[inline]
+pub fn abs_cos(a: &Vec6, b: &Vec6) -> f64 {
+    (a.dot(b) / (a.norm() * b.norm())).abs()
+}
+
+/// [`kkt_newton`] from a seed of any scale and sign: scaled onto r ([`scale_onto`], the seed
+/// or its negative), multipliers by least squares ([`multipliers_for`]).
+pub fn kkt_from(
+    n: &[Matrix6<f64>; 3],
+    r: &Vector3<f64>,
+    seed: &Vec6,
+    max_iter: usize,
+) -> Option<(Vec6, Vector3<f64>, f64)> {
+    let x0 = scale_onto(n, r, seed).or_else(|| scale_onto(n, r, &(-seed)))?;
+    kkt_newton(n, r, x0, multipliers_for(n, &x0), max_iter)
+}
+
 /// Newton on the KKT system `M(λ) x = 0`, `xᵀ N_k x = r_k` from (x, λ).
 /// Returns the converged point and its residual, or None when it does not converge in
 /// `max_iter` steps.
@@ -281,9 +300,7 @@ pub fn solve_unit(
     seed: Option<&Vec6>,
 ) -> Option<ExactSolution> {
     let try_from = |x0: &Vec6| -> Option<ExactSolution> {
-        let x0 = scale_onto(n, r, x0).or_else(|| scale_onto(n, r, &(-x0)))?;
-        let l0 = multipliers_for(n, &x0);
-        let (x, l, res) = kkt_newton(n, r, x0, l0, 30)?;
+        let (x, l, res) = kkt_from(n, r, x0, 30)?;
         Some(certify(n, x, l, res))
     };
     if let Some(s) = seed.and_then(try_from) {

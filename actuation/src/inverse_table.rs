@@ -40,7 +40,9 @@
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
 
 use crate::branch_seeds::BranchSeeds;
-use crate::exact::{dual_barrier, dual_seeds, kkt_newton, multipliers_for, scale_onto, solve_unit};
+use crate::exact::{
+    abs_cos, dual_barrier, dual_seeds, kkt_from, kkt_newton, multipliers_for, solve_unit,
+};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::{ActuationError, N_POLES};
 
@@ -473,7 +475,7 @@ impl InverseTable {
                 // when following k's solution to c's direction lands on ±x.
                 // `tracked[k][c]` is that continued solution (sign as it arrives).
                 let dirs = corners.map(|(a, b)| grid.direction(a, b));
-                let same = |x: &Vec6, y: &Vec6| (x.dot(y) / (x.norm() * y.norm())).abs() > 0.999;
+                let same = |x: &Vec6, y: &Vec6| abs_cos(x, y) > 0.999;
                 let mut tracked: Vec<[Option<Vec6>; 4]> = Vec::new();
                 let mut rep_corner: Vec<usize> = Vec::new();
                 for c in 0..4 {
@@ -754,7 +756,7 @@ impl InverseTable {
             if missed.is_empty() {
                 return (*x_opt, Vec::new());
             }
-            let same = |a: &Vec6, b: &Vec6| (a.dot(b) / (a.norm() * b.norm())).abs() > 0.999;
+            let same = |a: &Vec6, b: &Vec6| abs_cos(a, b) > 0.999;
             let mut found: Vec<Vec6> = Vec::new();
             for p in missed.iter().take(1) {
                 let Some(g) = solve_unit(&model.n_matrices(p), r, None) else {
@@ -770,12 +772,7 @@ impl InverseTable {
             let mut cands: Vec<Vec6> = Vec::new();
             if let Some(l) = dual_barrier(&n0, r) {
                 for seed in dual_seeds(&n0, &l) {
-                    let Some(x0) =
-                        scale_onto(&n0, r, &seed).or_else(|| scale_onto(&n0, r, &(-seed)))
-                    else {
-                        continue;
-                    };
-                    if let Some((x, _, _)) = kkt_newton(&n0, r, x0, multipliers_for(&n0, &x0), 30) {
+                    if let Some((x, _, _)) = kkt_from(&n0, r, &seed, 30) {
                         if !same(x_opt, &x) && !cands.iter().any(|c| same(c, &x)) {
                             cands.push(x);
                         }
