@@ -12,7 +12,9 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use magservo_datasets::beads::{
     render, seeded_rng, BeadModel, BeadOptics, BeadScene, FastCamera, Sensor,
 };
-use rand::RngCore;
+use magservo_datasets::noise::LaneRng;
+use rand::{Rng, RngCore};
+use rand_distr::StandardNormal;
 
 fn benches(c: &mut Criterion) {
     let mut c = c.benchmark_group("render");
@@ -31,6 +33,25 @@ fn benches(c: &mut Criterion) {
                 x ^= rng.next_u64();
             }
             black_box(x)
+        })
+    });
+    // The bead pixels' deviates: 64k of them, by rand_distr's ziggurat and by Box–Muller
+    // on four lanes (`LaneRng::fill_normal`, compiled for the CPU it runs on only where the
+    // caller is: here the baseline x86-64).
+    let mut xi = vec![0.0f64; 1 << 16];
+    c.bench_function("normal_64k_ziggurat", |b| {
+        b.iter(|| {
+            for v in xi.iter_mut() {
+                *v = rng.sample(StandardNormal);
+            }
+            black_box(xi[17])
+        })
+    });
+    c.bench_function("normal_64k_lanes", |b| {
+        let mut lanes = LaneRng::from_rng(&mut rng);
+        b.iter(|| {
+            lanes.fill_normal(&mut xi);
+            black_box(xi[17])
         })
     });
     c.bench_function("exact_512x512", |b| {

@@ -52,6 +52,7 @@ use rand_xoshiro::rand_core::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::mie;
+use crate::noise::LaneRng;
 use crate::DatasetError;
 
 type C = Complex<f64>;
@@ -584,6 +585,49 @@ impl Sensor {
     }
 }
 
+impl Sensor {
+    /// [`Self::sample_one`] for every pixel of `out` (expected electrons `e`), batched: one
+    /// normal deviate per pixel drawn first into `xi` ([`LaneRng::fill_normal`]), then a
+    /// loop without branches or calls (so that it vectorises), then the pixels below
+    /// 1000 e⁻ again by [`Self::sample`] (Poisson shot noise). Each pixel's distribution is
+    /// `sample_one`'s.
+    #[inline(always)]
+    fn sample_row(
+        &self,
+        e: &[f64],
+        out: &mut [u16],
+        xi: &mut Vec<f64>,
+        lanes: &mut LaneRng,
+        rng: &mut ImageRng,
+    ) {
+        if self.noiseless {
+            for (p, &e) in out.iter_mut().zip(e) {
+                *p = self.sample(e, rng);
+            }
+            return;
+        }
+        let max = ((1u32 << self.bit_depth.clamp(1, 16)) - 1) as f64;
+        let inv_g = 1.0 / self.gain_e_per_dn;
+        let read2 = self.read_noise_e * self.read_noise_e;
+        xi.resize(e.len(), 0.0);
+        lanes.fill_normal(xi);
+        let mut dark = false;
+        for ((p, &e), &xi) in out.iter_mut().zip(e).zip(xi.iter()) {
+            let electrons = e + (e + read2).max(0.0).sqrt() * xi;
+            // Rounded by adding ½ and truncating, as in `sample_one`.
+            *p = ((electrons * inv_g).clamp(0.0, max) + 0.5) as u16;
+            dark |= e < 1000.0;
+        }
+        if dark {
+            for (p, &e) in out.iter_mut().zip(e) {
+                if e < 1000.0 {
+                    *p = self.sample(e, rng);
+                }
+            }
+        }
+    }
+}
+
 /// Exact sampler of a sensor's digital number at one constant expected exposure `e` ≥ 1000 e⁻
 /// (the background): the distribution of `round((e + √(e + σ_r²) ξ)/g)` clipped to the bit
 /// depth, which is what `Sensor::sample` draws, by inverse CDF with a guide table. The CDF
@@ -701,6 +745,7 @@ impl LevelSampler {
     /// low [`Self::GUIDE_BITS`] of its 16 bits pick its guide entry ([`Self::sample`]'s
     /// draw from the same bits; a split entry draws its 52 further bits from `rng` after the
     /// loop, so that the loop itself is a table read per pixel).
+    #[inline(always)]
     pub fn fill(&self, out: &mut [u16], rng: &mut ImageRng) {
         let guide: &[u16; 1 << Self::GUIDE_BITS] = &self.guide;
         let mask = (1u64 << Self::GUIDE_BITS) - 1;
@@ -752,10 +797,12 @@ impl LevelSampler {
 /// instead of four, with the direction harmonics of the pixel mean; the 2×2 Gauss–Legendre
 /// mean itself within [`EXACT_CORE_PX`] of the centre), which keeps the expected image
 /// within 10⁻³ of the background of [`render`]'s (6.4·10⁻⁴ at worst over −10.5…+8.5 µm,
-/// tested). Background pixels (every pixel no bead reaches) come from a [`LevelSampler`]
-/// built once for the sensor; a pixel a bead reaches draws one normal deviate
-/// (`Sensor::sample_one`). Given the expected image, every pixel's distribution is
-/// [`render`]'s; the random streams differ.
+/// tested). Background pixels (every pixel outside the span of columns beads reach in its
+/// row) come from a [`LevelSampler`] built once for the sensor; a pixel in a span draws one
+/// normal deviate (`Sensor::sample_one`'s distribution; the deviates by Box–Muller on four
+/// generators at once, [`crate::noise::LaneRng`], seeded from the frame's generator). Given
+/// the expected image, every pixel's distribution is [`render`]'s; the random streams
+/// differ. Where the CPU has AVX2 and FMA the frame is drawn by a copy compiled for them.
 #[derive(Debug, Clone)]
 pub struct FastCamera {
     sensor: Sensor,
@@ -783,34 +830,101 @@ impl FastCamera {
         timestamp_s: f64,
         rng: &mut ImageRng,
     ) -> Frame {
-        let sensor = &self.sensor;
-        let bg = sensor.background_e;
         let mut pixels = vec![0u16; width * height];
-        match &self.background {
-            Some(ls) => ls.fill(&mut pixels, rng),
-            None => {
-                for p in &mut pixels {
-                    *p = sensor.sample_one(bg, rng);
-                }
-            }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            avx2::render_pixels(self, model, width, scene, &mut pixels, rng);
+        } else {
+            self.render_pixels(model, width, scene, &mut pixels, rng);
         }
-        fast_rows(model, bg, width, height, scene, |row, lo, row_e| {
-            let out = &mut pixels[row * width + lo..row * width + lo + row_e.len()];
-            for (p, &e) in out.iter_mut().zip(row_e) {
-                // A pixel no bead changed keeps its background draw.
-                if e != bg {
-                    *p = sensor.sample_one(e, rng);
-                }
-            }
-        });
+        #[cfg(not(target_arch = "x86_64"))]
+        self.render_pixels(model, width, scene, &mut pixels, rng);
         Frame {
             index,
             timestamp_s,
             width,
             height,
-            bit_depth: sensor.bit_depth,
+            bit_depth: self.sensor.bit_depth,
             pixels,
         }
+    }
+
+    /// [`Self::render`]'s pixels, written into `pixels` (`width` columns, all rows). Inlined
+    /// into its callers so that the AVX2 copy ([`avx2::render_pixels`]) vectorises all of it.
+    #[inline(always)]
+    fn render_pixels(
+        &self,
+        model: &BeadModel,
+        width: usize,
+        scene: &BeadScene,
+        pixels: &mut [u16],
+        rng: &mut ImageRng,
+    ) {
+        let sensor = &self.sensor;
+        let bg = sensor.background_e;
+        let height = pixels.len() / width.max(1);
+        let mut lanes = LaneRng::from_rng(rng);
+        // Pixels no bead can reach: the background's draws.
+        let background = |out: &mut [u16], rng: &mut ImageRng| match &self.background {
+            Some(ls) => ls.fill(out, rng),
+            None => {
+                for p in out.iter_mut() {
+                    *p = sensor.sample_one(bg, rng);
+                }
+            }
+        };
+        let mut xi = Vec::new();
+        // The rows before the next one with beads, still to fill.
+        let mut next_row = 0;
+        fast_rows(model, bg, width, height, scene, |row, lo, row_e| {
+            let (start, end) = (row * width + lo, row * width + lo + row_e.len());
+            background(&mut pixels[next_row * width..start], rng);
+            background(&mut pixels[end..(row + 1) * width], rng);
+            sensor.sample_row(row_e, &mut pixels[start..end], &mut xi, &mut lanes, rng);
+            next_row = row + 1;
+        });
+        background(&mut pixels[next_row * width..], rng);
+    }
+}
+
+/// [`FastCamera::render_pixels`] compiled for AVX2 + FMA, where the loops over a row's
+/// columns (square roots, divisions, the noise) run four `f64` at a time. No `mul_add`
+/// is written and Rust never contracts `a·b + c`, so the pixels are bit for bit those of the
+/// baseline build.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    use super::{BeadModel, BeadScene, FastCamera, ImageRng};
+
+    /// The frame's pixels, on a CPU with AVX2 and FMA.
+    pub(super) fn render_pixels(
+        cam: &FastCamera,
+        model: &BeadModel,
+        width: usize,
+        scene: &BeadScene,
+        pixels: &mut [u16],
+        rng: &mut ImageRng,
+    ) {
+        assert!(
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        );
+        // SAFETY: the CPU has AVX2 and FMA (asserted above), the only requirement of a
+        // `target_feature` function; its body is safe code.
+        unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn render_pixels_avx2(
+        cam: &FastCamera,
+        model: &BeadModel,
+        width: usize,
+        scene: &BeadScene,
+        pixels: &mut [u16],
+        rng: &mut ImageRng,
+    ) {
+        cam.render_pixels(model, width, scene, pixels, rng)
     }
 }
 
@@ -835,6 +949,7 @@ impl FastCamera {
 
 /// The rows of [`FastCamera`]'s expected image that beads reach: `f(row, first column,
 /// expected electrons from that column on)`, over the span of columns any bead may touch.
+#[inline(always)]
 fn fast_rows(
     model: &BeadModel,
     bg: f64,
@@ -881,7 +996,7 @@ pub const EXACT_CORE_PX: f64 = 6.0;
 /// [`bead_row`] from a pixel-averaged table ([`pixel_average`]): one look-up of the table's
 /// three harmonics per pixel at its centre's polar position about the bead's, and
 /// [`bead_row`]'s mean from the point `profile` within [`EXACT_CORE_PX`] of the centre.
-#[inline]
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn bead_row_radial(
     profile: &[f64],
@@ -922,7 +1037,7 @@ fn bead_row_radial(
 }
 
 /// The table part of [`bead_row_radial`] over the columns `(c_lo, c_hi)` (inclusive).
-#[inline]
+#[inline(always)]
 fn bead_row_table(
     table: &[f64],
     r: f64,
@@ -1064,7 +1179,7 @@ fn add_bead(
 /// The columns of `cols` (inclusive) on `row` within `radius_px + 1` of the centre `(x, y)`,
 /// with one more each side for rounding (the callers test each pixel's distance exactly), or
 /// None when the row is out of reach.
-#[inline]
+#[inline(always)]
 fn row_reach(
     radius_px: f64,
     (x, y): (f64, f64),
@@ -1085,7 +1200,7 @@ fn row_reach(
 /// Add one bead's expected electrons to one row `out` (indexed by column) over the columns
 /// `cols` (inclusive): background × (I − 1), I averaged over the pixel at 2×2 Gauss–Legendre
 /// points, for pixels within `radius_px + 1` of the centre `(x, y)`.
-#[inline]
+#[inline(always)]
 fn bead_row(
     profile: &[f64],
     radius_px: f64,
@@ -1112,7 +1227,7 @@ fn bead_row(
 /// The sum of the relative intensity `profile` (sampled every [`PROFILE_STEP_PX`], linear
 /// between samples, zero from its second-to-last sample on) at the 2×2 Gauss–Legendre points
 /// of the pixel whose centre is `(dx, dy)` from the bead centre: four times the pixel mean.
-#[inline]
+#[inline(always)]
 fn gl_pixel_sum(profile: &[f64], dx: f64, dy: f64) -> f64 {
     let inv = 1.0 / PROFILE_STEP_PX;
     let last = profile.len() - 2;

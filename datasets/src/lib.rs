@@ -23,6 +23,7 @@
 pub mod beads;
 pub mod folder;
 pub mod mie;
+pub mod noise;
 pub mod sequence;
 pub mod tiff_stack;
 #[cfg(feature = "opencv")]
