@@ -585,6 +585,11 @@ impl Sensor {
     }
 }
 
+/// 1.5·2⁵²: for 0 ≤ x < 2⁵¹, the last mantissa bits of `x + ROUND` are x rounded to the
+/// nearest integer (ties to even), which turns a float into an integer without a conversion
+/// instruction (x86-64 has none that vectorises for 64-bit integers).
+const ROUND: f64 = 6_755_399_441_055_744.0;
+
 impl Sensor {
     /// [`Self::sample_one`] for every pixel of `out` (expected electrons `e`), batched: one
     /// normal deviate per pixel drawn first into `xi` ([`LaneRng::fill_normal`]), then a
@@ -614,8 +619,9 @@ impl Sensor {
         let mut dark = false;
         for ((p, &e), &xi) in out.iter_mut().zip(e).zip(xi.iter()) {
             let electrons = e + (e + read2).max(0.0).sqrt() * xi;
-            // Rounded by adding ½ and truncating, as in `sample_one`.
-            *p = ((electrons * inv_g).clamp(0.0, max) + 0.5) as u16;
+            // Rounded to the nearest integer by adding 1.5·2⁵² ([`ROUND`]; a tie goes to
+            // even rather than up as in `sample_one`: ties have probability zero).
+            *p = ((electrons * inv_g).clamp(0.0, max) + ROUND).to_bits() as u16;
             dark |= e < 1000.0;
         }
         if dark {
