@@ -20,17 +20,17 @@
 //! global (`M(λ) ⪰ 0`, [`crate::exact`]); the KKT point of least norm wins, each converged to a
 //! KKT residual below 1e-8 (force error ≤ 1e-8 relative). When none converges, the exact solver
 //! seeded with `x₀`. Measured over 20,000 random requests in the ±45 µm cube
-//! (`tests/ls_newton_norm.rs`): the norm is within 0.1% of `exact`'s for all but 4 (worst
-//! +0.58%); Newton on the force equations alone from the same seed (the previous default) was
+//! (`tests/ls_newton_norm.rs`): the norm is within 0.1% of `exact`'s for all but 6 (worst
+//! +0.90%); Newton on the force equations alone from the same seed (the previous default) was
 //! more than 0.1% above it for 13% of requests (worst +58%), mostly where another branch than
-//! the table's is the optimum. The price is time: about six times the table lookup alone
+//! the table's is the optimum. The price is time: about four times the table lookup alone
 //! (BENCHMARKS.md).
 
 use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::exact::{abs_cos, is_psd, kkt_newton_to, multipliers_for, scale_onto, solve_unit};
+use crate::exact::{abs_cos, is_psd, kkt_newton_from, solve_unit, KktStart};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::inverse_table::InverseTable;
 use crate::{ActuationError, CurrentForceModel, Currents};
@@ -473,8 +473,9 @@ const REFINE_TOL: f64 = 1e-8;
 /// A branch seed scaled onto the request whose `‖x‖²` exceeds the best point found so far by
 /// this factor is not run: its branch is far from the optimum. Measured over 20,000 requests
 /// (`tests/ls_newton_norm.rs`): 1.2 misses no more minima than running every seed (4 above
-/// 0.1%) in 0.76× the time; 1.1 misses 6, 1.03 misses 93.
-const SEED_SCREEN: f64 = 1.2;
+/// 0.1%) in 0.76× the time; 1.1 misses 6 (worst +0.90%, within the goal of 20) in 0.88× the
+/// time of 1.2; 1.03 misses 93.
+const SEED_SCREEN: f64 = 1.1;
 
 /// The KKT point of 001:(7) reached by Newton from `seed` (scaled onto r, either sign) in at
 /// most `max_steps` steps, with its multipliers; None when it does not converge to
@@ -488,12 +489,11 @@ fn kkt_point(
     max_steps: usize,
     give_up_above: f64,
 ) -> Option<(Vec6, Vector3<f64>)> {
-    let x0 = scale_onto(n, r, seed).or_else(|| scale_onto(n, r, &(-seed)))?;
-    if x0.norm_squared() > SEED_SCREEN * give_up_above {
+    let start = KktStart::new(n, r, seed)?;
+    if start.x.norm_squared() > SEED_SCREEN * give_up_above {
         return None;
     }
-    let l0 = multipliers_for(n, &x0);
-    let (x, l, res) = kkt_newton_to(n, r, x0, l0, max_steps, REFINE_TOL, give_up_above)?;
+    let (x, l, res) = kkt_newton_from(n, r, start, max_steps, REFINE_TOL, give_up_above)?;
     (res < REFINE_TOL).then_some((x, l))
 }
 

@@ -66,7 +66,12 @@ fn constraint(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
 
 /// Least-squares multipliers for a given x: `min_λ ‖x + Σ λ_k N_k x‖`.
 pub fn multipliers_for(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
-    let a = SMatrix::<f64, 6, 3>::from_columns(&[n[0] * x, n[1] * x, n[2] * x]);
+    multipliers_from_cols(&[n[0] * x, n[1] * x, n[2] * x], x)
+}
+
+/// [`multipliers_for`] from the columns `N_k x`.
+fn multipliers_from_cols(cols: &[Vec6; 3], x: &Vec6) -> Vector3<f64> {
+    let a = SMatrix::<f64, 6, 3>::from_columns(cols);
     let ata = a.transpose() * a;
     ata.try_inverse()
         .map(|inv| -(inv * (a.transpose() * x)))
@@ -95,9 +100,9 @@ struct KktResidual {
 }
 
 impl KktResidual {
+    /// The residuals at (x, λ) from the columns `N_k x`.
     #[inline]
-    fn at(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, x: &Vec6, l: &Vector3<f64>) -> Self {
-        let cols = [n[0] * x, n[1] * x, n[2] * x];
+    fn from_cols(cols: [Vec6; 3], r: &Vector3<f64>, x: &Vec6, l: &Vector3<f64>) -> Self {
         // M x = x + Σ λ_k N_k x.
         let r1 = x + cols[0] * l[0] + cols[1] * l[1] + cols[2] * l[2];
         let r2 = Vector3::new(x.dot(&cols[0]), x.dot(&cols[1]), x.dot(&cols[2])) - r;
@@ -129,6 +134,8 @@ impl KktResidual {
         for k in 0..3 {
             a[6 + k][9] = -r2[k];
         }
+        // The pivots' reciprocals, for the back substitution.
+        let mut inv_piv = [0.0_f64; 9];
         for c in 0..9 {
             let mut piv = c;
             for row in c + 1..9 {
@@ -141,6 +148,7 @@ impl KktResidual {
             }
             a.swap(c, piv);
             let inv = 1.0 / a[c][c];
+            inv_piv[c] = inv;
             let pivot_row = a[c];
             for row in a.iter_mut().skip(c + 1) {
                 let f = row[c] * inv;
@@ -150,13 +158,16 @@ impl KktResidual {
                 }
             }
         }
+        // Back substitution by columns: once step[c] is known, every row above subtracts its
+        // share, so the chain from one unknown to the next is a multiply and a subtraction.
+        let mut b: [f64; 9] = std::array::from_fn(|i| a[i][9]);
         let mut step = SVector::<f64, 9>::zeros();
         for c in (0..9).rev() {
-            let mut v = a[c][9];
-            for j in c + 1..9 {
-                v -= a[c][j] * step[j];
+            let s = b[c] * inv_piv[c];
+            step[c] = s;
+            for (bi, row) in b[..c].iter_mut().zip(&a[..c]) {
+                *bi -= row[c] * s;
             }
-            step[c] = v / a[c][c];
         }
         Some(step)
     }
@@ -169,16 +180,57 @@ pub fn abs_cos(a: &Vec6, b: &Vec6) -> f64 {
     (a.dot(b) / (a.norm() * b.norm())).abs()
 }
 
-/// [`kkt_newton`] from a seed of any scale and sign: scaled onto r ([`scale_onto`], the seed
-/// or its negative), multipliers by least squares ([`multipliers_for`]).
+/// [`kkt_newton`] from a seed of any scale and sign ([`KktStart`]).
 pub fn kkt_from(
     n: &[Matrix6<f64>; 3],
     r: &Vector3<f64>,
     seed: &Vec6,
     max_iter: usize,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
-    let x0 = scale_onto(n, r, seed).or_else(|| scale_onto(n, r, &(-seed)))?;
-    kkt_newton(n, r, x0, multipliers_for(n, &x0), max_iter)
+    kkt_newton_from(
+        n,
+        r,
+        KktStart::new(n, r, seed)?,
+        max_iter,
+        1e-14,
+        f64::INFINITY,
+    )
+    .filter(|k| k.2 < 1e-10)
+}
+
+/// The start of a KKT run from a seed of any scale and sign: the seed scaled onto r (as
+/// [`scale_onto`]; ±x give the same force, so the sign is the seed's), its least-squares
+/// multipliers ([`multipliers_for`]), and the columns `N_k x` that both need and the first
+/// Newton step reuses, computed once.
+#[derive(Debug, Clone)]
+pub struct KktStart {
+    /// The scaled seed.
+    pub x: Vec6,
+    /// Its multipliers.
+    pub l: Vector3<f64>,
+    cols: [Vec6; 3],
+}
+
+impl KktStart {
+    /// None when `rᵀ F(seed) ≤ 0` (the seed cannot be scaled onto r).
+    #[inline]
+    pub fn new(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, seed: &Vec6) -> Option<Self> {
+        let c = [n[0] * seed, n[1] * seed, n[2] * seed];
+        let f = Vector3::new(seed.dot(&c[0]), seed.dot(&c[1]), seed.dot(&c[2]));
+        let proj = r.dot(&f);
+        // NaN fails too.
+        if proj.is_nan() || proj <= 0.0 {
+            return None;
+        }
+        let s = 1.0 / proj.sqrt();
+        let x = seed * s;
+        let cols = [c[0] * s, c[1] * s, c[2] * s];
+        Some(Self {
+            l: multipliers_from_cols(&cols, &x),
+            x,
+            cols,
+        })
+    }
 }
 
 /// Newton on the KKT system `M(λ) x = 0`, `xᵀ N_k x = r_k` from (x, λ).
@@ -197,20 +249,55 @@ pub fn kkt_newton(
 /// [`kkt_newton`] stopping once the largest residual is below `tol`; returns the last point
 /// and its residual (which may be above `tol` after `max_iter` steps), None on divergence.
 /// A caller that only wants a point of smaller norm than one it has passes that `‖x‖²` as
-/// `give_up_above`: once the residual is below 1e-3 (the norm then known to about that) and
-/// `‖x‖²` exceeds it by more than 1%, the run stops with None (`f64::INFINITY`: never).
+/// `give_up_above`: once the residual `res` is below 0.1 and `‖x‖²` exceeds the bound by more
+/// than 1% + 3·res (the norm is known to about the residual), the run stops with None
+/// (`f64::INFINITY`: never).
 pub fn kkt_newton_to(
+    n: &[Matrix6<f64>; 3],
+    r: &Vector3<f64>,
+    x: Vec6,
+    l: Vector3<f64>,
+    max_iter: usize,
+    tol: f64,
+    give_up_above: f64,
+) -> Option<(Vec6, Vector3<f64>, f64)> {
+    newton_loop(n, r, x, l, None, max_iter, tol, give_up_above)
+}
+
+/// [`kkt_newton_to`] from a [`KktStart`] (its columns `N_k x` reused).
+pub fn kkt_newton_from(
+    n: &[Matrix6<f64>; 3],
+    r: &Vector3<f64>,
+    start: KktStart,
+    max_iter: usize,
+    tol: f64,
+    give_up_above: f64,
+) -> Option<(Vec6, Vector3<f64>, f64)> {
+    let KktStart { x, l, cols } = start;
+    newton_loop(n, r, x, l, Some(cols), max_iter, tol, give_up_above)
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn newton_loop(
     n: &[Matrix6<f64>; 3],
     r: &Vector3<f64>,
     mut x: Vec6,
     mut l: Vector3<f64>,
+    mut first_cols: Option<[Vec6; 3]>,
     max_iter: usize,
     tol: f64,
     give_up_above: f64,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
     for it in 0..=max_iter {
-        let k = KktResidual::at(n, r, &x, &l);
-        if !k.res.is_finite() || (k.res < 1e-3 && x.norm_squared() > 1.01 * give_up_above) {
+        let cols = first_cols
+            .take()
+            .unwrap_or_else(|| [n[0] * x, n[1] * x, n[2] * x]);
+        let k = KktResidual::from_cols(cols, r, &x, &l);
+        // Give up on a point whose norm, known to about the residual, exceeds the bound.
+        if !k.res.is_finite()
+            || (k.res < 0.1 && x.norm_squared() > (1.01 + 3.0 * k.res) * give_up_above)
+        {
             return None;
         }
         if k.res < tol || it == max_iter {

@@ -18,7 +18,7 @@
 //! where `T_i = ∂W_i/∂p̂` is the fully symmetric third derivative of the tip potential,
 //! `(T b)_jm = −3 (b_j d_m + d_j b_m + (d·b) δ_jm)/r⁵ + 15 (d·b) d_j d_m / r⁷` (`d = p̂ − s_i`).
 
-use nalgebra::{Matrix3, Matrix3x6, Matrix6, SVector, Vector3};
+use nalgebra::{Matrix3, Matrix3x6, Matrix6, SMatrix, SVector, Vector3};
 
 use crate::{pole_model, ActuationError, CurrentForceModel, N_POLES};
 
@@ -138,13 +138,15 @@ impl QuadraticForceModel {
 
     /// The three `N_k(p̂) = Mᵀ L_k M` with `F̂_k = xᵀ N_k x`.
     pub fn n_matrices(&self, p_hat: &Vector3<f64>) -> [Matrix6<f64>; 3] {
-        let l = pole_model::l_matrices(p_hat);
+        // Fᵀ L_k F = (FᵀP_k)(FᵀW)ᵀ + (FᵀW)(FᵀP_k)ᵀ ([`pole_model::l_factors`]).
+        let (w, p) = pole_model::l_factors(p_hat);
         let mt = self.flux_map.transpose();
-        [
-            mt * l[0] * self.flux_map,
-            mt * l[1] * self.flux_map,
-            mt * l[2] * self.flux_map,
-        ]
+        let q = mt * w;
+        let n = |pk: &SMatrix<f64, 6, 3>| {
+            let a = (mt * pk) * q.transpose();
+            a + a.transpose()
+        };
+        [n(&p[0]), n(&p[1]), n(&p[2])]
     }
 
     /// Force (N) at `pos_a` (m, frame A) for physical inputs `u` (A or V).

@@ -12,7 +12,7 @@
 //! instead of O(36). The three 6×6 matrices `L_k` of 001:(1) are `L_k,ij = (W_i w_j + W_j w_i)_k`
 //! ([`l_matrices`]).
 
-use nalgebra::{Matrix3, Matrix6, Vector3};
+use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3};
 
 use crate::N_POLES;
 
@@ -72,17 +72,29 @@ pub fn force_hat(p_hat: &Vector3<f64>, flux: &[f64; N_POLES]) -> Vector3<f64> {
 
 /// The three symmetric 6×6 matrices `L_x, L_y, L_z(p̂)` with `F̂_k = Φᵀ L_k Φ`.
 pub fn l_matrices(p_hat: &Vector3<f64>) -> [Matrix6<f64>; 3] {
-    let terms: Vec<_> = (0..N_POLES).map(|i| tip_term(i, p_hat)).collect();
-    let mut l = [Matrix6::zeros(); 3];
+    let (w, p) = l_factors(p_hat);
+    let l = |pk: &SMatrix<f64, 6, 3>| {
+        let a = pk * w.transpose();
+        a + a.transpose()
+    };
+    [l(&p[0]), l(&p[1]), l(&p[2])]
+}
+
+/// The factors of [`l_matrices`]: `L_k = P_k Wᵀ + W P_kᵀ`, where row i of W (6×3) is `w_iᵀ`
+/// and row i of `P_k` is row k of the (symmetric) Jacobian `W_i`, since entry (i, j) of
+/// `L_k` is component k of `W_i w_j + W_j w_i`. Callers that transform L (`FᵀL_k F`) apply
+/// the transform to the 6×3 factors, a third of the work of transforming the 6×6 matrices.
+pub fn l_factors(p_hat: &Vector3<f64>) -> (SMatrix<f64, 6, 3>, [SMatrix<f64, 6, 3>; 3]) {
+    let mut w = SMatrix::<f64, 6, 3>::zeros();
+    let mut p = [SMatrix::<f64, 6, 3>::zeros(); 3];
     for i in 0..N_POLES {
-        for j in 0..N_POLES {
-            let g = terms[i].1 * terms[j].0 + terms[j].1 * terms[i].0;
-            for k in 0..3 {
-                l[k][(i, j)] = g[k];
-            }
+        let (wi, jac) = tip_term(i, p_hat);
+        w.set_row(i, &wi.transpose());
+        for (k, pk) in p.iter_mut().enumerate() {
+            pk.set_row(i, &jac.row(k));
         }
     }
-    l
+    (w, p)
 }
 
 #[cfg(test)]

@@ -61,8 +61,8 @@ fn ls_newton_reaches_the_exact_minimum_norm_over_the_whole_cube() {
     assert_eq!(above_1, 0, "worst {worst}");
 }
 
-/// The same over 20,000 requests of another seed (a few seconds in release). Measured: 4 above
-/// 0.1%, worst +0.58%.
+/// The same over 20,000 requests of another seed (a few seconds in release). Measured: 6 above
+/// 0.1%, worst +0.90%.
 #[test]
 #[ignore = "long: cargo test --release -p magservo-actuation --test ls_newton_norm -- --ignored"]
 fn ls_newton_minimum_norm_rate_over_20000_requests() {
