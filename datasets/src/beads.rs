@@ -895,9 +895,9 @@ impl FastCamera {
 }
 
 /// [`FastCamera::render_pixels`] compiled for AVX2 + FMA, where the loops over a row's
-/// columns (square roots, divisions, the noise) run four `f64` at a time. No `mul_add`
-/// is written and Rust never contracts `a·b + c`, so the pixels are bit for bit those of the
-/// baseline build.
+/// columns (square roots, divisions, the noise) run four `f64` at a time. Rust never
+/// contracts `a·b + c`, and the only fused multiply-adds (the noise's series) are written as
+/// such in both copies, so the pixels are bit for bit those of the baseline build (tested).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
@@ -1343,6 +1343,33 @@ mod tests {
             e0[0],
             far
         );
+    }
+
+    #[test]
+    fn the_avx2_frame_is_the_baseline_frame_bit_for_bit() {
+        // `render` takes the AVX2 copy where the CPU has it; `render_pixels` called here is
+        // compiled for the baseline x86-64 (or the target's own features elsewhere).
+        let m = model();
+        let cam = FastCamera::new(&Sensor::default());
+        // Two beads whose discs overlap, and a third far below focus cut by the frame's edge.
+        let scene = BeadScene {
+            beads: vec![
+                (100.3, 90.7, 6.02e-6),
+                (180.6, 120.2, -3.1e-6),
+                (250.5, 30.5, -9e-6),
+            ],
+        };
+        let (w, h) = (300, 200);
+        let frame = cam.render(m, w, h, &scene, 0, 0.0, &mut seeded_rng(21));
+        let mut pixels = vec![0u16; w * h];
+        cam.render_pixels(m, w, &scene, &mut pixels, &mut seeded_rng(21));
+        let differ = frame
+            .pixels
+            .iter()
+            .zip(&pixels)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(differ, 0, "{differ} of {} pixels differ", w * h);
     }
 
     #[test]
