@@ -257,7 +257,7 @@ fn cell_direction(grid: &DirectionGrid, t: usize, q: usize) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::exact::{is_psd, kkt_newton, kkt_newton_to, multipliers_for, scale_onto};
+    use crate::exact::{is_psd, kkt_newton_from, KktStart};
     use crate::CurrentForceModel;
 
     #[test]
@@ -292,10 +292,10 @@ mod tests {
             let n = m.n_matrices(&p);
             let global = solve_unit(&n, &r, None).expect("exact").norm_sq();
             let s = t.unit_input_with_slack(&r, &p, 0.1);
-            let x0 = scale_onto(&n, &r, &s)
-                .or_else(|| scale_onto(&n, &r, &(-s)))
-                .expect("seed");
-            let own = kkt_newton(&n, &r, x0, multipliers_for(&n, &x0), 30);
+            let start = KktStart::new(&n, &r, &s).expect("seed");
+            // `kkt_newton`'s tolerances.
+            let own =
+                kkt_newton_from(&n, &r, start, 30, 1e-14, f64::INFINITY).filter(|k| k.2 < 1e-10);
             if own.is_some_and(|(x, l, _)| {
                 x.norm_squared() < global * (1.0 + 1e-3) || is_psd(&n, &l, 1e-9)
             }) {
@@ -306,16 +306,7 @@ mod tests {
                 .branch_seeds_at(&r, &p)
                 .iter()
                 .filter_map(|x| {
-                    let x0 = scale_onto(&n, &r, x).or_else(|| scale_onto(&n, &r, &(-x)))?;
-                    kkt_newton_to(
-                        &n,
-                        &r,
-                        x0,
-                        multipliers_for(&n, &x0),
-                        30,
-                        1e-12,
-                        f64::INFINITY,
-                    )
+                    kkt_newton_from(&n, &r, KktStart::new(&n, &r, x)?, 30, 1e-12, f64::INFINITY)
                 })
                 .map(|(x, _, _)| x.norm_squared())
                 .fold(f64::INFINITY, f64::min);

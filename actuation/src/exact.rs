@@ -60,10 +60,6 @@ fn m_of(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Matrix6<f64> {
     Matrix6::identity() + n[0] * l[0] + n[1] * l[1] + n[2] * l[2]
 }
 
-fn constraint(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
-    Vector3::new(x.dot(&(n[0] * x)), x.dot(&(n[1] * x)), x.dot(&(n[2] * x)))
-}
-
 /// Least-squares multipliers for a given x: `min_λ ‖x + Σ λ_k N_k x‖`.
 pub fn multipliers_for(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
     multipliers_from_cols(&[n[0] * x, n[1] * x, n[2] * x], x)
@@ -76,14 +72,6 @@ fn multipliers_from_cols(cols: &[Vec6; 3], x: &Vec6) -> Vector3<f64> {
     ata.try_inverse()
         .map(|inv| -(inv * (a.transpose() * x)))
         .unwrap_or_else(Vector3::zeros)
-}
-
-/// Scale x so that its force points along r with unit projection (`s² rᵀF(x) = 1`);
-/// None when `rᵀ F(x) ≤ 0` (this x cannot be scaled onto r).
-pub fn scale_onto(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, x: &Vec6) -> Option<Vec6> {
-    let f = constraint(n, x);
-    let proj = r.dot(&f);
-    (proj > 0.0).then(|| x / proj.sqrt())
 }
 
 /// The KKT residuals of 001:(7) at (x, λ): `M(λ) x` and `xᵀN_k x − r_k`, with the columns
@@ -198,9 +186,9 @@ pub fn kkt_from(
     .filter(|k| k.2 < 1e-10)
 }
 
-/// The start of a KKT run from a seed of any scale and sign: the seed scaled onto r (as
-/// [`scale_onto`]; ±x give the same force, so the sign is the seed's), its least-squares
-/// multipliers ([`multipliers_for`]), and the columns `N_k x` that both need and the first
+/// The start of a KKT run from a seed of any scale and sign: the seed scaled so that its force
+/// has unit projection on r (`s² rᵀF(x) = 1`; ±x give the same force, so the sign is the
+/// seed's), its least-squares multipliers ([`multipliers_for`]), and the columns `N_k x` that both need and the first
 /// Newton step reuses, computed once.
 #[derive(Debug, Clone)]
 pub struct KktStart {
@@ -453,15 +441,13 @@ mod tests {
             // No random multi-start finds a feasible point of smaller norm.
             for _ in 0..200 {
                 let x0 = Vec6::from_fn(|_, _| rng.random_range(-1.0..1.0));
-                if let Some(x) = scale_onto(&n, &r, &x0) {
-                    if let Some((xl, _, _)) = kkt_newton(&n, &r, x, multipliers_for(&n, &x), 40) {
-                        assert!(
-                            xl.norm_squared() >= s.norm_sq() * (1.0 - 1e-9),
-                            "case {case}: local {} < global {}",
-                            xl.norm_squared(),
-                            s.norm_sq()
-                        );
-                    }
+                if let Some((xl, _, _)) = kkt_from(&n, &r, &x0, 40) {
+                    assert!(
+                        xl.norm_squared() >= s.norm_sq() * (1.0 - 1e-9),
+                        "case {case}: local {} < global {}",
+                        xl.norm_squared(),
+                        s.norm_sq()
+                    );
                 }
             }
         }
