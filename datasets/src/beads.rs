@@ -838,14 +838,12 @@ impl FastCamera {
     ) -> Frame {
         let mut pixels = vec![0u16; width * height];
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            avx2::render_pixels(self, model, width, scene, &mut pixels, rng);
-        } else {
+        let drawn = avx2::render_pixels(self, model, width, scene, &mut pixels, rng);
+        #[cfg(not(target_arch = "x86_64"))]
+        let drawn = false;
+        if !drawn {
             self.render_pixels(model, width, scene, &mut pixels, rng);
         }
-        #[cfg(not(target_arch = "x86_64"))]
-        self.render_pixels(model, width, scene, &mut pixels, rng);
         Frame {
             index,
             timestamp_s,
@@ -903,7 +901,7 @@ impl FastCamera {
 mod avx2 {
     use super::{BeadModel, BeadScene, FastCamera, ImageRng};
 
-    /// The frame's pixels, on a CPU with AVX2 and FMA.
+    /// The frame's pixels, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
     pub(super) fn render_pixels(
         cam: &FastCamera,
         model: &BeadModel,
@@ -911,14 +909,16 @@ mod avx2 {
         scene: &BeadScene,
         pixels: &mut [u16],
         rng: &mut ImageRng,
-    ) {
-        assert!(
-            std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-        );
-        // SAFETY: the CPU has AVX2 and FMA (asserted above), the only requirement of a
+    ) -> bool {
+        if !(std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return false;
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked above), the only requirement of a
         // `target_feature` function; its body is safe code.
-        unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) }
+        unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) };
+        true
     }
 
     #[target_feature(enable = "avx2,fma")]

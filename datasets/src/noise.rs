@@ -68,9 +68,7 @@ impl LaneRng {
     #[inline(always)]
     pub fn fill_normal(&mut self, out: &mut [f64]) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            avx2::fill_normal(self, out);
+        if avx2::fill_normal(self, out) {
             return;
         }
         self.fill_normal_scalar(out);
@@ -197,15 +195,17 @@ mod avx2 {
 
     use super::{LaneRng, LANES, ONE_BITS};
 
-    /// The deviates, on a CPU with AVX2 and FMA.
-    pub(super) fn fill_normal(lanes: &mut LaneRng, out: &mut [f64]) {
-        assert!(
-            std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-        );
-        // SAFETY: the CPU has AVX2 and FMA (asserted above); every load and store below goes
+    /// The deviates, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
+    pub(super) fn fill_normal(lanes: &mut LaneRng, out: &mut [f64]) -> bool {
+        if !(std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return false;
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked above); every load and store below goes
         // through a bounds-checked array or slice reference.
-        unsafe { fill_normal_avx2(lanes, out) }
+        unsafe { fill_normal_avx2(lanes, out) };
+        true
     }
 
     macro_rules! rotl {
