@@ -115,7 +115,14 @@ pub struct HarmonicBasis {
     hessian: Vec<[Terms; 6]>,
     /// (l, m) of each basis function.
     lm: Vec<(usize, i64)>,
+    /// Per monomial after the first (1): a lower-degree monomial and the coordinate that
+    /// multiplies it.
+    parents: Vec<(u32, u8)>,
 }
+
+/// Entries per coil and monomial in [`HarmonicBasis::jet_table`]: three field components and
+/// the six distinct second derivatives.
+pub const JET_WIDTH: usize = 9;
 
 /// Index of (a, b) in the packed symmetric 3×3 layout xx, xy, xz, yy, yz, zz.
 pub const fn sym_index(a: usize, b: usize) -> usize {
@@ -151,6 +158,15 @@ impl HarmonicBasis {
                 .map(|(e, c)| (index[e], *c))
                 .collect()
         };
+        let parents = monomials[1..]
+            .iter()
+            .map(|e| {
+                let var = e.iter().position(|&d| d > 0).unwrap_or(0);
+                let mut lower = *e;
+                lower[var] -= 1;
+                (index[&lower] as u32, var as u8)
+            })
+            .collect();
         let mut field = Vec::new();
         let mut hessian = Vec::new();
         let mut lm = Vec::new();
@@ -176,6 +192,7 @@ impl HarmonicBasis {
             field,
             hessian,
             lm,
+            parents,
         }
     }
 
@@ -216,6 +233,56 @@ impl HarmonicBasis {
             .iter()
             .map(|e| pw[e[0] as usize][0] * pw[e[1] as usize][1] * pw[e[2] as usize][2])
             .collect()
+    }
+
+    /// Number of monomials of degree ≤ order, C(order + 3, 3).
+    pub fn n_monomials(&self) -> usize {
+        self.monomials.len()
+    }
+
+    /// Number of monomials of degree ≤ `degree`, C(degree + 3, 3); they come first, in the
+    /// same order, in every basis of higher order.
+    pub const fn n_monomials_for(degree: usize) -> usize {
+        (degree + 1) * (degree + 2) * (degree + 3) / 6
+    }
+
+    /// The values of every monomial at `q` into `out` (length [`Self::n_monomials`]), each as
+    /// a lower-degree one times one coordinate: one multiplication per monomial.
+    pub fn monomials_into(&self, q: &[f64; 3], out: &mut [f64]) {
+        out[0] = 1.0;
+        for (i, (parent, var)) in self.parents.iter().enumerate() {
+            out[i + 1] = out[*parent as usize] * q[*var as usize];
+        }
+    }
+
+    /// The fields Σ_j c_jk ∇S_j of `coils` coefficient columns (`coeffs(j, k)`) as one dense
+    /// table over the monomials, for evaluating all coils' fields and field gradients at once:
+    /// `table[(i·coils + k)·9 + e]` is the coefficient of monomial i in ∂Φ_k/∂q_e (e < 3) and
+    /// in `hess_scale`·∂²Φ_k/∂q_a∂q_b (e = 3 + [`sym_index`](a, b)), Φ_k = Σ_j c_jk S_j.
+    /// A jet is then Σ_i monomial_i · row_i: one pass over the table, no sparse sums.
+    pub fn jet_table(
+        &self,
+        coils: usize,
+        coeffs: impl Fn(usize, usize) -> f64,
+        hess_scale: f64,
+    ) -> Vec<f64> {
+        let mut table = vec![0.0; self.n_monomials() * coils * JET_WIDTH];
+        for k in 0..coils {
+            for j in 0..self.len() {
+                let c = coeffs(j, k);
+                if c == 0.0 {
+                    continue;
+                }
+                let comps = self.field[j].iter().chain(&self.hessian[j]).enumerate();
+                for (e, terms) in comps {
+                    let s = if e < 3 { c } else { c * hess_scale };
+                    for (i, t) in terms {
+                        table[(i * coils + k) * JET_WIDTH + e] += s * t;
+                    }
+                }
+            }
+        }
+        table
     }
 
     /// The basis fields at monomial values `mono`: row a of column j is ∂S_j/∂q_a; written to
@@ -271,7 +338,15 @@ mod tests {
         let n = b.len();
         assert_eq!(n, 48);
         for o in 0..=9 {
-            assert_eq!(HarmonicBasis::new(o).len(), HarmonicBasis::len_for(o));
+            let b = HarmonicBasis::new(o);
+            assert_eq!(b.len(), HarmonicBasis::len_for(o));
+            assert_eq!(b.n_monomials(), HarmonicBasis::n_monomials_for(o));
+            let q = [0.3, -0.7, 0.45];
+            let (mut fast, slow) = (vec![0.0; b.n_monomials()], b.monomials(&q));
+            b.monomials_into(&q, &mut fast);
+            for (f, s) in fast.iter().zip(&slow) {
+                assert!((f - s).abs() <= 1e-15 * s.abs(), "order {o}: {f} vs {s}");
+            }
         }
         let mut rows = Vec::new();
         let mut x = 0.123f64;

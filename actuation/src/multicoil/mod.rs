@@ -23,7 +23,7 @@ use nalgebra::{DMatrix, Matrix3, Matrix3xX, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::ActuationError;
-use harmonic::{sym_index, HarmonicBasis};
+use harmonic::{sym_index, HarmonicBasis, JET_WIDTH};
 use magservo_core::constants::MU0_H_PER_M;
 
 /// The field per ampere at a point and its position derivatives: B̃ (3 × n, T/A) and
@@ -83,6 +83,112 @@ pub struct HarmonicFieldModel {
     scale_m: f64,
     /// nb × n_coils, T/A.
     coeffs: DMatrix<f64>,
+    /// `coeffs` as a dense table of monomial coefficients (see [`JetTable`]).
+    table: JetTable,
+}
+
+/// [`HarmonicBasis::jet_table`] repacked for evaluation: the outputs (field components of
+/// every coil, then their second derivatives) in blocks of [`LANES`], each block a run of
+/// rows (one per monomial that the block's outputs use) of `LANES` values. A block's
+/// accumulators stay in registers over all its rows; the field's top-degree monomials are
+/// not in the derivative blocks (their second derivatives are zero).
+#[derive(Clone)]
+struct JetTable {
+    data: Vec<f64>,
+    /// Monomials of the field, and of its derivatives (one degree fewer).
+    rows: [usize; 2],
+    /// Blocks of each kind.
+    blocks: [usize; 2],
+}
+
+/// Outputs per block of [`JetTable`]: four SSE2 registers, twice (even and odd rows).
+const LANES: usize = 8;
+
+impl JetTable {
+    fn new(basis: &HarmonicBasis, coeffs: &DMatrix<f64>, scale_m: f64) -> Self {
+        let coils = coeffs.ncols();
+        let dense = basis.jet_table(coils, |j, k| coeffs[(j, k)], 1.0 / scale_m);
+        let nm = basis.n_monomials();
+        let rows = [
+            nm,
+            HarmonicBasis::n_monomials_for(basis.order().saturating_sub(1)),
+        ];
+        let outputs = [3 * coils, 6 * coils];
+        let blocks = outputs.map(|o| o.div_ceil(LANES));
+        let mut data =
+            Vec::with_capacity(blocks[0] * rows[0] * LANES + blocks[1] * rows[1] * LANES);
+        for kind in 0..2 {
+            for b in 0..blocks[kind] {
+                for i in 0..rows[kind] {
+                    for l in 0..LANES {
+                        let o = b * LANES + l;
+                        let v = if o < outputs[kind] {
+                            // Field output o = 3k + a; derivative output o = 6k + s.
+                            let (k, e) = if kind == 0 {
+                                (o / 3, o % 3)
+                            } else {
+                                (o / 6, 3 + o % 6)
+                            };
+                            dense[(i * coils + k) * JET_WIDTH + e]
+                        } else {
+                            0.0
+                        };
+                        data.push(v);
+                    }
+                }
+            }
+        }
+        Self { data, rows, blocks }
+    }
+
+    /// Every output at monomial values `mono`: `out[3k + a]` is B_a of coil k (T/A),
+    /// `out[self.derivatives() + 6k + s]` its packed derivative s (T/(A·m)).
+    fn eval(&self, mono: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; (self.blocks[0] + self.blocks[1]) * LANES];
+        let mut data = self.data.as_slice();
+        let mut outs = out.chunks_exact_mut(LANES);
+        for kind in 0..2 {
+            let rows = self.rows[kind];
+            let mono = &mono[..rows];
+            for _ in 0..self.blocks[kind] {
+                let (block, rest) = data.split_at(rows * LANES);
+                data = rest;
+                // Two sets of accumulators (even and odd rows) halve the add chains.
+                let (mut even, mut odd) = ([0.0; LANES], [0.0; LANES]);
+                let mut pairs = block.chunks_exact(2 * LANES);
+                let mut m2 = mono.chunks_exact(2);
+                for (t, m) in (&mut pairs).zip(&mut m2) {
+                    for l in 0..LANES {
+                        even[l] += m[0] * t[l];
+                        odd[l] += m[1] * t[LANES + l];
+                    }
+                }
+                if let Some(m) = m2.remainder().first() {
+                    let t = pairs.remainder();
+                    for l in 0..LANES {
+                        even[l] += m * t[l];
+                    }
+                }
+                if let Some(o) = outs.next() {
+                    for l in 0..LANES {
+                        o[l] = even[l] + odd[l];
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Offset of the derivative outputs in [`Self::eval`]'s result.
+    fn derivatives(&self) -> usize {
+        self.blocks[0] * LANES
+    }
+}
+
+impl std::fmt::Debug for JetTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "JetTable({} entries)", self.data.len())
+    }
 }
 
 impl HarmonicFieldModel {
@@ -112,11 +218,13 @@ impl HarmonicFieldModel {
         if !coeffs.iter().all(|v| v.is_finite()) {
             return Err(bad("a coefficient is not finite".into()));
         }
+        let table = JetTable::new(&basis, &coeffs, scale_m);
         Ok(Self {
             basis,
             centre_m,
             scale_m,
             coeffs,
+            table,
         })
     }
 
@@ -210,33 +318,25 @@ impl FieldModel for HarmonicFieldModel {
         self.coeffs.ncols()
     }
 
+    /// One pass over the dense jet table: every coil's field and gradient as
+    /// Σ_i monomial_i(q) · row_i (see [`JetTable`]).
     fn jet(&self, p_m: &Vector3<f64>) -> FieldJet {
-        let nb = self.basis.len();
         let n = self.coeffs.ncols();
-        let mono = self.basis.monomials(&self.q(p_m));
-        let mut f = vec![0.0; 3 * nb];
-        let mut h = vec![0.0; 6 * nb];
-        self.basis.field_into(&mono, &mut f);
-        self.basis.hessian_into(&mono, &mut h);
+        let mut mono = vec![0.0; self.basis.n_monomials()];
+        self.basis.monomials_into(&self.q(p_m), &mut mono);
+        let out = self.table.eval(&mono);
+        let d = &out[self.table.derivatives()..];
         let mut field = Matrix3xX::zeros(n);
         let mut gradient = [
             Matrix3xX::zeros(n),
             Matrix3xX::zeros(n),
             Matrix3xX::zeros(n),
         ];
-        let inv = 1.0 / self.scale_m;
         for k in 0..n {
-            let c = self.coeffs.column(k);
-            for j in 0..nb {
-                let cj = c[j];
-                if cj == 0.0 {
-                    continue;
-                }
-                for a in 0..3 {
-                    field[(a, k)] += f[3 * j + a] * cj;
-                    for (i, g) in gradient.iter_mut().enumerate() {
-                        g[(a, k)] += h[6 * j + sym_index(a, i)] * cj * inv;
-                    }
+            for a in 0..3 {
+                field[(a, k)] = out[3 * k + a];
+                for (i, g) in gradient.iter_mut().enumerate() {
+                    g[(a, k)] = d[6 * k + sym_index(a, i)];
                 }
             }
         }
@@ -353,6 +453,55 @@ mod tests {
         let g = jet.gradient_t_per_m(&cur);
         assert!(g.trace().abs() < 1e-12 * g.norm());
         assert!((g - g.transpose()).norm() < 1e-12 * g.norm());
+    }
+
+    #[test]
+    fn the_jet_table_is_the_basis_sum() {
+        // The dense table re-associates Σ_j c_jk Σ_t c_t m_t as Σ_t m_t (Σ_j c_jk c_t): the
+        // same jet to rounding, here at the shipped model's order 14 with random coefficients
+        // (1e-12 of the largest entry: sums of ~10³ terms of order one at 1e-16 each).
+        for order in [3, 14] {
+            let basis = HarmonicBasis::new(order);
+            let nb = basis.len();
+            let mut x = 0.37f64;
+            let coeffs = DMatrix::from_fn(nb, 9, |_, _| {
+                x = (x * 9301.0 + 0.4927).fract();
+                1e-3 * (2.0 * x - 1.0)
+            });
+            let (centre, scale) = (Vector3::new(1e-3, -2e-3, 0.5e-3), 0.0175);
+            let m = HarmonicFieldModel::new(order, centre, scale, coeffs.clone()).expect("model");
+            for p in [
+                Vector3::new(3e-3, -4e-3, 5e-3),
+                Vector3::new(-16e-3, 15e-3, 17e-3),
+            ] {
+                let jet = m.jet(&p);
+                let mono = basis.monomials(&m.q(&p));
+                let mut f = vec![0.0; 3 * nb];
+                let mut h = vec![0.0; 6 * nb];
+                basis.field_into(&mono, &mut f);
+                basis.hessian_into(&mono, &mut h);
+                let (mut worst, mut size) = (0.0f64, 0.0f64);
+                for k in 0..9 {
+                    for a in 0..3 {
+                        let b: f64 = (0..nb).map(|j| f[3 * j + a] * coeffs[(j, k)]).sum();
+                        worst = worst.max((jet.field[(a, k)] - b).abs());
+                        size = size.max(b.abs());
+                        for i in 0..3 {
+                            let g: f64 = (0..nb)
+                                .map(|j| h[6 * j + sym_index(a, i)] * coeffs[(j, k)])
+                                .sum::<f64>()
+                                / scale;
+                            worst = worst.max((jet.gradient[i][(a, k)] - g).abs() * scale);
+                            size = size.max(g.abs() * scale);
+                        }
+                    }
+                }
+                assert!(
+                    worst <= 1e-12 * size,
+                    "order {order} at {p:?}: {worst} of {size}"
+                );
+            }
+        }
     }
 
     #[test]
