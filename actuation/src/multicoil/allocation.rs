@@ -213,56 +213,68 @@ impl Qcqp {
             .collect()
     }
 
-    /// Q_c I into `out` (length n), by hand: nalgebra's general product costs more than the
-    /// 81 multiply-adds at this size.
-    fn q_times(&self, c: usize, i: &[f64], out: &mut [f64]) {
+    /// g_c = Iᵀ Q_c I − f_c into `g` and, with `jac`, the scaled Jacobian rows 2 Q_c I (Q_c is
+    /// symmetric) into it, row-major m × n: one product Q_c I per constraint, by hand
+    /// (nalgebra's general product costs more than the 81 multiply-adds at this size).
+    fn eval_into(&self, i: &[f64], g: &mut [f64], mut jac: Option<&mut [f64]>) {
         let n = self.n;
-        let q = self.q[c].as_slice();
-        out.fill(0.0);
-        // Column-major: column k of Q_c scaled by I_k.
-        for (k, &ik) in i.iter().enumerate() {
-            for (o, &qv) in out.iter_mut().zip(&q[k * n..(k + 1) * n]) {
-                *o += qv * ik;
-            }
+        for (c, q) in self.q.iter().enumerate() {
+            let q = q.as_slice();
+            g[c] = match jac.as_deref_mut() {
+                Some(j) => {
+                    // Column-major: column k of Q_c scaled by I_k.
+                    let row = &mut j[c * n..(c + 1) * n];
+                    row.fill(0.0);
+                    for (k, &ik) in i.iter().enumerate() {
+                        for (o, &qv) in row.iter_mut().zip(&q[k * n..(k + 1) * n]) {
+                            *o += qv * ik;
+                        }
+                    }
+                    let quad = row.iter().zip(i).map(|(a, b)| a * b).sum::<f64>();
+                    row.iter_mut().for_each(|v| *v *= 2.0);
+                    quad
+                }
+                // Iᵀ Q_c I column by column (no product vector stored).
+                None => q
+                    .chunks_exact(n)
+                    .zip(i)
+                    .map(|(col, ik)| ik * col.iter().zip(i).map(|(a, b)| a * b).sum::<f64>())
+                    .sum(),
+            } - self.f[c];
         }
     }
 
-    /// The residual g_c = Iᵀ Q_c I − f_c and the scaled Jacobian rows 2 Q_c I (Q_c is
-    /// symmetric), from one product per constraint.
+    /// The residual and the scaled Jacobian as nalgebra values.
     fn residual_and_jac(&self, i: &DVector<f64>) -> (DVector<f64>, DMatrix<f64>) {
         let (m, n) = (self.q.len(), self.n);
         let mut g = DVector::zeros(m);
-        let mut j = DMatrix::zeros(m, n);
-        // Q_c I on the stack for up to 64 coils (this runs several times per Newton step).
-        let (mut stack, mut heap) = ([0.0; 64], Vec::new());
-        let qi: &mut [f64] = if n <= stack.len() {
-            &mut stack[..n]
-        } else {
-            heap.resize(n, 0.0);
-            &mut heap
-        };
-        for c in 0..m {
-            self.q_times(c, i.as_slice(), qi);
-            g[c] = qi.iter().zip(i.iter()).map(|(a, b)| a * b).sum::<f64>() - self.f[c];
-            for (k, v) in qi.iter().enumerate() {
-                j[(c, k)] = 2.0 * v;
-            }
-        }
-        (g, j)
-    }
-
-    /// Iᵀ Q_c I, column by column (no product vector stored).
-    fn quad(&self, c: usize, i: &[f64]) -> f64 {
-        self.q[c]
-            .as_slice()
-            .chunks_exact(self.n)
-            .zip(i)
-            .map(|(col, ik)| ik * col.iter().zip(i).map(|(a, b)| a * b).sum::<f64>())
-            .sum()
+        let mut j = vec![0.0; m * n];
+        self.eval_into(i.as_slice(), g.as_mut_slice(), Some(&mut j));
+        (g, DMatrix::from_row_slice(m, n, &j))
     }
 
     fn residual(&self, i: &DVector<f64>) -> DVector<f64> {
-        DVector::from_fn(self.q.len(), |c, _| self.quad(c, i.as_slice()) - self.f[c])
+        let mut g = DVector::zeros(self.q.len());
+        self.eval_into(i.as_slice(), g.as_mut_slice(), None);
+        g
+    }
+
+    /// The KKT merit ‖∇_free L‖² + ‖g‖² at (I, λ), from g and the Jacobian `j` at I.
+    fn merit(&self, i: &[f64], lambda: &[f64], free: &[usize], g: &[f64], j: &[f64]) -> f64 {
+        let n = self.n;
+        let grad = free
+            .iter()
+            .map(|&k| {
+                let jl: f64 = lambda
+                    .iter()
+                    .enumerate()
+                    .map(|(c, l)| j[c * n + k] * l)
+                    .sum();
+                let v = 2.0 * i[k] - jl;
+                v * v
+            })
+            .sum::<f64>();
+        grad + g.iter().map(|v| v * v).sum::<f64>()
     }
 
     /// Scaled Jacobian rows 2 Q_c I.
@@ -284,7 +296,9 @@ impl Qcqp {
     fn s_matrix(&self, lambda: &DVector<f64>) -> DMatrix<f64> {
         let mut s = DMatrix::identity(self.n, self.n);
         for (q, l) in self.q.iter().zip(lambda.iter()) {
-            s -= q * *l;
+            for (sv, qv) in s.as_mut_slice().iter_mut().zip(q.as_slice()) {
+                *sv -= qv * l;
+            }
         }
         s
     }
@@ -313,45 +327,71 @@ impl Qcqp {
     }
 
     /// Newton on the KKT conditions from `start` (A) with the coils in `fixed` held at their
-    /// value (`Some(I_k)`); `None` when it does not reach a feasible local minimum.
+    /// value (`Some(I_k)`); `None` when it does not reach a feasible local minimum. Its steps
+    /// run on buffers sized once per call, with the small dense solves written out
+    /// ([`cholesky_solve`], [`lu_solve`]); g and J at the current point are kept from the
+    /// line search that accepted it.
     fn local_fixed(&self, start: &DVector<f64>, fixed: &[Option<f64>]) -> Option<Solution> {
-        let free: Vec<usize> = (0..self.n).filter(|&k| fixed[k].is_none()).collect();
-        let m = self.q.len();
-        if free.len() < m {
+        let (n, m) = (self.n, self.q.len());
+        let free: Vec<usize> = (0..n).filter(|&k| fixed[k].is_none()).collect();
+        let nf = free.len();
+        if nf < m {
             return None;
         }
-        let mut i = start.clone();
+        let mut i: Vec<f64> = start.iter().copied().collect();
         for (k, v) in fixed.iter().enumerate() {
             if let Some(v) = v {
                 i[k] = *v;
             }
         }
         let tol = 1e-14 * self.f_norm().max(1e-300);
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let mut iters = 0;
-        let cols = |j: &DMatrix<f64>| j.select_columns(free.iter());
-        let mut lambda: DVector<f64>;
+        let nk = nf + m;
+        // g and J at the current point, and at a trial point.
+        let (mut g, mut gt) = (vec![0.0; m], vec![0.0; m]);
+        let (mut j, mut jt) = (vec![0.0; m * n], vec![0.0; m * n]);
+        let mut trial = vec![0.0; n];
+        let (mut lambda, mut tl) = (vec![0.0; m], vec![0.0; m]);
+        let mut gram = vec![0.0; m * m];
+        let mut step = vec![0.0; nf];
+        let (mut kkt, mut d) = (vec![0.0; nk * nk], vec![0.0; nk]);
+        // J_f J_fᵀ (the free columns) into `gram`.
+        let gram_of = |j: &[f64], gram: &mut [f64]| {
+            for c in 0..m {
+                for e in 0..m {
+                    gram[c * m + e] = free.iter().map(|&k| j[c * n + k] * j[e * n + k]).sum();
+                }
+            }
+        };
         for _escape in 0..=ESCAPES {
             // Feasibility: minimum-norm Gauss–Newton steps on g(I) = 0.
-            let mut g = self.residual(&i);
+            self.eval_into(&i, &mut g, Some(&mut j));
+            let mut gn = norm(&g);
             for _ in 0..FEAS_ITERS {
-                if g.norm() <= tol {
+                if gn <= tol {
                     break;
                 }
                 iters += 1;
-                let jf = cols(&self.jac(&i));
-                let jjt = &jf * jf.transpose();
-                let y = jjt.cholesky()?.solve(&g);
-                let step = jf.transpose() * y;
+                gram_of(&j, &mut gram);
+                lambda.copy_from_slice(&g); // y = (J_f J_fᵀ)⁻¹ g
+                cholesky_solve(&mut gram, m, &mut lambda)?;
+                for (a, &k) in free.iter().enumerate() {
+                    step[a] = (0..m).map(|c| j[c * n + k] * lambda[c]).sum();
+                }
                 let mut t = 1.0;
                 loop {
-                    let mut trial = i.clone();
+                    trial.copy_from_slice(&i);
                     for (a, &k) in free.iter().enumerate() {
                         trial[k] -= t * step[a];
                     }
-                    let gt = self.residual(&trial);
-                    if gt.norm() < (1.0 - 1e-4 * t) * g.norm() {
-                        i = trial;
-                        g = gt;
+                    self.eval_into(&trial, &mut gt, Some(&mut jt));
+                    let gtn = norm(&gt);
+                    if gtn < (1.0 - 1e-4 * t) * gn {
+                        std::mem::swap(&mut i, &mut trial);
+                        std::mem::swap(&mut g, &mut gt);
+                        std::mem::swap(&mut j, &mut jt);
+                        gn = gtn;
                         break;
                     }
                     t *= 0.5;
@@ -360,62 +400,67 @@ impl Qcqp {
                     }
                 }
             }
-            let feasible = g.norm() <= 1e3 * tol;
+            let feasible = gn <= 1e3 * tol;
             if !feasible {
                 return None;
             }
-            // Multiplier estimate, then Newton on the KKT system.
-            let jf = cols(&self.jac(&i));
-            let i_f = i.select_rows(free.iter());
-            lambda = (&jf * jf.transpose())
-                .cholesky()?
-                .solve(&(&jf * &i_f * 2.0));
-            let nf = free.len();
-            let merit = |i: &DVector<f64>, l: &DVector<f64>| {
-                let (g, j) = self.residual_and_jac(i);
-                let grad = free
-                    .iter()
-                    .map(|&k| 2.0 * i[k] - j.column(k).dot(l))
-                    .map(|v| v * v)
-                    .sum::<f64>();
-                grad + g.norm_squared()
-            };
-            let mut phi = merit(&i, &lambda);
+            // Multiplier estimate λ = (J_f J_fᵀ)⁻¹ J_f 2 I_f, then Newton on the KKT system.
+            gram_of(&j, &mut gram);
+            for (c, l) in lambda.iter_mut().enumerate() {
+                *l = free.iter().map(|&k| j[c * n + k] * i[k]).sum::<f64>() * 2.0;
+            }
+            cholesky_solve(&mut gram, m, &mut lambda)?;
+            let mut phi = self.merit(&i, &lambda, &free, &g, &j);
             let mut stalled = false;
             for _ in 0..KKT_ITERS {
-                let gtol = 1e-13 * (1.0 + i.norm());
+                let gtol = 1e-13 * (1.0 + norm(&i));
                 if phi.sqrt() <= gtol.max(tol) {
                     break;
                 }
                 iters += 1;
-                let (g, j) = self.residual_and_jac(&i);
-                let jf = cols(&j);
-                let i_f = i.select_rows(free.iter());
-                let h = self
-                    .s_matrix(&lambda)
-                    .select_rows(free.iter())
-                    .select_columns(free.iter())
-                    * 2.0;
-                let mut k = DMatrix::zeros(nf + m, nf + m);
-                k.view_mut((0, 0), (nf, nf)).copy_from(&h);
-                k.view_mut((0, nf), (nf, m)).copy_from(&(-jf.transpose()));
-                k.view_mut((nf, 0), (m, nf)).copy_from(&jf);
-                let mut rhs = DVector::zeros(nf + m);
-                rhs.rows_mut(0, nf)
-                    .copy_from(&(-(&i_f * 2.0 - jf.transpose() * &lambda)));
-                rhs.rows_mut(nf, m).copy_from(&(-g));
-                let d = k.lu().solve(&rhs)?;
+                // K = [[2 S_ff, −J_fᵀ], [J_f, 0]] (row-major), S = E − Σ λ_c Q_c;
+                // right side −(2 I_f − J_fᵀλ), −g.
+                for (a, &ka) in free.iter().enumerate() {
+                    let row = &mut kkt[a * nk..(a + 1) * nk];
+                    for (b, &kb) in free.iter().enumerate() {
+                        let mut s = f64::from(u8::from(ka == kb));
+                        for (q, l) in self.q.iter().zip(&lambda) {
+                            s -= q[(ka, kb)] * l;
+                        }
+                        row[b] = 2.0 * s;
+                    }
+                    let mut jl = 0.0;
+                    for c in 0..m {
+                        row[nf + c] = -j[c * n + ka];
+                        jl += j[c * n + ka] * lambda[c];
+                    }
+                    d[a] = -(2.0 * i[ka] - jl);
+                }
+                for c in 0..m {
+                    let row = &mut kkt[(nf + c) * nk..(nf + c + 1) * nk];
+                    for (b, &kb) in free.iter().enumerate() {
+                        row[b] = j[c * n + kb];
+                    }
+                    row[nf..].fill(0.0);
+                    d[nf + c] = -g[c];
+                }
+                lu_solve(&mut kkt, nk, &mut d)?;
                 let mut t = 1.0;
                 loop {
-                    let mut ti = i.clone();
+                    trial.copy_from_slice(&i);
                     for (a, &kk) in free.iter().enumerate() {
-                        ti[kk] += t * d[a];
+                        trial[kk] += t * d[a];
                     }
-                    let tl = &lambda + d.rows(nf, m) * t;
-                    let tp = merit(&ti, &tl);
+                    for (c, l) in tl.iter_mut().enumerate() {
+                        *l = lambda[c] + d[nf + c] * t;
+                    }
+                    self.eval_into(&trial, &mut gt, Some(&mut jt));
+                    let tp = self.merit(&trial, &tl, &free, &gt, &jt);
                     if tp < (1.0 - 1e-4 * t) * phi {
-                        i = ti;
-                        lambda = tl;
+                        std::mem::swap(&mut i, &mut trial);
+                        std::mem::swap(&mut lambda, &mut tl);
+                        std::mem::swap(&mut g, &mut gt);
+                        std::mem::swap(&mut j, &mut jt);
                         phi = tp;
                         break;
                     }
@@ -429,28 +474,30 @@ impl Qcqp {
                     break; // at rounding level, or stuck: the checks below decide
                 }
             }
-            let g = self.residual(&i);
-            if !(g.norm() <= 1e3 * tol && i.iter().all(|v| v.is_finite())) {
+            if !(norm(&g) <= 1e3 * tol && i.iter().all(|v| v.is_finite())) {
                 return None;
             }
+            let (iv, lam) = (
+                DVector::from_column_slice(&i),
+                DVector::from_column_slice(&lambda),
+            );
             // Second order: the reduced Hessian on the constraints' tangent space (none when
             // as many coils are free as there are constraints).
             if nf == m {
-                return Some(self.finish(i, &lambda, iters));
+                return Some(self.finish(iv, &lam, iters));
             }
-            let jf = cols(&self.jac(&i));
-            // Tangent space by Gram–Schmidt; a Cholesky of the reduced Hessian is the fast
-            // positive-definiteness test, the eigen-decomposition only runs at a saddle.
-            let z = null_space(&jf);
+            let jf = DMatrix::from_fn(m, nf, |c, a| j[c * n + free[a]]);
             let h = self
-                .s_matrix(&lambda)
+                .s_matrix(&lam)
                 .select_rows(free.iter())
                 .select_columns(free.iter());
-            let red = z.transpose() * &h * &z;
-            let shifted = &red - DMatrix::identity(red.nrows(), red.nrows()) * (-1e-10);
-            if shifted.cholesky().is_some() {
-                return Some(self.finish(i, &lambda, iters));
+            // The fast test (Householder); the tangent space by Gram–Schmidt and the
+            // eigen-decomposition only run at a saddle.
+            if reduced_is_positive_definite(&jf, &h, 1e-10) {
+                return Some(self.finish(iv, &lam, iters));
             }
+            let z = null_space(&jf);
+            let red = z.transpose() * &h * &z;
             let eig = red.symmetric_eigen();
             let (imin, _) = eig
                 .eigenvalues
@@ -459,7 +506,7 @@ impl Qcqp {
                 .min_by(|a, b| a.1.total_cmp(b.1))?;
             // A saddle: step along the negative curvature and start again.
             let dir = &z * eig.eigenvectors.column(imin);
-            let step = 0.3 * i.norm().max(1e-3);
+            let step = 0.3 * iv.norm().max(1e-3);
             for (a, &k) in free.iter().enumerate() {
                 i[k] += step * dir[a];
             }
@@ -932,6 +979,109 @@ pub fn force_error_rel(model: &dyn FieldModel, bodies: &[BodyRequest], i_a: &[f6
     (e / f.max(f64::MIN_POSITIVE)).sqrt()
 }
 
+/// Whether Zᵀ H Z + `shift`·E is positive definite (a Cholesky factor exists), Z an orthonormal
+/// basis of the null space of `jf` (m × n, full row rank) and H symmetric n × n. Z is the
+/// last n − m columns of Q in the Householder QR Q R = `jf`ᵀ; Qᵀ H Q is formed by applying the
+/// m reflections to H from both sides, and its trailing block is Zᵀ H Z.
+fn reduced_is_positive_definite(jf: &DMatrix<f64>, h: &DMatrix<f64>, shift: f64) -> bool {
+    let (m, n) = jf.shape();
+    let mut a = jf.transpose();
+    let mut h = h.clone();
+    let mut v = vec![0.0; n];
+    for c in 0..m {
+        let norm = (c..n).map(|r| a[(r, c)] * a[(r, c)]).sum::<f64>().sqrt();
+        if norm == 0.0 {
+            continue;
+        }
+        let alpha = if a[(c, c)] > 0.0 { -norm } else { norm };
+        for r in c..n {
+            v[r] = a[(r, c)];
+        }
+        v[c] -= alpha;
+        let vv: f64 = v[c..].iter().map(|x| x * x).sum();
+        // P = E − 2 v vᵀ/vᵀv on rows c..n: a ← P a (its later columns), h ← P h P (P h,
+        // transposed, is h P: h is symmetric).
+        let reflect = |col: &mut [f64]| {
+            let f = 2.0 * (c..n).map(|r| v[r] * col[r]).sum::<f64>() / vv;
+            for r in c..n {
+                col[r] -= f * v[r];
+            }
+        };
+        for col in c + 1..m {
+            reflect(a.column_mut(col).as_mut_slice());
+        }
+        for _side in 0..2 {
+            for col in 0..n {
+                reflect(h.column_mut(col).as_mut_slice());
+            }
+            h.transpose_mut();
+        }
+    }
+    let k = n - m;
+    let red = DMatrix::from_fn(k, k, |r, c| {
+        h[(m + r, m + c)] + if r == c { shift } else { 0.0 }
+    });
+    red.cholesky().is_some()
+}
+
+/// Solves A x = b for symmetric positive definite A (row-major n × n, overwritten by its
+/// Cholesky factor L in the lower triangle), x into `b`; None unless A is positive definite.
+fn cholesky_solve(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
+    for r in 0..n {
+        for c in 0..=r {
+            let s = a[r * n + c] - (0..c).map(|k| a[r * n + k] * a[c * n + k]).sum::<f64>();
+            if r == c {
+                if s.is_nan() || s <= 0.0 {
+                    return None;
+                }
+                a[r * n + r] = s.sqrt();
+            } else {
+                a[r * n + c] = s / a[c * n + c];
+            }
+        }
+    }
+    for r in 0..n {
+        b[r] = (b[r] - (0..r).map(|k| a[r * n + k] * b[k]).sum::<f64>()) / a[r * n + r];
+    }
+    for r in (0..n).rev() {
+        b[r] = (b[r] - (r + 1..n).map(|k| a[k * n + r] * b[k]).sum::<f64>()) / a[r * n + r];
+    }
+    Some(())
+}
+
+/// Solves A x = b (row-major n × n, overwritten) by Gaussian elimination with partial
+/// pivoting, x into `b`; None when a pivot is zero or not finite (A singular).
+fn lu_solve(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
+    for col in 0..n {
+        let p = (col..n).max_by(|&x, &y| a[x * n + col].abs().total_cmp(&a[y * n + col].abs()))?;
+        let piv = a[p * n + col];
+        if piv == 0.0 || !piv.is_finite() {
+            return None;
+        }
+        if p != col {
+            for k in col..n {
+                a.swap(p * n + k, col * n + k);
+            }
+            b.swap(p, col);
+        }
+        let (top, rest) = a.split_at_mut((col + 1) * n);
+        let pivot_row = &top[col * n..];
+        for (r, row) in rest.chunks_exact_mut(n).enumerate() {
+            let f = row[col] / piv;
+            if f != 0.0 {
+                for (v, pv) in row[col + 1..].iter_mut().zip(&pivot_row[col + 1..]) {
+                    *v -= f * pv;
+                }
+                b[col + 1 + r] -= f * b[col];
+            }
+        }
+    }
+    for r in (0..n).rev() {
+        b[r] = (b[r] - (r + 1..n).map(|k| a[r * n + k] * b[k]).sum::<f64>()) / a[r * n + r];
+    }
+    Some(())
+}
+
 /// An orthonormal basis (columns) of the null space of the m × n matrix `j` (full row rank):
 /// Gram–Schmidt on j's rows, then on the unit vectors, keeping the n − m that remain largest.
 fn null_space(j: &DMatrix<f64>) -> DMatrix<f64> {
@@ -1138,6 +1288,73 @@ mod tests {
         let ia = DVector::from_column_slice(&a.rank1_currents_a);
         let ib = DVector::from_column_slice(&b.rank1_currents_a) / (1.0 + w).sqrt();
         assert!((ia.norm() - ib.norm()).abs() < 1e-4 * ia.norm());
+    }
+
+    #[test]
+    fn householder_test_agrees_with_the_reduced_hessians_eigenvalues() {
+        // Random 6 × 8 constraints and symmetric H with eigenvalues of both signs: the fast
+        // test says positive definite exactly when the smallest eigenvalue of Zᵀ H Z
+        // (Gram–Schmidt Z) is above −shift; both outcomes occur.
+        let mut x = 0.41f64;
+        let mut next = || {
+            x = (x * 9301.0 + 0.4927).fract();
+            2.0 * x - 1.0
+        };
+        let (mut pd, mut not) = (0, 0);
+        for trial in 0..200 {
+            let jf = DMatrix::from_fn(6, 8, |_, _| next());
+            let a = DMatrix::from_fn(8, 8, |_, _| next());
+            let h = (&a + a.transpose()) * 0.5 + DMatrix::identity(8, 8) * (0.02 * trial as f64);
+            let z = null_space(&jf);
+            let red = z.transpose() * &h * &z;
+            let min = red.symmetric_eigen().eigenvalues.min();
+            let fast = reduced_is_positive_definite(&jf, &h, 1e-10);
+            if min.abs() > 1e-9 {
+                assert_eq!(fast, min > 0.0, "trial {trial}: smallest eigenvalue {min}");
+            }
+            if fast {
+                pd += 1;
+            } else {
+                not += 1;
+            }
+        }
+        assert!(pd > 20 && not > 20, "{pd} definite, {not} not");
+    }
+
+    #[test]
+    fn the_dense_solvers_solve() {
+        let mut x = 0.17f64;
+        let mut next = || {
+            x = (x * 9301.0 + 0.4927).fract();
+            2.0 * x - 1.0
+        };
+        for n in [1, 6, 14] {
+            let a = DMatrix::from_fn(n, n, |_, _| next());
+            let b = DVector::from_fn(n, |_, _| next());
+            // Row-major copies; the LU one with a zero diagonal block as in the KKT matrix.
+            let mut k = a.clone();
+            if n > 6 {
+                k.view_mut((n - 6, n - 6), (6, 6)).fill(0.0);
+            }
+            let want = k.clone().lu().solve(&b).expect("regular");
+            let mut rows: Vec<f64> = k.transpose().as_slice().to_vec();
+            let mut got = b.as_slice().to_vec();
+            lu_solve(&mut rows, n, &mut got).expect("regular");
+            let err = (DVector::from_vec(got) - &want).amax();
+            assert!(err < 1e-10 * want.amax(), "lu n = {n}: {err}");
+            let spd = &a * a.transpose() + DMatrix::identity(n, n) * 0.1;
+            let want = spd.clone().cholesky().expect("spd").solve(&b);
+            let mut rows: Vec<f64> = spd.transpose().as_slice().to_vec();
+            let mut got = b.as_slice().to_vec();
+            cholesky_solve(&mut rows, n, &mut got).expect("spd");
+            let err = (DVector::from_vec(got) - &want).amax();
+            assert!(err < 1e-10 * want.amax(), "cholesky n = {n}: {err}");
+            // Not positive definite, singular: None.
+            let mut neg: Vec<f64> = (-spd).transpose().as_slice().to_vec();
+            assert!(cholesky_solve(&mut neg, n, &mut b.as_slice().to_vec()).is_none());
+            let mut zero = vec![0.0; n * n];
+            assert!(lu_solve(&mut zero, n, &mut b.as_slice().to_vec()).is_none());
+        }
     }
 
     #[test]
