@@ -103,6 +103,12 @@ pub struct SdpBound {
 const FEAS_ITERS: usize = 40;
 const KKT_ITERS: usize = 40;
 const ESCAPES: usize = 3;
+/// A start whose constraint residual is within this fraction of ‖f‖ (a warm start, or an
+/// active-set change) goes straight to Newton on the KKT system, without the feasibility
+/// phase; if Newton does not reach a feasible point from there, the start is run again with it.
+/// (Handing over to Newton at this residual in the middle of the phase, from a cold start,
+/// fails about half the time.)
+const NEWTON_FROM: f64 = 1e-2;
 /// Default number of starts of a cold solve (with the SDA start first): on the BatMag twin's
 /// model 98.5% of random two-robot problems reach the best norm of 320 starts (BENCHMARKS.md).
 pub const COLD_STARTS: usize = 16;
@@ -356,6 +362,7 @@ impl Qcqp {
         let mut gram = vec![0.0; m * m];
         let mut step = vec![0.0; nf];
         let (mut kkt, mut d) = (vec![0.0; nk * nk], vec![0.0; nk]);
+        let mut smat = vec![0.0; n * n];
         // J_f J_fᵀ (the free columns) into `gram`.
         let gram_of = |j: &[f64], gram: &mut [f64]| {
             for c in 0..m {
@@ -364,12 +371,16 @@ impl Qcqp {
                 }
             }
         };
-        for _escape in 0..=ESCAPES {
+        // g and J are at i from here on: each change of i below evaluates them.
+        self.eval_into(&i, &mut g, Some(&mut j));
+        let mut newton_first = norm(&g) <= NEWTON_FROM * self.f_norm();
+        let first = i.clone();
+        let mut escape = 0;
+        while escape <= ESCAPES {
             // Feasibility: minimum-norm Gauss–Newton steps on g(I) = 0.
-            self.eval_into(&i, &mut g, Some(&mut j));
             let mut gn = norm(&g);
             for _ in 0..FEAS_ITERS {
-                if gn <= tol {
+                if gn <= tol || newton_first {
                     break;
                 }
                 iters += 1;
@@ -400,7 +411,7 @@ impl Qcqp {
                     }
                 }
             }
-            let feasible = gn <= 1e3 * tol;
+            let feasible = gn <= 1e3 * tol || newton_first;
             if !feasible {
                 return None;
             }
@@ -420,14 +431,21 @@ impl Qcqp {
                 iters += 1;
                 // K = [[2 S_ff, −J_fᵀ], [J_f, 0]] (row-major), S = E − Σ λ_c Q_c;
                 // right side −(2 I_f − J_fᵀλ), −g.
+                // S in full, column-major (Q_c symmetric: column k is row k), then its rows.
+                smat.fill(0.0);
+                for k in 0..n {
+                    smat[k * n + k] = 1.0;
+                }
+                for (q, l) in self.q.iter().zip(&lambda) {
+                    for (sv, qv) in smat.iter_mut().zip(q.as_slice()) {
+                        *sv -= qv * l;
+                    }
+                }
                 for (a, &ka) in free.iter().enumerate() {
                     let row = &mut kkt[a * nk..(a + 1) * nk];
+                    let srow = &smat[ka * n..(ka + 1) * n];
                     for (b, &kb) in free.iter().enumerate() {
-                        let mut s = f64::from(u8::from(ka == kb));
-                        for (q, l) in self.q.iter().zip(&lambda) {
-                            s -= q[(ka, kb)] * l;
-                        }
-                        row[b] = 2.0 * s;
+                        row[b] = 2.0 * srow[kb];
                     }
                     let mut jl = 0.0;
                     for c in 0..m {
@@ -475,6 +493,13 @@ impl Qcqp {
                 }
             }
             if !(norm(&g) <= 1e3 * tol && i.iter().all(|v| v.is_finite())) {
+                if newton_first {
+                    // Again from the start, with the feasibility phase.
+                    newton_first = false;
+                    i.copy_from_slice(&first);
+                    self.eval_into(&i, &mut g, Some(&mut j));
+                    continue;
+                }
                 return None;
             }
             let (iv, lam) = (
@@ -493,7 +518,7 @@ impl Qcqp {
                 .select_columns(free.iter());
             // The fast test (Householder); the tangent space by Gram–Schmidt and the
             // eigen-decomposition only run at a saddle.
-            if reduced_is_positive_definite(&jf, &h, 1e-10) {
+            if reduced_is_positive_definite(&jf, h.clone(), 1e-10) {
                 return Some(self.finish(iv, &lam, iters));
             }
             let z = null_space(&jf);
@@ -510,6 +535,8 @@ impl Qcqp {
             for (a, &k) in free.iter().enumerate() {
                 i[k] += step * dir[a];
             }
+            self.eval_into(&i, &mut g, Some(&mut j));
+            escape += 1;
         }
         None
     }
@@ -983,10 +1010,9 @@ pub fn force_error_rel(model: &dyn FieldModel, bodies: &[BodyRequest], i_a: &[f6
 /// basis of the null space of `jf` (m × n, full row rank) and H symmetric n × n. Z is the
 /// last n − m columns of Q in the Householder QR Q R = `jf`ᵀ; Qᵀ H Q is formed by applying the
 /// m reflections to H from both sides, and its trailing block is Zᵀ H Z.
-fn reduced_is_positive_definite(jf: &DMatrix<f64>, h: &DMatrix<f64>, shift: f64) -> bool {
+fn reduced_is_positive_definite(jf: &DMatrix<f64>, mut h: DMatrix<f64>, shift: f64) -> bool {
     let (m, n) = jf.shape();
     let mut a = jf.transpose();
-    let mut h = h.clone();
     let mut v = vec![0.0; n];
     for c in 0..m {
         let norm = (c..n).map(|r| a[(r, c)] * a[(r, c)]).sum::<f64>().sqrt();
@@ -1066,8 +1092,9 @@ fn lu_solve(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
         }
         let (top, rest) = a.split_at_mut((col + 1) * n);
         let pivot_row = &top[col * n..];
+        let inv = 1.0 / piv;
         for (r, row) in rest.chunks_exact_mut(n).enumerate() {
-            let f = row[col] / piv;
+            let f = row[col] * inv;
             if f != 0.0 {
                 for (v, pv) in row[col + 1..].iter_mut().zip(&pivot_row[col + 1..]) {
                     *v -= f * pv;
@@ -1308,7 +1335,7 @@ mod tests {
             let z = null_space(&jf);
             let red = z.transpose() * &h * &z;
             let min = red.symmetric_eigen().eigenvalues.min();
-            let fast = reduced_is_positive_definite(&jf, &h, 1e-10);
+            let fast = reduced_is_positive_definite(&jf, h.clone(), 1e-10);
             if min.abs() > 1e-9 {
                 assert_eq!(fast, min > 0.0, "trial {trial}: smallest eigenvalue {min}");
             }
