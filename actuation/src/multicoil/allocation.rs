@@ -109,6 +109,12 @@ const ESCAPES: usize = 3;
 /// (Handing over to Newton at this residual in the middle of the phase, from a cold start,
 /// fails about half the time.)
 const NEWTON_FROM: f64 = 1e-2;
+/// A phase that accepts [`SHORT_RUN`] steps in a row shorter than [`SHORT_STEP`] (of the full
+/// Newton or Gauss–Newton step) is heading for a singular point of its Jacobian rather than a
+/// solution, and gives up. Such runs went on to fail after 10–20 more steps of many trials each;
+/// giving up sooner leaves every cold solve of the 1000-problem test unchanged (BENCHMARKS.md).
+const SHORT_STEP: f64 = 1.0 / 8.0;
+const SHORT_RUN: usize = 3;
 /// Default number of starts of a cold solve (with the SDA start first): on the BatMag twin's
 /// model 98.5% of random two-robot problems reach the best norm of 320 starts (BENCHMARKS.md).
 pub const COLD_STARTS: usize = 16;
@@ -379,6 +385,7 @@ impl Qcqp {
         while escape <= ESCAPES {
             // Feasibility: minimum-norm Gauss–Newton steps on g(I) = 0.
             let mut gn = norm(&g);
+            let mut short = 0;
             for _ in 0..FEAS_ITERS {
                 if gn <= tol || newton_first {
                     break;
@@ -410,6 +417,10 @@ impl Qcqp {
                         return None; // no descent: a singular or far start
                     }
                 }
+                short = if t < SHORT_STEP { short + 1 } else { 0 };
+                if short >= SHORT_RUN {
+                    return None; // the same, found sooner
+                }
             }
             let feasible = gn <= 1e3 * tol || newton_first;
             if !feasible {
@@ -423,6 +434,7 @@ impl Qcqp {
             cholesky_solve(&mut gram, m, &mut lambda)?;
             let mut phi = self.merit(&i, &lambda, &free, &g, &j);
             let mut stalled = false;
+            let mut short = 0;
             for _ in 0..KKT_ITERS {
                 let gtol = 1e-13 * (1.0 + norm(&i));
                 if phi.sqrt() <= gtol.max(tol) {
@@ -488,7 +500,8 @@ impl Qcqp {
                         break;
                     }
                 }
-                if stalled {
+                short = if t < SHORT_STEP { short + 1 } else { 0 };
+                if stalled || short >= SHORT_RUN {
                     break; // at rounding level, or stuck: the checks below decide
                 }
             }
