@@ -304,6 +304,20 @@ impl Qcqp {
         (j, cond)
     }
 
+    /// S(λ) into `out` (n × n; symmetric, so row- and column-major alike).
+    fn s_into(&self, lambda: &[f64], out: &mut [f64]) {
+        let n = self.n;
+        out.fill(0.0);
+        for k in 0..n {
+            out[k * n + k] = 1.0;
+        }
+        for (q, l) in self.q.iter().zip(lambda) {
+            for (sv, qv) in out.iter_mut().zip(q.as_slice()) {
+                *sv -= qv * l;
+            }
+        }
+    }
+
     /// S(λ) = E − Σ λ_c Q_c (scaled λ).
     fn s_matrix(&self, lambda: &DVector<f64>) -> DMatrix<f64> {
         let mut s = DMatrix::identity(self.n, self.n);
@@ -444,15 +458,7 @@ impl Qcqp {
                 // K = [[2 S_ff, −J_fᵀ], [J_f, 0]] (row-major), S = E − Σ λ_c Q_c;
                 // right side −(2 I_f − J_fᵀλ), −g.
                 // S in full, column-major (Q_c symmetric: column k is row k), then its rows.
-                smat.fill(0.0);
-                for k in 0..n {
-                    smat[k * n + k] = 1.0;
-                }
-                for (q, l) in self.q.iter().zip(&lambda) {
-                    for (sv, qv) in smat.iter_mut().zip(q.as_slice()) {
-                        *sv -= qv * l;
-                    }
-                }
+                self.s_into(&lambda, &mut smat);
                 for (a, &ka) in free.iter().enumerate() {
                     let row = &mut kkt[a * nk..(a + 1) * nk];
                     let srow = &smat[ka * n..(ka + 1) * n];
@@ -732,40 +738,79 @@ impl Qcqp {
 
     /// The barrier method until the relative gap n·μ/fᵀλ is below `gap_rel`.
     fn sdp(&self, gap_rel: f64) -> Option<SdpBound> {
-        let m = self.q.len();
-        let n = self.n as f64;
-        let mut lambda = DVector::zeros(m);
+        let (m, n) = (self.q.len(), self.n);
+        let nn = n * n;
+        let f = self.f.as_slice();
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let mut lambda = vec![0.0; m];
         let mut mu = 1.0;
         let mut iters = 0;
-        let phi = |l: &DVector<f64>, mu: f64| -> Option<f64> {
-            let s = self.s_matrix(l);
-            let ch = s.cholesky()?;
-            let logdet: f64 = ch.l().diagonal().iter().map(|d| 2.0 * d.ln()).sum();
-            Some(self.f.dot(l) + mu * logdet)
+        // Buffers: S (then its factor), S⁻¹, A_c = S⁻¹Q_c (row-major; Q_c and S are
+        // symmetric, so their column-major storage is also row-major), the Newton system.
+        let (mut s, mut sinv) = (vec![0.0; nn], vec![0.0; nn]);
+        let mut a = vec![0.0; m * nn];
+        let (mut grad, mut hess, mut step) = (vec![0.0; m], vec![0.0; m * m], vec![0.0; m]);
+        let mut trial = vec![0.0; m];
+        // φ(λ) = fᵀλ + μ log det S(λ); None outside the cone (S not positive definite).
+        let phi = |l: &[f64], mu: f64, s: &mut [f64]| -> Option<f64> {
+            self.s_into(l, s);
+            cholesky_factor(s, n)?;
+            let logdet: f64 = (0..n).map(|k| 2.0 * s[k * n + k].ln()).sum();
+            Some(dot(f, l) + mu * logdet)
         };
         loop {
             for _ in 0..50 {
-                let s = self.s_matrix(&lambda);
-                let sinv = s.cholesky()?.inverse();
-                let a: Vec<DMatrix<f64>> = self.q.iter().map(|q| &sinv * q).collect();
-                let grad = DVector::from_fn(m, |c, _| self.f[c] - mu * a[c].trace());
-                let hess = DMatrix::from_fn(m, m, |c, d| mu * (&a[c] * &a[d]).trace());
-                let Some(ch) = hess.clone().cholesky() else {
-                    break;
-                };
-                let step = ch.solve(&grad);
-                let dec = grad.dot(&step);
-                iters += 1;
-                if dec < 1e-14 * (1.0 + self.f.dot(&lambda).abs()) {
+                self.s_into(&lambda, &mut s);
+                cholesky_factor(&mut s, n)?;
+                cholesky_inverse(&s, n, &mut sinv);
+                // A_c = S⁻¹Q_c; ∂/∂λ_c of μ log det S = −μ tr A_c, and the Hessian
+                // μ tr(A_c A_d).
+                for (c, q) in self.q.iter().enumerate() {
+                    let q = q.as_slice();
+                    let ac = &mut a[c * nn..(c + 1) * nn];
+                    ac.fill(0.0);
+                    for r in 0..n {
+                        let row = &mut ac[r * n..(r + 1) * n];
+                        for k in 0..n {
+                            let sv = sinv[r * n + k];
+                            for (o, qv) in row.iter_mut().zip(&q[k * n..(k + 1) * n]) {
+                                *o += sv * qv;
+                            }
+                        }
+                    }
+                    grad[c] = f[c] - mu * (0..n).map(|k| ac[k * n + k]).sum::<f64>();
+                }
+                for c in 0..m {
+                    for d in 0..=c {
+                        let (ac, ad) = (&a[c * nn..(c + 1) * nn], &a[d * nn..(d + 1) * nn]);
+                        let mut tr = 0.0;
+                        for r in 0..n {
+                            for k in 0..n {
+                                tr += ac[r * n + k] * ad[k * n + r];
+                            }
+                        }
+                        hess[c * m + d] = mu * tr;
+                        hess[d * m + c] = mu * tr;
+                    }
+                }
+                step.copy_from_slice(&grad);
+                if cholesky_solve(&mut hess, m, &mut step).is_none() {
                     break;
                 }
-                let p0 = phi(&lambda, mu)?;
+                let dec = dot(&grad, &step);
+                iters += 1;
+                if dec < 1e-14 * (1.0 + dot(f, &lambda).abs()) {
+                    break;
+                }
+                let p0 = phi(&lambda, mu, &mut s)?;
                 let mut t = 1.0;
                 loop {
-                    let trial = &lambda + &step * t;
-                    if let Some(p) = phi(&trial, mu) {
+                    for (tv, (l, st)) in trial.iter_mut().zip(lambda.iter().zip(&step)) {
+                        *tv = l + st * t;
+                    }
+                    if let Some(p) = phi(&trial, mu, &mut s) {
                         if p >= p0 + 1e-4 * t * dec {
-                            lambda = trial;
+                            std::mem::swap(&mut lambda, &mut trial);
                             break;
                         }
                     }
@@ -778,12 +823,14 @@ impl Qcqp {
                     break;
                 }
             }
-            let bound = self.f.dot(&lambda);
-            if n * mu <= gap_rel * bound.abs().max(1e-300) || iters > 2000 {
+            let bound = dot(f, &lambda);
+            if n as f64 * mu <= gap_rel * bound.abs().max(1e-300) || iters > 2000 {
                 break;
             }
             mu *= 0.2;
         }
+        let n = n as f64;
+        let lambda = DVector::from_vec(lambda);
         let s = self.s_matrix(&lambda);
         let j = s.cholesky()?.inverse() * mu;
         let eig = j.symmetric_eigen();
@@ -1066,6 +1113,42 @@ fn reduced_is_positive_definite(jf: &DMatrix<f64>, mut h: DMatrix<f64>, shift: f
 /// Solves A x = b for symmetric positive definite A (row-major n × n, overwritten by its
 /// Cholesky factor L in the lower triangle), x into `b`; None unless A is positive definite.
 fn cholesky_solve(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
+    cholesky_factor(a, n)?;
+    for r in 0..n {
+        b[r] = (b[r] - (0..r).map(|k| a[r * n + k] * b[k]).sum::<f64>()) / a[r * n + r];
+    }
+    for r in (0..n).rev() {
+        b[r] = (b[r] - (r + 1..n).map(|k| a[k * n + r] * b[k]).sum::<f64>()) / a[r * n + r];
+    }
+    Some(())
+}
+
+/// (L Lᵀ)⁻¹ into `out` (row-major n × n) from the factor `l` of [`cholesky_factor`]: L⁻¹ by
+/// forward substitution, then L⁻ᵀL⁻¹.
+fn cholesky_inverse(l: &[f64], n: usize, out: &mut [f64]) {
+    // W = L⁻¹ (lower), into the upper triangle's mirror: out holds W row-major first.
+    out.fill(0.0);
+    for c in 0..n {
+        for r in c..n {
+            let rhs = f64::from(u8::from(r == c));
+            let acc: f64 = (c..r).map(|k| l[r * n + k] * out[k * n + c]).sum();
+            out[r * n + c] = (rhs - acc) / l[r * n + r];
+        }
+    }
+    // (Wᵀ W)_ij = Σ_k W_ki W_kj over k ≥ max(i, j); computed into a copy.
+    let w = out.to_vec();
+    for i in 0..n {
+        for j in 0..=i {
+            let v: f64 = (i..n).map(|k| w[k * n + i] * w[k * n + j]).sum();
+            out[i * n + j] = v;
+            out[j * n + i] = v;
+        }
+    }
+}
+
+/// The Cholesky factor L of symmetric A (row-major n × n) in place, in its lower triangle; None
+/// unless A is positive definite.
+fn cholesky_factor(a: &mut [f64], n: usize) -> Option<()> {
     for r in 0..n {
         for c in 0..=r {
             let s = a[r * n + c] - (0..c).map(|k| a[r * n + k] * a[c * n + k]).sum::<f64>();
@@ -1078,12 +1161,6 @@ fn cholesky_solve(a: &mut [f64], n: usize, b: &mut [f64]) -> Option<()> {
                 a[r * n + c] = s / a[c * n + c];
             }
         }
-    }
-    for r in 0..n {
-        b[r] = (b[r] - (0..r).map(|k| a[r * n + k] * b[k]).sum::<f64>()) / a[r * n + r];
-    }
-    for r in (0..n).rev() {
-        b[r] = (b[r] - (r + 1..n).map(|k| a[k * n + r] * b[k]).sum::<f64>()) / a[r * n + r];
     }
     Some(())
 }
@@ -1389,6 +1466,13 @@ mod tests {
             cholesky_solve(&mut rows, n, &mut got).expect("spd");
             let err = (DVector::from_vec(got) - &want).amax();
             assert!(err < 1e-10 * want.amax(), "cholesky n = {n}: {err}");
+            let mut fac: Vec<f64> = spd.as_slice().to_vec();
+            cholesky_factor(&mut fac, n).expect("spd");
+            let mut inv = vec![0.0; n * n];
+            cholesky_inverse(&fac, n, &mut inv);
+            let want = spd.clone().try_inverse().expect("regular");
+            let err = (DMatrix::from_row_slice(n, n, &inv) - &want).amax();
+            assert!(err < 1e-10 * want.amax(), "inverse n = {n}: {err}");
             // Not positive definite, singular: None.
             let mut neg: Vec<f64> = (-spd).transpose().as_slice().to_vec();
             assert!(cholesky_solve(&mut neg, n, &mut b.as_slice().to_vec()).is_none());
