@@ -160,7 +160,9 @@ impl Qcqp {
                     why: "must be finite and > 0",
                 });
             }
-            let jet = model.jet(&b.pos_m);
+        }
+        let points: Vec<Vector3<f64>> = bodies.iter().map(|b| b.pos_m).collect();
+        for (b, jet) in bodies.iter().zip(model.jets(&points)) {
             let qs = force_quadratic_forms(b.k_mag, &jet);
             for (i, qi) in qs.into_iter().enumerate() {
                 q.push(qi);

@@ -66,6 +66,10 @@ pub trait FieldModel {
     fn n_coils(&self) -> usize;
     /// B̃ and B̂_i at `p_m` (m, rig frame).
     fn jet(&self, p_m: &Vector3<f64>) -> FieldJet;
+    /// [`Self::jet`] at each of `points_m` (a model may share work between them).
+    fn jets(&self, points_m: &[Vector3<f64>]) -> Vec<FieldJet> {
+        points_m.iter().map(|p| self.jet(p)).collect()
+    }
     /// `None` when `p_m` is inside the region the model is valid in, else that region in
     /// words (for the error). Default: valid everywhere (a physical model).
     fn outside_region(&self, p_m: &Vector3<f64>) -> Option<String> {
@@ -179,6 +183,33 @@ impl JetTable {
         out
     }
 
+    /// [`Self::eval`] at two points in one pass over the table (each row loaded once for both).
+    fn eval2(&self, mono: [&[f64]; 2]) -> [Vec<f64>; 2] {
+        let len = (self.blocks[0] + self.blocks[1]) * LANES;
+        let mut out = [vec![0.0; len], vec![0.0; len]];
+        let mut data = self.data.as_slice();
+        let mut b = 0;
+        for kind in 0..2 {
+            let rows = self.rows[kind];
+            let (m0, m1) = (&mono[0][..rows], &mono[1][..rows]);
+            for _ in 0..self.blocks[kind] {
+                let (block, rest) = data.split_at(rows * LANES);
+                data = rest;
+                let (mut a0, mut a1) = ([0.0; LANES], [0.0; LANES]);
+                for ((t, x0), x1) in block.chunks_exact(LANES).zip(m0).zip(m1) {
+                    for l in 0..LANES {
+                        a0[l] += x0 * t[l];
+                        a1[l] += x1 * t[l];
+                    }
+                }
+                out[0][b * LANES..(b + 1) * LANES].copy_from_slice(&a0);
+                out[1][b * LANES..(b + 1) * LANES].copy_from_slice(&a1);
+                b += 1;
+            }
+        }
+        out
+    }
+
     /// Offset of the derivative outputs in [`Self::eval`]'s result.
     fn derivatives(&self) -> usize {
         self.blocks[0] * LANES
@@ -255,6 +286,34 @@ impl HarmonicFieldModel {
     }
 
     /// The dimensionless position.
+    /// The basis's monomials at `p_m`.
+    fn monomials(&self, p_m: &Vector3<f64>) -> Vec<f64> {
+        let mut mono = vec![0.0; self.basis.n_monomials()];
+        self.basis.monomials_into(&self.q(p_m), &mut mono);
+        mono
+    }
+
+    /// The jet from [`JetTable::eval`]'s outputs.
+    fn jet_from(&self, out: &[f64]) -> FieldJet {
+        let n = self.coeffs.ncols();
+        let d = &out[self.table.derivatives()..];
+        let mut field = Matrix3xX::zeros(n);
+        let mut gradient = [
+            Matrix3xX::zeros(n),
+            Matrix3xX::zeros(n),
+            Matrix3xX::zeros(n),
+        ];
+        for k in 0..n {
+            for a in 0..3 {
+                field[(a, k)] = out[3 * k + a];
+                for (i, g) in gradient.iter_mut().enumerate() {
+                    g[(a, k)] = d[6 * k + sym_index(a, i)];
+                }
+            }
+        }
+        FieldJet { field, gradient }
+    }
+
     pub fn q(&self, p_m: &Vector3<f64>) -> [f64; 3] {
         let q = (p_m - self.centre_m) / self.scale_m;
         [q.x, q.y, q.z]
@@ -321,26 +380,22 @@ impl FieldModel for HarmonicFieldModel {
     /// One pass over the dense jet table: every coil's field and gradient as
     /// Σ_i monomial_i(q) · row_i (see [`JetTable`]).
     fn jet(&self, p_m: &Vector3<f64>) -> FieldJet {
-        let n = self.coeffs.ncols();
-        let mut mono = vec![0.0; self.basis.n_monomials()];
-        self.basis.monomials_into(&self.q(p_m), &mut mono);
-        let out = self.table.eval(&mono);
-        let d = &out[self.table.derivatives()..];
-        let mut field = Matrix3xX::zeros(n);
-        let mut gradient = [
-            Matrix3xX::zeros(n),
-            Matrix3xX::zeros(n),
-            Matrix3xX::zeros(n),
-        ];
-        for k in 0..n {
-            for a in 0..3 {
-                field[(a, k)] = out[3 * k + a];
-                for (i, g) in gradient.iter_mut().enumerate() {
-                    g[(a, k)] = d[6 * k + sym_index(a, i)];
-                }
+        let out = self.table.eval(&self.monomials(p_m));
+        self.jet_from(&out)
+    }
+
+    /// Two points per pass over the table (a two-robot problem's set-up is one pass).
+    fn jets(&self, points_m: &[Vector3<f64>]) -> Vec<FieldJet> {
+        let mut jets = Vec::with_capacity(points_m.len());
+        let mut pairs = points_m.chunks_exact(2);
+        for pair in &mut pairs {
+            let (m0, m1) = (self.monomials(&pair[0]), self.monomials(&pair[1]));
+            for out in self.table.eval2([&m0, &m1]) {
+                jets.push(self.jet_from(&out));
             }
         }
-        FieldJet { field, gradient }
+        jets.extend(pairs.remainder().iter().map(|p| self.jet(p)));
+        jets
     }
 }
 
@@ -500,6 +555,21 @@ mod tests {
                     worst <= 1e-12 * size,
                     "order {order} at {p:?}: {worst} of {size}"
                 );
+            }
+            // Two points in one pass: the same jets to rounding (another summation order).
+            let pts = [
+                Vector3::new(3e-3, -4e-3, 5e-3),
+                Vector3::new(-16e-3, 15e-3, 17e-3),
+                Vector3::new(1e-3, 1e-3, -2e-3),
+            ];
+            for (two, p) in m.jets(&pts).iter().zip(&pts) {
+                let one = m.jet(p);
+                let size = one.field.amax().max(one.gradient[0].amax() * scale);
+                assert!((&two.field - &one.field).amax() <= 1e-13 * size);
+                for i in 0..3 {
+                    let d = (&two.gradient[i] - &one.gradient[i]).amax() * scale;
+                    assert!(d <= 1e-13 * size, "order {order} at {p:?}: {d} of {size}");
+                }
             }
         }
     }
