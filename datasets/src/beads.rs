@@ -838,7 +838,7 @@ impl FastCamera {
     ) -> Frame {
         let mut pixels = vec![0u16; width * height];
         #[cfg(target_arch = "x86_64")]
-        let drawn = avx2::render_pixels(self, model, width, scene, &mut pixels, rng);
+        let drawn = avx2::render_pixels(self, model, width, scene, &mut pixels, rng, true);
         #[cfg(not(target_arch = "x86_64"))]
         let drawn = false;
         if !drawn {
@@ -855,7 +855,8 @@ impl FastCamera {
     }
 
     /// [`Self::render`]'s pixels, written into `pixels` (`width` columns, all rows). Inlined
-    /// into its callers so that the AVX2 copy ([`avx2::render_pixels`]) vectorises all of it.
+    /// into its callers so that the AVX2 and AVX-512 copies ([`avx2::render_pixels`]) vectorise
+    /// all of it.
     #[inline(always)]
     fn render_pixels(
         &self,
@@ -901,7 +902,9 @@ impl FastCamera {
 mod avx2 {
     use super::{BeadModel, BeadScene, FastCamera, ImageRng};
 
-    /// The frame's pixels, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
+    /// The frame's pixels by the AVX-512 copy (where the CPU has AVX-512 F/BW/VL/DQ and
+    /// `avx512` is true) or the AVX2 one, or false (nothing drawn) when this CPU lacks AVX2 or
+    /// FMA. Both copies are the same Rust body, so the same pixels bit for bit.
     pub(super) fn render_pixels(
         cam: &FastCamera,
         model: &BeadModel,
@@ -909,16 +912,33 @@ mod avx2 {
         scene: &BeadScene,
         pixels: &mut [u16],
         rng: &mut ImageRng,
+        avx512: bool,
     ) -> bool {
-        if !(std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"))
-        {
+        use std::arch::is_x86_feature_detected as has;
+        if !(has!("avx2") && has!("fma")) {
             return false;
         }
-        // SAFETY: the CPU has AVX2 and FMA (checked above), the only requirement of a
-        // `target_feature` function; its body is safe code.
-        unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) };
+        if avx512 && has!("avx512f") && has!("avx512bw") && has!("avx512vl") && has!("avx512dq") {
+            // SAFETY: the CPU has these features (checked above), the only requirement of a
+            // `target_feature` function; its body is safe code.
+            unsafe { render_pixels_avx512(cam, model, width, scene, pixels, rng) };
+        } else {
+            // SAFETY: as above, for AVX2 and FMA.
+            unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) };
+        }
         true
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma")]
+    fn render_pixels_avx512(
+        cam: &FastCamera,
+        model: &BeadModel,
+        width: usize,
+        scene: &BeadScene,
+        pixels: &mut [u16],
+        rng: &mut ImageRng,
+    ) {
+        cam.render_pixels(model, width, scene, pixels, rng)
     }
 
     #[target_feature(enable = "avx2,fma")]
@@ -1363,13 +1383,16 @@ mod tests {
         let frame = cam.render(m, w, h, &scene, 0, 0.0, &mut seeded_rng(21));
         let mut pixels = vec![0u16; w * h];
         cam.render_pixels(m, w, &scene, &mut pixels, &mut seeded_rng(21));
-        let differ = frame
-            .pixels
-            .iter()
-            .zip(&pixels)
-            .filter(|(a, b)| a != b)
-            .count();
-        assert_eq!(differ, 0, "{differ} of {} pixels differ", w * h);
+        let differ = |a: &[u16]| a.iter().zip(&pixels).filter(|(a, b)| a != b).count();
+        assert_eq!(differ(&frame.pixels), 0, "of {} pixels", w * h);
+        // The AVX2 copy too where `render` took the AVX-512 one.
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mut avx2 = vec![0u16; w * h];
+            if avx2::render_pixels(&cam, m, w, &scene, &mut avx2, &mut seeded_rng(21), false) {
+                assert_eq!(differ(&avx2), 0, "AVX2, of {} pixels", w * h);
+            }
+        }
     }
 
     #[test]
