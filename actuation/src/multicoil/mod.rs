@@ -377,8 +377,8 @@ impl FieldModel for HarmonicFieldModel {
         self.coeffs.ncols()
     }
 
-    /// One pass over the dense jet table: every coil's field and gradient as
-    /// Σ_i monomial_i(q) · row_i (see [`JetTable`]).
+    /// Every coil's field and gradient as Σ_i monomial_i(q) · row_i, one pass over the
+    /// coefficients folded into a dense table by [`HarmonicBasis::jet_table`].
     fn jet(&self, p_m: &Vector3<f64>) -> FieldJet {
         let out = self.table.eval(&self.monomials(p_m));
         self.jet_from(&out)
