@@ -322,12 +322,8 @@ impl Qcqp {
 
     /// S(λ) = E − Σ λ_c Q_c (scaled λ).
     fn s_matrix(&self, lambda: &DVector<f64>) -> DMatrix<f64> {
-        let mut s = DMatrix::identity(self.n, self.n);
-        for (q, l) in self.q.iter().zip(lambda.iter()) {
-            for (sv, qv) in s.as_mut_slice().iter_mut().zip(q.as_slice()) {
-                *sv -= qv * l;
-            }
-        }
+        let mut s = DMatrix::zeros(self.n, self.n);
+        self.s_into(lambda.as_slice(), s.as_mut_slice());
         s
     }
 

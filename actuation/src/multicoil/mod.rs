@@ -145,39 +145,46 @@ impl JetTable {
         Self { data, rows, blocks }
     }
 
+    /// The blocks in output order, each with its number of rows.
+    fn blocks(&self) -> impl Iterator<Item = (usize, &[f64])> {
+        let mut data = self.data.as_slice();
+        (0..2)
+            .flat_map(|kind| std::iter::repeat_n(self.rows[kind], self.blocks[kind]))
+            .map(move |rows| {
+                let (block, rest) = data.split_at(rows * LANES);
+                data = rest;
+                (rows, block)
+            })
+    }
+
+    /// Number of outputs of [`Self::eval`], padding included.
+    fn outputs(&self) -> usize {
+        (self.blocks[0] + self.blocks[1]) * LANES
+    }
+
     /// Every output at monomial values `mono`: `out[3k + a]` is B_a of coil k (T/A),
     /// `out[self.derivatives() + 6k + s]` its packed derivative s (T/(A·m)).
     fn eval(&self, mono: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; (self.blocks[0] + self.blocks[1]) * LANES];
-        let mut data = self.data.as_slice();
-        let mut outs = out.chunks_exact_mut(LANES);
-        for kind in 0..2 {
-            let rows = self.rows[kind];
-            let mono = &mono[..rows];
-            for _ in 0..self.blocks[kind] {
-                let (block, rest) = data.split_at(rows * LANES);
-                data = rest;
-                // Two sets of accumulators (even and odd rows) halve the add chains.
-                let (mut even, mut odd) = ([0.0; LANES], [0.0; LANES]);
-                let mut pairs = block.chunks_exact(2 * LANES);
-                let mut m2 = mono.chunks_exact(2);
-                for (t, m) in (&mut pairs).zip(&mut m2) {
-                    for l in 0..LANES {
-                        even[l] += m[0] * t[l];
-                        odd[l] += m[1] * t[LANES + l];
-                    }
+        let mut out = vec![0.0; self.outputs()];
+        for ((rows, block), o) in self.blocks().zip(out.chunks_exact_mut(LANES)) {
+            // Two sets of accumulators (even and odd rows) halve the add chains.
+            let (mut even, mut odd) = ([0.0; LANES], [0.0; LANES]);
+            let mut pairs = block.chunks_exact(2 * LANES);
+            let mut m2 = mono[..rows].chunks_exact(2);
+            for (t, m) in (&mut pairs).zip(&mut m2) {
+                for l in 0..LANES {
+                    even[l] += m[0] * t[l];
+                    odd[l] += m[1] * t[LANES + l];
                 }
-                if let Some(m) = m2.remainder().first() {
-                    let t = pairs.remainder();
-                    for l in 0..LANES {
-                        even[l] += m * t[l];
-                    }
+            }
+            if let Some(m) = m2.remainder().first() {
+                let t = pairs.remainder();
+                for l in 0..LANES {
+                    even[l] += m * t[l];
                 }
-                if let Some(o) = outs.next() {
-                    for l in 0..LANES {
-                        o[l] = even[l] + odd[l];
-                    }
-                }
+            }
+            for l in 0..LANES {
+                o[l] = even[l] + odd[l];
             }
         }
         out
@@ -185,27 +192,21 @@ impl JetTable {
 
     /// [`Self::eval`] at two points in one pass over the table (each row loaded once for both).
     fn eval2(&self, mono: [&[f64]; 2]) -> [Vec<f64>; 2] {
-        let len = (self.blocks[0] + self.blocks[1]) * LANES;
-        let mut out = [vec![0.0; len], vec![0.0; len]];
-        let mut data = self.data.as_slice();
-        let mut b = 0;
-        for kind in 0..2 {
-            let rows = self.rows[kind];
-            let (m0, m1) = (&mono[0][..rows], &mono[1][..rows]);
-            for _ in 0..self.blocks[kind] {
-                let (block, rest) = data.split_at(rows * LANES);
-                data = rest;
-                let (mut a0, mut a1) = ([0.0; LANES], [0.0; LANES]);
-                for ((t, x0), x1) in block.chunks_exact(LANES).zip(m0).zip(m1) {
-                    for l in 0..LANES {
-                        a0[l] += x0 * t[l];
-                        a1[l] += x1 * t[l];
-                    }
+        let mut out = [vec![0.0; self.outputs()], vec![0.0; self.outputs()]];
+        for (b, (rows, block)) in self.blocks().enumerate() {
+            let (mut a0, mut a1) = ([0.0; LANES], [0.0; LANES]);
+            let rows = block
+                .chunks_exact(LANES)
+                .zip(&mono[0][..rows])
+                .zip(&mono[1][..rows]);
+            for ((t, x0), x1) in rows {
+                for l in 0..LANES {
+                    a0[l] += x0 * t[l];
+                    a1[l] += x1 * t[l];
                 }
-                out[0][b * LANES..(b + 1) * LANES].copy_from_slice(&a0);
-                out[1][b * LANES..(b + 1) * LANES].copy_from_slice(&a1);
-                b += 1;
             }
+            out[0][b * LANES..(b + 1) * LANES].copy_from_slice(&a0);
+            out[1][b * LANES..(b + 1) * LANES].copy_from_slice(&a1);
         }
         out
     }
@@ -285,7 +286,6 @@ impl HarmonicFieldModel {
         self.q(p_m).iter().all(|v| v.abs() <= 1.0 + 1e-9)
     }
 
-    /// The dimensionless position.
     /// The basis's monomials at `p_m`.
     fn monomials(&self, p_m: &Vector3<f64>) -> Vec<f64> {
         let mut mono = vec![0.0; self.basis.n_monomials()];
@@ -314,6 +314,7 @@ impl HarmonicFieldModel {
         FieldJet { field, gradient }
     }
 
+    /// The dimensionless position.
     pub fn q(&self, p_m: &Vector3<f64>) -> [f64; 3] {
         let q = (p_m - self.centre_m) / self.scale_m;
         [q.x, q.y, q.z]
