@@ -188,8 +188,8 @@ pub fn kkt_from(
 
 /// The start of a KKT run from a seed of any scale and sign: the seed scaled so that its force
 /// has unit projection on r (`s² rᵀF(x) = 1`; ±x give the same force, so the sign is the
-/// seed's), its least-squares multipliers ([`multipliers_for`]), and the columns `N_k x` that both need and the first
-/// Newton step reuses, computed once.
+/// seed's), its least-squares multipliers ([`multipliers_for`]), and the columns `N_k x` that
+/// both need and the first Newton step reuses, computed once.
 #[derive(Debug, Clone)]
 pub struct KktStart {
     /// The scaled seed.

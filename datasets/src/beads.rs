@@ -838,7 +838,7 @@ impl FastCamera {
     ) -> Frame {
         let mut pixels = vec![0u16; width * height];
         #[cfg(target_arch = "x86_64")]
-        let drawn = avx2::render_pixels(self, model, width, scene, &mut pixels, rng, true);
+        let drawn = simd::render_pixels(self, model, width, scene, &mut pixels, rng, true);
         #[cfg(not(target_arch = "x86_64"))]
         let drawn = false;
         if !drawn {
@@ -855,7 +855,7 @@ impl FastCamera {
     }
 
     /// [`Self::render`]'s pixels, written into `pixels` (`width` columns, all rows). Inlined
-    /// into its callers so that the AVX2 and AVX-512 copies ([`avx2::render_pixels`]) vectorise
+    /// into its callers so that the AVX2 and AVX-512 copies ([`simd::render_pixels`]) vectorise
     /// all of it.
     #[inline(always)]
     fn render_pixels(
@@ -899,7 +899,7 @@ impl FastCamera {
 /// such in both copies, so the pixels are bit for bit those of the baseline build (tested).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
-mod avx2 {
+mod simd {
     use super::{BeadModel, BeadScene, FastCamera, ImageRng};
 
     /// The frame's pixels by the AVX-512 copy (where the CPU has AVX-512 F/BW/VL/DQ and
@@ -1389,7 +1389,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         {
             let mut avx2 = vec![0u16; w * h];
-            if avx2::render_pixels(&cam, m, w, &scene, &mut avx2, &mut seeded_rng(21), false) {
+            if simd::render_pixels(&cam, m, w, &scene, &mut avx2, &mut seeded_rng(21), false) {
                 assert_eq!(differ(&avx2), 0, "AVX2, of {} pixels", w * h);
             }
         }
