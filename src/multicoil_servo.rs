@@ -131,6 +131,10 @@ pub struct RobotMeasurement {
     pub occluded: bool,
     /// Found by a whole-frame search (the first exposure, or lost from its windows).
     pub searched_whole: bool,
+    /// The unit direction (rig frame) along which the position was not measured: the one
+    /// view's ray, where the depth along it is the prediction's (the robot wholly hidden in
+    /// the other view). The observer runs on its model along it.
+    pub unmeasured_along: Option<Vector3<f64>>,
 }
 
 /// The ideal measurement: every robot's true position at the exposure plus white Gaussian
@@ -167,6 +171,7 @@ impl Estimator<Exposure> for IdealPositions {
                 },
                 occluded: false,
                 searched_whole: false,
+                unmeasured_along: None,
             })
             .collect())
     }
@@ -371,12 +376,13 @@ impl Estimator<Exposure> for StereoPositions {
                 },
                 occluded: f.occluded,
                 searched_whole: whole,
+                unmeasured_along: f.unmeasured_along,
             });
         }
         self.history.resize(out.len(), Default::default());
         for ((h, m), f) in self.history.iter_mut().zip(&out).zip(&fixes) {
             // A position whose depth is the prediction's would only echo it.
-            if !f.from_prediction {
+            if !f.from_prediction() {
                 h.push_back((e.timestamp_s, m.estimate.pos_m));
                 if h.len() > HISTORY {
                     h.pop_front();
@@ -477,7 +483,8 @@ impl ForceControl<Vec<RobotMeasurement>> for TwoRobotControl {
         };
         let t = est.first().map_or(0.0, |e| e.estimate.timestamp_s);
         let pos: Vec<Vector3<f64>> = est.iter().map(|e| e.estimate.pos_m).collect();
-        match self.servo.step(t, &pos) {
+        let along: Vec<Option<Vector3<f64>>> = est.iter().map(|e| e.unmeasured_along).collect();
+        match self.servo.step_across(t, &pos, &along) {
             Ok(out) => {
                 let req = out
                     .iter()

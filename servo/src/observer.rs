@@ -72,6 +72,15 @@ impl Luenberger {
     /// Take one measurement `measured_m` (m): the first initialises the position (velocity
     /// zero); later ones predict over the tick with the last force and correct.
     pub fn update(&mut self, measured_m: &Vector3<f64>) {
+        self.update_across(measured_m, None);
+    }
+
+    /// [`Self::update`] with a measurement that says nothing along the unit vector
+    /// `unobserved` (a position on one camera's ray at a depth not measured): the innovation's
+    /// component along it is dropped, so along it the estimate runs on the model (the force
+    /// and ŵ) as in [`Self::coast`], and across it is corrected as usual. `None`: a full
+    /// measurement. A first measurement initialises the position whole.
+    pub fn update_across(&mut self, measured_m: &Vector3<f64>, unobserved: Option<&Vector3<f64>>) {
         if !self.started {
             self.pos_m = *measured_m;
             self.bias_m_per_s = Vector3::zeros();
@@ -80,7 +89,10 @@ impl Luenberger {
         }
         let predicted =
             self.pos_m + (self.last_force_n * self.b_m_per_n_s + self.bias_m_per_s) * self.dt_s;
-        let r = measured_m - predicted;
+        let mut r = measured_m - predicted;
+        if let Some(d) = unobserved {
+            r -= d * d.dot(&r);
+        }
         self.pos_m = predicted + r * self.l_pos;
         self.bias_m_per_s += r * self.l_vel_per_s;
     }
@@ -181,6 +193,39 @@ mod tests {
         }
         let std = (s2 / (n - 100) as f64).sqrt();
         assert!(std < 0.8 * 10e-6, "{std}");
+    }
+
+    #[test]
+    fn a_measurement_without_depth_corrects_across_and_coasts_along_the_ray() {
+        // A robot moving at 100 µm/s along x under a force the model knows (b·F), measured
+        // for 2 s with its x wrong by a growing 1 mm/s·t (a stale prediction's depth along a
+        // ray parallel to x) and its y, z true. Along x the observer follows the model, so its
+        // x stays at the truth; across it, y and z follow the measurement as before.
+        let (dt, b) = (0.04, 1e9);
+        let f = Vector3::new(100e-6 / b, 0.0, 0.0);
+        let along = Vector3::x();
+        let mut full = Luenberger::new(dt, b, 0.6).unwrap();
+        let mut part = full.clone();
+        let mut x = Vector3::new(0.0, 1e-3, -2e-3);
+        for k in 0..50 {
+            let t = k as f64 * dt;
+            let wrong = x + Vector3::new(1e-3 * t, 0.0, 0.0);
+            full.update(&wrong);
+            part.update_across(&wrong, Some(&along));
+            full.set_force(f);
+            part.set_force(f);
+            x += f * b * dt;
+        }
+        let e_part = part.pos_m() - (x - f * b * dt);
+        let e_full = full.pos_m() - (x - f * b * dt);
+        assert!(e_part.norm() < 1e-9, "{e_part:?}");
+        // The full update follows the wrong depth: more than a millimetre off after 2 s.
+        assert!(e_full.x > 1.5e-3, "{e_full:?}");
+        // None is the full update, bit for bit.
+        let (mut a, mut c) = (full.clone(), full.clone());
+        a.update(&Vector3::new(1e-3, 0.0, 0.0));
+        c.update_across(&Vector3::new(1e-3, 0.0, 0.0), None);
+        assert_eq!(a.pos_m(), c.pos_m());
     }
 
     #[test]

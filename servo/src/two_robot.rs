@@ -137,7 +137,19 @@ impl MultiRobotServo {
         t_s: f64,
         measured_m: &[Vector3<f64>],
     ) -> Result<Vec<RobotTick>, ServoError> {
-        if measured_m.len() != self.robots.len() {
+        self.step_across(t_s, measured_m, &vec![None; measured_m.len()])
+    }
+
+    /// [`Self::step`] where robot j's measurement says nothing along the unit vector
+    /// `unobserved[j]` when given (its depth along one camera's ray was not measured: the
+    /// observer runs on its model along it, [`Luenberger::update_across`]).
+    pub fn step_across(
+        &mut self,
+        t_s: f64,
+        measured_m: &[Vector3<f64>],
+        unobserved: &[Option<Vector3<f64>>],
+    ) -> Result<Vec<RobotTick>, ServoError> {
+        if measured_m.len() != self.robots.len() || unobserved.len() != self.robots.len() {
             return Err(ServoError::BadParameter {
                 name: "measured positions",
                 value: measured_m.len() as f64,
@@ -147,8 +159,8 @@ impl MultiRobotServo {
         let dt = self.dt_s;
         let t_path = t_s - self.approach_s;
         let mut out = Vec::with_capacity(self.robots.len());
-        for (r, y) in self.robots.iter_mut().zip(measured_m) {
-            r.observer.update(y);
+        for ((r, y), u) in self.robots.iter_mut().zip(measured_m).zip(unobserved) {
+            r.observer.update_across(y, u.as_ref());
             let x = r.observer.pos_m();
             let v = r.observer.vel_m_per_s();
             let filter = match &mut r.filter {

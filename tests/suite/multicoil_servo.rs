@@ -561,7 +561,7 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     );
     let fixes = track_scene(p1, p2, None);
     assert!(
-        fixes[0].occluded && !fixes[0].from_prediction,
+        fixes[0].occluded && !fixes[0].from_prediction(),
         "{:?}",
         fixes[0]
     );
@@ -578,7 +578,7 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     );
     let predicted = [p1, p2 + Vector3::new(50e-6, 30e-6, -50e-6)];
     let fixes = track_scene(p1, p2, Some(&predicted));
-    assert!(fixes[1].blobs[0].is_none() && fixes[1].occluded && fixes[1].from_prediction);
+    assert!(fixes[1].blobs[0].is_none() && fixes[1].occluded && fixes[1].from_prediction());
     let e = um(fixes[1].pos_m.unwrap() - p2);
     assert!(
         e.x.abs() < 8.0 && e.z.abs() < 8.0 && (e.y - 30.0).abs() < 8.0,

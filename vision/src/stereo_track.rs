@@ -46,8 +46,16 @@ pub struct StereoFix {
     /// One view sees only part of the robot.
     pub occluded: bool,
     /// The depth along one view's ray is the prediction's (too little of the robot was seen
-    /// in the other view).
-    pub from_prediction: bool,
+    /// in the other view): that ray's unit direction, rig frame, along which the position
+    /// was not measured. `None`: measured in 3-D.
+    pub unmeasured_along: Option<Vector3<f64>>,
+}
+
+impl StereoFix {
+    /// Whether the depth along one view's ray is the prediction's ([`Self::unmeasured_along`]).
+    pub fn from_prediction(&self) -> bool {
+        self.unmeasured_along.is_some()
+    }
 }
 
 /// Settings of [`track_pair`].
@@ -165,7 +173,7 @@ pub fn track_pair(
                     reproj_px: f64::NAN,
                     blobs: *blobs,
                     occluded: false,
-                    from_prediction: false,
+                    unmeasured_along: None,
                 }),
             );
             continue;
@@ -177,7 +185,7 @@ pub fn track_pair(
                 reproj_px: reprojection_rms_px(&p[0], &p[1], u1, u2, &x),
                 blobs: *blobs,
                 occluded: false,
-                from_prediction: false,
+                unmeasured_along: None,
             }
         } else if let Some((v1, v2, xf)) = refit_hidden(
             cameras,
@@ -194,7 +202,7 @@ pub fn track_pair(
                 reproj_px: reprojection_rms_px(&p[0], &p[1], v1, v2, &xf),
                 blobs: *blobs,
                 occluded: true,
-                from_prediction: false,
+                unmeasured_along: None,
             }
         } else if hidden == [true, true] {
             StereoFix {
@@ -202,7 +210,7 @@ pub fn track_pair(
                 reproj_px: f64::NAN,
                 blobs: *blobs,
                 occluded: true,
-                from_prediction: false,
+                unmeasured_along: None,
             }
         } else {
             // The full view's ray is exact; the depth along it from the prediction when it is
@@ -215,11 +223,11 @@ pub fn track_pair(
                 .copied();
             let pos = on_ray(&cameras[full], &b, &near.unwrap_or(x));
             StereoFix {
-                pos_m: pos.or(Some(x)),
+                pos_m: pos.map(|p| p.0).or(Some(x)),
                 reproj_px: f64::NAN,
                 blobs: *blobs,
                 occluded: true,
-                from_prediction: near.is_some(),
+                unmeasured_along: near.and(pos).map(|p| p.1),
             }
         };
         out.push(fix);
@@ -260,20 +268,26 @@ fn hidden_behind(
     if !behind {
         return None;
     }
+    let (pos, along) = on_ray(&cameras[seen], &blobs[seen]?, &pred)?;
     Some(StereoFix {
-        pos_m: Some(on_ray(&cameras[seen], &blobs[seen]?, &pred)?),
+        pos_m: Some(pos),
         reproj_px: f64::NAN,
         blobs,
         occluded: true,
-        from_prediction: true,
+        unmeasured_along: Some(along),
     })
 }
 
-/// The point of `cam`'s ray through `blob`'s centroid at `anchor`'s depth along it.
-fn on_ray(cam: &Camera, blob: &Blob, anchor: &Vector3<f64>) -> Option<Vector3<f64>> {
+/// The point of `cam`'s ray through `blob`'s centroid at `anchor`'s depth along it, and the
+/// ray's unit direction.
+fn on_ray(
+    cam: &Camera,
+    blob: &Blob,
+    anchor: &Vector3<f64>,
+) -> Option<(Vector3<f64>, Vector3<f64>)> {
     let d = cam.ray([blob.x_px, blob.y_px])?;
     let o = cam.centre();
-    Some(o + d * (anchor - o).dot(&d))
+    Some((o + d * (anchor - o).dot(&d), d))
 }
 
 /// Smallest number of outline points a circle is fitted to.
