@@ -448,6 +448,11 @@ pub struct TrackStereoArgs {
     /// Smallest blob, px.
     #[arg(long, value_name = "PX", default_value_t = 20)]
     pub min_area_px: usize,
+    /// Each view's image centre is the blob's centroid (002's pipeline) rather than the circle
+    /// fitted to its sub-pixel outline; the centroid lies ~0.15 px towards the light (on the
+    /// twin's scenes 4–5 µm rms against 0.3–0.4 µm).
+    #[arg(long)]
+    pub centroid: bool,
     /// Ground truth (generate stereo's truth.csv): print the error per robot.
     #[arg(long, value_name = "FILE.csv")]
     pub truth: Option<PathBuf>,
@@ -579,6 +584,7 @@ pub fn run_track(a: &TrackStereoArgs) -> Result<String> {
     )?;
     let settings = StereoSettings {
         min_area_px: a.min_area_px,
+        subpixel_edges: !a.centroid,
         ..StereoSettings::default()
     };
     let mut last: Option<Vec<Vector3<f64>>> = None;

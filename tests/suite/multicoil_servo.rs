@@ -324,8 +324,10 @@ fn the_threaded_servo_equals_lock_step_and_keeps_25_hz_on_the_wall_clock() {
 fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
     crate::common::init();
     // Two frame pairs of the twin's 2048² cameras (27 µm/px), robots anywhere in ±3 mm. The
-    // plain pipeline (HSV blob centroid, undistortion, refined DLT) measures 4–5 µm rms on
-    // such scenes (20 frames, seed 3); the bound is the 10 µm goal.
+    // pipeline (HSV blob, the circle of its sub-pixel outline, undistortion, refined DLT)
+    // measures 0.3–0.4 µm rms on such scenes (20 frames, seed 3), at most 1.6 µm in a frame
+    // over 40 frames (these two: 0.16–0.24 µm); the blob centroid measured 4–5 µm rms. The
+    // bound, 2 µm, is a fifth of the 10 µm goal and fails with the centroid.
     let dir = tempfile::tempdir().unwrap();
     let scenes = dir.path().join("s");
     let out = crate::common::command()
@@ -371,7 +373,7 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
             .map(|a| (c[2 + a].parse::<f64>().unwrap() - t[5 + a].parse::<f64>().unwrap()).powi(2))
             .sum::<f64>()
             .sqrt();
-        assert!(e < 10e-6, "{row} vs {t:?}: {e}");
+        assert!(e < 2e-6, "{row} vs {t:?}: {e}");
         assert!(c[5].parse::<f64>().unwrap() < 0.5, "{row}");
         n += 1;
     }
@@ -393,6 +395,31 @@ fn generated_stereo_scenes_track_within_10_um_and_write_the_columns() {
         for key in ["error_rms_um", "occluded_error_rms_um"] {
             assert!(r[key].as_f64().unwrap() < 10.0, "{key}: {j}");
         }
+    }
+    // --centroid: 002's blob centroids, pulled towards the light, measure several times the
+    // outline circles' error (4–5 against 0.3–0.4 µm rms over 20 frames).
+    let out = track_stereo(
+        &scenes,
+        &dir.path().join("c.csv"),
+        &[
+            "--truth".as_ref(),
+            truth_csv.as_os_str(),
+            "--json".as_ref(),
+            "--centroid".as_ref(),
+        ],
+    );
+    let c: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for (r, rc) in j["robots"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(c["robots"].as_array().unwrap())
+    {
+        let (e, ec) = (
+            r["error_rms_um"].as_f64().unwrap(),
+            rc["error_rms_um"].as_f64().unwrap(),
+        );
+        assert!(ec > 2.0 && ec > 3.0 * e, "centroid {ec} µm, outline {e} µm");
     }
     // The rig file's colours: robot 2 given a green range is not seen in any frame.
     let rig = dir.path().join("green.toml");
@@ -553,8 +580,9 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     crate::common::init();
     let um = |v: Vector3<f64>| v * 1e6;
     // Partly: robot 1 behind robot 2 in camera 1 (which looks along −x), 0.35 mm lower.
-    // Its outline circle there (radius from camera 2's blob) measures it within a few µm
-    // (measured 4.7 µm); the plain centroid of the visible part is 1.9 px (52 µm) off.
+    // Its sub-pixel outline circle there (radius from camera 2's) measures it within a few µm
+    // (0.4 µm; 4.7 µm with the threshold's outline and camera 2's blob centroid); the plain
+    // centroid of the visible part is 1.9 px (52 µm) off. Robot 2 measures 1.5 µm.
     let (p1, p2) = (
         Vector3::new(-3e-3, 0.03e-3, 1.15e-3),
         Vector3::new(1.4e-3, 0.0, 1.497e-3),
@@ -568,7 +596,7 @@ fn a_robot_partly_or_wholly_behind_the_other_is_flagged_and_measured_or_lost() {
     assert!(!fixes[1].occluded);
     for (f, p) in fixes.iter().zip([p1, p2]) {
         let e = um(f.pos_m.unwrap() - p);
-        assert!(e.norm() < 10.0, "{e:?}");
+        assert!(e.norm() < 3.0, "{e:?}");
     }
     // Wholly: robot 2 right behind robot 1 in camera 1. Camera 2 sees x and z; its depth,
     // y, is the prediction's (here 30 µm off in y, 50 µm in x and z, which camera 2 fixes).

@@ -478,6 +478,142 @@ pub fn outline_on_background(
     Ok(out)
 }
 
+/// The outline of `blob` against the background to a fraction of a pixel, from each edge
+/// pixel's coverage rather than the threshold. A pixel the silhouette's edge crosses holds
+/// the dye's colour S and the background's B mixed in proportion to the share α of it the
+/// silhouette covers, p = αS + (1 − α)B, so α = (p − B)·(S − B)/|S − B|² whatever the
+/// shading, while whether the threshold keeps the pixel depends on how bright the dye is
+/// there (on a shaded side only nearly covered pixels pass, on a lit side half covered ones
+/// do, which moves a thresholded outline and centroid towards the light).
+///
+/// Per row whose outermost pixel of the class on the left or right lies where the edge's
+/// normal is within 45° of the row (seen from the blob's centroid), and likewise per column
+/// for the top and bottom: B is the mean of the pixels three and four outside the outermost
+/// one (pixel 0), S the pixel one inside it, and the edge lies Σα from the outer side of pixel
+/// 0, summed over pixels 0 to 2. Where pixel 0 is less than half covered, pixel −1 may not be
+/// whole: S is then pixel −2 and the sum runs from pixel −1. For a straight edge the sum of a
+/// strip's coverages is exactly the edge's distance at the strip's centre line; the
+/// outline's curvature biases every side alike (the radius, not the centre). S taken next to
+/// the edge keeps the shading's change towards the limb small: with S two pixels in, a
+/// 9 px sphere's centre came out 0.04 px away from the light, with S one pixel in 0.01 px
+/// (the test). A strip is left out where pixels −2 to 4 are not class, class, any, and
+/// non-class thrice in that order, B is not the background ([`outline_on_background`]'s
+/// test), or S − B is under 20 DN: the other robot, a highlight or the image's border there.
+/// Points in px, centre of pixel (0, 0) at (0, 0).
+pub fn subpixel_outline(
+    image: &CameraImage,
+    class: &ColourClass,
+    blob: &Blob,
+) -> Result<Vec<[f64; 2]>, VisionError> {
+    let Pixels::Rgb8(px) = &image.pixels else {
+        return Err(VisionError::BadColour(
+            "colour tracking needs an RGB-8 image, not a mono one".into(),
+        ));
+    };
+    let (w, h) = (image.width, image.height);
+    let [c0, c1, r0, r1] = blob.bbox;
+    if c1 >= w || r1 >= h || c0 > c1 || r0 > r1 {
+        return Err(VisionError::BadColour(format!(
+            "blob box {:?} leaves the {w}x{h} image",
+            blob.bbox
+        )));
+    }
+    let s_min = class.range().sat[0];
+    let background = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
+    let rgb = |c: usize, r: usize| {
+        let i = 3 * (r * w + c);
+        [px[i], px[i + 1], px[i + 2]]
+    };
+    let f = |p: [u8; 3]| p.map(f64::from);
+    // The edge along one strip: `at(k)` is the pixel k steps outwards from the outermost class
+    // pixel (k from −2 to 4, all inside the image); returns the edge's offset outwards from
+    // that pixel's centre, px.
+    let edge = |at: &dyn Fn(i64) -> [u8; 3]| -> Option<f64> {
+        let inside = |k: i64| class.contains_rgb(at(k));
+        if !(inside(-2) && inside(-1) && !inside(1) && !inside(2) && !inside(3) && !inside(4)) {
+            return None;
+        }
+        let (b3, b4) = (at(3), at(4));
+        if !background(rgb_to_hsv(b3)) || !background(rgb_to_hsv(b4)) {
+            return None;
+        }
+        let b: [f64; 3] = std::array::from_fn(|i| (f64::from(b3[i]) + f64::from(b4[i])) / 2.0);
+        // Coverage of pixel k against the dye's colour `s`; `None` where the pixel is not a
+        // mix of the two: further from the line through B and S than max(12 DN, |S − B|/10)
+        // (a third colour there, the other robot's or a highlight's).
+        let alpha = |k: i64, s: [f64; 3]| -> Option<f64> {
+            let d = [s[0] - b[0], s[1] - b[1], s[2] - b[2]];
+            let dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            if dd < 400.0 {
+                return None;
+            }
+            let p = f(at(k));
+            let q = [p[0] - b[0], p[1] - b[1], p[2] - b[2]];
+            let along = q[0] * d[0] + q[1] * d[1] + q[2] * d[2];
+            let off2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] - along * along / dd;
+            (off2 <= (dd / 100.0).max(144.0)).then_some(along / dd)
+        };
+        // S from pixel −1, the nearest to the edge that is surely covered: pixel 0 is at
+        // least half covered, so the edge lies beyond its centre, and within 45° of the
+        // strip that puts all of pixel −1 inside. Where pixel 0 holds less than half, S from
+        // pixel −2 and the sum from pixel −1.
+        let s1 = f(at(-1));
+        let a0 = alpha(0, s1)?;
+        if a0 >= 0.5 {
+            Some(a0 + alpha(1, s1)? + alpha(2, s1)? - 0.5)
+        } else {
+            let s2 = f(at(-2));
+            let mut cover = 0.0;
+            for k in -1..=2 {
+                cover += alpha(k, s2)?;
+            }
+            Some(cover - 1.5)
+        }
+    };
+    let (cx, cy) = (blob.x_px, blob.y_px);
+    let mut out = Vec::new();
+    for r in r0..=r1 {
+        let row: Vec<bool> = (c0..=c1).map(|c| class.contains_rgb(rgb(c, r))).collect();
+        let (Some(first), Some(last)) = (row.iter().position(|&x| x), row.iter().rposition(|&x| x))
+        else {
+            continue;
+        };
+        let dy = (r as f64 - cy).abs();
+        for (ce, dir) in [(c0 + first, -1i64), (c0 + last, 1)] {
+            let reach = |k: i64| (ce as i64 + dir * k).clamp(0, w as i64 - 1) as usize;
+            let lo = ce as i64 + dir * -2;
+            let hi = ce as i64 + dir * 4;
+            if lo.min(hi) < 0 || lo.max(hi) >= w as i64 || (ce as f64 - cx).abs() < dy {
+                continue;
+            }
+            if let Some(e) = edge(&|k| rgb(reach(k), r)) {
+                out.push([ce as f64 + dir as f64 * e, r as f64]);
+            }
+        }
+    }
+    for c in c0..=c1 {
+        let col: Vec<bool> = (r0..=r1).map(|r| class.contains_rgb(rgb(c, r))).collect();
+        let (Some(first), Some(last)) = (col.iter().position(|&x| x), col.iter().rposition(|&x| x))
+        else {
+            continue;
+        };
+        let dx = (c as f64 - cx).abs();
+        for (re, dir) in [(r0 + first, -1i64), (r0 + last, 1)] {
+            let reach = |k: i64| (re as i64 + dir * k).clamp(0, h as i64 - 1) as usize;
+            let lo = re as i64 + dir * -2;
+            let hi = re as i64 + dir * 4;
+            // Strictly beyond 45°: a diagonal pixel is the rows' (no point twice).
+            if lo.min(hi) < 0 || lo.max(hi) >= h as i64 || (re as f64 - cy).abs() <= dx {
+                continue;
+            }
+            if let Some(e) = edge(&|k| rgb(c, reach(k))) {
+                out.push([c as f64, re as f64 + dir as f64 * e]);
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// The largest component ([`blobs`]) if it has at least `min_area_px` pixels; `None`: the
 /// robot is lost in this image (no pixel of its colour, or only specks).
 pub fn largest_blob(
@@ -907,5 +1043,17 @@ mod tests {
         }
         // Points on both sides of the disc's left half, none beyond the occluder's edge.
         assert!(pts.iter().any(|q| q[0] < 21.0) && pts.iter().any(|q| q[1] < 21.0));
+        // The sub-pixel outline of the same (hard-edged) disc: within a pixel of its radius,
+        // none against the blue disc or at the hole, and on the left, top and bottom.
+        let sub = subpixel_outline(&img, &class, &b).unwrap();
+        assert!(sub.len() > 20, "{}", sub.len());
+        for q in &sub {
+            let d = ((q[0] - 30.0).powi(2) + (q[1] - 30.0).powi(2)).sqrt();
+            assert!((d - 10.0).abs() < 1.0, "{q:?} at {d}");
+            let on_blue = (q[0] - 42.0).powi(2) + (q[1] - 30.0).powi(2) <= 7.5 * 7.5;
+            assert!(!on_blue, "{q:?}");
+        }
+        assert!(sub.iter().any(|q| q[0] < 21.0) && sub.iter().any(|q| q[1] < 21.0));
+        assert!(sub.iter().any(|q| q[1] > 39.0));
     }
 }

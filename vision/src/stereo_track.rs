@@ -1,16 +1,19 @@
 //! Stereo colour tracking of the multi-coil rig's robots (002 III.A, Fig. 5): in each view the
-//! largest blob of each robot's HSV range ([`crate::colour`]), its centroid undistorted
+//! largest blob of each robot's HSV range ([`crate::colour`]), its image centre undistorted
 //! through the camera's lens model, and the two views triangulated (DLT refined by
-//! Gauss–Newton on the reprojection error, [`crate::stereo`]).
+//! Gauss–Newton on the reprojection error, [`crate::stereo`]). Beyond 002, the image centre
+//! is the circle fitted to the blob's sub-pixel outline ([`edge_circle`]) rather than its
+//! centroid: the threshold keeps more of a sphere's lit edge than of its shaded one, which
+//! moves the centroid ~0.15 px towards the light (4–5 µm at 002's 27 µm per pixel).
 //!
 //! A robot is flagged occluded in a view when another robot's blob touches its own there and
 //! that robot is nearer to the camera, or when its blob is much smaller (below
-//! `occlusion_ratio`) than the other view's implies at that view's distance: its centroid
-//! there is the visible part's, not the sphere's. Its image centre there is then the circle
-//! fitted to the part of its outline that borders the background
-//! ([`outline_on_background`]), with the radius the full view's blob implies at this view's
-//! distance (free when both views are occluded), and the two views are triangulated as
-//! usual. Where too little outline is left for the fit, the position is the full view's ray
+//! `occlusion_ratio`) than the other view's implies at that view's distance: its blob there
+//! is the visible part, not the sphere. Its image centre there is then the circle fitted to
+//! the part of its outline that borders the background (sub-pixel, else the threshold's:
+//! [`outline_on_background`]), with the radius the full view's circle (else blob) implies at
+//! this view's distance (free when both views are occluded), and the two views are
+//! triangulated as usual. Where too little outline is left for the fit, the position is the full view's ray
 //! at the depth along it of the prediction (`predicted`, when given and within 1 mm of the
 //! plain estimate) or of the plain estimate.
 //!
@@ -24,8 +27,8 @@ use magservo_core::CameraImage;
 use nalgebra::Vector3;
 
 use crate::colour::{
-    largest_blob, largest_blob_coarse, largest_blobs_coarse, outline_on_background, Blob,
-    ColourClass, PixelRect,
+    largest_blob, largest_blob_coarse, largest_blobs_coarse, outline_on_background,
+    subpixel_outline, Blob, ColourClass, PixelRect,
 };
 use crate::stereo::{projection, reprojection_rms_px, triangulate_refined};
 use crate::VisionError;
@@ -70,6 +73,11 @@ pub struct StereoSettings {
     /// Without a search region, views are searched coarse to fine with this step
     /// ([`largest_blob_coarse`]; 1: every pixel).
     pub coarse_step: usize,
+    /// A view's image centre is the circle fitted to the blob's sub-pixel outline
+    /// ([`subpixel_outline`], [`edge_circle`]) rather than its centroid, which the threshold
+    /// moves towards the light; the centroid where the fit fails. `false`: the centroid
+    /// (002's pipeline).
+    pub subpixel_edges: bool,
 }
 
 impl Default for StereoSettings {
@@ -79,6 +87,7 @@ impl Default for StereoSettings {
             occlusion_ratio: 0.7,
             refine_iterations: 5,
             coarse_step: 4,
+            subpixel_edges: true,
         }
     }
 }
@@ -98,6 +107,8 @@ pub fn track_pair(
     // First pass: blobs and the plain triangulation of every robot.
     let mut found: Vec<([Option<Blob>; 2], Option<Triangulated>)> =
         Vec::with_capacity(classes.len());
+    // Per robot and view, the circle fitted to the sub-pixel outline (centre, radius; px).
+    let mut circles: Vec<[Option<Circle>; 2]> = Vec::with_capacity(classes.len());
     // Without regions, each view's subsample is classified once for every robot.
     let search =
         |image| largest_blobs_coarse(image, classes, settings.coarse_step, settings.min_area_px);
@@ -120,10 +131,21 @@ pub fn track_pair(
                 )?,
             };
         }
+        let mut circle = [None; 2];
+        if settings.subpixel_edges {
+            for v in 0..2 {
+                if let Some(b) = &blobs[v] {
+                    circle[v] = edge_circle(images[v], class, b)?;
+                }
+            }
+        }
         let tri = match blobs {
             [Some(b1), Some(b2)] => {
-                let ideal =
-                    |v: usize, b: &Blob| cameras[v].intrinsics.undistort_pixel([b.x_px, b.y_px]);
+                let ideal = |v: usize, b: &Blob| {
+                    cameras[v]
+                        .intrinsics
+                        .undistort_pixel(image_centre(b, circle[v]))
+                };
                 match (ideal(0, &b1), ideal(1, &b2)) {
                     (Some(u1), Some(u2)) => {
                         triangulate_refined(&p[0], &p[1], u1, u2, settings.refine_iterations)
@@ -135,6 +157,7 @@ pub fn track_pair(
             _ => None,
         };
         found.push((blobs, tri));
+        circles.push(circle);
     }
     // A robot is occluded in a view when another robot's blob touches its own there and the
     // other is nearer to that camera (it hides part of this one), or when its blob is much
@@ -168,7 +191,7 @@ pub fn track_pair(
     for (j, (blobs, tri)) in found.iter().enumerate() {
         let Some((u1, u2, x)) = *tri else {
             out.push(
-                hidden_behind(cameras, &found, j, predicted).unwrap_or(StereoFix {
+                hidden_behind(cameras, &found, &circles[j], j, predicted).unwrap_or(StereoFix {
                     pos_m: None,
                     reproj_px: f64::NAN,
                     blobs: *blobs,
@@ -193,6 +216,7 @@ pub fn track_pair(
             images,
             &classes[j],
             blobs,
+            &circles[j],
             hidden,
             &x,
             settings,
@@ -221,7 +245,11 @@ pub fn track_pair(
                 .and_then(|pr| pr.get(j))
                 .filter(|pr| (*pr - x).norm() < 1e-3)
                 .copied();
-            let pos = on_ray(&cameras[full], &b, &near.unwrap_or(x));
+            let pos = on_ray(
+                &cameras[full],
+                image_centre(&b, circles[j][full]),
+                &near.unwrap_or(x),
+            );
             StereoFix {
                 pos_m: pos.map(|p| p.0).or(Some(x)),
                 reproj_px: f64::NAN,
@@ -241,6 +269,7 @@ pub fn track_pair(
 fn hidden_behind(
     cameras: &[Camera; 2],
     found: &[([Option<Blob>; 2], Option<Triangulated>)],
+    circles: &[Option<Circle>; 2],
     j: usize,
     predicted: Option<&[Vector3<f64>]>,
 ) -> Option<StereoFix> {
@@ -268,7 +297,11 @@ fn hidden_behind(
     if !behind {
         return None;
     }
-    let (pos, along) = on_ray(&cameras[seen], &blobs[seen]?, &pred)?;
+    let (pos, along) = on_ray(
+        &cameras[seen],
+        image_centre(&blobs[seen]?, circles[seen]),
+        &pred,
+    )?;
     Some(StereoFix {
         pos_m: Some(pos),
         reproj_px: f64::NAN,
@@ -278,14 +311,20 @@ fn hidden_behind(
     })
 }
 
-/// The point of `cam`'s ray through `blob`'s centroid at `anchor`'s depth along it, and the
-/// ray's unit direction.
+/// A view's image centre of a robot: its edge circle's centre where there is one, else its
+/// blob's centroid.
+fn image_centre(blob: &Blob, circle: Option<Circle>) -> [f64; 2] {
+    circle.map_or([blob.x_px, blob.y_px], |c| c.0)
+}
+
+/// The point of `cam`'s ray through pixel `at` at `anchor`'s depth along it, and the ray's
+/// unit direction.
 fn on_ray(
     cam: &Camera,
-    blob: &Blob,
+    at: [f64; 2],
     anchor: &Vector3<f64>,
 ) -> Option<(Vector3<f64>, Vector3<f64>)> {
-    let d = cam.ray([blob.x_px, blob.y_px])?;
+    let d = cam.ray(at)?;
     let o = cam.centre();
     Some((o + d * (anchor - o).dot(&d), d))
 }
@@ -293,12 +332,36 @@ fn on_ray(
 /// Smallest number of outline points a circle is fitted to.
 const MIN_OUTLINE_POINTS: usize = 12;
 
+/// A circle in an image: centre (x, y) and radius, px.
+pub type Circle = ([f64; 2], f64);
+
+/// The circle fitted ([`fit_circle`], radius free) to `blob`'s sub-pixel outline
+/// ([`subpixel_outline`]), started at its centroid: the sphere's image centre without the
+/// threshold's pull towards the light. `None` when the fit fails, or lands more than a pixel
+/// from the centroid or with a radius more than a pixel from the blob's area-equivalent one
+/// (a blob not round there: partly hidden, or against the other robot).
+pub fn edge_circle(
+    image: &CameraImage,
+    class: &ColourClass,
+    blob: &Blob,
+) -> Result<Option<Circle>, VisionError> {
+    let pts = subpixel_outline(image, class, blob)?;
+    let start = [blob.x_px, blob.y_px];
+    let r_area = (blob.area_px as f64 / std::f64::consts::PI).sqrt();
+    Ok(fit_circle(&pts, start, None).filter(|(c, r)| {
+        let shift = ((c[0] - start[0]).powi(2) + (c[1] - start[1]).powi(2)).sqrt();
+        shift < 1.0 && (r - r_area).abs() < 1.0
+    }))
+}
+
 /// Re-measure an occluded robot: in each hidden view the circle fitted to its outline against
-/// the background ([`fit_circle`]), radius from the full view's blob area scaled by the two
-/// views' f/Z (free when both are hidden), started at the plain estimate `x`'s projection;
-/// the full view keeps its centroid; then the two views triangulated. `None` when a fit fails
-/// (too few points, a singular or poor fit, or a centre further than the radius from the
-/// start).
+/// the background ([`fit_circle`]), radius from the full view's scaled by the two views' f/Z
+/// (free when both are hidden), started at the plain estimate `x`'s projection; the full view
+/// keeps its centre; then the two views triangulated. The outline and the full view's radius
+/// are the sub-pixel ones ([`subpixel_outline`], `circles`) where the full view has its edge
+/// circle and the fit succeeds, else the threshold's outline ([`outline_on_background`]) and
+/// the full blob's area-equivalent radius. `None` when a fit fails (too few points, a
+/// singular or poor fit, or a centre further than the radius from the start).
 #[allow(clippy::too_many_arguments)]
 fn refit_hidden(
     cameras: &[Camera; 2],
@@ -306,6 +369,7 @@ fn refit_hidden(
     images: [&CameraImage; 2],
     class: &ColourClass,
     blobs: &[Option<Blob>; 2],
+    circles: &[Option<Circle>; 2],
     hidden: [bool; 2],
     x: &Vector3<f64>,
     settings: &StereoSettings,
@@ -314,24 +378,36 @@ fn refit_hidden(
     for v in 0..2 {
         let Some(b) = blobs[v] else { return Ok(None) };
         if !hidden[v] {
-            centre[v] = [b.x_px, b.y_px];
+            centre[v] = image_centre(&b, circles[v]);
             continue;
         }
         let scale = |w: usize| cameras[w].intrinsics.fx / cameras[w].to_camera(x).z;
-        let radius = match (hidden[1 - v], blobs[1 - v]) {
-            (false, Some(o)) => {
-                // The blob's area-equivalent radius: its threshold shrinks the silhouette as
-                // it does the outline's.
-                let r = (o.area_px as f64 / std::f64::consts::PI).sqrt();
-                Some(r * scale(v) / scale(1 - v))
-            }
-            _ => None,
-        };
+        let full = (!hidden[1 - v]).then_some(blobs[1 - v]).flatten();
         let Some(start) = cameras[v].project(x) else {
             return Ok(None);
         };
-        let pts = outline_on_background(images[v], class, &b)?;
-        let Some((c, r)) = fit_circle(&pts, start, radius) else {
+        // The sub-pixel outline with the full view's edge radius, where there is one.
+        let sub = match (full, circles[1 - v]) {
+            (Some(_), Some((_, r))) if settings.subpixel_edges => {
+                let pts = subpixel_outline(images[v], class, &b)?;
+                fit_circle(&pts, start, Some(r * scale(v) / scale(1 - v)))
+            }
+            _ => None,
+        };
+        let fit = match sub {
+            Some(fit) => Some(fit),
+            None => {
+                // The blob's area-equivalent radius: its threshold shrinks the silhouette as
+                // it does the outline's.
+                let radius = full.map(|o| {
+                    let r = (o.area_px as f64 / std::f64::consts::PI).sqrt();
+                    r * scale(v) / scale(1 - v)
+                });
+                let pts = outline_on_background(images[v], class, &b)?;
+                fit_circle(&pts, start, radius)
+            }
+        };
+        let Some((c, r)) = fit else {
             return Ok(None);
         };
         let shift = ((c[0] - start[0]).powi(2) + (c[1] - start[1]).powi(2)).sqrt();
@@ -425,6 +501,72 @@ mod tests {
                 [c[0] + (r + w) * a.cos(), c[1] + (r + w) * a.sin()]
             })
             .collect()
+    }
+
+    /// A Lambertian sphere of radius `r` px centred at `c`, lit from `light` (image x right,
+    /// y down, z towards the camera) with a quarter ambient, dye `dye` at full light, on a
+    /// grey `bg`; each pixel the mean of 8×8 samples (the silhouette's coverage exact to
+    /// 1/64), plus a deterministic ±`noise` DN pattern.
+    fn shaded_sphere(c: [f64; 2], r: f64, light: [f64; 3], noise: f64) -> CameraImage {
+        let (w, h, bg, dye) = (80usize, 80usize, 200.0, [230.0, 60.0, 35.0]);
+        let ln = (light[0] * light[0] + light[1] * light[1] + light[2] * light[2]).sqrt();
+        let l = light.map(|x| x / ln);
+        let mut px = Vec::with_capacity(3 * w * h);
+        for row in 0..h {
+            for col in 0..w {
+                let mut acc = [0.0; 3];
+                for sy in 0..8 {
+                    for sx in 0..8 {
+                        let x = (col as f64 + (sx as f64 + 0.5) / 8.0 - 0.5 - c[0]) / r;
+                        let y = (row as f64 + (sy as f64 + 0.5) / 8.0 - 0.5 - c[1]) / r;
+                        let rho2 = x * x + y * y;
+                        for ch in 0..3 {
+                            acc[ch] += if rho2 < 1.0 {
+                                let n_dot_l = x * l[0] + y * l[1] + (1.0 - rho2).sqrt() * l[2];
+                                dye[ch] * (0.25 + 0.75 * n_dot_l.max(0.0))
+                            } else {
+                                bg
+                            } / 64.0;
+                        }
+                    }
+                }
+                let wobble = noise * ((row * 7 + col * 13) as f64).sin();
+                px.extend(acc.map(|v| (v + wobble).round().clamp(0.0, 255.0) as u8));
+            }
+        }
+        CameraImage {
+            width: w,
+            height: h,
+            pixels: magservo_core::Pixels::Rgb8(px),
+        }
+    }
+
+    #[test]
+    fn the_edge_circle_removes_the_thresholds_pull_towards_the_light() {
+        let class = ColourClass::new(
+            crate::colour::HsvRange::new([340.0, 35.0], [0.45, 1.0], [0.08, 1.0]).unwrap(),
+        );
+        // Lit from the upper right and in front; radii of the two robots' spheres in 002's
+        // views (9 and 13 px), at sub-pixel offsets.
+        for (c, r) in [([40.3, 37.6], 13.0), ([38.75, 41.2], 9.0)] {
+            for noise in [0.0, 2.0] {
+                let img = shaded_sphere(c, r, [1.0, -1.0, 1.2], noise);
+                let b = largest_blob(&img, &class, None, 20).unwrap().unwrap();
+                let off = |p: [f64; 2]| [p[0] - c[0], p[1] - c[1]];
+                let centroid = off([b.x_px, b.y_px]);
+                // The thresholded blob reaches further out on the lit side: its centroid lies
+                // a tenth of a pixel or more towards the light (up and to the right).
+                let towards = (centroid[0] - centroid[1]) / 2f64.sqrt();
+                assert!(towards > 0.08, "{centroid:?}");
+                let (e, re) = edge_circle(&img, &class, &b).unwrap().unwrap();
+                let e = off(e);
+                // Coverage to 1/64, the pattern and the shading's change over the last pixel
+                // leave under 0.01 px (measured 0.008 at most); the threshold's pull is ten
+                // times that.
+                assert!(e[0].abs() < 0.015 && e[1].abs() < 0.015, "r {r}: {e:?}");
+                assert!((re - r).abs() < 0.1, "radius {re} for {r}");
+            }
+        }
     }
 
     #[test]
