@@ -525,15 +525,31 @@ pub fn subpixel_outline(
         [px[i], px[i + 1], px[i + 2]]
     };
     let f = |p: [u8; 3]| p.map(f64::from);
-    // The edge along one strip: `at(k)` is the pixel k steps outwards from the outermost class
-    // pixel (k from −2 to 4, all inside the image); returns the edge's offset outwards from
-    // that pixel's centre, px.
-    let edge = |at: &dyn Fn(i64) -> [u8; 3]| -> Option<f64> {
-        let inside = |k: i64| class.contains_rgb(at(k));
+    // The class's pixels in the box grown by the strips' reach (4 px), classified once.
+    let (gx0, gy0) = (c0.saturating_sub(4), r0.saturating_sub(4));
+    let (gx1, gy1) = ((c1 + 4).min(w - 1), (r1 + 4).min(h - 1));
+    let gw = gx1 - gx0 + 1;
+    let mask: Vec<bool> = (gy0..=gy1)
+        .flat_map(|r| (gx0..=gx1).map(move |c| (c, r)))
+        .map(|(c, r)| class.contains_rgb(rgb(c, r)))
+        .collect();
+    let held = |c: usize, r: usize| mask[(r - gy0) * gw + (c - gx0)];
+    // The edge along one strip: `at(k)` is the pixel (column, row) k steps outwards from the
+    // outermost class pixel (k from −2 to 4, all inside the image); returns the edge's offset
+    // outwards from that pixel's centre, px.
+    let edge = |at: &dyn Fn(i64) -> (usize, usize)| -> Option<f64> {
+        let inside = |k: i64| {
+            let (c, r) = at(k);
+            held(c, r)
+        };
         if !(inside(-2) && inside(-1) && !inside(1) && !inside(2) && !inside(3) && !inside(4)) {
             return None;
         }
-        let (b3, b4) = (at(3), at(4));
+        let px = |k: i64| {
+            let (c, r) = at(k);
+            rgb(c, r)
+        };
+        let (b3, b4) = (px(3), px(4));
         if !background(rgb_to_hsv(b3)) || !background(rgb_to_hsv(b4)) {
             return None;
         }
@@ -547,7 +563,7 @@ pub fn subpixel_outline(
             if dd < 400.0 {
                 return None;
             }
-            let p = f(at(k));
+            let p = f(px(k));
             let q = [p[0] - b[0], p[1] - b[1], p[2] - b[2]];
             let along = q[0] * d[0] + q[1] * d[1] + q[2] * d[2];
             let off2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] - along * along / dd;
@@ -557,12 +573,12 @@ pub fn subpixel_outline(
         // least half covered, so the edge lies beyond its centre, and within 45° of the
         // strip that puts all of pixel −1 inside. Where pixel 0 holds less than half, S from
         // pixel −2 and the sum from pixel −1.
-        let s1 = f(at(-1));
+        let s1 = f(px(-1));
         let a0 = alpha(0, s1)?;
         if a0 >= 0.5 {
             Some(a0 + alpha(1, s1)? + alpha(2, s1)? - 0.5)
         } else {
-            let s2 = f(at(-2));
+            let s2 = f(px(-2));
             let mut cover = 0.0;
             for k in -1..=2 {
                 cover += alpha(k, s2)?;
@@ -573,7 +589,7 @@ pub fn subpixel_outline(
     let (cx, cy) = (blob.x_px, blob.y_px);
     let mut out = Vec::new();
     for r in r0..=r1 {
-        let row: Vec<bool> = (c0..=c1).map(|c| class.contains_rgb(rgb(c, r))).collect();
+        let row: Vec<bool> = (c0..=c1).map(|c| held(c, r)).collect();
         let (Some(first), Some(last)) = (row.iter().position(|&x| x), row.iter().rposition(|&x| x))
         else {
             continue;
@@ -586,13 +602,13 @@ pub fn subpixel_outline(
             if lo.min(hi) < 0 || lo.max(hi) >= w as i64 || (ce as f64 - cx).abs() < dy {
                 continue;
             }
-            if let Some(e) = edge(&|k| rgb(reach(k), r)) {
+            if let Some(e) = edge(&|k| (reach(k), r)) {
                 out.push([ce as f64 + dir as f64 * e, r as f64]);
             }
         }
     }
     for c in c0..=c1 {
-        let col: Vec<bool> = (r0..=r1).map(|r| class.contains_rgb(rgb(c, r))).collect();
+        let col: Vec<bool> = (r0..=r1).map(|r| held(c, r)).collect();
         let (Some(first), Some(last)) = (col.iter().position(|&x| x), col.iter().rposition(|&x| x))
         else {
             continue;
@@ -606,7 +622,7 @@ pub fn subpixel_outline(
             if lo.min(hi) < 0 || lo.max(hi) >= h as i64 || (re as f64 - cy).abs() <= dx {
                 continue;
             }
-            if let Some(e) = edge(&|k| rgb(c, reach(k))) {
+            if let Some(e) = edge(&|k| (c, reach(k))) {
                 out.push([c as f64, re as f64 + dir as f64 * e]);
             }
         }
