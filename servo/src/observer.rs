@@ -9,10 +9,26 @@
 //! the model, then correct with `L = (1 − p², (1 − p)²/T)`, which puts both poles of the error
 //! dynamics `(I − LC)A` at `p` (0 ≤ p < 1; p = e^{−ω_o T} for an observer bandwidth ω_o).
 //! The velocity estimate is `b u[k−1] + ŵ[k]`, the velocity over the last tick.
+//!
+//! Beyond 002, for a robot measured on one camera's ray only (wholly hidden in the other
+//! view, its depth along the ray unknown; [`Luenberger::update_across`]): along the ray the
+//! estimate coasts on the model with the slow mean of ŵ (time constant [`SLOW_BIAS_S`]) rather
+//! than ŵ itself, which the last few (often occluded, biased) measurements swing by tens of
+//! µm/s; and the first full measurement after n coasting ticks is taken whole along the ray,
+//! with ŵ corrected there by min(L₂, 1/(nT)) of the innovation: the position error a
+//! velocity error δ accumulates over the coast is δnT, so that gain recovers δ (as a Kalman
+//! filter whose variance grew over the coast would) instead of reading the whole coast's
+//! error as one tick's; the slow mean takes that correction too, weighted by nT/[`SLOW_BIAS_S`]
+//! (at most 1), since the next coast runs on it.
 
 use nalgebra::Vector3;
 
 use crate::ServoError;
+
+/// Time constant of the slow mean of ŵ that a coast along an unmeasured ray runs on, s: long
+/// against the observer's own (a few ticks) so that one occlusion's measurements move it
+/// little, short against the changes of the force model's error along a path.
+pub const SLOW_BIAS_S: f64 = 2.0;
 
 /// Luenberger observer of one robot (three independent axes).
 #[derive(Debug, Clone)]
@@ -23,6 +39,11 @@ pub struct Luenberger {
     l_vel_per_s: f64,
     pos_m: Vector3<f64>,
     bias_m_per_s: Vector3<f64>,
+    /// Slow mean of ŵ over full measurements ([`SLOW_BIAS_S`]), and how many went into it.
+    slow_bias_m_per_s: Vector3<f64>,
+    slow_count: u32,
+    /// The ray a coast runs along and its ticks so far.
+    coast: Option<(Vector3<f64>, u32)>,
     last_force_n: Vector3<f64>,
     started: bool,
 }
@@ -59,6 +80,9 @@ impl Luenberger {
             l_vel_per_s: (1.0 - pole).powi(2) / dt_s,
             pos_m: Vector3::zeros(),
             bias_m_per_s: Vector3::zeros(),
+            slow_bias_m_per_s: Vector3::zeros(),
+            slow_count: 0,
+            coast: None,
             last_force_n: Vector3::zeros(),
             started: false,
         })
@@ -78,8 +102,10 @@ impl Luenberger {
     /// [`Self::update`] with a measurement that says nothing along the unit vector
     /// `unobserved` (a position on one camera's ray at a depth not measured): the innovation's
     /// component along it is dropped, so along it the estimate runs on the model (the force
-    /// and ŵ) as in [`Self::coast`], and across it is corrected as usual. `None`: a full
-    /// measurement. A first measurement initialises the position whole.
+    /// and, from the coast's first tick, the slow mean of ŵ) as in [`Self::coast`], and across
+    /// it is corrected as usual. `None`: a full measurement; the first after a coast of n
+    /// ticks is taken whole along the coast's ray, ŵ corrected there by min(L₂, 1/(nT)) of the
+    /// innovation (module doc). A first measurement initialises the position whole.
     pub fn update_across(&mut self, measured_m: &Vector3<f64>, unobserved: Option<&Vector3<f64>>) {
         if !self.started {
             self.pos_m = *measured_m;
@@ -87,14 +113,48 @@ impl Luenberger {
             self.started = true;
             return;
         }
+        if let Some(d) = unobserved {
+            let ticks = match self.coast {
+                Some((_, n)) => n,
+                None => {
+                    // Along the ray, the slow mean replaces the last measurements' ŵ.
+                    let w = self.slow_bias_m_per_s - self.bias_m_per_s;
+                    self.bias_m_per_s += d * d.dot(&w);
+                    0
+                }
+            };
+            self.coast = Some((*d, ticks + 1));
+        }
         let predicted =
             self.pos_m + (self.last_force_n * self.b_m_per_n_s + self.bias_m_per_s) * self.dt_s;
         let mut r = measured_m - predicted;
-        if let Some(d) = unobserved {
-            r -= d * d.dot(&r);
+        match (unobserved, self.coast.take()) {
+            (Some(d), coast) => {
+                self.coast = coast;
+                r -= d * d.dot(&r);
+                self.pos_m = predicted + r * self.l_pos;
+                self.bias_m_per_s += r * self.l_vel_per_s;
+            }
+            (None, Some((d, n))) => {
+                let along = d * d.dot(&r);
+                let across = r - along;
+                let gain = self.l_vel_per_s.min(1.0 / (f64::from(n) * self.dt_s));
+                self.pos_m = predicted + across * self.l_pos + along;
+                self.bias_m_per_s += across * self.l_vel_per_s + along * gain;
+                // The coast's baseline nT against the slow mean's: a long coast's velocity
+                // error is as well known as the slow mean, and the next coast runs on it.
+                let weight = (f64::from(n) * self.dt_s / SLOW_BIAS_S).min(1.0);
+                self.slow_bias_m_per_s += along * (gain * weight);
+            }
+            (None, None) => {
+                self.pos_m = predicted + r * self.l_pos;
+                self.bias_m_per_s += r * self.l_vel_per_s;
+                // The slow mean: a running mean over its first SLOW_BIAS_S, then exponential.
+                self.slow_count = self.slow_count.saturating_add(1);
+                let a = (self.dt_s / SLOW_BIAS_S).max(1.0 / f64::from(self.slow_count));
+                self.slow_bias_m_per_s += (self.bias_m_per_s - self.slow_bias_m_per_s) * a;
+            }
         }
-        self.pos_m = predicted + r * self.l_pos;
-        self.bias_m_per_s += r * self.l_vel_per_s;
     }
 
     /// Predict over one tick without a measurement (a lost robot): the estimate runs on the
@@ -226,6 +286,73 @@ mod tests {
         a.update(&Vector3::new(1e-3, 0.0, 0.0));
         c.update_across(&Vector3::new(1e-3, 0.0, 0.0), None);
         assert_eq!(a.pos_m(), c.pos_m());
+    }
+
+    /// A robot moving along x at 100 µm/s under a force the model knows, its unexplained
+    /// velocity `w_true(k)` at tick k, measured with white noise of 0.3 µm per axis (the
+    /// stereo tracker's) and `offset(k)` added to x; wholly hidden in one view (x unmeasured)
+    /// on the ticks `hidden(k)`. Returns the largest |x̂ − x| over `judged(k)`, m.
+    fn run_hidden(
+        w_true: impl Fn(u32) -> f64,
+        offset: impl Fn(u32) -> f64,
+        hidden: impl Fn(u32) -> bool,
+        judged: impl Fn(u32) -> bool,
+    ) -> f64 {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+        let noise = Normal::new(0.0, 0.3e-6).unwrap();
+        let (dt, b) = (0.04, 200.0);
+        let f = Vector3::new(100e-6 / b, 0.0, 0.0);
+        let mut obs = Luenberger::new(dt, b, 0.5).unwrap();
+        let mut x = Vector3::new(0.0, 1e-3, -2e-3);
+        let mut worst: f64 = 0.0;
+        for k in 0..400 {
+            let n = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+            let y = x + n + Vector3::new(offset(k), 0.0, 0.0);
+            obs.update_across(&y, hidden(k).then_some(&Vector3::x()));
+            obs.set_force(f);
+            if judged(k) {
+                worst = worst.max((obs.pos_m().x - x.x).abs());
+            }
+            x += (f * b + Vector3::new(w_true(k), 0.0, 0.0)) * dt;
+        }
+        worst
+    }
+
+    #[test]
+    fn a_coast_along_the_ray_runs_on_the_slow_mean_of_the_unexplained_velocity() {
+        // 8 s seen whole with an unexplained 3 µm/s along x; then, as the robot goes behind
+        // the other, 4 ticks whose x is 5 µm off (a partly hidden view's biased fit: ŵ swings
+        // by 6.25/s × 5 µm ≈ 30 µm/s); then 4 s wholly hidden. The coast starts about the
+        // biased ticks' 5 µm off and drifts by what they moved the slow mean (≈ 1–2 µm/s):
+        // measured 13.4 µm at worst; bound 25 µm, the goal for a hidden robot. On ŵ
+        // itself, frozen at its swing, the same coast ended 85 µm off.
+        let worst = run_hidden(
+            |_| 3e-6,
+            |k| if (200..204).contains(&k) { 5e-6 } else { 0.0 },
+            |k| (204..304).contains(&k),
+            |k| (204..304).contains(&k),
+        );
+        assert!(worst < 25e-6, "{worst}");
+    }
+
+    #[test]
+    fn the_first_full_measurement_after_a_coast_recovers_the_velocity_error() {
+        // The unexplained velocity steps from 0 to 15 µm/s as the robot is wholly hidden for
+        // 4 s (100 ticks): the coast ends 60 µm off, as the model cannot know the step. One
+        // full measurement, then 2 s hidden again (the vortex's robot 2 as it leaves the
+        // other's shadow). The full measurement is taken whole along the ray and ŵ corrected
+        // by 1/(nT) of it, the 15 µm/s that made the error, so the second coast runs on the
+        // right velocity: measured 0.1 µm off at worst, bound 3 µm. With gain L₂ (as if
+        // the 60 µm were one tick's error) ŵ was kicked by ~375 µm/s and the second coast
+        // ended 0.7 mm off.
+        let step = |k| if k >= 200 { 15e-6 } else { 0.0 };
+        let coast = run_hidden(step, |_| 0.0, |k| (200..300).contains(&k), |k| k == 299);
+        assert!((coast - 60e-6).abs() < 5e-6, "{coast}");
+        let hidden = |k| (200..300).contains(&k) || (301..351).contains(&k);
+        let worst = run_hidden(step, |_| 0.0, hidden, |k| (301..351).contains(&k));
+        assert!(worst < 3e-6, "{worst}");
     }
 
     #[test]

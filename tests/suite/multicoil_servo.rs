@@ -527,9 +527,10 @@ fn the_image_path_servo_tracks_robot_1_behind_robot_2_within_microns() {
 #[ignore = "the three whole experiments on the image path: about 70 s in release"]
 fn each_experiment_completes_on_the_image_path_within_microns() {
     crate::common::init();
-    // Measured (seed 1, `servo --task ...`): path errors 3.8–5.1 µm RMS, measurement
-    // 3.9–5.3 µm rms, occluded 4.1–7.0 µm rms (letters: robot 1 in 310 ticks; vortex: 300
-    // and 511 ticks). Bounds: the goals as in the short test above.
+    // Measured (seed 1, `servo --task ...`): path errors 0.3–1.2 µm RMS (max 13.7),
+    // measurement 0.3–0.9 µm rms, occluded 0.3–7.1 µm rms (letters: robot 1 in 310 ticks;
+    // vortex: 294 and 504 ticks, robot 2 wholly hidden in camera 2 for about 4 s twice).
+    // Bounds: the goals as in the short test above.
     let rig = MulticoilRig::default();
     for (task, s) in whole_experiments(&rig) {
         for r in &s.robots {
