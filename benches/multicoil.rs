@@ -103,6 +103,14 @@ fn stereo(c: &mut Criterion) {
             tracker.estimate(black_box(&exposure(i))).unwrap()
         })
     });
+    // Baseline in the same process: 002's blob centroid instead of the sub-pixel outline.
+    tracker.settings.subpixel_edges = false;
+    c.bench_function("stereo_track_windows_centroid", |b| {
+        b.iter(|| {
+            i += 1;
+            tracker.estimate(black_box(&exposure(i))).unwrap()
+        })
+    });
 }
 
 criterion_group!(benches, bench, stereo);
