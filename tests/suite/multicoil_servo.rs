@@ -524,6 +524,29 @@ fn the_image_path_servo_tracks_robot_1_behind_robot_2_within_microns() {
 }
 
 #[test]
+fn the_image_path_servo_coasts_a_robot_wholly_hidden_in_one_view_within_microns() {
+    crate::common::init();
+    // `vortex`, first 100 s: from t ≈ 90.8 s robot 2 passes wholly behind robot 1 in camera
+    // 2 for about 4 s (twice, one visible tick between), moving at 122 µm/s along camera 1's
+    // ray, so its depth is unmeasured and the observer coasts on its model. Measured (seed
+    // 1): path errors 0.3 and 0.8 µm RMS, robot 2's max 10.6 µm; its measurement over its
+    // 504 occluded ticks (depth from the prediction where wholly hidden) 7.1 µm rms. With the
+    // observer's fixed gains its error reached 507 µm and robot 1's 424 µm (saturated
+    // coils). Bounds: the 25 µm for a hidden robot on the path error's max and the
+    // occluded measurement, 10 µm on the RMS.
+    let rig = MulticoilRig::default();
+    let s = multicoil_servo::run(&rig, Experiment::Vortex, Some(100.0), 1, None, None).unwrap();
+    assert_eq!(s.fault, None);
+    let r2 = &s.robots[1];
+    assert!(r2.occluded_ticks > 200, "{r2:?}");
+    assert!(r2.occluded_measurement_rms_um < 25.0, "{r2:?}");
+    for r in &s.robots {
+        assert!(r.error_rms_um < 10.0 && r.error_max_um < 25.0, "{r:?}");
+    }
+    assert!(s.peak_current_a <= rig.coils.current_limit_a);
+}
+
+#[test]
 #[ignore = "the three whole experiments on the image path: about 70 s in release"]
 fn each_experiment_completes_on_the_image_path_within_microns() {
     crate::common::init();
