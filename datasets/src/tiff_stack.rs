@@ -373,7 +373,17 @@ impl TiffStackSource {
         };
         let n = (w as usize) * (h as usize);
         if values.len() < n * channels {
-            return Err(tiff_err(&self.path, page, "truncated page"));
+            // A (3, rows, cols) array saved as one RGB page of separate planes (tifffile's
+            // guess for three frames) decodes to one plane.
+            let why = if channels > 1 && values.len() >= n {
+                format!(
+                    "{channels} colour channels in separate planes (PlanarConfiguration 2) are not \
+                     read; save the frames as grey pages (tifffile: photometric='minisblack')"
+                )
+            } else {
+                "truncated page".to_string()
+            };
+            return Err(tiff_err(&self.path, page, why));
         }
         // Colour to luminance (Rec. 601), alpha dropped.
         let grey: Vec<f64> = (0..n)
@@ -738,6 +748,59 @@ mod tests {
         std::fs::write(&path, lying_tiff(16, 8, 1)).unwrap();
         let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
         assert!(err.contains("1-bit samples are not supported"), "{err}");
+    }
+
+    #[test]
+    fn planar_colour_pages_are_named_not_called_truncated() {
+        // 4x2 RGB, 8 bits, PlanarConfiguration 2: three strips, one per channel (what
+        // tifffile writes for a (3, rows, cols) array unless told it is grey).
+        let (w, h) = (4u32, 2u32);
+        let n_entries = 10u32;
+        let ifd_end = 8 + 2 + n_entries * 12 + 4;
+        let (bits_at, offs_at, counts_at) = (ifd_end, ifd_end + 6, ifd_end + 18);
+        let data_at = ifd_end + 30;
+        let mut b = b"II*\0".to_vec();
+        b.extend_from_slice(&8u32.to_le_bytes());
+        let entries: [(u16, u16, u32, u32); 10] = [
+            (256, 4, 1, w),
+            (257, 4, 1, h),
+            (258, 3, 3, bits_at),   // BitsPerSample 8, 8, 8 (at an offset)
+            (259, 3, 1, 1),         // no compression
+            (262, 3, 1, 2),         // RGB
+            (273, 4, 3, offs_at),   // StripOffsets
+            (277, 3, 1, 3),         // SamplesPerPixel
+            (278, 4, 1, h),         // RowsPerStrip
+            (279, 4, 3, counts_at), // StripByteCounts
+            (284, 3, 1, 2),         // PlanarConfiguration: separate planes
+        ];
+        b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+        for (tag, ty, count, v) in entries {
+            b.extend_from_slice(&tag.to_le_bytes());
+            b.extend_from_slice(&ty.to_le_bytes());
+            b.extend_from_slice(&count.to_le_bytes());
+            if ty == 3 && count == 1 {
+                b.extend_from_slice(&(v as u16).to_le_bytes());
+                b.extend_from_slice(&[0, 0]);
+            } else {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        b.extend_from_slice(&0u32.to_le_bytes());
+        for _ in 0..3 {
+            b.extend_from_slice(&8u16.to_le_bytes());
+        }
+        for k in 0..3 {
+            b.extend_from_slice(&(data_at + k * w * h).to_le_bytes());
+        }
+        for _ in 0..3 {
+            b.extend_from_slice(&(w * h).to_le_bytes());
+        }
+        b.extend((0..3 * w * h).map(|i| i as u8));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("planar.tif");
+        std::fs::write(&path, b).unwrap();
+        let err = TiffStackSource::read_all(&path).unwrap_err().to_string();
+        assert!(err.contains("separate planes"), "{err}");
     }
 
     #[test]
