@@ -87,10 +87,13 @@ enum Command {
     /// Example: magservo track beads/stack.tif --lut bead.lut.csv --out positions.csv
     Track(crate::track_cmd::TrackArgs),
     /// Track the multi-coil rig's two robots in 3-D from two cameras (002 III.A): per view
-    /// the largest blob of each robot's HSV range, undistorted through the camera file's lens
-    /// model, triangulated (DLT refined on the reprojection error). A robot missing in a view
-    /// is lost in that frame (empty position); one seen only in part in a view is flagged
-    /// occluded and placed on the full view's ray at the depth of its last position.
+    /// the largest blob of each robot's HSV range, its centre the circle fitted to its
+    /// sub-pixel outline (--centroid: the blob's centroid, 002's), undistorted through the
+    /// camera file's lens model, triangulated (DLT refined on the reprojection error). A robot
+    /// partly hidden behind the other in a view is flagged occluded and measured from the
+    /// outline it keeps against the background; one wholly hidden there is placed on the
+    /// other view's ray at the depth of its last position, flagged occluded; one missing
+    /// otherwise is lost in that frame (empty position).
     ///
     /// Writes frame,robot,x_m,y_m,z_m,reproj_px,lost,occluded (m in camera 1's frame, or the
     /// rig's with --world; robot 1, 2 in the rig file's order).
