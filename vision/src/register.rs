@@ -639,17 +639,78 @@ pub fn find_beads(frame: &Frame, radius_px: f64, max_beads: usize) -> Vec<(f64, 
         if out.iter().any(|&(a, b)| (a - x).hypot(b - y) < min_sep) {
             continue;
         }
-        let half = (radius_px as usize).max(4);
-        let refined = crate::xy::symmetric_centre_within(frame, x, y, half, 0.01)
-            .filter(|&(a, b)| (a - x).hypot(b - y) < radius_px)
-            .unwrap_or((x, y));
-        out.push(refined);
+        out.push(refine_centre(frame, x, y, radius_px));
         if out.len() == max_beads {
             break;
         }
     }
     out
 }
+
+/// The centre of the bead near the block peak (x, y): the mirror-symmetry centre of a ±r px
+/// window (r = `radius_px`, within r of the peak) where the frame is nearly point-symmetric
+/// about it over a disc of 2r (as large as fits the frame; asymmetry at most [`ASYMMETRIC`],
+/// [`crate::xy::point_asymmetry`] over every other pixel). Otherwise the least asymmetric of
+/// the ±1.5r and ±2r windows' centres, the peak, and the most symmetric point of a 1 px grid
+/// over ±r about the peak, mirror-refined. The 1-D profiles are mirror-symmetric about a
+/// ring's crest too, so a window can lock onto one a ring spacing away: in polarised
+/// Lorenz–Mie holograms (128², r = 12) 15 of 200 frames came out 13 px off with the ±r
+/// window alone.
+fn refine_centre(frame: &Frame, x: f64, y: f64, radius_px: f64) -> (f64, f64) {
+    use crate::xy::{point_asymmetry, symmetric_centre_within};
+    let half = (radius_px as usize).max(4);
+    let room = |(a, b): (f64, f64)| {
+        let m = a
+            .min(b)
+            .min(frame.width as f64 - 1.0 - a)
+            .min(frame.height as f64 - 1.0 - b);
+        (m - 1.0).floor().max(0.0) as usize
+    };
+    let first = symmetric_centre_within(frame, x, y, half, 0.01)
+        .filter(|&(a, b)| (a - x).hypot(b - y) < radius_px);
+    // The disc every candidate is judged over: the largest about the peak and the first
+    // centre that stays in the frame, up to 2r.
+    let fits = room((x, y))
+        .min(first.map_or(usize::MAX, room))
+        .min(2 * half);
+    if fits < 4 {
+        return first.unwrap_or((x, y));
+    }
+    if let Some(c) = first {
+        if point_asymmetry(frame, c.0, c.1, fits, 2).is_some_and(|a| a <= ASYMMETRIC) {
+            return c;
+        }
+    }
+    let mut cands: Vec<(f64, f64)> = vec![(x, y)];
+    cands.extend(first);
+    for h in [half * 3 / 2, 2 * half] {
+        cands.extend(
+            symmetric_centre_within(frame, x, y, h, 0.01)
+                .filter(|&(a, b)| (a - x).hypot(b - y) < 2.0 * radius_px),
+        );
+    }
+    let r = half as i64;
+    let grid = (-r..=r)
+        .flat_map(|dy| (-r..=r).map(move |dx| (x + dx as f64, y + dy as f64)))
+        .filter(|&c| room(c) >= fits)
+        .filter_map(|c| point_asymmetry(frame, c.0, c.1, fits, 2).map(|a| (c, a)))
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((g, _)) = grid {
+        cands.push(g);
+        cands.extend(symmetric_centre_within(frame, g.0, g.1, half, 0.01));
+    }
+    cands
+        .into_iter()
+        .filter(|&c| room(c) >= fits)
+        .filter_map(|c| point_asymmetry(frame, c.0, c.1, fits, 1).map(|a| (c, a)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(first.unwrap_or((x, y)), |(c, _)| c)
+}
+
+/// Point asymmetry above which [`refine_centre`]'s candidates are searched again on a grid: a
+/// bead's centre scores its noise share (≪ 0.5 for a bead that stands out of the background),
+/// a point a ring spacing off about 1.
+const ASYMMETRIC: f64 = 0.5;
 
 /// Median of every `step`-th sample (the upper one of an even count), by a two-level
 /// histogram: the high byte's bin, then the low byte within it.

@@ -165,6 +165,48 @@ pub fn symmetric_centre_within(
     Some((x, y))
 }
 
+/// Point asymmetry of the frame about (x, y) over the disc of `radius` px:
+/// `Σ (I(p) − I(p′))² / Σ ((I(p) − m)² + (I(p′) − m)²)` over the pixel pairs p, p′ mirrored
+/// through the centre (rounded to the nearest half pixel, so that the pairs are whole pixels),
+/// m their mean, over every `stride`-th row and column of the disc: 0 for a centrosymmetric
+/// pattern, about 1 for an unrelated one. A bead's image
+/// is centrosymmetric about its centre whatever the illumination's polarisation (|E|² is even
+/// under r → −r for a sphere), so this tells its centre from a ring's crest, about which a 1-D
+/// profile is mirror-symmetric too. `None` when the disc leaves the frame or is flat.
+pub fn point_asymmetry(frame: &Frame, x: f64, y: f64, radius: usize, stride: usize) -> Option<f64> {
+    let (sx, sy) = ((2.0 * x).round() as i64, (2.0 * y).round() as i64);
+    let r = radius as i64;
+    // The pairs (px, py) and (sx − px, sy − py): both inside the frame for |p − c| ≤ r.
+    let (lo_x, hi_x) = ((sx - 2 * r).div_euclid(2), (sx + 2 * r + 1).div_euclid(2));
+    let (lo_y, hi_y) = ((sy - 2 * r).div_euclid(2), (sy + 2 * r + 1).div_euclid(2));
+    if lo_x < 0 || lo_y < 0 || hi_x >= frame.width as i64 || hi_y >= frame.height as i64 {
+        return None;
+    }
+    let at = |c: i64, row: i64| frame.pixels[row as usize * frame.width + c as usize] as f64;
+    let r2 = (2 * r) * (2 * r);
+    let (mut diff, mut sum, mut sum2, mut n) = (0.0, 0.0, 0.0, 0usize);
+    for py in (lo_y..=hi_y).step_by(stride.max(1)) {
+        let dy = 2 * py - sy;
+        for px in (lo_x..=hi_x).step_by(stride.max(1)) {
+            let dx = 2 * px - sx;
+            // Each pair once: the half plane dy < 0, or dy = 0 and dx < 0.
+            if dx * dx + dy * dy > r2 || dy > 0 || (dy == 0 && dx >= 0) {
+                continue;
+            }
+            let (a, b) = (at(px, py), at(sx - px, sy - py));
+            diff += (a - b) * (a - b);
+            sum += a + b;
+            sum2 += a * a + b * b;
+            n += 2;
+        }
+    }
+    if n == 0 {
+        return None;
+    }
+    let var = sum2 - sum * sum / n as f64;
+    (var > 0.0).then(|| diff / var)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
