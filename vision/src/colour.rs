@@ -379,19 +379,11 @@ fn components(r: PixelRect, mut inside: impl FnMut(usize, usize) -> bool) -> Vec
     out
 }
 
-/// The outline of `blob` where it borders the background: the midpoints of the cracks
-/// between the class's pixels in the blob's box and the background pixels outside it, those
-/// 4-connected to the box's surroundings (so the holes a specular highlight leaves inside are
-/// not outline). A background pixel is below the class's saturation and either grey
-/// (saturation < 0.1) or of the class's hue (the dye mixed with the background at the
-/// silhouette). Cracks against other pixels (another robot, or pixels mixed with it) are left
-/// out: there the edge is the other robot's silhouette, not this one's. Points in px, centre
-/// of pixel (0, 0) at (0, 0).
-pub fn outline_on_background(
-    image: &CameraImage,
-    class: &ColourClass,
+/// The RGB-8 pixels and size of `image`, checked to hold `blob`'s box.
+fn rgb_around<'a>(
+    image: &'a CameraImage,
     blob: &Blob,
-) -> Result<Vec<[f64; 2]>, VisionError> {
+) -> Result<(&'a [u8], usize, usize), VisionError> {
     let Pixels::Rgb8(px) = &image.pixels else {
         return Err(VisionError::BadColour(
             "colour tracking needs an RGB-8 image, not a mono one".into(),
@@ -405,6 +397,24 @@ pub fn outline_on_background(
             blob.bbox
         )));
     }
+    Ok((px, w, h))
+}
+
+/// The outline of `blob` where it borders the background: the midpoints of the cracks
+/// between the class's pixels in the blob's box and the background pixels outside it, those
+/// 4-connected to the box's surroundings (so the holes a specular highlight leaves inside are
+/// not outline). A background pixel is below the class's saturation and either grey
+/// (saturation < 0.1) or of the class's hue (the dye mixed with the background at the
+/// silhouette). Cracks against other pixels (another robot, or pixels mixed with it) are left
+/// out: there the edge is the other robot's silhouette, not this one's. Points in px, centre
+/// of pixel (0, 0) at (0, 0).
+pub fn outline_on_background(
+    image: &CameraImage,
+    class: &ColourClass,
+    blob: &Blob,
+) -> Result<Vec<[f64; 2]>, VisionError> {
+    let (px, w, h) = rgb_around(image, blob)?;
+    let [c0, c1, r0, r1] = blob.bbox;
     // The box grown by one pixel (clipped to the image).
     let (x0, x1, y0, y1) = (
         c0.saturating_sub(1),
@@ -505,19 +515,8 @@ pub fn subpixel_outline(
     class: &ColourClass,
     blob: &Blob,
 ) -> Result<Vec<[f64; 2]>, VisionError> {
-    let Pixels::Rgb8(px) = &image.pixels else {
-        return Err(VisionError::BadColour(
-            "colour tracking needs an RGB-8 image, not a mono one".into(),
-        ));
-    };
-    let (w, h) = (image.width, image.height);
+    let (px, w, h) = rgb_around(image, blob)?;
     let [c0, c1, r0, r1] = blob.bbox;
-    if c1 >= w || r1 >= h || c0 > c1 || r0 > r1 {
-        return Err(VisionError::BadColour(format!(
-            "blob box {:?} leaves the {w}x{h} image",
-            blob.bbox
-        )));
-    }
     let s_min = class.range().sat[0];
     let background = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
     let rgb = |c: usize, r: usize| {
