@@ -107,8 +107,10 @@ pub fn track_pair(
     // First pass: blobs and the plain triangulation of every robot.
     let mut found: Vec<([Option<Blob>; 2], Option<Triangulated>)> =
         Vec::with_capacity(classes.len());
-    // Per robot and view, the circle fitted to the sub-pixel outline (centre, radius; px).
+    // Per robot and view, the sub-pixel outline and the circle fitted to it (centre, radius;
+    // px): an occluded view's refit reuses the outline.
     let mut circles: Vec<[Option<Circle>; 2]> = Vec::with_capacity(classes.len());
+    let mut outlines: Vec<[Vec<[f64; 2]>; 2]> = Vec::with_capacity(classes.len());
     // Without regions, each view's subsample is classified once for every robot.
     let search =
         |image| largest_blobs_coarse(image, classes, settings.coarse_step, settings.min_area_px);
@@ -132,10 +134,12 @@ pub fn track_pair(
             };
         }
         let mut circle = [None; 2];
+        let mut outline = [Vec::new(), Vec::new()];
         if settings.subpixel_edges {
             for v in 0..2 {
                 if let Some(b) = &blobs[v] {
-                    circle[v] = edge_circle(images[v], class, b)?;
+                    outline[v] = subpixel_outline(images[v], class, b)?;
+                    circle[v] = outline_circle(&outline[v], b);
                 }
             }
         }
@@ -158,6 +162,7 @@ pub fn track_pair(
         };
         found.push((blobs, tri));
         circles.push(circle);
+        outlines.push(outline);
     }
     // A robot is occluded in a view when another robot's blob touches its own there and the
     // other is nearer to that camera (it hides part of this one), or when its blob is much
@@ -217,6 +222,7 @@ pub fn track_pair(
             &classes[j],
             blobs,
             &circles[j],
+            &outlines[j],
             hidden,
             &x,
             settings,
@@ -345,20 +351,24 @@ pub fn edge_circle(
     class: &ColourClass,
     blob: &Blob,
 ) -> Result<Option<Circle>, VisionError> {
-    let pts = subpixel_outline(image, class, blob)?;
+    Ok(outline_circle(&subpixel_outline(image, class, blob)?, blob))
+}
+
+/// [`edge_circle`] of the outline `pts` already measured.
+fn outline_circle(pts: &[[f64; 2]], blob: &Blob) -> Option<Circle> {
     let start = [blob.x_px, blob.y_px];
     let r_area = (blob.area_px as f64 / std::f64::consts::PI).sqrt();
-    Ok(fit_circle(&pts, start, None).filter(|(c, r)| {
+    fit_circle(pts, start, None).filter(|(c, r)| {
         let shift = ((c[0] - start[0]).powi(2) + (c[1] - start[1]).powi(2)).sqrt();
         shift < 1.0 && (r - r_area).abs() < 1.0
-    }))
+    })
 }
 
 /// Re-measure an occluded robot: in each hidden view the circle fitted to its outline against
 /// the background ([`fit_circle`]), radius from the full view's scaled by the two views' f/Z
 /// (free when both are hidden), started at the plain estimate `x`'s projection; the full view
 /// keeps its centre; then the two views triangulated. The outline and the full view's radius
-/// are the sub-pixel ones ([`subpixel_outline`], `circles`) where the full view has its edge
+/// are the sub-pixel ones (`outlines`, `circles`) where the full view has its edge
 /// circle and the fit succeeds, else the threshold's outline ([`outline_on_background`]) and
 /// the full blob's area-equivalent radius. `None` when a fit fails (too few points, a
 /// singular or poor fit, or a centre further than the radius from the start).
@@ -370,6 +380,7 @@ fn refit_hidden(
     class: &ColourClass,
     blobs: &[Option<Blob>; 2],
     circles: &[Option<Circle>; 2],
+    outlines: &[Vec<[f64; 2]>; 2],
     hidden: [bool; 2],
     x: &Vector3<f64>,
     settings: &StereoSettings,
@@ -389,8 +400,7 @@ fn refit_hidden(
         // The sub-pixel outline with the full view's edge radius, where there is one.
         let sub = match (full, circles[1 - v]) {
             (Some(_), Some((_, r))) if settings.subpixel_edges => {
-                let pts = subpixel_outline(images[v], class, &b)?;
-                fit_circle(&pts, start, Some(r * scale(v) / scale(1 - v)))
+                fit_circle(&outlines[v], start, Some(r * scale(v) / scale(1 - v)))
             }
             _ => None,
         };
