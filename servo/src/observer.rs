@@ -128,14 +128,14 @@ impl Luenberger {
         let predicted =
             self.pos_m + (self.last_force_n * self.b_m_per_n_s + self.bias_m_per_s) * self.dt_s;
         let mut r = measured_m - predicted;
-        match (unobserved, self.coast.take()) {
-            (Some(d), coast) => {
-                self.coast = coast;
+        match (unobserved, self.coast) {
+            (Some(d), _) => {
                 r -= d * d.dot(&r);
                 self.pos_m = predicted + r * self.l_pos;
                 self.bias_m_per_s += r * self.l_vel_per_s;
             }
             (None, Some((d, n))) => {
+                self.coast = None;
                 let along = d * d.dot(&r);
                 let across = r - along;
                 let gain = self.l_vel_per_s.min(1.0 / (f64::from(n) * self.dt_s));
