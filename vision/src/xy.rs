@@ -169,10 +169,9 @@ pub fn symmetric_centre_within(
 /// `Σ (I(p) − I(p′))² / Σ ((I(p) − m)² + (I(p′) − m)²)` over the pixel pairs p, p′ mirrored
 /// through the centre (rounded to the nearest half pixel, so that the pairs are whole pixels),
 /// m their mean, over every `stride`-th row and column of the disc: 0 for a centrosymmetric
-/// pattern, about 1 for an unrelated one. A bead's image
-/// is centrosymmetric about its centre whatever the illumination's polarisation (|E|² is even
-/// under r → −r for a sphere), so this tells its centre from a ring's crest, about which a 1-D
-/// profile is mirror-symmetric too. `None` when the disc leaves the frame or is flat.
+/// pattern, about 1 for an unrelated one. A bead's image is centrosymmetric about its centre
+/// whatever the illumination's polarisation (|E|² is even under r → −r for a sphere), so this
+/// tells its centre from a ring's crest, about which a 1-D profile is mirror-symmetric too. `None` when the disc leaves the frame or is flat.
 pub fn point_asymmetry(frame: &Frame, x: f64, y: f64, radius: usize, stride: usize) -> Option<f64> {
     let (sx, sy) = ((2.0 * x).round() as i64, (2.0 * y).round() as i64);
     let r = radius as i64;
@@ -185,11 +184,12 @@ pub fn point_asymmetry(frame: &Frame, x: f64, y: f64, radius: usize, stride: usi
     let at = |c: i64, row: i64| frame.pixels[row as usize * frame.width + c as usize] as f64;
     let r2 = (2 * r) * (2 * r);
     let (mut diff, mut sum, mut sum2, mut n) = (0.0, 0.0, 0.0, 0usize);
-    for py in (lo_y..=hi_y).step_by(stride.max(1)) {
+    // Each pair once, from its upper half (dy ≤ 0, so rows up to the centre's).
+    for py in (lo_y..=sy.div_euclid(2)).step_by(stride.max(1)) {
         let dy = 2 * py - sy;
         for px in (lo_x..=hi_x).step_by(stride.max(1)) {
             let dx = 2 * px - sx;
-            // Each pair once: the half plane dy < 0, or dy = 0 and dx < 0.
+            // The half plane dy < 0, or dy = 0 and dx < 0.
             if dx * dx + dy * dy > r2 || dy > 0 || (dy == 0 && dx >= 0) {
                 continue;
             }
