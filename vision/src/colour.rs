@@ -585,44 +585,48 @@ pub fn subpixel_outline(
             Some(cover - 1.5)
         }
     };
-    let (cx, cy) = (blob.x_px, blob.y_px);
+    // Rows (left and right edges), then columns (top and bottom): per line its outermost
+    // class pixels, each strip running outwards along the line. `pixel(line, a)` is the
+    // (column, row) at position `a` along `line`.
     let mut out = Vec::new();
-    for r in r0..=r1 {
-        let row: Vec<bool> = (c0..=c1).map(|c| held(c, r)).collect();
-        let (Some(first), Some(last)) = (row.iter().position(|&x| x), row.iter().rposition(|&x| x))
-        else {
-            continue;
+    for columns in [false, true] {
+        let pixel = |line: usize, a: usize| if columns { (line, a) } else { (a, line) };
+        let ((l0, l1), (a0, a1), n, centre_l, centre_a) = if columns {
+            ((c0, c1), (r0, r1), h, blob.x_px, blob.y_px)
+        } else {
+            ((r0, r1), (c0, c1), w, blob.y_px, blob.x_px)
         };
-        let dy = (r as f64 - cy).abs();
-        for (ce, dir) in [(c0 + first, -1i64), (c0 + last, 1)] {
-            let reach = |k: i64| (ce as i64 + dir * k).clamp(0, w as i64 - 1) as usize;
-            let lo = ce as i64 + dir * -2;
-            let hi = ce as i64 + dir * 4;
-            if lo.min(hi) < 0 || lo.max(hi) >= w as i64 || (ce as f64 - cx).abs() < dy {
+        for l in l0..=l1 {
+            let line: Vec<bool> = (a0..=a1)
+                .map(|a| {
+                    let (c, r) = pixel(l, a);
+                    held(c, r)
+                })
+                .collect();
+            let (Some(first), Some(last)) =
+                (line.iter().position(|&x| x), line.iter().rposition(|&x| x))
+            else {
                 continue;
-            }
-            if let Some(e) = edge(&|k| (reach(k), r)) {
-                out.push([ce as f64 + dir as f64 * e, r as f64]);
-            }
-        }
-    }
-    for c in c0..=c1 {
-        let col: Vec<bool> = (r0..=r1).map(|r| held(c, r)).collect();
-        let (Some(first), Some(last)) = (col.iter().position(|&x| x), col.iter().rposition(|&x| x))
-        else {
-            continue;
-        };
-        let dx = (c as f64 - cx).abs();
-        for (re, dir) in [(r0 + first, -1i64), (r0 + last, 1)] {
-            let reach = |k: i64| (re as i64 + dir * k).clamp(0, h as i64 - 1) as usize;
-            let lo = re as i64 + dir * -2;
-            let hi = re as i64 + dir * 4;
-            // Strictly beyond 45°: a diagonal pixel is the rows' (no point twice).
-            if lo.min(hi) < 0 || lo.max(hi) >= h as i64 || (re as f64 - cy).abs() <= dx {
-                continue;
-            }
-            if let Some(e) = edge(&|k| (c, reach(k))) {
-                out.push([c as f64, re as f64 + dir as f64 * e]);
+            };
+            let across = (l as f64 - centre_l).abs();
+            for (ae, dir) in [(a0 + first, -1i64), (a0 + last, 1)] {
+                let reach = |k: i64| (ae as i64 + dir * k).clamp(0, n as i64 - 1) as usize;
+                let lo = ae as i64 + dir * -2;
+                let hi = ae as i64 + dir * 4;
+                let off = (ae as f64 - centre_a).abs();
+                // Within 45° of the line; a diagonal pixel is the rows' (no point twice).
+                let steep = if columns { off <= across } else { off < across };
+                if lo.min(hi) < 0 || lo.max(hi) >= n as i64 || steep {
+                    continue;
+                }
+                if let Some(e) = edge(&|k| pixel(l, reach(k))) {
+                    let along = ae as f64 + dir as f64 * e;
+                    out.push(if columns {
+                        [l as f64, along]
+                    } else {
+                        [along, l as f64]
+                    });
+                }
             }
         }
     }
