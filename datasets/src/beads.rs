@@ -52,7 +52,7 @@ use rand_xoshiro::rand_core::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use crate::mie;
-use crate::noise::LaneRng;
+use crate::noise::{guided_index, LaneRng, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK};
 use crate::DatasetError;
 
 type C = Complex<f64>;
@@ -638,26 +638,27 @@ impl Sensor {
 /// (the background): the distribution of `round((e + √(e + σ_r²) ξ)/g)` clipped to the bit
 /// depth, which is what `Sensor::sample` draws, by inverse CDF with a guide table. The CDF
 /// is held in 64-bit fixed point (`Φ` from `erfc`, tails from the complement, so
-/// probabilities are exact to 2⁻⁶⁴ in both tails); a 12-bit uniform picks one of 4096 guide
-/// entries (8 KB, in L1), which names the DN outright when its whole quantile interval lies
-/// in one DN (all but about one entry in 40 at the default sensor) and otherwise starts a
-/// search with 52 more random bits. So a background pixel costs 12 random bits and one table
-/// read.
+/// probabilities are exact to 2⁻⁶⁴ in both tails); a 14-bit uniform picks one of 16,384
+/// guide entries (32 KB), which names the DN outright when its whole quantile interval lies
+/// in one DN (all but about one entry in 140 at the default sensor) and otherwise starts a
+/// search with 50 more random bits. So a background pixel costs 16 random bits and one table
+/// read (by vector gathers where the CPU has AVX2).
 #[derive(Debug, Clone)]
 pub struct LevelSampler {
     kmin: u16,
     /// `cdf[i]` = P(DN ≤ kmin + i) · 2⁶⁴ (the last is `u64::MAX`).
     cdf: Vec<u64>,
-    /// Per 12-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`].
-    guide: Box<[u16; 1 << LevelSampler::GUIDE_BITS]>,
+    /// Per 14-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`] (one
+    /// more entry, 0, pads the table for [`LaneRng::fill_guided`]'s gathers).
+    guide: Vec<u16>,
     /// Per interval: the first candidate index of the search.
     start: Vec<u16>,
 }
 
 impl LevelSampler {
-    const SPLIT: u16 = u16::MAX;
+    const SPLIT: u16 = GUIDE_MARK;
     /// Random bits that pick a guide entry.
-    pub const GUIDE_BITS: u32 = 12;
+    pub const GUIDE_BITS: u32 = GUIDE_BITS;
 
     /// The sampler of `sensor` at `e` electrons, or None where it does not apply (a noiseless
     /// sensor, or `e` < 1000 e⁻, where shot noise is Poisson).
@@ -706,7 +707,7 @@ impl LevelSampler {
         }
         // The index a uniform u maps to: the first i with u < cdf[i].
         let b = Self::GUIDE_BITS;
-        let mut guide = Box::new([0u16; 1 << Self::GUIDE_BITS]);
+        let mut guide = vec![0u16; (1 << Self::GUIDE_BITS) + 1];
         let mut start = vec![0u16; 1 << b];
         let mut i = 0usize;
         for j in 0..(1u64 << b) {
@@ -729,7 +730,7 @@ impl LevelSampler {
         })
     }
 
-    /// The DN for the [`Self::GUIDE_BITS`] random bits `j` (the low bits of `j`; 52 more are
+    /// The DN for the [`Self::GUIDE_BITS`] random bits `j` (the low bits of `j`; 50 more are
     /// drawn from `rng` when `j`'s quantile interval spans two DN).
     #[inline]
     pub fn sample(&self, j: u64, rng: &mut ImageRng) -> u16 {
@@ -747,40 +748,28 @@ impl LevelSampler {
         self.kmin + i as u16
     }
 
-    /// Fill `out` with independent draws, four pixels from each 64-bit draw: each pixel's
-    /// low [`Self::GUIDE_BITS`] of its 16 bits pick its guide entry ([`Self::sample`]'s
-    /// draw from the same bits; a split entry draws its 52 further bits from `rng` after the
-    /// loop, so that the loop itself is a table read per pixel).
+    /// Fill `out` with independent draws, sixteen pixels from each step of `lanes`
+    /// ([`LaneRng::fill_guided`]: the low [`Self::GUIDE_BITS`] of each pixel's 16-bit field
+    /// pick its guide entry, [`Self::sample`]'s draw from the same bits). A block with a
+    /// split entry is redrawn after the loop, its split pixels by [`Self::sample`] with
+    /// their own bits and 50 more from `rng`, in order (about one block in nine at the
+    /// default sensor), so the loop itself is a table read per pixel; the last pixels of an
+    /// odd length are drawn by [`Self::sample`] from `rng`.
     #[inline(always)]
-    pub fn fill(&self, out: &mut [u16], rng: &mut ImageRng) {
-        let guide: &[u16; 1 << Self::GUIDE_BITS] = &self.guide;
-        let mask = (1u64 << Self::GUIDE_BITS) - 1;
-        // A chunk with a split entry is noted with its bits, and its split pixels are drawn
-        // after the loop, in order (about one chunk in ten at the default sensor), so the
-        // loop itself never calls the generator's slow path.
-        let mut split_chunks: Vec<(usize, u64)> = Vec::new();
-        let mut chunks = out.chunks_exact_mut(4);
-        for (n, c) in (&mut chunks).enumerate() {
-            let bits = rng.next_u64();
-            let mut split = false;
-            for (k, p) in c.iter_mut().enumerate() {
-                let g = guide[((bits >> (16 * k)) & mask) as usize];
-                *p = self.kmin.wrapping_add(g);
-                split |= g == Self::SPLIT;
-            }
-            if split {
-                split_chunks.push((n, bits));
-            }
-        }
-        for p in chunks.into_remainder() {
+    pub fn fill(&self, out: &mut [u16], lanes: &mut LaneRng, rng: &mut ImageRng) {
+        let whole = out.len() - out.len() % GUIDED_PER_STEP;
+        let (blocks, rest) = out.split_at_mut(whole);
+        let mut marked = Vec::new();
+        lanes.fill_guided(&self.guide, self.kmin, blocks, &mut marked);
+        for p in rest {
             *p = self.sample(rng.next_u64(), rng);
         }
-        for (n, bits) in split_chunks {
-            for k in 0..4 {
-                let j = (bits >> (16 * k)) & mask;
-                if guide[j as usize] == Self::SPLIT {
-                    out[4 * n + k] = self.sample(j, rng);
-                }
+        for (n, draws, mut split) in marked {
+            while split != 0 {
+                let p = split.trailing_zeros() as usize;
+                split &= split - 1;
+                let j = guided_index(&draws, p);
+                blocks[GUIDED_PER_STEP * n + p] = self.sample(j as u64, rng);
             }
         }
     }
@@ -871,25 +860,26 @@ impl FastCamera {
         let height = pixels.len() / width.max(1);
         let mut lanes = LaneRng::from_rng(rng);
         // Pixels no bead can reach: the background's draws.
-        let background = |out: &mut [u16], rng: &mut ImageRng| match &self.background {
-            Some(ls) => ls.fill(out, rng),
-            None => {
-                for p in out.iter_mut() {
-                    *p = sensor.sample_one(bg, rng);
+        let background =
+            |out: &mut [u16], lanes: &mut LaneRng, rng: &mut ImageRng| match &self.background {
+                Some(ls) => ls.fill(out, lanes, rng),
+                None => {
+                    for p in out.iter_mut() {
+                        *p = sensor.sample_one(bg, rng);
+                    }
                 }
-            }
-        };
+            };
         let mut xi = Vec::new();
         // The rows before the next one with beads, still to fill.
         let mut next_row = 0;
         fast_rows(model, bg, width, height, scene, |row, lo, row_e| {
             let (start, end) = (row * width + lo, row * width + lo + row_e.len());
-            background(&mut pixels[next_row * width..start], rng);
-            background(&mut pixels[end..(row + 1) * width], rng);
+            background(&mut pixels[next_row * width..start], &mut lanes, rng);
+            background(&mut pixels[end..(row + 1) * width], &mut lanes, rng);
             sensor.sample_row(row_e, &mut pixels[start..end], &mut xi, &mut lanes, rng);
             next_row = row + 1;
         });
-        background(&mut pixels[next_row * width..], rng);
+        background(&mut pixels[next_row * width..], &mut lanes, rng);
     }
 }
 
@@ -900,7 +890,7 @@ impl FastCamera {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod simd {
-    use super::{BeadModel, BeadScene, FastCamera, ImageRng};
+    use super::{BeadModel, BeadScene, FastCamera, ImageRng, PIXEL_HARMONICS, PROFILE_STEP_PX};
 
     /// The frame's pixels by the AVX-512 copy (where the CPU has AVX-512 F/BW/VL/DQ and
     /// `avx512` is true) or the AVX2 one, or false (nothing drawn) when this CPU lacks AVX2 or
@@ -927,6 +917,177 @@ mod simd {
             unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) };
         }
         true
+    }
+
+    /// [`super::bead_row_table`] four pixels at a time, or false (nothing drawn) when this
+    /// CPU lacks AVX2 or FMA.
+    #[inline(always)]
+    pub(super) fn table_row(
+        table: &[f64],
+        r: f64,
+        background_e: f64,
+        centre: (f64, f64),
+        row: usize,
+        cols: (usize, usize),
+        out: &mut [f64],
+    ) -> bool {
+        use std::arch::is_x86_feature_detected as has;
+        if !(has!("avx2") && has!("fma")) {
+            return false;
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked above); the loads and stores below go
+        // through bounds-checked slices.
+        unsafe { table_row_avx2(table, r, background_e, centre, row, cols, out) };
+        true
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn table_row_avx2(
+        table: &[f64],
+        r: f64,
+        background_e: f64,
+        (x, y): (f64, f64),
+        row: usize,
+        (c_lo, c_hi): (usize, usize),
+        out: &mut [f64],
+    ) {
+        use std::arch::x86_64::*;
+        let dy = row as f64 - y;
+        let y2 = dy * dy;
+        let last = table.len() / PIXEL_HARMONICS - 2;
+        let reach = (r + 1.0) * (r + 1.0);
+        let (y2v, xv) = (_mm256_set1_pd(y2), _mm256_set1_pd(x));
+        let reachv = _mm256_set1_pd(reach);
+        let inv = _mm256_set1_pd(1.0 / PROFILE_STEP_PX);
+        let (zero, one, two, eight) = (
+            _mm256_setzero_pd(),
+            _mm256_set1_pd(1.0),
+            _mm256_set1_pd(2.0),
+            _mm256_set1_pd(8.0),
+        );
+        let bg = _mm256_set1_pd(background_e);
+        let lastv = _mm_set1_epi32(last as i32);
+        let n = (c_hi + 1).saturating_sub(c_lo);
+        let whole = n - n % 4;
+        // A row entry's six values: (M₀, M₄, M₈) at node i, then at node i + 1.
+        let at = |i: i32| -> (__m256d, __m128d) {
+            let a = &table[3 * i as usize..3 * i as usize + 6];
+            let (a, b): (&[f64; 4], &[f64; 2]) = (
+                a[..4].try_into().expect("four"),
+                a[4..].try_into().expect("two"),
+            );
+            // SAFETY: `a` and `b` are 32 and 16 readable bytes; the loads are unaligned.
+            unsafe { (_mm256_loadu_pd(a.as_ptr()), _mm_loadu_pd(b.as_ptr())) }
+        };
+        // In blocks of columns, in two passes: the square roots and divisions first, then
+        // the look-ups, so that neither pass's iterations wait on one long chain of both.
+        const BLOCK: usize = 64;
+        let (mut wb, mut c4b, mut inb) = ([0.0f64; BLOCK], [0.0f64; BLOCK], [0.0f64; BLOCK]);
+        let mut ib = [0i32; BLOCK];
+        for b0 in (0..whole).step_by(BLOCK) {
+            let len = BLOCK.min(whole - b0);
+            let mut any = false;
+            for k in (0..len).step_by(4) {
+                let c = (c_lo + b0 + k) as f64;
+                let cols = _mm256_setr_pd(c, c + 1.0, c + 2.0, c + 3.0);
+                let dx = _mm256_sub_pd(cols, xv);
+                let x2 = _mm256_mul_pd(dx, dx);
+                let d2 = _mm256_add_pd(x2, y2v);
+                let inside = _mm256_cmp_pd::<_CMP_LE_OQ>(d2, reachv);
+                any |= _mm256_movemask_pd(inside) != 0;
+                let t = _mm256_mul_pd(_mm256_sqrt_pd(d2), inv);
+                let q = _mm256_div_pd(
+                    _mm256_mul_pd(_mm256_mul_pd(eight, x2), y2v),
+                    _mm256_mul_pd(d2, d2),
+                );
+                let c4 = _mm256_blendv_pd(
+                    one,
+                    _mm256_sub_pd(one, q),
+                    _mm256_cmp_pd::<_CMP_GT_OQ>(d2, zero),
+                );
+                let i = _mm_min_epi32(_mm256_cvttpd_epi32(t), lastv);
+                let w = _mm256_sub_pd(t, _mm256_cvtepi32_pd(i));
+                let (wk, c4k, ink): (&mut [f64; 4], &mut [f64; 4], &mut [f64; 4]) = (
+                    (&mut wb[k..k + 4]).try_into().expect("four"),
+                    (&mut c4b[k..k + 4]).try_into().expect("four"),
+                    (&mut inb[k..k + 4]).try_into().expect("four"),
+                );
+                let ik: &mut [i32; 4] = (&mut ib[k..k + 4]).try_into().expect("four");
+                // SAFETY: each array is 32 (or 16) writable bytes; the stores are unaligned.
+                unsafe {
+                    _mm256_storeu_pd(wk.as_mut_ptr(), w);
+                    _mm256_storeu_pd(c4k.as_mut_ptr(), c4);
+                    _mm256_storeu_pd(ink.as_mut_ptr(), inside);
+                    _mm_storeu_si128(ik.as_mut_ptr().cast(), i);
+                }
+            }
+            if !any {
+                continue;
+            }
+            for k in (0..len).step_by(4) {
+                let (a0, b0_) = at(ib[k]);
+                let (a1, b1) = at(ib[k + 1]);
+                let (a2, b2) = at(ib[k + 2]);
+                let (a3, b3) = at(ib[k + 3]);
+                let (wk, c4k, ink): (&[f64; 4], &[f64; 4], &[f64; 4]) = (
+                    wb[k..k + 4].try_into().expect("four"),
+                    c4b[k..k + 4].try_into().expect("four"),
+                    inb[k..k + 4].try_into().expect("four"),
+                );
+                // SAFETY: each array is 32 readable bytes; the loads are unaligned.
+                let (w, c4, inside) = unsafe {
+                    (
+                        _mm256_loadu_pd(wk.as_ptr()),
+                        _mm256_loadu_pd(c4k.as_ptr()),
+                        _mm256_loadu_pd(ink.as_ptr()),
+                    )
+                };
+                // The 4×4 transpose of the first four values, then the last two.
+                let (t0, t1) = (_mm256_unpacklo_pd(a0, a1), _mm256_unpackhi_pd(a0, a1));
+                let (t2, t3) = (_mm256_unpacklo_pd(a2, a3), _mm256_unpackhi_pd(a2, a3));
+                let m0_i = _mm256_permute2f128_pd::<0x20>(t0, t2);
+                let m4_i = _mm256_permute2f128_pd::<0x20>(t1, t3);
+                let m8_i = _mm256_permute2f128_pd::<0x31>(t0, t2);
+                let m0_j = _mm256_permute2f128_pd::<0x31>(t1, t3);
+                let b02 = _mm256_set_m128d(b2, b0_);
+                let b13 = _mm256_set_m128d(b3, b1);
+                let m4_j = _mm256_unpacklo_pd(b02, b13);
+                let m8_j = _mm256_unpackhi_pd(b02, b13);
+                let c8 = _mm256_sub_pd(_mm256_mul_pd(_mm256_mul_pd(two, c4), c4), one);
+                let lerp = |a: __m256d, b: __m256d| {
+                    _mm256_add_pd(a, _mm256_mul_pd(w, _mm256_sub_pd(b, a)))
+                };
+                let (m0, m4, m8) = (lerp(m0_i, m0_j), lerp(m4_i, m4_j), lerp(m8_i, m8_j));
+                let e = _mm256_mul_pd(
+                    bg,
+                    _mm256_add_pd(
+                        _mm256_add_pd(m0, _mm256_mul_pd(m4, c4)),
+                        _mm256_mul_pd(m8, c8),
+                    ),
+                );
+                let c = c_lo + b0 + k;
+                let o: &mut [f64; 4] = (&mut out[c..c + 4]).try_into().expect("four");
+                // SAFETY: `o` is 32 readable and writable bytes; the load and store are
+                // unaligned.
+                unsafe {
+                    let v = _mm256_loadu_pd(o.as_ptr());
+                    // Pixels beyond the reach add nothing (as the scalar copy skips them).
+                    let v = _mm256_blendv_pd(v, _mm256_add_pd(v, e), inside);
+                    _mm256_storeu_pd(o.as_mut_ptr(), v);
+                }
+            }
+        }
+        if whole < n {
+            super::bead_row_table_scalar(
+                table,
+                r,
+                background_e,
+                (x, y),
+                row,
+                (c_lo + whole, c_hi),
+                out,
+            );
+        }
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma")]
@@ -1062,9 +1223,31 @@ fn bead_row_radial(
     table_row((c_lo, c_hi), out);
 }
 
-/// The table part of [`bead_row_radial`] over the columns `(c_lo, c_hi)` (inclusive).
+/// The table part of [`bead_row_radial`] over the columns `(c_lo, c_hi)` (inclusive): per
+/// pixel, its centre's distance from the bead's centre in table steps, cos 4φ, and the
+/// table's three harmonics interpolated linearly there. Where the CPU has AVX2 four pixels
+/// at a time ([`simd::table_row`]), with the same arithmetic in the same order, so the same
+/// electrons bit for bit (tested).
 #[inline(always)]
 fn bead_row_table(
+    table: &[f64],
+    r: f64,
+    background_e: f64,
+    centre: (f64, f64),
+    row: usize,
+    cols: (usize, usize),
+    out: &mut [f64],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if simd::table_row(table, r, background_e, centre, row, cols, out) {
+        return;
+    }
+    bead_row_table_scalar(table, r, background_e, centre, row, cols, out);
+}
+
+/// [`bead_row_table`] one pixel at a time (the reference of the AVX2 copy).
+#[inline(always)]
+fn bead_row_table_scalar(
     table: &[f64],
     r: f64,
     background_e: f64,
@@ -1078,39 +1261,29 @@ fn bead_row_table(
     let last = table.len() / PIXEL_HARMONICS - 2;
     let reach = (r + 1.0) * (r + 1.0);
     let y2 = dy * dy;
-    // In blocks of columns: the square roots and divisions first, in a loop without
-    // look-ups (so that it vectorises), then the look-ups.
-    const BLOCK: usize = 64;
-    let (mut t, mut c4) = ([0.0f64; BLOCK], [0.0f64; BLOCK]);
-    for (b, block) in out[c_lo..=c_hi].chunks_mut(BLOCK).enumerate() {
-        let c0 = (c_lo + b * BLOCK) as f64 - x;
-        let n = block.len();
-        for j in 0..n {
-            let dx = c0 + j as f64;
-            let x2 = dx * dx;
-            let d2 = x2 + y2;
-            t[j] = if d2 <= reach { d2.sqrt() * inv } else { -1.0 };
-            // cos 4φ = 1 − 8 cos²φ sin²φ (1 at the centre, where M₄ = M₈ = 0).
-            c4[j] = if d2 > 0.0 {
-                1.0 - 8.0 * x2 * y2 / (d2 * d2)
-            } else {
-                1.0
-            };
+    for (c, o) in out.iter_mut().enumerate().take(c_hi + 1).skip(c_lo) {
+        let dx = c as f64 - x;
+        let x2 = dx * dx;
+        let d2 = x2 + y2;
+        if d2 > reach {
+            continue;
         }
-        for ((o, &t), &c4) in block.iter_mut().zip(&t[..n]).zip(&c4[..n]) {
-            if t < 0.0 {
-                continue;
-            }
-            let i = (t as usize).min(last);
-            let w = t - i as f64;
-            let a = &table[i * PIXEL_HARMONICS..(i + 2) * PIXEL_HARMONICS];
-            // cos 8φ = 2 cos² 4φ − 1.
-            let c8 = 2.0 * c4 * c4 - 1.0;
-            let m0 = a[0] + w * (a[3] - a[0]);
-            let m4 = a[1] + w * (a[4] - a[1]);
-            let m8 = a[2] + w * (a[5] - a[2]);
-            *o += background_e * (m0 + m4 * c4 + m8 * c8);
-        }
+        let t = d2.sqrt() * inv;
+        // cos 4φ = 1 − 8 cos²φ sin²φ (1 at the centre, where M₄ = M₈ = 0).
+        let c4 = if d2 > 0.0 {
+            1.0 - 8.0 * x2 * y2 / (d2 * d2)
+        } else {
+            1.0
+        };
+        let i = (t as usize).min(last);
+        let w = t - i as f64;
+        let a = &table[i * PIXEL_HARMONICS..(i + 2) * PIXEL_HARMONICS];
+        // cos 8φ = 2 cos² 4φ − 1.
+        let c8 = 2.0 * c4 * c4 - 1.0;
+        let m0 = a[0] + w * (a[3] - a[0]);
+        let m4 = a[1] + w * (a[4] - a[1]);
+        let m8 = a[2] + w * (a[5] - a[2]);
+        *o += background_e * (m0 + m4 * c4 + m8 * c8);
     }
 }
 
@@ -1396,6 +1569,33 @@ mod tests {
     }
 
     #[test]
+    fn the_vector_table_rows_are_the_scalar_ones_bit_for_bit() {
+        let m = model();
+        let table = m.pixel_profile(-6.3e-6);
+        let r = m.optics.render_radius_px;
+        let mut rng = seeded_rng(4);
+        for _ in 0..200 {
+            // Sub-pixel centres, rows through the core and the rim, spans of every length
+            // modulo four, and spans reaching past the disc.
+            let (x, y) = (rng.random_range(90.0..110.0), rng.random_range(90.0..110.0));
+            let row = rng.random_range(0..220usize);
+            let lo = rng.random_range(0..120usize);
+            let hi = rng.random_range(lo..220usize);
+            let mut a: Vec<f64> = (0..220).map(|k| 1e4 + k as f64).collect();
+            let mut b = a.clone();
+            bead_row_table(&table, r, 1e4, (x, y), row, (lo, hi), &mut a);
+            bead_row_table_scalar(&table, r, 1e4, (x, y), row, (lo, hi), &mut b);
+            for (k, (a, b)) in a.iter().zip(&b).enumerate() {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "row {row} column {k}: {a} against {b}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn fast_camera_is_within_a_thousandth_of_the_background_of_the_exact_image() {
         // Issue 15's bound on the twin camera's expected image against `render`'s (2×2
         // Gauss–Legendre per pixel): 10⁻³ of the background, over the defocus range of the
@@ -1476,10 +1676,10 @@ mod tests {
         let n = 2_000_000u64;
         let mut rng = seeded_rng(7);
         let mut fast: HashMap<u16, u64> = HashMap::new();
-        for _ in 0..n / 5 {
+        for _ in 0..n / 4 {
             let bits = rng.next_u64();
-            for k in 0..5 {
-                let dn = ls.sample(bits >> (LevelSampler::GUIDE_BITS * k), &mut rng);
+            for k in 0..4 {
+                let dn = ls.sample(bits >> (16 * k), &mut rng);
                 *fast.entry(dn).or_default() += 1;
             }
         }
@@ -1489,7 +1689,7 @@ mod tests {
         }
         // `fill`, the twin camera's background, over an odd length (a remainder chunk).
         let mut frame = vec![0u16; n as usize - 3];
-        ls.fill(&mut frame, &mut rng);
+        ls.fill(&mut frame, &mut LaneRng::from_rng(&mut rng), &mut rng);
         let mut filled: HashMap<u16, u64> = HashMap::new();
         for &dn in &frame {
             *filled.entry(dn).or_default() += 1;

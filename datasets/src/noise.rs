@@ -101,6 +101,76 @@ impl LaneRng {
     }
 }
 
+/// Bits of a 16-bit field that index a guide table ([`LaneRng::fill_guided`]).
+pub const GUIDE_BITS: u32 = 14;
+
+/// Pixels [`LaneRng::fill_guided`] draws from one step of the four generators: four 16-bit
+/// fields of each lane's draw.
+pub const GUIDED_PER_STEP: usize = 4 * LANES;
+
+/// The mark of a guide entry [`LaneRng::fill_guided`] cannot resolve by itself.
+pub const GUIDE_MARK: u16 = u16::MAX;
+
+/// A block of [`GUIDED_PER_STEP`] pixels of [`LaneRng::fill_guided`] that read a
+/// [`GUIDE_MARK`]: the block's index, the draws its fields came from, and which of its
+/// pixels read one (bit `p` for pixel `p`).
+pub type MarkedBlock = (usize, [u64; LANES], u16);
+
+/// The guide index of pixel `p` (< [`GUIDED_PER_STEP`]) of a block drawn as `draws`: the low
+/// [`GUIDE_BITS`] of the 16-bit field `p` of the draws in memory order (lane `p / 4`, bits
+/// `16 (p mod 4)` on).
+#[inline(always)]
+pub fn guided_index(draws: &[u64; LANES], p: usize) -> usize {
+    ((draws[p / 4] >> (16 * (p % 4))) & ((1 << GUIDE_BITS) - 1)) as usize
+}
+
+impl LaneRng {
+    /// Fill `out` (its length a multiple of [`GUIDED_PER_STEP`]) by a guide table: pixel
+    /// `p` of each block of [`GUIDED_PER_STEP`] is `offset + guide[guided_index(draws, p)]`
+    /// (wrapping), `draws` one step of the generators. A block with an entry equal to
+    /// [`GUIDE_MARK`] is noted in `marked`, so that the caller can draw those pixels itself.
+    /// `guide` has at least 2^[`GUIDE_BITS`] + 1 entries (the AVX2 copy reads each entry
+    /// with its successor). Where the CPU has AVX2 the table is read by vector gathers; the
+    /// pixels and marks are the same either way (tested).
+    pub fn fill_guided(
+        &mut self,
+        guide: &[u16],
+        offset: u16,
+        out: &mut [u16],
+        marked: &mut Vec<MarkedBlock>,
+    ) {
+        assert!(guide.len() > 1 << GUIDE_BITS, "guide table too short");
+        assert!(out.len().is_multiple_of(GUIDED_PER_STEP), "not whole blocks");
+        #[cfg(target_arch = "x86_64")]
+        if avx2::fill_guided(self, guide, offset, out, marked) {
+            return;
+        }
+        self.fill_guided_scalar(guide, offset, out, marked);
+    }
+
+    /// [`Self::fill_guided`] one pixel at a time (the reference of the AVX2 copy).
+    pub fn fill_guided_scalar(
+        &mut self,
+        guide: &[u16],
+        offset: u16,
+        out: &mut [u16],
+        marked: &mut Vec<MarkedBlock>,
+    ) {
+        for (n, block) in out.chunks_exact_mut(GUIDED_PER_STEP).enumerate() {
+            let draws = self.step();
+            let mut mark = 0u16;
+            for (p, px) in block.iter_mut().enumerate() {
+                let g = guide[guided_index(&draws, p)];
+                *px = offset.wrapping_add(g);
+                mark |= u16::from(g == GUIDE_MARK) << p;
+            }
+            if mark != 0 {
+                marked.push((n, draws, mark));
+            }
+        }
+    }
+}
+
 const ONE_BITS: u64 = 0x3FF0_0000_0000_0000;
 
 /// The value in [1, 2) whose mantissa is the top 52 bits of `bits`.
@@ -193,7 +263,7 @@ pub fn sin_cos_octant(phi: f64) -> (f64, f64) {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{LaneRng, LANES, ONE_BITS};
+    use super::{LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK, LANES, ONE_BITS};
 
     /// The deviates, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
     pub(super) fn fill_normal(lanes: &mut LaneRng, out: &mut [f64]) -> bool {
@@ -322,6 +392,81 @@ mod avx2 {
         (_mm256_mul_pd(r, cs), _mm256_mul_pd(r, sn))
     }
 
+    /// `LaneRng::fill_guided`, or false (nothing drawn) when this CPU lacks AVX2.
+    pub(super) fn fill_guided(
+        lanes: &mut LaneRng,
+        guide: &[u16],
+        offset: u16,
+        out: &mut [u16],
+        marked: &mut Vec<MarkedBlock>,
+    ) -> bool {
+        if !(std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return false;
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked above); the gathers read within `guide`
+        // (below), every other load and store goes through a bounds-checked reference.
+        unsafe { fill_guided_avx2(lanes, guide, offset, out, marked) };
+        true
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn fill_guided_avx2(
+        lanes: &mut LaneRng,
+        guide: &[u16],
+        offset: u16,
+        out: &mut [u16],
+        marked: &mut Vec<MarkedBlock>,
+    ) {
+        assert!(guide.len() > 1 << GUIDE_BITS);
+        let mut s = [
+            load(&lanes.s[0]),
+            load(&lanes.s[1]),
+            load(&lanes.s[2]),
+            load(&lanes.s[3]),
+        ];
+        let index_mask = _mm256_set1_epi16(((1 << GUIDE_BITS) - 1) as i16);
+        let low16 = _mm256_set1_epi32(0xFFFF);
+        let offset = _mm256_set1_epi16(offset as i16);
+        let mark = _mm256_set1_epi16(GUIDE_MARK as i16);
+        let base: *const i32 = guide.as_ptr().cast();
+        for (n, block) in out.chunks_exact_mut(GUIDED_PER_STEP).enumerate() {
+            let draws = next(&mut s);
+            // The sixteen 16-bit fields in memory order, as 32-bit indices in two halves.
+            let idx = _mm256_and_si256(draws, index_mask);
+            let lo = _mm256_cvtepu16_epi32(_mm256_castsi256_si128(idx));
+            let hi = _mm256_cvtepu16_epi32(_mm256_extracti128_si256::<1>(idx));
+            // SAFETY: each index is below 2^GUIDE_BITS < guide.len() (asserted), so the four
+            // bytes read at byte 2·index (the entry and its successor) lie within `guide`.
+            let (g_lo, g_hi) = unsafe {
+                (
+                    _mm256_i32gather_epi32::<2>(base, lo),
+                    _mm256_i32gather_epi32::<2>(base, hi),
+                )
+            };
+            let (g_lo, g_hi) = (_mm256_and_si256(g_lo, low16), _mm256_and_si256(g_hi, low16));
+            // packus interleaves the 128-bit halves; the permute puts them back in order.
+            let g = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi32(g_lo, g_hi));
+            let bytes = _mm256_movemask_epi8(_mm256_cmpeq_epi16(g, mark)) as u32;
+            if bytes != 0 {
+                let mut d = [0u64; LANES];
+                store(&mut d, draws);
+                // Two mask bits per pixel: keep the even ones.
+                let pixels = (0..GUIDED_PER_STEP)
+                    .fold(0u16, |m, p| m | (u16::from(bytes >> (2 * p) & 1 == 1) << p));
+                marked.push((n, d, pixels));
+            }
+            let px = _mm256_add_epi16(g, offset);
+            let block: &mut [u16; GUIDED_PER_STEP] = block.try_into().expect("one block");
+            // SAFETY: `block` is 32 writable bytes; the store is unaligned.
+            unsafe { _mm256_storeu_si256(block.as_mut_ptr().cast(), px) };
+        }
+        for (w, v) in s.into_iter().enumerate() {
+            store(&mut lanes.s[w], v);
+        }
+    }
+
     #[target_feature(enable = "avx2,fma")]
     fn fill_normal_avx2(lanes: &mut LaneRng, out: &mut [f64]) {
         let mut s = [
@@ -395,6 +540,48 @@ mod tests {
         for (i, (x, y)) in x.iter().zip(&y).enumerate() {
             assert_eq!(x.to_bits(), y.to_bits(), "deviate {i}: {x} against {y}");
         }
+        assert_eq!(a.step(), b.step());
+    }
+
+    #[test]
+    fn the_vector_guided_fill_is_the_scalar_one() {
+        // A guide with marks in it, and an offset that wraps.
+        let guide: Vec<u16> = (0..=(1u32 << GUIDE_BITS))
+            .map(|i| {
+                if i % 37 == 5 {
+                    GUIDE_MARK
+                } else {
+                    (i * 7 % 90) as u16
+                }
+            })
+            .collect();
+        let mut a = LaneRng::from_rng(&mut Xoshiro256PlusPlus::seed_from_u64(9));
+        let mut b = a.clone();
+        let (mut x, mut y) = (vec![0u16; 16 * 6_001], vec![0u16; 16 * 6_001]);
+        let (mut mx, mut my) = (Vec::new(), Vec::new());
+        a.fill_guided(&guide, 65_500, &mut x, &mut mx);
+        b.fill_guided_scalar(&guide, 65_500, &mut y, &mut my);
+        assert_eq!(x, y);
+        assert_eq!(mx, my);
+        assert!(mx.len() > 1000, "{} marked blocks", mx.len());
+        // Each pixel is the entry its field names, and the marks are the blocks with one.
+        let mut c = LaneRng::from_rng(&mut Xoshiro256PlusPlus::seed_from_u64(9));
+        let mut marks = mx.iter();
+        for (n, block) in x.chunks_exact(GUIDED_PER_STEP).enumerate() {
+            let d = c.step();
+            let entries: Vec<u16> = (0..GUIDED_PER_STEP)
+                .map(|p| guide[guided_index(&d, p)])
+                .collect();
+            for (p, &e) in entries.iter().enumerate() {
+                assert_eq!(block[p], 65_500u16.wrapping_add(e));
+            }
+            let m = (0..GUIDED_PER_STEP)
+                .fold(0u16, |m, p| m | (u16::from(entries[p] == GUIDE_MARK) << p));
+            if m != 0 {
+                assert_eq!(marks.next(), Some(&(n, d, m)));
+            }
+        }
+        assert_eq!(marks.next(), None);
         assert_eq!(a.step(), b.step());
     }
 
