@@ -416,9 +416,14 @@ impl BeadModel {
         let k = k as i64;
         let p: Vec<Arc<Vec<f64>>> = (-1..=2).map(|d| self.cached(kind, k + d, step)).collect();
         let w = catmull_rom_weights(u);
+        // By iterators rather than indices, so that the loop has no bounds checks and
+        // vectorises (the tables have equal lengths).
         Arc::new(
-            (0..p[0].len())
-                .map(|i| w[0] * p[0][i] + w[1] * p[1][i] + w[2] * p[2][i] + w[3] * p[3][i])
+            p[0].iter()
+                .zip(p[1].iter())
+                .zip(p[2].iter())
+                .zip(p[3].iter())
+                .map(|(((a, b), c), d)| w[0] * a + w[1] * b + w[2] * c + w[3] * d)
                 .collect(),
         )
     }

@@ -140,7 +140,10 @@ impl LaneRng {
         marked: &mut Vec<MarkedBlock>,
     ) {
         assert!(guide.len() > 1 << GUIDE_BITS, "guide table too short");
-        assert!(out.len().is_multiple_of(GUIDED_PER_STEP), "not whole blocks");
+        assert!(
+            out.len().is_multiple_of(GUIDED_PER_STEP),
+            "not whole blocks"
+        );
         #[cfg(target_arch = "x86_64")]
         if avx2::fill_guided(self, guide, offset, out, marked) {
             return;
@@ -475,7 +478,20 @@ mod avx2 {
             load(&lanes.s[2]),
             load(&lanes.s[3]),
         ];
-        let mut chunks = out.chunks_exact_mut(2 * LANES);
+        // Two blocks per iteration, so that their long chains (a division, a square root
+        // and two series each) overlap.
+        let mut pairs = out.chunks_exact_mut(4 * LANES);
+        for ch in &mut pairs {
+            let (a0, b0) = (next(&mut s), next(&mut s));
+            let (a1, b1) = (next(&mut s), next(&mut s));
+            let (z0, z1) = box_muller(a0, b0);
+            let (z2, z3) = box_muller(a1, b1);
+            store_pd(&mut ch[..LANES], z0);
+            store_pd(&mut ch[LANES..2 * LANES], z1);
+            store_pd(&mut ch[2 * LANES..3 * LANES], z2);
+            store_pd(&mut ch[3 * LANES..], z3);
+        }
+        let mut chunks = pairs.into_remainder().chunks_exact_mut(2 * LANES);
         for ch in &mut chunks {
             let a = next(&mut s);
             let b = next(&mut s);
