@@ -797,9 +797,9 @@ impl LevelSampler {
 /// instead of four, with the direction harmonics of the pixel mean; the 2×2 Gauss–Legendre
 /// mean itself within [`EXACT_CORE_PX`] of the centre), which keeps the expected image
 /// within 10⁻³ of the background of [`render`]'s (6.4·10⁻⁴ at worst over −10.5…+8.5 µm,
-/// tested). Background pixels (every pixel outside the span of columns beads reach in its
-/// row) come from a [`LevelSampler`] built once for the sensor; a pixel in a span draws one
-/// normal deviate (`Sensor::sample_one`'s distribution; the deviates by Box–Muller on four
+/// tested). Background pixels (every pixel outside the beads' chords of its row) come from a
+/// [`LevelSampler`] built once for the sensor, sixteen from one step of four generators; a
+/// pixel on a chord draws one normal deviate (`Sensor::sample_one`'s distribution; the deviates by Box–Muller on four
 /// generators at once, [`crate::noise::LaneRng`], seeded from the frame's generator). Given
 /// the expected image, every pixel's distribution is [`render`]'s; the random streams
 /// differ. Where the CPU has AVX2 and FMA the frame is drawn by a copy compiled for them.
@@ -875,16 +875,15 @@ impl FastCamera {
                 }
             };
         let mut xi = Vec::new();
-        // The rows before the next one with beads, still to fill.
-        let mut next_row = 0;
+        // The pixels before this one are drawn.
+        let mut drawn = 0;
         fast_rows(model, bg, width, height, scene, |row, lo, row_e| {
             let (start, end) = (row * width + lo, row * width + lo + row_e.len());
-            background(&mut pixels[next_row * width..start], &mut lanes, rng);
-            background(&mut pixels[end..(row + 1) * width], &mut lanes, rng);
+            background(&mut pixels[drawn..start], &mut lanes, rng);
             sensor.sample_row(row_e, &mut pixels[start..end], &mut xi, &mut lanes, rng);
-            next_row = row + 1;
+            drawn = end;
         });
-        background(&mut pixels[next_row * width..], &mut lanes, rng);
+        background(&mut pixels[drawn..], &mut lanes, rng);
     }
 }
 
@@ -1139,8 +1138,9 @@ impl FastCamera {
     }
 }
 
-/// The rows of [`FastCamera`]'s expected image that beads reach: `f(row, first column,
-/// expected electrons from that column on)`, over the span of columns any bead may touch.
+/// The pixels of [`FastCamera`]'s expected image that beads reach, in raster order: `f(row,
+/// first column, expected electrons from that column on)` for each run of columns of a row
+/// that the beads' chords ([`row_reach`]) cover, overlapping chords merged into one run.
 #[inline(always)]
 fn fast_rows(
     model: &BeadModel,
@@ -1160,23 +1160,38 @@ fn fast_rows(
         })
         .collect();
     let mut row_e = vec![0.0; width];
+    let mut chords: Vec<(usize, usize)> = Vec::with_capacity(beads.len());
     for row in 0..height {
-        let mut span: Option<(usize, usize)> = None;
-        for (_, _, (c, r)) in &beads {
+        chords.clear();
+        for (_, centre, (c, r)) in &beads {
             if (r.0..=r.1).contains(&row) {
-                span = Some(span.map_or(*c, |s| (s.0.min(c.0), s.1.max(c.1))));
+                chords.extend(row_reach(radius, *centre, row, *c));
             }
         }
-        let Some((lo, hi)) = span else {
+        if chords.is_empty() {
             continue;
-        };
-        row_e[lo..=hi].fill(bg);
-        for ((profile, table), centre, (c, r)) in &beads {
-            if (r.0..=r.1).contains(&row) {
-                bead_row_radial(profile, table, radius, bg, *centre, row, *c, &mut row_e);
-            }
         }
-        f(row, lo, &row_e[lo..=hi]);
+        chords.sort_unstable();
+        let mut k = 0;
+        while k < chords.len() {
+            let (lo, mut hi) = chords[k];
+            k += 1;
+            while k < chords.len() && chords[k].0 <= hi + 1 {
+                hi = hi.max(chords[k].1);
+                k += 1;
+            }
+            row_e[lo..=hi].fill(bg);
+            for ((profile, table), centre, (c, r)) in &beads {
+                if (r.0..=r.1).contains(&row) {
+                    // Draws only its chord, within this run or another one.
+                    let cols = (c.0.max(lo), c.1.min(hi));
+                    if cols.0 <= cols.1 {
+                        bead_row_radial(profile, table, radius, bg, *centre, row, cols, &mut row_e);
+                    }
+                }
+            }
+            f(row, lo, &row_e[lo..=hi]);
+        }
     }
 }
 
@@ -1637,6 +1652,33 @@ mod tests {
             }
         }
         assert!(worst.0 <= 1e-3, "{:?}", worst);
+    }
+
+    #[test]
+    fn beads_side_by_side_draw_each_chord_and_background_between() {
+        // Two beads in the same rows whose chords are apart in most of them, and a frame
+        // cut through one: each run of a row is drawn, the pixels between are background.
+        let s = Sensor::default();
+        let cam = FastCamera::new(&s);
+        let r = model().optics.render_radius_px;
+        let (w, h) = ((4.0 * r) as usize + 20, (2.0 * r) as usize + 10);
+        let scene = BeadScene {
+            beads: vec![
+                (r + 5.3, h as f64 / 2.0 + 0.2, -6e-6),
+                (3.0 * r + 12.6, h as f64 / 2.0 - 0.4, -4e-6),
+            ],
+        };
+        let exact = expected_electrons(model(), s.background_e, w, h, &scene);
+        let fast = cam.expected_electrons(model(), w, h, &scene);
+        let err = exact
+            .iter()
+            .zip(&fast)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(err <= 1e-3 * s.background_e, "{err} e⁻");
+        // The column between the discs is background in every row.
+        let mid = (2.0 * r + 9.0) as usize;
+        assert!((0..h).all(|row| fast[row * w + mid] == s.background_e));
     }
 
     /// Pearson's χ² of `counts` against `p` (cells with an expected count of 5 or more; the
