@@ -601,8 +601,27 @@ impl Sensor {
     /// loop without branches or calls (so that it vectorises), then the pixels below
     /// 1000 e⁻ again by [`Self::sample`] (Poisson shot noise). Each pixel's distribution is
     /// `sample_one`'s.
+    /// Where the CPU has AVX2 and FMA the loop runs in a copy compiled for them (the caller,
+    /// a closure, is compiled for the baseline), with the same pixels bit for bit.
     #[inline(always)]
     fn sample_row(
+        &self,
+        e: &[f64],
+        out: &mut [u16],
+        xi: &mut Vec<f64>,
+        lanes: &mut LaneRng,
+        rng: &mut ImageRng,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if simd::sample_row(self, e, out, xi, lanes, rng) {
+            return;
+        }
+        self.sample_row_body(e, out, xi, lanes, rng);
+    }
+
+    /// [`Self::sample_row`]'s body, compiled into both of its copies.
+    #[inline(always)]
+    fn sample_row_body(
         &self,
         e: &[f64],
         out: &mut [u16],
@@ -894,7 +913,10 @@ impl FastCamera {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod simd {
-    use super::{BeadModel, BeadScene, FastCamera, ImageRng, PIXEL_HARMONICS, PROFILE_STEP_PX};
+    use super::{
+        BeadModel, BeadScene, FastCamera, ImageRng, LaneRng, Sensor, PIXEL_HARMONICS,
+        PROFILE_STEP_PX,
+    };
 
     /// The frame's pixels by the AVX-512 copy (where the CPU has AVX-512 F/BW/VL/DQ and
     /// `avx512` is true) or the AVX2 one, or false (nothing drawn) when this CPU lacks AVX2 or
@@ -921,6 +943,39 @@ mod simd {
             unsafe { render_pixels_avx2(cam, model, width, scene, pixels, rng) };
         }
         true
+    }
+
+    /// [`Sensor::sample_row`] by its copy compiled for AVX2 and FMA, or false (nothing drawn)
+    /// when this CPU lacks them.
+    #[inline(always)]
+    pub(super) fn sample_row(
+        sensor: &Sensor,
+        e: &[f64],
+        out: &mut [u16],
+        xi: &mut Vec<f64>,
+        lanes: &mut LaneRng,
+        rng: &mut ImageRng,
+    ) -> bool {
+        use std::arch::is_x86_feature_detected as has;
+        if !(has!("avx2") && has!("fma")) {
+            return false;
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked above), the only requirement of a
+        // `target_feature` function; its body is safe code.
+        unsafe { sample_row_avx2(sensor, e, out, xi, lanes, rng) };
+        true
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn sample_row_avx2(
+        sensor: &Sensor,
+        e: &[f64],
+        out: &mut [u16],
+        xi: &mut Vec<f64>,
+        lanes: &mut LaneRng,
+        rng: &mut ImageRng,
+    ) {
+        sensor.sample_row_body(e, out, xi, lanes, rng)
     }
 
     /// [`super::bead_row_table`] four pixels at a time, or false (nothing drawn) when this
