@@ -666,14 +666,13 @@ impl Sensor {
 /// guide entries (32 KB), which names the DN outright when its whole quantile interval lies
 /// in one DN (all but about one entry in 140 at the default sensor) and otherwise starts a
 /// search with 50 more random bits. So a background pixel costs 16 random bits and one table
-/// read (by vector gathers where the CPU has AVX2).
+/// read.
 #[derive(Debug, Clone)]
 pub struct LevelSampler {
     kmin: u16,
     /// `cdf[i]` = P(DN ≤ kmin + i) · 2⁶⁴ (the last is `u64::MAX`).
     cdf: Vec<u64>,
-    /// Per 14-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`] (one
-    /// more entry, 0, pads the table for [`LaneRng::fill_guided`]'s gathers).
+    /// Per 14-bit quantile interval: the DN − kmin it lies in, or [`Self::SPLIT`].
     guide: Vec<u16>,
     /// Per interval: the first candidate index of the search.
     start: Vec<u16>,
@@ -731,7 +730,7 @@ impl LevelSampler {
         }
         // The index a uniform u maps to: the first i with u < cdf[i].
         let b = Self::GUIDE_BITS;
-        let mut guide = vec![0u16; (1 << Self::GUIDE_BITS) + 1];
+        let mut guide = vec![0u16; 1 << Self::GUIDE_BITS];
         let mut start = vec![0u16; 1 << b];
         let mut i = 0usize;
         for j in 0..(1u64 << b) {

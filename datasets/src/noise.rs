@@ -129,9 +129,9 @@ impl LaneRng {
     /// `p` of each block of [`GUIDED_PER_STEP`] is `offset + guide[guided_index(draws, p)]`
     /// (wrapping), `draws` one step of the generators. A block with an entry equal to
     /// [`GUIDE_MARK`] is noted in `marked`, so that the caller can draw those pixels itself.
-    /// `guide` has at least 2^[`GUIDE_BITS`] + 1 entries (the AVX2 copy reads each entry
-    /// with its successor). Where the CPU has AVX2 the table is read by vector gathers; the
-    /// pixels and marks are the same either way (tested).
+    /// `guide` has at least 2^[`GUIDE_BITS`] entries. Where the CPU has AVX2 the generators
+    /// and the marks run in vectors (the table reads stay scalar: AVX2's gathers cost more,
+    /// 30 cycles for eight on Zen 3); the pixels and marks are the same either way (tested).
     pub fn fill_guided(
         &mut self,
         guide: &[u16],
@@ -139,7 +139,7 @@ impl LaneRng {
         out: &mut [u16],
         marked: &mut Vec<MarkedBlock>,
     ) {
-        assert!(guide.len() > 1 << GUIDE_BITS, "guide table too short");
+        assert!(guide.len() >= 1 << GUIDE_BITS, "guide table too short");
         assert!(
             out.len().is_multiple_of(GUIDED_PER_STEP),
             "not whole blocks"
@@ -408,8 +408,8 @@ mod avx2 {
         {
             return false;
         }
-        // SAFETY: the CPU has AVX2 and FMA (checked above); the gathers read within `guide`
-        // (below), every other load and store goes through a bounds-checked reference.
+        // SAFETY: the CPU has AVX2 and FMA (checked above); every load and store goes through
+        // a bounds-checked reference.
         unsafe { fill_guided_avx2(lanes, guide, offset, out, marked) };
         true
     }
@@ -422,7 +422,9 @@ mod avx2 {
         out: &mut [u16],
         marked: &mut Vec<MarkedBlock>,
     ) {
-        assert!(guide.len() > 1 << GUIDE_BITS);
+        let guide: &[u16; 1 << GUIDE_BITS] = guide[..1 << GUIDE_BITS]
+            .try_into()
+            .expect("guide table too short");
         let mut s = [
             load(&lanes.s[0]),
             load(&lanes.s[1]),
@@ -430,40 +432,45 @@ mod avx2 {
             load(&lanes.s[3]),
         ];
         let index_mask = _mm256_set1_epi16(((1 << GUIDE_BITS) - 1) as i16);
-        let low16 = _mm256_set1_epi32(0xFFFF);
         let offset = _mm256_set1_epi16(offset as i16);
         let mark = _mm256_set1_epi16(GUIDE_MARK as i16);
-        let base: *const i32 = guide.as_ptr().cast();
-        for (n, block) in out.chunks_exact_mut(GUIDED_PER_STEP).enumerate() {
-            let draws = next(&mut s);
-            // The sixteen 16-bit fields in memory order, as 32-bit indices in two halves.
-            let idx = _mm256_and_si256(draws, index_mask);
-            let lo = _mm256_cvtepu16_epi32(_mm256_castsi256_si128(idx));
-            let hi = _mm256_cvtepu16_epi32(_mm256_extracti128_si256::<1>(idx));
-            // SAFETY: each index is below 2^GUIDE_BITS < guide.len() (asserted), so the four
-            // bytes read at byte 2·index (the entry and its successor) lie within `guide`.
-            let (g_lo, g_hi) = unsafe {
-                (
-                    _mm256_i32gather_epi32::<2>(base, lo),
-                    _mm256_i32gather_epi32::<2>(base, hi),
-                )
-            };
-            let (g_lo, g_hi) = (_mm256_and_si256(g_lo, low16), _mm256_and_si256(g_hi, low16));
-            // packus interleaves the 128-bit halves; the permute puts them back in order.
-            let g = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi32(g_lo, g_hi));
-            let bytes = _mm256_movemask_epi8(_mm256_cmpeq_epi16(g, mark)) as u32;
-            if bytes != 0 {
-                let mut d = [0u64; LANES];
-                store(&mut d, draws);
-                // Two mask bits per pixel: keep the even ones.
-                let pixels = (0..GUIDED_PER_STEP)
-                    .fold(0u16, |m, p| m | (u16::from(bytes >> (2 * p) & 1 == 1) << p));
-                marked.push((n, d, pixels));
+        // In batches: the generators' steps and the indices in vectors, then the table
+        // reads one pixel at a time, then the marks and the offset in vectors.
+        const BATCH: usize = 64;
+        let mut draws = [[0u64; LANES]; BATCH];
+        let mut idx = [[0u16; GUIDED_PER_STEP]; BATCH];
+        for (c, batch) in out.chunks_mut(BATCH * GUIDED_PER_STEP).enumerate() {
+            let blocks = batch.len() / GUIDED_PER_STEP;
+            for (d, i) in draws.iter_mut().zip(idx.iter_mut()).take(blocks) {
+                let v = next(&mut s);
+                store(d, v);
+                // SAFETY: `i` is 32 writable bytes; the store is unaligned.
+                unsafe {
+                    _mm256_storeu_si256(i.as_mut_ptr().cast(), _mm256_and_si256(v, index_mask))
+                };
             }
-            let px = _mm256_add_epi16(g, offset);
-            let block: &mut [u16; GUIDED_PER_STEP] = block.try_into().expect("one block");
-            // SAFETY: `block` is 32 writable bytes; the store is unaligned.
-            unsafe { _mm256_storeu_si256(block.as_mut_ptr().cast(), px) };
+            for (block, i) in batch.chunks_exact_mut(GUIDED_PER_STEP).zip(&idx) {
+                for (p, &j) in block.iter_mut().zip(i) {
+                    // Masked already; the mask again lets the compiler drop the bounds check.
+                    *p = guide[usize::from(j) & ((1 << GUIDE_BITS) - 1)];
+                }
+            }
+            for (b, block) in batch.chunks_exact_mut(GUIDED_PER_STEP).enumerate() {
+                let block: &mut [u16; GUIDED_PER_STEP] = block.try_into().expect("one block");
+                // SAFETY: `block` is 32 readable and writable bytes; unaligned.
+                let g = unsafe { _mm256_loadu_si256(block.as_ptr().cast()) };
+                let bytes = _mm256_movemask_epi8(_mm256_cmpeq_epi16(g, mark)) as u32;
+                if bytes != 0 {
+                    // Two mask bits per pixel: keep the even ones.
+                    let pixels = (0..GUIDED_PER_STEP)
+                        .fold(0u16, |m, p| m | (u16::from(bytes >> (2 * p) & 1 == 1) << p));
+                    marked.push((c * BATCH + b, draws[b], pixels));
+                }
+                // SAFETY: as above.
+                unsafe {
+                    _mm256_storeu_si256(block.as_mut_ptr().cast(), _mm256_add_epi16(g, offset))
+                };
+            }
         }
         for (w, v) in s.into_iter().enumerate() {
             store(&mut lanes.s[w], v);
@@ -562,7 +569,7 @@ mod tests {
     #[test]
     fn the_vector_guided_fill_is_the_scalar_one() {
         // A guide with marks in it, and an offset that wraps.
-        let guide: Vec<u16> = (0..=(1u32 << GUIDE_BITS))
+        let guide: Vec<u16> = (0..(1u32 << GUIDE_BITS))
             .map(|i| {
                 if i % 37 == 5 {
                     GUIDE_MARK
