@@ -379,11 +379,31 @@ fn components(r: PixelRect, mut inside: impl FnMut(usize, usize) -> bool) -> Vec
     out
 }
 
-/// The RGB-8 pixels and size of `image`, checked to hold `blob`'s box.
-fn rgb_around<'a>(
-    image: &'a CameraImage,
-    blob: &Blob,
-) -> Result<(&'a [u8], usize, usize), VisionError> {
+/// An RGB-8 image's pixels and size.
+#[derive(Clone, Copy)]
+struct Rgb8<'a> {
+    px: &'a [u8],
+    w: usize,
+    h: usize,
+}
+
+impl Rgb8<'_> {
+    /// The pixel at column `c`, row `r`.
+    fn at(&self, c: usize, r: usize) -> [u8; 3] {
+        let i = 3 * (r * self.w + c);
+        [self.px[i], self.px[i + 1], self.px[i + 2]]
+    }
+}
+
+/// Whether `c` is background next to `class`'s blobs: below the class's saturation and
+/// either grey (saturation < 0.1) or of the class's hue (the dye mixed with the background
+/// at the silhouette).
+fn on_background(class: &ColourClass, c: Hsv) -> bool {
+    c.s < class.range().sat[0] && (c.s < 0.1 || class.range().contains_hue(c.h_deg))
+}
+
+/// The RGB-8 pixels of `image`, checked to hold `blob`'s box.
+fn rgb_around<'a>(image: &'a CameraImage, blob: &Blob) -> Result<Rgb8<'a>, VisionError> {
     let Pixels::Rgb8(px) = &image.pixels else {
         return Err(VisionError::BadColour(
             "colour tracking needs an RGB-8 image, not a mono one".into(),
@@ -397,7 +417,7 @@ fn rgb_around<'a>(
             blob.bbox
         )));
     }
-    Ok((px, w, h))
+    Ok(Rgb8 { px, w, h })
 }
 
 /// The outline of `blob` where it borders the background: the midpoints of the cracks
@@ -413,7 +433,8 @@ pub fn outline_on_background(
     class: &ColourClass,
     blob: &Blob,
 ) -> Result<Vec<[f64; 2]>, VisionError> {
-    let (px, w, h) = rgb_around(image, blob)?;
+    let img = rgb_around(image, blob)?;
+    let (w, h) = (img.w, img.h);
     let [c0, c1, r0, r1] = blob.bbox;
     // The box grown by one pixel (clipped to the image).
     let (x0, x1, y0, y1) = (
@@ -423,10 +444,7 @@ pub fn outline_on_background(
         (r1 + 1).min(h - 1),
     );
     let (rw, rh) = (x1 - x0 + 1, y1 - y0 + 1);
-    let rgb = |c: usize, r: usize| {
-        let i = 3 * (r * w + c);
-        [px[i], px[i + 1], px[i + 2]]
-    };
+    let rgb = |c: usize, r: usize| img.at(c, r);
     let inside: Vec<bool> = (0..rw * rh)
         .map(|i| class.contains_rgb(rgb(x0 + i % rw, y0 + i / rw)))
         .collect();
@@ -462,8 +480,7 @@ pub fn outline_on_background(
             visit(i + rw);
         }
     }
-    let s_min = class.range().sat[0];
-    let background = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
+    let background = |c: Hsv| on_background(class, c);
     let mut out = Vec::new();
     for r in 0..rh {
         for c in 0..rw {
@@ -515,14 +532,11 @@ pub fn subpixel_outline(
     class: &ColourClass,
     blob: &Blob,
 ) -> Result<Vec<[f64; 2]>, VisionError> {
-    let (px, w, h) = rgb_around(image, blob)?;
+    let img = rgb_around(image, blob)?;
+    let (w, h) = (img.w, img.h);
     let [c0, c1, r0, r1] = blob.bbox;
-    let s_min = class.range().sat[0];
-    let background = |c: Hsv| c.s < s_min && (c.s < 0.1 || class.range().contains_hue(c.h_deg));
-    let rgb = |c: usize, r: usize| {
-        let i = 3 * (r * w + c);
-        [px[i], px[i + 1], px[i + 2]]
-    };
+    let background = |c: Hsv| on_background(class, c);
+    let rgb = |c: usize, r: usize| img.at(c, r);
     let f = |p: [u8; 3]| p.map(f64::from);
     // The class's pixels in the box grown by the strips' reach (4 px), classified once.
     let (gx0, gy0) = (c0.saturating_sub(4), r0.saturating_sub(4));

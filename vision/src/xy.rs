@@ -171,7 +171,8 @@ pub fn symmetric_centre_within(
 /// m their mean, over every `stride`-th row and column of the disc: 0 for a centrosymmetric
 /// pattern, about 1 for an unrelated one. A bead's image is centrosymmetric about its centre
 /// whatever the illumination's polarisation (|E|² is even under r → −r for a sphere), so this
-/// tells its centre from a ring's crest, about which a 1-D profile is mirror-symmetric too. `None` when the disc leaves the frame or is flat.
+/// tells its centre from a ring's crest, about which a 1-D profile is mirror-symmetric too.
+/// `None` when the disc leaves the frame or is flat.
 pub fn point_asymmetry(frame: &Frame, x: f64, y: f64, radius: usize, stride: usize) -> Option<f64> {
     let (sx, sy) = ((2.0 * x).round() as i64, (2.0 * y).round() as i64);
     let r = radius as i64;
