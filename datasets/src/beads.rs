@@ -817,8 +817,9 @@ impl LevelSampler {
 /// within 10⁻³ of the background of [`render`]'s (6.4·10⁻⁴ at worst over −10.5…+8.5 µm,
 /// tested). Background pixels (every pixel outside the beads' chords of its row) come from a
 /// [`LevelSampler`] built once for the sensor, sixteen from one step of four generators; a
-/// pixel on a chord draws one normal deviate (`Sensor::sample_one`'s distribution; the deviates by Box–Muller on four
-/// generators at once, [`crate::noise::LaneRng`], seeded from the frame's generator). Given
+/// pixel on a chord draws one normal deviate (`Sensor::sample_one`'s distribution; the
+/// deviates by Box–Muller on four generators at once, [`crate::noise::LaneRng`], seeded
+/// from the frame's generator). Given
 /// the expected image, every pixel's distribution is [`render`]'s; the random streams
 /// differ. Where the CPU has AVX2 and FMA the frame is drawn by a copy compiled for them.
 #[derive(Debug, Clone)]
@@ -916,6 +917,7 @@ mod simd {
         BeadModel, BeadScene, FastCamera, ImageRng, LaneRng, Sensor, PIXEL_HARMONICS,
         PROFILE_STEP_PX,
     };
+    use crate::noise::has_avx2_fma;
 
     /// The frame's pixels by the AVX-512 copy (where the CPU has AVX-512 F/BW/VL/DQ and
     /// `avx512` is true) or the AVX2 one, or false (nothing drawn) when this CPU lacks AVX2 or
@@ -930,7 +932,7 @@ mod simd {
         avx512: bool,
     ) -> bool {
         use std::arch::is_x86_feature_detected as has;
-        if !(has!("avx2") && has!("fma")) {
+        if !has_avx2_fma() {
             return false;
         }
         if avx512 && has!("avx512f") && has!("avx512bw") && has!("avx512vl") && has!("avx512dq") {
@@ -955,8 +957,7 @@ mod simd {
         lanes: &mut LaneRng,
         rng: &mut ImageRng,
     ) -> bool {
-        use std::arch::is_x86_feature_detected as has;
-        if !(has!("avx2") && has!("fma")) {
+        if !has_avx2_fma() {
             return false;
         }
         // SAFETY: the CPU has AVX2 and FMA (checked above), the only requirement of a
@@ -989,8 +990,7 @@ mod simd {
         cols: (usize, usize),
         out: &mut [f64],
     ) -> bool {
-        use std::arch::is_x86_feature_detected as has;
-        if !(has!("avx2") && has!("fma")) {
+        if !has_avx2_fma() {
             return false;
         }
         // SAFETY: the CPU has AVX2 and FMA (checked above); the loads and stores below go
@@ -1214,34 +1214,33 @@ fn fast_rows(
         })
         .collect();
     let mut row_e = vec![0.0; width];
-    let mut chords: Vec<(usize, usize)> = Vec::with_capacity(beads.len());
+    // Each bead's chord of the row, and the chords in order of their first column.
+    let mut chord: Vec<Option<(usize, usize)>> = vec![None; beads.len()];
+    let mut sorted: Vec<(usize, usize)> = Vec::with_capacity(beads.len());
     for row in 0..height {
-        chords.clear();
-        for (_, centre, (c, r)) in &beads {
-            if (r.0..=r.1).contains(&row) {
-                chords.extend(row_reach(radius, *centre, row, *c));
-            }
+        for (ch, (_, centre, (c, r))) in chord.iter_mut().zip(&beads) {
+            *ch = (r.0..=r.1)
+                .contains(&row)
+                .then(|| row_reach(radius, *centre, row, *c))
+                .flatten();
         }
-        if chords.is_empty() {
-            continue;
-        }
-        chords.sort_unstable();
+        sorted.clear();
+        sorted.extend(chord.iter().flatten());
+        sorted.sort_unstable();
         let mut k = 0;
-        while k < chords.len() {
-            let (lo, mut hi) = chords[k];
+        while k < sorted.len() {
+            // One run: this chord and those overlapping or touching it.
+            let (lo, mut hi) = sorted[k];
             k += 1;
-            while k < chords.len() && chords[k].0 <= hi + 1 {
-                hi = hi.max(chords[k].1);
+            while k < sorted.len() && sorted[k].0 <= hi + 1 {
+                hi = hi.max(sorted[k].1);
                 k += 1;
             }
             row_e[lo..=hi].fill(bg);
-            for ((profile, table), centre, (c, r)) in &beads {
-                if (r.0..=r.1).contains(&row) {
-                    // Draws only its chord, within this run or another one.
-                    let cols = (c.0.max(lo), c.1.min(hi));
-                    if cols.0 <= cols.1 {
-                        bead_row_radial(profile, table, radius, bg, *centre, row, cols, &mut row_e);
-                    }
+            // The run's beads in the scene's order (the order their electrons add in).
+            for (&ch, ((profile, table), centre, _)) in chord.iter().zip(&beads) {
+                if let Some(cols) = ch.filter(|&(a, _)| (lo..=hi).contains(&a)) {
+                    bead_row_radial(profile, table, radius, bg, *centre, row, cols, &mut row_e);
                 }
             }
             f(row, lo, &row_e[lo..=hi]);

@@ -258,6 +258,12 @@ pub fn sin_cos_octant(phi: f64) -> (f64, f64) {
     (c, phi * s)
 }
 
+/// Whether this CPU has AVX2 and FMA, which the crate's vector copies are compiled for.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
 /// [`LaneRng::fill_normal`] in AVX2 intrinsics: the same draws and the same operations in the
 /// same order (the same fused multiply-adds), so the same bits as [`LaneRng::fill_normal_scalar`]
 /// (tested), four lanes at a time.
@@ -266,13 +272,14 @@ pub fn sin_cos_octant(phi: f64) -> (f64, f64) {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK, LANES, ONE_BITS};
+    use super::{
+        has_avx2_fma, LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK, LANES,
+        ONE_BITS,
+    };
 
     /// The deviates, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
     pub(super) fn fill_normal(lanes: &mut LaneRng, out: &mut [f64]) -> bool {
-        if !(std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"))
-        {
+        if !has_avx2_fma() {
             return false;
         }
         // SAFETY: the CPU has AVX2 and FMA (checked above); every load and store below goes
@@ -403,9 +410,7 @@ mod avx2 {
         out: &mut [u16],
         marked: &mut Vec<MarkedBlock>,
     ) -> bool {
-        if !(std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"))
-        {
+        if !has_avx2_fma() {
             return false;
         }
         // SAFETY: the CPU has AVX2 and FMA (checked above); every load and store goes through
