@@ -100,64 +100,110 @@ impl KktResidual {
 
     /// The Newton step solving `[M A; 2Aᵀ 0] [dx; dλ] = −[M x; xᵀN x − r]` with
     /// `A = [N_1 x, N_2 x, N_3 x]` (`M x = 0` is ½∇ₓ of the Lagrangian, `2Aᵀ` the constraints'
-    /// Jacobian); None when the matrix is singular. Gaussian elimination with partial pivoting
-    /// on the augmented 9×10 array, written out: M is indefinite away from a certified optimum
-    /// and the lower-right block is zero, so the pivoting is needed; nalgebra's general LU took
-    /// a fifth longer per Newton step at this size.
+    /// Jacobian); None when the matrix is singular.
+    ///
+    /// By the null-space method: Householder reflections `Qᵀ A = [R; 0]` split
+    /// `y = Qᵀ dx = [y₁; y₂]`. The constraint rows give `Rᵀ y₁ = −(xᵀN x − r)/2`. With
+    /// `M' = Qᵀ M Q`, the last three stationarity rows give `M'₂₂ y₂ = −(Qᵀ M x)₂ − M'₂₁ y₁`
+    /// (`M'₂₂ = ZᵀMZ`, the reduced Hessian). The first three give `R dλ = −(Qᵀ M x)₁ − (M' y)₁`.
+    /// The KKT matrix is singular exactly when A loses rank or `ZᵀMZ` is singular, and both show
+    /// up here. It has three sequential stages where Gaussian elimination with pivoting on the
+    /// 9×9 matrix (M is indefinite away from a certified optimum) has nine.
     #[inline]
     fn step(&self, n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Option<SVector<f64, 9>> {
-        let (cols, r1, r2) = (&self.cols, &self.r1, &self.r2);
         let m = m_of(n, l);
-        let ms = m.as_slice();
-        let mut a = [[0.0_f64; 10]; 9];
-        for i in 0..6 {
-            // M is symmetric: its column i (contiguous, column-major) is its row i.
-            a[i][..6].copy_from_slice(&ms[6 * i..6 * i + 6]);
-            for k in 0..3 {
-                a[i][6 + k] = cols[k][i];
-                a[6 + k][i] = 2.0 * cols[k][i];
-            }
-            a[i][9] = -r1[i];
-        }
-        for k in 0..3 {
-            a[6 + k][9] = -r2[k];
-        }
-        // The pivots' reciprocals, for the back substitution.
-        let mut inv_piv = [0.0_f64; 9];
-        for c in 0..9 {
-            let mut piv = c;
-            for row in c + 1..9 {
-                if a[row][c].abs() > a[piv][c].abs() {
-                    piv = row;
-                }
-            }
-            if a[piv][c] == 0.0 || !a[piv][c].is_finite() {
+        let mut m: [[f64; 6]; 6] = std::array::from_fn(|i| m.fixed_columns::<1>(i).into());
+        let mut a: [[f64; 6]; 3] = self.cols.map(Into::into);
+        let mut g: [f64; 6] = self.r1.map(|v| -v).into();
+        let mut vs = [[0.0_f64; 6]; 3];
+        let mut taus = [0.0_f64; 3];
+        let mut rr = [[0.0_f64; 3]; 3];
+        for j in 0..3 {
+            // The reflection taking column j (rows j..) onto α e_j, α of the opposite sign of
+            // its leading entry so that v's leading entry does not cancel.
+            let norm = a[j][j..].iter().map(|v| v * v).sum::<f64>().sqrt();
+            if norm == 0.0 || !norm.is_finite() {
                 return None;
             }
-            a.swap(c, piv);
-            let inv = 1.0 / a[c][c];
-            inv_piv[c] = inv;
-            let pivot_row = a[c];
-            for row in a.iter_mut().skip(c + 1) {
-                let f = row[c] * inv;
-                // Full-width rows (left of c the pivot row is zero): a fixed trip count.
-                for (v, p) in row.iter_mut().zip(&pivot_row) {
-                    *v -= f * p;
+            let alpha = if a[j][j] > 0.0 { -norm } else { norm };
+            let mut v = [0.0_f64; 6];
+            v[j..].copy_from_slice(&a[j][j..]);
+            v[j] -= alpha;
+            let tau = 2.0 / v.iter().map(|v| v * v).sum::<f64>();
+            rr[j][j] = alpha;
+            for k in j + 1..3 {
+                let s = tau * dot6(&v, &a[k]);
+                axpy6(&mut a[k], -s, &v);
+                rr[j][k] = a[k][j];
+            }
+            // M ← H M H = M − v pᵀ − p vᵀ with p = τ M v − (τ² vᵀM v / 2) v.
+            let w: [f64; 6] = std::array::from_fn(|c| dot6(&m[c], &v));
+            let h = 0.5 * tau * tau * dot6(&v, &w);
+            let p: [f64; 6] = std::array::from_fn(|i| tau * w[i] - h * v[i]);
+            for (c, col) in m.iter_mut().enumerate() {
+                for (i, e) in col.iter_mut().enumerate() {
+                    *e -= v[i] * p[c] + p[i] * v[c];
                 }
             }
+            let s = tau * dot6(&v, &g);
+            axpy6(&mut g, -s, &v);
+            vs[j] = v;
+            taus[j] = tau;
         }
-        // Back substitution by columns: once step[c] is known, every row above subtracts its
-        // share, so the chain from one unknown to the next is a multiply and a subtraction.
-        let mut b: [f64; 9] = std::array::from_fn(|i| a[i][9]);
+        // Rᵀ y₁ = −r₂/2 (forward), then M'₂₂ y₂ = g₂ − M'₂₁ y₁ (Cramer, M'₂₂ symmetric).
+        let mut y = [0.0_f64; 6];
+        for i in 0..3 {
+            let acc = (0..i).fold(-0.5 * self.r2[i], |acc, k| acc - rr[k][i] * y[k]);
+            y[i] = acc / rr[i][i];
+        }
+        let b: [f64; 3] =
+            std::array::from_fn(|i| (0..3).fold(g[3 + i], |acc, k| acc - m[k][3 + i] * y[k]));
+        let s = |i: usize, j: usize| m[3 + j][3 + i];
+        let c00 = s(1, 1) * s(2, 2) - s(1, 2) * s(1, 2);
+        let c01 = s(0, 2) * s(1, 2) - s(0, 1) * s(2, 2);
+        let c02 = s(0, 1) * s(1, 2) - s(0, 2) * s(1, 1);
+        let c11 = s(0, 0) * s(2, 2) - s(0, 2) * s(0, 2);
+        let c12 = s(0, 1) * s(0, 2) - s(0, 0) * s(1, 2);
+        let c22 = s(0, 0) * s(1, 1) - s(0, 1) * s(0, 1);
+        let det = s(0, 0) * c00 + s(0, 1) * c01 + s(0, 2) * c02;
+        if det == 0.0 || !det.is_finite() {
+            return None;
+        }
+        let inv = 1.0 / det;
+        y[3] = (c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv;
+        y[4] = (c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv;
+        y[5] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv;
+        // R dλ = g₁ − (M' y)₁ (backward).
         let mut step = SVector::<f64, 9>::zeros();
-        for c in (0..9).rev() {
-            let s = b[c] * inv_piv[c];
-            step[c] = s;
-            for (bi, row) in b[..c].iter_mut().zip(&a[..c]) {
-                *bi -= row[c] * s;
+        for i in (0..3).rev() {
+            let mut acc = (0..6).fold(g[i], |acc, k| acc - m[k][i] * y[k]);
+            for k in i + 1..3 {
+                acc -= rr[i][k] * step[6 + k];
             }
+            step[6 + i] = acc / rr[i][i];
         }
-        Some(step)
+        // dx = Q y = H₁ H₂ H₃ y.
+        for j in (0..3).rev() {
+            let s = taus[j] * dot6(&vs[j], &y);
+            axpy6(&mut y, -s, &vs[j]);
+        }
+        for (d, v) in step.iter_mut().zip(y) {
+            *d = v;
+        }
+        step.iter().all(|v| v.is_finite()).then_some(step)
+    }
+}
+
+#[inline]
+fn dot6(a: &[f64; 6], b: &[f64; 6]) -> f64 {
+    a.iter().zip(b).map(|(a, b)| a * b).sum()
+}
+
+/// `y += s x`.
+#[inline]
+fn axpy6(y: &mut [f64; 6], s: f64, x: &[f64; 6]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += s * x;
     }
 }
 
@@ -509,5 +555,54 @@ mod tests {
                 s.norm_sq()
             );
         }
+    }
+
+    #[test]
+    fn null_space_step_solves_the_assembled_kkt_system() {
+        // Random points and multipliers, so M(λ) is indefinite in most cases: the step must
+        // solve the same 9×9 system as a general LU with pivoting. Measured worst difference
+        // 2e-13 of the step; 1e-9 leaves room for worse-conditioned systems than these.
+        let m = CurrentForceModel::hexapole_default().quadratic();
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(7);
+        let mut worst = 0.0_f64;
+        for case in 0..500 {
+            let p = Vector3::new(
+                rng.random_range(-0.09..0.09),
+                rng.random_range(-0.09..0.09),
+                rng.random_range(-0.09..0.09),
+            );
+            let n = m.n_matrices(&p);
+            let r = unit(&mut rng);
+            let x = Vec6::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            let l = Vector3::from_fn(|_, _| rng.random_range(-2.0..2.0));
+            let k = KktResidual::from_cols([n[0] * x, n[1] * x, n[2] * x], &r, &x, &l);
+            let mut kkt = SMatrix::<f64, 9, 9>::zeros();
+            kkt.fixed_view_mut::<6, 6>(0, 0).copy_from(&m_of(&n, &l));
+            for c in 0..3 {
+                kkt.fixed_view_mut::<6, 1>(0, 6 + c).copy_from(&k.cols[c]);
+                kkt.fixed_view_mut::<1, 6>(6 + c, 0)
+                    .copy_from(&(k.cols[c].transpose() * 2.0));
+            }
+            let mut rhs = SVector::<f64, 9>::zeros();
+            rhs.fixed_rows_mut::<6>(0).copy_from(&-k.r1);
+            rhs.fixed_rows_mut::<3>(6).copy_from(&-k.r2);
+            let want = kkt.lu().solve(&rhs).expect("nonsingular");
+            let got = k.step(&n, &l).expect("nonsingular");
+            let err = (got - want).norm() / want.norm();
+            worst = worst.max(err);
+            assert!(err < 1e-9, "case {case}: {got} vs {want}");
+        }
+        eprintln!("null-space step against LU: worst relative difference {worst:.1e}");
+    }
+
+    #[test]
+    fn a_rank_deficient_constraint_jacobian_is_singular() {
+        // x = 0 makes every column N_k x zero: no step, not a NaN one.
+        let m = CurrentForceModel::hexapole_default().quadratic();
+        let n = m.n_matrices(&Vector3::new(0.02, -0.01, 0.03));
+        let r = Vector3::new(0.0, 0.0, 1.0);
+        let (x, l) = (Vec6::zeros(), Vector3::new(0.1, 0.2, 0.3));
+        let k = KktResidual::from_cols([n[0] * x, n[1] * x, n[2] * x], &r, &x, &l);
+        assert!(k.step(&n, &l).is_none());
     }
 }
