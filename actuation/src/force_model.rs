@@ -89,6 +89,12 @@ impl QuadraticForceModel {
         pole_model::force_hat(p_hat, &phi)
     }
 
+    /// [`QuadraticForceModel::force_hat`] with the tip terms of p̂ computed once.
+    pub fn force_hat_at(&self, terms: &pole_model::TipTerms, x: &Vec6) -> Vector3<f64> {
+        let phi: [f64; N_POLES] = (self.flux_map * x).into();
+        terms.force_hat(&phi)
+    }
+
     /// `F̂` and `∂F̂/∂x` (3×6) at `p̂`.
     pub fn force_hat_and_jacobian(
         &self,

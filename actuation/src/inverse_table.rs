@@ -390,6 +390,29 @@ pub fn octant(p: &Vector3<f64>) -> usize {
     usize::from(p.x < 0.0) | (usize::from(p.y < 0.0) << 1) | (usize::from(p.z < 0.0) << 2)
 }
 
+/// The input `Σ_n w_n Σ_j c_n,ij m_j` of weighted nodes in octant `o` at monomials `m`. The
+/// nodes' coefficients are blended first (contiguous FMAs over the octant's 60 values) and the
+/// blend evaluated once, each input's sum in two halves so that its adds are not one chain.
+#[inline]
+fn blend_octant<'a>(
+    nodes: impl Iterator<Item = (&'a NodeCoeffs, f64)>,
+    o: usize,
+    m: &[f64; N_COEFF],
+) -> Vec6 {
+    let mut acc = [0.0_f64; N_POLES * N_COEFF];
+    for (c, w) in nodes {
+        for (a, v) in acc.iter_mut().zip(c[o].as_flattened()) {
+            *a += w * v;
+        }
+    }
+    let (ma, mb) = m.split_at(N_COEFF / 2);
+    let half = |c: &[f64], m: &[f64]| c.iter().zip(m).map(|(c, m)| c * m).sum::<f64>();
+    Vec6::from_fn(|i, _| {
+        let (a, b) = acc[N_COEFF * i..N_COEFF * (i + 1)].split_at(N_COEFF / 2);
+        half(a, ma) + half(b, mb)
+    })
+}
+
 /// For a node's direction and centre optimum: the branch to fit (its centre point) and further
 /// branches its cells should hold.
 type Analyse<'a> = dyn Fn(&Vector3<f64>, &Vec6) -> (Vec6, Vec<Vec6>) + 'a;
@@ -949,33 +972,36 @@ impl InverseTable {
         let m = monomials(p_hat);
         let o = octant(p_hat);
         let (cell, nodes) = self.grid.locate(r);
-        let eval =
-            |c: &NodeCoeffs| Vec6::from_fn(|i, _| c[o][i].iter().zip(&m).map(|(a, b)| a * b).sum());
         if let Some(signs) = &self.stencil_signs[cell] {
             let (t0, q0, ft, fq) = self.grid.locate_frac(r);
             let (wt, wq) = (catmull_rom(ft), catmull_rom(fq));
             let nodes16 = self.grid.stencil(t0, q0);
-            let mut acc = Vec6::zeros();
-            for k in 0..16 {
-                acc += eval(&self.coeffs[nodes16[k]]) * (wt[k / 4] * wq[k % 4] * signs[k]);
-            }
-            return acc;
+            return blend_octant(
+                (0..16).map(|k| (&self.coeffs[nodes16[k]], wt[k / 4] * wq[k % 4] * signs[k])),
+                o,
+                &m,
+            );
         }
         match self.seams.get(&cell) {
-            None => nodes.iter().fold(Vec6::zeros(), |acc, &(node, w)| {
-                acc + eval(&self.coeffs[node]) * w
-            }),
+            None => blend_octant(
+                nodes.iter().map(|&(node, w)| (&self.coeffs[node], w)),
+                o,
+                &m,
+            ),
             Some(sets) => {
                 // Each branch blended on its own; the smallest input among those whose force is
                 // about as right as the best one's (a branch past its fold extrapolates to a
                 // small but wrong input).
+                let terms = crate::pole_model::TipTerms::at(p_hat);
                 let cands: Vec<(Vec6, f64)> = sets
                     .iter()
                     .map(|set| {
-                        let x = (0..4).fold(Vec6::zeros(), |acc, k| {
-                            acc + eval(&self.seam_pool[set[k] as usize]) * nodes[k].1
-                        });
-                        (x, (self.model.force_hat(p_hat, &x) - r).norm())
+                        let x = blend_octant(
+                            (0..4).map(|k| (&self.seam_pool[set[k] as usize], nodes[k].1)),
+                            o,
+                            &m,
+                        );
+                        (x, (self.model.force_hat_at(&terms, &x) - r).norm())
                     })
                     .collect();
                 let best = cands.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
@@ -1043,5 +1069,45 @@ impl InverseTable {
             }
         }
         String::from_utf8(w.into_inner().expect("CSV into memory")).expect("UTF-8")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn blending_coefficients_first_is_blending_the_inputs() {
+        // Σ_n w_n (C_n m) = (Σ_n w_n C_n) m up to rounding: 1e-13 of Σ |w c m| is a few hundred
+        // ulps of the 16-node sums of 10 products.
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(3);
+        for case in 0..200 {
+            let nodes: Vec<NodeCoeffs> = (0..16)
+                .map(|_| {
+                    std::array::from_fn(|_| {
+                        std::array::from_fn(|_| {
+                            std::array::from_fn(|_| rng.random_range(-2.0..2.0))
+                        })
+                    })
+                })
+                .collect();
+            let w: Vec<f64> = (0..16).map(|_| rng.random_range(-0.2..1.0)).collect();
+            let p = Vector3::from_fn(|_, _| rng.random_range(-0.1..0.1));
+            let (m, o) = (monomials(&p), octant(&p));
+            let got = blend_octant(nodes.iter().zip(w.iter().copied()), o, &m);
+            for i in 0..N_POLES {
+                let (mut want, mut scale) = (0.0, 0.0);
+                for (c, w) in nodes.iter().zip(&w) {
+                    let prods = c[o][i].iter().zip(&m).map(|(a, b)| a * b);
+                    want += w * prods.clone().sum::<f64>();
+                    scale += w.abs() * prods.map(f64::abs).sum::<f64>();
+                }
+                assert!(
+                    (got[i] - want).abs() <= 1e-13 * scale,
+                    "case {case}, input {i}"
+                );
+            }
+        }
     }
 }

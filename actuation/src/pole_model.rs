@@ -60,14 +60,36 @@ pub fn field_hat(p_hat: &Vector3<f64>, flux: &[f64; N_POLES]) -> Vector3<f64> {
 /// Dimensionless force `Σ_ij Φ_i Φ_j ∇̂(u_i·u_j / r̂_i² r̂_j²)` of 000:(2), evaluated as
 /// `2 (Σ Φ_i W_i)(Σ Φ_j w_j)`.
 pub fn force_hat(p_hat: &Vector3<f64>, flux: &[f64; N_POLES]) -> Vector3<f64> {
-    let mut b = Vector3::zeros();
-    let mut g = Matrix3::zeros();
-    for (i, &phi) in flux.iter().enumerate() {
-        let (w, jac) = tip_term(i, p_hat);
-        b += w * phi;
-        g += jac * phi;
+    TipTerms::at(p_hat).force_hat(flux)
+}
+
+/// The six tips' `(w_i, W_i)` at one p̂ ([`tip_term`]), for callers that evaluate the force of
+/// several inputs at the same position.
+#[derive(Debug, Clone, Copy)]
+pub struct TipTerms([(Vector3<f64>, Matrix3<f64>); N_POLES]);
+
+impl TipTerms {
+    /// The terms at p̂.
+    #[inline]
+    pub fn at(p_hat: &Vector3<f64>) -> Self {
+        let mut terms = [(Vector3::zeros(), Matrix3::zeros()); N_POLES];
+        for (i, t) in terms.iter_mut().enumerate() {
+            *t = tip_term(i, p_hat);
+        }
+        Self(terms)
     }
-    2.0 * g * b
+
+    /// [`force_hat`] at these terms' p̂.
+    #[inline]
+    pub fn force_hat(&self, flux: &[f64; N_POLES]) -> Vector3<f64> {
+        let mut b = Vector3::zeros();
+        let mut g = Matrix3::zeros();
+        for ((w, jac), &phi) in self.0.iter().zip(flux) {
+            b += w * phi;
+            g += jac * phi;
+        }
+        2.0 * g * b
+    }
 }
 
 /// The three symmetric 6×6 matrices `L_x, L_y, L_z(p̂)` with `F̂_k = Φᵀ L_k Φ`.
