@@ -35,9 +35,9 @@ fn benches(c: &mut Criterion) {
             black_box(x)
         })
     });
-    // The bead pixels' deviates: 64k of them, by rand_distr's ziggurat and by Box–Muller
-    // on four lanes (`LaneRng::fill_normal`, compiled for the CPU it runs on only where the
-    // caller is: here the baseline x86-64).
+    // The bead pixels' deviates: 64k of them, by rand_distr's ziggurat on one generator and
+    // by the crate's ziggurat on four lanes (`LaneRng::fill_normal`, its AVX2 copy where the
+    // CPU has it).
     let mut xi = vec![0.0f64; 1 << 16];
     c.bench_function("normal_64k_ziggurat", |b| {
         b.iter(|| {

@@ -818,7 +818,7 @@ impl LevelSampler {
 /// tested). Background pixels (every pixel outside the beads' chords of its row) come from a
 /// [`LevelSampler`] built once for the sensor, sixteen from one step of four generators; a
 /// pixel on a chord draws one normal deviate (`Sensor::sample_one`'s distribution; the
-/// deviates by Box–Muller on four generators at once, [`crate::noise::LaneRng`], seeded
+/// deviates by a ziggurat on four generators at once, [`crate::noise::LaneRng`], seeded
 /// from the frame's generator). Given
 /// the expected image, every pixel's distribution is [`render`]'s; the random streams
 /// differ. Where the CPU has AVX2 and FMA the frame is drawn by a copy compiled for them.

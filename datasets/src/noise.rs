@@ -1,14 +1,22 @@
 //! Fast random streams for the twin camera's sensor noise, written so that a loop over them
 //! vectorises: four independent xoshiro256++ generators side by side ([`LaneRng`], one per
-//! 64-bit lane) and standard normal deviates by the Box–Muller transform
-//! ([`LaneRng::fill_normal`]) with its logarithm, sine and cosine in plain arithmetic (series
-//! to 10⁻¹³, no branch, and no libm call where the CPU has FMA).
+//! 64-bit lane) and standard normal deviates by the ziggurat method
+//! ([`LaneRng::fill_normal`]).
 //!
-//! Box–Muller (Box & Muller 1958): for u₁ uniform on (0, 1] and θ uniform on [0, 2π),
-//! `√(−2 ln u₁) (cos θ, sin θ)` are two independent N(0, 1) deviates. Here u₁ has 52 random
-//! bits (so the radius reaches 8.5σ; the mass beyond is 2·10⁻¹⁷), and θ is drawn as
-//! φ ∈ [0, π/4) from 52 bits with three more bits for the octant (swap cos and sin, and the
-//! two signs), which is uniform on the circle. Each deviate costs one 64-bit draw.
+//! **Ziggurat** (Marsaglia & Tsang 2000). The normal density `f(x) = exp(−x²/2)` (unnormalised)
+//! is covered by [`ZIG_LAYERS`] horizontal layers of equal area V: layer i ≥ 1 is the
+//! rectangle `[0, x_i] × [f(x_i), f(x_{i+1})]`, and layer 0 is the strip under `f(R)`, R = x_1,
+//! with the tail beyond R folded in as a strip of width `x_0 = V/f(R)`. One 64-bit draw picks
+//! a layer (its low bits) and a signed u ∈ (−½, ½) (its top 52 bits) for `x = 2u·x_i`. When
+//! `|x| < x_{i+1}` the point lies under f whatever its height, and x is the deviate. That is
+//! 99.57% of draws at 1024 layers, so the vector loop needs no transcendental function. The other
+//! draws finish one at a time, in order after the vector pass, with further draws of the same
+//! generators: layer 0 samples the tail by Marsaglia's method (1964), and a wedge of layer i
+//! accepts x when a uniform height in the layer lies under f(x), else the draw starts again.
+//! This is exact: every accepted x has density f.
+//! u takes the 2⁵² values `(k + ½)·2⁻⁵² − ½`, symmetric about 0 and never 0. The tables are computed
+//! once, with the crate `libm`'s pure-Rust `exp`, `log` and `erfc`, so they are the same on
+//! every platform.
 
 use rand::RngCore;
 
@@ -21,6 +29,8 @@ pub const LANES: usize = 4;
 #[derive(Debug, Clone)]
 pub struct LaneRng {
     s: [[u64; LANES]; 4],
+    /// [`LaneRng::fill_normal`]'s draws outside their layer's core: (index, draw).
+    pending: Vec<(usize, u64)>,
 }
 
 impl LaneRng {
@@ -39,7 +49,10 @@ impl LaneRng {
                 *v = 0x9E37_79B9_7F4A_7C15;
             }
         }
-        Self { s }
+        Self {
+            s,
+            pending: Vec::new(),
+        }
     }
 
     /// One step of each generator: four independent 64-bit draws.
@@ -63,12 +76,15 @@ impl LaneRng {
         out
     }
 
-    /// Fill `out` with independent standard normal deviates, eight from each two steps
-    /// (an odd remainder draws a whole block and keeps part of it).
+    /// Fill `out` with independent standard normal deviates: one step of the generators
+    /// per four (an odd remainder draws a whole step and keeps part of it), then the draws
+    /// outside their layer's core finished in order (see the module doc).
     #[inline(always)]
     pub fn fill_normal(&mut self, out: &mut [f64]) {
+        self.pending.clear();
         #[cfg(target_arch = "x86_64")]
         if avx2::fill_normal(self, out) {
+            self.finish_normal(out);
             return;
         }
         self.fill_normal_scalar(out);
@@ -77,27 +93,159 @@ impl LaneRng {
     /// [`Self::fill_normal`] one lane at a time (the reference of the AVX2 copy).
     #[inline(always)]
     pub fn fill_normal_scalar(&mut self, out: &mut [f64]) {
-        let mut chunks = out.chunks_exact_mut(2 * LANES);
-        for c in &mut chunks {
-            c.copy_from_slice(&self.normal_block());
+        self.pending.clear();
+        let z = ziggurat();
+        for (b, block) in out.chunks_mut(LANES).enumerate() {
+            let draws = self.step();
+            for (l, (o, &d)) in block.iter_mut().zip(&draws).enumerate() {
+                let (x, core) = z.core(d);
+                *o = x;
+                if !core {
+                    self.pending.push((LANES * b + l, d));
+                }
+            }
         }
-        let rest = chunks.into_remainder();
-        if !rest.is_empty() {
-            let n = rest.len();
-            rest.copy_from_slice(&self.normal_block()[..n]);
-        }
+        self.finish_normal(out);
     }
 
-    #[inline(always)]
-    fn normal_block(&mut self) -> [f64; 2 * LANES] {
-        let (a, b) = (self.step(), self.step());
-        let mut z = [0.0; 2 * LANES];
-        for l in 0..LANES {
-            let (c, s) = box_muller(a[l], b[l]);
-            z[l] = c;
-            z[LANES + l] = s;
+    /// The pending draws of [`Self::fill_normal`], finished in order with further steps of
+    /// the generators (their four draws taken one at a time; what is left is dropped).
+    fn finish_normal(&mut self, out: &mut [f64]) {
+        if self.pending.is_empty() {
+            return;
         }
-        z
+        let pending = std::mem::take(&mut self.pending);
+        let z = ziggurat();
+        let (mut buf, mut k) = ([0u64; LANES], LANES);
+        let mut next = || {
+            if k == LANES {
+                buf = self.step();
+                k = 0;
+            }
+            k += 1;
+            buf[k - 1]
+        };
+        for &(j, d) in &pending {
+            out[j] = z.finish(d, &mut next);
+        }
+        self.pending = pending;
+        self.pending.clear();
+    }
+}
+
+/// Layers of [`LaneRng::fill_normal`]'s ziggurat (a power of two: the draw's low bits).
+pub const ZIG_LAYERS: usize = 1024;
+
+/// The ziggurat's tables (see the module doc); x decreases from `x_0 = V/f(R)` and `x_1 = R`
+/// to `x_N = 0`.
+#[derive(Debug)]
+struct Ziggurat {
+    /// Per layer i: `(2 x_i, x_{i+1} / (2 x_i))`, the scale of u and the bound on |u| of the
+    /// layer's core, side by side for one load.
+    core: Vec<[f64; 2]>,
+    /// `x_i`, i = 0..=N.
+    x: Vec<f64>,
+    /// `f(x_i)`.
+    f: Vec<f64>,
+}
+
+fn ziggurat() -> &'static Ziggurat {
+    static Z: std::sync::OnceLock<Ziggurat> = std::sync::OnceLock::new();
+    Z.get_or_init(Ziggurat::build)
+}
+
+/// The density without its normalisation.
+fn density(x: f64) -> f64 {
+    libm::exp(-0.5 * x * x)
+}
+
+/// The signed uniform `(k + ½)·2⁻⁵² − ½` from a draw's top 52 bits: in (−½, ½), symmetric
+/// about 0 and never 0 (both steps exact).
+#[inline(always)]
+fn signed_half(bits: u64) -> f64 {
+    (one_to_two(bits) - 1.5) + f64::EPSILON / 2.0
+}
+
+impl Ziggurat {
+    /// R by bisection so that the layers close at the top: with `V(R) = R f(R) + ∫_R^∞ f`,
+    /// `x_{i+1} = f⁻¹(f(x_i) + V/x_i)` from `x_1 = R` must reach `f(x_{N−1}) + V/x_{N−1} = 1`.
+    fn build() -> Self {
+        Self::with_layers(ZIG_LAYERS)
+    }
+
+    /// [`Self::build`] for `n` layers.
+    fn with_layers(n: usize) -> Self {
+        // The layers from R, or None when they reach the top before N (R too small).
+        let layers = |r: f64| -> Option<(Vec<f64>, f64)> {
+            let v = r * density(r)
+                + (std::f64::consts::PI / 2.0).sqrt() * libm::erfc(r / std::f64::consts::SQRT_2);
+            let mut x = vec![0.0; n + 1];
+            x[0] = v / density(r);
+            x[1] = r;
+            for i in 1..n - 1 {
+                let y = density(x[i]) + v / x[i];
+                if y >= 1.0 {
+                    return None;
+                }
+                x[i + 1] = (-2.0 * libm::log(y)).sqrt();
+            }
+            let top = density(x[n - 1]) + v / x[n - 1] - 1.0;
+            Some((x, top))
+        };
+        let (mut lo, mut hi) = (1.0_f64, 8.0_f64);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if mid <= lo || mid >= hi {
+                break;
+            }
+            match layers(mid) {
+                Some((_, top)) if top < 0.0 => hi = mid,
+                _ => lo = mid,
+            }
+        }
+        let (x, _) = layers(hi).expect("the bisection's upper end closes");
+        let f: Vec<f64> = x.iter().map(|&x| density(x)).collect();
+        let core = (0..n)
+            .map(|i| [2.0 * x[i], x[i + 1] / (2.0 * x[i])])
+            .collect();
+        Self { core, x, f }
+    }
+
+    /// The deviate of draw `d` in its layer, and whether it lies in the layer's core (then it
+    /// is final).
+    #[inline(always)]
+    fn core(&self, d: u64) -> (f64, bool) {
+        let [w, lim] = self.core[(d & (ZIG_LAYERS as u64 - 1)) as usize];
+        let u = signed_half(d);
+        (u * w, u.abs() < lim)
+    }
+
+    /// The deviate of a draw outside its layer's core: the tail (layer 0) or the wedge test,
+    /// and new draws from `next` until one is accepted.
+    fn finish(&self, mut d: u64, next: &mut impl FnMut() -> u64) -> f64 {
+        loop {
+            let (x, core) = self.core(d);
+            if core {
+                return x;
+            }
+            let i = (d & (ZIG_LAYERS as u64 - 1)) as usize;
+            if i == 0 {
+                // Marsaglia's tail: x = −ln(u₁)/R, y = −ln(u₂) until 2y > x², then R + x.
+                let r = self.x[1];
+                loop {
+                    let t = -libm::log(2.0 - one_to_two(next())) / r;
+                    let y = -libm::log(2.0 - one_to_two(next()));
+                    if 2.0 * y > t * t {
+                        return (r + t).copysign(x);
+                    }
+                }
+            }
+            let height = self.f[i] + (one_to_two(next()) - 1.0) * (self.f[i + 1] - self.f[i]);
+            if height < density(x) {
+                return x;
+            }
+            d = next();
+        }
     }
 }
 
@@ -182,99 +330,23 @@ fn one_to_two(bits: u64) -> f64 {
     f64::from_bits((bits >> 12) | ONE_BITS)
 }
 
-/// Two standard normal deviates from two 64-bit draws (the module's Box–Muller).
-#[inline(always)]
-pub fn box_muller(a: u64, b: u64) -> (f64, f64) {
-    // u₁ ∈ (0, 1] in steps of 2⁻⁵².
-    let u1 = 2.0 - one_to_two(a);
-    let r = (-2.0 * ln_unit(u1)).sqrt();
-    // φ ∈ [0, π/4) from b's top 52 bits; its low three bits pick the octant.
-    let phi = (one_to_two(b) - 1.0) * std::f64::consts::FRAC_PI_4;
-    let (c, s) = sin_cos_octant(phi);
-    let (c, s) = if b & 1 != 0 { (s, c) } else { (c, s) };
-    let c = if b & 2 != 0 { -c } else { c };
-    let s = if b & 4 != 0 { -s } else { s };
-    (r * c, r * s)
-}
-
-/// ln u for u in (0, 1], by u = 2ᵉ m with m ∈ [√½, √2) and
-/// ln m = 2 atanh s = 2 (s + s³/3 + s⁵/5 + …), s = (m − 1)/(m + 1), |s| ≤ 0.172, to s¹⁵
-/// (the next term is below 2·10⁻¹⁴; a deviate's error is below 10⁻¹³, which moves a
-/// pixel's rounded count with a probability of that order). Horner by fused multiply-add.
-#[inline(always)]
-pub fn ln_unit(u: f64) -> f64 {
-    let bits = u.to_bits();
-    // The biased exponent as an f64 without an integer conversion (no AVX2 instruction for
-    // i64 → f64): 2⁵² + k has k in its mantissa.
-    const TWO52: f64 = 4_503_599_627_370_496.0;
-    let biased = f64::from_bits((bits >> 52) | TWO52.to_bits()) - TWO52;
-    let m = f64::from_bits((bits & 0x000F_FFFF_FFFF_FFFF) | ONE_BITS);
-    let high = m > std::f64::consts::SQRT_2;
-    let m = if high { 0.5 * m } else { m };
-    let e = biased - 1023.0 + if high { 1.0 } else { 0.0 };
-    let s = (m - 1.0) / (m + 1.0);
-    let w = s * s;
-    let mut p: f64 = 1.0 / 15.0;
-    for k in (0..7).rev() {
-        p = p.mul_add(w, 1.0 / (2 * k + 1) as f64);
-    }
-    e * std::f64::consts::LN_2 + 2.0 * s * p
-}
-
-/// cos φ = Σ (−w)ᵏ/(2k)! and sin φ = φ Σ (−w)ᵏ/(2k+1)!, w = φ²: the coefficients.
-const COS: [f64; 8] = [
-    1.0,
-    -1.0 / 2.0,
-    1.0 / 24.0,
-    -1.0 / 720.0,
-    1.0 / 40_320.0,
-    -1.0 / 3_628_800.0,
-    1.0 / 479_001_600.0,
-    -1.0 / 87_178_291_200.0,
-];
-/// See [`COS`].
-const SIN: [f64; 7] = [
-    1.0,
-    -1.0 / 6.0,
-    1.0 / 120.0,
-    -1.0 / 5_040.0,
-    1.0 / 362_880.0,
-    -1.0 / 39_916_800.0,
-    1.0 / 6_227_020_800.0,
-];
-/// (cos φ, sin φ) for φ in [0, π/4], by their Taylor series to φ¹⁴ and φ¹³ (the next terms
-/// are below 10⁻¹⁵ and 2·10⁻¹⁴ there), Horner by fused multiply-add.
-#[inline(always)]
-pub fn sin_cos_octant(phi: f64) -> (f64, f64) {
-    let w = phi * phi;
-    let mut c = COS[7];
-    for &k in COS[..7].iter().rev() {
-        c = c.mul_add(w, k);
-    }
-    let mut s = SIN[6];
-    for &k in SIN[..6].iter().rev() {
-        s = s.mul_add(w, k);
-    }
-    (c, phi * s)
-}
-
 /// Whether this CPU has AVX2 and FMA, which the crate's vector copies are compiled for.
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// [`LaneRng::fill_normal`] in AVX2 intrinsics: the same draws and the same operations in the
-/// same order (the same fused multiply-adds), so the same bits as [`LaneRng::fill_normal_scalar`]
-/// (tested), four lanes at a time.
+/// [`LaneRng::fill_normal`] and [`LaneRng::fill_guided`] in AVX2 intrinsics: the same draws and
+/// the same operations in the same order, so the same bits as their scalar references (tested),
+/// four lanes at a time.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
     use std::arch::x86_64::*;
 
     use super::{
-        has_avx2_fma, LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK, LANES,
-        ONE_BITS,
+        has_avx2_fma, ziggurat, LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK,
+        LANES, ONE_BITS, ZIG_LAYERS,
     };
 
     /// The deviates, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
@@ -330,76 +402,6 @@ mod avx2 {
         *s2 = _mm256_xor_si256(*s2, t);
         *s3 = rotl!(*s3, 45);
         out
-    }
-
-    /// `box_muller` of four pairs of draws.
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn box_muller(a: __m256i, b: __m256i) -> (__m256d, __m256d) {
-        let one = _mm256_set1_epi64x(ONE_BITS as i64);
-        let one_to_two =
-            |x: __m256i| _mm256_castsi256_pd(_mm256_or_si256(_mm256_srli_epi64::<12>(x), one));
-        let c = _mm256_set1_pd;
-        // ln u₁ (`ln_unit`).
-        let u1 = _mm256_sub_pd(c(2.0), one_to_two(a));
-        let bits = _mm256_castpd_si256(u1);
-        const TWO52: f64 = 4_503_599_627_370_496.0;
-        let biased = _mm256_sub_pd(
-            _mm256_castsi256_pd(_mm256_or_si256(
-                _mm256_srli_epi64::<52>(bits),
-                _mm256_set1_epi64x(TWO52.to_bits() as i64),
-            )),
-            c(TWO52),
-        );
-        let m = _mm256_castsi256_pd(_mm256_or_si256(
-            _mm256_and_si256(bits, _mm256_set1_epi64x(0x000F_FFFF_FFFF_FFFF)),
-            one,
-        ));
-        let high = _mm256_cmp_pd::<_CMP_GT_OQ>(m, c(std::f64::consts::SQRT_2));
-        let m = _mm256_blendv_pd(m, _mm256_mul_pd(c(0.5), m), high);
-        let e = _mm256_add_pd(
-            _mm256_sub_pd(biased, c(1023.0)),
-            _mm256_and_pd(high, c(1.0)),
-        );
-        let s = _mm256_div_pd(_mm256_sub_pd(m, c(1.0)), _mm256_add_pd(m, c(1.0)));
-        let w = _mm256_mul_pd(s, s);
-        let mut p = c(1.0 / 15.0);
-        for k in (0..7).rev() {
-            p = _mm256_fmadd_pd(p, w, c(1.0 / (2 * k + 1) as f64));
-        }
-        let ln = _mm256_add_pd(
-            _mm256_mul_pd(e, c(std::f64::consts::LN_2)),
-            _mm256_mul_pd(_mm256_mul_pd(c(2.0), s), p),
-        );
-        let r = _mm256_sqrt_pd(_mm256_mul_pd(c(-2.0), ln));
-        // The angle (`sin_cos_octant` and the octant bits).
-        let phi = _mm256_mul_pd(
-            _mm256_sub_pd(one_to_two(b), c(1.0)),
-            c(std::f64::consts::FRAC_PI_4),
-        );
-        let w = _mm256_mul_pd(phi, phi);
-        let mut cs = c(super::COS[7]);
-        for &k in super::COS[..7].iter().rev() {
-            cs = _mm256_fmadd_pd(cs, w, c(k));
-        }
-        let mut sn = c(super::SIN[6]);
-        for &k in super::SIN[..6].iter().rev() {
-            sn = _mm256_fmadd_pd(sn, w, c(k));
-        }
-        let sn = _mm256_mul_pd(phi, sn);
-        let bit = |k: i64| {
-            let m = _mm256_set1_epi64x(k);
-            _mm256_castsi256_pd(_mm256_cmpeq_epi64(_mm256_and_si256(b, m), m))
-        };
-        let swap = bit(1);
-        let (cs, sn) = (
-            _mm256_blendv_pd(cs, sn, swap),
-            _mm256_blendv_pd(sn, cs, swap),
-        );
-        let sign = c(-0.0);
-        let cs = _mm256_xor_pd(cs, _mm256_and_pd(bit(2), sign));
-        let sn = _mm256_xor_pd(sn, _mm256_and_pd(bit(4), sign));
-        (_mm256_mul_pd(r, cs), _mm256_mul_pd(r, sn))
     }
 
     /// `LaneRng::fill_guided`, or false (nothing drawn) when this CPU lacks AVX2.
@@ -484,43 +486,66 @@ mod avx2 {
 
     #[target_feature(enable = "avx2,fma")]
     fn fill_normal_avx2(lanes: &mut LaneRng, out: &mut [f64]) {
+        let z = ziggurat();
+        let table: &[[f64; 2]; ZIG_LAYERS] = z.core[..].try_into().expect("one entry a layer");
         let mut s = [
             load(&lanes.s[0]),
             load(&lanes.s[1]),
             load(&lanes.s[2]),
             load(&lanes.s[3]),
         ];
-        // Two blocks per iteration, so that their long chains (a division, a square root
-        // and two series each) overlap.
-        let mut pairs = out.chunks_exact_mut(4 * LANES);
-        for ch in &mut pairs {
-            let (a0, b0) = (next(&mut s), next(&mut s));
-            let (a1, b1) = (next(&mut s), next(&mut s));
-            let (z0, z1) = box_muller(a0, b0);
-            let (z2, z3) = box_muller(a1, b1);
-            store_pd(&mut ch[..LANES], z0);
-            store_pd(&mut ch[LANES..2 * LANES], z1);
-            store_pd(&mut ch[2 * LANES..3 * LANES], z2);
-            store_pd(&mut ch[3 * LANES..], z3);
+        let one = _mm256_set1_epi64x(ONE_BITS as i64);
+        let (c15, half_ulp) = (_mm256_set1_pd(1.5), _mm256_set1_pd(f64::EPSILON / 2.0));
+        let sign = _mm256_set1_pd(-0.0);
+        let mut d = [0u64; LANES];
+        // One block: the draws' deviates and the mask of those in their layer's core
+        // (`Ziggurat::core`: the same operations, so the same bits).
+        let block = |s: &mut [__m256i; 4], d: &mut [u64; LANES]| {
+            let v = next(s);
+            store(d, v);
+            let entry = |l: usize| {
+                let e = &table[(d[l] & (ZIG_LAYERS as u64 - 1)) as usize];
+                // SAFETY: `e` is 16 readable bytes; the load is unaligned.
+                unsafe { _mm_loadu_pd(e.as_ptr()) }
+            };
+            // Lanes 0 and 2, and 1 and 3, in the two halves; then (w₀ w₁ w₂ w₃), (lim …).
+            let a = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(entry(0)), entry(2));
+            let b = _mm256_insertf128_pd::<1>(_mm256_castpd128_pd256(entry(1)), entry(3));
+            let (w, lim) = (_mm256_unpacklo_pd(a, b), _mm256_unpackhi_pd(a, b));
+            let u = _mm256_add_pd(
+                _mm256_sub_pd(
+                    _mm256_castsi256_pd(_mm256_or_si256(_mm256_srli_epi64::<12>(v), one)),
+                    c15,
+                ),
+                half_ulp,
+            );
+            let core = _mm256_cmp_pd::<_CMP_LT_OQ>(_mm256_andnot_pd(sign, u), lim);
+            (_mm256_mul_pd(u, w), _mm256_movemask_pd(core))
+        };
+        let whole = out.len() - out.len() % LANES;
+        let mut blocks = out.chunks_exact_mut(LANES);
+        for (b, ch) in (&mut blocks).enumerate() {
+            let (x, core) = block(&mut s, &mut d);
+            store_pd(ch, x);
+            if core != 0b1111 {
+                for (l, &dl) in d.iter().enumerate() {
+                    if core >> l & 1 == 0 {
+                        lanes.pending.push((LANES * b + l, dl));
+                    }
+                }
+            }
         }
-        let mut chunks = pairs.into_remainder().chunks_exact_mut(2 * LANES);
-        for ch in &mut chunks {
-            let a = next(&mut s);
-            let b = next(&mut s);
-            let (z0, z1) = box_muller(a, b);
-            store_pd(&mut ch[..LANES], z0);
-            store_pd(&mut ch[LANES..], z1);
-        }
-        let rest = chunks.into_remainder();
+        let rest = blocks.into_remainder();
         if !rest.is_empty() {
-            let a = next(&mut s);
-            let b = next(&mut s);
-            let (z0, z1) = box_muller(a, b);
-            let mut block = [0.0; 2 * LANES];
-            store_pd(&mut block[..LANES], z0);
-            store_pd(&mut block[LANES..], z1);
-            let n = rest.len();
-            rest.copy_from_slice(&block[..n]);
+            let (x, core) = block(&mut s, &mut d);
+            let mut tmp = [0.0; LANES];
+            store_pd(&mut tmp, x);
+            rest.copy_from_slice(&tmp[..rest.len()]);
+            for (l, &dl) in d.iter().enumerate().take(rest.len()) {
+                if core >> l & 1 == 0 {
+                    lanes.pending.push((whole + l, dl));
+                }
+            }
         }
         for (w, v) in s.into_iter().enumerate() {
             store(&mut lanes.s[w], v);
@@ -614,29 +639,33 @@ mod tests {
     }
 
     #[test]
-    fn the_series_match_libm() {
-        // Over (0, 1]: the worst error of ln, absolute, near 1 and relative elsewhere.
-        let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
-        let mut worst_ln = 0.0f64;
-        for i in 0..200_000 {
-            let u = if i < 100 {
-                2f64.powi(-(i % 53)) // powers of two, the exponent's edges
-            } else {
-                2.0 - one_to_two(rng.next_u64())
-            };
-            let (got, want) = (ln_unit(u), u.ln());
-            worst_ln = worst_ln.max((got - want).abs() / want.abs().max(1e-3));
+    fn the_ziggurat_layers_have_equal_areas_and_close() {
+        let z = ziggurat();
+        let (x, f) = (&z.x, &z.f);
+        let n = ZIG_LAYERS;
+        // Layer 0: the strip under f(R) plus the tail, V in all; layers 1..N: rectangles.
+        let tail =
+            (std::f64::consts::PI / 2.0).sqrt() * libm::erfc(x[1] / std::f64::consts::SQRT_2);
+        let v = x[1] * f[1] + tail;
+        assert!((x[0] * f[1] - v).abs() < 1e-15 * v);
+        for i in 1..n {
+            let area = x[i] * (f[i + 1] - f[i]);
+            // 1e-12: the recursion's rounding over the layers. The top layer closes only as
+            // well as the bisection resolves R: the recursion amplifies R's last bit to about
+            // 2e-12 of the top layer's area (measured 1.6e-12 at 1024 layers), so it gets 1e-11.
+            // Either way the layers' probabilities are wrong by under 1e-14 of 1/N.
+            let tol = if i + 1 == n { 1e-11 } else { 1e-12 };
+            assert!((area - v).abs() < tol * v, "layer {i}: {area} against {v}");
         }
-        assert!(worst_ln < 1e-13, "ln: {worst_ln:e}");
-        let mut worst_trig = 0.0f64;
-        for i in 0..=100_000 {
-            let phi = std::f64::consts::FRAC_PI_4 * i as f64 / 100_000.0;
-            let (c, s) = sin_cos_octant(phi);
-            worst_trig = worst_trig
-                .max((c - phi.cos()).abs())
-                .max((s - phi.sin()).abs());
-        }
-        assert!(worst_trig < 3e-14, "sin/cos: {worst_trig:e}");
+        assert!(x[n] == 0.0 && f[n] == 1.0);
+        // The construction against the literature: R for 256 layers is 3.6541528853610088
+        // (Marsaglia & Tsang 2000).
+        let r256 = Ziggurat::with_layers(256).x[1];
+        assert!((r256 - 3.654_152_885_361_009).abs() < 1e-12, "R = {r256}");
+        // The core's share of the draws: Σ x_{i+1}/x_i / N.
+        let core = (0..n).map(|i| x[i + 1] / x[i]).sum::<f64>() / n as f64;
+        eprintln!("{n} layers: R = {}, core {core:.5}", x[1]);
+        assert!(core > 0.995, "core {core}");
     }
 
     #[test]
@@ -680,19 +709,19 @@ mod tests {
         }
         // 41 degrees of freedom: mean 41, sd 9; 5 sd.
         assert!(x2 < 41.0 + 5.0 * 82f64.sqrt(), "χ² {x2}");
-        // The pairs are uncorrelated (cos and sin of one angle).
-        let mut lanes = LaneRng::from_rng(&mut Xoshiro256PlusPlus::seed_from_u64(10));
-        let mut sum_xy = 0.0;
-        for _ in 0..n / 8 {
-            let b = lanes.normal_block();
-            for l in 0..LANES {
-                sum_xy += b[l] * b[LANES + l];
-            }
-        }
-        let corr = sum_xy / (n / 2) as f64;
+        // The tail beyond R (the slow path's layer 0): 2Φ(−R) n, about 108 at R = 4.04.
+        let r = ziggurat().x[1];
+        let beyond = z.iter().filter(|v| v.abs() > r).count() as f64;
+        let want = 2.0 * phi(-r) * n as f64;
         assert!(
-            corr.abs() < 5.0 / ((n / 2) as f64).sqrt(),
-            "correlation {corr}"
+            (beyond - want).abs() < 5.0 * want.sqrt(),
+            "{beyond} beyond R, {want} expected"
+        );
+        // Consecutive deviates are uncorrelated (the slow path's extra draws included).
+        let lag1 = z.windows(2).map(|w| w[0] * w[1]).sum::<f64>() / (n - 1) as f64;
+        assert!(
+            lag1.abs() < 5.0 / (n as f64).sqrt(),
+            "lag-1 correlation {lag1}"
         );
     }
 }
