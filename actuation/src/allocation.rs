@@ -427,9 +427,8 @@ impl TableAllocator {
         if self.newton_steps == 0 {
             return (self.table.unit_input(r, p_hat), false);
         }
-        let x = self.table.unit_input_with_slack(r, p_hat, 0.1);
+        let (x, seeds) = self.table.unit_input_and_seeds(r, p_hat, 0.1);
         let n = self.model.n_matrices(p_hat);
-        let seeds = self.table.branch_seeds_at(r, p_hat);
         let mut found: [Vec6; 4] = [Vec6::zeros(); 4];
         let mut n_found = 0;
         let mut best: Option<Vec6> = None;

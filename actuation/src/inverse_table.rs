@@ -158,17 +158,15 @@ impl DirectionGrid {
     /// nodes `(t0,q0), (t0,q1), (t0+1,q0), (t0+1,q1)` with their bilinear weights.
     #[inline]
     pub fn locate(&self, r: &Vector3<f64>) -> (usize, [(usize, f64); 4]) {
-        let th = r.z.clamp(-1.0, 1.0).acos();
-        let mut ph = r.y.atan2(r.x);
-        if ph < 0.0 {
-            ph += 2.0 * std::f64::consts::PI;
-        }
-        let t = th / self.d_theta();
-        let q = ph / self.d_phi();
-        let t0 = (t.floor() as usize).min(self.n_theta - 2);
-        let q0 = q.floor() as usize;
-        let (ft, fq) = (t - t0 as f64, q - q0 as f64);
-        let q0 = q0 % self.n_phi;
+        self.corners(self.locate_frac(r))
+    }
+
+    /// [`DirectionGrid::locate`] from [`DirectionGrid::locate_frac`]'s `(t0, q0, ft, fq)`.
+    #[inline]
+    pub fn corners(
+        &self,
+        (t0, q0, ft, fq): (usize, usize, f64, f64),
+    ) -> (usize, [(usize, f64); 4]) {
         let q1 = (q0 + 1) % self.n_phi;
         let idx = |t: usize, q: usize| t * self.n_phi + q;
         (
@@ -969,11 +967,41 @@ impl InverseTable {
         p_hat: &Vector3<f64>,
         slack: f64,
     ) -> Vec6 {
+        self.unit_input_at(self.grid.locate_frac(r), r, p_hat, slack)
+    }
+
+    /// [`InverseTable::unit_input_with_slack`] and [`InverseTable::branch_seeds_at`], with
+    /// the direction located on the grid once.
+    #[inline]
+    pub fn unit_input_and_seeds(
+        &self,
+        r: &Vector3<f64>,
+        p_hat: &Vector3<f64>,
+        slack: f64,
+    ) -> (Vec6, &[Vec6]) {
+        let frac = self.grid.locate_frac(r);
+        let cell = frac.0 * self.grid.n_phi + frac.1;
+        (
+            self.unit_input_at(frac, r, p_hat, slack),
+            self.branch_seeds.get(cell, p_hat),
+        )
+    }
+
+    /// [`InverseTable::unit_input_with_slack`] at `r`'s grid location `frac`
+    /// ([`DirectionGrid::locate_frac`]).
+    #[inline]
+    fn unit_input_at(
+        &self,
+        frac: (usize, usize, f64, f64),
+        r: &Vector3<f64>,
+        p_hat: &Vector3<f64>,
+        slack: f64,
+    ) -> Vec6 {
         let m = monomials(p_hat);
         let o = octant(p_hat);
-        let (cell, nodes) = self.grid.locate(r);
+        let (cell, nodes) = self.grid.corners(frac);
         if let Some(signs) = &self.stencil_signs[cell] {
-            let (t0, q0, ft, fq) = self.grid.locate_frac(r);
+            let (t0, q0, ft, fq) = frac;
             let (wt, wq) = (catmull_rom(ft), catmull_rom(fq));
             let nodes16 = self.grid.stencil(t0, q0);
             return blend_octant(
