@@ -23,7 +23,7 @@
 //! (`tests/ls_newton_norm.rs`): the norm is within 0.1% of `exact`'s for all but 6 (worst
 //! +0.90%); Newton on the force equations alone from the same seed (the previous default) was
 //! more than 0.1% above it for 13% of requests (worst +58%), mostly where another branch than
-//! the table's is the optimum. The price is time: about four times the table lookup alone
+//! the table's is the optimum. The price is time: about five times the table lookup alone
 //! (BENCHMARKS.md).
 
 use std::sync::Arc;
