@@ -171,7 +171,7 @@ impl BranchSeeds {
                     let mut switching = false;
                     let mut globals: Vec<Vec6> = Vec::with_capacity(32);
                     for &(a, b) in &corners {
-                        let node = a * grid.n_phi + b;
+                        let node = grid.node(a, b);
                         for d in 0..8 {
                             let g =
                                 ((ci + (d & 1)) * np + cj + (d >> 1 & 1)) * np + ck + (d >> 2 & 1);
@@ -208,7 +208,7 @@ impl BranchSeeds {
         let na = n_cells_axis as isize;
         for t in 0..grid.n_theta - 1 {
             for q in 0..grid.n_phi {
-                let dir_cell = t * grid.n_phi + q;
+                let dir_cell = grid.node(t, q);
                 for cell in 0..n3 {
                     let c = cell_index(cell).map(|v| v as isize);
                     let row = |d: [isize; 3]| -> &[Vec6] {

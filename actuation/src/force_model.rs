@@ -85,8 +85,7 @@ impl QuadraticForceModel {
 
     /// Dimensionless force `F̂(p̂, M x)`.
     pub fn force_hat(&self, p_hat: &Vector3<f64>, x: &Vec6) -> Vector3<f64> {
-        let phi: [f64; N_POLES] = (self.flux_map * x).into();
-        pole_model::force_hat(p_hat, &phi)
+        self.force_hat_at(&pole_model::TipTerms::at(p_hat), x)
     }
 
     /// [`QuadraticForceModel::force_hat`] with the tip terms of p̂ computed once.

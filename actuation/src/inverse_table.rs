@@ -140,7 +140,13 @@ impl DirectionGrid {
     #[inline]
     pub fn locate_frac_cell(&self, r: &Vector3<f64>) -> usize {
         let (t0, q0, _, _) = self.locate_frac(r);
-        t0 * self.n_phi + q0
+        self.node(t0, q0)
+    }
+
+    /// The index of node `(t, q)`, which also numbers the cell whose first corner it is.
+    #[inline]
+    pub fn node(&self, t: usize, q: usize) -> usize {
+        t * self.n_phi + q
     }
 
     /// The 4×4 stencil of node indices around cell `(t0, q0)` (θ clamped at the poles, φ
@@ -150,7 +156,7 @@ impl DirectionGrid {
             let t =
                 (t0 as isize + (k / 4) as isize - 1).clamp(0, self.n_theta as isize - 1) as usize;
             let q = (q0 as isize + (k % 4) as isize - 1).rem_euclid(self.n_phi as isize) as usize;
-            t * self.n_phi + q
+            self.node(t, q)
         })
     }
 
@@ -168,14 +174,13 @@ impl DirectionGrid {
         (t0, q0, ft, fq): (usize, usize, f64, f64),
     ) -> (usize, [(usize, f64); 4]) {
         let q1 = (q0 + 1) % self.n_phi;
-        let idx = |t: usize, q: usize| t * self.n_phi + q;
         (
-            idx(t0, q0),
+            self.node(t0, q0),
             [
-                (idx(t0, q0), (1.0 - ft) * (1.0 - fq)),
-                (idx(t0, q1), (1.0 - ft) * fq),
-                (idx(t0 + 1, q0), ft * (1.0 - fq)),
-                (idx(t0 + 1, q1), ft * fq),
+                (self.node(t0, q0), (1.0 - ft) * (1.0 - fq)),
+                (self.node(t0, q1), (1.0 - ft) * fq),
+                (self.node(t0 + 1, q0), ft * (1.0 - fq)),
+                (self.node(t0 + 1, q1), ft * fq),
             ],
         )
     }
@@ -291,7 +296,7 @@ fn centre_solutions(
             }
             let r = grid.direction(t, p);
             let prev = if p > 0 {
-                Some(out[t * grid.n_phi + p - 1])
+                Some(out[grid.node(t, p) - 1])
             } else if t > 0 {
                 Some(out[(t - 1) * grid.n_phi])
             } else {
@@ -454,7 +459,7 @@ impl InverseTable {
         let mut extra: Vec<Vec<Vec6>> = vec![Vec::new(); grid.len()];
         for t in 0..grid.n_theta {
             for p in 0..grid.n_phi {
-                let node = t * grid.n_phi + p;
+                let node = grid.node(t, p);
                 let pole = t == 0 || t == grid.n_theta - 1;
                 if pole && p > 0 {
                     let first = t * grid.n_phi;
@@ -470,7 +475,7 @@ impl InverseTable {
         let mut coeffs: Vec<NodeCoeffs> = Vec::with_capacity(grid.len());
         for t in 0..grid.n_theta {
             for p in 0..grid.n_phi {
-                let node = t * grid.n_phi + p;
+                let node = grid.node(t, p);
                 let pole = t == 0 || t == grid.n_theta - 1;
                 if pole && p > 0 {
                     let first = coeffs[t * grid.n_phi];
@@ -489,7 +494,7 @@ impl InverseTable {
             for q in 0..grid.n_phi {
                 let q1 = (q + 1) % grid.n_phi;
                 let corners = [(t, q), (t, q1), (t + 1, q), (t + 1, q1)];
-                let ids = corners.map(|(a, b)| a * grid.n_phi + b);
+                let ids = corners.map(|(a, b)| grid.node(a, b));
                 // Branches present in the cell: each corner's fitted branch and, where the
                 // chooser replaced it, also its centre-optimal one. Membership by continuation in
                 // the direction at the centre: corner c's point x is on representative k's branch
@@ -571,7 +576,7 @@ impl InverseTable {
                     }
                 }
                 if !sets.is_empty() {
-                    seams.insert(t * grid.n_phi + q, sets);
+                    seams.insert(grid.node(t, q), sets);
                 }
             }
         }
@@ -580,7 +585,7 @@ impl InverseTable {
         let mut stencil_signs = Vec::with_capacity((grid.n_theta - 1) * grid.n_phi);
         for t in 0..grid.n_theta - 1 {
             for q in 0..grid.n_phi {
-                let cell = t * grid.n_phi + q;
+                let cell = grid.node(t, q);
                 if seams.contains_key(&cell) {
                     stencil_signs.push(None);
                     continue;
@@ -980,10 +985,9 @@ impl InverseTable {
         slack: f64,
     ) -> (Vec6, &[Vec6]) {
         let frac = self.grid.locate_frac(r);
-        let cell = frac.0 * self.grid.n_phi + frac.1;
         (
             self.unit_input_at(frac, r, p_hat, slack),
-            self.branch_seeds.get(cell, p_hat),
+            self.branch_seeds.get(self.grid.node(frac.0, frac.1), p_hat),
         )
     }
 
@@ -1045,7 +1049,7 @@ impl InverseTable {
     /// `D_i` of 001:(10)/(12) at node `(t, p)` in `octant` for input `i`, as the symmetric
     /// 4×4 matrix.
     pub fn d_matrix(&self, t: usize, p: usize, octant: usize, i: usize) -> Matrix4<f64> {
-        let c = &self.coeffs[t * self.grid.n_phi + p][octant][i];
+        let c = &self.coeffs[self.grid.node(t, p)][octant][i];
         #[rustfmt::skip]
         let d = Matrix4::new(
             c[0], c[3] / 2.0, c[4] / 2.0, c[6] / 2.0,
@@ -1082,7 +1086,7 @@ impl InverseTable {
                 let (th, ph) = self.grid.angles(t, p);
                 for o in 0..N_OCT {
                     for i in 0..N_POLES {
-                        let c = &self.coeffs[t * self.grid.n_phi + p][o][i];
+                        let c = &self.coeffs[self.grid.node(t, p)][o][i];
                         let row = [
                             format!("{:.3}", th.to_degrees()),
                             format!("{:.3}", ph.to_degrees()),
