@@ -29,7 +29,8 @@ pub const LANES: usize = 4;
 #[derive(Debug, Clone)]
 pub struct LaneRng {
     s: [[u64; LANES]; 4],
-    /// [`LaneRng::fill_normal`]'s draws outside their layer's core: (index, draw).
+    /// [`LaneRng::fill_normal`]'s draws outside their layer's core: (index, draw). Empty
+    /// between calls ([`LaneRng::finish_normal`] empties it).
     pending: Vec<(usize, u64)>,
 }
 
@@ -81,7 +82,6 @@ impl LaneRng {
     /// outside their layer's core finished in order (see the module doc).
     #[inline(always)]
     pub fn fill_normal(&mut self, out: &mut [f64]) {
-        self.pending.clear();
         #[cfg(target_arch = "x86_64")]
         if avx2::fill_normal(self, out) {
             self.finish_normal(out);
@@ -93,7 +93,6 @@ impl LaneRng {
     /// [`Self::fill_normal`] one lane at a time (the reference of the AVX2 copy).
     #[inline(always)]
     pub fn fill_normal_scalar(&mut self, out: &mut [f64]) {
-        self.pending.clear();
         let z = ziggurat();
         for (b, block) in out.chunks_mut(LANES).enumerate() {
             let draws = self.step();
@@ -151,7 +150,13 @@ struct Ziggurat {
 
 fn ziggurat() -> &'static Ziggurat {
     static Z: std::sync::OnceLock<Ziggurat> = std::sync::OnceLock::new();
-    Z.get_or_init(Ziggurat::build)
+    Z.get_or_init(|| Ziggurat::with_layers(ZIG_LAYERS))
+}
+
+/// The layer a draw picks: its low bits.
+#[inline(always)]
+fn layer(d: u64) -> usize {
+    (d & (ZIG_LAYERS as u64 - 1)) as usize
 }
 
 /// The density without its normalisation.
@@ -167,13 +172,9 @@ fn signed_half(bits: u64) -> f64 {
 }
 
 impl Ziggurat {
-    /// R by bisection so that the layers close at the top: with `V(R) = R f(R) + ∫_R^∞ f`,
-    /// `x_{i+1} = f⁻¹(f(x_i) + V/x_i)` from `x_1 = R` must reach `f(x_{N−1}) + V/x_{N−1} = 1`.
-    fn build() -> Self {
-        Self::with_layers(ZIG_LAYERS)
-    }
-
-    /// [`Self::build`] for `n` layers.
+    /// The tables for `n` layers, R by bisection so that they close at the top: with
+    /// `V(R) = R f(R) + ∫_R^∞ f`, `x_{i+1} = f⁻¹(f(x_i) + V/x_i)` from `x_1 = R` must reach
+    /// `f(x_{N−1}) + V/x_{N−1} = 1`.
     fn with_layers(n: usize) -> Self {
         // The layers from R, or None when they reach the top before N (R too small).
         let layers = |r: f64| -> Option<(Vec<f64>, f64)> {
@@ -215,7 +216,7 @@ impl Ziggurat {
     /// is final).
     #[inline(always)]
     fn core(&self, d: u64) -> (f64, bool) {
-        let [w, lim] = self.core[(d & (ZIG_LAYERS as u64 - 1)) as usize];
+        let [w, lim] = self.core[layer(d)];
         let u = signed_half(d);
         (u * w, u.abs() < lim)
     }
@@ -228,7 +229,7 @@ impl Ziggurat {
             if core {
                 return x;
             }
-            let i = (d & (ZIG_LAYERS as u64 - 1)) as usize;
+            let i = layer(d);
             if i == 0 {
                 // Marsaglia's tail: x = −ln(u₁)/R, y = −ln(u₂) until 2y > x², then R + x.
                 let r = self.x[1];
@@ -345,8 +346,8 @@ mod avx2 {
     use std::arch::x86_64::*;
 
     use super::{
-        has_avx2_fma, ziggurat, LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS, GUIDE_MARK,
-        LANES, ONE_BITS, ZIG_LAYERS,
+        has_avx2_fma, layer, ziggurat, LaneRng, MarkedBlock, GUIDED_PER_STEP, GUIDE_BITS,
+        GUIDE_MARK, LANES, ONE_BITS, ZIG_LAYERS,
     };
 
     /// The deviates, or false (nothing drawn) when this CPU lacks AVX2 or FMA.
@@ -504,7 +505,7 @@ mod avx2 {
             let v = next(s);
             store(d, v);
             let entry = |l: usize| {
-                let e = &table[(d[l] & (ZIG_LAYERS as u64 - 1)) as usize];
+                let e = &table[layer(d[l])];
                 // SAFETY: `e` is 16 readable bytes; the load is unaligned.
                 unsafe { _mm_loadu_pd(e.as_ptr()) }
             };
@@ -522,6 +523,9 @@ mod avx2 {
             let core = _mm256_cmp_pd::<_CMP_LT_OQ>(_mm256_andnot_pd(sign, u), lim);
             (_mm256_mul_pd(u, w), _mm256_movemask_pd(core))
         };
+        // Whole blocks, then a short last one that keeps part of its block (as
+        // `LaneRng::fill_normal_scalar`); the separate loop keeps the whole blocks' stores
+        // unconditional.
         let whole = out.len() - out.len() % LANES;
         let mut blocks = out.chunks_exact_mut(LANES);
         for (b, ch) in (&mut blocks).enumerate() {
