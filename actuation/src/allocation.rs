@@ -30,7 +30,7 @@ use std::sync::Arc;
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::exact::{abs_cos, is_psd, kkt_newton_from, solve_unit, KktStart};
+use crate::exact::{abs_cos, is_psd, kkt_newton_from, solve_unit, GiveUp, KktStart};
 use crate::force_model::{QuadraticForceModel, Vec6};
 use crate::inverse_table::InverseTable;
 use crate::{ActuationError, CurrentForceModel, Currents};
@@ -419,8 +419,9 @@ impl TableAllocator {
     /// the lowest-current branch whose force is within 10%), then from each seed of the other
     /// branches stored for the request's cell ([`crate::branch_seeds`]) unless the first point
     /// is certified global (`M(λ) ⪰ 0`); the KKT point of least norm wins. A seed within
-    /// `|cos| > 0.995` of a point already found is skipped, and one whose scaled norm is well
-    /// above the best so far (`SEED_SCREEN`) is not run. When no start converges, the exact
+    /// `|cos| > 0.995` of a point already found is skipped, one whose scaled norm is well
+    /// above the best so far (`SEED_SCREEN`) is not run, and a run stops once it is heading to
+    /// a larger norm or to a point already found ([`GiveUp`]). When no start converges, the exact
     /// solver ([`solve_unit`]) seeded with the table's input.
     #[inline]
     pub fn unit_input_traced(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> (Vec6, bool) {
@@ -442,8 +443,11 @@ impl TableAllocator {
             } else {
                 self.newton_steps + 10
             };
-            let bound = best.map_or(f64::INFINITY, |b| b.norm_squared());
-            let Some((xk, lk)) = kkt_point(&n, r, seed, steps, bound) else {
+            let give_up = GiveUp {
+                above: best.map_or(f64::INFINITY, |b| b.norm_squared()),
+                known: &found[..n_found],
+            };
+            let Some((xk, lk)) = kkt_point(&n, r, seed, steps, give_up) else {
                 continue;
             };
             if n_found < found.len() {
@@ -478,21 +482,21 @@ const SEED_SCREEN: f64 = 1.1;
 
 /// The KKT point of 001:(7) reached by Newton from `seed` (scaled onto r, either sign) in at
 /// most `max_steps` steps, with its multipliers; None when it does not converge to
-/// `REFINE_TOL`, when the scaled seed is `SEED_SCREEN` above `give_up_above`, or when the run
-/// gives up on it ([`kkt_newton_to`]).
+/// `REFINE_TOL`, when the scaled seed's `‖x‖²` is `SEED_SCREEN` above `give_up.above`, or when
+/// the run gives up on it ([`GiveUp`]: a larger norm, or converging to a known point).
 #[inline]
 fn kkt_point(
     n: &[nalgebra::Matrix6<f64>; 3],
     r: &Vector3<f64>,
     seed: &Vec6,
     max_steps: usize,
-    give_up_above: f64,
+    give_up: GiveUp<'_>,
 ) -> Option<(Vec6, Vector3<f64>)> {
     let start = KktStart::new(n, r, seed)?;
-    if start.x.norm_squared() > SEED_SCREEN * give_up_above {
+    if start.x.norm_squared() > SEED_SCREEN * give_up.above {
         return None;
     }
-    let (x, l, res) = kkt_newton_from(n, r, start, max_steps, REFINE_TOL, give_up_above)?;
+    let (x, l, res) = kkt_newton_from(n, r, start, max_steps, REFINE_TOL, give_up)?;
     (res < REFINE_TOL).then_some((x, l))
 }
 

@@ -257,7 +257,7 @@ fn cell_direction(grid: &DirectionGrid, t: usize, q: usize) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::exact::{is_psd, kkt_newton_from, KktStart};
+    use crate::exact::{is_psd, kkt_newton_from, GiveUp, KktStart};
     use crate::CurrentForceModel;
 
     #[test]
@@ -295,7 +295,7 @@ mod tests {
             let start = KktStart::new(&n, &r, &s).expect("seed");
             // `kkt_newton`'s tolerances.
             let own =
-                kkt_newton_from(&n, &r, start, 30, 1e-14, f64::INFINITY).filter(|k| k.2 < 1e-10);
+                kkt_newton_from(&n, &r, start, 30, 1e-14, GiveUp::NEVER).filter(|k| k.2 < 1e-10);
             if own.is_some_and(|(x, l, _)| {
                 x.norm_squared() < global * (1.0 + 1e-3) || is_psd(&n, &l, 1e-9)
             }) {
@@ -306,7 +306,7 @@ mod tests {
                 .branch_seeds_at(&r, &p)
                 .iter()
                 .filter_map(|x| {
-                    kkt_newton_from(&n, &r, KktStart::new(&n, &r, x)?, 30, 1e-12, f64::INFINITY)
+                    kkt_newton_from(&n, &r, KktStart::new(&n, &r, x)?, 30, 1e-12, GiveUp::NEVER)
                 })
                 .map(|(x, _, _)| x.norm_squared())
                 .fold(f64::INFINITY, f64::min);

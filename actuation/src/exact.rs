@@ -227,7 +227,7 @@ pub fn kkt_from(
         KktStart::new(n, r, seed)?,
         max_iter,
         1e-14,
-        f64::INFINITY,
+        GiveUp::NEVER,
     )
     .filter(|k| k.2 < 1e-10)
 }
@@ -277,15 +277,49 @@ pub fn kkt_newton(
     l: Vector3<f64>,
     max_iter: usize,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
-    kkt_newton_to(n, r, x, l, max_iter, 1e-14, f64::INFINITY).filter(|k| k.2 < 1e-10)
+    kkt_newton_to(n, r, x, l, max_iter, 1e-14, GiveUp::NEVER).filter(|k| k.2 < 1e-10)
 }
 
+/// When a Newton run only serves to find a point better than those a caller has, the points
+/// it need not reach again.
+#[derive(Debug, Clone, Copy)]
+pub struct GiveUp<'a> {
+    /// The least `‖x‖²` found so far: once the residual `res` is below 0.1 and `‖x‖²` exceeds
+    /// it by more than 1% + 3·res (the norm is known to about the residual), the run stops
+    /// (`f64::INFINITY`: never).
+    pub above: f64,
+    /// KKT points already found: once the residual is below [`KNOWN_RES`] and the iterate is
+    /// within `|cos| >` [`KNOWN_COS`] of one of them, the run stops: it is converging to it.
+    pub known: &'a [Vec6],
+}
+
+impl GiveUp<'_> {
+    /// Never give up.
+    pub const NEVER: GiveUp<'static> = GiveUp {
+        above: f64::INFINITY,
+        known: &[],
+    };
+
+    #[inline]
+    fn now(&self, x: &Vec6, res: f64) -> bool {
+        (res < 0.1 && x.norm_squared() > (1.01 + 3.0 * res) * self.above)
+            || (res < KNOWN_RES && self.known.iter().any(|y| abs_cos(y, x) > KNOWN_COS))
+    }
+}
+
+/// Residual below which an iterate is compared with the known points ([`GiveUp::known`]):
+/// Newton is then in its quadratic basin, and the iterate is within about this relative
+/// distance of its limit (`|cos|` within `res²/2` of it).
+pub const KNOWN_RES: f64 = 1e-2;
+
+/// `|cos|` above which an iterate at residual below [`KNOWN_RES`] is taken to converge to a
+/// known point: 1 − 1e-6, i.e. within 0.0014 rad, where the seeds a caller skips as known
+/// before any run are within 0.1 rad (`|cos| > 0.995`).
+pub const KNOWN_COS: f64 = 1.0 - 1e-6;
+
 /// [`kkt_newton`] stopping once the largest residual is below `tol`; returns the last point
-/// and its residual (which may be above `tol` after `max_iter` steps), None on divergence.
-/// A caller that only wants a point of smaller norm than one it has passes that `‖x‖²` as
-/// `give_up_above`: once the residual `res` is below 0.1 and `‖x‖²` exceeds the bound by more
-/// than 1% + 3·res (the norm is known to about the residual), the run stops with None
-/// (`f64::INFINITY`: never).
+/// and its residual (which may be above `tol` after `max_iter` steps), None on divergence or
+/// when the run gives up ([`GiveUp`]).
 pub fn kkt_newton_to(
     n: &[Matrix6<f64>; 3],
     r: &Vector3<f64>,
@@ -293,9 +327,9 @@ pub fn kkt_newton_to(
     l: Vector3<f64>,
     max_iter: usize,
     tol: f64,
-    give_up_above: f64,
+    give_up: GiveUp<'_>,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
-    newton_loop(n, r, x, l, None, max_iter, tol, give_up_above)
+    newton_loop(n, r, x, l, None, max_iter, tol, give_up)
 }
 
 /// [`kkt_newton_to`] from a [`KktStart`] (its columns `N_k x` reused).
@@ -305,10 +339,10 @@ pub fn kkt_newton_from(
     start: KktStart,
     max_iter: usize,
     tol: f64,
-    give_up_above: f64,
+    give_up: GiveUp<'_>,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
     let KktStart { x, l, cols } = start;
-    newton_loop(n, r, x, l, Some(cols), max_iter, tol, give_up_above)
+    newton_loop(n, r, x, l, Some(cols), max_iter, tol, give_up)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -321,17 +355,14 @@ fn newton_loop(
     mut first_cols: Option<[Vec6; 3]>,
     max_iter: usize,
     tol: f64,
-    give_up_above: f64,
+    give_up: GiveUp<'_>,
 ) -> Option<(Vec6, Vector3<f64>, f64)> {
     for it in 0..=max_iter {
         let cols = first_cols
             .take()
             .unwrap_or_else(|| [n[0] * x, n[1] * x, n[2] * x]);
         let k = KktResidual::from_cols(cols, r, &x, &l);
-        // Give up on a point whose norm, known to about the residual, exceeds the bound.
-        if !k.res.is_finite()
-            || (k.res < 0.1 && x.norm_squared() > (1.01 + 3.0 * k.res) * give_up_above)
-        {
+        if !k.res.is_finite() || give_up.now(&x, k.res) {
             return None;
         }
         if k.res < tol || it == max_iter {
