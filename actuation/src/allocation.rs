@@ -28,10 +28,10 @@
 
 use std::sync::Arc;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Matrix6, SMatrix, SVector, Vector3};
 
 use crate::exact::{abs_cos, is_psd, kkt_newton_from, solve_unit, GiveUp, KktStart};
-use crate::force_model::{QuadraticForceModel, Vec6};
+use crate::force_model::{n_matrices_of, QuadraticForceModel, Vec6};
 use crate::inverse_table::InverseTable;
 use crate::{ActuationError, CurrentForceModel, Currents};
 
@@ -382,12 +382,52 @@ pub struct TableAllocator {
     model: QuadraticForceModel,
     table: Arc<InverseTable>,
     newton_steps: usize,
+    reduced: Option<Reduced>,
+}
+
+/// The inputs orthogonal to a null vector u of the flux map (the hexapole's common-mode
+/// currents: `K_I · 1 = 0`). Every `N_k` vanishes on u, so `M(λ) u = u`, and a KKT point of
+/// 001:(7) has `uᵀx = uᵀM x = 0`: the KKT points, their norms and their certificates are those
+/// of the problem in the five inputs `x' = Uᵀx` with `N'_k = UᵀN_kU`, where Newton works on
+/// 5×5 matrices and a 2×2 reduced Hessian instead of 6×6 and 3×3.
+#[derive(Debug, Clone)]
+struct Reduced {
+    /// U: an orthonormal basis of the inputs orthogonal to u (6×5).
+    basis: SMatrix<f64, 6, 5>,
+    /// Uᵀ.
+    basis_t: SMatrix<f64, 5, 6>,
+    /// The flux map times U, from which [`n_matrices_of`] gives the `N'_k`.
+    flux_basis: SMatrix<f64, 6, 5>,
+}
+
+impl Reduced {
+    /// None when the flux map has no null vector (singular value below 1e-12 of the largest).
+    fn of(flux_map: &Matrix6<f64>) -> Option<Self> {
+        let svd = flux_map.svd(false, true);
+        let v_t = svd.v_t?;
+        let sv = svd.singular_values;
+        let null = sv.imin();
+        if !sv[null].is_finite() || sv[null] > 1e-12 * sv.max() {
+            return None;
+        }
+        let cols: Vec<Vec6> = (0..6)
+            .filter(|&i| i != null)
+            .map(|i| v_t.row(i).transpose())
+            .collect();
+        let basis = SMatrix::<f64, 6, 5>::from_columns(&cols);
+        Some(Self {
+            basis,
+            basis_t: basis.transpose(),
+            flux_basis: flux_map * basis,
+        })
+    }
 }
 
 impl TableAllocator {
     /// An allocator over `table` for `model`.
     pub fn new(model: QuadraticForceModel, table: Arc<InverseTable>, newton_steps: usize) -> Self {
         Self {
+            reduced: Reduced::of(&model.flux_map),
             model,
             table,
             newton_steps,
@@ -422,50 +462,85 @@ impl TableAllocator {
     /// `|cos| > 0.995` of a point already found is skipped, one whose scaled norm is well
     /// above the best so far (`SEED_SCREEN`) is not run, and a run stops once it is heading to
     /// a larger norm or to a point already found ([`GiveUp`]). When no start converges, the exact
-    /// solver ([`solve_unit`]) seeded with the table's input.
+    /// solver ([`solve_unit`]) seeded with the table's input. Where the flux map has a null
+    /// vector (the hexapole's common-mode currents), all of it runs on the five inputs
+    /// orthogonal to it (`Reduced`).
     #[inline]
     pub fn unit_input_traced(&self, r: &Vector3<f64>, p_hat: &Vector3<f64>) -> (Vec6, bool) {
         if self.newton_steps == 0 {
             return (self.table.unit_input(r, p_hat), false);
         }
         let (x, seeds) = self.table.unit_input_and_seeds(r, p_hat, 0.1);
-        let n = self.model.n_matrices(p_hat);
-        let mut found: [Vec6; 4] = [Vec6::zeros(); 4];
-        let mut n_found = 0;
-        let mut best: Option<Vec6> = None;
-        for (k, seed) in std::iter::once(&x).chain(seeds).enumerate() {
-            let known = found[..n_found].iter().any(|y| abs_cos(y, seed) > 0.995);
-            if known {
-                continue;
+        let best = match &self.reduced {
+            Some(red) => {
+                let n = n_matrices_of(&red.flux_basis, p_hat);
+                refine(self.newton_steps, &n, r, &x, seeds, |s| red.basis_t * s)
+                    .map(|x| red.basis * x)
             }
-            let steps = if k == 0 {
-                self.newton_steps
-            } else {
-                self.newton_steps + 10
-            };
-            let give_up = GiveUp {
-                above: best.map_or(f64::INFINITY, |b| b.norm_squared()),
-                known: &found[..n_found],
-            };
-            let Some((xk, lk)) = kkt_point(&n, r, seed, steps, give_up) else {
-                continue;
-            };
-            if n_found < found.len() {
-                found[n_found] = xk;
-                n_found += 1;
-            }
-            if best.is_none_or(|b| xk.norm_squared() < b.norm_squared()) {
-                best = Some(xk);
-            }
-            if k == 0 && (seeds.is_empty() || is_psd(&n, &lk, 1e-9)) {
-                break;
-            }
-        }
+            None => refine(
+                self.newton_steps,
+                &self.model.n_matrices(p_hat),
+                r,
+                &x,
+                seeds,
+                |s| *s,
+            ),
+        };
         match best {
             Some(x) => (x, false),
-            None => (solve_unit(&n, r, Some(&x)).map_or(x, |s| s.x), true),
+            None => {
+                let n = self.model.n_matrices(p_hat);
+                (solve_unit(&n, r, Some(&x)).map_or(x, |s| s.x), true)
+            }
         }
     }
+}
+
+/// The least-norm KKT point from the table's input `x` and the branch `seeds` (see
+/// [`TableAllocator::unit_input_traced`]) in the D inputs `to` maps them to, with at most
+/// `newton_steps` Newton steps from `x` (ten more from a seed); None when no start converges.
+#[inline]
+fn refine<const D: usize>(
+    newton_steps: usize,
+    n: &[SMatrix<f64, D, D>; 3],
+    r: &Vector3<f64>,
+    x: &Vec6,
+    seeds: &[Vec6],
+    to: impl Fn(&Vec6) -> SVector<f64, D>,
+) -> Option<SVector<f64, D>> {
+    let mut found = [SVector::<f64, D>::zeros(); 4];
+    let mut n_found = 0;
+    let mut best: Option<SVector<f64, D>> = None;
+    for (k, seed) in std::iter::once(x).chain(seeds).enumerate() {
+        let seed = &to(seed);
+        let known = found[..n_found].iter().any(|y| abs_cos(y, seed) > 0.995);
+        if known {
+            continue;
+        }
+        let steps = if k == 0 {
+            newton_steps
+        } else {
+            newton_steps + 10
+        };
+        let give_up = GiveUp {
+            above: best.map_or(f64::INFINITY, |b| b.norm_squared()),
+            known: &found[..n_found],
+        };
+        let Some((xk, lk)) = kkt_point(n, r, seed, steps, give_up) else {
+            continue;
+        };
+        if n_found < found.len() {
+            found[n_found] = xk;
+            n_found += 1;
+        }
+        if best.is_none_or(|b| xk.norm_squared() < b.norm_squared()) {
+            best = Some(xk);
+        }
+        if k == 0 && (seeds.is_empty() || is_psd(n, &lk, 1e-9)) {
+            break;
+        }
+    }
+    best
 }
 
 /// Largest KKT residual (relative force error and stationarity) at which a refined input is
@@ -485,13 +560,13 @@ const SEED_SCREEN: f64 = 1.1;
 /// `REFINE_TOL`, when the scaled seed's `‖x‖²` is `SEED_SCREEN` above `give_up.above`, or when
 /// the run gives up on it ([`GiveUp`]: a larger norm, or converging to a known point).
 #[inline]
-fn kkt_point(
-    n: &[nalgebra::Matrix6<f64>; 3],
+fn kkt_point<const D: usize>(
+    n: &[SMatrix<f64, D, D>; 3],
     r: &Vector3<f64>,
-    seed: &Vec6,
+    seed: &SVector<f64, D>,
     max_steps: usize,
-    give_up: GiveUp<'_>,
-) -> Option<(Vec6, Vector3<f64>)> {
+    give_up: GiveUp<'_, D>,
+) -> Option<(SVector<f64, D>, Vector3<f64>)> {
     let start = KktStart::new(n, r, seed)?;
     if start.x.norm_squared() > SEED_SCREEN * give_up.above {
         return None;
@@ -591,6 +666,52 @@ mod tests {
             Err(ActuationError::SingularConstraints { .. })
         ));
         assert!(ConstantConstraintAllocator::new(m, Vector3::new(0.1, 0.1, -0.1)).is_ok());
+    }
+
+    #[test]
+    fn the_common_mode_is_split_off_the_current_model_only() {
+        // K_I · 1 = 0 (001: the yoke's flux conservation): U spans 1's complement.
+        let m = CurrentForceModel::hexapole_default().quadratic();
+        let red = Reduced::of(&m.flux_map).expect("K_I has a null vector");
+        let ones = Vec6::repeat(1.0 / 6f64.sqrt());
+        assert!((red.basis_t * ones).amax() < 1e-12);
+        assert!((red.basis_t * red.basis - nalgebra::Matrix5::identity()).amax() < 1e-12);
+        // 000's flux model (x = normalised flux, F = I) has none.
+        let flux = crate::FluxForceModel::paper_000()
+            .quadratic()
+            .expect("valid");
+        assert!(Reduced::of(&flux.flux_map).is_none());
+    }
+
+    #[test]
+    fn newton_on_five_inputs_reaches_the_points_of_six() {
+        // From the same perturbed starts, without branch seeds: the KKT point in the
+        // complement of the common mode is the six-input one (to its 1e-8 residual), and
+        // N'_k = UᵀN_kU.
+        use rand::{Rng, SeedableRng};
+        let m = CurrentForceModel::hexapole_default().quadratic();
+        let red = Reduced::of(&m.flux_map).expect("null vector");
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(3);
+        for case in 0..50 {
+            let p = Vector3::from_fn(|_, _| rng.random_range(-0.09..0.09));
+            let r = Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0)).normalize();
+            let n6 = m.n_matrices(&p);
+            let n5 = n_matrices_of(&red.flux_basis, &p);
+            for k in 0..3 {
+                let want = red.basis_t * n6[k] * red.basis;
+                assert!((n5[k] - want).amax() < 1e-12 * n6[k].amax(), "case {case}");
+            }
+            let exact = solve_unit(&n6, &r, None).expect("solved").x;
+            let x0 = exact + Vec6::from_fn(|_, _| rng.random_range(-0.01..0.01));
+            let six = refine(6, &n6, &r, &x0, &[], |s| *s).expect("converges");
+            let five = refine(6, &n5, &r, &x0, &[], |s| red.basis_t * s).expect("converges");
+            let five = red.basis * five;
+            assert!(abs_cos(&six, &five) > 1.0 - 1e-12, "case {case}");
+            assert!(
+                (six.norm_squared() / five.norm_squared() - 1.0).abs() < 1e-7,
+                "case {case}"
+            );
+        }
     }
 
     #[test]

@@ -56,8 +56,9 @@ impl ExactSolution {
     }
 }
 
-fn m_of(n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Matrix6<f64> {
-    Matrix6::identity() + n[0] * l[0] + n[1] * l[1] + n[2] * l[2]
+/// `M(λ) = I + Σ λ_k N_k`.
+fn m_of<const D: usize>(n: &[SMatrix<f64, D, D>; 3], l: &Vector3<f64>) -> SMatrix<f64, D, D> {
+    SMatrix::<f64, D, D>::identity() + n[0] * l[0] + n[1] * l[1] + n[2] * l[2]
 }
 
 /// Least-squares multipliers for a given x: `min_λ ‖x + Σ λ_k N_k x‖`.
@@ -66,8 +67,11 @@ pub fn multipliers_for(n: &[Matrix6<f64>; 3], x: &Vec6) -> Vector3<f64> {
 }
 
 /// [`multipliers_for`] from the columns `N_k x`.
-fn multipliers_from_cols(cols: &[Vec6; 3], x: &Vec6) -> Vector3<f64> {
-    let a = SMatrix::<f64, 6, 3>::from_columns(cols);
+fn multipliers_from_cols<const D: usize>(
+    cols: &[SVector<f64, D>; 3],
+    x: &SVector<f64, D>,
+) -> Vector3<f64> {
+    let a = SMatrix::<f64, D, 3>::from_columns(cols);
     let ata = a.transpose() * a;
     ata.try_inverse()
         .map(|inv| -(inv * (a.transpose() * x)))
@@ -76,21 +80,26 @@ fn multipliers_from_cols(cols: &[Vec6; 3], x: &Vec6) -> Vector3<f64> {
 
 /// The KKT residuals of 001:(7) at (x, λ): `M(λ) x` and `xᵀN_k x − r_k`, with the columns
 /// `N_k x` the Newton matrix reuses.
-struct KktResidual {
+struct KktResidual<const D: usize> {
     /// `N_k x`.
-    cols: [Vec6; 3],
+    cols: [SVector<f64, D>; 3],
     /// `M(λ) x`.
-    r1: Vec6,
+    r1: SVector<f64, D>,
     /// `xᵀN_k x − r_k`.
     r2: Vector3<f64>,
     /// Largest of `|M x|` and `|xᵀN x − r| / |r|`.
     res: f64,
 }
 
-impl KktResidual {
+impl<const D: usize> KktResidual<D> {
     /// The residuals at (x, λ) from the columns `N_k x`.
     #[inline]
-    fn from_cols(cols: [Vec6; 3], r: &Vector3<f64>, x: &Vec6, l: &Vector3<f64>) -> Self {
+    fn from_cols(
+        cols: [SVector<f64, D>; 3],
+        r: &Vector3<f64>,
+        x: &SVector<f64, D>,
+        l: &Vector3<f64>,
+    ) -> Self {
         // M x = x + Σ λ_k N_k x.
         let r1 = x + cols[0] * l[0] + cols[1] * l[1] + cols[2] * l[2];
         let r2 = Vector3::new(x.dot(&cols[0]), x.dot(&cols[1]), x.dot(&cols[2])) - r;
@@ -108,14 +117,20 @@ impl KktResidual {
     /// (`M'₂₂ = ZᵀMZ`, the reduced Hessian). The first three give `R dλ = −(Qᵀ M x)₁ − (M' y)₁`.
     /// The KKT matrix is singular exactly when A loses rank or `ZᵀMZ` is singular, and both show
     /// up here. It has three sequential stages where Gaussian elimination with pivoting on the
-    /// 9×9 matrix (M is indefinite away from a certified optimum) has nine.
+    /// 9×9 matrix (M is indefinite away from a certified optimum) has nine. For D inputs the
+    /// reduced Hessian is (D − 3)×(D − 3); D is 6, or 5 in the complement of a common null
+    /// vector of the N_k ([`crate::allocation::TableAllocator`]). Returns (dx, dλ).
     #[inline]
-    fn step(&self, n: &[Matrix6<f64>; 3], l: &Vector3<f64>) -> Option<SVector<f64, 9>> {
+    fn step(
+        &self,
+        n: &[SMatrix<f64, D, D>; 3],
+        l: &Vector3<f64>,
+    ) -> Option<(SVector<f64, D>, Vector3<f64>)> {
         let m = m_of(n, l);
-        let mut m: [[f64; 6]; 6] = std::array::from_fn(|i| m.fixed_columns::<1>(i).into());
-        let mut a: [[f64; 6]; 3] = self.cols.map(Into::into);
-        let mut g: [f64; 6] = self.r1.map(|v| -v).into();
-        let mut vs = [[0.0_f64; 6]; 3];
+        let mut m: [[f64; D]; D] = std::array::from_fn(|i| m.fixed_columns::<1>(i).into());
+        let mut a: [[f64; D]; 3] = self.cols.map(Into::into);
+        let mut g: [f64; D] = self.r1.map(|v| -v).into();
+        let mut vs = [[0.0_f64; D]; 3];
         let mut taus = [0.0_f64; 3];
         let mut rr = [[0.0_f64; 3]; 3];
         for j in 0..3 {
@@ -126,82 +141,95 @@ impl KktResidual {
                 return None;
             }
             let alpha = if a[j][j] > 0.0 { -norm } else { norm };
-            let mut v = [0.0_f64; 6];
+            let mut v = [0.0_f64; D];
             v[j..].copy_from_slice(&a[j][j..]);
             v[j] -= alpha;
             let tau = 2.0 / v.iter().map(|v| v * v).sum::<f64>();
             rr[j][j] = alpha;
             for k in j + 1..3 {
-                let s = tau * dot6(&v, &a[k]);
-                axpy6(&mut a[k], -s, &v);
+                let s = tau * dot(&v, &a[k]);
+                axpy(&mut a[k], -s, &v);
                 rr[j][k] = a[k][j];
             }
             // M ← H M H = M − v pᵀ − p vᵀ with p = τ M v − (τ² vᵀM v / 2) v.
-            let w: [f64; 6] = std::array::from_fn(|c| dot6(&m[c], &v));
-            let h = 0.5 * tau * tau * dot6(&v, &w);
-            let p: [f64; 6] = std::array::from_fn(|i| tau * w[i] - h * v[i]);
+            let w: [f64; D] = std::array::from_fn(|c| dot(&m[c], &v));
+            let h = 0.5 * tau * tau * dot(&v, &w);
+            let p: [f64; D] = std::array::from_fn(|i| tau * w[i] - h * v[i]);
             for (c, col) in m.iter_mut().enumerate() {
                 for (i, e) in col.iter_mut().enumerate() {
                     *e -= v[i] * p[c] + p[i] * v[c];
                 }
             }
-            let s = tau * dot6(&v, &g);
-            axpy6(&mut g, -s, &v);
+            let s = tau * dot(&v, &g);
+            axpy(&mut g, -s, &v);
             vs[j] = v;
             taus[j] = tau;
         }
         // Rᵀ y₁ = −r₂/2 (forward), then M'₂₂ y₂ = g₂ − M'₂₁ y₁ (Cramer, M'₂₂ symmetric).
-        let mut y = [0.0_f64; 6];
+        let mut y = [0.0_f64; D];
         for i in 0..3 {
             let acc = (0..i).fold(-0.5 * self.r2[i], |acc, k| acc - rr[k][i] * y[k]);
             y[i] = acc / rr[i][i];
         }
-        let b: [f64; 3] =
-            std::array::from_fn(|i| (0..3).fold(g[3 + i], |acc, k| acc - m[k][3 + i] * y[k]));
+        let b = |i: usize| (0..3).fold(g[3 + i], |acc, k| acc - m[k][3 + i] * y[k]);
         let s = |i: usize, j: usize| m[3 + j][3 + i];
-        let c00 = s(1, 1) * s(2, 2) - s(1, 2) * s(1, 2);
-        let c01 = s(0, 2) * s(1, 2) - s(0, 1) * s(2, 2);
-        let c02 = s(0, 1) * s(1, 2) - s(0, 2) * s(1, 1);
-        let c11 = s(0, 0) * s(2, 2) - s(0, 2) * s(0, 2);
-        let c12 = s(0, 1) * s(0, 2) - s(0, 0) * s(1, 2);
-        let c22 = s(0, 0) * s(1, 1) - s(0, 1) * s(0, 1);
-        let det = s(0, 0) * c00 + s(0, 1) * c01 + s(0, 2) * c02;
-        if det == 0.0 || !det.is_finite() {
-            return None;
-        }
-        let inv = 1.0 / det;
-        y[3] = (c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv;
-        y[4] = (c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv;
-        y[5] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv;
-        // R dλ = g₁ − (M' y)₁ (backward).
-        let mut step = SVector::<f64, 9>::zeros();
-        for i in (0..3).rev() {
-            let mut acc = (0..6).fold(g[i], |acc, k| acc - m[k][i] * y[k]);
-            for k in i + 1..3 {
-                acc -= rr[i][k] * step[6 + k];
+        match D - 3 {
+            3 => {
+                let b = [b(0), b(1), b(2)];
+                let c00 = s(1, 1) * s(2, 2) - s(1, 2) * s(1, 2);
+                let c01 = s(0, 2) * s(1, 2) - s(0, 1) * s(2, 2);
+                let c02 = s(0, 1) * s(1, 2) - s(0, 2) * s(1, 1);
+                let c11 = s(0, 0) * s(2, 2) - s(0, 2) * s(0, 2);
+                let c12 = s(0, 1) * s(0, 2) - s(0, 0) * s(1, 2);
+                let c22 = s(0, 0) * s(1, 1) - s(0, 1) * s(0, 1);
+                let det = s(0, 0) * c00 + s(0, 1) * c01 + s(0, 2) * c02;
+                if det == 0.0 || !det.is_finite() {
+                    return None;
+                }
+                let inv = 1.0 / det;
+                y[3] = (c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv;
+                y[4] = (c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv;
+                y[5] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv;
             }
-            step[6 + i] = acc / rr[i][i];
+            2 => {
+                let b = [b(0), b(1)];
+                let det = s(0, 0) * s(1, 1) - s(0, 1) * s(0, 1);
+                if det == 0.0 || !det.is_finite() {
+                    return None;
+                }
+                let inv = 1.0 / det;
+                y[3] = (s(1, 1) * b[0] - s(0, 1) * b[1]) * inv;
+                y[4] = (s(0, 0) * b[1] - s(0, 1) * b[0]) * inv;
+            }
+            _ => unreachable!("KKT steps are for 5 or 6 inputs"),
+        }
+        // R dλ = g₁ − (M' y)₁ (backward).
+        let mut dl = Vector3::zeros();
+        for i in (0..3).rev() {
+            let mut acc = (0..D).fold(g[i], |acc, k| acc - m[k][i] * y[k]);
+            for k in i + 1..3 {
+                acc -= rr[i][k] * dl[k];
+            }
+            dl[i] = acc / rr[i][i];
         }
         // dx = Q y = H₁ H₂ H₃ y.
         for j in (0..3).rev() {
-            let s = taus[j] * dot6(&vs[j], &y);
-            axpy6(&mut y, -s, &vs[j]);
+            let s = taus[j] * dot(&vs[j], &y);
+            axpy(&mut y, -s, &vs[j]);
         }
-        for (d, v) in step.iter_mut().zip(y) {
-            *d = v;
-        }
-        step.iter().all(|v| v.is_finite()).then_some(step)
+        let dx = SVector::<f64, D>::from(y);
+        (dx.iter().all(|v| v.is_finite()) && dl.iter().all(|v| v.is_finite())).then_some((dx, dl))
     }
 }
 
 #[inline]
-fn dot6(a: &[f64; 6], b: &[f64; 6]) -> f64 {
+fn dot<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
     a.iter().zip(b).map(|(a, b)| a * b).sum()
 }
 
 /// `y += s x`.
 #[inline]
-fn axpy6(y: &mut [f64; 6], s: f64, x: &[f64; 6]) {
+fn axpy<const D: usize>(y: &mut [f64; D], s: f64, x: &[f64; D]) {
     for (y, x) in y.iter_mut().zip(x) {
         *y += s * x;
     }
@@ -210,7 +238,7 @@ fn axpy6(y: &mut [f64; 6], s: f64, x: &[f64; 6]) {
 /// `|cos|` of the angle between two inputs: ±x are the same point of 001:(7) (its constraints
 /// are quadratic), so callers compare branch points by it.
 #[inline]
-pub fn abs_cos(a: &Vec6, b: &Vec6) -> f64 {
+pub fn abs_cos<const D: usize>(a: &SVector<f64, D>, b: &SVector<f64, D>) -> f64 {
     (a.dot(b) / (a.norm() * b.norm())).abs()
 }
 
@@ -237,18 +265,22 @@ pub fn kkt_from(
 /// seed's), its least-squares multipliers ([`multipliers_for`]), and the columns `N_k x` that
 /// both need and the first Newton step reuses, computed once.
 #[derive(Debug, Clone)]
-pub struct KktStart {
+pub struct KktStart<const D: usize = 6> {
     /// The scaled seed.
-    pub x: Vec6,
+    pub x: SVector<f64, D>,
     /// Its multipliers.
     pub l: Vector3<f64>,
-    cols: [Vec6; 3],
+    cols: [SVector<f64, D>; 3],
 }
 
-impl KktStart {
+impl<const D: usize> KktStart<D> {
     /// None when `rᵀ F(seed) ≤ 0` (the seed cannot be scaled onto r).
     #[inline]
-    pub fn new(n: &[Matrix6<f64>; 3], r: &Vector3<f64>, seed: &Vec6) -> Option<Self> {
+    pub fn new(
+        n: &[SMatrix<f64, D, D>; 3],
+        r: &Vector3<f64>,
+        seed: &SVector<f64, D>,
+    ) -> Option<Self> {
         let c = [n[0] * seed, n[1] * seed, n[2] * seed];
         let f = Vector3::new(seed.dot(&c[0]), seed.dot(&c[1]), seed.dot(&c[2]));
         let proj = r.dot(&f);
@@ -283,25 +315,25 @@ pub fn kkt_newton(
 /// When a Newton run only serves to find a point better than those a caller has, the points
 /// it need not reach again.
 #[derive(Debug, Clone, Copy)]
-pub struct GiveUp<'a> {
+pub struct GiveUp<'a, const D: usize = 6> {
     /// The least `‖x‖²` found so far: once the residual `res` is below 0.1 and `‖x‖²` exceeds
     /// it by more than 1% + 3·res (the norm is known to about the residual), the run stops
     /// (`f64::INFINITY`: never).
     pub above: f64,
     /// KKT points already found: once the residual is below [`KNOWN_RES`] and the iterate is
     /// within `|cos| >` [`KNOWN_COS`] of one of them, the run stops: it is converging to it.
-    pub known: &'a [Vec6],
+    pub known: &'a [SVector<f64, D>],
 }
 
-impl GiveUp<'_> {
+impl<const D: usize> GiveUp<'_, D> {
     /// Never give up.
-    pub const NEVER: GiveUp<'static> = GiveUp {
+    pub const NEVER: GiveUp<'static, D> = GiveUp {
         above: f64::INFINITY,
         known: &[],
     };
 
     #[inline]
-    fn now(&self, x: &Vec6, res: f64) -> bool {
+    fn now(&self, x: &SVector<f64, D>, res: f64) -> bool {
         (res < 0.1 && x.norm_squared() > (1.01 + 3.0 * res) * self.above)
             || (res < KNOWN_RES && self.known.iter().any(|y| abs_cos(y, x) > KNOWN_COS))
     }
@@ -332,31 +364,31 @@ pub fn kkt_newton_to(
     newton_loop(n, r, x, l, None, max_iter, tol, give_up)
 }
 
-/// [`kkt_newton_to`] from a [`KktStart`] (its columns `N_k x` reused).
-pub fn kkt_newton_from(
-    n: &[Matrix6<f64>; 3],
+/// [`kkt_newton_to`] from a [`KktStart`] (its columns `N_k x` reused), for D = 6 or 5 inputs.
+pub fn kkt_newton_from<const D: usize>(
+    n: &[SMatrix<f64, D, D>; 3],
     r: &Vector3<f64>,
-    start: KktStart,
+    start: KktStart<D>,
     max_iter: usize,
     tol: f64,
-    give_up: GiveUp<'_>,
-) -> Option<(Vec6, Vector3<f64>, f64)> {
+    give_up: GiveUp<'_, D>,
+) -> Option<(SVector<f64, D>, Vector3<f64>, f64)> {
     let KktStart { x, l, cols } = start;
     newton_loop(n, r, x, l, Some(cols), max_iter, tol, give_up)
 }
 
 #[allow(clippy::too_many_arguments)]
 #[inline]
-fn newton_loop(
-    n: &[Matrix6<f64>; 3],
+fn newton_loop<const D: usize>(
+    n: &[SMatrix<f64, D, D>; 3],
     r: &Vector3<f64>,
-    mut x: Vec6,
+    mut x: SVector<f64, D>,
     mut l: Vector3<f64>,
-    mut first_cols: Option<[Vec6; 3]>,
+    mut first_cols: Option<[SVector<f64, D>; 3]>,
     max_iter: usize,
     tol: f64,
-    give_up: GiveUp<'_>,
-) -> Option<(Vec6, Vector3<f64>, f64)> {
+    give_up: GiveUp<'_, D>,
+) -> Option<(SVector<f64, D>, Vector3<f64>, f64)> {
     for it in 0..=max_iter {
         let cols = first_cols
             .take()
@@ -368,16 +400,16 @@ fn newton_loop(
         if k.res < tol || it == max_iter {
             return Some((x, l, k.res));
         }
-        let step = k.step(n, &l)?;
-        x += step.fixed_rows::<6>(0);
-        l += step.fixed_rows::<3>(6);
+        let (dx, dl) = k.step(n, &l)?;
+        x += dx;
+        l += dl;
     }
     None
 }
 
 /// `M(λ) ⪰ 0` within `tol` (Cholesky of `M + tol I`).
-pub fn is_psd(n: &[Matrix6<f64>; 3], l: &Vector3<f64>, tol: f64) -> bool {
-    Cholesky::new(m_of(n, l) + Matrix6::identity() * tol).is_some()
+pub fn is_psd<const D: usize>(n: &[SMatrix<f64, D, D>; 3], l: &Vector3<f64>, tol: f64) -> bool {
+    Cholesky::new(m_of(n, l) + SMatrix::<f64, D, D>::identity() * tol).is_some()
 }
 
 fn certify(n: &[Matrix6<f64>; 3], x: Vec6, l: Vector3<f64>, res: f64) -> ExactSolution {
@@ -618,7 +650,8 @@ mod tests {
             rhs.fixed_rows_mut::<6>(0).copy_from(&-k.r1);
             rhs.fixed_rows_mut::<3>(6).copy_from(&-k.r2);
             let want = kkt.lu().solve(&rhs).expect("nonsingular");
-            let got = k.step(&n, &l).expect("nonsingular");
+            let (dx, dl) = k.step(&n, &l).expect("nonsingular");
+            let got = SVector::<f64, 9>::from_fn(|i, _| if i < 6 { dx[i] } else { dl[i - 6] });
             let err = (got - want).norm() / want.norm();
             worst = worst.max(err);
             assert!(err < 1e-9, "case {case}: {got} vs {want}");

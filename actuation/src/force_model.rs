@@ -143,15 +143,7 @@ impl QuadraticForceModel {
 
     /// The three `N_k(p̂) = Mᵀ L_k M` with `F̂_k = xᵀ N_k x`.
     pub fn n_matrices(&self, p_hat: &Vector3<f64>) -> [Matrix6<f64>; 3] {
-        // Fᵀ L_k F = (FᵀP_k)(FᵀW)ᵀ + (FᵀW)(FᵀP_k)ᵀ ([`pole_model::l_factors`]).
-        let (w, p) = pole_model::l_factors(p_hat);
-        let mt = self.flux_map.transpose();
-        let q = mt * w;
-        let n = |pk: &SMatrix<f64, 6, 3>| {
-            let a = (mt * pk) * q.transpose();
-            a + a.transpose()
-        };
-        [n(&p[0]), n(&p[1]), n(&p[2])]
+        n_matrices_of(&self.flux_map, p_hat)
     }
 
     /// Force (N) at `pos_a` (m, frame A) for physical inputs `u` (A or V).
@@ -170,6 +162,23 @@ impl QuadraticForceModel {
         self.jacobian_p_hat(&self.p_hat(pos_a), &self.normalise(u))
             * (self.force_scale_n / self.pole_distance_m)
     }
+}
+
+/// The `N_k(p̂)` of the inputs `x'` of a flux map F (6×D, `φ = F x'`): `FᵀL_kF`. With
+/// `F = M U` for a 6×D basis U of the inputs (`x = U x'`) these are `UᵀN_kU`.
+pub fn n_matrices_of<const D: usize>(
+    flux_map: &SMatrix<f64, 6, D>,
+    p_hat: &Vector3<f64>,
+) -> [SMatrix<f64, D, D>; 3] {
+    // Fᵀ L_k F = (FᵀP_k)(FᵀW)ᵀ + (FᵀW)(FᵀP_k)ᵀ ([`pole_model::l_factors`]).
+    let (w, p) = pole_model::l_factors(p_hat);
+    let mt = flux_map.transpose();
+    let q = mt * w;
+    let n = |pk: &SMatrix<f64, 6, 3>| {
+        let a = (mt * pk) * q.transpose();
+        a + a.transpose()
+    };
+    [n(&p[0]), n(&p[1]), n(&p[2])]
 }
 
 impl CurrentForceModel {
