@@ -422,6 +422,32 @@ fn certify(n: &[Matrix6<f64>; 3], x: Vec6, l: Vector3<f64>, res: f64) -> ExactSo
     }
 }
 
+/// `M⁻¹ = L⁻ᵀL⁻¹` of a positive definite `M = LLᵀ` (Cholesky); None when M is not positive
+/// definite. L⁻¹ by forward substitution on arrays: nalgebra's `Cholesky::inverse`, once
+/// the compiler inlined its triangular solves into [`dual_barrier`], made it slower.
+fn psd_inverse(m: &Matrix6<f64>) -> Option<Matrix6<f64>> {
+    let l = Cholesky::new(*m)?.unpack();
+    // li[j][i] = (L⁻¹)_ij, column j (lower triangular: i ≥ j).
+    let mut li = [[0.0_f64; 6]; 6];
+    for j in 0..6 {
+        li[j][j] = 1.0 / l[(j, j)];
+        for i in j + 1..6 {
+            let acc = (j..i).fold(0.0, |acc, k| acc + l[(i, k)] * li[j][k]);
+            li[j][i] = -acc / l[(i, i)];
+        }
+    }
+    // (L⁻ᵀL⁻¹)_ab = Σ_{i ≥ max(a, b)} (L⁻¹)_ia (L⁻¹)_ib.
+    let mut inv = Matrix6::zeros();
+    for a in 0..6 {
+        for b in 0..=a {
+            let v = (a..6).fold(0.0, |acc, i| acc + li[a][i] * li[b][i]);
+            inv[(a, b)] = v;
+            inv[(b, a)] = v;
+        }
+    }
+    Some(inv)
+}
+
 /// The semidefinite dual by a log-barrier path: returns λ near the dual optimum (a lower
 /// bound `−λᵀr` on the optimum, since `M(λ) ≻ 0` along the path).
 pub fn dual_barrier(n: &[Matrix6<f64>; 3], r: &Vector3<f64>) -> Option<Vector3<f64>> {
@@ -432,8 +458,7 @@ pub fn dual_barrier(n: &[Matrix6<f64>; 3], r: &Vector3<f64>) -> Option<Vector3<f
     let mut mu = 0.1;
     while mu > 1e-9 {
         for _ in 0..50 {
-            let c = Cholesky::new(m_of(n, &l))?;
-            let minv = c.inverse();
+            let minv = psd_inverse(&m_of(n, &l))?;
             let p = [minv * n[0], minv * n[1], minv * n[2]];
             let g = Vector3::from_fn(|k, _| -r[k] / mu + p[k].trace());
             let h = Matrix3::from_fn(|a, b| p[a].component_mul(&p[b].transpose()).sum());
@@ -657,6 +682,23 @@ mod tests {
             assert!(err < 1e-9, "case {case}: {got} vs {want}");
         }
         eprintln!("null-space step against LU: worst relative difference {worst:.1e}");
+    }
+
+    #[test]
+    fn psd_inverse_inverts_positive_definite_matrices_only() {
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(11);
+        for case in 0..100 {
+            let a = Matrix6::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            let m = a * a.transpose() + Matrix6::identity() * 0.1;
+            let inv = psd_inverse(&m).expect("positive definite");
+            // M M⁻¹ = I to the rounding of a condition number up to ~10³.
+            assert!(
+                (m * inv - Matrix6::identity()).amax() < 1e-10,
+                "case {case}"
+            );
+            let negative = m - Matrix6::identity() * (m.symmetric_eigenvalues().max() * 1.01);
+            assert!(psd_inverse(&negative).is_none(), "case {case}");
+        }
     }
 
     #[test]
