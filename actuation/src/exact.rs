@@ -422,9 +422,9 @@ fn certify(n: &[Matrix6<f64>; 3], x: Vec6, l: Vector3<f64>, res: f64) -> ExactSo
     }
 }
 
-/// `M⁻¹ = L⁻ᵀL⁻¹` of a positive definite `M = LLᵀ` (Cholesky); None when M is not positive
-/// definite. L⁻¹ by forward substitution on arrays: nalgebra's `Cholesky::inverse`, once
-/// the compiler inlined its triangular solves into [`dual_barrier`], made it slower.
+/// `M⁻¹ = L⁻ᵀL⁻¹` of a positive definite `M = LLᵀ` (Cholesky), with L⁻¹ by forward
+/// substitution on arrays and the product formed symmetric; None when M is not positive
+/// definite.
 fn psd_inverse(m: &Matrix6<f64>) -> Option<Matrix6<f64>> {
     let l = Cholesky::new(*m)?.unpack();
     // li[j][i] = (L⁻¹)_ij, column j (lower triangular: i ≥ j).
